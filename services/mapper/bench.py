@@ -1,0 +1,135 @@
+"""Benchmarks of the mapping core: fusion per frame and queries per map (figures, not tests)."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from crossmaps.services.mapper.cells import CellLayer
+from crossmaps.services.mapper.fleet import FleetMap
+from crossmaps.services.mapper.reference import ReferenceMap
+from crossmaps.shared.config import MappingConfig
+from crossmaps.shared.geometry import TUM_DEPTH_UNITS_PER_M, Intrinsics, decode_depth, pose_matrix
+from crossmaps.shared.tiles import TileLayout
+
+DEFAULT_TUM = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "tum-fr1-xyz-37"
+
+
+def _tum_frames(root: Path, count: int) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """(stamp, depth_m, camera pose) of the first `count` depth frames with their nearest pose."""
+    import cv2
+
+    def table(name: str) -> list[list[str]]:
+        lines = (root / name).read_text().splitlines()
+        return [ln.split() for ln in lines if ln and not ln.startswith("#")]
+
+    poses = np.array([[float(x) for x in row] for row in table("groundtruth.txt")])
+    frames = []
+    for stamp, rel in table("depth.txt")[:count]:
+        raw = cv2.imread(str(root / rel), cv2.IMREAD_UNCHANGED)
+        row = poses[np.argmin(np.abs(poses[:, 0] - float(stamp)))]
+        frames.append((float(stamp), decode_depth(raw, TUM_DEPTH_UNITS_PER_M),
+                       pose_matrix(row[1:4], row[4:8])))
+    return frames
+
+
+def bench_fusion(dim: int = 768, frames: int = 10, reference_frames: int = 3,
+                 tum_dir: str | None = None, threads: int = 1) -> dict:
+    """Median ms to fuse one 640x480 frame (stride 8, 160 tiles) into the STM and promote,
+    against the per-point reference on the same frames."""
+    torch.set_num_threads(threads)
+    config = MappingConfig()
+    root = Path(tum_dir) if tum_dir else DEFAULT_TUM
+    rng = np.random.default_rng(0)
+    intrinsics = Intrinsics(517.3, 516.5, 318.6, 255.3, 640, 480)
+    if (root / "depth.txt").exists():
+        data = _tum_frames(root, frames)
+        source = f"tum:{root.name}"
+    else:
+        data = [(i * 0.1, rng.uniform(0.5, 4.0, (480, 640)).astype(np.float32), np.eye(4))
+                for i in range(frames)]
+        source = "synthetic"
+    layout = TileLayout.from_config(config.tiling, 640, 480)
+    embeddings = [rng.normal(size=(layout.tile_count, dim)).astype(np.float32) for _ in data]
+
+    fleet = FleetMap(config, dim)
+    times, points = [], []
+    for (stamp, depth, pose), emb in zip(data, embeddings, strict=True):
+        start = time.perf_counter()
+        points.append(fleet.integrate("bench", stamp, depth, intrinsics, pose, emb, layout))
+        times.append((time.perf_counter() - start) * 1e3)
+    reference = ReferenceMap(config, dim)
+    ref_times = []
+    for (stamp, depth, pose), emb in list(zip(data, embeddings, strict=True))[:reference_frames]:
+        start = time.perf_counter()
+        reference.integrate(depth, intrinsics, pose, emb, layout, stamp)
+        ref_times.append((time.perf_counter() - start) * 1e3)
+    ms = statistics.median(times[1:] if len(times) > 1 else times)
+    ref_ms = statistics.median(ref_times)
+    return {
+        "ms_per_frame": round(ms, 3),
+        "points_per_frame": int(statistics.median(points)),
+        "tiles": layout.tile_count,
+        "dim": dim,
+        "ref_ms_per_frame": round(ref_ms, 1),
+        "speedup": round(ref_ms / ms, 1),
+        "frames": len(data),
+        "source": source,
+        "threads": threads,
+    }
+
+
+def synthetic_layer(cells: int, dim: int, config: MappingConfig,
+                    rng: np.random.Generator) -> CellLayer:
+    """A layer of `cells` random cells packed into a square region."""
+    fusion = config.fusion
+    layer = CellLayer(dim, fusion.resolution_m, fusion.chunk_cells, fusion.embedding_dtype)
+    side = int(np.ceil(np.sqrt(cells)))
+    idx = np.arange(cells)
+    grid = np.stack([idx % side, idx // side], axis=1).astype(np.int64)
+    refs = layer.locate(grid, create=True, stamp_s=0.0)
+    for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots, strict=True):
+        chunk = layer.chunks[key]
+        vec = rng.normal(size=(members.size, dim)).astype(np.float32)
+        vec /= np.linalg.norm(vec, axis=1, keepdims=True)
+        chunk.direction[slots] = vec
+        chunk.s_norm[slots] = rng.uniform(0.5, 5.0, members.size)
+        chunk.weight[slots] = rng.uniform(0.5, 10.0, members.size)
+        chunk.coherence_weight[slots] = chunk.weight[slots] * rng.uniform(1.0, 3.0, members.size)
+        chunk.viewpoints[slots] = rng.integers(0, 256, members.size)
+        chunk.count[slots] = 10
+    return layer
+
+
+def bench_query(cells: int = 100_000, dim: int = 768, queries: int = 20, top_k: int = 5,
+                threads: int = 1) -> dict:
+    """Median ms for one query (cosine, heatmap raster and top-k targets) over an STM map."""
+    torch.set_num_threads(threads)
+    config = MappingConfig()
+    rng = np.random.default_rng(1)
+    fleet = FleetMap(config, dim)
+    rover = fleet.rover("bench")
+    rover.stm = synthetic_layer(cells, dim, config, rng)
+    fleet.last_update_s = 0.0
+    from crossmaps.services.mapper.scoring import heatmap
+
+    times = []
+    for _ in range(queries):
+        q = rng.normal(size=dim).astype(np.float32)
+        start = time.perf_counter()
+        result = fleet.query(q, "stm", top_k=top_k)
+        heatmap(result.scores)
+        times.append((time.perf_counter() - start) * 1e3)
+    stored = len(rover.stm)
+    return {
+        "ms_per_query": round(statistics.median(times[2:]), 3),
+        "cells": stored,
+        "dim": dim,
+        "bytes_per_cell": round(rover.stm.nbytes() / stored, 1),
+        "embedding_dtype": config.fusion.embedding_dtype,
+        "threads": threads,
+    }

@@ -1,0 +1,238 @@
+"""Sparse, unbounded cell storage: spatial chunks of plain numpy arrays.
+
+A `CellLayer` is a top-down grid in one frame (a rover's odom frame), of unbounded extent. It is
+split into square chunks of `chunk_cells` x `chunk_cells` cells; each `Chunk` keeps compact arrays
+for just its occupied cells, so memory grows with what was seen, not with the bounding box, and a
+chunk is a self-contained unit of plain arrays that can be committed to a database, shipped, or
+served from another host.
+
+Per cell (one slot of a chunk):
+- `direction` (D, float16 by default) and `s_norm` (float32): the semantic accumulator
+  S = s_norm * direction, kept as unit direction plus norm so that float16 storage never
+  overflows however much evidence a cell collects;
+- `weight` (W): the decayed confidence accumulator;
+- `coherence_weight`: the sum of the confidences that built S, decayed exactly as S is, so that
+  coherence = |S| / coherence_weight is the norm of the (confidence-weighted) mean of the unit
+  embeddings fused, in [0, 1] by the triangle inequality whatever decay and caps do;
+- `count`: observations fused; `viewpoints`: bitmask of azimuth bins; `first_seen_s`,
+  `last_seen_s`: sensor time.
+Values are stored "as of last_seen_s": decay to another time is applied when read.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+SCALAR_FIELDS: dict[str, type] = {
+    "s_norm": np.float32,
+    "weight": np.float32,
+    "coherence_weight": np.float32,
+    "count": np.uint32,
+    "viewpoints": np.uint8,
+    "first_seen_s": np.float64,
+    "last_seen_s": np.float64,
+    "local": np.int32,
+}
+
+
+class Chunk:
+    """The occupied cells of one chunk, as compact growable arrays."""
+
+    def __init__(self, key: tuple[int, int], chunk_cells: int, dim: int, dtype: np.dtype) -> None:
+        self.key = key
+        self.chunk_cells = chunk_cells
+        self.dim = dim
+        self.size = 0
+        self._cells: NDArray[np.int64] | None = None
+        self._slot_of_local = np.full(chunk_cells * chunk_cells, -1, np.int32)
+        capacity = 16
+        self.direction = np.zeros((capacity, dim), dtype)
+        for name, kind in SCALAR_FIELDS.items():
+            setattr(self, name, np.zeros(capacity, kind))
+
+    @property
+    def capacity(self) -> int:
+        return int(self.direction.shape[0])
+
+    def _grow(self, needed: int) -> None:
+        capacity = self.capacity
+        while capacity < needed:
+            capacity *= 2
+        if capacity == self.capacity:
+            return
+        direction = np.zeros((capacity, self.dim), self.direction.dtype)
+        direction[: self.size] = self.direction[: self.size]
+        self.direction = direction
+        for name in SCALAR_FIELDS:
+            old = getattr(self, name)
+            new = np.zeros(capacity, old.dtype)
+            new[: self.size] = old[: self.size]
+            setattr(self, name, new)
+
+    def lookup(self, local: NDArray[np.integer]) -> NDArray[np.int32]:
+        """Slots of local cell ids, -1 where the cell is empty."""
+        return self._slot_of_local[local]
+
+    def allocate(self, local: NDArray[np.integer], stamp_s: float) -> NDArray[np.int32]:
+        """Slots for distinct local cell ids, creating empty cells where needed."""
+        slots = self._slot_of_local[local].copy()
+        new = slots < 0
+        if np.any(new):
+            fresh = np.asarray(local)[new]
+            first = self.size
+            self._grow(first + fresh.size)
+            new_slots = np.arange(first, first + fresh.size, dtype=np.int32)
+            self._slot_of_local[fresh] = new_slots
+            self.local[new_slots] = fresh
+            self.first_seen_s[new_slots] = stamp_s
+            self.last_seen_s[new_slots] = stamp_s
+            self.size += fresh.size
+            slots[new] = new_slots
+        return slots
+
+    def cells(self) -> NDArray[np.int64]:
+        """Global (ix, iy) of the occupied cells (size x 2); cached until the chunk changes."""
+        if self._cells is None or self._cells.shape[0] != self.size:
+            n = self.chunk_cells
+            local = self.local[: self.size].astype(np.int64)
+            self._cells = np.stack([self.key[0] * n + local % n, self.key[1] * n + local // n],
+                                   axis=1)
+        return self._cells
+
+    def remove(self, keep: NDArray[np.bool_]) -> None:
+        """Keep only the slots where `keep` is true (compacting the arrays)."""
+        idx = np.nonzero(keep[: self.size])[0]
+        self._slot_of_local[self.local[: self.size]] = -1
+        self.direction[: idx.size] = self.direction[idx]
+        for name in SCALAR_FIELDS:
+            arr = getattr(self, name)
+            arr[: idx.size] = arr[idx]
+        self.size = int(idx.size)
+        self._cells = None
+        self._slot_of_local[self.local[: self.size]] = np.arange(self.size, dtype=np.int32)
+
+    def arrays(self) -> dict[str, NDArray[np.generic]]:
+        """The chunk's state as plain arrays (views, trimmed to the occupied slots)."""
+        out = {"direction": self.direction[: self.size]}
+        for name in SCALAR_FIELDS:
+            out[name] = getattr(self, name)[: self.size]
+        return out
+
+    @classmethod
+    def from_arrays(cls, key: tuple[int, int], chunk_cells: int,
+                    arrays: dict[str, NDArray[np.generic]]) -> Chunk:
+        direction = arrays["direction"]
+        chunk = cls(key, chunk_cells, int(direction.shape[1]), direction.dtype)
+        n = int(direction.shape[0])
+        chunk._grow(n)
+        chunk.direction[:n] = direction
+        for name, kind in SCALAR_FIELDS.items():
+            getattr(chunk, name)[:n] = np.asarray(arrays[name], kind)
+        chunk.size = n
+        local = chunk.local[:n]
+        if np.any(local < 0) or np.any(local >= chunk_cells * chunk_cells):
+            raise ValueError("chunk arrays hold a cell outside the chunk")
+        if np.unique(local).size != n:
+            raise ValueError("chunk arrays hold a cell twice")
+        chunk._slot_of_local[local] = np.arange(n, dtype=np.int32)
+        return chunk
+
+    def nbytes(self) -> int:
+        """Bytes held for occupied cells (what a cell costs, not the spare capacity)."""
+        per_cell = self.dim * self.direction.dtype.itemsize
+        per_cell += sum(np.dtype(k).itemsize for k in SCALAR_FIELDS.values())
+        return self.size * per_cell + self._slot_of_local.nbytes
+
+
+@dataclass(frozen=True)
+class CellRefs:
+    """Where a set of cells lives: chunk keys and slots, grouped by chunk."""
+
+    chunk_keys: list[tuple[int, int]]
+    """One key per group."""
+    groups: list[NDArray[np.int64]]
+    """For each group, the positions (into the caller's cell list) that fall in that chunk."""
+    slots: list[NDArray[np.int32]]
+    """For each group, the slots of those cells in the chunk (-1 where absent on lookup)."""
+
+
+class CellLayer:
+    """An unbounded sparse grid in one frame, stored as chunks."""
+
+    def __init__(self, dim: int, resolution_m: float, chunk_cells: int,
+                 dtype: str | np.dtype = "float16") -> None:
+        self.dim = dim
+        self.resolution_m = resolution_m
+        self.chunk_cells = chunk_cells
+        self.dtype = np.dtype(dtype)
+        self.chunks: dict[tuple[int, int], Chunk] = {}
+        self.dirty: set[tuple[int, int]] = set()
+        """Chunks changed since the last `take_dirty()` (what persistence must commit)."""
+
+    def __len__(self) -> int:
+        return sum(c.size for c in self.chunks.values())
+
+    def __iter__(self) -> Iterator[Chunk]:
+        return iter(self.chunks.values())
+
+    def split(self, cells: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Chunk coordinates and local ids of global cells (N x 2)."""
+        n = self.chunk_cells
+        chunk_xy = np.floor_divide(cells, n)
+        rem = cells - chunk_xy * n
+        return chunk_xy, rem[:, 0] + rem[:, 1] * n
+
+    def locate(self, cells: NDArray[np.int64], create: bool, stamp_s: float = 0.0) -> CellRefs:
+        """Group distinct global cells by chunk and find (or create) their slots."""
+        chunk_xy, local = self.split(cells)
+        packed = (chunk_xy[:, 0] << 32) ^ (chunk_xy[:, 1] & 0xFFFFFFFF)
+        order = np.argsort(packed, kind="stable")
+        sorted_keys = packed[order]
+        starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
+        ends = np.r_[starts[1:], sorted_keys.size]
+        keys, groups, slots = [], [], []
+        for start, end in zip(starts, ends, strict=True):
+            members = order[start:end]
+            key = (int(chunk_xy[members[0], 0]), int(chunk_xy[members[0], 1]))
+            chunk = self.chunks.get(key)
+            if chunk is None:
+                if not create:
+                    keys.append(key)
+                    groups.append(members)
+                    slots.append(np.full(members.size, -1, np.int32))
+                    continue
+                chunk = self.chunks[key] = Chunk(key, self.chunk_cells, self.dim, self.dtype)
+            found = (chunk.allocate(local[members], stamp_s) if create
+                     else chunk.lookup(local[members]))
+            keys.append(key)
+            groups.append(members)
+            slots.append(found)
+        return CellRefs(keys, groups, slots)
+
+    def mark_dirty(self, keys: list[tuple[int, int]]) -> None:
+        self.dirty.update(keys)
+
+    def take_dirty(self) -> set[tuple[int, int]]:
+        dirty, self.dirty = self.dirty, set()
+        return dirty
+
+    def gather(self) -> dict[str, NDArray[np.generic]]:
+        """All cells' state concatenated (cells as global ix, iy): for queries and tests."""
+        chunks = [c for c in self.chunks.values() if c.size]
+        if not chunks:
+            out = {"cells": np.zeros((0, 2), np.int64),
+                   "direction": np.zeros((0, self.dim), self.dtype)}
+            for name, kind in SCALAR_FIELDS.items():
+                out[name] = np.zeros(0, kind)
+            return out
+        out = {"cells": np.concatenate([c.cells() for c in chunks])}
+        for name in ("direction", *SCALAR_FIELDS):
+            out[name] = np.concatenate([c.arrays()[name] for c in chunks])
+        return out
+
+    def nbytes(self) -> int:
+        return sum(c.nbytes() for c in self.chunks.values())

@@ -1,0 +1,294 @@
+"""Frame-at-a-time fusion of tile embeddings into a cell layer, and STM -> LTM promotion.
+
+The rules of one frame at sensor time t (the reference implementation in `reference.py` applies the
+very same rules point by point):
+
+1. Every valid depth sample p becomes a point in the layer's frame, in cell C(p), with the
+   embedding e_p = normalise(w * coarse tile + (1 - w) * fine tile) and the confidence
+   c_p = max(floor, exp(-z / d0)) * (w * coarse boost + (1 - w) * fine boost).
+2. Each touched cell first decays to t: W <- lambda W (and S, coherence weight too when
+   `decay_embedding`), lambda = 2 ** (-(t - last_seen) / half_life).
+3. Each point is gated against the cell's embedding as it stood before this frame (an empty cell
+   gates nothing): c'_p = g(cos(e_p, e_C)) c_p.
+4. S <- S + sum c'_p e_p, W <- W + sum c'_p, coherence weight <- + sum c'_p, count <- + points.
+5. If W exceeds the cap, S, W and the coherence weight are scaled down together.
+6. The bin of the bearing from the cell centre to the camera is set in the viewpoint mask;
+   last_seen <- max(last_seen, t).
+
+The work grows with the frame's distinct (cell, tile pair) groups, not with points x D: all points
+of a group share one embedding, so the group's confidences are summed before touching vectors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from crossmaps.services.mapper import rules
+from crossmaps.services.mapper.cells import SCALAR_FIELDS, CellLayer, CellRefs
+from crossmaps.shared.config import FusionConfig, MappingConfig, PromotionConfig
+from crossmaps.shared.geometry import (
+    Intrinsics,
+    back_project,
+    cell_centre,
+    cell_of,
+    sample_depth,
+    transform_points,
+)
+from crossmaps.shared.tiles import TileLayout
+
+
+class FrameError(ValueError):
+    """A frame whose parts do not fit together (shapes, layout, embedding width)."""
+
+
+@dataclass(frozen=True)
+class ProjectedFrame:
+    """One frame reduced to what fusion needs: per point a cell, a tile pair and a confidence."""
+
+    stamp_s: float
+    cells: NDArray[np.int64]
+    """(N, 2) cell of each point in the layer's frame."""
+    pair: NDArray[np.int64]
+    """(N,) index of each point's (coarse, fine) tile pair into `pair_embeddings`."""
+    confidence: NDArray[np.float64]
+    """(N,) geometric point confidence."""
+    pair_embeddings: NDArray[np.float32]
+    """(P, D) unit point embedding of each distinct tile pair."""
+    camera_xy_m: NDArray[np.float64]
+    """Camera position in the layer's frame (for the viewpoint bins)."""
+
+    def __len__(self) -> int:
+        return int(self.pair.shape[0])
+
+
+def project_frame(
+    depth_m: NDArray[np.float32],
+    intrinsics: Intrinsics,
+    layer_T_camera: NDArray[np.float64],
+    tile_embeddings: NDArray[np.floating],
+    layout: TileLayout,
+    config: MappingConfig,
+    stamp_s: float,
+) -> ProjectedFrame:
+    """Sample depth, back-project into the layer's frame and attach tile-pair embeddings."""
+    if depth_m.shape != (intrinsics.height, intrinsics.width):
+        raise FrameError(f"depth {depth_m.shape} does not match intrinsics "
+                         f"{intrinsics.height}x{intrinsics.width}")
+    if (layout.width, layout.height) != (intrinsics.width, intrinsics.height):
+        raise FrameError("tile layout was made for another image size")
+    if len(layout.scales) != 2:
+        raise FrameError("the point embedding mixes exactly two scales (coarse, fine)")
+    embeddings = np.asarray(tile_embeddings, np.float32)
+    if embeddings.ndim != 2 or embeddings.shape[0] != layout.tile_count:
+        raise FrameError(f"expected {layout.tile_count} tile embeddings, got {embeddings.shape}")
+    if not np.all(np.isfinite(embeddings)):
+        raise FrameError("tile embeddings must be finite")
+
+    samples = sample_depth(depth_m, config.depth)
+    points = transform_points(layer_T_camera, back_project(samples, intrinsics))
+    cells = cell_of(points, config.fusion.resolution_m)
+    tiles = layout.tiles_of_pixels(samples.u_px, samples.v_px)
+    # Distinct (coarse, fine) pairs: at most one per fine tile when the grids nest.
+    pair_keys = tiles[:, 0] * layout.tile_count + tiles[:, 1]
+    unique_keys, pair = np.unique(pair_keys, return_inverse=True)
+    coarse_idx, fine_idx = unique_keys // layout.tile_count, unique_keys % layout.tile_count
+    w = config.tiling.coarse_weight
+    mixed = rules.normalise_rows(w * rules.normalise_rows(embeddings[coarse_idx])
+                                 + (1.0 - w) * rules.normalise_rows(embeddings[fine_idx]))
+    coarse, fine = layout.scales
+    boost = w * coarse.boost + (1.0 - w) * fine.boost
+    confidence = rules.point_confidence(samples.z_m, boost, config.fusion)
+    return ProjectedFrame(
+        stamp_s=float(stamp_s),
+        cells=cells,
+        pair=pair.astype(np.int64),
+        confidence=confidence,
+        pair_embeddings=mixed.astype(np.float32),
+        camera_xy_m=np.asarray(layer_T_camera[:2, 3], np.float64),
+    )
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    """What a fused frame touched, and those cells' state right after the update."""
+
+    cells: NDArray[np.int64]
+    """(C, 2) distinct cells updated."""
+    points: int
+    state: dict[str, NDArray[np.generic]]
+    """Per touched cell, every stored field as of the frame's stamp (what promotion reads)."""
+
+
+def fuse_frame(layer: CellLayer, frame: ProjectedFrame, fusion: FusionConfig) -> FusionResult:
+    """Fuse one projected frame into an STM layer (rules 2-6 of the module docstring)."""
+    if len(frame) == 0:
+        return FusionResult(np.zeros((0, 2), np.int64), 0, {})
+    if frame.pair_embeddings.shape[1] != layer.dim:
+        raise FrameError(f"embedding width {frame.pair_embeddings.shape[1]} != map's {layer.dim}")
+    n_pairs = frame.pair_embeddings.shape[0]
+    cell_keys = pack_cells(frame.cells)
+    _, first, cell_inv = np.unique(cell_keys, return_index=True, return_inverse=True)
+    cells = frame.cells[first]
+    n_cells = cells.shape[0]
+    # Confidence summed per (cell, tile pair): a dense C x P matrix. Every point of a group
+    # shares one embedding, so the vector work is two small matrix products, C x P x D.
+    pair_conf = np.bincount(cell_inv * n_pairs + frame.pair, weights=frame.confidence,
+                            minlength=n_cells * n_pairs).reshape(n_cells, n_pairs)
+    points_per_cell = np.bincount(cell_inv, minlength=n_cells)
+
+    t = frame.stamp_s
+    refs = layer.locate(cells, create=True, stamp_s=t)
+    state = _read(layer, refs, n_cells)
+
+    lam = rules.decay_factor(t - state["last_seen_s"], fusion.stm_half_life_s)
+    lam_s = lam if fusion.decay_embedding else np.ones_like(lam)
+    occupied = np.flatnonzero(state["s_norm"] > 0)
+
+    pair_emb = frame.pair_embeddings
+    direction = state["direction"]
+    if occupied.size:
+        cos = direction[occupied] @ pair_emb.T
+        rows, cols = np.nonzero(pair_conf[occupied])
+        pair_conf[occupied[rows], cols] *= rules.gate_multiplier(cos[rows, cols], fusion)
+    added_weight = pair_conf.sum(axis=1)
+    s_vec = direction * (state["s_norm"] * lam_s).astype(np.float32)[:, None]
+    s_vec += pair_conf.astype(np.float32) @ pair_emb
+    weight = state["weight"] * lam + added_weight
+    coh_weight = state["coherence_weight"] * lam_s + added_weight
+    scale = np.where(weight > fusion.stm_weight_cap, fusion.stm_weight_cap / weight, 1.0)
+    weight *= scale
+    coh_weight *= scale
+
+    s_norm = np.sqrt(np.einsum("cd,cd->c", s_vec, s_vec))
+    inv = np.divide(1.0, s_norm, out=np.zeros_like(s_norm), where=s_norm > 0)
+    s_vec *= inv[:, None]
+    centres = cell_centre(cells, layer.resolution_m)
+    view_bit = np.left_shift(1, rules.viewpoint_bin(centres, frame.camera_xy_m,
+                                                    fusion.viewpoint_bins)).astype(np.uint8)
+    update = {
+        "direction": s_vec,
+        "s_norm": s_norm * scale,
+        "weight": weight,
+        "coherence_weight": coh_weight,
+        "count": state["count"] + points_per_cell,
+        "viewpoints": state["viewpoints"] | view_bit,
+        "last_seen_s": np.maximum(state["last_seen_s"], t),
+    }
+    _write(layer, refs, update)
+    layer.mark_dirty(refs.chunk_keys)
+    update["first_seen_s"] = state["first_seen_s"]
+    return FusionResult(cells, len(frame), update)
+
+
+def pack_cells(cells: NDArray[np.int64]) -> NDArray[np.int64]:
+    """One int64 key per (ix, iy) cell (each index must fit in 32 bits), order-preserving in ix."""
+    return (cells[:, 0] << 32) | (cells[:, 1] & 0xFFFFFFFF)
+
+
+def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: MappingConfig,
+            extra_weight: NDArray[np.float64] | None = None,
+            extra_viewpoints: NDArray[np.uint8] | None = None) -> NDArray[np.bool_]:
+    """Promote the qualifying STM cells a frame touched into the LTM; returns which qualified.
+
+    A cell qualifies when its confidence >= tau_c, shaped coherence >= tau_h, it was seen from at
+    least k viewpoint bins, and over at least min_observed_span_s. Its LTM evidence is
+    conf * shaped coherence * gain, carrying the STM mean vector S / coherence weight (whose norm
+    is the STM coherence), so LTM coherence stays the weighted mean of what was promoted. A
+    qualifying cell whose direction contradicts the landmark (cos < contradiction_cos) replaces it
+    with evidence x replacement_gain. The LTM does not decay; last_seen is kept.
+
+    `extra_weight` and `extra_viewpoints` add other rovers' support for the same places (their
+    decayed W and viewpoint bins), so that every rover's views count toward promotion.
+    """
+    cells = fused.cells
+    if cells.shape[0] == 0:
+        return np.zeros(0, bool)
+    fusion, prom = config.fusion, config.promotion
+    s = fused.state
+    stm_weight = s["weight"] * rules.decay_factor(stamp_s - s["last_seen_s"],
+                                                  fusion.stm_half_life_s)
+    views = s["viewpoints"]
+    if extra_weight is not None:
+        stm_weight = stm_weight + extra_weight
+    if extra_viewpoints is not None:
+        views = views | extra_viewpoints
+    conf = rules.cell_confidence(stm_weight, views, fusion)
+    coh = rules.coherence(s["s_norm"], s["coherence_weight"])
+    coh01 = rules.shaped_coherence(coh, prom)
+    qualifies = ((conf >= prom.min_confidence) & (coh01 >= prom.min_coherence)
+                 & (rules.bins_seen(views) >= prom.min_viewpoint_bins)
+                 & (s["last_seen_s"] - s["first_seen_s"] >= prom.min_observed_span_s)
+                 & (s["s_norm"] > 0))
+    if not np.any(qualifies):
+        return qualifies
+    chosen = np.flatnonzero(qualifies)
+    evidence = (conf * coh01 * prom.gain)[chosen]
+    mean_vec = s["direction"][chosen].astype(np.float32) * coh[chosen].astype(np.float32)[:, None]
+    _accumulate_landmarks(ltm, cells[chosen], mean_vec, evidence, s["direction"][chosen],
+                          views[chosen], stamp_s, prom)
+    return qualifies
+
+
+def _accumulate_landmarks(ltm: CellLayer, cells: NDArray[np.int64], mean_vec: NDArray[np.float32],
+                          evidence: NDArray[np.float64], stm_direction: NDArray[np.floating],
+                          viewpoints: NDArray[np.uint8], stamp_s: float,
+                          prom: PromotionConfig) -> None:
+    refs = ltm.locate(cells, create=True, stamp_s=stamp_s)
+    old = _read(ltm, refs, cells.shape[0])
+    existing = old["s_norm"] > 0
+    cos = np.einsum("nd,nd->n", stm_direction.astype(np.float32),
+                    old["direction"].astype(np.float32))
+    replace = existing & (cos < prom.contradiction_cos)
+    keep = (~replace).astype(np.float32)
+    ev = np.where(replace, evidence * prom.replacement_gain, evidence)
+
+    old_s = old["direction"].astype(np.float32) * (old["s_norm"] * keep)[:, None]
+    s_vec = old_s + mean_vec * ev.astype(np.float32)[:, None]
+    weight = old["weight"] * keep + ev
+    coh_weight = old["coherence_weight"] * keep + ev
+    scale = np.where(weight > prom.ltm_weight_cap, prom.ltm_weight_cap / weight, 1.0)
+    s_vec *= scale.astype(np.float32)[:, None]
+    weight, coh_weight = weight * scale, coh_weight * scale
+    s_norm = np.linalg.norm(s_vec, axis=1)
+    update = {
+        "direction": np.divide(s_vec, s_norm[:, None], out=np.zeros_like(s_vec),
+                               where=s_norm[:, None] > 0),
+        "s_norm": s_norm,
+        "weight": weight,
+        "coherence_weight": coh_weight,
+        "count": np.where(replace, 0, old["count"]) + 1,
+        "viewpoints": np.where(replace, 0, old["viewpoints"]).astype(np.uint8) | viewpoints,
+        "first_seen_s": np.where(replace, stamp_s, old["first_seen_s"]),
+        "last_seen_s": np.maximum(old["last_seen_s"], stamp_s),
+    }
+    _write(ltm, refs, update)
+    ltm.mark_dirty(refs.chunk_keys)
+
+
+def _read(layer: CellLayer, refs: CellRefs, n: int) -> dict[str, NDArray[np.generic]]:
+    """Gather the state of n located cells into flat arrays (zeros where a cell is absent)."""
+    out: dict[str, NDArray[np.generic]] = {
+        "direction": np.zeros((n, layer.dim), np.float32),
+    }
+    for name, kind in SCALAR_FIELDS.items():
+        out[name] = np.zeros(n, kind)
+    for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots, strict=True):
+        chunk = layer.chunks.get(key)
+        if chunk is None:
+            continue
+        present = slots >= 0
+        idx, sl = members[present], slots[present]
+        out["direction"][idx] = chunk.direction[sl]
+        for name in SCALAR_FIELDS:
+            out[name][idx] = getattr(chunk, name)[sl]
+    return out
+
+
+def _write(layer: CellLayer, refs: CellRefs, update: dict[str, NDArray[np.generic]]) -> None:
+    for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots, strict=True):
+        chunk = layer.chunks[key]
+        for name, values in update.items():
+            getattr(chunk, name)[slots] = values[members]

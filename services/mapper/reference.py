@@ -1,0 +1,170 @@
+"""A plain, point-by-point implementation of the fusion and promotion rules.
+
+It exists to check the vectorised code (`fusion.py`) in differential tests: dicts of cells keyed
+by (ix, iy), float64 vectors, one Python loop iteration per depth sample, no grouping tricks. It
+follows the rules exactly as `fusion.py`'s docstring states them, and shares nothing with it but
+the configuration.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from crossmaps.shared.config import MappingConfig
+from crossmaps.shared.geometry import Intrinsics
+from crossmaps.shared.tiles import TileLayout
+
+
+@dataclass
+class ReferenceCell:
+    s: NDArray[np.float64]
+    weight: float = 0.0
+    coherence_weight: float = 0.0
+    count: int = 0
+    viewpoints: int = 0
+    first_seen_s: float = 0.0
+    last_seen_s: float = 0.0
+
+
+@dataclass
+class ReferenceMap:
+    config: MappingConfig
+    dim: int
+    stm: dict[tuple[int, int], ReferenceCell] = field(default_factory=dict)
+    ltm: dict[tuple[int, int], ReferenceCell] = field(default_factory=dict)
+
+    def integrate(self, depth_m: NDArray[np.float32], intrinsics: Intrinsics,
+                  odom_T_camera: NDArray[np.float64], tile_embeddings: NDArray[np.floating],
+                  layout: TileLayout, stamp_s: float) -> None:
+        touched = self.fuse(depth_m, intrinsics, odom_T_camera, tile_embeddings, layout, stamp_s)
+        self.promote(touched, stamp_s)
+
+    def fuse(self, depth_m: NDArray[np.float32], intrinsics: Intrinsics,
+             odom_T_camera: NDArray[np.float64], tile_embeddings: NDArray[np.floating],
+             layout: TileLayout, stamp_s: float) -> list[tuple[int, int]]:
+        cfg = self.config
+        fusion, sampling, w = cfg.fusion, cfg.depth, cfg.tiling.coarse_weight
+        coarse, fine = layout.scales
+        fine_offset = coarse.count
+        boost = w * coarse.boost + (1 - w) * fine.boost
+        before: dict[tuple[int, int], NDArray[np.float64] | None] = {}
+        camera_xy = (float(odom_T_camera[0, 3]), float(odom_T_camera[1, 3]))
+        height, width = depth_m.shape
+        offset = sampling.stride_px // 2
+        for v in range(offset, height, sampling.stride_px):
+            for u in range(offset, width, sampling.stride_px):
+                z = float(depth_m[v, u])
+                if not (sampling.min_depth_m <= z <= sampling.max_depth_m):
+                    continue  # also rejects NaN
+                cam = np.array([(u - intrinsics.cx) * z / intrinsics.fx,
+                                (v - intrinsics.cy) * z / intrinsics.fy, z])
+                world = odom_T_camera[:3, :3] @ cam + odom_T_camera[:3, 3]
+                key = (math.floor(world[0] / fusion.resolution_m),
+                       math.floor(world[1] / fusion.resolution_m))
+                ci = (v * coarse.rows // height) * coarse.cols + (u * coarse.cols // width)
+                fi = fine_offset + (v * fine.rows // height) * fine.cols + (u * fine.cols // width)
+                e_c = _unit(np.asarray(tile_embeddings[ci], np.float64))
+                e_f = _unit(np.asarray(tile_embeddings[fi], np.float64))
+                e = _unit(w * e_c + (1 - w) * e_f)
+                c = max(fusion.confidence_floor, math.exp(-z / fusion.distance_decay_m)) * boost
+
+                if key not in before:
+                    cell = self.stm.get(key)
+                    if cell is None:
+                        cell = self.stm[key] = ReferenceCell(
+                            s=np.zeros(self.dim), first_seen_s=stamp_s, last_seen_s=stamp_s)
+                        before[key] = None
+                    else:
+                        lam = _decay(stamp_s - cell.last_seen_s, fusion.stm_half_life_s)
+                        cell.weight *= lam
+                        if fusion.decay_embedding:
+                            cell.s = cell.s * lam
+                            cell.coherence_weight *= lam
+                        norm = float(np.linalg.norm(cell.s))
+                        before[key] = cell.s / norm if norm > 0 else None
+                cell = self.stm[key]
+                direction = before[key]
+                if direction is not None:
+                    cos = float(e @ direction)
+                    if cos < fusion.gate_cos_min:
+                        t = min(1.0, max(0.0, (cos + 1) / (fusion.gate_cos_min + 1)))
+                        g = fusion.gate_floor + (1 - fusion.gate_floor) * t * t
+                        if cos < 0:
+                            g *= fusion.gate_negative_factor
+                        c *= g
+                cell.s = cell.s + c * e
+                cell.weight += c
+                cell.coherence_weight += c
+                cell.count += 1
+
+        for key in before:
+            cell = self.stm[key]
+            if cell.weight > fusion.stm_weight_cap:
+                f = fusion.stm_weight_cap / cell.weight
+                cell.s, cell.weight, cell.coherence_weight = (
+                    cell.s * f, cell.weight * f, cell.coherence_weight * f)
+            cx = (key[0] + 0.5) * fusion.resolution_m
+            cy = (key[1] + 0.5) * fusion.resolution_m
+            bearing = math.atan2(camera_xy[1] - cy, camera_xy[0] - cx) % (2 * math.pi)
+            b = min(int(bearing / (2 * math.pi / fusion.viewpoint_bins)), fusion.viewpoint_bins - 1)
+            cell.viewpoints |= 1 << b
+            cell.last_seen_s = max(cell.last_seen_s, stamp_s)
+        return list(before)
+
+    def promote(self, keys: list[tuple[int, int]], stamp_s: float) -> None:
+        fusion, prom = self.config.fusion, self.config.promotion
+        for key in keys:
+            cell = self.stm[key]
+            norm = float(np.linalg.norm(cell.s))
+            if norm == 0:
+                continue
+            weight = cell.weight * _decay(stamp_s - cell.last_seen_s, fusion.stm_half_life_s)
+            bins = bin(cell.viewpoints).count("1")
+            conf = min(1.0, (1 - math.exp(-weight / fusion.confidence_saturation_w))
+                       * (1 + fusion.viewpoint_boost * bins / fusion.viewpoint_bins))
+            coh = min(1.0, norm / cell.coherence_weight) if cell.coherence_weight > 0 else 0.0
+            coh01 = min(1.0, max(0.0, (coh - prom.coherence_floor) / (1 - prom.coherence_floor)))
+            coh01 **= prom.coherence_power
+            if not (conf >= prom.min_confidence and coh01 >= prom.min_coherence
+                    and bins >= prom.min_viewpoint_bins
+                    and cell.last_seen_s - cell.first_seen_s >= prom.min_observed_span_s):
+                continue
+            evidence = conf * coh01 * prom.gain
+            mean_vec = cell.s / cell.coherence_weight
+            landmark = self.ltm.get(key)
+            if landmark is None:
+                landmark = self.ltm[key] = ReferenceCell(
+                    s=np.zeros(self.dim), first_seen_s=stamp_s, last_seen_s=stamp_s)
+            old_norm = float(np.linalg.norm(landmark.s))
+            cos = float(cell.s @ landmark.s) / (norm * old_norm) if old_norm > 0 else 1.0
+            if cos < prom.contradiction_cos:
+                evidence *= prom.replacement_gain
+                landmark.s = np.zeros(self.dim)
+                landmark.weight = landmark.coherence_weight = 0.0
+                landmark.count = landmark.viewpoints = 0
+                landmark.first_seen_s = stamp_s
+            landmark.s = landmark.s + evidence * mean_vec
+            landmark.weight += evidence
+            landmark.coherence_weight += evidence
+            landmark.count += 1
+            landmark.viewpoints |= cell.viewpoints
+            if landmark.weight > prom.ltm_weight_cap:
+                f = prom.ltm_weight_cap / landmark.weight
+                landmark.s, landmark.weight, landmark.coherence_weight = (
+                    landmark.s * f, landmark.weight * f, landmark.coherence_weight * f)
+            landmark.last_seen_s = max(landmark.last_seen_s, stamp_s)
+
+
+def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 0 else v
+
+
+def _decay(dt: float, half_life_s: float) -> float:
+    if dt <= 0 or math.isinf(half_life_s):
+        return 1.0
+    return math.exp(-math.log(2) * dt / half_life_s)

@@ -1,0 +1,214 @@
+"""Every mapping parameter in one typed place, with its unit in its name and what it means.
+
+Defaults start from the CrossMaps authors' reference implementation (see ../shared/REFERENCE.md);
+where the evaluation harness (`crossmaps eval`) settled a value differently, the field says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of its valid range."""
+
+
+def _check(condition: bool, message: str) -> None:
+    if not condition:
+        raise ConfigError(message)
+
+
+@dataclass(frozen=True)
+class TileScale:
+    """One tile grid laid over the whole image.
+
+    `cols` x `rows` tiles of (nearly) equal size; `boost` multiplies the confidence of points whose
+    embedding comes from this scale (the coarse scale sees more context but localises worse).
+    """
+
+    name: str
+    cols: int
+    rows: int
+    boost: float
+
+    def __post_init__(self) -> None:
+        _check(self.cols >= 1 and self.rows >= 1, f"tile scale {self.name}: cols and rows >= 1")
+        _check(0.0 < self.boost <= 1.0, f"tile scale {self.name}: boost in (0, 1]")
+
+    @property
+    def count(self) -> int:
+        return self.cols * self.rows
+
+
+@dataclass(frozen=True)
+class TilingConfig:
+    """Multi-scale tiling: the encoder embeds every tile, the mapper mixes them per point.
+
+    The point embedding is normalise(coarse_weight * coarse + (1 - coarse_weight) * fine).
+    """
+
+    coarse: TileScale = TileScale("coarse", cols=8, rows=4, boost=0.6)
+    fine: TileScale = TileScale("fine", cols=16, rows=8, boost=1.0)
+    coarse_weight: float = 0.35
+
+    def __post_init__(self) -> None:
+        _check(0.0 <= self.coarse_weight <= 1.0, "coarse_weight in [0, 1]")
+
+    @property
+    def tile_count(self) -> int:
+        return self.coarse.count + self.fine.count
+
+
+@dataclass(frozen=True)
+class DepthSamplingConfig:
+    """Which depth pixels become map points."""
+
+    stride_px: int = 8
+    min_depth_m: float = 0.2
+    max_depth_m: float = 8.0
+
+    def __post_init__(self) -> None:
+        _check(self.stride_px >= 1, "stride_px >= 1")
+        _check(0.0 <= self.min_depth_m < self.max_depth_m, "0 <= min_depth_m < max_depth_m")
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Confidence-aware STM fusion (the paper's S <- S + c e, W <- lambda W + c)."""
+
+    resolution_m: float = 0.10
+    """Edge of a square top-down cell."""
+    chunk_cells: int = 32
+    """A chunk (the unit of storage and persistence) is chunk_cells x chunk_cells cells."""
+    distance_decay_m: float = 2.5
+    """Point confidence exp(-z / distance_decay_m), z the optical-axis depth."""
+    confidence_floor: float = 0.02
+    """Lower bound of the distance term, so far points still count a little."""
+    stm_half_life_s: float = 120.0
+    """Half-life of STM evidence in sensor time: lambda = 2 ** (-dt / stm_half_life_s)."""
+    decay_embedding: bool = True
+    """Decay S together with W, so the cell embedding can follow a changed scene."""
+    gate_cos_min: float = 0.15
+    """The consistency gate acts when cos(new, cell) < gate_cos_min."""
+    gate_floor: float = 0.05
+    """Smallest gate multiplier: g = floor + (1 - floor) * t^2, t = (cos+1)/(cos_min+1)."""
+    gate_negative_factor: float = 0.5
+    """Extra factor on the gate when the observation points away from the cell (cos < 0)."""
+    stm_weight_cap: float = 50.0
+    """W above this rescales S, W and the coherence weight together (coherence unchanged)."""
+    stm_min_weight: float = 1e-3
+    """Cells whose decayed W falls below this are pruned."""
+    viewpoint_bins: int = 8
+    """Azimuth bins of the cell-to-camera bearing, kept as a bitmask."""
+    viewpoint_boost: float = 0.7
+    """Cell confidence grows x(1 + viewpoint_boost * bins_seen / viewpoint_bins)."""
+    confidence_saturation_w: float = 5.0
+    """Cell confidence = 1 - exp(-W / confidence_saturation_w), times the viewpoint boost."""
+    embedding_dtype: str = "float16"
+    """Storage type of the cell embedding direction (float16 halves memory; float32 is exact)."""
+
+    def __post_init__(self) -> None:
+        _check(self.resolution_m > 0.0 and math.isfinite(self.resolution_m), "resolution_m > 0")
+        _check(self.chunk_cells >= 1, "chunk_cells >= 1")
+        _check(self.distance_decay_m > 0.0, "distance_decay_m > 0")
+        _check(0.0 <= self.confidence_floor <= 1.0, "confidence_floor in [0, 1]")
+        _check(self.stm_half_life_s > 0.0, "stm_half_life_s > 0 (use math.inf for no decay)")
+        _check(-1.0 <= self.gate_cos_min <= 1.0, "gate_cos_min in [-1, 1]")
+        _check(0.0 <= self.gate_floor <= 1.0, "gate_floor in [0, 1]")
+        _check(0.0 <= self.gate_negative_factor <= 1.0, "gate_negative_factor in [0, 1]")
+        _check(self.stm_weight_cap > 0.0, "stm_weight_cap > 0")
+        _check(self.stm_min_weight >= 0.0, "stm_min_weight >= 0")
+        _check(1 <= self.viewpoint_bins <= 8, "viewpoint_bins in [1, 8] (one byte of mask)")
+        _check(self.viewpoint_boost >= 0.0, "viewpoint_boost >= 0")
+        _check(self.confidence_saturation_w > 0.0, "confidence_saturation_w > 0")
+        _check(self.embedding_dtype in ("float16", "float32"), "embedding_dtype float16|float32")
+
+
+@dataclass(frozen=True)
+class PromotionConfig:
+    """STM -> LTM promotion and LTM contradiction handling."""
+
+    min_confidence: float = 0.45
+    """tau_c: cell confidence needed for promotion."""
+    min_coherence: float = 0.35
+    """tau_h: shaped coherence needed for promotion."""
+    min_viewpoint_bins: int = 2
+    """k: distinct viewpoint bins needed; one viewpoint never promotes."""
+    min_observed_span_s: float = 0.0
+    """Sensor time between a cell's first and last observation needed for promotion."""
+    gain: float = 1.0
+    """LTM evidence = confidence * shaped coherence * gain."""
+    contradiction_cos: float = 0.25
+    """A qualifying STM cell with cos(stm, ltm) below this replaces the landmark."""
+    replacement_gain: float = 2.5
+    """Evidence multiplier of a replacing observation."""
+    ltm_weight_cap: float = 200.0
+    coherence_floor: float = 0.15
+    """Shaped coherence = clip((coh - floor) / (1 - floor), 0, 1) ** power."""
+    coherence_power: float = 1.5
+
+    def __post_init__(self) -> None:
+        _check(0.0 <= self.min_confidence <= 1.0, "min_confidence in [0, 1]")
+        _check(0.0 <= self.min_coherence <= 1.0, "min_coherence in [0, 1]")
+        _check(self.min_viewpoint_bins >= 2, "min_viewpoint_bins >= 2 (one view never promotes)")
+        _check(self.min_observed_span_s >= 0.0, "min_observed_span_s >= 0")
+        _check(self.gain > 0.0 and self.replacement_gain > 0.0, "gains > 0")
+        _check(-1.0 <= self.contradiction_cos <= 1.0, "contradiction_cos in [-1, 1]")
+        _check(self.ltm_weight_cap > 0.0, "ltm_weight_cap > 0")
+        _check(0.0 <= self.coherence_floor < 1.0, "coherence_floor in [0, 1)")
+        _check(self.coherence_power > 0.0, "coherence_power > 0")
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    """Heatmaps and navigation targets."""
+
+    top_k: int = 5
+    target_separation_m: float = 0.5
+    """Targets closer than this to a better one are suppressed: top-k are distinct places."""
+
+    def __post_init__(self) -> None:
+        _check(self.top_k >= 1, "top_k >= 1")
+        _check(self.target_separation_m >= 0.0, "target_separation_m >= 0")
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """The whole mapping core's configuration."""
+
+    tiling: TilingConfig = field(default_factory=TilingConfig)
+    depth: DepthSamplingConfig = field(default_factory=DepthSamplingConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    promotion: PromotionConfig = field(default_factory=PromotionConfig)
+    query: QueryConfig = field(default_factory=QueryConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> MappingConfig:
+        """Build from nested dicts (TOML or msgpack); unknown keys are an error."""
+        tiling = dict(data.get("tiling", {}))
+        for scale in ("coarse", "fine"):
+            if scale in tiling and isinstance(tiling[scale], dict):
+                tiling[scale] = TileScale(**tiling[scale])
+        sections = {
+            "tiling": TilingConfig(**tiling),
+            "depth": DepthSamplingConfig(**data.get("depth", {})),
+            "fusion": FusionConfig(**data.get("fusion", {})),
+            "promotion": PromotionConfig(**data.get("promotion", {})),
+            "query": QueryConfig(**data.get("query", {})),
+        }
+        unknown = set(data) - set(sections)
+        _check(not unknown, f"unknown config sections: {sorted(unknown)}")
+        return cls(**sections)
+
+    def replace(self, **sections: Any) -> MappingConfig:
+        """A copy with some sections' fields replaced: replace(fusion={"resolution_m": 0.2})."""
+        updated = {}
+        for name, changes in sections.items():
+            updated[name] = dataclasses.replace(getattr(self, name), **changes)
+        return dataclasses.replace(self, **updated)

@@ -1,0 +1,269 @@
+"""Fusion and promotion: hand-computed updates, properties, and the reference implementation."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from crossmaps.services.mapper import rules
+from crossmaps.services.mapper.cells import CellLayer
+from crossmaps.services.mapper.fleet import FleetMap
+from crossmaps.services.mapper.fusion import (
+    ProjectedFrame,
+    fuse_frame,
+    project_frame,
+    promote,
+)
+from crossmaps.services.mapper.reference import ReferenceMap
+from crossmaps.shared.config import FusionConfig, MappingConfig
+from tests.helpers import random_frame, small_config
+
+
+def _frame(stamp, cells, pairs, conf, pair_embeddings, camera_xy):
+    return ProjectedFrame(stamp_s=stamp, cells=np.asarray(cells, np.int64),
+                          pair=np.asarray(pairs, np.int64), confidence=np.asarray(conf, float),
+                          pair_embeddings=np.asarray(pair_embeddings, np.float32),
+                          camera_xy_m=np.asarray(camera_xy, float))
+
+
+def _cell(layer, ix, iy):
+    data = layer.gather()
+    row = np.flatnonzero((data["cells"][:, 0] == ix) & (data["cells"][:, 1] == iy))[0]
+    return {k: v[row] for k, v in data.items()}
+
+
+def test_fusion_hand_computed_two_frames():
+    fusion = FusionConfig(resolution_m=0.1, embedding_dtype="float32")
+    layer = CellLayer(2, 0.1, 8, "float32")
+    # t = 0: two points in cell (0, 0) with e = (1, 0), c = 0.5 and 0.3; camera bearing 0 deg.
+    fuse_frame(layer, _frame(0.0, [[0, 0], [0, 0]], [0, 0], [0.5, 0.3], [[1, 0]], [1.0, 0.05]),
+               fusion)
+    cell = _cell(layer, 0, 0)
+    np.testing.assert_allclose(cell["direction"] * cell["s_norm"], [0.8, 0.0], atol=1e-6)
+    assert cell["weight"] == pytest.approx(0.8)
+    assert cell["count"] == 2 and cell["viewpoints"] == 0b1
+
+    # t = 120 s (one half-life): lambda = 0.5, so W = 0.4 and S = (0.4, 0) before the update.
+    # The new e = (0, 1) has cos 0 with the cell: gate 0.05 + 0.95 / 1.15^2 = 0.768337,
+    # so c' = 0.4 * 0.768337 = 0.307335; S = (0.4, 0.307335), W = 0.707335.
+    fuse_frame(layer, _frame(120.0, [[0, 0]], [0], [0.4], [[0, 1]], [0.05, 1.0]), fusion)
+    cell = _cell(layer, 0, 0)
+    gate = 0.05 + 0.95 / 1.15 ** 2
+    s = np.array([0.4, 0.4 * gate])
+    np.testing.assert_allclose(cell["direction"] * cell["s_norm"], s, rtol=1e-5)
+    np.testing.assert_allclose(cell["direction"], s / np.linalg.norm(s), rtol=1e-5)  # e_C
+    assert cell["weight"] == pytest.approx(0.4 + 0.4 * gate, rel=1e-6)
+    assert cell["weight"] == pytest.approx(0.707335, rel=1e-5)
+    coh = rules.coherence(cell["s_norm"], cell["coherence_weight"])
+    assert coh == pytest.approx(np.linalg.norm(s) / (0.4 + 0.4 * gate), rel=1e-5)
+    assert coh == pytest.approx(0.713155, rel=1e-4)
+    assert cell["viewpoints"] == 0b101  # bins 0 and 2 (bearing 90 deg)
+    assert cell["last_seen_s"] == 120.0 and cell["first_seen_s"] == 0.0
+
+
+def test_s_does_not_decay_when_disabled():
+    fusion = FusionConfig(decay_embedding=False, embedding_dtype="float32")
+    layer = CellLayer(2, fusion.resolution_m, 8, "float32")
+    fuse_frame(layer, _frame(0.0, [[0, 0]], [0], [1.0], [[1, 0]], [1, 0]), fusion)
+    fuse_frame(layer, _frame(120.0, [[0, 0]], [0], [1.0], [[1, 0]], [1, 0]), fusion)
+    cell = _cell(layer, 0, 0)
+    assert cell["s_norm"] == pytest.approx(2.0)       # S kept whole
+    assert cell["weight"] == pytest.approx(1.5)       # W = 0.5 * 1 + 1
+    assert rules.coherence(cell["s_norm"], cell["coherence_weight"]) == pytest.approx(1.0)
+
+
+def test_weight_cap_keeps_direction_and_coherence():
+    fusion = FusionConfig(stm_weight_cap=1.0, embedding_dtype="float32")
+    layer = CellLayer(2, fusion.resolution_m, 8, "float32")
+    fuse_frame(layer, _frame(0.0, [[0, 0], [0, 0]], [0, 1], [2.0, 2.0],
+                             [[1, 0], [0.6, 0.8]], [1, 0]), fusion)
+    cell = _cell(layer, 0, 0)
+    assert cell["weight"] == pytest.approx(1.0)
+    s = np.array([3.2, 1.6]) / 4.0  # (2 e1 + 2 e2) scaled by cap / W = 1 / 4
+    np.testing.assert_allclose(cell["direction"] * cell["s_norm"], s, rtol=1e-6)
+    assert rules.coherence(cell["s_norm"], cell["coherence_weight"]) == pytest.approx(
+        np.linalg.norm([3.2, 1.6]) / 4.0, rel=1e-6)
+
+
+def test_point_embedding_mixes_coarse_and_fine():
+    config = small_config()
+    depth, intrinsics, pose, embeddings, layout = random_frame(np.random.default_rng(3),
+                                                               config, dim=8)
+    frame = project_frame(depth, intrinsics, pose, embeddings, layout, config, 0.0)
+    # Take the first point and rebuild its embedding by hand.
+    u, v = 4, 4
+    coarse = (v * 2 // 48) * 4 + (u * 4 // 64)
+    fine = 8 + (v * 4 // 48) * 8 + (u * 8 // 64)
+    e_c = embeddings[coarse] / np.linalg.norm(embeddings[coarse])
+    e_f = embeddings[fine] / np.linalg.norm(embeddings[fine])
+    mixed = 0.35 * e_c + 0.65 * e_f
+    expected = mixed / np.linalg.norm(mixed)
+    first_valid = np.isfinite(depth[4, 4]) and 0.2 <= depth[4, 4] <= 8.0
+    assert first_valid
+    np.testing.assert_allclose(frame.pair_embeddings[frame.pair[0]], expected, rtol=1e-5)
+    boost = 0.35 * 0.6 + 0.65 * 1.0
+    assert frame.confidence[0] == pytest.approx(max(0.02, math.exp(-depth[4, 4] / 2.5)) * boost)
+
+
+def _compare(fleet_layer, reference_cells, rtol):
+    data = fleet_layer.gather()
+    assert len(data["cells"]) == len(reference_cells)
+    for row, (ix, iy) in enumerate(data["cells"].tolist()):
+        ref = reference_cells[(ix, iy)]
+        s = data["direction"][row].astype(np.float64) * data["s_norm"][row]
+        np.testing.assert_allclose(s, ref.s, rtol=rtol, atol=rtol * max(1.0, np.abs(ref.s).max()))
+        assert data["weight"][row] == pytest.approx(ref.weight, rel=rtol, abs=1e-9)
+        assert data["coherence_weight"][row] == pytest.approx(ref.coherence_weight, rel=rtol)
+        assert data["count"][row] == ref.count
+        assert data["viewpoints"][row] == ref.viewpoints
+        assert data["first_seen_s"][row] == ref.first_seen_s
+        assert data["last_seen_s"][row] == ref.last_seen_s
+
+
+@pytest.mark.parametrize("decay_embedding", [True, False])
+@pytest.mark.parametrize("dtype,rtol", [("float32", 2e-5), ("float16", 2e-2)])
+def test_vectorised_fusion_matches_reference(decay_embedding, dtype, rtol):
+    config = small_config().replace(
+        fusion={"decay_embedding": decay_embedding, "embedding_dtype": dtype,
+                "stm_weight_cap": 3.0, "stm_half_life_s": 5.0},
+        promotion={"min_confidence": 0.2, "min_coherence": 0.1, "ltm_weight_cap": 4.0,
+                   "contradiction_cos": 0.6})
+    rng = np.random.default_rng(7)
+    dim = 12
+    fleet, reference = FleetMap(config, dim), ReferenceMap(config, dim)
+    themes = rng.normal(size=(2, dim))
+    for i in range(10):
+        depth, intrinsics, pose, embeddings, layout = random_frame(rng, config, dim)
+        # frames alternate between two scene "themes" so gates, caps and LTM replacement fire
+        embeddings = 0.4 * embeddings + themes[(i // 3) % 2]
+        stamp = 1.5 * i
+        fleet.integrate("r", stamp, depth, intrinsics, pose, embeddings, layout)
+        reference.integrate(depth, intrinsics, pose, embeddings, layout, stamp)
+    rover = fleet.rovers["r"]
+    assert len(rover.ltm) > 0, "the test must exercise promotion"
+    _compare(rover.stm, reference.stm, rtol)
+    _compare(rover.ltm, reference.ltm, rtol * 5)
+
+
+frames_strategy = st.lists(
+    st.tuples(st.floats(0.0, 1000.0), st.integers(0, 2**31 - 1)), min_size=1, max_size=6)
+
+
+@settings(max_examples=25, deadline=None)
+@given(frames_strategy, st.booleans(), st.floats(0.5, 100.0))
+def test_coherence_stays_in_unit_interval(frames, decay_embedding, cap):
+    config = small_config().replace(fusion={"decay_embedding": decay_embedding,
+                                            "stm_weight_cap": cap, "stm_half_life_s": 3.0},
+                                    promotion={"min_confidence": 0.0, "min_coherence": 0.0})
+    fleet = FleetMap(config, 6)
+    for stamp, seed in frames:
+        depth, intrinsics, pose, embeddings, layout = random_frame(
+            np.random.default_rng(seed), config, 6)
+        fleet.integrate("r", stamp, depth, intrinsics, pose, embeddings, layout)
+    for layer in (fleet.rovers["r"].stm, fleet.rovers["r"].ltm):
+        data = layer.gather()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            raw = data["s_norm"].astype(float) / data["coherence_weight"]
+        raw = raw[data["coherence_weight"] > 0]
+        assert np.all(raw <= 1.0 + 1e-5) and np.all(raw >= 0.0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(1e-3, 1e3))
+def test_invariant_to_the_scale_of_input_embeddings(seed, factor):
+    config = small_config()
+    maps = []
+    for scale in (1.0, factor):
+        fleet = FleetMap(config, 8)
+        rng = np.random.default_rng(seed)
+        for i in range(3):
+            depth, intrinsics, pose, embeddings, layout = random_frame(rng, config, 8)
+            fleet.integrate("r", float(i), depth, intrinsics, pose, embeddings * scale, layout)
+        maps.append(fleet.rovers["r"].stm.gather())
+    np.testing.assert_allclose(maps[0]["direction"], maps[1]["direction"], atol=1e-5)
+    np.testing.assert_allclose(maps[0]["weight"], maps[1]["weight"], rtol=1e-6)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0.0, 1e4), st.floats(0.0, 1e4), st.floats(1.0, 1e3))
+def test_decay_is_monotone_in_elapsed_time(a, b, half_life):
+    lo, hi = sorted((a, b))
+    assert rules.decay_factor(hi, half_life) <= rules.decay_factor(lo, half_life)
+
+
+def test_query_confidence_falls_with_time_since_seen():
+    config = small_config()
+    fleet = FleetMap(config, 8)
+    depth, intrinsics, pose, embeddings, layout = random_frame(np.random.default_rng(1), config, 8)
+    fleet.integrate("r", 0.0, depth, intrinsics, pose, embeddings, layout)
+    q = embeddings[0]
+    early = fleet.scores(q, "stm", now_s=1.0).confidence
+    late = fleet.scores(q, "stm", now_s=500.0).confidence
+    assert np.all(late <= early) and np.any(late < early)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(2, 12))
+def test_one_viewpoint_never_promotes(seed, frames):
+    # Even with every other threshold at zero, a camera that never moves sees each cell from one
+    # bearing bin, so nothing reaches the LTM.
+    config = small_config().replace(promotion={"min_confidence": 0.0, "min_coherence": 0.0})
+    rng = np.random.default_rng(seed)
+    depth, intrinsics, pose, embeddings, layout = random_frame(rng, config, 8)
+    fleet = FleetMap(config, 8)
+    for i in range(frames):
+        noisy = embeddings + 0.1 * rng.normal(size=embeddings.shape)
+        fleet.integrate("r", float(i), depth, intrinsics, pose, noisy, layout)
+    assert len(fleet.rovers["r"].stm) > 0
+    assert len(fleet.rovers["r"].ltm) == 0
+
+
+def _promotion_setup(stm_direction, ltm_direction):
+    config = MappingConfig().replace(fusion={"embedding_dtype": "float32"})
+    stm = CellLayer(2, 0.1, 8, "float32")
+    ltm = CellLayer(2, 0.1, 8, "float32")
+    fusion = config.fusion
+    # Four strong observations from two bearings: W = 8, coherence 1, bins 2.
+    fuse_frame(stm, _frame(0.0, [[0, 0]] * 2, [0, 0], [2.0, 2.0], [stm_direction], [1, 0.05]),
+               fusion)
+    result = fuse_frame(stm, _frame(0.0, [[0, 0]] * 2, [0, 0], [2.0, 2.0], [stm_direction],
+                                    [0.05, 1.0]), fusion)
+    if ltm_direction is not None:
+        refs = ltm.locate(np.array([[0, 0]]), create=True)
+        chunk = ltm.chunks[refs.chunk_keys[0]]
+        slot = refs.slots[0][0]
+        chunk.direction[slot] = ltm_direction
+        chunk.s_norm[slot] = chunk.weight[slot] = chunk.coherence_weight[slot] = 1.0
+        chunk.count[slot] = 1
+    return config, result, ltm
+
+
+def test_promotion_evidence_hand_computed():
+    config, result, ltm = _promotion_setup([1.0, 0.0], None)
+    qualified = promote(result, ltm, 0.0, config)
+    assert qualified.tolist() == [True]
+    # conf = min(1, (1 - e^(-8/5)) * (1 + 0.7 * 2/8)) = 0.798103 * 1.175 = 0.937771
+    # shaped coherence of 1 is 1; evidence = 0.937771 * 1 * gain 1
+    cell = _cell(ltm, 0, 0)
+    assert cell["weight"] == pytest.approx((1 - math.exp(-1.6)) * 1.175, rel=1e-6)
+    np.testing.assert_allclose(cell["direction"], [1.0, 0.0], atol=1e-6)
+
+
+def test_ltm_landmark_replaced_on_contradiction():
+    config, result, ltm = _promotion_setup([1.0, 0.0], [0.0, 1.0])  # cos 0 < 0.25
+    promote(result, ltm, 0.0, config)
+    cell = _cell(ltm, 0, 0)
+    np.testing.assert_allclose(cell["direction"], [1.0, 0.0], atol=1e-6)
+    assert cell["weight"] == pytest.approx((1 - math.exp(-1.6)) * 1.175 * 2.5, rel=1e-6)
+
+
+def test_ltm_landmark_accumulates_when_consistent():
+    config, result, ltm = _promotion_setup([1.0, 0.0], [0.8, 0.6])  # cos 0.8 >= 0.25
+    promote(result, ltm, 0.0, config)
+    cell = _cell(ltm, 0, 0)
+    evidence = (1 - math.exp(-1.6)) * 1.175
+    s = np.array([0.8, 0.6]) + evidence * np.array([1.0, 0.0])
+    np.testing.assert_allclose(cell["direction"] * cell["s_norm"], s, rtol=1e-5)
+    assert cell["weight"] == pytest.approx(1.0 + evidence, rel=1e-6)
