@@ -8,8 +8,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable
 
 logger = logging.getLogger(__name__)
@@ -78,11 +81,147 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--json", action="store_true", help="print JSON (the only output format)")
 
 
+# ---------------------------------------------------------------------------------------------
+# services
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def _parse_option(text: str) -> tuple[str, object]:
+    """KEY=VALUE with VALUE read as JSON where it parses (numbers, booleans, lists), else text."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def _cmd_router(args: argparse.Namespace) -> int:
+    from crossmaps.shared.transport import run_router
+
+    run_router(args.listen or [], args.zenoh_config, shared_memory=not args.no_shm)
+    return 0
+
+
+def _cmd_mapper(args: argparse.Namespace) -> int:
+    from crossmaps.services.mapper.config import load_mapper_config
+    from crossmaps.services.mapper.node import serve
+    from crossmaps.shared.transport import flags_from_args, open_session
+
+    overrides = {"store_path": args.store} if args.store else {}
+    config = load_mapper_config(args.mapper_config, **overrides)
+    stop = _stop_on_signals()
+    with open_session(flags_from_args(args)) as session:
+        serve(session, config, stop)
+    return 0
+
+
+def _cmd_encoder(args: argparse.Namespace) -> int:
+    from crossmaps.services.encoder.batching import BatcherConfig
+    from crossmaps.services.encoder.embedder import make_embedder
+    from crossmaps.services.encoder.node import EncoderConfig, EncoderNode
+    from crossmaps.shared.transport import flags_from_args, open_session
+
+    options = dict(args.embedder_option or [])
+    config = EncoderConfig(**({"encoder_id": args.encoder_id} if args.encoder_id else {}),
+                           batch=BatcherConfig(max_batch_tiles=args.max_batch_tiles,
+                                               max_wait_ms=args.max_wait_ms))
+    stop = _stop_on_signals()
+    with make_embedder(args.encoder, **options) as embedder, \
+            open_session(flags_from_args(args)) as session, \
+            EncoderNode(session, embedder, config):
+        stop.wait()
+    return 0
+
+
+def _speed(text: str) -> float:
+    if text == "max":
+        return math.inf
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError("speed must be > 0 or 'max'")
+    return value
+
+
+def _cmd_bridge(args: argparse.Namespace) -> int:
+    from crossmaps.services.bridge.node import Bridge, BridgeConfig
+    from crossmaps.services.bridge.sources import open_source
+    from crossmaps.shared.transport import flags_from_args, open_session
+
+    stop = _stop_on_signals()
+    config = BridgeConfig(rover_id=args.rover_id, speed=args.speed)
+    with open_source(args.source, **dict(args.source_option or [])) as source, \
+            open_session(flags_from_args(args)) as session:
+        Bridge(session, config).run(source, stop)
+    return 0
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from crossmaps.stack import up
+
+    return up(args)
+
+
+def _add_services(sub: argparse._SubParsersAction) -> None:
+    from crossmaps.shared.transport import add_zenoh_arguments
+
+    router = sub.add_parser("router", help="a Zenoh router (no zenohd binary is needed)")
+    router.add_argument("--listen", action="append", default=None, metavar="ENDPOINT")
+    router.add_argument("--config", dest="zenoh_config", default=None, metavar="FILE")
+    router.add_argument("--no-shm", action="store_true")
+    router.set_defaults(func=_cmd_router)
+
+    mapper = sub.add_parser("mapper", help="the mapper service (the shared STM/LTM map)")
+    add_zenoh_arguments(mapper)
+    mapper.add_argument("--mapper-config", default=None, metavar="TOML",
+                        help="mapper settings: [mapping.*] sections and [rovers.<id>] placements")
+    mapper.add_argument("--store", default=None, metavar="FILE",
+                        help="SQLite map file (restored at start, committed incrementally)")
+    mapper.set_defaults(func=_cmd_mapper)
+
+    encoder = sub.add_parser("encoder", help="the encoder service (tile and text embeddings)")
+    add_zenoh_arguments(encoder)
+    encoder.add_argument("--encoder", default="open_clip", help="embedder backend: open_clip "
+                         "(CLIP ViT-L/14 by default) or oracle (simulator evaluation device)")
+    encoder.add_argument("--embedder-option", action="append", type=_parse_option,
+                         metavar="KEY=VALUE", help="backend option, e.g. model=ViT-B-32, "
+                         "pretrained=/path/ckpt.pt, device=cuda, label_noise=0.3")
+    encoder.add_argument("--encoder-id", default=None)
+    encoder.add_argument("--max-batch-tiles", type=int, default=640)
+    encoder.add_argument("--max-wait-ms", type=float, default=10.0)
+    encoder.set_defaults(func=_cmd_encoder)
+
+    bridge = sub.add_parser("bridge", help="the rover-side bridge (no torch)")
+    add_zenoh_arguments(bridge)
+    bridge.add_argument("--source", required=True, help="sim:SCENARIO, tum:DIR or rosbag:PATH")
+    bridge.add_argument("--source-option", action="append", type=_parse_option,
+                        metavar="KEY=VALUE", help="source option, e.g. rover_index=1, fx=525")
+    bridge.add_argument("--rover-id", default="rover0")
+    bridge.add_argument("--speed", type=_speed, default=1.0,
+                        help="replay speed over sensor time, or 'max' (as fast as the "
+                             "pipeline takes it)")
+    bridge.set_defaults(func=_cmd_bridge)
+
+    from crossmaps.stack import add_up_arguments
+
+    up = sub.add_parser("up", help="the whole stack on this machine, as separate processes")
+    add_up_arguments(up)
+    up.set_defaults(func=_cmd_up)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="crossmaps", description=__doc__)
     parser.add_argument("--log-level", default=os.environ.get("CROSSMAPS_LOG", "info"))
     sub = parser.add_subparsers(dest="command", required=True)
     _add_bench(sub)
+    _add_services(sub)
     return parser
 
 
@@ -94,8 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         _limit_threads(args.threads)
         _print_json(BENCHES[args.bench][1](args))
         return 0
-    parser.error(f"unknown command {args.command}")
-    return 2
+    return int(args.func(args) or 0)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,713 @@
+"""The evaluation harness: simulated scenarios, label-oracle tiles, a map, and figures against truth.
+
+`run_eval` drives every frame of a shipped (or given) scenario through the label-oracle encoder
+(label noise from the scenario, seed = scenario seed + rover index) into a map: CrossMaps'
+`FleetMap` or a baseline from `services/mapper/baselines.py` (`mean`, `latest`), all fed the same
+projected points. Rover i is "rover{i}", placed by `initial_map_T_odom` and moved by every loop
+closure `correction`. It then scores the scenario's queries (embedded by the oracle's text model)
+against the ground truth the simulator knows. Per memory (`stm`, `ltm`, `fused`; a baseline
+answers all three with its one map):
+
+- `top1_success`: fraction of the scorable queries whose top-1 target (`query(..., top_k=1)`)
+  lies within 0.5 m of the footprint of an instance of the right class where it stands at the end
+  of the run. A query is scorable when an instance of its class is present at the end (a
+  transient's query is not: the transient figures below judge those);
+- `heatmap_ap`: mean over scorable queries of the average precision of H over the cells the
+  memory scored, with the class's footprint cells at the end as positives (0 where none of them
+  was observed);
+- `precision`, `recall`: a cell's best class is the argmax of its cosine against the text
+  embeddings of every scenario class (floor, wall and ceiling included). Precision is the fraction
+  of the memory's cells whose best class is a true class of the cell; recall is the fraction of
+  the footprint cells of the objects present at the end that the memory holds with a best class
+  of an object standing there. True classes of a cell (see `cell_truth`): the class of an object
+  whose footprint holds the cell centre (or which stands in the cell), else floor; a cell that
+  straddles a footprint's edge sees both the object's sides and the floor, so either counts;
+  a cell within 1.5 cells of the room's border (or outside it) is a wall cell, where wall and
+  floor both count. The ceiling is never a true class of a top-down cell. `precision_centre`
+  applies the centre rule alone (no edge leniency) for comparison;
+- `calibration_ece`: expected calibration error (10 equal bins) of cell confidence as the
+  probability that the cell's best class is a true class (confidence of the best class's score);
+- `adaptation_frames`: frames fused since a move event until the memory's top-1 for the moved
+  class first lies within 0.5 m of its new footprint (null: never, or no event).
+
+Top level: `ltm_precision`, `ltm_recall` (the LTM's), `transient_promotions` (LTM cells under a
+transient object's footprint whose best class is that transient's class, at the end),
+`adaptation_frames` (the STM's), `frames`, `seconds` (wall time of the run, the one-time text
+model load excluded), `timing_s` (where the time went), `fusion`, `scenario`, `rovers`, `config`,
+and per query the details behind the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import re
+import sys
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from crossmaps.services.encoder.embedder import FrameForEncoding
+from crossmaps.services.encoder.oracle import LabelOracleEmbedder, class_embeddings, class_phrase
+from crossmaps.services.mapper import scoring
+from crossmaps.services.mapper.baselines import BASELINES
+from crossmaps.services.mapper.fleet import MEMORIES, FleetMap, QueryResult
+from crossmaps.services.mapper.fusion import pack_cells
+from crossmaps.shared.config import MappingConfig, TileScale, TilingConfig
+from crossmaps.shared.geometry import Intrinsics, cell_centre
+from crossmaps.shared.sim.scenario import (
+    ROOM_CLASSES,
+    PlacedObject,
+    Scenario,
+    load_scenario,
+    shipped_scenarios,
+)
+from crossmaps.shared.sim.world import SimWorld
+from crossmaps.shared.tiles import TileLayout
+
+logger = logging.getLogger(__name__)
+
+FUSIONS: tuple[str, ...] = ("crossmaps", *BASELINES)
+TOP1_RADIUS_M = 0.5
+"""A target this close to a right footprint (or a moved object's new one) is a success."""
+ECE_BINS = 10
+WALL_BAND_CELLS = 1.5
+"""Cells whose centre lies within this many cells of the room's border are wall cells."""
+TABLE_MARKERS = ("<!-- eval-table -->", "<!-- /eval-table -->")
+
+
+class EvaluationError(ValueError):
+    """An evaluation that cannot run as asked (unknown fusion, mismatched stream, ...)."""
+
+
+class SemanticMap(Protocol):
+    """What the harness needs of a map: `FleetMap` and the baselines all provide it."""
+
+    def set_map_T_odom(self, rover_id: str, map_T_odom: NDArray[np.floating]) -> None: ...
+
+    def integrate(self, rover_id: str, stamp_s: float, depth_m: NDArray[np.float32],
+                  intrinsics: Intrinsics, odom_T_camera: NDArray[np.floating],
+                  tile_embeddings: NDArray[np.floating], layout: TileLayout) -> int: ...
+
+    def scores(self, text_embedding: NDArray[np.floating], memory: str,
+               now_s: float | None = None) -> scoring.CellScores: ...
+
+    def query(self, text_embedding: NDArray[np.floating], memory: str = "ltm",
+              top_k: int | None = None, region_m: tuple[float, float, float, float] | None = None,
+              now_s: float | None = None) -> QueryResult: ...
+
+
+def make_map(fusion: str, config: MappingConfig, dim: int) -> SemanticMap:
+    """An empty map fused by `fusion` (crossmaps, mean or latest)."""
+    if fusion == "crossmaps":
+        return FleetMap(config, dim)
+    if fusion in BASELINES:
+        return BASELINES[fusion](config, dim)
+    raise EvaluationError(f"unknown fusion {fusion!r}; expected one of {', '.join(FUSIONS)}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Metrics: plain functions over arrays.
+
+
+def average_precision(scores: NDArray[np.floating], positive: NDArray[np.bool_]) -> float:
+    """Average precision of a ranking by `scores` (higher first) against boolean labels.
+
+    The area under the step precision-recall curve, sum_n (R_n - R_{n-1}) P_n, with tied scores
+    taken as one threshold (so the order within a tie never matters). 0 without positives.
+    """
+    s = np.asarray(scores, np.float64).reshape(-1)
+    pos = np.asarray(positive, bool).reshape(-1)
+    if s.shape != pos.shape:
+        raise ValueError("scores and labels must have the same length")
+    total = int(pos.sum())
+    if total == 0:
+        return 0.0
+    order = np.argsort(-s, kind="stable")
+    s, pos = s[order], pos[order]
+    tp = np.cumsum(pos)
+    last_of_tie = np.r_[s[1:] != s[:-1], True]
+    tp = tp[last_of_tie]
+    seen = np.flatnonzero(last_of_tie) + 1
+    precision = tp / seen
+    recall = tp / total
+    return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+
+
+def expected_calibration_error(confidence: NDArray[np.floating], correct: NDArray[np.bool_],
+                               bins: int = ECE_BINS) -> float | None:
+    """sum_b (n_b / N) |accuracy_b - mean confidence_b| over `bins` equal bins of [0, 1]
+    (a confidence of exactly 1 falls in the last bin); None without samples."""
+    conf = np.clip(np.asarray(confidence, np.float64).reshape(-1), 0.0, 1.0)
+    ok = np.asarray(correct, np.float64).reshape(-1)
+    if conf.shape != ok.shape:
+        raise ValueError("confidence and correctness must have the same length")
+    if conf.size == 0:
+        return None
+    which = np.minimum((conf * bins).astype(np.int64), bins - 1)
+    # n_b |acc_b - conf_b| = |sum of correctness - sum of confidence| within bin b.
+    gap = np.abs(np.bincount(which, ok, bins) - np.bincount(which, conf, bins))
+    return float(gap.sum() / conf.size)
+
+
+def footprint_distance_m(obj: PlacedObject, x_m: float, y_m: float) -> float:
+    """Distance on the floor from (x, y) to the object's footprint (0 inside it)."""
+    dx, dy = x_m - obj.centre_m[0], y_m - obj.centre_m[1]
+    if obj.shape == "cylinder":
+        return max(0.0, math.hypot(dx, dy) - obj.size_m[0] / 2.0)
+    c, s = math.cos(obj.yaw_rad), math.sin(obj.yaw_rad)
+    local_x, local_y = c * dx + s * dy, -s * dx + c * dy
+    return math.hypot(max(0.0, abs(local_x) - obj.size_m[0] / 2.0),
+                      max(0.0, abs(local_y) - obj.size_m[1] / 2.0))
+
+
+def target_distance_m(target: scoring.Target | None, objects: Iterable[PlacedObject],
+                      class_name: str) -> float | None:
+    """Distance from a target to the nearest present instance of a class (None: no target or
+    no such instance)."""
+    if target is None:
+        return None
+    distances = [footprint_distance_m(o, target.x_m, target.y_m)
+                 for o in objects if o.present and o.class_name == class_name]
+    return min(distances) if distances else None
+
+
+def object_cells(obj: PlacedObject, resolution_m: float) -> set[tuple[int, int]]:
+    """Cells under one object, by `SimWorld.class_footprint`'s rule: cells whose centre lies in
+    the footprint, plus the cell holding the object's centre."""
+    xmin, ymin, xmax, ymax = obj.footprint_bounds()
+    ix = np.arange(math.floor(xmin / resolution_m), math.floor(xmax / resolution_m) + 1)
+    iy = np.arange(math.floor(ymin / resolution_m), math.floor(ymax / resolution_m) + 1)
+    gx, gy = np.meshgrid(ix, iy, indexing="ij")
+    inside = obj.footprint_contains((gx + 0.5) * resolution_m, (gy + 0.5) * resolution_m)
+    cells = set(zip(gx[inside].tolist(), gy[inside].tolist(), strict=True))
+    cells.add((math.floor(obj.centre_m[0] / resolution_m),
+               math.floor(obj.centre_m[1] / resolution_m)))
+    return cells
+
+
+@dataclass(frozen=True)
+class CellTruth:
+    """Which classes count as right for each of N cells (columns in `class_names` order)."""
+
+    class_names: tuple[str, ...]
+    allowed: NDArray[np.bool_]
+    """(N, K): the cell's true classes, edge cells accepting the object and the floor."""
+    centre_allowed: NDArray[np.bool_]
+    """(N, K): the centre rule alone (object whose footprint holds the centre, else floor)."""
+
+
+_EDGE_SAMPLES = np.array([-0.49, 0.0, 0.49])
+"""Sample offsets (in cells) at which a cell is tested against a footprint, corners included."""
+
+
+def cell_truth(cells: NDArray[np.int64], resolution_m: float, objects: Sequence[PlacedObject],
+               class_names: Sequence[str], room_size_m: tuple[float, float]) -> CellTruth:
+    """The true classes of map cells given the objects standing at the end (see module doc)."""
+    names = tuple(class_names)
+    index = {name: k for k, name in enumerate(names)}
+    n = cells.shape[0]
+    allowed = np.zeros((n, len(names)), bool)
+    centre_allowed = np.zeros((n, len(names)), bool)
+    centre = cell_centre(cells, resolution_m)
+    covered = np.zeros(n, bool)
+    centre_covered = np.zeros(n, bool)
+    offsets = np.stack(np.meshgrid(_EDGE_SAMPLES, _EDGE_SAMPLES), -1).reshape(-1, 2)
+    samples = centre[:, None, :] + offsets[None] * resolution_m
+    for obj in objects:
+        if not obj.present:
+            continue
+        k = index[obj.class_name]
+        own = np.all(cells == np.floor(np.asarray(obj.centre_m) / resolution_m), axis=1)
+        at_centre = obj.footprint_contains(centre[:, 0], centre[:, 1]) | own
+        inside = obj.footprint_contains(samples[..., 0], samples[..., 1])
+        allowed[:, k] |= at_centre | inside.any(axis=1)
+        centre_allowed[:, k] |= at_centre
+        covered |= inside.all(axis=1)
+        centre_covered |= at_centre
+    floor, wall = index[ROOM_CLASSES[0]], index[ROOM_CLASSES[1]]
+    allowed[:, floor] = ~covered
+    centre_allowed[:, floor] = ~centre_covered
+    band = WALL_BAND_CELLS * resolution_m
+    width, height = room_size_m
+    near_wall = ((centre[:, 0] < band) | (centre[:, 1] < band)
+                 | (centre[:, 0] > width - band) | (centre[:, 1] > height - band))
+    for table in (allowed, centre_allowed):
+        table[near_wall, wall] = True
+        table[near_wall, floor] = True
+    return CellTruth(names, allowed, centre_allowed)
+
+
+@dataclass(frozen=True)
+class BestClasses:
+    """Per scored cell of one memory: its best-matching class and that score's confidence."""
+
+    cells: NDArray[np.int64]
+    best: NDArray[np.int64]
+    confidence: NDArray[np.float64]
+
+
+def best_classes(semantic_map: SemanticMap, memory: str,
+                 class_vectors: NDArray[np.float32]) -> BestClasses:
+    """Argmax over classes of each cell's cosine, scoring the memory once per class text."""
+    cells: NDArray[np.int64] | None = None
+    cosines, confidences = [], []
+    for vector in class_vectors:
+        scores = semantic_map.scores(vector, memory)
+        if cells is None:
+            cells = scores.cells
+        elif not np.array_equal(cells, scores.cells):
+            raise EvaluationError(f"{memory}: cells changed between class queries")
+        cosines.append(scores.cosine)
+        confidences.append(scores.confidence)
+    if cells is None or cells.shape[0] == 0:
+        return BestClasses(np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0))
+    best = np.argmax(np.stack(cosines), axis=0)
+    confidence = np.stack(confidences)[best, np.arange(best.size)]
+    return BestClasses(cells, best, confidence)
+
+
+def precision_recall(found: BestClasses, truth: CellTruth,
+                     footprint: Mapping[tuple[int, int], set[int]]
+                     ) -> tuple[float | None, float | None, float | None]:
+    """(precision, centre-rule precision, recall) of a memory's cells; None where undefined.
+
+    `footprint` maps every object-footprint cell to the class indices standing there: recall
+    counts those the memory holds with one of them as its best class.
+    """
+    n = found.cells.shape[0]
+    rows = np.arange(n)
+    precision = float(truth.allowed[rows, found.best].mean()) if n else None
+    centre = float(truth.centre_allowed[rows, found.best].mean()) if n else None
+    if not footprint:
+        return precision, centre, None
+    best_of = dict(zip(map(tuple, found.cells.tolist()), found.best.tolist(), strict=True))
+    hits = sum(1 for cell, classes in footprint.items() if best_of.get(cell, -1) in classes)
+    return precision, centre, hits / len(footprint)
+
+
+def cells_in(cells: NDArray[np.int64], wanted: Iterable[tuple[int, int]]) -> NDArray[np.bool_]:
+    """Which of `cells` (N x 2) are in the set `wanted`."""
+    wanted = list(wanted)
+    if not wanted or cells.shape[0] == 0:
+        return np.zeros(cells.shape[0], bool)
+    return np.isin(pack_cells(cells), pack_cells(np.asarray(wanted, np.int64).reshape(-1, 2)))
+
+
+# ---------------------------------------------------------------------------------------------
+# The frame stream: rendered and encoded once, fused by any number of maps.
+
+
+@dataclass(frozen=True)
+class EncodedFrame:
+    """One rover's frame as the mapper sees it (the class image stays behind in the oracle)."""
+
+    rover_index: int
+    stamp_s: float
+    depth_m: NDArray[np.float32]
+    intrinsics: Intrinsics
+    odom_T_camera: NDArray[np.float64]
+    correction: NDArray[np.float64] | None
+    tiles: NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class EncodedStream:
+    """Every frame of a scenario run, encoded for one tiling; `steps[seq]` holds each rover's
+    frame seq. Re-fusing a stored stream under many configurations skips render and encode."""
+
+    scenario: str
+    rovers: int
+    coarse: TileScale
+    fine: TileScale
+    steps: tuple[tuple[EncodedFrame, ...], ...]
+    render_s: float
+    encode_s: float
+
+
+class _Progress:
+    """A one-line progress report on stderr, redrawn at most 5 times a second."""
+
+    def __init__(self, label: str, total: int, enabled: bool) -> None:
+        self.label, self.total, self.enabled = label, total, enabled
+        self.started = self.drawn = time.perf_counter()
+
+    def update(self, done: int) -> None:
+        now = time.perf_counter()
+        if not self.enabled or (now - self.drawn < 0.2 and done < self.total):
+            return
+        self.drawn = now
+        width = 30
+        filled = width * done // max(1, self.total)
+        sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
+                         f"{done}/{self.total} frames {now - self.started:5.1f} s")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _embedders(spec: Scenario, rovers: int) -> list[LabelOracleEmbedder]:
+    return [LabelOracleEmbedder(label_noise=spec.noise.label_noise, seed=spec.seed + i)
+            for i in range(rovers)]
+
+
+def _frame_total(worlds: Sequence[SimWorld], max_frames: int | None) -> int:
+    total = min(len(w) for w in worlds)
+    if max_frames is not None:
+        if max_frames < 1:
+            raise EvaluationError("max_frames must be >= 1")
+        total = min(total, max_frames)
+    return total
+
+
+def _encoded_steps(spec: Scenario, worlds: Sequence[SimWorld],
+                   embedders: Sequence[LabelOracleEmbedder], layout: TileLayout, total: int,
+                   clock: dict[str, float]) -> Iterable[tuple[EncodedFrame, ...]]:
+    """Render and encode frame seq of every rover, seq by seq, timing both into `clock`."""
+    for seq in range(total):
+        step = []
+        for i, (world, embedder) in enumerate(zip(worlds, embedders, strict=True)):
+            t0 = time.perf_counter()
+            frame = world.frame(seq)
+            t1 = time.perf_counter()
+            tiles = embedder.embed_tiles([FrameForEncoding(
+                rgb=frame.rgb, class_image=frame.class_image, class_names=frame.class_names,
+                stamp_s=frame.stamp_s)], layout)[0]
+            clock["render"] += t1 - t0
+            clock["encode"] += time.perf_counter() - t1
+            step.append(EncodedFrame(i, frame.stamp_s, frame.depth_m, frame.intrinsics,
+                                     frame.odom_T_camera, frame.correction, tiles))
+        yield tuple(step)
+
+
+def encode_stream(scenario: str | Scenario, rovers: int = 1, max_frames: int | None = None,
+                  tiling: TilingConfig | None = None) -> EncodedStream:
+    """Render and encode a whole run once (for sweeps: `run_eval(..., stream=...)`)."""
+    spec = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    tiling = tiling or TilingConfig()
+    worlds = [SimWorld(spec, i, rovers) for i in range(rovers)]
+    embedders = _embedders(spec, rovers)
+    layout = TileLayout.from_config(tiling, spec.camera.width, spec.camera.height)
+    clock = {"render": 0.0, "encode": 0.0}
+    steps = tuple(_encoded_steps(spec, worlds, embedders, layout,
+                                 _frame_total(worlds, max_frames), clock))
+    return EncodedStream(spec.name, rovers, tiling.coarse, tiling.fine, steps,
+                         clock["render"], clock["encode"])
+
+
+# ---------------------------------------------------------------------------------------------
+# One run.
+
+
+@dataclass
+class _MoveTracker:
+    """Frames since a move event until each memory's top-1 reaches the object's new place."""
+
+    at_s: float
+    placed: PlacedObject
+    query: NDArray[np.float32]
+    frames: int = 0
+    found: dict[str, int] | None = None
+
+    def step(self, semantic_map: SemanticMap, stamp_s: float) -> None:
+        if stamp_s < self.at_s:
+            return
+        self.frames += 1
+        found = self.found if self.found is not None else {}
+        self.found = found
+        for memory in MEMORIES:
+            if memory in found:
+                continue
+            targets = semantic_map.query(self.query, memory, top_k=1).targets
+            if targets and footprint_distance_m(self.placed, targets[0].x_m,
+                                                targets[0].y_m) <= TOP1_RADIUS_M:
+                found[memory] = self.frames
+
+    def result(self, memory: str) -> int | None:
+        return (self.found or {}).get(memory)
+
+
+def _combine_adaptation(values: list[int | None]) -> int | None:
+    """Over several events: the slowest, None if any never adapted or there was none."""
+    if not values or any(v is None for v in values):
+        return None
+    return max(v for v in values if v is not None)
+
+
+def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
+             config: MappingConfig | None = None, rovers: int = 1, progress: bool = False,
+             max_frames: int | None = None, stream: EncodedStream | None = None) -> dict[str, Any]:
+    """Evaluate one fusion on one scenario; a JSON-able dict of figures (see the module doc).
+
+    `max_frames` truncates the run (the end of the run is then the last frame fused); `stream`
+    re-fuses a run encoded by `encode_stream` (it must match scenario, rovers and tiling).
+    """
+    config = config or MappingConfig()
+    if fusion not in FUSIONS:
+        raise EvaluationError(f"unknown fusion {fusion!r}; expected one of {', '.join(FUSIONS)}")
+    if rovers < 1:
+        raise EvaluationError("rovers must be >= 1")
+    spec = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    worlds = [SimWorld(spec, i, rovers) for i in range(rovers)]
+    embedders = _embedders(spec, rovers)  # loads the text model once per process (not timed)
+    started = time.perf_counter()
+    clock = {"render": 0.0, "encode": 0.0, "fuse": 0.0, "track": 0.0, "score": 0.0}
+    layout = TileLayout.from_config(config.tiling, spec.camera.width, spec.camera.height)
+    if stream is not None:
+        if (stream.scenario, stream.rovers, stream.coarse, stream.fine) != (
+                spec.name, rovers, config.tiling.coarse, config.tiling.fine):
+            raise EvaluationError("the stream was encoded for another scenario, fleet or tiling")
+        steps: Iterable[tuple[EncodedFrame, ...]] = stream.steps
+        if max_frames is not None:
+            steps = stream.steps[:max_frames]
+        total = len(steps)  # type: ignore[arg-type]
+    else:
+        total = _frame_total(worlds, max_frames)
+        steps = _encoded_steps(spec, worlds, embedders, layout, total, clock)
+
+    semantic_map = make_map(fusion, config, embedders[0].dim)
+    rover_ids = [f"rover{i}" for i in range(rovers)]
+    for rover_id, world in zip(rover_ids, worlds, strict=True):
+        semantic_map.set_map_T_odom(rover_id, world.initial_map_T_odom)
+    query_text = {q.class_name: q.text for q in spec.queries}
+    trackers = []
+    for event in spec.events:
+        text = query_text.get(event.class_name, class_phrase(event.class_name))
+        trackers.append(_MoveTracker(event.at_s, spec.placed_objects(event.at_s)[
+            event.object_index], embedders[0].embed_text([text])[0]))
+
+    bar = _Progress(f"{spec.name} {fusion}", total, progress)
+    frames, end_s = 0, 0.0
+    for done, step in enumerate(steps, start=1):
+        t0 = time.perf_counter()
+        for frame in step:
+            rover_id = rover_ids[frame.rover_index]
+            if frame.correction is not None:
+                semantic_map.set_map_T_odom(rover_id, frame.correction)
+            semantic_map.integrate(rover_id, frame.stamp_s, frame.depth_m, frame.intrinsics,
+                                   frame.odom_T_camera, frame.tiles, layout)
+            frames += 1
+            end_s = max(end_s, frame.stamp_s)
+        t1 = time.perf_counter()
+        for tracker in trackers:
+            tracker.step(semantic_map, step[0].stamp_s)
+        clock["fuse"] += t1 - t0
+        clock["track"] += time.perf_counter() - t1
+        bar.update(done)
+    bar.close()
+
+    t0 = time.perf_counter()
+    figures = _score(spec, worlds[0], semantic_map, embedders[0], config, end_s, trackers)
+    clock["score"] = time.perf_counter() - t0
+    if stream is not None:
+        clock["render"], clock["encode"] = 0.0, 0.0
+    seconds = time.perf_counter() - started
+    logger.info("%s/%s: %d frames in %.1f s", spec.name, fusion, frames, seconds)
+    return {
+        "scenario": spec.name, "fusion": fusion, "rovers": rovers, "frames": frames,
+        "end_s": end_s, "seconds": round(seconds, 3), "stream_cached": stream is not None,
+        "timing_s": {k: round(v, 3) for k, v in clock.items()},
+        **figures, "config": config.to_dict(),
+    }
+
+
+def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
+           embedder: LabelOracleEmbedder, config: MappingConfig, end_s: float,
+           trackers: list[_MoveTracker]) -> dict[str, Any]:
+    """Every figure of the run's final map against the truth at end_s."""
+    res = config.fusion.resolution_m
+    objects = spec.placed_objects(end_s)
+    names = spec.class_names
+    class_vectors = class_embeddings(names)
+    index = {name: k for k, name in enumerate(names)}
+    footprint: dict[tuple[int, int], set[int]] = {}
+    for obj in objects:
+        if obj.present:
+            for cell in object_cells(obj, res):
+                footprint.setdefault(cell, set()).add(index[obj.class_name])
+    query_vectors = embedder.embed_text([q.text for q in spec.queries])
+    positives = {q.class_name: world.class_footprint(q.class_name, end_s, res)
+                 for q in spec.queries}
+
+    out: dict[str, Any] = {}
+    per_query: list[dict[str, Any]] = [
+        {"text": q.text, "class": q.class_name, "present_at_end": bool(positives[q.class_name])}
+        for q in spec.queries]
+    best_by_memory: dict[str, BestClasses] = {}
+    for memory in MEMORIES:
+        found = best_by_memory[memory] = best_classes(semantic_map, memory, class_vectors)
+        truth = cell_truth(found.cells, res, objects, names, spec.world.size_m)
+        precision, precision_centre, recall = precision_recall(found, truth, footprint)
+        correct = truth.allowed[np.arange(found.best.size), found.best]
+        hits, aps = [], []
+        for q, vector, detail in zip(spec.queries, query_vectors, per_query, strict=True):
+            result = semantic_map.query(vector, memory, top_k=1)
+            target = result.targets[0] if result.targets else None
+            distance = target_distance_m(target, objects, q.class_name)
+            ap = average_precision(result.scores.heat,
+                                   cells_in(result.scores.cells, positives[q.class_name]))
+            detail[memory] = {
+                "top1_xy_m": None if target is None else [round(target.x_m, 3),
+                                                          round(target.y_m, 3)],
+                "distance_m": None if distance is None else round(distance, 3),
+                "ap": round(ap, 4),
+            }
+            if detail["present_at_end"]:
+                hits.append(distance is not None and distance <= TOP1_RADIUS_M)
+                aps.append(ap)
+        out[memory] = {
+            "top1_success": float(np.mean(hits)) if hits else None,
+            "heatmap_ap": float(np.mean(aps)) if aps else None,
+            "precision": precision,
+            "precision_centre": precision_centre,
+            "recall": recall,
+            "calibration_ece": expected_calibration_error(found.confidence, correct),
+            "adaptation_frames": (_combine_adaptation([t.result(memory) for t in trackers])
+                                  if trackers else None),
+            "cells": int(found.cells.shape[0]),
+            "queries_scored": len(hits),
+        }
+    ltm = best_by_memory["ltm"]
+    transient = 0
+    for i, spec_obj in enumerate(spec.objects):
+        if spec_obj.transient is None:
+            continue
+        placed = spec.placed_objects(spec_obj.transient.from_s)[i]
+        under = cells_in(ltm.cells, object_cells(placed, res))
+        transient += int(np.sum(ltm.best[under] == index[placed.class_name]))
+    out.update({
+        "ltm_precision": out["ltm"]["precision"],
+        "ltm_recall": out["ltm"]["recall"],
+        "transient_promotions": transient,
+        "adaptation_frames": out["stm"]["adaptation_frames"],
+        "queries": per_query,
+    })
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables, the README and sweeps.
+
+
+def headline(result: Mapping[str, Any]) -> dict[str, Any]:
+    """The figures a table shows, from one `run_eval` result."""
+    return {
+        "scenario": result["scenario"], "fusion": result["fusion"],
+        "ltm_top1": result["ltm"]["top1_success"], "stm_top1": result["stm"]["top1_success"],
+        "ltm_ap": result["ltm"]["heatmap_ap"], "ltm_precision": result["ltm_precision"],
+        "ltm_recall": result["ltm_recall"],
+        "transient_promotions": result["transient_promotions"],
+        "adaptation_frames": result["adaptation_frames"],
+        "ltm_ece": result["ltm"]["calibration_ece"], "seconds": result["seconds"],
+    }
+
+
+_COLUMNS = (("scenario", "scenario"), ("fusion", "fusion"), ("ltm_top1", "LTM top-1"),
+            ("stm_top1", "STM top-1"), ("ltm_ap", "heatmap AP (LTM)"),
+            ("ltm_precision", "LTM precision"), ("ltm_recall", "LTM recall"),
+            ("transient_promotions", "transient promotions"),
+            ("adaptation_frames", "adaptation frames"), ("ltm_ece", "ECE (LTM)"),
+            ("seconds", "seconds"))
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.1f}" if value >= 10 else f"{value:.2f}"
+    return str(value)
+
+
+def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """A Markdown table of `headline` rows."""
+    lines = ["| " + " | ".join(title for _, title in _COLUMNS) + " |",
+             "|" + "|".join(" --- " for _ in _COLUMNS) + "|"]
+    lines += ["| " + " | ".join(_cell(row[key]) for key, _ in _COLUMNS) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def eval_table(scenarios: list[str] | None = None, progress: bool = False) -> str:
+    """Run crossmaps, mean and latest on each scenario (all shipped ones by default) and return
+    the Markdown table of their headline figures."""
+    rows = []
+    for name in scenarios or list(shipped_scenarios()):
+        for fusion in FUSIONS:
+            rows.append(headline(run_eval(name, fusion, progress=progress)))
+    return markdown_table(rows)
+
+
+def update_readme_table(readme_path: str | Path, scenarios: list[str] | None = None,
+                        table: str | None = None) -> str:
+    """Replace the text between the README's `<!-- eval-table -->` markers with a fresh
+    `eval_table` (or the `table` given); returns the table."""
+    path = Path(readme_path)
+    text = path.read_text("utf-8")
+    start, end = TABLE_MARKERS
+    pattern = re.compile(re.escape(start) + r".*?" + re.escape(end), re.DOTALL)
+    if not pattern.search(text):
+        raise EvaluationError(f"{path} has no {start} ... {end} markers")
+    table = eval_table(scenarios) if table is None else table
+    path.write_text(pattern.sub(lambda _: f"{start}\n{table}\n{end}", text, count=1), "utf-8")
+    return table
+
+
+def sweep(variants: Mapping[str, Mapping[str, Mapping[str, Any]]],
+          scenarios: Sequence[str] = ("office-noisy", "dynamic"),
+          base: MappingConfig | None = None, progress: bool = False) -> list[dict[str, Any]]:
+    """CrossMaps under named config variants (`{"gate 0.3": {"fusion": {"gate_cos_min": 0.3}}}`,
+    applied with `MappingConfig.replace` on `base`), one headline row per variant and scenario.
+    Each scenario is rendered and encoded once per tiling and re-fused for every variant."""
+    base = base or MappingConfig()
+    rows = []
+    for name in scenarios:
+        streams: dict[tuple[TileScale, TileScale], EncodedStream] = {}
+        for label, changes in variants.items():
+            config = base.replace(**changes) if changes else base
+            key = (config.tiling.coarse, config.tiling.fine)
+            if key not in streams:
+                streams[key] = encode_stream(name, tiling=config.tiling)
+            result = run_eval(name, "crossmaps", config, progress=progress, stream=streams[key])
+            rows.append({"variant": label, **headline(result)})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`crossmaps eval`: one run as JSON, the whole table, or the README's table rewritten."""
+    parser = argparse.ArgumentParser(prog="crossmaps eval", description=__doc__.split("\n")[0])
+    parser.add_argument("--scenario", default="office-noisy",
+                        help=f"shipped name ({', '.join(shipped_scenarios())}) or a TOML path")
+    parser.add_argument("--fusion", choices=FUSIONS, default="crossmaps")
+    parser.add_argument("--rovers", type=int, default=1)
+    parser.add_argument("--max-frames", type=int, default=None)
+    parser.add_argument("--progress", action="store_true", help="a progress line on stderr")
+    parser.add_argument("--json", action="store_true", help="print JSON (the default output)")
+    parser.add_argument("--table", action="store_true",
+                        help="run all fusions on all shipped scenarios; print the Markdown table")
+    parser.add_argument("--update-readme", metavar="README", default=None,
+                        help="rewrite the table between the README's eval-table markers")
+    args = parser.parse_args(argv)
+    if args.update_readme:
+        print(update_readme_table(args.update_readme))
+    elif args.table:
+        print(eval_table(progress=args.progress))
+    else:
+        result = run_eval(args.scenario, args.fusion, rovers=args.rovers, progress=args.progress,
+                          max_frames=args.max_frames)
+        print(json.dumps(result, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: "
+                        "%(message)s")
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""The bridge: a rover's frames from a source onto Zenoh, paced by sensor time (no torch here).
+
+Publishing never blocks on a slow consumer: frames go out with congestion control DROP, so under
+load the network drops the older sample and the newest wins. At `--speed max` the bridge keeps at
+most `max_in_flight` frames ahead of the map's update events for this rover (waiting at most
+`in_flight_timeout_s` for them), so a replay runs as fast as the pipeline takes it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import zenoh
+
+from crossmaps.services.bridge.sources import FrameSource
+from crossmaps.shared import wire
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    rover_id: str
+    speed: float = 1.0
+    """Replay speed relative to sensor time; math.inf = as fast as the pipeline takes it."""
+    key_prefix: str = wire.DEFAULT_PREFIX
+    jpeg_quality: int = 90
+    max_in_flight: int = 4
+    in_flight_timeout_s: float = 2.0
+    progress_interval_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        wire.validate_rover_id(self.rover_id)
+        if not self.speed > 0:
+            raise ValueError("speed must be > 0 (math.inf for max)")
+
+
+@dataclass
+class BridgeStats:
+    frames_sent: int = 0
+    corrections_sent: int = 0
+    frames_acknowledged: int = 0
+    in_flight_timeouts: int = 0
+    put_ms_max: float = 0.0
+
+
+class Bridge:
+    """Streams one source as one rover."""
+
+    def __init__(self, session: zenoh.Session, config: BridgeConfig) -> None:
+        self.session = session
+        self.config = config
+        self.keys = wire.Keys(config.key_prefix)
+        self.stats = BridgeStats()
+        self._acked = threading.Condition()
+        self._last_acked_seq = -1
+
+    def _on_update(self, sample: zenoh.Sample) -> None:
+        try:
+            update = wire.decode(sample.payload.to_bytes(), wire.MapUpdate)
+        except wire.WireError:
+            return
+        if update.rover_id != self.config.rover_id:
+            return
+        with self._acked:
+            self.stats.frames_acknowledged += 1
+            self._last_acked_seq = max(self._last_acked_seq, update.seq)
+            self._acked.notify_all()
+
+    def run(self, source: FrameSource, stop: threading.Event | None = None,
+            on_frame: Callable[[int], None] | None = None) -> BridgeStats:
+        """Publish every frame of `source`; returns the counts."""
+        stop = stop or threading.Event()
+        cfg, keys = self.config, self.keys
+        token = self.session.liveliness().declare_token(keys.rover_alive(cfg.rover_id))
+        frames = self.session.declare_publisher(
+            keys.frame(cfg.rover_id), encoding=zenoh.Encoding(wire.encoding_of(wire.Frame)),
+            congestion_control=zenoh.CongestionControl.DROP)
+        corrections = self.session.declare_publisher(
+            keys.correction(cfg.rover_id),
+            encoding=zenoh.Encoding(wire.encoding_of(wire.MapCorrection)),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE)
+        updates = (self.session.declare_subscriber(keys.map_update(), self._on_update)
+                   if math.isinf(cfg.speed) else None)
+        start_wall = time.monotonic()
+        first_stamp: float | None = None
+        last_progress = start_wall
+        try:
+            for frame in source:
+                if stop.is_set():
+                    break
+                if first_stamp is None:
+                    first_stamp = frame.stamp_s
+                if math.isinf(cfg.speed):
+                    self._wait_for_window(frame.seq, stop)
+                else:
+                    due = start_wall + (frame.stamp_s - first_stamp) / cfg.speed
+                    stop.wait(max(0.0, due - time.monotonic()))
+                correction = frame.correction_message(cfg.rover_id, applies_from_s=None)
+                if correction is not None:
+                    corrections.put(wire.encode(correction))
+                    self.stats.corrections_sent += 1
+                payload = wire.encode(frame.to_wire(cfg.rover_id, cfg.jpeg_quality))
+                put_start = time.perf_counter()
+                frames.put(payload)
+                self.stats.put_ms_max = max(self.stats.put_ms_max,
+                                            (time.perf_counter() - put_start) * 1e3)
+                self.stats.frames_sent += 1
+                if on_frame is not None:
+                    on_frame(frame.seq)
+                now = time.monotonic()
+                if now - last_progress >= cfg.progress_interval_s:
+                    logger.info("%s: %d frames sent (%s)", cfg.rover_id, self.stats.frames_sent,
+                                source.stats())
+                    last_progress = now
+        finally:
+            if updates is not None:
+                updates.undeclare()
+            frames.undeclare()
+            corrections.undeclare()
+            token.undeclare()
+        logger.info("%s: done, %d frames sent, source %s", cfg.rover_id, self.stats.frames_sent,
+                    source.stats())
+        return self.stats
+
+    def _wait_for_window(self, seq: int, stop: threading.Event) -> None:
+        deadline = time.monotonic() + self.config.in_flight_timeout_s
+        with self._acked:
+            while (self.stats.frames_sent - self.stats.frames_acknowledged
+                   >= self.config.max_in_flight) and not stop.is_set():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    self.stats.in_flight_timeouts += 1
+                    # The pipeline lost some frames: forget them rather than stall forever.
+                    self.stats.frames_acknowledged = self.stats.frames_sent - 1
+                    return
+                self._acked.wait(remaining)

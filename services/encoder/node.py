@@ -1,0 +1,188 @@
+"""The encoder service: every rover's frames in, tile embeddings out, text embeddings on demand.
+
+Several encoder processes share one stream without coordination messages: each announces itself
+with a liveliness token, watches the others', and encodes only the frames whose (rover, seq) hash
+falls to its rank among the live encoders, so in steady state each frame is encoded exactly once
+(the mapper counts a duplicate, and a frame nobody encoded as an orphan, while membership changes).
+Within its share, each rover's newest frame wins: an older frame still waiting for a batch is
+dropped (and counted) when a newer one arrives. Frames of all rovers are batched together.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import socket
+import threading
+import time
+import zlib
+from concurrent.futures import CancelledError, Future
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from crossmaps.services.encoder.batching import BatcherConfig, BatcherError, MicroBatcher
+from crossmaps.services.encoder.embedder import Embedder, FrameForEncoding
+from crossmaps.shared import wire
+from crossmaps.shared.config import TilingConfig
+from crossmaps.shared.tiles import TileLayout
+
+logger = logging.getLogger(__name__)
+
+
+def default_encoder_id() -> str:
+    host = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:40] or "host"
+    return f"enc-{host}-{os.getpid()}"
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    encoder_id: str = field(default_factory=default_encoder_id)
+    key_prefix: str = wire.DEFAULT_PREFIX
+    tiling: TilingConfig = field(default_factory=TilingConfig)
+    batch: BatcherConfig = field(default_factory=BatcherConfig)
+    text_dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        wire.Keys(self.key_prefix).encoder_alive(self.encoder_id)  # validates the id
+
+
+def owner_rank(rover_id: str, seq: int, encoders: int) -> int:
+    """Which of `encoders` live encoders (sorted by id) encodes a frame."""
+    return zlib.crc32(f"{rover_id}/{seq}".encode()) % encoders
+
+
+class EncoderNode:
+    def __init__(self, session: zenoh.Session, embedder: Embedder, config: EncoderConfig) -> None:
+        self.session = session
+        self.embedder = embedder
+        self.config = config
+        self.keys = wire.Keys(config.key_prefix)
+        self.drops = wire.DropCounter()
+        self.batcher = MicroBatcher(embedder, config.batch)
+        self._peers: set[str] = {config.encoder_id}
+        self._peers_lock = threading.Lock()
+        self._layouts: dict[tuple[int, int], TileLayout] = {}
+        self._declared: list = []
+        self.frames_encoded = 0
+        self.frames_skipped_other_shard = 0
+
+    def start(self) -> EncoderNode:
+        keys, s = self.keys, self.session
+        self._token = s.liveliness().declare_token(keys.encoder_alive(self.config.encoder_id))
+        self._declared += [
+            s.liveliness().declare_subscriber(keys.encoder_alive(wire.ANY), self._on_peer,
+                                              history=True),
+            s.declare_subscriber(keys.frame(wire.ANY), self._on_frame),
+            s.declare_queryable(keys.encoder_text(), self._on_text),
+        ]
+        self._tiles_encoding = zenoh.Encoding(wire.encoding_of(wire.TileEmbeddings))
+        logger.info("encoder %s ready (%s, dim %d)", self.config.encoder_id,
+                    self.embedder.model_id, self.embedder.dim)
+        return self
+
+    def close(self) -> None:
+        for entity in self._declared:
+            entity.undeclare()
+        self._declared.clear()
+        self.batcher.close()
+        self._token.undeclare()
+
+    def __enter__(self) -> EncoderNode:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- membership ---------------------------------------------------------------------
+
+    def _on_peer(self, sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        peer = parts[-2] if len(parts) >= 2 else ""
+        with self._peers_lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._peers.discard(peer)
+                self._peers.add(self.config.encoder_id)
+            else:
+                self._peers.add(peer)
+        logger.info("encoders alive: %s", sorted(self._peers))
+
+    def owns(self, rover_id: str, seq: int) -> bool:
+        with self._peers_lock:
+            peers = sorted(self._peers)
+        return peers[owner_rank(rover_id, seq, len(peers))] == self.config.encoder_id
+
+    # -- frames -------------------------------------------------------------------------
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        try:
+            frame = wire.decode(sample.payload.to_bytes(), wire.Frame)
+            if self.keys.rover_id_from_key(str(sample.key_expr)) != frame.rover_id:
+                raise wire.WireError("rover_id", "payload rover_id differs from its key")
+        except wire.WireError as exc:
+            self.drops.record(exc)
+            return
+        if not self.owns(frame.rover_id, frame.seq):
+            self.frames_skipped_other_shard += 1
+            return
+        try:
+            item = FrameForEncoding(rgb=frame.decode_rgb(),
+                                    class_image=frame.decode_class_image(),
+                                    class_names=frame.class_names, stamp_s=frame.stamp_s)
+        except wire.WireError as exc:
+            self.drops.record(exc)
+            return
+        size = (frame.intrinsics.width, frame.intrinsics.height)
+        layout = self._layouts.get(size)
+        if layout is None:
+            layout = self._layouts[size] = TileLayout.from_config(self.config.tiling, *size)
+        started = time.perf_counter()
+        try:
+            future = self.batcher.submit(item, layout, key=frame.rover_id)
+        except BatcherError:
+            self.drops.add("overloaded")
+            return
+        future.add_done_callback(lambda f: self._publish(f, frame, layout, started))
+
+    def _publish(self, future: Future, frame: wire.Frame, layout: TileLayout,
+                 started: float) -> None:
+        try:
+            embeddings = future.result()
+        except CancelledError:
+            self.drops.add("superseded")  # a newer frame of the same rover replaced it
+            return
+        except Exception as exc:
+            logger.warning("encoding %s/%d failed: %s", frame.rover_id, frame.seq, exc)
+            self.drops.add("encode_error")
+            return
+        message = wire.TileEmbeddings.build(
+            rover_id=frame.rover_id, seq=frame.seq, stamp_s=frame.stamp_s,
+            model_id=self.embedder.model_id, layout=layout, embeddings=embeddings,
+            encoder_id=self.config.encoder_id, encode_ms=(time.perf_counter() - started) * 1e3)
+        self.session.put(self.keys.tiles(frame.rover_id), wire.encode(message),
+                         encoding=self._tiles_encoding)
+        self.frames_encoded += 1
+
+    # -- text ---------------------------------------------------------------------------
+
+    def _on_text(self, query: zenoh.Query) -> None:
+        threading.Thread(target=self._answer_text, args=(query,), daemon=True).start()
+
+    def _answer_text(self, query: zenoh.Query) -> None:
+        with query:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                request = wire.decode(payload, wire.TextEmbeddingRequest)
+                vectors = np.asarray(self.embedder.embed_text(list(request.texts)), np.float32)
+                reply = wire.TextEmbeddingReply.build(self.embedder.model_id, vectors,
+                                                      self.config.text_dtype)
+                query.reply(query.key_expr, wire.encode(reply),
+                            encoding=zenoh.Encoding(wire.encoding_of(wire.TextEmbeddingReply)))
+            except wire.WireError as exc:
+                self.drops.record(exc)
+                query.reply_err(f"{exc.reason}: {exc}")
+            except Exception as exc:
+                logger.exception("text embedding failed")
+                query.reply_err(f"internal: {type(exc).__name__}")

@@ -1,0 +1,61 @@
+"""Configuration of the mapper service."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from crossmaps.shared.config import ConfigError, MappingConfig
+from crossmaps.shared.geometry import pose_matrix, se2_matrix, validate_pose
+from crossmaps.shared.wire import DEFAULT_PREFIX, validate_rover_id
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    key_prefix: str = DEFAULT_PREFIX
+    join_timeout_s: float = 5.0
+    """How long a frame waits for its tile embeddings (and vice versa), in wall time."""
+    join_max_entries: int = 256
+    queue_max_frames: int = 64
+    """Joined frames waiting for fusion; past this the oldest is dropped (and counted)."""
+    store_path: str | None = None
+    """SQLite map file; None keeps the map in memory only."""
+    commit_interval_s: float = 0.5
+    """Wall time between incremental commits: the most fused evidence a crash can lose."""
+    map_T_odom: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    """Configured placement of rovers' odom frames in the map (16 floats row-major), until a
+    correction message arrives."""
+    query_threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.join_timeout_s <= 0 or self.commit_interval_s <= 0:
+            raise ConfigError("join_timeout_s and commit_interval_s must be > 0")
+        if self.join_max_entries < 1 or self.queue_max_frames < 1 or self.query_threads < 1:
+            raise ConfigError("join_max_entries, queue_max_frames and query_threads must be >= 1")
+        for rover_id, pose in self.map_T_odom.items():
+            validate_rover_id(rover_id)
+            validate_pose(np.asarray(pose, float).reshape(4, 4))
+
+
+def load_mapper_config(path: str | Path | None, **overrides: object) -> MapperConfig:
+    """From a TOML file with optional sections [mapping.*] and [rovers.<id>] (map_T_odom given
+    as `xy_yaw = [x, y, yaw_deg]` or `translation_m` + `q_xyzw`), then keyword overrides."""
+    data: dict = tomllib.loads(Path(path).read_text()) if path else {}
+    mapping = MappingConfig.from_dict(data.pop("mapping", {}))
+    poses: dict[str, tuple[float, ...]] = {}
+    for rover_id, entry in data.pop("rovers", {}).items():
+        if "xy_yaw" in entry:
+            x, y, yaw_deg = entry["xy_yaw"]
+            pose = se2_matrix(x, y, np.radians(yaw_deg))
+        else:
+            pose = pose_matrix(entry["translation_m"], entry["q_xyzw"])
+        poses[rover_id] = tuple(pose.reshape(-1))
+    values = {"mapping": mapping, "map_T_odom": poses, **data, **overrides}
+    try:
+        return MapperConfig(**values)
+    except TypeError as exc:
+        raise ConfigError(f"mapper config: {exc}") from exc

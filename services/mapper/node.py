@@ -1,0 +1,324 @@
+"""The mapper service: one shared map fed by every rover, answered next to the data.
+
+Zenoh callbacks only decode and validate (cheap, on Zenoh's threads) and hand work over; one
+fusion thread owns every change to the map, so fusion is sequential and deterministic per arrival
+order, and it is also the one writer of the map file. Score and statistics queries run on a small
+thread pool under the same lock, so embeddings never cross the network per query.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from crossmaps.services.mapper.config import MapperConfig
+from crossmaps.services.mapper.fleet import FleetMap
+from crossmaps.services.mapper.join import JoinBuffer
+from crossmaps.services.mapper.scoring import heatmap as rasterise
+from crossmaps.services.mapper.store import MapStore, StoreError, read_map_meta, snapshot_dirty
+from crossmaps.shared import wire
+from crossmaps.shared.geometry import cell_centre
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class _Correction:
+    message: wire.MapCorrection
+
+
+class MapperNode:
+    """Subscribes to frames, tiles and corrections; fuses; publishes updates; answers queries."""
+
+    def __init__(self, session: zenoh.Session, config: MapperConfig) -> None:
+        self.session = session
+        self.config = config
+        self.keys = wire.Keys(config.key_prefix)
+        self.drops = wire.DropCounter()
+        self.join: JoinBuffer[wire.Frame, wire.TileEmbeddings] = JoinBuffer(
+            config.join_max_entries, config.join_timeout_s)
+        self.fleet: FleetMap | None = None
+        self.model_id: str | None = None
+        self.store: MapStore | None = None
+        self.lock = threading.RLock()
+        self._work: queue.Queue = queue.Queue(maxsize=config.queue_max_frames)
+        self._stop = threading.Event()
+        self._pool = ThreadPoolExecutor(config.query_threads, thread_name_prefix="mapper-query")
+        self._declared: list = []
+        self._thread = threading.Thread(target=self._run, name="mapper-fusion", daemon=True)
+        self._last_commit = time.monotonic()
+        self.frames_fused = 0
+        self._early_poses: dict[str, tuple[float, ...]] = {}
+        """Corrections that arrived before the map existed."""
+        if config.store_path:
+            self._open_existing_store()
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    def _open_existing_store(self) -> None:
+        """Restore the map from its file when one exists (its model fixes the map's)."""
+        meta = read_map_meta(Path(self.config.store_path))
+        if meta is not None:
+            self._create_map(meta["model_id"], int(meta["dim"]))
+
+    def _create_map(self, model_id: str, dim: int) -> None:
+        fleet = FleetMap(self.config.mapping, dim)
+        for rover_id, pose in {**self.config.map_T_odom, **self._early_poses}.items():
+            fleet.set_map_T_odom(rover_id, np.asarray(pose, float).reshape(4, 4))
+        if self.config.store_path:
+            self.store = MapStore(self.config.store_path, self.config.mapping, dim, model_id)
+            chunks = self.store.load_into(fleet)
+            logger.info("restored %d chunks (%s) from %s", chunks, fleet.cell_counts(),
+                        self.config.store_path)
+        self.fleet, self.model_id = fleet, model_id
+
+    def start(self) -> MapperNode:
+        keys, s = self.keys, self.session
+        self._declared += [
+            s.declare_subscriber(keys.frame(wire.ANY), self._on_frame),
+            s.declare_subscriber(keys.tiles(wire.ANY), self._on_tiles),
+            s.declare_subscriber(keys.correction(wire.ANY), self._on_correction),
+            s.declare_queryable(keys.map_stats(), self._on_stats_query),
+            s.declare_queryable(keys.map_score(), self._on_score_query),
+        ]
+        self._updates = s.declare_publisher(
+            keys.map_update(), encoding=zenoh.Encoding(wire.encoding_of(wire.MapUpdate)))
+        self._token = s.liveliness().declare_token(keys.mapper_alive())
+        self._thread.start()
+        logger.info("mapper ready (store: %s)", self.config.store_path or "memory only")
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=10)
+        for entity in self._declared:
+            entity.undeclare()
+        self._declared.clear()
+        self._pool.shutdown(wait=True)
+        with self.lock:
+            self._commit(force=True)
+            if self.store is not None:
+                self.store.close()
+                self.store = None
+
+    def __enter__(self) -> MapperNode:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- Zenoh callbacks (Zenoh's threads: decode, validate, hand over) ------------------
+
+    def _decode(self, sample: zenoh.Sample, kind: type[wire.M]) -> wire.M | None:
+        try:
+            message = wire.decode(sample.payload.to_bytes(), kind)
+            if self.keys.rover_id_from_key(str(sample.key_expr)) != message.rover_id:
+                raise wire.WireError("rover_id", "payload rover_id differs from its key")
+            return message
+        except wire.WireError as exc:
+            self.drops.record(exc)
+            logger.debug("dropped %s on %s: %s", kind.TYPE, sample.key_expr, exc)
+            return None
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        frame = self._decode(sample, wire.Frame)
+        if frame is not None:
+            self._join(self.join.add_frame((frame.rover_id, frame.seq), frame, time.monotonic()))
+
+    def _on_tiles(self, sample: zenoh.Sample) -> None:
+        tiles = self._decode(sample, wire.TileEmbeddings)
+        if tiles is not None:
+            self._join(self.join.add_tiles((tiles.rover_id, tiles.seq), tiles, time.monotonic()))
+
+    def _on_correction(self, sample: zenoh.Sample) -> None:
+        correction = self._decode(sample, wire.MapCorrection)
+        if correction is not None:
+            self._enqueue(_Correction(correction))
+
+    def _join(self, pair: tuple[wire.Frame, wire.TileEmbeddings] | None) -> None:
+        if pair is not None:
+            self._enqueue(pair)
+
+    def _enqueue(self, item: object) -> None:
+        try:
+            self._work.put_nowait(item)
+        except queue.Full:
+            try:
+                self._work.get_nowait()
+                self.drops.add("queue_full")
+            except queue.Empty:
+                pass
+            self._work.put_nowait(item)
+
+    # -- fusion thread --------------------------------------------------------------------
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                item = self._work.get(timeout=0.05)
+            except queue.Empty:
+                item = None
+            try:
+                if isinstance(item, _Correction):
+                    self._apply_correction(item.message)
+                elif item is not None:
+                    self._fuse(*item)
+            except Exception:  # a bad frame must never stop the mapper
+                logger.exception("fusion failed")
+                self.drops.add("fusion_error")
+            self.join.expire(time.monotonic())
+            if time.monotonic() - self._last_commit >= self.config.commit_interval_s:
+                with self.lock:
+                    self._commit()
+
+    def _fuse(self, frame: wire.Frame, tiles: wire.TileEmbeddings) -> None:
+        try:
+            depth = frame.decode_depth_m()
+        except wire.WireError as exc:
+            self.drops.record(exc)
+            return
+        with self.lock:
+            if self.fleet is None:
+                try:
+                    self._create_map(tiles.model_id, tiles.dim)
+                except StoreError as exc:
+                    logger.error("%s", exc)
+                    self.drops.add("store_mismatch")
+                    return
+            if tiles.model_id != self.model_id or tiles.dim != self.fleet.dim:
+                self.drops.add("model_mismatch")
+                return
+            try:
+                self.fleet.integrate(frame.rover_id, frame.stamp_s, depth, frame.intrinsics,
+                                     frame.odom_T_camera_matrix(), tiles.embeddings_array(),
+                                     tiles.layout)
+            except ValueError as exc:
+                logger.warning("frame %s/%d refused: %s", frame.rover_id, frame.seq, exc)
+                self.drops.add("frame_invalid")
+                return
+            self.frames_fused += 1
+            counts = self.fleet.cell_counts()
+        now = time.time()
+        update = wire.MapUpdate(
+            rover_id=frame.rover_id, seq=frame.seq, stamp_s=frame.stamp_s, cells_updated=0,
+            cells_stm=counts["stm"], cells_ltm=counts["ltm"], fused_wall_s=now,
+            latency_ms=(now - frame.stamp_s) * 1e3 if frame.stamp_s > 1e9 else None)
+        self._updates.put(wire.encode(update))
+
+    def _apply_correction(self, correction: wire.MapCorrection) -> None:
+        with self.lock:
+            if self.fleet is None:
+                self._early_poses[correction.rover_id] = tuple(correction.map_T_odom)
+                return
+            self.fleet.set_map_T_odom(correction.rover_id, correction.map_T_odom_matrix())
+        logger.info("map<-odom of %s corrected", correction.rover_id)
+
+    def _commit(self, force: bool = False) -> None:
+        if self.store is None or self.fleet is None:
+            return
+        chunks, rovers = snapshot_dirty(self.fleet)
+        if chunks or force or rovers:
+            self.store.commit(chunks, rovers)
+        self._last_commit = time.monotonic()
+
+    # -- queries --------------------------------------------------------------------------
+
+    def _on_stats_query(self, query: zenoh.Query) -> None:
+        self._pool.submit(self._answer_stats, query)
+
+    def _on_score_query(self, query: zenoh.Query) -> None:
+        self._pool.submit(self._answer_score, query)
+
+    def stats(self) -> wire.MapStats:
+        with self.lock:
+            fleet = self.fleet
+            if fleet is None:
+                return wire.MapStats(extent_m=None, cells={"stm": 0, "ltm": 0}, rovers=(),
+                                     last_update_s=None, model_id=None, dim=None)
+            rovers = tuple(wire.RoverStats(
+                rover_id=r.rover_id, frames_fused=r.frames_fused,
+                last_stamp_s=r.last_stamp_s if math.isfinite(r.last_stamp_s) else None)
+                for r in fleet.rovers.values())
+            return wire.MapStats(
+                extent_m=_extent(fleet), cells=fleet.cell_counts(), rovers=rovers,
+                last_update_s=fleet.last_update_s if math.isfinite(fleet.last_update_s)
+                else None, model_id=self.model_id, dim=fleet.dim)
+
+    def score(self, request: wire.ScoreRequest) -> wire.ScoreReply:
+        with self.lock:
+            fleet = self.fleet
+            if fleet is None:
+                return wire.ScoreReply(memory=request.memory, targets=(), heatmap=None,
+                                       cells_scored=0, map_stamp_s=None)
+            if request.dim != fleet.dim:
+                raise wire.WireError("shape", f"query width {request.dim} != map's {fleet.dim}")
+            result = fleet.query(request.embedding_array(), request.memory, request.top_k,
+                                 request.region_m)
+            stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
+        heat = None
+        if request.include_heatmap and len(result.scores):
+            raster = rasterise(result.scores)
+            heat = wire.Heatmap.build(raster.origin_m, raster.resolution_m, raster.values)
+        targets = tuple(wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score,
+                                    confidence=t.confidence, memory=t.memory)
+                        for t in result.targets)
+        return wire.ScoreReply(memory=request.memory, targets=targets, heatmap=heat,
+                               cells_scored=len(result.scores), map_stamp_s=stamp)
+
+    def _answer_stats(self, query: zenoh.Query) -> None:
+        self._answer(query, wire.MapStatsRequest, lambda _: self.stats())
+
+    def _answer_score(self, query: zenoh.Query) -> None:
+        self._answer(query, wire.ScoreRequest, self.score)
+
+    def _answer(self, query: zenoh.Query, kind: type[wire.M],
+                handle: Callable[[wire.Message], wire.Message]) -> None:
+        with query:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                request = wire.decode(payload, kind)
+                reply = handle(request)
+                query.reply(query.key_expr, wire.encode(reply),
+                            encoding=zenoh.Encoding(wire.encoding_of(type(reply))))
+            except wire.WireError as exc:
+                self.drops.record(exc)
+                query.reply_err(f"{exc.reason}: {exc}")
+            except Exception as exc:  # never leave a query unanswered
+                logger.exception("query failed")
+                query.reply_err(f"internal: {type(exc).__name__}")
+
+
+def _extent(fleet: FleetMap) -> tuple[float, float, float, float] | None:
+    """Bounding box in map metres of every stored STM and LTM cell."""
+    lo = np.full(2, np.inf)
+    hi = np.full(2, -np.inf)
+    res = fleet.config.fusion.resolution_m
+    for rover in fleet.rovers.values():
+        for layer in (rover.stm, rover.ltm):
+            for chunk in layer:
+                if chunk.size == 0:
+                    continue
+                centres = cell_centre(chunk.cells(), res)
+                xy = centres @ rover.map_T_odom[:2, :2].T + rover.map_T_odom[:2, 3]
+                lo = np.minimum(lo, xy.min(axis=0) - res / 2)
+                hi = np.maximum(hi, xy.max(axis=0) + res / 2)
+    if not np.all(np.isfinite(lo)):
+        return None
+    return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+
+
+def serve(session: zenoh.Session, config: MapperConfig, stop: threading.Event) -> None:
+    """Run the mapper until `stop` is set."""
+    with MapperNode(session, config):
+        stop.wait()

@@ -1,0 +1,99 @@
+"""The map file: incremental commits round-trip exactly; foreign or damaged files are refused
+clearly and left untouched."""
+
+import hashlib
+import sqlite3
+
+import numpy as np
+import pytest
+
+from crossmaps.services.mapper.fleet import FleetMap
+from crossmaps.services.mapper.store import MapStore, StoreError, snapshot_dirty
+from crossmaps.shared.geometry import se2_matrix
+from tests.helpers import random_frame, small_config
+
+DIM = 8
+
+
+def _fleet(frames=4, seed=0):
+    config = small_config().replace(promotion={"min_confidence": 0.0, "min_coherence": 0.0})
+    fleet = FleetMap(config, DIM)
+    rng = np.random.default_rng(seed)
+    for rover in ("a", "b"):
+        for i in range(frames):
+            depth, intrinsics, pose, emb, layout = random_frame(rng, config, DIM)
+            fleet.integrate(rover, float(i), depth, intrinsics, pose, emb, layout)
+    fleet.set_map_T_odom("b", se2_matrix(1.0, 2.0, 0.3))
+    return fleet
+
+
+def _same(fa, fb):
+    assert fa.rovers.keys() == fb.rovers.keys()
+    for rid in fa.rovers:
+        ra, rb = fa.rovers[rid], fb.rovers[rid]
+        np.testing.assert_array_equal(ra.map_T_odom, rb.map_T_odom)
+        assert ra.frames_fused == rb.frames_fused
+        for memory in ("stm", "ltm"):
+            ga, gb = getattr(ra, memory).gather(), getattr(rb, memory).gather()
+            order_a = np.lexsort(ga["cells"].T)
+            order_b = np.lexsort(gb["cells"].T)
+            for k in ga:
+                np.testing.assert_array_equal(ga[k][order_a], gb[k][order_b], err_msg=k)
+
+
+def test_incremental_commits_round_trip(tmp_path):
+    path = tmp_path / "map.sqlite"
+    fleet = _fleet()
+    with MapStore(path, fleet.config, DIM, "test-model") as store:
+        store.commit(*snapshot_dirty(fleet))
+        # more frames: only the touched chunks are dirty and rewritten
+        config = fleet.config
+        depth, intrinsics, pose, emb, layout = random_frame(np.random.default_rng(9), config, DIM)
+        fleet.integrate("a", 10.0, depth, intrinsics, pose, emb, layout)
+        chunks, rovers = snapshot_dirty(fleet)
+        assert 0 < len(chunks) < sum(len(r.stm.chunks) + len(r.ltm.chunks)
+                                     for r in fleet.rovers.values())
+        store.commit(chunks, rovers)
+    restored = FleetMap(fleet.config, DIM)
+    with MapStore(path, fleet.config, DIM, "test-model") as store:
+        assert store.load_into(restored) > 0
+    _same(fleet, restored)
+
+
+def _digest(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_truncated_file_is_refused_and_untouched(tmp_path):
+    path = tmp_path / "map.sqlite"
+    fleet = _fleet(frames=6)
+    with MapStore(path, fleet.config, DIM, "m") as store:
+        store.commit(*snapshot_dirty(fleet))
+        store._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    before = _digest(path)
+    with pytest.raises(StoreError, match="damaged|truncated"):
+        MapStore(path, fleet.config, DIM, "m")
+    assert _digest(path) == before
+
+
+def test_foreign_files_are_refused(tmp_path):
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"not a database at all" * 10)
+    with pytest.raises(StoreError, match="not an SQLite"):
+        MapStore(junk, small_config(), DIM, "m")
+    other = tmp_path / "other.sqlite"
+    with sqlite3.connect(other) as db:
+        db.execute("CREATE TABLE t (x)")
+    before = _digest(other)
+    with pytest.raises(StoreError, match="not a CrossMaps map"):
+        MapStore(other, small_config(), DIM, "m")
+    assert _digest(other) == before
+
+
+def test_model_mismatch_is_refused(tmp_path):
+    path = tmp_path / "map.sqlite"
+    MapStore(path, small_config(), DIM, "model-a").close()
+    with pytest.raises(StoreError, match="model-a"):
+        MapStore(path, small_config(), DIM, "model-b")
