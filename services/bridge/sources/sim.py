@@ -1,0 +1,86 @@
+"""`sim:SCENARIO`: frames of the CrossMaps simulator (shared/sim), for tests and evaluation.
+
+SCENARIO is a scenario TOML path or the name of a shipped one (crossmaps/scenarios/<name>.toml).
+Frames carry the simulator's class image and class names (the oracle encoder reads them), the
+odometry the simulated rover believes (drift and jitter included) and, on loop-closure frames,
+the true map <- odom as `map_T_odom`. The first frame also carries the rover's configured
+initial map <- odom (what a deployment config would hold) unless `initial_correction` is off,
+so a fleet's odom frames land where they belong in the map.
+
+The simulator is imported only when this source opens.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+from crossmaps.services.bridge.sources.base import (
+    FrameSource,
+    SourceError,
+    SourceFrame,
+    register_source,
+)
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SimSourceConfig:
+    """Options of `sim:SCENARIO`."""
+
+    rover_index: int = 0
+    rover_count: int = 1
+    depth_units_per_m: float = 1000.0
+    """Wire depth scale (millimetres: 65.5 m range)."""
+    initial_correction: bool = True
+    """Attach the configured initial map <- odom to the first frame."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.depth_units_per_m) and self.depth_units_per_m > 0):
+            raise SourceError("sim source: depth_units_per_m must be positive")
+
+
+@register_source("sim")
+class SimSource(FrameSource):
+    """Frames of one simulated rover of a fleet."""
+
+    config_type = SimSourceConfig
+
+    def __init__(self, target: str, config: SimSourceConfig) -> None:
+        try:
+            from crossmaps.shared.sim.world import SimWorld
+        except ImportError as exc:
+            raise SourceError(f"the simulator is not available: {exc}") from exc
+        self.config = config
+        try:
+            self.world: Any = SimWorld(target, rover_index=config.rover_index,
+                                       rover_count=config.rover_count)
+        except ValueError as exc:  # ScenarioError and bad rover indices
+            raise SourceError(f"sim source {target!r}: {exc}") from exc
+        self._frames = 0
+        self._corrections = 0
+
+    def __iter__(self) -> Iterator[SourceFrame]:
+        self._frames = self._corrections = 0
+        for frame in self.world:
+            correction = frame.correction
+            if correction is None and frame.seq == 0 and self.config.initial_correction:
+                correction = self.world.initial_map_T_odom
+            self._corrections += correction is not None
+            self._frames += 1
+            yield SourceFrame(
+                seq=frame.seq, stamp_s=frame.stamp_s, rgb=frame.rgb, depth_m=frame.depth_m,
+                intrinsics=frame.intrinsics, odom_T_camera=frame.odom_T_camera,
+                depth_units_per_m=self.config.depth_units_per_m,
+                class_image=frame.class_image, class_names=tuple(frame.class_names),
+                map_T_odom=correction,
+            )
+
+    def stats(self) -> dict[str, int]:
+        """frames (yielded), corrections (frames carrying a map <- odom), total (in the run)."""
+        return {"frames": self._frames, "corrections": self._corrections,
+                "total": len(self.world)}

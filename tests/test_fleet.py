@@ -1,0 +1,124 @@
+"""One map for a fleet: rovers in their own odom frames, and loop-closure corrections that move
+fused evidence without re-encoding."""
+
+import math
+
+import numpy as np
+import pytest
+
+from crossmaps.services.encoder.embedder import FrameForEncoding
+from crossmaps.services.encoder.oracle import LabelOracleEmbedder
+from crossmaps.services.mapper.fleet import FleetMap
+from crossmaps.services.mapper.fusion import ProjectedFrame, fuse_frame
+from crossmaps.shared.config import MappingConfig
+from crossmaps.shared.geometry import se2_matrix
+from crossmaps.shared.sim.world import SimWorld
+from crossmaps.shared.tiles import TileLayout
+
+SCENARIO = "small-clean"
+
+
+@pytest.fixture(scope="module")
+def oracle():
+    return LabelOracleEmbedder()
+
+
+def _drive(fleet, oracle, world, rover_id, frames, stride=2):
+    layout = None
+    for seq in range(0, min(frames, world.frame_count), stride):
+        frame = world.frame(seq)
+        if layout is None:
+            layout = TileLayout.from_config(fleet.config.tiling, frame.intrinsics.width,
+                                            frame.intrinsics.height)
+        tiles = oracle.embed_tiles([FrameForEncoding(frame.rgb, frame.class_image,
+                                                     frame.class_names, frame.stamp_s)], layout)[0]
+        fleet.integrate(rover_id, frame.stamp_s, frame.depth_m, frame.intrinsics,
+                        frame.odom_T_camera, tiles, layout)
+
+
+def _distance_to(obj, x, y):
+    x0, y0, x1, y1 = obj.footprint_bounds()
+    return math.hypot(max(x0 - x, 0, x - x1), max(y0 - y, 0, y - y1))
+
+
+def _object(world, class_name):
+    return next(o for o in world.objects_at(1e9) if o.class_name == class_name)
+
+
+def test_correction_moves_landmarks_by_the_transform(oracle):
+    world = SimWorld(SCENARIO)
+    fleet = FleetMap(MappingConfig(), oracle.dim)
+    _drive(fleet, oracle, world, "r0", frames=world.frame_count, stride=1)
+    query = oracle.embed_text(["a cabinet"])[0]
+    before = fleet.query(query, "ltm", top_k=1).targets[0]
+    assert _distance_to(_object(world, "cabinet"), before.x_m, before.y_m) < 0.5
+
+    cells_before = fleet.scores(query, "ltm").cells
+    correction = se2_matrix(1.0, 0.0, math.radians(5.0))
+    fleet.set_map_T_odom("r0", correction @ fleet.rovers["r0"].map_T_odom)
+    after = fleet.query(query, "ltm", top_k=1).targets[0]
+    expected = correction[:2, :2] @ [before.x_m, before.y_m] + correction[:2, 3]
+    # The same landmark, re-placed: the top-1 moved by the transform (up to which of the
+    # cabinet's equally good cells wins after resampling) ...
+    assert math.hypot(after.x_m - expected[0], after.y_m - expected[1]) < 0.3
+    moved = _object(world, "cabinet")
+    centre = correction[:2, :2] @ moved.centre_m + correction[:2, 3]
+    assert math.hypot(after.x_m - centre[0], after.y_m - centre[1]) < 0.6
+    # ... every landmark cell now sits where the transform puts its old centre (within half a
+    # cell's diagonal, the resampling), with no re-encoding: only map<-odom changed.
+    res = fleet.config.fusion.resolution_m
+    old_centres = (cells_before + 0.5) * res @ correction[:2, :2].T + correction[:2, 3]
+    new_centres = (fleet.scores(query, "ltm").cells + 0.5) * res
+    gaps = np.linalg.norm(new_centres[:, None, :] - old_centres[None, :, :], axis=2).min(axis=1)
+    assert np.all(gaps <= res * math.sqrt(2) / 2 + 1e-9)
+
+
+def test_two_rovers_in_different_odom_frames_agree_on_one_object(oracle):
+    fleet = FleetMap(MappingConfig(), oracle.dim)
+    worlds = [SimWorld(SCENARIO, rover_index=i, rover_count=2) for i in range(2)]
+    assert not np.allclose(worlds[0].initial_map_T_odom, worlds[1].initial_map_T_odom)
+    for i, world in enumerate(worlds):
+        fleet.set_map_T_odom(f"r{i}", world.initial_map_T_odom)
+        _drive(fleet, oracle, world, f"r{i}", frames=world.frame_count, stride=3)
+    query = oracle.embed_text(["a chair"])[0]
+    chair = _object(worlds[0], "chair")
+    for i in range(2):
+        alone = FleetMap(fleet.config, fleet.dim)
+        alone.rovers = {f"r{i}": fleet.rovers[f"r{i}"]}
+        alone.last_update_s = fleet.last_update_s
+        target = alone.query(query, "stm", top_k=1).targets[0]
+        assert _distance_to(chair, target.x_m, target.y_m) < 0.5, f"rover {i} alone"
+    shared = fleet.query(query, "fused", top_k=1).targets[0]
+    assert _distance_to(chair, shared.x_m, shared.y_m) < 0.5
+    # Their evidence lands in the same map cells: the composed map is much smaller than the sum.
+    stm_cells = len(fleet.scores(query, "stm"))
+    assert stm_cells < 0.8 * sum(len(r.stm) for r in fleet.rovers.values())
+    # A wrong placement of rover 1's odom frame puts its chair elsewhere: the placement, not
+    # luck, is what makes the two rovers agree.
+    fleet.set_map_T_odom("r1", se2_matrix(-2.0, 1.5, math.radians(60)))
+    wrong = FleetMap(fleet.config, fleet.dim)
+    wrong.rovers = {"r1": fleet.rovers["r1"]}
+    wrong.last_update_s = fleet.last_update_s
+    misplaced = wrong.query(query, "stm", top_k=1).targets[0]
+    assert _distance_to(chair, misplaced.x_m, misplaced.y_m) > 0.5
+
+
+def test_other_rovers_viewpoints_count_toward_promotion(oracle):
+    # Each rover alone sees a place from one side only; together they see it from two.
+    config = MappingConfig()
+    fleet = FleetMap(config, 4)
+    fusion = config.fusion
+    e = np.array([[1.0, 0, 0, 0]], np.float32)
+    for rover, camera in (("a", [1.0, 0.05]), ("b", [0.05, 1.0])):
+        layer = fleet.rover(rover).stm
+        frame = ProjectedFrame(0.0, np.array([[0, 0]] * 20), np.zeros(20, np.int64),
+                               np.full(20, 1.0), e, np.array(camera))
+        result = fuse_frame(layer, frame, fusion)
+    fleet._promote(fleet.rovers["b"], result, 0.0)
+    assert len(fleet.rovers["b"].ltm) == 1
+    alone = FleetMap(config, 4)
+    alone.rovers = {"b": fleet.rovers["b"]}
+    alone.rovers["b"].ltm = type(alone.rovers["b"].ltm)(4, fusion.resolution_m,
+                                                        fusion.chunk_cells)
+    alone._promote(alone.rovers["b"], result, 0.0)
+    assert len(alone.rovers["b"].ltm) == 0

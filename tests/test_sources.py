@@ -1,0 +1,507 @@
+"""Bridge sources: TUM RGB-D over real frames, ROS 2 bags written here, the simulator."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from crossmaps.services.bridge.sources import (
+    PoseTrack,
+    SourceError,
+    SourceFrame,
+    available_schemes,
+    open_source,
+)
+from crossmaps.services.bridge.sources.rosbag import StampPairer, TfTree
+from crossmaps.shared import wire
+from crossmaps.shared.geometry import Intrinsics, matrix_to_quaternion, pose_matrix, se2_matrix
+
+TUM_DIR = Path(__file__).parent / "data" / "tum-fr1-xyz-4"
+
+
+# ------------------------------------------------------------------------------------- TUM
+
+
+def _index(name: str) -> list[tuple[float, str]]:
+    rows = []
+    for line in (TUM_DIR / name).read_text().splitlines():
+        if line and not line.startswith("#"):
+            stamp, path = line.split()
+            rows.append((float(stamp), path))
+    return rows
+
+
+def _groundtruth() -> list[list[float]]:
+    return [[float(v) for v in line.split()]
+            for line in (TUM_DIR / "groundtruth.txt").read_text().splitlines()
+            if line and not line.startswith("#")]
+
+
+def _nearest(rows: list[Any], stamp: float) -> Any:
+    return min(rows, key=lambda row: abs(row[0] - stamp))
+
+
+def test_tum_pairs_real_frames() -> None:
+    rgb_rows, depth_rows = _index("rgb.txt"), _index("depth.txt")
+    with open_source(f"tum:{TUM_DIR}") as source:
+        frames = list(source)
+        stats = source.stats()
+    assert [f.stamp_s for f in frames] == [stamp for stamp, _ in rgb_rows]
+    assert [f.seq for f in frames] == [0, 1, 2, 3]
+    assert stats == {"rgb_frames": 4, "frames": 4, "no_depth": 0, "no_pose": 0,
+                     "unreadable": 0, "size_mismatch": 0}
+    for frame, (stamp, rgb_name) in zip(frames, rgb_rows, strict=True):
+        bgr = cv2.imread(str(TUM_DIR / rgb_name), cv2.IMREAD_COLOR)
+        np.testing.assert_array_equal(frame.rgb, bgr[:, :, ::-1])
+        _, depth_name = _nearest(depth_rows, stamp)
+        raw = cv2.imread(str(TUM_DIR / depth_name), cv2.IMREAD_UNCHANGED)
+        assert raw.dtype == np.uint16
+        expected = np.where(raw > 0, raw / 5000.0, np.nan)
+        np.testing.assert_allclose(frame.depth_m, expected, rtol=1e-6, equal_nan=True)
+        assert 0.5 < np.nanmedian(frame.depth_m) < 3.0  # an office desk at arm's length
+        assert frame.depth_units_per_m == 5000.0
+        assert frame.intrinsics == Intrinsics(517.3, 516.5, 318.6, 255.3, 640, 480,
+                                              (0.2624, -0.9531, -0.0054, 0.0026, 1.1633))
+
+
+def test_tum_poses_match_groundtruth_lines() -> None:
+    truth = _groundtruth()
+    with open_source(f"tum:{TUM_DIR}", interpolate_pose=False) as source:
+        nearest = list(source)
+    with open_source(f"tum:{TUM_DIR}") as source:
+        interpolated = list(source)
+    for frame, smooth in zip(nearest, interpolated, strict=True):
+        line = _nearest(truth, frame.stamp_s)
+        assert abs(line[0] - frame.stamp_s) < 0.02
+        np.testing.assert_allclose(frame.odom_T_camera, pose_matrix(line[1:4], line[4:8]),
+                                   atol=1e-12)
+        before = max((row for row in truth if row[0] <= frame.stamp_s), key=lambda r: r[0])
+        after = min((row for row in truth if row[0] >= frame.stamp_s), key=lambda r: r[0])
+        f = (frame.stamp_s - before[0]) / (after[0] - before[0])
+        expected_t = (1 - f) * np.array(before[1:4]) + f * np.array(after[1:4])
+        np.testing.assert_allclose(smooth.odom_T_camera[:3, 3], expected_t, atol=1e-9)
+        assert np.linalg.norm(smooth.odom_T_camera[:3, 3] - frame.odom_T_camera[:3, 3]) < 0.005
+
+
+def _tum_copy(tmp_path: Path, depth_keep: int | None = None,
+              groundtruth_until_s: float | None = None) -> Path:
+    root = tmp_path / "tum"
+    root.mkdir()
+    for folder in ("rgb", "depth"):
+        (root / folder).symlink_to((TUM_DIR / folder).resolve())
+    shutil.copy(TUM_DIR / "rgb.txt", root / "rgb.txt")
+    depth_lines = (TUM_DIR / "depth.txt").read_text().splitlines()
+    if depth_keep is not None:
+        depth_lines = depth_lines[:3 + depth_keep]
+    (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
+    lines = (TUM_DIR / "groundtruth.txt").read_text().splitlines()
+    if groundtruth_until_s is not None:
+        lines = [ln for ln in lines if ln.startswith("#") or float(ln.split()[0])
+                 <= groundtruth_until_s]
+    (root / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def test_tum_counts_unpaired_frames(tmp_path: Path) -> None:
+    rgb_rows = _index("rgb.txt")
+    # keep only the first two depth images: the last colour frame's nearest depth is then 49 ms
+    # away; stop the ground truth 30 ms before the third colour frame
+    root = _tum_copy(tmp_path, depth_keep=3, groundtruth_until_s=rgb_rows[2][0] - 0.03)
+    with open_source(f"tum:{root}") as source:
+        frames = list(source)
+        stats = source.stats()
+    assert [f.stamp_s for f in frames] == [rgb_rows[0][0], rgb_rows[1][0]]
+    assert stats["no_pose"] == 1 and stats["no_depth"] == 1 and stats["frames"] == 2
+    with open_source(f"tum:{root}", max_depth_gap_s=0.015) as source:
+        tight = list(source)
+    depth_rows = _index("depth.txt")[:3]
+    expected = [s for s, _ in rgb_rows[:2]
+                if min(abs(d - s) for d, _ in depth_rows) <= 0.015]
+    assert [f.stamp_s for f in tight] == expected
+
+
+def test_tum_intrinsics_options_and_file(tmp_path: Path) -> None:
+    with open_source(f"tum:{TUM_DIR}", fx=525.0, fy=525.0, cx=319.5, cy=239.5) as source:
+        first = next(iter(source))
+    assert first.intrinsics == Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480, ())
+    toml_file = tmp_path / "camera.toml"
+    toml_file.write_text("fx = 500.0\nfy = 501.0\ncx = 320.0\ncy = 240.0\n"
+                         "distortion = [0.1, 0.0, 0.0, 0.0, 0.0]\n")
+    json_file = tmp_path / "camera.json"
+    json_file.write_text(json.dumps({"fx": 510, "fy": 511, "cx": 321, "cy": 241}))
+    with open_source(f"tum:{TUM_DIR}", intrinsics_file=str(toml_file)) as source:
+        assert next(iter(source)).intrinsics == Intrinsics(500.0, 501.0, 320.0, 240.0, 640, 480,
+                                                           (0.1, 0.0, 0.0, 0.0, 0.0))
+    with open_source(f"tum:{TUM_DIR}", intrinsics_file=str(json_file)) as source:
+        assert next(iter(source)).intrinsics == Intrinsics(510, 511, 321, 241, 640, 480)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("fx = 1.0\n")
+    for options in ({"fx": 1.0}, {"intrinsics_file": str(bad)}, {"colour": True},
+                    {"max_pose_gap_s": -1.0}, {"max_pose_gap_s": "soon"},
+                    {"intrinsics_file": str(toml_file), "fx": 1.0,
+                                               "fy": 1.0, "cx": 1.0, "cy": 1.0}):
+        with pytest.raises(SourceError):
+            open_source(f"tum:{TUM_DIR}", **options)
+
+
+def test_tum_refuses_missing_files(tmp_path: Path) -> None:
+    with pytest.raises(SourceError):
+        open_source(f"tum:{tmp_path}")
+    root = _tum_copy(tmp_path)
+    (root / "groundtruth.txt").unlink()
+    with pytest.raises(SourceError):
+        open_source(f"tum:{root}")
+
+
+def test_open_source_errors() -> None:
+    assert {"tum", "rosbag", "sim"} <= set(available_schemes())
+    for uri in ("nothing", "tum:", "ftp:somewhere"):
+        with pytest.raises(SourceError):
+            open_source(uri)
+
+
+def test_source_frame_to_wire_round_trip() -> None:
+    with open_source(f"tum:{TUM_DIR}") as source:
+        frame = next(iter(source))
+    message = frame.to_wire("tum-rover")
+    decoded = wire.decode(wire.encode(message), wire.Frame)
+    np.testing.assert_allclose(decoded.odom_T_camera_matrix(), frame.odom_T_camera)
+    np.testing.assert_allclose(decoded.decode_depth_m(), frame.depth_m, equal_nan=True)
+    assert np.abs(decoded.decode_rgb().astype(int) - frame.rgb).mean() < 4.0
+    assert decoded.class_png is None and decoded.class_names == ()
+    assert frame.correction_message("tum-rover", None) is None
+
+
+# ------------------------------------------------------------------------------- ROS 2 bags
+
+ts_module = pytest.importorskip("rosbags.typesys")
+rosbag2 = pytest.importorskip("rosbags.rosbag2")
+TYPESTORE = ts_module.get_typestore(ts_module.Stores.ROS2_JAZZY)
+T = TYPESTORE.types
+OPTICAL_IN_BODY = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)
+
+
+def _base_T_camera() -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = OPTICAL_IN_BODY
+    pose[:3, 3] = (0.2, 0.05, 0.5)
+    return pose
+
+
+def _odom_T_base(t_rel: float) -> np.ndarray:
+    """A rover driving forward at 0.5 m/s while turning at 0.3 rad/s (exactly interpolable)."""
+    return se2_matrix(0.5 * t_rel, 0.1 * t_rel, 0.3 * t_rel)
+
+
+def _header(stamp_s: float, frame_id: str) -> Any:
+    sec = math.floor(stamp_s)
+    return T["std_msgs/msg/Header"](
+        stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((stamp_s - sec) * 1e9)),
+        frame_id=frame_id)
+
+
+def _transform(pose: np.ndarray) -> Any:
+    q = matrix_to_quaternion(pose[:3, :3])
+    return T["geometry_msgs/msg/Transform"](
+        translation=T["geometry_msgs/msg/Vector3"](x=pose[0, 3], y=pose[1, 3], z=pose[2, 3]),
+        rotation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+
+
+def _odometry(stamp_s: float, pose: np.ndarray) -> Any:
+    q = matrix_to_quaternion(pose[:3, :3])
+    vector = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+    return T["nav_msgs/msg/Odometry"](
+        header=_header(stamp_s, "odom"), child_frame_id="base_link",
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](
+            pose=T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=pose[0, 3], y=pose[1, 3], z=pose[2, 3]),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])),
+            covariance=np.zeros(36)),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](linear=vector, angular=vector),
+            covariance=np.zeros(36)))
+
+
+@dataclass
+class BagSpec:
+    """What a test bag holds, and so what the source must give back."""
+
+    frames: int = 4
+    period_s: float = 0.2
+    t0_s: float = 1000.013
+    rgb: str = "rgb8"  # rgb8 | bgr8 | jpeg
+    depth: str = "16UC1"  # 16UC1 | 32FC1
+    pad_bytes: int = 0
+    pose: str = "odom"  # odom | tf
+    odom_until_s: float | None = None
+    static_tf: bool = True
+    drop_depth: tuple[int, ...] = ()
+    extra_depth: bool = True
+    width: int = 32
+    height: int = 24
+    k: tuple[float, ...] = (30.0, 0.0, 15.5, 0.0, 31.0, 11.5, 0.0, 0.0, 1.0)
+    d: tuple[float, ...] = (0.1, -0.05, 0.001, 0.002, 0.0)
+    rgb_images: list[np.ndarray] = field(default_factory=list)
+    depth_m: list[np.ndarray] = field(default_factory=list)
+    stamps_s: list[float] = field(default_factory=list)
+
+
+def _write_bag(path: Path, spec: BagSpec) -> BagSpec:
+    rng = np.random.default_rng(11)
+    Image, CompressedImage = T["sensor_msgs/msg/Image"], T["sensor_msgs/msg/CompressedImage"]
+    h, w = spec.height, spec.width
+    with rosbag2.Writer(path, version=9) as writer:
+        def connection(topic: str, msgtype: str) -> Any:
+            return writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+
+        rgb_topic = ("/camera/color/image_raw/compressed" if spec.rgb == "jpeg"
+                     else "/camera/color/image_raw")
+        rgb_conn = connection(rgb_topic, CompressedImage.__msgtype__ if spec.rgb == "jpeg"
+                              else Image.__msgtype__)
+        depth_conn = connection("/camera/aligned_depth_to_color/image_raw", Image.__msgtype__)
+        info_conn = connection("/camera/color/camera_info", "sensor_msgs/msg/CameraInfo")
+        messages: list[tuple[float, Any, Any]] = []
+        for i in range(spec.frames):
+            stamp = spec.t0_s + i * spec.period_s
+            spec.stamps_s.append(stamp)
+            header = _header(stamp, "camera_color_optical_frame")
+            rgb = np.zeros((h, w, 3), np.uint8)
+            rgb[..., 0] = np.linspace(0, 255, w, dtype=np.uint8)[None, :]
+            rgb[..., 1] = np.linspace(0, 255, h, dtype=np.uint8)[:, None]
+            rgb[..., 2] = 40 * i
+            spec.rgb_images.append(rgb)
+            if spec.rgb == "jpeg":
+                data = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])[1]
+                msg = CompressedImage(header=header, format="rgb8; jpeg compressed bgr8",
+                                      data=data.reshape(-1))
+            else:
+                pixels = rgb if spec.rgb == "rgb8" else rgb[:, :, ::-1]
+                rows = np.zeros((h, w * 3 + spec.pad_bytes), np.uint8)
+                rows[:, :w * 3] = pixels.reshape(h, -1)
+                msg = Image(header=header, height=h, width=w, encoding=spec.rgb, is_bigendian=0,
+                            step=w * 3 + spec.pad_bytes, data=rows.reshape(-1))
+            messages.append((stamp, rgb_conn, msg))
+            raw_mm = rng.integers(300, 6000, (h, w)).astype(np.uint16)
+            raw_mm[rng.random((h, w)) < 0.1] = 0
+            depth = np.where(raw_mm > 0, raw_mm / 1000.0, np.nan).astype(np.float32)
+            spec.depth_m.append(depth)
+            if i not in spec.drop_depth:
+                depth_stamp = stamp + 0.004 * (1 if i % 2 else -1)
+                if spec.depth == "16UC1":
+                    data, step = raw_mm.view(np.uint8).reshape(-1), w * 2
+                else:
+                    data, step = np.nan_to_num(depth, nan=0.0).view(np.uint8).reshape(-1), w * 4
+                messages.append((depth_stamp, depth_conn, Image(
+                    header=_header(depth_stamp, "camera_color_optical_frame"), height=h,
+                    width=w, encoding=spec.depth, is_bigendian=0, step=step, data=data)))
+            messages.append((stamp, info_conn, T["sensor_msgs/msg/CameraInfo"](
+                header=header, height=h, width=w, distortion_model="plumb_bob",
+                d=np.array(spec.d), k=np.array(spec.k), r=np.eye(3).reshape(-1),
+                p=np.zeros(12), binning_x=0, binning_y=0,
+                roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0,
+                                                          width=0, do_rectify=False))))
+        if spec.extra_depth:  # a depth image no colour frame can pair with
+            late = spec.stamps_s[-1] + spec.period_s / 2
+            messages.append((late, depth_conn, Image(
+                header=_header(late, "camera_color_optical_frame"), height=h, width=w,
+                encoding="16UC1", is_bigendian=0, step=w * 2,
+                data=np.zeros(h * w * 2, np.uint8))))
+        end = spec.stamps_s[-1] + 0.2
+        pose_conn = connection("/odom", "nav_msgs/msg/Odometry") if spec.pose == "odom" else \
+            connection("/tf", "tf2_msgs/msg/TFMessage")
+        for k in itertools.count():
+            stamp = spec.t0_s - 0.063 + 0.05 * k
+            if stamp > end or (spec.odom_until_s is not None and stamp > spec.odom_until_s):
+                break
+            pose = _odom_T_base(stamp - spec.t0_s)
+            if spec.pose == "odom":
+                msg = _odometry(stamp, pose)
+            else:
+                msg = T["tf2_msgs/msg/TFMessage"](transforms=[
+                    T["geometry_msgs/msg/TransformStamped"](
+                        header=_header(stamp, "odom"), child_frame_id="base_link",
+                        transform=_transform(pose))])
+            messages.append((stamp, pose_conn, msg))
+        if spec.static_tf:
+            static_conn = connection("/tf_static", "tf2_msgs/msg/TFMessage")
+            messages.append((spec.t0_s - 1.0, static_conn, T["tf2_msgs/msg/TFMessage"](
+                transforms=[T["geometry_msgs/msg/TransformStamped"](
+                    header=_header(spec.t0_s - 1.0, "base_link"),
+                    child_frame_id="camera_color_optical_frame",
+                    transform=_transform(_base_T_camera()))])))
+        for stamp, conn, msg in sorted(messages, key=lambda m: m[0]):
+            receive_ns = round((stamp + 0.002) * 1e9)
+            writer.write(conn, receive_ns, TYPESTORE.serialize_cdr(msg, conn.msgtype))
+    return spec
+
+
+def _expected_pose(spec: BagSpec, stamp: float) -> np.ndarray:
+    return _odom_T_base(stamp - spec.t0_s) @ _base_T_camera()
+
+
+def _read(path: Path, **options: Any) -> tuple[list[SourceFrame], dict[str, int]]:
+    with open_source(f"rosbag:{path}", **options) as source:
+        frames = list(source)
+        return frames, source.stats()
+
+
+def test_rosbag_round_trip(tmp_path: Path) -> None:
+    spec = _write_bag(tmp_path / "bag", BagSpec())
+    frames, stats = _read(tmp_path / "bag")
+    assert stats["frames"] == 4 and stats["rgb_frames"] == 4
+    assert stats["unpaired_depth"] == 1 and stats["no_pose"] == 0 and stats["no_depth"] == 0
+    assert [f.seq for f in frames] == [0, 1, 2, 3]
+    for frame, stamp, rgb, depth in zip(frames, spec.stamps_s, spec.rgb_images, spec.depth_m,
+                                        strict=True):
+        assert frame.stamp_s == pytest.approx(stamp, abs=1e-9)
+        np.testing.assert_array_equal(frame.rgb, rgb)
+        np.testing.assert_allclose(frame.depth_m, depth, rtol=1e-6, equal_nan=True)
+        assert frame.depth_units_per_m == 1000.0
+        assert frame.intrinsics == Intrinsics(30.0, 31.0, 15.5, 11.5, 32, 24, spec.d)
+        np.testing.assert_allclose(frame.odom_T_camera, _expected_pose(spec, stamp), atol=1e-6)
+    # the poses moved: a constant pose would also pass a sloppy check above
+    assert np.linalg.norm(frames[-1].odom_T_camera[:3, 3] - frames[0].odom_T_camera[:3, 3]) > 0.2
+    message = frames[1].to_wire("bag-rover")
+    back = wire.decode(wire.encode(message), wire.Frame)
+    np.testing.assert_allclose(back.decode_depth_m(), spec.depth_m[1], equal_nan=True)
+
+
+def test_rosbag_compressed_colour(tmp_path: Path) -> None:
+    spec = _write_bag(tmp_path / "bag", BagSpec(rgb="jpeg"))
+    frames, stats = _read(tmp_path / "bag")
+    assert stats["frames"] == 4
+    for frame, rgb in zip(frames, spec.rgb_images, strict=True):
+        assert frame.rgb.shape == rgb.shape
+        assert np.abs(frame.rgb.astype(int) - rgb).mean() < 4.0
+        assert frame.rgb[12, 31, 0] > 200 and frame.rgb[12, 0, 0] < 50  # RGB order kept
+
+
+def test_rosbag_missing_pose_is_counted(tmp_path: Path) -> None:
+    spec = BagSpec(frames=5, odom_until_s=1000.013 + 0.2 + 0.06)
+    _write_bag(tmp_path / "bag", spec)
+    frames, stats = _read(tmp_path / "bag")
+    assert [f.seq for f in frames] == [0, 1]
+    assert [f.stamp_s for f in frames] == pytest.approx(spec.stamps_s[:2])
+    assert stats["no_pose"] == 3 and stats["frames"] == 2 and stats["rgb_frames"] == 5
+
+
+def test_rosbag_missing_depth_is_counted(tmp_path: Path) -> None:
+    spec = _write_bag(tmp_path / "bag", BagSpec(drop_depth=(2,), extra_depth=False))
+    frames, stats = _read(tmp_path / "bag")
+    assert stats["no_depth"] == 1 and stats["unpaired_depth"] == 0
+    assert [f.stamp_s for f in frames] == pytest.approx(
+        [s for i, s in enumerate(spec.stamps_s) if i != 2])
+
+
+def test_rosbag_pose_from_tf(tmp_path: Path) -> None:
+    spec = _write_bag(tmp_path / "bag", BagSpec(pose="tf"))
+    frames, stats = _read(tmp_path / "bag")
+    assert stats["frames"] == 4
+    for frame, stamp in zip(frames, spec.stamps_s, strict=True):
+        np.testing.assert_allclose(frame.odom_T_camera, _expected_pose(spec, stamp), atol=1e-6)
+
+
+def test_rosbag_float_depth_bgr_padding_and_option_transform(tmp_path: Path) -> None:
+    spec = _write_bag(tmp_path / "bag", BagSpec(rgb="bgr8", depth="32FC1", pad_bytes=4,
+                                                static_tf=False, extra_depth=False))
+    frames, stats = _read(tmp_path / "bag")
+    assert stats["frames"] == 0 and stats["no_pose"] == 4  # no camera transform anywhere
+    option = tuple(_base_T_camera().reshape(-1))
+    frames, stats = _read(tmp_path / "bag", base_T_camera=option, float_depth_units_per_m=5000.0)
+    assert stats["frames"] == 4
+    for frame, stamp, rgb, depth in zip(frames, spec.stamps_s, spec.rgb_images, spec.depth_m,
+                                        strict=True):
+        np.testing.assert_array_equal(frame.rgb, rgb)
+        np.testing.assert_allclose(frame.depth_m, depth, rtol=1e-6, equal_nan=True)
+        assert frame.depth_units_per_m == 5000.0
+        np.testing.assert_allclose(frame.odom_T_camera, _expected_pose(spec, stamp), atol=1e-6)
+
+
+def test_rosbag_topic_options(tmp_path: Path) -> None:
+    _write_bag(tmp_path / "bag", BagSpec())
+    for options in ({"rgb_topic": "/nope"}, {"depth_topic": "/camera/color/image_raw"},
+                    {"pose_source": "sideways"}, {"typestore": "ros9"},
+                    {"odom_topic": "/tf_static"}):
+        with pytest.raises(SourceError):
+            open_source(f"rosbag:{tmp_path / 'bag'}", **options)
+    frames, _ = _read(tmp_path / "bag", camera_info_topic=None, fx=40, fy=40, cx=16, cy=12,
+                      distortion=[0.1, 0.0])  # as the CLI's JSON options give them
+    assert frames[0].intrinsics == Intrinsics(40.0, 40.0, 16.0, 12.0, 32, 24, (0.1, 0.0))
+    frames, _ = _read(tmp_path / "bag", camera_info_topic=None, fx=40.0, fy=40.0, cx=16.0,
+                      cy=12.0)
+    assert frames[0].intrinsics == Intrinsics(40.0, 40.0, 16.0, 12.0, 32, 24)
+    with pytest.raises(SourceError):
+        open_source(f"rosbag:{tmp_path / 'missing'}")
+
+
+def test_stamp_pairer_is_one_to_one_and_nearest() -> None:
+    pairer = StampPairer(slop_s=0.02)
+    settled = []
+    for stamp, kind in [(1.000, "d"), (1.005, "r"), (1.012, "d"), (1.040, "r"),
+                        (1.100, "d"), (1.200, "r"), (1.300, "d")]:
+        add = pairer.add_rgb if kind == "r" else pairer.add_depth
+        settled += add(stamp, f"{kind}{stamp:.3f}")
+    settled += pairer.flush()
+    assert [(r, d) for _, r, d in settled] == [("r1.005", "d1.000"), ("r1.040", None),
+                                               ("r1.200", None)]
+    assert pairer.unpaired_depth == 3
+
+
+def test_pose_track_interpolates_and_never_extrapolates() -> None:
+    poses = [se2_matrix(0.0, 0.0, 0.0), se2_matrix(1.0, 0.0, 0.4)]
+    track = PoseTrack.from_matrices([10.0, 10.1], poses)
+    mid = track.at(10.025, max_gap_s=0.1)
+    assert mid is not None
+    np.testing.assert_allclose(mid, se2_matrix(0.25, 0.0, 0.1), atol=1e-12)
+    nearest = track.at(10.025, max_gap_s=0.1, interpolate=False)
+    np.testing.assert_allclose(nearest, poses[0])
+    assert track.at(10.3, max_gap_s=0.1) is None and track.at(9.8, max_gap_s=0.1) is None
+    np.testing.assert_allclose(track.at(10.15, max_gap_s=0.06), poses[1])  # nearest within gap
+    np.testing.assert_allclose(track.at(10.1, max_gap_s=0.0), poses[1])  # exact sample
+
+
+def test_tf_tree_chains_static_and_stamped() -> None:
+    tree = TfTree()
+    tree.add_static("base_link", "camera", _base_T_camera())
+    tree.add_stamped("odom", "base_link", 0.0, se2_matrix(0.0, 0.0, 0.0))
+    tree.add_stamped("odom", "base_link", 1.0, se2_matrix(2.0, 0.0, 0.0))
+    pose = tree.lookup("odom", "camera", 0.5, max_gap_s=0.6)
+    np.testing.assert_allclose(pose, se2_matrix(1.0, 0.0, 0.0) @ _base_T_camera(), atol=1e-12)
+    assert tree.lookup("odom", "camera", 0.5, max_gap_s=0.4) is None
+    assert tree.lookup("map", "camera", 0.5, max_gap_s=0.6) is None
+
+
+# --------------------------------------------------------------------------------- simulator
+
+
+def test_sim_source() -> None:
+    pytest.importorskip("crossmaps.shared.sim.world")
+    from crossmaps.shared.sim.world import SimWorld
+
+    with open_source("sim:small-clean", rover_index=1, rover_count=2) as source:
+        frames = list(itertools.islice(source, 2))
+        stats = source.stats()
+    world = SimWorld("small-clean", rover_index=1, rover_count=2)
+    truth = world.frame(1)
+    assert stats["frames"] == 2 and stats["total"] == len(world)
+    np.testing.assert_array_equal(frames[1].rgb, truth.rgb)
+    np.testing.assert_allclose(frames[1].odom_T_camera, truth.odom_T_camera)
+    assert frames[1].class_names == tuple(truth.class_names)
+    np.testing.assert_allclose(frames[0].map_T_odom, world.initial_map_T_odom)
+    correction = frames[0].correction_message("sim-1", None)
+    assert correction is not None and correction.applies_from_s is None
+    message = frames[1].to_wire("sim-1")
+    back = wire.decode(wire.encode(message), wire.Frame)
+    np.testing.assert_array_equal(back.decode_class_image(), truth.class_image)
+    assert back.class_names == tuple(truth.class_names)
+    with pytest.raises(SourceError):
+        open_source("sim:no-such-scenario")
