@@ -14,6 +14,10 @@ import signal
 import sys
 import threading
 from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from crossmaps.shared.config import TilingConfig
 
 logger = logging.getLogger(__name__)
 
@@ -130,15 +134,30 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     from crossmaps.shared.transport import flags_from_args, open_session
 
     options = dict(args.embedder_option or [])
-    config = EncoderConfig(**({"encoder_id": args.encoder_id} if args.encoder_id else {}),
-                           batch=BatcherConfig(max_batch_tiles=args.max_batch_tiles,
-                                               max_wait_ms=args.max_wait_ms))
+    extra = {"encoder_id": args.encoder_id} if args.encoder_id else {}
+    if args.tile_grids:
+        extra["tiling"] = _tiling(args.tile_grids)
+    config = EncoderConfig(**extra, batch=BatcherConfig(max_batch_tiles=args.max_batch_tiles,
+                                                        max_wait_ms=args.max_wait_ms))
     stop = _stop_on_signals()
     with make_embedder(args.encoder, **options) as embedder, \
             open_session(flags_from_args(args)) as session, \
             EncoderNode(session, embedder, config):
         stop.wait()
     return 0
+
+
+def _tiling(text: str) -> TilingConfig:
+    """'8x4,16x8' -> coarse and fine grids (the default boosts and coarse weight)."""
+    from crossmaps.shared.config import TileScale, TilingConfig
+
+    try:
+        (cc, cr), (fc, fr) = ([int(v) for v in grid.split("x")] for grid in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected COLSxROWS,COLSxROWS, got {text!r}") from None
+    base = TilingConfig()
+    return TilingConfig(coarse=TileScale("coarse", cc, cr, base.coarse.boost),
+                        fine=TileScale("fine", fc, fr, base.fine.boost))
 
 
 def _speed(text: str) -> float:
@@ -194,6 +213,8 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
                          metavar="KEY=VALUE", help="backend option, e.g. model=ViT-B-32, "
                          "pretrained=/path/ckpt.pt, device=cuda, label_noise=0.3")
     encoder.add_argument("--encoder-id", default=None)
+    encoder.add_argument("--tile-grids", default=None, metavar="CxR,CxR",
+                         help="coarse and fine tile grids (default 8x4,16x8)")
     encoder.add_argument("--max-batch-tiles", type=int, default=640)
     encoder.add_argument("--max-wait-ms", type=float, default=10.0)
     encoder.set_defaults(func=_cmd_encoder)

@@ -24,7 +24,7 @@ logger = logging.getLogger(__name__)
 DEFAULT_SCENARIO = "office-noisy"
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -80,7 +80,7 @@ class Stack:
 
 
 def up(args: argparse.Namespace) -> int:
-    endpoint = args.router or f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = args.router or f"tcp/127.0.0.1:{free_port()}"
     zenoh_argv = ["--connect", endpoint] + (["--no-shm"] if args.no_shm else [])
     stack = Stack(endpoint)
     stop = threading.Event()

@@ -57,6 +57,18 @@ class MapClient:
     def stats(self) -> wire.MapStats:
         return self._ask(self.keys.map_stats(), wire.MapStatsRequest(), wire.MapStats)
 
+    def health(self, service: str = wire.ANY, timeout_s: float = 2.0) -> list[wire.ServiceHealth]:
+        """Every answering service's counters (all services by default)."""
+        out = []
+        for reply in self.session.get(self.keys.health(service, wire.ANY),
+                                      payload=wire.encode(wire.HealthRequest()), timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    out.append(wire.decode(reply.ok.payload.to_bytes(), wire.ServiceHealth))
+                except wire.WireError as exc:
+                    logger.warning("bad health reply: %s", exc)
+        return out
+
     def alive(self) -> dict[str, bool]:
         """Whether the mapper and at least one encoder hold liveliness tokens now."""
         def any_token(key: str) -> bool:

@@ -378,16 +378,19 @@ class _LayoutField(_Field):
 
 
 class _Counts(_Field):
-    """A small map name -> count (cells per memory)."""
+    """A small map name -> count (cells per memory, a service's counters)."""
 
-    _key = _Str(1, 32)
+    _key = _Str(1, 64)
     _count = _Int(0, 2**63 - 1)
+
+    def __init__(self, max_entries: int = MAX_MEMORY_COUNTS) -> None:
+        self.max_entries = max_entries
 
     def check(self, value: Any, path: str) -> dict[str, int]:
         if not isinstance(value, dict):
             raise WireError("type", f"{path} must be a map")
-        if len(value) > MAX_MEMORY_COUNTS:
-            raise WireError("range", f"{path} has more than {MAX_MEMORY_COUNTS} entries")
+        if len(value) > self.max_entries:
+            raise WireError("range", f"{path} has more than {self.max_entries} entries")
         return {self._key.check(k, f"{path} key"): self._count.check(v, f"{path}[{k!r}]")
                 for k, v in value.items()}
 
@@ -1068,6 +1071,42 @@ class MapStats(Message):
             raise WireError("fields", "a rover is listed twice")
 
 
+SERVICES = ("bridge", "encoder", "mapper", "query")
+MAX_COUNTERS = 128
+
+
+@_record
+@dataclass(frozen=True)
+class HealthRequest(Message):
+    """Ask a service for its `ServiceHealth`; it has no fields."""
+
+    TYPE: ClassVar[str] = "health_request"
+    MAX_BYTES: ClassVar[int] = 1024
+    SPEC: ClassVar[dict[str, _Field]] = {}
+
+
+@_record
+@dataclass(frozen=True)
+class ServiceHealth(Message):
+    """A service's counters: work done and payloads dropped, by reason (e.g. "drop.msgpack")."""
+
+    TYPE: ClassVar[str] = "service_health"
+    MAX_ELEMENTS: ClassVar[int] = MAX_COUNTERS + 16
+    SPEC: ClassVar[dict[str, _Field]] = {
+        "service": _OneOf(SERVICES),
+        "instance_id": _ENCODER_ID,
+        "uptime_s": _Float(0.0, MAX_STAMP_S),
+        "rss_mb": _Float(0.0, 1e7),
+        "counters": _Counts(MAX_COUNTERS),
+    }
+
+    service: str
+    instance_id: str
+    uptime_s: float
+    rss_mb: float
+    counters: dict[str, int]
+
+
 # --------------------------------------------------------------------------------------------
 # Codec
 
@@ -1236,6 +1275,14 @@ class Keys:
     def query(self) -> str:
         """Queryable of the query service: TextQueryRequest -> ScoreReply."""
         return f"{self.prefix}/query"
+
+    def health(self, service: str, instance_id: str) -> str:
+        """Queryable: HealthRequest -> ServiceHealth (`ANY` for either part to ask them all)."""
+        if service != ANY and service not in SERVICES:
+            raise WireError("key", f"unknown service {service!r:.40}")
+        if instance_id != ANY:
+            _ENCODER_ID.check(instance_id, "instance_id")
+        return f"{self.prefix}/health/{service}/{instance_id}"
 
     def rover_id_from_key(self, key: str) -> str:
         """The rover id in a concrete rover key (frame, tiles, correction, alive), or

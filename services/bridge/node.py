@@ -19,6 +19,7 @@ import zenoh
 
 from crossmaps.services.bridge.sources import FrameSource
 from crossmaps.shared import wire
+from crossmaps.shared.health import HealthResponder
 
 logger = logging.getLogger(__name__)
 
@@ -30,8 +31,11 @@ class BridgeConfig:
     """Replay speed relative to sensor time; math.inf = as fast as the pipeline takes it."""
     key_prefix: str = wire.DEFAULT_PREFIX
     jpeg_quality: int = 90
-    max_in_flight: int = 4
-    in_flight_timeout_s: float = 2.0
+    max_in_flight: int = 1
+    """At --speed max: frames sent ahead of the map's acknowledgement. One keeps a replay
+    lossless (the encoder's newest-wins never has an older frame of ours to drop)."""
+    in_flight_timeout_s: float = 10.0
+    """At --speed max: how long to wait for an acknowledgement before sending anyway."""
     progress_interval_s: float = 5.0
 
     def __post_init__(self) -> None:
@@ -88,6 +92,9 @@ class Bridge:
             reliability=zenoh.Reliability.RELIABLE)
         updates = (self.session.declare_subscriber(keys.map_update(), self._on_update)
                    if math.isinf(cfg.speed) else None)
+        health = HealthResponder(self.session, keys, "bridge", cfg.rover_id,
+                                 lambda: {**vars(self.stats), "put_ms_max": int(
+                                     self.stats.put_ms_max), **source.stats()})
         start_wall = time.monotonic()
         first_stamp: float | None = None
         last_progress = start_wall
@@ -122,6 +129,7 @@ class Bridge:
         finally:
             if updates is not None:
                 updates.undeclare()
+            health.close()
             frames.undeclare()
             corrections.undeclare()
             token.undeclare()

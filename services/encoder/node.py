@@ -27,6 +27,7 @@ from crossmaps.services.encoder.batching import BatcherConfig, BatcherError, Mic
 from crossmaps.services.encoder.embedder import Embedder, FrameForEncoding
 from crossmaps.shared import wire
 from crossmaps.shared.config import TilingConfig
+from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
@@ -79,11 +80,24 @@ class EncoderNode:
             s.declare_queryable(keys.encoder_text(), self._on_text),
         ]
         self._tiles_encoding = zenoh.Encoding(wire.encoding_of(wire.TileEmbeddings))
+        self._health = HealthResponder(s, keys, "encoder", self.config.encoder_id, self.counters)
         logger.info("encoder %s ready (%s, dim %d)", self.config.encoder_id,
                     self.embedder.model_id, self.embedder.dim)
         return self
 
+    def counters(self) -> dict[str, int]:
+        stats = self.batcher.stats()
+        return {"frames_encoded": self.frames_encoded,
+                "frames_other_shard": self.frames_skipped_other_shard,
+                "batches": stats.batches, "tiles_done": stats.tiles_done,
+                "tiles_per_s": int(stats.tiles_per_s),
+                "batch_fill_percent": int(100 * stats.batch_fill),
+                "queue_wait_p50_us": int(1000 * stats.queue_wait_p50_ms),
+                "queue_wait_p99_us": int(1000 * stats.queue_wait_p99_ms),
+                **with_prefix("drop", self.drops.snapshot())}
+
     def close(self) -> None:
+        self._health.close()
         for entity in self._declared:
             entity.undeclare()
         self._declared.clear()

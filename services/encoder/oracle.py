@@ -27,6 +27,8 @@ from collections import OrderedDict
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from crossmaps.services.encoder.embedder import (
     Embedder,
     EmbedderError,
@@ -35,7 +37,6 @@ from crossmaps.services.encoder.embedder import (
 )
 from crossmaps.shared.config import TilingConfig
 from crossmaps.shared.tiles import TileLayout
-from numpy.typing import NDArray
 
 logger = logging.getLogger(__name__)
 

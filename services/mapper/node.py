@@ -28,8 +28,13 @@ from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.store import MapStore, StoreError, read_map_meta, snapshot_dirty
 from crossmaps.shared import wire
 from crossmaps.shared.geometry import cell_centre
+from crossmaps.shared.health import HealthResponder, with_prefix
 
 logger = logging.getLogger(__name__)
+
+LIVE_CLOCK_S = 3600.0
+"""A frame stamped within this of our wall clock comes from a live sensor clock: its update
+reports a latency. Replays (sensor time from a recording or a simulator) report none."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +63,7 @@ class MapperNode:
         self._thread = threading.Thread(target=self._run, name="mapper-fusion", daemon=True)
         self._last_commit = time.monotonic()
         self.frames_fused = 0
+        self.corrections_applied = 0
         self._early_poses: dict[str, tuple[float, ...]] = {}
         """Corrections that arrived before the map existed."""
         if config.store_path:
@@ -94,9 +100,20 @@ class MapperNode:
         self._updates = s.declare_publisher(
             keys.map_update(), encoding=zenoh.Encoding(wire.encoding_of(wire.MapUpdate)))
         self._token = s.liveliness().declare_token(keys.mapper_alive())
+        self._health = HealthResponder(s, keys, "mapper", "mapper", self.counters)
         self._thread.start()
         logger.info("mapper ready (store: %s)", self.config.store_path or "memory only")
         return self
+
+    def counters(self) -> dict[str, int]:
+        """Work done and drops by reason (join orphans, late and duplicate parts included)."""
+        with self.lock:
+            cells = self.fleet.cell_counts() if self.fleet is not None else {"stm": 0, "ltm": 0}
+        return {"frames_fused": self.frames_fused, "corrections": self.corrections_applied,
+                "queue": self._work.qsize(), "join_pending": self.join.pending(),
+                "cells_stm": cells["stm"], "cells_ltm": cells["ltm"],
+                **with_prefix("join", self.join.snapshot()),
+                **with_prefix("drop", self.drops.snapshot())}
 
     def close(self) -> None:
         self._stop.set()
@@ -105,6 +122,9 @@ class MapperNode:
         for entity in self._declared:
             entity.undeclare()
         self._declared.clear()
+        if hasattr(self, "_health"):
+            self._health.close()
+            self._token.undeclare()
         self._pool.shutdown(wait=True)
         with self.lock:
             self._commit(force=True)
@@ -213,7 +233,8 @@ class MapperNode:
         update = wire.MapUpdate(
             rover_id=frame.rover_id, seq=frame.seq, stamp_s=frame.stamp_s, cells_updated=0,
             cells_stm=counts["stm"], cells_ltm=counts["ltm"], fused_wall_s=now,
-            latency_ms=(now - frame.stamp_s) * 1e3 if frame.stamp_s > 1e9 else None)
+            latency_ms=(now - frame.stamp_s) * 1e3 if abs(now - frame.stamp_s) < LIVE_CLOCK_S
+            else None)
         self._updates.put(wire.encode(update))
 
     def _apply_correction(self, correction: wire.MapCorrection) -> None:
@@ -222,6 +243,7 @@ class MapperNode:
                 self._early_poses[correction.rover_id] = tuple(correction.map_T_odom)
                 return
             self.fleet.set_map_T_odom(correction.rover_id, correction.map_T_odom_matrix())
+            self.corrections_applied += 1
         logger.info("map<-odom of %s corrected", correction.rover_id)
 
     def _commit(self, force: bool = False) -> None:
