@@ -54,6 +54,33 @@ def _bench_query(args: argparse.Namespace) -> dict:
     return bench_query(cells=args.cells, dim=args.dim, queries=args.queries, threads=args.threads)
 
 
+def _bench_persistence(args: argparse.Namespace) -> dict:
+    from crossmaps.services.mapper.bench import bench_persistence
+
+    return bench_persistence(cells=args.cells, kills=args.kills)
+
+
+def _bench_encoder(args: argparse.Namespace) -> dict:
+    os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")  # fewer page faults on tile tensors
+    from crossmaps.services.encoder.bench import bench_encoder
+
+    pretrained = None if args.pretrained.lower() == "none" else args.pretrained
+    return bench_encoder(model=args.model, pretrained=pretrained, batch=args.batch,
+                         frames=args.frames, device=args.device, threads=args.threads)
+
+
+def _bench_render(args: argparse.Namespace) -> dict:
+    from crossmaps.shared.sim import bench_render
+
+    return bench_render(args.scenario, frames=args.frames)
+
+
+def _bench_oracle(args: argparse.Namespace) -> dict:
+    from crossmaps.services.encoder.oracle import benchmark_oracle
+
+    return benchmark_oracle(frames=args.frames)
+
+
 BENCHES: dict[str, tuple[Callable[[argparse.ArgumentParser], None],
                          Callable[[argparse.Namespace], dict]]] = {}
 
@@ -70,8 +97,30 @@ def _register_benches() -> None:
         p.add_argument("--dim", type=int, default=768)
         p.add_argument("--queries", type=int, default=30)
 
+    def persistence_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--cells", type=int, default=100_000)
+        p.add_argument("--kills", type=int, default=5, help="SIGKILL trials of a real mapper")
+
+    def encoder_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--model", default="ViT-L-14")
+        p.add_argument("--pretrained", default="openai", help="a tag, a checkpoint, or none")
+        p.add_argument("--batch", type=int, default=160)
+        p.add_argument("--frames", type=int, default=2)
+        p.add_argument("--device", default=None)
+
+    def render_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--scenario", default=None)
+        p.add_argument("--frames", type=int, default=100)
+
+    def oracle_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--frames", type=int, default=200)
+
     BENCHES["fusion"] = (fusion_args, _bench_fusion)
     BENCHES["query"] = (query_args, _bench_query)
+    BENCHES["persistence"] = (persistence_args, _bench_persistence)
+    BENCHES["encoder"] = (encoder_args, _bench_encoder)
+    BENCHES["render"] = (render_args, _bench_render)
+    BENCHES["oracle"] = (oracle_args, _bench_oracle)
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
@@ -182,6 +231,12 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from crossmaps.evaluation import main as evaluation_main
+
+    return evaluation_main(args.extra)
+
+
 def _cmd_up(args: argparse.Namespace) -> int:
     from crossmaps.stack import up
 
@@ -230,6 +285,11 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
                              "pipeline takes it)")
     bridge.set_defaults(func=_cmd_bridge)
 
+    evaluation = sub.add_parser(
+        "eval", add_help=False, help="measure the mapping on simulated scenarios against "
+        "baselines (`crossmaps eval --help` for its options)")
+    evaluation.set_defaults(func=_cmd_eval)
+
     from crossmaps.stack import add_up_arguments
 
     up = sub.add_parser("up", help="the whole stack on this machine, as separate processes")
@@ -248,7 +308,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if args.command == "eval":
+        args.extra = extra  # `crossmaps eval` has its own parser
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     init_logging(args.log_level)
     if args.command == "bench":
         _limit_threads(args.threads)

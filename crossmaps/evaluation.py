@@ -1,4 +1,4 @@
-"""The evaluation harness: simulated scenarios, label-oracle tiles, a map, and figures against truth.
+"""The evaluation harness: simulated scenarios, oracle tiles, a map, and figures against truth.
 
 `run_eval` drives every frame of a shipped (or given) scenario through the label-oracle encoder
 (label noise from the scenario, seed = scenario seed + rover index) into a map: CrossMaps'
@@ -28,13 +28,16 @@ answers all three with its one map):
 - `calibration_ece`: expected calibration error (10 equal bins) of cell confidence as the
   probability that the cell's best class is a true class (confidence of the best class's score);
 - `adaptation_frames`: frames fused since a move event until the memory's top-1 for the moved
-  class first lies within 0.5 m of its new footprint (null: never, or no event).
+  class first lies within 0.5 m of its new footprint (null: never, or no event);
+  `adaptation_views` counts only the frames among those in which the moved class was in view
+  (no map can know of a move before it sees the object again). Over several events, the slowest.
 
 Top level: `ltm_precision`, `ltm_recall` (the LTM's), `transient_promotions` (LTM cells under a
 transient object's footprint whose best class is that transient's class, at the end),
-`adaptation_frames` (the STM's), `frames`, `seconds` (wall time of the run, the one-time text
-model load excluded), `timing_s` (where the time went), `fusion`, `scenario`, `rovers`, `config`,
-and per query the details behind the figures.
+`adaptation_frames` and `adaptation_views` (the STM's), `frames`, `seconds` (wall time of the
+run, the one-time text model load excluded; a run on a shared `stream` adds the stream's own
+render and encode time, so it reads as a standalone run), `timing_s` (where the time went),
+`fusion`, `scenario`, `rovers`, `config`, and per query the details behind the figures.
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ import re
 import sys
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -78,6 +81,8 @@ FUSIONS: tuple[str, ...] = ("crossmaps", *BASELINES)
 TOP1_RADIUS_M = 0.5
 """A target this close to a right footprint (or a moved object's new one) is a success."""
 ECE_BINS = 10
+MIN_VIEW_PIXELS = 20
+"""A frame with this many pixels of a moved object's class has it in view."""
 WALL_BAND_CELLS = 1.5
 """Cells whose centre lies within this many cells of the room's border are wall cells."""
 TABLE_MARKERS = ("<!-- eval-table -->", "<!-- /eval-table -->")
@@ -316,6 +321,8 @@ class EncodedFrame:
     odom_T_camera: NDArray[np.float64]
     correction: NDArray[np.float64] | None
     tiles: NDArray[np.float32]
+    class_pixels: NDArray[np.int64]
+    """Pixels of each scenario class in the frame (to tell when a moved object is in view)."""
 
 
 @dataclass(frozen=True)
@@ -370,7 +377,7 @@ def _frame_total(worlds: Sequence[SimWorld], max_frames: int | None) -> int:
     return total
 
 
-def _encoded_steps(spec: Scenario, worlds: Sequence[SimWorld],
+def _encoded_steps(worlds: Sequence[SimWorld],
                    embedders: Sequence[LabelOracleEmbedder], layout: TileLayout, total: int,
                    clock: dict[str, float]) -> Iterable[tuple[EncodedFrame, ...]]:
     """Render and encode frame seq of every rover, seq by seq, timing both into `clock`."""
@@ -385,8 +392,10 @@ def _encoded_steps(spec: Scenario, worlds: Sequence[SimWorld],
                 stamp_s=frame.stamp_s)], layout)[0]
             clock["render"] += t1 - t0
             clock["encode"] += time.perf_counter() - t1
+            pixels = np.bincount(frame.class_image.reshape(-1),
+                                 minlength=len(frame.class_names))
             step.append(EncodedFrame(i, frame.stamp_s, frame.depth_m, frame.intrinsics,
-                                     frame.odom_T_camera, frame.correction, tiles))
+                                     frame.odom_T_camera, frame.correction, tiles, pixels))
         yield tuple(step)
 
 
@@ -399,8 +408,8 @@ def encode_stream(scenario: str | Scenario, rovers: int = 1, max_frames: int | N
     embedders = _embedders(spec, rovers)
     layout = TileLayout.from_config(tiling, spec.camera.width, spec.camera.height)
     clock = {"render": 0.0, "encode": 0.0}
-    steps = tuple(_encoded_steps(spec, worlds, embedders, layout,
-                                 _frame_total(worlds, max_frames), clock))
+    steps = tuple(_encoded_steps(worlds, embedders, layout, _frame_total(worlds, max_frames),
+                                 clock))
     return EncodedStream(spec.name, rovers, tiling.coarse, tiling.fine, steps,
                          clock["render"], clock["encode"])
 
@@ -411,30 +420,38 @@ def encode_stream(scenario: str | Scenario, rovers: int = 1, max_frames: int | N
 
 @dataclass
 class _MoveTracker:
-    """Frames since a move event until each memory's top-1 reaches the object's new place."""
+    """Frames (and views) since a move event until each memory's top-1 reaches the new place.
+
+    A step counts as a view when some rover's frame shows at least MIN_VIEW_PIXELS of the moved
+    object's class: the map cannot know of the move before it sees the object again.
+    """
 
     at_s: float
     placed: PlacedObject
+    class_index: int
     query: NDArray[np.float32]
     frames: int = 0
-    found: dict[str, int] | None = None
+    views: int = 0
+    found: dict[str, tuple[int, int]] = field(default_factory=dict)
 
-    def step(self, semantic_map: SemanticMap, stamp_s: float) -> None:
-        if stamp_s < self.at_s:
+    def step(self, semantic_map: SemanticMap, step: tuple[EncodedFrame, ...]) -> None:
+        if step[0].stamp_s < self.at_s or len(self.found) == len(MEMORIES):
             return
         self.frames += 1
-        found = self.found if self.found is not None else {}
-        self.found = found
+        if any(f.class_pixels[self.class_index] >= MIN_VIEW_PIXELS for f in step):
+            self.views += 1
         for memory in MEMORIES:
-            if memory in found:
+            if memory in self.found:
                 continue
             targets = semantic_map.query(self.query, memory, top_k=1).targets
             if targets and footprint_distance_m(self.placed, targets[0].x_m,
                                                 targets[0].y_m) <= TOP1_RADIUS_M:
-                found[memory] = self.frames
+                self.found[memory] = (self.frames, self.views)
 
-    def result(self, memory: str) -> int | None:
-        return (self.found or {}).get(memory)
+    def result(self, memory: str, which: int) -> int | None:
+        """Frames (which=0) or views (which=1) until the memory adapted; None if it never did."""
+        got = self.found.get(memory)
+        return None if got is None else got[which]
 
 
 def _combine_adaptation(values: list[int | None]) -> int | None:
@@ -467,13 +484,12 @@ def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
         if (stream.scenario, stream.rovers, stream.coarse, stream.fine) != (
                 spec.name, rovers, config.tiling.coarse, config.tiling.fine):
             raise EvaluationError("the stream was encoded for another scenario, fleet or tiling")
-        steps: Iterable[tuple[EncodedFrame, ...]] = stream.steps
-        if max_frames is not None:
-            steps = stream.steps[:max_frames]
-        total = len(steps)  # type: ignore[arg-type]
+        stored = stream.steps if max_frames is None else stream.steps[:max_frames]
+        steps: Iterable[tuple[EncodedFrame, ...]] = stored
+        total = len(stored)
     else:
         total = _frame_total(worlds, max_frames)
-        steps = _encoded_steps(spec, worlds, embedders, layout, total, clock)
+        steps = _encoded_steps(worlds, embedders, layout, total, clock)
 
     semantic_map = make_map(fusion, config, embedders[0].dim)
     rover_ids = [f"rover{i}" for i in range(rovers)]
@@ -483,8 +499,9 @@ def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
     trackers = []
     for event in spec.events:
         text = query_text.get(event.class_name, class_phrase(event.class_name))
-        trackers.append(_MoveTracker(event.at_s, spec.placed_objects(event.at_s)[
-            event.object_index], embedders[0].embed_text([text])[0]))
+        trackers.append(_MoveTracker(
+            event.at_s, spec.placed_objects(event.at_s)[event.object_index],
+            spec.class_names.index(event.class_name), embedders[0].embed_text([text])[0]))
 
     bar = _Progress(f"{spec.name} {fusion}", total, progress)
     frames, end_s = 0, 0.0
@@ -500,7 +517,7 @@ def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
             end_s = max(end_s, frame.stamp_s)
         t1 = time.perf_counter()
         for tracker in trackers:
-            tracker.step(semantic_map, step[0].stamp_s)
+            tracker.step(semantic_map, step)
         clock["fuse"] += t1 - t0
         clock["track"] += time.perf_counter() - t1
         bar.update(done)
@@ -509,9 +526,10 @@ def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
     t0 = time.perf_counter()
     figures = _score(spec, worlds[0], semantic_map, embedders[0], config, end_s, trackers)
     clock["score"] = time.perf_counter() - t0
-    if stream is not None:
-        clock["render"], clock["encode"] = 0.0, 0.0
     seconds = time.perf_counter() - started
+    if stream is not None:
+        clock["render"], clock["encode"] = stream.render_s, stream.encode_s
+        seconds += stream.render_s + stream.encode_s
     logger.info("%s/%s: %d frames in %.1f s", spec.name, fusion, frames, seconds)
     return {
         "scenario": spec.name, "fusion": fusion, "rovers": rovers, "frames": frames,
@@ -572,8 +590,8 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
             "precision_centre": precision_centre,
             "recall": recall,
             "calibration_ece": expected_calibration_error(found.confidence, correct),
-            "adaptation_frames": (_combine_adaptation([t.result(memory) for t in trackers])
-                                  if trackers else None),
+            "adaptation_frames": _combine_adaptation([t.result(memory, 0) for t in trackers]),
+            "adaptation_views": _combine_adaptation([t.result(memory, 1) for t in trackers]),
             "cells": int(found.cells.shape[0]),
             "queries_scored": len(hits),
         }
@@ -590,6 +608,7 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
         "ltm_recall": out["ltm"]["recall"],
         "transient_promotions": transient,
         "adaptation_frames": out["stm"]["adaptation_frames"],
+        "adaptation_views": out["stm"]["adaptation_views"],
         "queries": per_query,
     })
     return out
@@ -608,6 +627,7 @@ def headline(result: Mapping[str, Any]) -> dict[str, Any]:
         "ltm_recall": result["ltm_recall"],
         "transient_promotions": result["transient_promotions"],
         "adaptation_frames": result["adaptation_frames"],
+        "adaptation_views": result["adaptation_views"],
         "ltm_ece": result["ltm"]["calibration_ece"], "seconds": result["seconds"],
     }
 
@@ -616,7 +636,7 @@ _COLUMNS = (("scenario", "scenario"), ("fusion", "fusion"), ("ltm_top1", "LTM to
             ("stm_top1", "STM top-1"), ("ltm_ap", "heatmap AP (LTM)"),
             ("ltm_precision", "LTM precision"), ("ltm_recall", "LTM recall"),
             ("transient_promotions", "transient promotions"),
-            ("adaptation_frames", "adaptation frames"), ("ltm_ece", "ECE (LTM)"),
+            ("adaptation", "adaptation frames (views)"), ("ltm_ece", "ECE (LTM)"),
             ("seconds", "seconds"))
 
 
@@ -632,17 +652,29 @@ def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """A Markdown table of `headline` rows."""
     lines = ["| " + " | ".join(title for _, title in _COLUMNS) + " |",
              "|" + "|".join(" --- " for _ in _COLUMNS) + "|"]
-    lines += ["| " + " | ".join(_cell(row[key]) for key, _ in _COLUMNS) + " |" for row in rows]
+    for row in rows:
+        cells = []
+        for key, _ in _COLUMNS:
+            if key == "adaptation":
+                frames, views = row["adaptation_frames"], row["adaptation_views"]
+                cells.append("-" if frames is None else f"{frames} ({views})")
+            else:
+                cells.append(_cell(row[key]))
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def eval_table(scenarios: list[str] | None = None, progress: bool = False) -> str:
+def eval_table(scenarios: list[str] | None = None, config: MappingConfig | None = None,
+               progress: bool = False) -> str:
     """Run crossmaps, mean and latest on each scenario (all shipped ones by default) and return
-    the Markdown table of their headline figures."""
+    the Markdown table of their headline figures. Each scenario is rendered and encoded once."""
+    config = config or MappingConfig()
     rows = []
     for name in scenarios or list(shipped_scenarios()):
+        stream = encode_stream(name, tiling=config.tiling)
         for fusion in FUSIONS:
-            rows.append(headline(run_eval(name, fusion, progress=progress)))
+            result = run_eval(name, fusion, config, progress=progress, stream=stream)
+            rows.append(headline(result))
     return markdown_table(rows)
 
 

@@ -221,7 +221,9 @@ def test_one_viewpoint_never_promotes(seed, frames):
 
 
 def _promotion_setup(stm_direction, ltm_direction):
-    config = MappingConfig().replace(fusion={"embedding_dtype": "float32"})
+    config = MappingConfig().replace(fusion={"embedding_dtype": "float32",
+                                             "confidence_saturation_w": 5.0},
+                                     promotion={"min_confidence": 0.45})
     stm = CellLayer(2, 0.1, 8, "float32")
     ltm = CellLayer(2, 0.1, 8, "float32")
     fusion = config.fusion

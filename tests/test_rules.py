@@ -8,8 +8,9 @@ import pytest
 from crossmaps.services.mapper import rules
 from crossmaps.shared.config import FusionConfig, PromotionConfig
 
-FUSION = FusionConfig()
-PROMOTION = PromotionConfig()
+# The authors' values, so the hand-computed numbers below read as in their guide.
+FUSION = FusionConfig(confidence_saturation_w=5.0)
+PROMOTION = PromotionConfig(coherence_floor=0.15, coherence_power=1.5)
 
 
 def test_point_confidence_distance_decay_floor_and_boost():

@@ -11,7 +11,8 @@ from crossmaps.shared.config import MappingConfig
 from crossmaps.shared.geometry import se2_matrix
 
 RAW = MappingConfig().replace(promotion={"coherence_floor": 0.0, "coherence_power": 1.0},
-                              fusion={"embedding_dtype": "float32"})
+                              fusion={"embedding_dtype": "float32"},
+                              query={"target_contrast_quantile": None})
 
 
 def _layer(cells, s_vectors, weights, coh_weights, masks=None, dim=3):
@@ -38,8 +39,8 @@ def test_heat_is_cosine_times_coherence():
     assert scores.cosine[0] == pytest.approx(0.6)
     assert scores.coherence[0] == pytest.approx(0.5)
     assert scores.heat[0] == pytest.approx(0.3)
-    # rank = max(0, s) * coh * confidence; confidence = (1 - e^(-1/5)) * (1 + 0.7 * 2 / 8)
-    conf = (1 - math.exp(-0.2)) * 1.175
+    # rank = max(0, s) * coh * confidence; confidence = (1 - e^(-1/2)) * (1 + 0.7 * 2 / 8)
+    conf = (1 - math.exp(-0.5)) * 1.175
     assert scores.confidence[0] == pytest.approx(conf)
     assert scores.rank[0] == pytest.approx(0.3 * conf)
 
@@ -112,3 +113,18 @@ def test_query_width_must_match():
         scoring.score_layers([scoring.PlacedLayer(layer, np.eye(4), False)], np.ones(4), 0.0, RAW)
     with pytest.raises(ValueError):
         scoring.unit_query(np.zeros(3))
+
+
+def test_targets_rank_against_the_maps_background():
+    # Many confident background cells at cosine 0.6 and one less certain object cell at 0.9:
+    # ranked by raw cosine the background wins; against the median (0.6) the object does.
+    cells = [[i, 0] for i in range(20)] + [[40, 0]]
+    s = [[12.0, 16.0, 0]] * 20 + [[0.72, 0.3487, 0]]  # coherence 1 everywhere
+    layer = _layer(cells, s, [20.0] * 20 + [0.8], [20.0] * 20 + [0.8])
+    placed = [scoring.PlacedLayer(layer, np.eye(4), False)]
+    q = np.array([1.0, 0, 0])
+    raw = scoring.top_targets(scoring.score_layers(placed, q, 0.0, RAW), 1, 0.5, "stm")[0]
+    contrast = RAW.replace(query={"target_contrast_quantile": 0.5})
+    best = scoring.top_targets(scoring.score_layers(placed, q, 0.0, contrast), 1, 0.5, "stm")[0]
+    assert raw.x_m < 2.1
+    assert best.x_m == pytest.approx(4.05)

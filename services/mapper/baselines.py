@@ -216,9 +216,9 @@ class MeanMap(BaselineMap):
         if unique.size == keys.size:
             return first, vectors[first]
         # Sums of point embeddings add across rovers: the merged cell is the mean of all points.
-        merged = np.zeros((unique.size, vectors.shape[1]), np.float32)
-        np.add.at(merged, inverse, vectors)
-        return first, merged
+        order = np.argsort(inverse, kind="stable")
+        starts = np.flatnonzero(np.r_[True, np.diff(inverse[order]) != 0])
+        return first, np.add.reduceat(vectors[order], starts, axis=0)
 
 
 class LatestMap(BaselineMap):

@@ -133,3 +133,106 @@ def bench_query(cells: int = 100_000, dim: int = 768, queries: int = 20, top_k: 
         "embedding_dtype": config.fusion.embedding_dtype,
         "threads": threads,
     }
+
+
+def bench_persistence(cells: int = 100_000, dim: int = 768, frames: int = 30,
+                      kills: int = 5, tum_dir: str | None = None) -> dict:
+    """Cost of incremental commits per fused frame, restart time of a 100,000-cell map, and the
+    worst loss over SIGKILL trials of a real mapper process during a stream."""
+    import tempfile
+
+    from crossmaps.services.mapper.store import BackgroundCommitter, MapStore, snapshot_dirty
+
+    config = MappingConfig()
+    rng = np.random.default_rng(2)
+    intrinsics = Intrinsics(517.3, 516.5, 318.6, 255.3, 640, 480)
+    root = Path(tum_dir) if tum_dir else DEFAULT_TUM
+    data = _tum_frames(root, frames)
+    layout = TileLayout.from_config(config.tiling, 640, 480)
+    with tempfile.TemporaryDirectory() as tmp:
+        fleet = FleetMap(config, dim)
+        fuse_ms, commit_ms = [], []
+        writer = BackgroundCommitter(MapStore(Path(tmp) / "frames.sqlite", config, dim, "bench"))
+        for i, (stamp, depth, pose) in enumerate(data):
+            emb = rng.normal(size=(layout.tile_count, dim)).astype(np.float32)
+            start = time.perf_counter()
+            fleet.integrate("bench", stamp, depth, intrinsics, pose, emb, layout)
+            fuse_ms.append((time.perf_counter() - start) * 1e3)
+            if i % 5 == 4:  # 10 fps with a commit every 0.5 s, as the mapper does
+                writer.flush()
+                start = time.perf_counter()
+                writer.submit(*snapshot_dirty(fleet))  # what the fusion thread pays
+                commit_ms.append((time.perf_counter() - start) * 1e3)
+        writer.close()
+        big = FleetMap(config, dim)
+        big.rover("bench").stm = synthetic_layer(cells, dim, config, rng)
+        big.rover("bench").stm.mark_dirty(list(big.rover("bench").stm.chunks))
+        path = Path(tmp) / "big.sqlite"
+        with MapStore(path, config, dim, "bench") as store:
+            store.commit(*snapshot_dirty(big))
+        start = time.perf_counter()
+        restored = FleetMap(config, dim)
+        with MapStore(path, config, dim, "bench") as store:
+            store.load_into(restored)
+        restart_s = time.perf_counter() - start
+        file_mb = path.stat().st_size / 2**20
+    lost = _kill_trials(kills) if kills else []
+    frame_ms = statistics.median(fuse_ms[1:])
+    per_frame_commit = sum(commit_ms) / len(fuse_ms)
+    return {
+        "commit_ms_per_frame": round(per_frame_commit, 3),
+        "sqlite_commit_ms": round(writer.commit_ms_total / max(1, writer.commits), 2),
+        "fuse_ms_per_frame": round(frame_ms, 3),
+        "persistence_overhead_percent": round(100 * per_frame_commit / frame_ms, 1),
+        "restart_s": round(restart_s, 3),
+        "restart_cells": len(restored.rovers["bench"].stm),
+        "store_mb": round(file_mb, 1),
+        "kill_trials": len(lost),
+        "max_lost_s": round(max(lost), 3) if lost else None,
+        "lost_s": [round(v, 3) for v in lost],
+    }
+
+
+def _kill_trials(kills: int) -> list[float]:
+    """SIGKILL a real mapper at random moments of a real-time stream; sensor seconds lost each."""
+    import os
+    import random
+    import signal
+    import tempfile
+
+    from crossmaps.shared.client import MapClient, ServiceError
+    from crossmaps.shared.transport import ZenohFlags, open_session
+    from crossmaps.stack import Stack, free_port
+
+    rng = random.Random(11)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    stack = Stack(endpoint)
+    lost: list[float] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        mapper = ["mapper", "--connect", endpoint, "--store", str(Path(tmp) / "map.sqlite")]
+        try:
+            stack.spawn("router", ["router", "--listen", endpoint])
+            stack.spawn("mapper", mapper)
+            stack.spawn("encoder", ["encoder", "--connect", endpoint, "--encoder", "oracle"])
+            with open_session(ZenohFlags(connect=(endpoint,))) as session:
+                client = MapClient(session, timeout_s=5.0)
+                client.wait_until_alive(120.0)
+                stack.spawn("bridge", ["bridge", "--connect", endpoint, "--source",
+                                       "sim:office-noisy", "--rover-id", "r0", "--speed", "1"])
+                for _ in range(kills):
+                    time.sleep(rng.uniform(1.0, 4.0))
+                    before = {r.rover_id: r.last_stamp_s for r in client.stats().rovers}
+                    os.kill(stack.processes["mapper"].pid, signal.SIGKILL)
+                    stack.processes["mapper"].wait()
+                    stack.spawn("mapper", mapper)
+                    restored = None
+                    while restored is None:
+                        try:
+                            counters = client.health("mapper")[0].counters
+                            restored = counters.get("restored_stamp_ms.r0", 0) / 1e3
+                        except (ServiceError, IndexError):
+                            time.sleep(0.1)
+                    lost.append((before.get("r0") or 0.0) - restored)
+        finally:
+            stack.stop()
+    return lost

@@ -20,18 +20,29 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
+import zenoh.ext as zext
 
 from crossmaps.services.mapper.config import MapperConfig
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.services.mapper.join import JoinBuffer
 from crossmaps.services.mapper.scoring import heatmap as rasterise
-from crossmaps.services.mapper.store import MapStore, StoreError, read_map_meta, snapshot_dirty
+from crossmaps.services.mapper.store import (
+    BackgroundCommitter,
+    MapStore,
+    StoreError,
+    read_map_meta,
+    snapshot_dirty,
+)
 from crossmaps.shared import wire
 from crossmaps.shared.geometry import cell_centre
 from crossmaps.shared.health import HealthResponder, with_prefix
 
 logger = logging.getLogger(__name__)
 
+UPDATE_CACHE_SAMPLES = 1024
+"""Map-update events the publisher keeps for subscribers that missed some (a reconnection)."""
+HEARTBEAT_S = 0.5
+"""Period of the advanced publishers' heartbeats, by which a subscriber detects a lost tail."""
 LIVE_CLOCK_S = 3600.0
 """A frame stamped within this of our wall clock comes from a live sensor clock: its update
 reports a latency. Replays (sensor time from a recording or a simulator) report none."""
@@ -42,6 +53,30 @@ class _Correction:
     message: wire.MapCorrection
 
 
+def declare_update_publisher(session: zenoh.Session, keys: wire.Keys) -> zext.AdvancedPublisher:
+    """Map-update events with a cache and heartbeat miss detection: a subscriber that lost some
+    across a reconnection recovers them from the cache, or its miss listener counts them."""
+    return zext.declare_advanced_publisher(
+        session, keys.map_update(), encoding=zenoh.Encoding(wire.encoding_of(wire.MapUpdate)),
+        cache=zext.CacheConfig(UPDATE_CACHE_SAMPLES),
+        sample_miss_detection=zext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
+        publisher_detection=True)
+
+
+def declare_correction_subscriber(
+        session: zenoh.Session, keys: wire.Keys, on_sample: Callable[[zenoh.Sample], None],
+        on_miss: Callable[[zext.Miss], None]) -> tuple[zext.AdvancedSubscriber,
+                                                       zext.SampleMissListener]:
+    """Every rover's map <- odom corrections: recovered from the rovers' publisher caches after
+    a reconnection (and the latest of a rover that was publishing before we came), and what
+    cannot be recovered reported to `on_miss`. Pairs with the bridge's correction publisher."""
+    subscriber = zext.declare_advanced_subscriber(
+        session, keys.correction(wire.ANY), on_sample,
+        history=zext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+        recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+    return subscriber, subscriber.sample_miss_listener(on_miss)
+
+
 class MapperNode:
     """Subscribes to frames, tiles and corrections; fuses; publishes updates; answers queries."""
 
@@ -50,11 +85,14 @@ class MapperNode:
         self.config = config
         self.keys = wire.Keys(config.key_prefix)
         self.drops = wire.DropCounter()
+        self.missed = wire.DropCounter()
+        """Events lost beyond recovery, by kind, as the advanced subscribers' miss listeners
+        report them."""
         self.join: JoinBuffer[wire.Frame, wire.TileEmbeddings] = JoinBuffer(
             config.join_max_entries, config.join_timeout_s)
         self.fleet: FleetMap | None = None
         self.model_id: str | None = None
-        self.store: MapStore | None = None
+        self.writer: BackgroundCommitter | None = None
         self.lock = threading.RLock()
         self._work: queue.Queue = queue.Queue(maxsize=config.queue_max_frames)
         self._stop = threading.Event()
@@ -64,6 +102,8 @@ class MapperNode:
         self._last_commit = time.monotonic()
         self.frames_fused = 0
         self.corrections_applied = 0
+        self.restored_stamps: dict[str, float] = {}
+        """Per rover, the sensor stamp of the last frame restored from the map file."""
         self._early_poses: dict[str, tuple[float, ...]] = {}
         """Corrections that arrived before the map existed."""
         if config.store_path:
@@ -82,23 +122,27 @@ class MapperNode:
         for rover_id, pose in {**self.config.map_T_odom, **self._early_poses}.items():
             fleet.set_map_T_odom(rover_id, np.asarray(pose, float).reshape(4, 4))
         if self.config.store_path:
-            self.store = MapStore(self.config.store_path, self.config.mapping, dim, model_id)
-            chunks = self.store.load_into(fleet)
+            store = MapStore(self.config.store_path, self.config.mapping, dim, model_id)
+            chunks = store.load_into(fleet)
+            self.writer = BackgroundCommitter(store)
+            self.restored_stamps = {r.rover_id: r.last_stamp_s for r in fleet.rovers.values()
+                                    if math.isfinite(r.last_stamp_s)}
             logger.info("restored %d chunks (%s) from %s", chunks, fleet.cell_counts(),
                         self.config.store_path)
         self.fleet, self.model_id = fleet, model_id
 
     def start(self) -> MapperNode:
         keys, s = self.keys, self.session
+        corrections, corrections_missed = declare_correction_subscriber(
+            s, keys, self._on_correction, lambda miss: self.missed.add("correction", miss.nb))
         self._declared += [
             s.declare_subscriber(keys.frame(wire.ANY), self._on_frame),
             s.declare_subscriber(keys.tiles(wire.ANY), self._on_tiles),
-            s.declare_subscriber(keys.correction(wire.ANY), self._on_correction),
+            corrections_missed, corrections,
             s.declare_queryable(keys.map_stats(), self._on_stats_query),
             s.declare_queryable(keys.map_score(), self._on_score_query),
         ]
-        self._updates = s.declare_publisher(
-            keys.map_update(), encoding=zenoh.Encoding(wire.encoding_of(wire.MapUpdate)))
+        self._updates = declare_update_publisher(s, keys)
         self._token = s.liveliness().declare_token(keys.mapper_alive())
         self._health = HealthResponder(s, keys, "mapper", "mapper", self.counters)
         self._thread.start()
@@ -109,11 +153,18 @@ class MapperNode:
         """Work done and drops by reason (join orphans, late and duplicate parts included)."""
         with self.lock:
             cells = self.fleet.cell_counts() if self.fleet is not None else {"stm": 0, "ltm": 0}
+        writer = {} if self.writer is None else {
+            "commits": self.writer.commits, "commit_errors": self.writer.errors,
+            "commit_ms_total": int(self.writer.commit_ms_total)}
+        restored = {f"restored_stamp_ms.{rover}": int(stamp * 1e3)
+                    for rover, stamp in self.restored_stamps.items()}
         return {"frames_fused": self.frames_fused, "corrections": self.corrections_applied,
+                **writer, **restored,
                 "queue": self._work.qsize(), "join_pending": self.join.pending(),
                 "cells_stm": cells["stm"], "cells_ltm": cells["ltm"],
                 **with_prefix("join", self.join.snapshot()),
-                **with_prefix("drop", self.drops.snapshot())}
+                **with_prefix("drop", self.drops.snapshot()),
+                **with_prefix("missed", self.missed.snapshot())}
 
     def close(self) -> None:
         self._stop.set()
@@ -127,10 +178,11 @@ class MapperNode:
             self._token.undeclare()
         self._pool.shutdown(wait=True)
         with self.lock:
-            self._commit(force=True)
-            if self.store is not None:
-                self.store.close()
-                self.store = None
+            if self.writer is not None:
+                self.writer.flush()
+                self._commit()
+                self.writer.close()
+                self.writer = None
 
     def __enter__(self) -> MapperNode:
         return self.start()
@@ -246,12 +298,11 @@ class MapperNode:
             self.corrections_applied += 1
         logger.info("map<-odom of %s corrected", correction.rover_id)
 
-    def _commit(self, force: bool = False) -> None:
-        if self.store is None or self.fleet is None:
+    def _commit(self) -> None:
+        """Snapshot what changed and hand it to the writer (if it is idle; else next time)."""
+        if self.writer is None or self.fleet is None or not self.writer.idle():
             return
-        chunks, rovers = snapshot_dirty(self.fleet)
-        if chunks or force or rovers:
-            self.store.commit(chunks, rovers)
+        self.writer.submit(*snapshot_dirty(self.fleet))
         self._last_commit = time.monotonic()
 
     # -- queries --------------------------------------------------------------------------

@@ -45,7 +45,7 @@ class CellScores:
     heat: NDArray[np.float64]
     """H = cosine * coherence."""
     rank: NDArray[np.float64]
-    """max(0, cosine) * coherence * confidence: how targets are ordered."""
+    """max(0, cosine - background) * coherence * confidence: how targets are ordered."""
     resolution_m: float
 
     def __len__(self) -> int:
@@ -144,9 +144,15 @@ def score_layers(placed: list[PlacedLayer], text_embedding: NDArray[np.floating]
     cosine = np.clip(cosine, -1.0, 1.0)
     confidence = rules.cell_confidence(merged["weight"], merged["mask"], fusion)
     heat = cosine * coh
+    quantile = config.query.target_contrast_quantile
+    background = 0.0
+    if quantile is not None and cosine.size:
+        k = min(cosine.size - 1, int(quantile * cosine.size))
+        background = float(np.partition(cosine, k)[k])
     return CellScores(
         cells=merged["cells"], cosine=cosine, coherence=coh, confidence=confidence, heat=heat,
-        rank=np.maximum(cosine, 0.0) * coh * confidence, resolution_m=config.fusion.resolution_m)
+        rank=np.maximum(cosine - background, 0.0) * coh * confidence,
+        resolution_m=config.fusion.resolution_m)
 
 
 def fuse_memories(stm: CellScores, ltm: CellScores) -> CellScores:

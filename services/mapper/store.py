@@ -17,7 +17,10 @@ from __future__ import annotations
 
 import json
 import logging
+import queue
 import sqlite3
+import threading
+import time
 from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
@@ -231,3 +234,54 @@ def _array(blob: bytes, dtype: np.dtype | str, count: int, name: str) -> NDArray
     if not isinstance(blob, bytes) or len(blob) != count * dt.itemsize:
         raise StoreError(f"array {name}: {len(blob)} bytes, expected {count * dt.itemsize}")
     return np.frombuffer(blob, dt).astype(dt.newbyteorder("="))
+
+
+class BackgroundCommitter:
+    """Commits snapshots on a thread of its own, so fusion never waits for fsync.
+
+    The fusion thread takes a snapshot (a copy of the dirty chunks: well under a millisecond)
+    only while the writer is idle; while a commit is in flight the chunks simply stay dirty and
+    go with the next snapshot, so nothing is dropped and at most one commit interval plus one
+    commit is ever at risk.
+    """
+
+    def __init__(self, store: MapStore) -> None:
+        self.store = store
+        self.commits = 0
+        self.commit_ms_total = 0.0
+        self.errors = 0
+        self._idle = threading.Event()
+        self._idle.set()
+        self._work: queue.Queue[tuple[list[ChunkRecord], list[RoverRecord]] | None] = \
+            queue.Queue(maxsize=1)
+        self._thread = threading.Thread(target=self._run, name="map-writer", daemon=True)
+        self._thread.start()
+
+    def idle(self) -> bool:
+        return self._idle.is_set()
+
+    def submit(self, chunks: list[ChunkRecord], rovers: list[RoverRecord]) -> None:
+        """Hand a snapshot over; call only when `idle()`."""
+        self._idle.clear()
+        self._work.put((chunks, rovers))
+
+    def flush(self, timeout_s: float = 30.0) -> bool:
+        return self._idle.wait(timeout_s)
+
+    def close(self) -> None:
+        self.flush()
+        self._work.put(None)
+        self._thread.join(timeout=30)
+        self.store.close()
+
+    def _run(self) -> None:
+        while (item := self._work.get()) is not None:
+            start = time.perf_counter()
+            try:
+                self.store.commit(*item)
+                self.commits += 1
+            except sqlite3.Error:
+                logger.exception("map commit failed")
+                self.errors += 1
+            self.commit_ms_total += (time.perf_counter() - start) * 1e3
+            self._idle.set()
