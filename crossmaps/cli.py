@@ -237,6 +237,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return evaluation_main(args.extra)
 
 
+def _cmd_map_export(args: argparse.Namespace) -> int:
+    from crossmaps.export import run_export
+
+    return run_export(args, dict(_parse_option(o) for o in args.embedder_option or []))
+
+
 def _cmd_up(args: argparse.Namespace) -> int:
     from crossmaps.stack import up
 
@@ -289,6 +295,15 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
         "eval", add_help=False, help="measure the mapping on simulated scenarios against "
         "baselines (`crossmaps eval --help` for its options)")
     evaluation.set_defaults(func=_cmd_eval)
+
+    from crossmaps.export import add_export_arguments
+
+    map_parser = sub.add_parser("map", help="work with a map file offline")
+    map_commands = map_parser.add_subparsers(dest="map_command", required=True)
+    export = map_commands.add_parser("export", help="heatmap and confidence grids of a query "
+                                     "(npz, png, or a nav2 map_server YAML + image)")
+    add_export_arguments(export)
+    export.set_defaults(func=_cmd_map_export)
 
     from crossmaps.stack import add_up_arguments
 

@@ -121,11 +121,20 @@ def read_map_meta(path: Path) -> dict[str, str] | None:
 class MapStore:
     """The one writer of a map file."""
 
-    def __init__(self, path: str | Path, config: MappingConfig, dim: int, model_id: str) -> None:
+    def __init__(self, path: str | Path, config: MappingConfig, dim: int, model_id: str,
+                 read_only: bool = False) -> None:
         self.path = Path(path)
         existed = self.path.exists() and self.path.stat().st_size > 0
         if existed:
             check_map_file(self.path)
+        if read_only:
+            if not existed:
+                raise StoreError(f"{self.path}: no map file")
+            # A reader beside a running mapper: WAL lets it read a consistent snapshot.
+            self._db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True,
+                                       isolation_level=None, check_same_thread=False)
+            self._check_model(model_id, dim)
+            return
         self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
@@ -134,6 +143,9 @@ class MapStore:
             self._db.executescript(_SCHEMA)
             self._put_meta({"model_id": model_id, "dim": str(dim),
                             "config": json.dumps(config.to_dict(), sort_keys=True)})
+        self._check_model(model_id, dim)
+
+    def _check_model(self, model_id: str, dim: int) -> None:
         meta = self.meta()
         if meta.get("model_id") != model_id or int(meta.get("dim", -1)) != dim:
             self._db.close()
