@@ -54,6 +54,19 @@ def _bench_query(args: argparse.Namespace) -> dict:
     return bench_query(cells=args.cells, dim=args.dim, queries=args.queries, threads=args.threads)
 
 
+def _bench_pipeline(args: argparse.Namespace) -> dict:
+    from crossmaps.pipeline_bench import bench_pipeline
+
+    return bench_pipeline(rovers=args.rovers, fps=args.fps, seconds=args.seconds,
+                          shared_memory=not args.no_shm)
+
+
+def _bench_ros2_ingest(args: argparse.Namespace) -> dict:
+    from crossmaps.services.bridge.ros2_bench import bench_ros2_ingest
+
+    return bench_ros2_ingest(frames=args.frames, width=args.width, height=args.height)
+
+
 def _bench_persistence(args: argparse.Namespace) -> dict:
     from crossmaps.services.mapper.bench import bench_persistence
 
@@ -115,6 +128,19 @@ def _register_benches() -> None:
     def oracle_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--frames", type=int, default=200)
 
+    def pipeline_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--rovers", type=int, default=4)
+        p.add_argument("--fps", type=float, default=10.0)
+        p.add_argument("--seconds", type=float, default=30.0)
+        p.add_argument("--no-shm", action="store_true", help="Zenoh shared memory off")
+
+    def ros2_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--frames", type=int, default=150)
+        p.add_argument("--width", type=int, default=640)
+        p.add_argument("--height", type=int, default=480)
+
+    BENCHES["pipeline"] = (pipeline_args, _bench_pipeline)
+    BENCHES["ros2-ingest"] = (ros2_args, _bench_ros2_ingest)
     BENCHES["fusion"] = (fusion_args, _bench_fusion)
     BENCHES["query"] = (query_args, _bench_query)
     BENCHES["persistence"] = (persistence_args, _bench_persistence)
@@ -223,11 +249,30 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
     from crossmaps.services.bridge.sources import open_source
     from crossmaps.shared.transport import flags_from_args, open_session
 
+    options = dict(args.source_option or [])
+    if args.list:
+        return _list_ros2_topics(args.source, options, args.list_timeout_s)
     stop = _stop_on_signals()
-    config = BridgeConfig(rover_id=args.rover_id, speed=args.speed)
-    with open_source(args.source, **dict(args.source_option or [])) as source, \
+    config = BridgeConfig(rover_id=args.rover_id, speed=args.speed, max_frames=args.max_frames)
+    with open_source(args.source, **options) as source, \
             open_session(flags_from_args(args)) as session:
+        # A live source may block waiting for data: closing it from here ends its iteration.
+        threading.Thread(target=lambda: (stop.wait(), source.close()), daemon=True).start()
         Bridge(session, config).run(source, stop)
+    return 0
+
+
+def _list_ros2_topics(source: str, options: dict, timeout_s: float) -> int:
+    from crossmaps.services.bridge.sources.ros2 import list_topics
+
+    scheme, _, target = source.partition(":")
+    if scheme != "ros2":
+        raise SystemExit("--list lists the ROS 2 topics of a ros2 source")
+    connect = options.get("connect") or (target if target not in ("", "-") else
+                                         "tcp/127.0.0.1:7447")
+    for topic, kind in list_topics(connect, int(options.get("domain_id", 0)),
+                                   options.get("flavour", "rmw_zenoh"), timeout_s):
+        print(f"{topic} [{kind}]")
     return 0
 
 
@@ -282,13 +327,18 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
 
     bridge = sub.add_parser("bridge", help="the rover-side bridge (no torch)")
     add_zenoh_arguments(bridge)
-    bridge.add_argument("--source", required=True, help="sim:SCENARIO, tum:DIR or rosbag:PATH")
+    bridge.add_argument("--source", required=True,
+                        help="sim:SCENARIO, tum:DIR, rosbag:PATH or ros2[:ENDPOINT]")
     bridge.add_argument("--source-option", action="append", type=_parse_option,
                         metavar="KEY=VALUE", help="source option, e.g. rover_index=1, fx=525")
     bridge.add_argument("--rover-id", default="rover0")
     bridge.add_argument("--speed", type=_speed, default=1.0,
                         help="replay speed over sensor time, or 'max' (as fast as the "
                              "pipeline takes it)")
+    bridge.add_argument("--max-frames", type=int, default=None, help="stop after N frames")
+    bridge.add_argument("--list", action="store_true",
+                        help="with --source ros2: print the rover's ROS 2 topics and types")
+    bridge.add_argument("--list-timeout-s", type=float, default=2.0)
     bridge.set_defaults(func=_cmd_bridge)
 
     evaluation = sub.add_parser(

@@ -16,12 +16,44 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
+import zenoh.ext as zext
 
 from crossmaps.services.bridge.sources import FrameSource
 from crossmaps.shared import wire
 from crossmaps.shared.health import HealthResponder
 
 logger = logging.getLogger(__name__)
+
+CORRECTION_CACHE_SAMPLES = 64
+"""Corrections a rover keeps for a mapper that missed some (sent while the router was down)."""
+HEARTBEAT_S = 0.5
+"""Heartbeat of the correction publisher: how a mapper notices a correction it never got."""
+
+
+def declare_correction_publisher(session: zenoh.Session, keys: wire.Keys,
+                                 rover_id: str) -> zext.AdvancedPublisher:
+    """A rover's map <- odom corrections, cached with heartbeat miss detection so that one put
+    while the router is down still reaches the mapper when the link is back (the mapper's
+    advanced subscriber recovers it). Pairs with the mapper's correction subscriber."""
+    return zext.declare_advanced_publisher(
+        session, keys.correction(rover_id),
+        encoding=zenoh.Encoding(wire.encoding_of(wire.MapCorrection)),
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        cache=zext.CacheConfig(CORRECTION_CACHE_SAMPLES),
+        sample_miss_detection=zext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
+        publisher_detection=True)
+
+
+def declare_update_subscriber(
+        session: zenoh.Session, keys: wire.Keys, on_sample: Callable[[zenoh.Sample], None],
+        on_miss: Callable[[zext.Miss], None]) -> tuple[zext.AdvancedSubscriber,
+                                                       zext.SampleMissListener]:
+    """The mapper's update events, recovered from its cache after a reconnection; `on_miss`
+    hears of those that could not be. No history: old events are not acknowledgements."""
+    subscriber = zext.declare_advanced_subscriber(
+        session, keys.map_update(), on_sample, recovery=zext.RecoveryConfig(heartbeat=True))
+    return subscriber, subscriber.sample_miss_listener(on_miss)
 
 
 @dataclass(frozen=True)
@@ -37,6 +69,8 @@ class BridgeConfig:
     in_flight_timeout_s: float = 10.0
     """At --speed max: how long to wait for an acknowledgement before sending anyway."""
     progress_interval_s: float = 5.0
+    max_frames: int | None = None
+    """Stop after this many frames (None: the whole source)."""
 
     def __post_init__(self) -> None:
         wire.validate_rover_id(self.rover_id)
@@ -50,6 +84,8 @@ class BridgeStats:
     corrections_sent: int = 0
     frames_acknowledged: int = 0
     in_flight_timeouts: int = 0
+    updates_missed: int = 0
+    """Map-update events lost beyond recovery (the update subscriber's miss listener)."""
     put_ms_max: float = 0.0
 
 
@@ -76,6 +112,10 @@ class Bridge:
             self._last_acked_seq = max(self._last_acked_seq, update.seq)
             self._acked.notify_all()
 
+    def _on_update_miss(self, miss: zext.Miss) -> None:
+        with self._acked:
+            self.stats.updates_missed += miss.nb
+
     def run(self, source: FrameSource, stop: threading.Event | None = None,
             on_frame: Callable[[int], None] | None = None) -> BridgeStats:
         """Publish every frame of `source`; returns the counts."""
@@ -85,12 +125,9 @@ class Bridge:
         frames = self.session.declare_publisher(
             keys.frame(cfg.rover_id), encoding=zenoh.Encoding(wire.encoding_of(wire.Frame)),
             congestion_control=zenoh.CongestionControl.DROP)
-        corrections = self.session.declare_publisher(
-            keys.correction(cfg.rover_id),
-            encoding=zenoh.Encoding(wire.encoding_of(wire.MapCorrection)),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE)
-        updates = (self.session.declare_subscriber(keys.map_update(), self._on_update)
+        corrections = declare_correction_publisher(self.session, keys, cfg.rover_id)
+        updates = (declare_update_subscriber(self.session, keys, self._on_update,
+                                             self._on_update_miss)
                    if math.isinf(cfg.speed) else None)
         health = HealthResponder(self.session, keys, "bridge", cfg.rover_id,
                                  lambda: {**vars(self.stats), "put_ms_max": int(
@@ -100,7 +137,8 @@ class Bridge:
         last_progress = start_wall
         try:
             for frame in source:
-                if stop.is_set():
+                if stop.is_set() or (cfg.max_frames is not None
+                                     and self.stats.frames_sent >= cfg.max_frames):
                     break
                 if first_stamp is None:
                     first_stamp = frame.stamp_s
@@ -128,7 +166,8 @@ class Bridge:
                     last_progress = now
         finally:
             if updates is not None:
-                updates.undeclare()
+                for entity in reversed(updates):
+                    entity.undeclare()
             health.close()
             frames.undeclare()
             corrections.undeclare()

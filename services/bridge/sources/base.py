@@ -129,6 +129,7 @@ _BUILTIN_MODULES = {
     "tum": "crossmaps.services.bridge.sources.tum",
     "rosbag": "crossmaps.services.bridge.sources.rosbag",
     "sim": "crossmaps.services.bridge.sources.sim",
+    "ros2": "crossmaps.services.bridge.sources.ros2",
 }
 
 
@@ -151,7 +152,9 @@ def available_schemes() -> tuple[str, ...]:
 def open_source(uri: str, **options: Any) -> FrameSource:
     """Open `scheme:TARGET` (e.g. "tum:DIR", "rosbag:PATH", "sim:small-clean") with options."""
     scheme, sep, target = uri.partition(":")
-    if not sep or not target:
+    if scheme == "ros2" and not target:
+        target = "-"  # a live source: the endpoint comes from its `connect` option
+    elif not sep or not target:
         raise SourceError(f"source must be SCHEME:TARGET, got {uri!r} "
                           f"(schemes: {', '.join(available_schemes())})")
     if scheme not in _REGISTRY and scheme in _BUILTIN_MODULES:

@@ -186,10 +186,25 @@ def image_to_depth_m(msg: Any) -> tuple[NDArray[np.float32], float | None]:
     raise SourceError(f"depth encoding {msg.encoding!r} not supported (16UC1 or 32FC1)")
 
 
-class TfTree:
-    """Static and stamped transforms parent <- child; looks up chains at a stamp."""
+def camera_info_intrinsics(msg: Any) -> Intrinsics:
+    """Intrinsics of a sensor_msgs/CameraInfo (K -> fx fy cx cy, D -> distortion); raises
+    GeometryError (unusable values) or IndexError (K too short)."""
+    k = [float(v) for v in msg.k]
+    return Intrinsics(fx=k[0], fy=k[4], cx=k[2], cy=k[5], width=int(msg.width),
+                      height=int(msg.height), distortion=tuple(float(v) for v in msg.d))
 
-    def __init__(self) -> None:
+
+class TfTree:
+    """Static and stamped transforms parent <- child; looks up chains at a stamp.
+
+    `max_samples_per_link` bounds the stamped samples kept per link (the oldest received go
+    first), for live streams that never end; None keeps every sample (a bag is read once).
+    """
+
+    def __init__(self, max_samples_per_link: int | None = None) -> None:
+        if max_samples_per_link is not None and max_samples_per_link < 2:
+            raise SourceError("max_samples_per_link must be >= 2 (interpolation needs two)")
+        self.max_samples_per_link = max_samples_per_link
         self._static: dict[str, tuple[str, NDArray[np.float64]]] = {}
         self._samples: dict[str, tuple[str, list[float], list[NDArray[np.float64]]]] = {}
         self._tracks: dict[str, tuple[str, PoseTrack]] = {}
@@ -213,6 +228,8 @@ class TfTree:
         entry = self._samples.setdefault(child, (parent, [], []))
         entry[1].append(stamp_s)
         entry[2].append(parent_T_child)
+        if self.max_samples_per_link is not None and len(entry[1]) > self.max_samples_per_link:
+            del entry[1][0], entry[2][0]
         self._tracks.pop(child, None)
 
     def has_stamped(self) -> bool:
@@ -451,11 +468,8 @@ class RosbagSource(FrameSource):
             logger.warning("bad pose %s -> %s at %.3f: %s", parent, child, stamp_s, exc)
 
     def _add_camera_info(self, msg: Any) -> None:
-        k = [float(v) for v in msg.k]
         try:
-            intrinsics = Intrinsics(fx=k[0], fy=k[4], cx=k[2], cy=k[5], width=int(msg.width),
-                                    height=int(msg.height),
-                                    distortion=tuple(float(v) for v in msg.d))
+            intrinsics = camera_info_intrinsics(msg)
         except (GeometryError, IndexError) as exc:
             logger.warning("unusable CameraInfo at %.3f: %s", stamp_of(msg.header), exc)
             return

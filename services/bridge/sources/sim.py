@@ -38,6 +38,9 @@ class SimSourceConfig:
     """Wire depth scale (millimetres: 65.5 m range)."""
     initial_correction: bool = True
     """Attach the configured initial map <- odom to the first frame."""
+    preload: bool = False
+    """Render every frame before the first is yielded, so that rendering does not compete
+    with the pipeline for CPU while it streams (benchmarks)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.depth_units_per_m) and self.depth_units_per_m > 0):
@@ -63,10 +66,11 @@ class SimSource(FrameSource):
             raise SourceError(f"sim source {target!r}: {exc}") from exc
         self._frames = 0
         self._corrections = 0
+        self._preloaded = list(self.world) if config.preload else None
 
     def __iter__(self) -> Iterator[SourceFrame]:
         self._frames = self._corrections = 0
-        for frame in self.world:
+        for frame in self._preloaded if self._preloaded is not None else self.world:
             correction = frame.correction
             if correction is None and frame.seq == 0 and self.config.initial_correction:
                 correction = self.world.initial_map_T_odom

@@ -1,0 +1,5 @@
+"""ROS 2 over Zenoh without a ROS install: the wire formats of rmw_zenoh (Humble to Rolling) and
+zenoh-bridge-ros2dds (`keys`), and an emulated rover that publishes as they do (`emulator`).
+
+The live bridge source built on these is `crossmaps.services.bridge.sources.ros2` (`ros2:`).
+"""
