@@ -346,13 +346,17 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
         "baselines (`crossmaps eval --help` for its options)")
     evaluation.set_defaults(func=_cmd_eval)
 
-    from crossmaps.export import add_export_arguments
-
     map_parser = sub.add_parser("map", help="work with a map file offline")
     map_commands = map_parser.add_subparsers(dest="map_command", required=True)
     export = map_commands.add_parser("export", help="heatmap and confidence grids of a query "
                                      "(npz, png, or a nav2 map_server YAML + image)")
-    add_export_arguments(export)
+    export.add_argument("--store", required=True, help="the mapper's SQLite map file")
+    export.add_argument("--memory", choices=("stm", "ltm", "fused"), default="ltm")
+    export.add_argument("--text", required=True, help="what to look for")
+    export.add_argument("--format", choices=("npz", "png", "nav2"), default="npz")
+    export.add_argument("--out", required=True, help="output path (its suffix is set)")
+    export.add_argument("--embedder-option", action="append", default=None,
+                        metavar="KEY=VALUE")
     export.set_defaults(func=_cmd_map_export)
 
     from crossmaps.stack import add_up_arguments

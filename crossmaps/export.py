@@ -132,15 +132,6 @@ def write_nav2(heat: NDArray[np.float32], origin_m: tuple[float, float], resolut
     return [yaml, png]
 
 
-def add_export_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--store", required=True, help="the mapper's SQLite map file")
-    parser.add_argument("--memory", choices=("stm", "ltm", "fused"), default="ltm")
-    parser.add_argument("--text", required=True, help="what to look for")
-    parser.add_argument("--format", choices=("npz", "png", "nav2"), default="npz")
-    parser.add_argument("--out", required=True, help="output path (its suffix is set)")
-    parser.add_argument("--embedder-option", action="append", default=None, metavar="KEY=VALUE")
-
-
 def run_export(args: argparse.Namespace, options: dict) -> int:
     paths = export(Path(args.store), args.text, args.memory, args.format, Path(args.out), options)
     for path in paths:
