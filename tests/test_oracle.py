@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
+
 from crossmaps.services.encoder import oracle
 from crossmaps.services.encoder.embedder import EmbedderError, FrameForEncoding
 from crossmaps.services.encoder.oracle import (
@@ -13,7 +15,6 @@ from crossmaps.services.encoder.oracle import (
 )
 from crossmaps.shared.config import TileScale, TilingConfig
 from crossmaps.shared.tiles import TileLayout
-from numpy.typing import NDArray
 
 CLASSES = ("chair", "floor", "plant", "table", "wall", "lamp")
 

@@ -73,7 +73,7 @@ def test_truncated_file_is_refused_and_untouched(tmp_path):
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
     before = _digest(path)
-    with pytest.raises(StoreError, match="damaged|truncated"):
+    with pytest.raises(StoreError, match=r"damaged|truncated"):
         MapStore(path, fleet.config, DIM, "m")
     assert _digest(path) == before
 
