@@ -276,6 +276,12 @@ def _list_ros2_topics(source: str, options: dict, timeout_s: float) -> int:
     return 0
 
 
+def _cmd_query(args: argparse.Namespace) -> int:
+    from crossmaps.services.query.node import run_from_args
+
+    return run_from_args(args)
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from crossmaps.evaluation import main as evaluation_main
 
@@ -340,6 +346,14 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
                         help="with --source ros2: print the rover's ROS 2 topics and types")
     bridge.add_argument("--list-timeout-s", type=float, default=2.0)
     bridge.set_defaults(func=_cmd_bridge)
+
+    from crossmaps.services.query.node import add_query_arguments
+
+    query = sub.add_parser("query", help="the query service: heatmaps and targets over HTTP "
+                           "(FastAPI) and Zenoh")
+    add_zenoh_arguments(query)
+    add_query_arguments(query)
+    query.set_defaults(func=_cmd_query)
 
     evaluation = sub.add_parser(
         "eval", add_help=False, help="measure the mapping on simulated scenarios against "

@@ -664,13 +664,18 @@ def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+EVALUATION_SCENARIOS = ("small-clean", "office-noisy", "dynamic", "loop-closure")
+"""The scenarios of the README's table (fleet-bench is a load, not an evaluation)."""
+
+
 def eval_table(scenarios: list[str] | None = None, config: MappingConfig | None = None,
                progress: bool = False) -> str:
-    """Run crossmaps, mean and latest on each scenario (all shipped ones by default) and return
-    the Markdown table of their headline figures. Each scenario is rendered and encoded once."""
+    """Run crossmaps, mean and latest on each scenario (the evaluation scenarios by default) and
+    return the Markdown table of their headline figures. Each scenario is rendered and encoded
+    once."""
     config = config or MappingConfig()
     rows = []
-    for name in scenarios or list(shipped_scenarios()):
+    for name in scenarios or list(EVALUATION_SCENARIOS):
         stream = encode_stream(name, tiling=config.tiling)
         for fusion in FUSIONS:
             result = run_eval(name, fusion, config, progress=progress, stream=stream)

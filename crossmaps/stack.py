@@ -125,9 +125,9 @@ def up(args: argparse.Namespace) -> int:
         if not stop.is_set():
             time.sleep(1.0)  # let the last frames through the encoder and the mapper
             _report(endpoint, scenario)
-            if args.http:
-                logger.info("query service on http://%s (Ctrl-C to stop)", args.http)
             if not args.exit_when_done:
+                if args.http:
+                    logger.info("query service on http://%s (Ctrl-C to stop)", args.http)
                 stop.wait()
         return 0
     finally:

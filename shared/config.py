@@ -87,8 +87,9 @@ class FusionConfig:
     """Point confidence exp(-z / distance_decay_m), z the optical-axis depth."""
     confidence_floor: float = 0.02
     """Lower bound of the distance term, so far points still count a little."""
-    stm_half_life_s: float = 120.0
-    """Half-life of STM evidence in sensor time: lambda = 2 ** (-dt / stm_half_life_s)."""
+    stm_half_life_s: float = 30.0
+    """Half-life of STM evidence in sensor time: lambda = 2 ** (-dt / stm_half_life_s).
+    30 s (authors: 120 s) settled by `crossmaps eval`: LTM top-1 on dynamic 0.5 -> 1.0."""
     decay_embedding: bool = True
     """Decay S together with W, so the cell embedding can follow a changed scene."""
     gate_cos_min: float = 0.15
@@ -97,8 +98,10 @@ class FusionConfig:
     """Smallest gate multiplier: g = floor + (1 - floor) * t^2, t = (cos+1)/(cos_min+1)."""
     gate_negative_factor: float = 0.5
     """Extra factor on the gate when the observation points away from the cell (cos < 0)."""
-    stm_weight_cap: float = 50.0
-    """W above this rescales S, W and the coherence weight together (coherence unchanged)."""
+    stm_weight_cap: float = 10.0
+    """W above this rescales S, W and the coherence weight together (coherence unchanged).
+    10 (authors: 50) keeps the STM plastic: after a move, frames until the STM finds the
+    object at its new place fell from 79 to 23 (dynamic), with no loss elsewhere."""
     stm_min_weight: float = 1e-3
     """Cells whose decayed W falls below this are pruned."""
     viewpoint_bins: int = 8

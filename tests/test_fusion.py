@@ -35,7 +35,7 @@ def _cell(layer, ix, iy):
 
 
 def test_fusion_hand_computed_two_frames():
-    fusion = FusionConfig(resolution_m=0.1, embedding_dtype="float32")
+    fusion = FusionConfig(resolution_m=0.1, embedding_dtype="float32", stm_half_life_s=120.0)
     layer = CellLayer(2, 0.1, 8, "float32")
     # t = 0: two points in cell (0, 0) with e = (1, 0), c = 0.5 and 0.3; camera bearing 0 deg.
     fuse_frame(layer, _frame(0.0, [[0, 0], [0, 0]], [0, 0], [0.5, 0.3], [[1, 0]], [1.0, 0.05]),
@@ -64,7 +64,7 @@ def test_fusion_hand_computed_two_frames():
 
 
 def test_s_does_not_decay_when_disabled():
-    fusion = FusionConfig(decay_embedding=False, embedding_dtype="float32")
+    fusion = FusionConfig(decay_embedding=False, embedding_dtype="float32", stm_half_life_s=120.0)
     layer = CellLayer(2, fusion.resolution_m, 8, "float32")
     fuse_frame(layer, _frame(0.0, [[0, 0]], [0], [1.0], [[1, 0]], [1, 0]), fusion)
     fuse_frame(layer, _frame(120.0, [[0, 0]], [0], [1.0], [[1, 0]], [1, 0]), fusion)
@@ -200,7 +200,7 @@ def test_query_confidence_falls_with_time_since_seen():
     fleet.integrate("r", 0.0, depth, intrinsics, pose, embeddings, layout)
     q = embeddings[0]
     early = fleet.scores(q, "stm", now_s=1.0).confidence
-    late = fleet.scores(q, "stm", now_s=500.0).confidence
+    late = fleet.scores(q, "stm", now_s=60.0).confidence
     assert np.all(late <= early) and np.any(late < early)
 
 
