@@ -1,0 +1,445 @@
+"""The query service's Zenoh side: text in, places out, with no model and no map of its own.
+
+A question in words is answered in two Zenoh queries: the text goes to an encoder (its
+`encoder/text` queryable) for an embedding, which is cached here (LRU by text, one encoder call
+for many identical concurrent questions), and the embedding goes to the mapper (`map/score`),
+which scores it next to the map. The same answer is served over HTTP (`app.py`) and on the Zenoh
+queryable `keys.query()` (`TextQueryRequest` -> `ScoreReply`).
+
+Zenoh's `get` blocks, so every upstream call runs on a worker thread; Zenoh's own callbacks
+(liveliness, the queryable) only record or hand over work. The session opens in the background:
+the HTTP server answers `/healthz` at once and `/readyz` turns 200 when the session is open and
+the mapper and an encoder hold their liveliness tokens.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import numpy as np
+import zenoh
+from numpy.typing import NDArray
+
+from crossmaps.services.query.config import QuerySettings, parse_http_address
+from crossmaps.services.query.metrics import QueryMetrics
+from crossmaps.shared import wire
+from crossmaps.shared.health import HealthResponder, with_prefix
+from crossmaps.shared.transport import ZenohFlags, open_session
+
+logger = logging.getLogger(__name__)
+
+
+class UpstreamError(RuntimeError):
+    """An upstream service failed a request; `status` is the HTTP status it becomes."""
+
+    status = 502
+    kind = "error"
+
+    def __init__(self, service: str, detail: str) -> None:
+        super().__init__(f"{service}: {detail}")
+        self.service = service
+        self.detail = detail
+
+
+class UpstreamUnavailableError(UpstreamError):
+    """Nobody answers: no session yet, or no mapper / encoder queryable on the network."""
+
+    status = 503
+    kind = "unavailable"
+
+
+class UpstreamTimeoutError(UpstreamError):
+    """A service is there but did not answer in time."""
+
+    status = 504
+    kind = "timeout"
+
+
+class TextEmbeddingCache:
+    """An LRU cache of text embeddings with single flight: concurrent misses of the same text
+    wait for one computation instead of each asking the encoder."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._lock = threading.Lock()
+        self._entries: OrderedDict[str, NDArray[np.float32]] = OrderedDict()
+        self._pending: dict[str, Future[NDArray[np.float32]]] = {}
+
+    def get(self, text: str, compute: Callable[[str], NDArray[np.float32]]
+            ) -> tuple[NDArray[np.float32], bool]:
+        """(embedding, whether it came from the cache); `compute`'s errors propagate to every
+        waiter and nothing is cached."""
+        with self._lock:
+            vector = self._entries.get(text)
+            if vector is not None:
+                self._entries.move_to_end(text)
+                return vector, True
+            pending = self._pending.get(text)
+            owner = pending is None
+            if owner:
+                pending = self._pending[text] = Future()
+        if not owner:
+            return pending.result(), True
+        try:
+            vector = compute(text)
+        except BaseException as exc:
+            with self._lock:
+                self._pending.pop(text, None)
+            pending.set_exception(exc)
+            raise
+        vector.setflags(write=False)
+        with self._lock:
+            self._pending.pop(text, None)
+            if self.capacity > 0:
+                self._entries[text] = vector
+                while len(self._entries) > self.capacity:
+                    self._entries.popitem(last=False)
+        pending.set_result(vector)
+        return vector, False
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._entries)
+
+
+class QueryService:
+    """The Zenoh session, the upstream clients and the answer to one question."""
+
+    def __init__(self, settings: QuerySettings, metrics: QueryMetrics | None = None) -> None:
+        self.settings = settings
+        self.metrics = metrics or QueryMetrics()
+        self.keys = wire.Keys(settings.key_prefix)
+        self.cache = TextEmbeddingCache(settings.text_cache_entries)
+        self.drops = wire.DropCounter()
+        self._lock = threading.Lock()
+        self._session: zenoh.Session | None = None
+        self._closing = False
+        self._opened = threading.Event()
+        self._declared: list = []
+        self._health: HealthResponder | None = None
+        self._alive: dict[str, set[str]] = {"mapper": set(), "encoder": set()}
+        self._pool = ThreadPoolExecutor(settings.zenoh_query_threads,
+                                        thread_name_prefix="query-zenoh")
+        self._opener = threading.Thread(target=self._open, name="query-zenoh-open", daemon=True)
+        self._last_update: tuple[float, wire.MapUpdate] | None = None
+        """(monotonic time received, the newest map/update event)."""
+        observe = self.metrics.add_observed
+        observe("crossmaps_query_upstream_alive",
+                "Liveliness tokens seen, by service (mapper, encoder).", ("service",),
+                self._alive_counts)
+        observe("crossmaps_query_text_cache_entries", "Text embeddings held in the cache.", (),
+                lambda: {(): float(len(self.cache))})
+        observe("crossmaps_map_cells", "Cells in the map by memory, at the last map/update "
+                "event.", ("memory",), self._map_cells)
+        observe("crossmaps_map_update_age_seconds", "Seconds since the last map/update event "
+                "(absent before the first).", (), self._map_age)
+        observe("crossmaps_query_dropped_total", "Zenoh payloads refused, by reason.",
+                ("reason",), lambda: {(k,): float(v) for k, v in self.drops.snapshot().items()},
+                kind="counter")
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    def start(self) -> QueryService:
+        """Open the Zenoh session in the background (it waits for a router that is not up)."""
+        self._opener.start()
+        return self
+
+    def wait_open(self, timeout_s: float) -> bool:
+        return self._opened.wait(timeout_s)
+
+    def _open(self) -> None:
+        try:
+            session = open_session(self.settings.zenoh)
+        except Exception:
+            logger.exception("cannot open the Zenoh session")
+            return
+        with self._lock:
+            if self._closing:
+                session.close()
+                return
+            self._session = session
+            liveliness = session.liveliness()
+            self._declared += [
+                liveliness.declare_subscriber(self.keys.mapper_alive(),
+                                              self._presence("mapper"), history=True),
+                liveliness.declare_subscriber(self.keys.encoder_alive(wire.ANY),
+                                              self._presence("encoder"), history=True),
+                session.declare_subscriber(self.keys.map_update(), self._on_map_update),
+            ]
+            self._health = HealthResponder(session, self.keys, "query",
+                                           self.settings.instance_id, self.counters)
+            if self.settings.zenoh_queryable:
+                self._declared.append(session.declare_queryable(self.keys.query(),
+                                                                self._on_query))
+        self._opened.set()
+        logger.info("query service connected to Zenoh (%s)", ", ".join(self.settings.zenoh.connect))
+
+    def close(self) -> None:
+        with self._lock:
+            self._closing = True
+            declared, self._declared = self._declared, []
+            session, self._session = self._session, None
+            health, self._health = self._health, None
+        if health is not None:
+            health.close()
+        for entity in declared:
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                logger.debug("undeclare failed during close", exc_info=True)
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        if session is not None:
+            session.close()
+
+    def counters(self) -> dict[str, int]:
+        """For `crossmaps/health/query/<id>`: answers by status, cache use, drops by reason."""
+        by_status: dict[str, int] = {}
+        for (_, _, status), count in self.metrics.queries.snapshot().items():
+            by_status[status] = by_status.get(status, 0) + int(count)
+        cache = {result: int(count) for (result,), count in self.metrics.cache.snapshot().items()}
+        return {**with_prefix("queries", by_status), **with_prefix("cache", cache),
+                "cache.entries": len(self.cache), **with_prefix("drop", self.drops.snapshot())}
+
+    # -- presence -------------------------------------------------------------------------
+
+    def _presence(self, service: str) -> Callable[[zenoh.Sample], None]:
+        def on_token(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            with self._lock:
+                tokens = self._alive[service]
+                before = len(tokens)
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    tokens.discard(key)
+                else:
+                    tokens.add(key)
+                changed = len(tokens) != before
+            if changed and service == "encoder":
+                # Another encoder may run another model: embeddings cached from the old set
+                # could be scored against a map they do not belong to.
+                self.cache.clear()
+            if changed:
+                logger.info("%s tokens alive: %d", service, len(self._alive[service]))
+        return on_token
+
+    def _alive_counts(self) -> dict[tuple[str, ...], float]:
+        with self._lock:
+            return {(name,): float(len(tokens)) for name, tokens in self._alive.items()}
+
+    def _on_map_update(self, sample: zenoh.Sample) -> None:
+        try:
+            update = wire.decode(sample.payload.to_bytes(), wire.MapUpdate)
+        except wire.WireError as exc:
+            self.drops.record(exc)
+            return
+        self.metrics.map_updates.inc(update.rover_id)
+        if update.latency_ms is not None:
+            self.metrics.fusion_latency.observe(update.latency_ms / 1e3)
+        with self._lock:
+            self._last_update = (time.monotonic(), update)
+
+    def _map_cells(self) -> dict[tuple[str, ...], float]:
+        with self._lock:
+            if self._last_update is None:
+                return {}
+            update = self._last_update[1]
+        return {("stm",): float(update.cells_stm), ("ltm",): float(update.cells_ltm)}
+
+    def _map_age(self) -> dict[tuple[str, ...], float]:
+        with self._lock:
+            if self._last_update is None:
+                return {}
+            return {(): time.monotonic() - self._last_update[0]}
+
+    def readiness(self) -> dict[str, bool]:
+        """Whether the session is open and the mapper and at least one encoder are alive."""
+        with self._lock:
+            return {"zenoh": self._session is not None,
+                    "mapper": bool(self._alive["mapper"]),
+                    "encoder": bool(self._alive["encoder"])}
+
+    # -- upstream -------------------------------------------------------------------------
+
+    def _ask(self, service: str, key: str, request: wire.Message, kind: type[wire.M]) -> wire.M:
+        session = self._session
+        if session is None:
+            raise UpstreamUnavailableError("zenoh", "the Zenoh session is not open yet")
+        timeout_s = self.settings.upstream_timeout_s
+        started = time.monotonic()
+        errors: list[str] = []
+        timed_out = False
+        try:
+            replies = session.get(key, payload=wire.encode(request),
+                                  encoding=zenoh.Encoding(wire.encoding_of(type(request))),
+                                  timeout=timeout_s)
+            for reply in replies:
+                if reply.ok is not None:
+                    try:
+                        return wire.decode(reply.ok.payload.to_bytes(), kind)
+                    except wire.WireError as exc:
+                        errors.append(f"bad reply ({exc})")
+                else:
+                    text = reply.err.payload.to_string()
+                    timed_out |= text == "Timeout"
+                    errors.append(text[:300])
+        except zenoh.ZError as exc:
+            self.metrics.upstream_errors.inc(service, "unavailable")
+            raise UpstreamUnavailableError(service, f"Zenoh query failed: {exc}") from exc
+        if timed_out or (not errors and time.monotonic() - started >= 0.95 * timeout_s):
+            self.metrics.upstream_errors.inc(service, "timeout")
+            raise UpstreamTimeoutError(service, f"no answer within {timeout_s:g} s")
+        if not errors:
+            self.metrics.upstream_errors.inc(service, "unavailable")
+            raise UpstreamUnavailableError(service, "no service answers on " + key)
+        self.metrics.upstream_errors.inc(service, "error")
+        raise UpstreamError(service, "; ".join(errors))
+
+    def _embed_uncached(self, text: str) -> NDArray[np.float32]:
+        reply = self._ask("encoder", self.keys.encoder_text(), wire.TextEmbeddingRequest((text,)),
+                          wire.TextEmbeddingReply)
+        if reply.count != 1:
+            raise UpstreamError("encoder", f"{reply.count} embeddings for one text")
+        return reply.embeddings_array()[0].copy()
+
+    def embed(self, text: str) -> NDArray[np.float32]:
+        """The text's embedding, from the cache or an encoder."""
+        vector, hit = self.cache.get(text, self._embed_uncached)
+        self.metrics.cache.inc("hit" if hit else "miss")
+        return vector
+
+    def query(self, request: wire.TextQueryRequest, interface: str = "http") -> wire.ScoreReply:
+        """Embed the text and score it on the mapper; counted under `interface`."""
+        started = time.perf_counter()
+        try:
+            embedding = self.embed(request.text)
+            score = wire.ScoreRequest.build(embedding, memory=request.memory, top_k=request.top_k,
+                                            region_m=request.region_m,
+                                            include_heatmap=request.include_heatmap)
+            reply = self._ask("mapper", self.keys.map_score(), score, wire.ScoreReply)
+        except UpstreamError as exc:
+            self.metrics.queries.inc(request.memory, interface, str(exc.status))
+            raise
+        except wire.WireError as exc:  # an embedding the score request refuses
+            self.metrics.queries.inc(request.memory, interface, "502")
+            self.metrics.upstream_errors.inc("encoder", "error")
+            raise UpstreamError("encoder", f"unusable embedding: {exc}") from exc
+        self.metrics.queries.inc(request.memory, interface, "200")
+        self.metrics.latency.observe(time.perf_counter() - started, request.memory)
+        return reply
+
+    def stats(self) -> wire.MapStats:
+        return self._ask("mapper", self.keys.map_stats(), wire.MapStatsRequest(), wire.MapStats)
+
+    # -- the Zenoh queryable ----------------------------------------------------------------
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        self._pool.submit(self._answer_query, query)
+
+    def _answer_query(self, query: zenoh.Query) -> None:
+        with query:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                request = wire.decode(payload, wire.TextQueryRequest)
+            except wire.WireError as exc:
+                self.drops.record(exc)
+                self.metrics.queries.inc("invalid", "zenoh", "422")
+                query.reply_err(f"{exc.reason}: {exc}")
+                return
+            try:
+                reply = self.query(request, "zenoh")
+                query.reply(query.key_expr, wire.encode(reply),
+                            encoding=zenoh.Encoding(wire.encoding_of(wire.ScoreReply)))
+            except UpstreamError as exc:
+                query.reply_err(f"{exc.kind}: {exc}")
+            except Exception as exc:  # never leave a query unanswered
+                logger.exception("query failed")
+                query.reply_err(f"internal: {type(exc).__name__}")
+
+
+# ------------------------------------------------------------------------------------------
+# Entry point
+
+
+def serve(flags: ZenohFlags, http_host: str = "127.0.0.1", http_port: int = 8000,
+          token_file: str | None = None, **options: object) -> None:
+    """Run the HTTP API (uvicorn) and the Zenoh queryable until SIGINT or SIGTERM.
+
+    `options` are further `QuerySettings` fields (upstream_timeout_s, text_cache_entries, ...).
+    """
+    import uvicorn
+
+    from crossmaps.services.query.app import create_app
+
+    settings = QuerySettings(zenoh=flags, http_host=http_host, http_port=http_port,
+                             token_file=token_file, **options)  # type: ignore[arg-type]
+    app = create_app(settings)
+    server = uvicorn.Server(uvicorn.Config(
+        app, host=http_host, port=http_port, log_config=None, access_log=False, lifespan="on",
+        timeout_graceful_shutdown=5, server_header=False))
+    if threading.current_thread() is threading.main_thread():
+        # uvicorn replaces these while it runs and re-raises the signal it caught once it has
+        # shut down; these handlers make that re-raise a clean exit instead of a kill.
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: setattr(server, "should_exit", True))
+    logger.info("query service on http://%s:%d (token %s)", http_host, http_port,
+                "required" if token_file else "not required")
+    server.run()
+    logger.info("query service stopped")
+
+
+def add_query_arguments(parser: argparse.ArgumentParser) -> None:
+    """The `crossmaps query` options (the Zenoh flags are added by the caller)."""
+    parser.add_argument("--http", default="127.0.0.1:8000", metavar="HOST:PORT",
+                        help="where the HTTP API listens (default 127.0.0.1:8000, this host "
+                             "only; 0.0.0.0:8000 for every interface)")
+    parser.add_argument("--token-file", default=None, metavar="FILE",
+                        help="file holding a bearer token that every route but /healthz "
+                             "requires (default: no token)")
+    parser.add_argument("--upstream-timeout-s", type=float, default=5.0,
+                        help="how long to wait for the encoder and the mapper (default 5)")
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """`crossmaps query`: serve with the parsed flags."""
+    from crossmaps.shared.transport import flags_from_args
+
+    host, port = parse_http_address(args.http)
+    serve(flags_from_args(args), host, port, args.token_file,
+          upstream_timeout_s=args.upstream_timeout_s)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The arguments of `crossmaps query` as a parser of its own."""
+    from crossmaps.shared.transport import add_zenoh_arguments
+
+    parser = argparse.ArgumentParser(prog="crossmaps query", description="The query service: "
+                                     "questions in words over HTTP and Zenoh.")
+    parser.add_argument("--log-level", default="info")
+    add_zenoh_arguments(parser)
+    add_query_arguments(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m crossmaps.services.query.node`, the same as `crossmaps query`."""
+    from crossmaps.cli import init_logging
+
+    args = build_parser().parse_args(argv)
+    init_logging(args.log_level)
+    return run_from_args(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
