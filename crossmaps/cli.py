@@ -67,6 +67,13 @@ def _bench_ros2_ingest(args: argparse.Namespace) -> dict:
     return bench_ros2_ingest(frames=args.frames, width=args.width, height=args.height)
 
 
+def _bench_faults(args: argparse.Namespace) -> dict:
+    from crossmaps.faults import bench_faults
+
+    return bench_faults(fuzz_payloads=args.fuzz_payloads, power_losses=args.power_losses,
+                        router_restarts=args.router_restarts)
+
+
 def _bench_persistence(args: argparse.Namespace) -> dict:
     from crossmaps.services.mapper.bench import bench_persistence
 
@@ -139,6 +146,12 @@ def _register_benches() -> None:
         p.add_argument("--width", type=int, default=640)
         p.add_argument("--height", type=int, default=480)
 
+    def faults_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--fuzz-payloads", type=int, default=100_000)
+        p.add_argument("--power-losses", type=int, default=30)
+        p.add_argument("--router-restarts", type=int, default=5)
+
+    BENCHES["faults"] = (faults_args, _bench_faults)
     BENCHES["pipeline"] = (pipeline_args, _bench_pipeline)
     BENCHES["ros2-ingest"] = (ros2_args, _bench_ros2_ingest)
     BENCHES["fusion"] = (fusion_args, _bench_fusion)

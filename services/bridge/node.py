@@ -184,7 +184,8 @@ class Bridge:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     self.stats.in_flight_timeouts += 1
-                    # The pipeline lost some frames: forget them rather than stall forever.
-                    self.stats.frames_acknowledged = self.stats.frames_sent - 1
+                    # The pipeline lost a frame (or the link was down): forget what is in
+                    # flight rather than stall on it.
+                    self.stats.frames_acknowledged = self.stats.frames_sent
                     return
                 self._acked.wait(remaining)
