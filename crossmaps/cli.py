@@ -67,6 +67,13 @@ def _bench_ros2_ingest(args: argparse.Namespace) -> dict:
     return bench_ros2_ingest(frames=args.frames, width=args.width, height=args.height)
 
 
+def _bench_query_http(args: argparse.Namespace) -> dict:
+    from crossmaps.services.query.bench import bench_query_http
+
+    return bench_query_http(cells=args.cells, clients=args.clients, seconds=args.seconds,
+                            rovers=args.rovers, memory=args.memory, include_heatmap=args.heatmap)
+
+
 def _bench_faults(args: argparse.Namespace) -> dict:
     from crossmaps.faults import bench_faults
 
@@ -151,6 +158,15 @@ def _register_benches() -> None:
         p.add_argument("--power-losses", type=int, default=30)
         p.add_argument("--router-restarts", type=int, default=5)
 
+    def query_http_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--cells", type=int, default=100_000)
+        p.add_argument("--clients", type=int, default=8)
+        p.add_argument("--seconds", type=float, default=10.0)
+        p.add_argument("--rovers", type=int, default=4)
+        p.add_argument("--memory", default="ltm", choices=("stm", "ltm", "fused"))
+        p.add_argument("--heatmap", action="store_true")
+
+    BENCHES["query-http"] = (query_http_args, _bench_query_http)
     BENCHES["faults"] = (faults_args, _bench_faults)
     BENCHES["pipeline"] = (pipeline_args, _bench_pipeline)
     BENCHES["ros2-ingest"] = (ros2_args, _bench_ros2_ingest)

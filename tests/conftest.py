@@ -137,7 +137,11 @@ def two_rover_map(pipeline: Pipeline) -> Pipeline:
     for i, name in enumerate(names):
         pipeline.processes.spawn(name, *pipeline.bridge_argv(i, 2))
     for name in names:
-        code = pipeline.processes.wait(name, STARTUP_TIMEOUT_S)
+        try:
+            code = pipeline.processes.wait(name, STARTUP_TIMEOUT_S)
+        except RuntimeError as exc:
+            raise RuntimeError(f"{exc}\n--- health\n{_health_report(pipeline.endpoint)}") \
+                from None
         if code != 0:
             raise RuntimeError(f"{name} exited with {code}\n{pipeline.processes.logs()}")
     # The last frames may still be in the encoder or the mapper: wait until fusion settles.
@@ -153,3 +157,13 @@ def two_rover_map(pipeline: Pipeline) -> Pipeline:
             time.sleep(0.5)
     pipeline.processes.check_running("router", "mapper", "encoder")
     return pipeline
+
+
+def _health_report(endpoint: str) -> str:
+    """Every service's health counters, one line each (for failure messages)."""
+    from crossmaps.shared.client import MapClient
+    from crossmaps.shared.transport import ZenohFlags, open_session
+
+    with open_session(ZenohFlags(connect=(endpoint,))) as session:
+        return "\n".join(f"{h.service}/{h.instance_id}: {h.counters}"
+                         for h in MapClient(session).health())

@@ -91,6 +91,12 @@ def samples() -> list[wire.Message]:
                       last_update_s=1.7e9, model_id="minilm", dim=384),
         wire.MapStats(extent_m=None, cells={}, rovers=(), last_update_s=None, model_id=None,
                       dim=None),
+        wire.TextQueryRequest("a chair"),
+        wire.TextQueryRequest("une chaise \u2713", memory="ltm", top_k=3,
+                              region_m=(-1.0, -2.0, 3.0, 4.0), include_heatmap=True),
+        wire.HealthRequest(),
+        wire.ServiceHealth(service="mapper", instance_id="mapper", uptime_s=12.5, rss_mb=310.2,
+                           counters={"frames_fused": 40, "drop.msgpack": 2}),
     ]
 
 
@@ -131,7 +137,7 @@ def _decodes_or_refuses(payload: bytes, expected: type[wire.Message]) -> None:
 
 def test_every_message_type_has_a_sample() -> None:
     assert {type(m) for m in SAMPLES} == set(wire.MESSAGE_TYPES.values())
-    assert len(wire.MESSAGE_TYPES) == 10
+    assert len(wire.MESSAGE_TYPES) == 13
 
 
 @pytest.mark.parametrize("message", SAMPLES, ids=lambda m: type(m).__name__)

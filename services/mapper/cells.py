@@ -39,6 +39,11 @@ SCALAR_FIELDS: dict[str, type] = {
 }
 
 
+def pack_cells(cells: NDArray[np.int64]) -> NDArray[np.int64]:
+    """One int64 key per (ix, iy) cell (each index must fit in 32 bits)."""
+    return (cells[:, 0] << 32) | (cells[:, 1] & 0xFFFFFFFF)
+
+
 class Chunk:
     """The occupied cells of one chunk, as compact growable arrays."""
 
@@ -189,7 +194,7 @@ class CellLayer:
     def locate(self, cells: NDArray[np.int64], create: bool, stamp_s: float = 0.0) -> CellRefs:
         """Group distinct global cells by chunk and find (or create) their slots."""
         chunk_xy, local = self.split(cells)
-        packed = (chunk_xy[:, 0] << 32) ^ (chunk_xy[:, 1] & 0xFFFFFFFF)
+        packed = pack_cells(chunk_xy)
         order = np.argsort(packed, kind="stable")
         sorted_keys = packed[order]
         starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])

@@ -138,19 +138,30 @@ class FleetMap:
     def scores(self, text_embedding: NDArray[np.floating], memory: str,
                now_s: float | None = None) -> scoring.CellScores:
         """Per map cell scores for one memory (`stm`, `ltm` or `fused`)."""
+        return self.scores_many(np.asarray(text_embedding)[None, :], memory, now_s)[0]
+
+    def scores_many(self, text_embeddings: NDArray[np.floating], memory: str,
+                    now_s: float | None = None) -> list[scoring.CellScores]:
+        """Scores for k text embeddings (k x D) at once: one pass over the map serves them all."""
         if memory not in MEMORIES:
             raise ValueError(f"unknown memory {memory!r}; expected one of {MEMORIES}")
         now = self.last_update_s if now_s is None else now_s
         now = 0.0 if not math.isfinite(now) else now
         if memory == "fused":
-            return scoring.fuse_memories(self.scores(text_embedding, "stm", now),
-                                         self.scores(text_embedding, "ltm", now))
-        return scoring.score_layers(self.placed_layers(memory), text_embedding, now, self.config)
+            stm = self.scores_many(text_embeddings, "stm", now)
+            ltm = self.scores_many(text_embeddings, "ltm", now)
+            return [scoring.fuse_memories(s, m) for s, m in zip(stm, ltm, strict=True)]
+        return scoring.score_layers_many(self.placed_layers(memory), text_embeddings, now,
+                                         self.config)
 
     def query(self, text_embedding: NDArray[np.floating], memory: str = "ltm",
               top_k: int | None = None, region_m: tuple[float, float, float, float] | None = None,
               now_s: float | None = None) -> QueryResult:
-        scores = self.scores(text_embedding, memory, now_s)
+        return self.targets(self.scores(text_embedding, memory, now_s), memory, top_k, region_m)
+
+    def targets(self, scores: scoring.CellScores, memory: str, top_k: int | None = None,
+                region_m: tuple[float, float, float, float] | None = None) -> QueryResult:
+        """Targets (and the scores they came from) of one query's cell scores."""
         if region_m is not None:
             scores = scoring.restrict(scores, region_m)
         k = self.config.query.top_k if top_k is None else top_k

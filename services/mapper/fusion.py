@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crossmaps.services.mapper import rules
-from crossmaps.services.mapper.cells import SCALAR_FIELDS, CellLayer, CellRefs
+from crossmaps.services.mapper.cells import SCALAR_FIELDS, CellLayer, CellRefs, pack_cells
 from crossmaps.shared.config import FusionConfig, MappingConfig, PromotionConfig
 from crossmaps.shared.geometry import (
     Intrinsics,
@@ -181,11 +181,6 @@ def fuse_frame(layer: CellLayer, frame: ProjectedFrame, fusion: FusionConfig) ->
     layer.mark_dirty(refs.chunk_keys)
     update["first_seen_s"] = state["first_seen_s"]
     return FusionResult(cells, len(frame), update)
-
-
-def pack_cells(cells: NDArray[np.int64]) -> NDArray[np.int64]:
-    """One int64 key per (ix, iy) cell (each index must fit in 32 bits), order-preserving in ix."""
-    return (cells[:, 0] << 32) | (cells[:, 1] & 0xFFFFFFFF)
 
 
 def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: MappingConfig,

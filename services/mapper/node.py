@@ -23,7 +23,7 @@ import zenoh
 import zenoh.ext as zext
 
 from crossmaps.services.mapper.config import MapperConfig
-from crossmaps.services.mapper.fleet import FleetMap
+from crossmaps.services.mapper.fleet import FleetMap, QueryResult
 from crossmaps.services.mapper.join import JoinBuffer
 from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.store import (
@@ -43,6 +43,8 @@ UPDATE_CACHE_SAMPLES = 1024
 """Map-update events the publisher keeps for subscribers that missed some (a reconnection)."""
 HEARTBEAT_S = 0.5
 """Period of the advanced publishers' heartbeats, by which a subscriber detects a lost tail."""
+SCORE_BATCH = 16
+"""Most score requests answered by one pass over the map."""
 LIVE_CLOCK_S = 3600.0
 """A frame stamped within this of our wall clock comes from a live sensor clock: its update
 reports a latency. Replays (sensor time from a recording or a simulator) report none."""
@@ -99,6 +101,9 @@ class MapperNode:
         self._pool = ThreadPoolExecutor(config.query_threads, thread_name_prefix="mapper-query")
         self._declared: list = []
         self._thread = threading.Thread(target=self._run, name="mapper-fusion", daemon=True)
+        self._score_queue: queue.Queue[zenoh.Query] = queue.Queue()
+        self._scorer = threading.Thread(target=self._run_scorer, name="mapper-score",
+                                        daemon=True)
         self._last_commit = time.monotonic()
         self.frames_fused = 0
         self.corrections_applied = 0
@@ -146,6 +151,7 @@ class MapperNode:
         self._token = s.liveliness().declare_token(keys.mapper_alive())
         self._health = HealthResponder(s, keys, "mapper", "mapper", self.counters)
         self._thread.start()
+        self._scorer.start()
         logger.info("mapper ready (store: %s)", self.config.store_path or "memory only")
         return self
 
@@ -168,8 +174,9 @@ class MapperNode:
 
     def close(self) -> None:
         self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=10)
+        for thread in (self._thread, self._scorer):
+            if thread.is_alive():
+                thread.join(timeout=10)
         for entity in self._declared:
             entity.undeclare()
         self._declared.clear()
@@ -311,7 +318,55 @@ class MapperNode:
         self._pool.submit(self._answer_stats, query)
 
     def _on_score_query(self, query: zenoh.Query) -> None:
-        self._pool.submit(self._answer_score, query)
+        self._score_queue.put(query)
+
+    def _run_scorer(self) -> None:
+        """Answer score queries in batches: whatever arrived while the last batch was scored
+        (up to SCORE_BATCH) is scored in one pass over the map."""
+        while not self._stop.is_set():
+            try:
+                first = self._score_queue.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            batch = [first]
+            while len(batch) < SCORE_BATCH:
+                try:
+                    batch.append(self._score_queue.get_nowait())
+                except queue.Empty:
+                    break
+            self._answer_scores(batch)
+
+    def _answer_scores(self, queries: list[zenoh.Query]) -> None:
+        requests: list[tuple[zenoh.Query, wire.ScoreRequest]] = []
+        for query in queries:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                requests.append((query, wire.decode(payload, wire.ScoreRequest)))
+            except wire.WireError as exc:
+                self.drops.record(exc)
+                with query:
+                    query.reply_err(f"{exc.reason}: {exc}")
+        groups: dict[tuple[str, int], list[tuple[zenoh.Query, wire.ScoreRequest]]] = {}
+        for query, request in requests:
+            groups.setdefault((request.memory, request.dim), []).append((query, request))
+        for group in groups.values():
+            try:
+                replies = self.score_many([request for _, request in group])
+            except wire.WireError as exc:
+                self.drops.record(exc)
+                replies = [exc] * len(group)
+            except Exception as exc:  # never leave a query unanswered
+                logger.exception("scoring failed")
+                replies = [RuntimeError(f"internal: {type(exc).__name__}")] * len(group)
+            for (query, _), reply in zip(group, replies, strict=True):
+                with query:
+                    if isinstance(reply, wire.WireError):
+                        query.reply_err(f"{reply.reason}: {reply}")
+                    elif isinstance(reply, Exception):
+                        query.reply_err(str(reply))
+                    else:
+                        query.reply(query.key_expr, wire.encode(reply), encoding=zenoh.Encoding(
+                            wire.encoding_of(wire.ScoreReply)))
 
     def stats(self) -> wire.MapStats:
         with self.lock:
@@ -329,16 +384,27 @@ class MapperNode:
                 else None, model_id=self.model_id, dim=fleet.dim)
 
     def score(self, request: wire.ScoreRequest) -> wire.ScoreReply:
+        return self.score_many([request])[0]
+
+    def score_many(self, requests: list[wire.ScoreRequest]) -> list[wire.ScoreReply]:
+        """Answer requests of one memory and width with one pass over the map."""
         with self.lock:
             fleet = self.fleet
             if fleet is None:
-                return wire.ScoreReply(memory=request.memory, targets=(), heatmap=None,
-                                       cells_scored=0, map_stamp_s=None)
-            if request.dim != fleet.dim:
-                raise wire.WireError("shape", f"query width {request.dim} != map's {fleet.dim}")
-            result = fleet.query(request.embedding_array(), request.memory, request.top_k,
-                                 request.region_m)
+                return [wire.ScoreReply(memory=r.memory, targets=(), heatmap=None,
+                                        cells_scored=0, map_stamp_s=None) for r in requests]
+            if requests[0].dim != fleet.dim:
+                raise wire.WireError("shape", f"query width {requests[0].dim} != map's "
+                                              f"{fleet.dim}")
+            embeddings = np.stack([r.embedding_array() for r in requests])
+            scores = fleet.scores_many(embeddings, requests[0].memory)
             stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
+        # Targets and rasters need only these per-query arrays: fusion may go on meanwhile.
+        return [self._reply(fleet.targets(s, r.memory, r.top_k, r.region_m), r, stamp)
+                for s, r in zip(scores, requests, strict=True)]
+
+    def _reply(self, result: QueryResult, request: wire.ScoreRequest,
+               stamp: float | None) -> wire.ScoreReply:
         heat = None
         if request.include_heatmap and len(result.scores):
             raster = rasterise(result.scores)
@@ -351,9 +417,6 @@ class MapperNode:
 
     def _answer_stats(self, query: zenoh.Query) -> None:
         self._answer(query, wire.MapStatsRequest, lambda _: self.stats())
-
-    def _answer_score(self, query: zenoh.Query) -> None:
-        self._answer(query, wire.ScoreRequest, self.score)
 
     def _answer(self, query: zenoh.Query, kind: type[wire.M],
                 handle: Callable[[wire.Message], wire.Message]) -> None:

@@ -17,7 +17,7 @@ import torch
 from numpy.typing import NDArray
 
 from crossmaps.services.mapper import rules
-from crossmaps.services.mapper.cells import CellLayer
+from crossmaps.services.mapper.cells import CellLayer, pack_cells
 from crossmaps.shared.config import MappingConfig
 from crossmaps.shared.geometry import cell_centre, cell_of, yaw_of
 
@@ -92,17 +92,26 @@ def unit_query(text_embedding: NDArray[np.floating]) -> NDArray[np.float32]:
 def score_layers(placed: list[PlacedLayer], text_embedding: NDArray[np.floating],
                  now_s: float, config: MappingConfig) -> CellScores:
     """Score every cell of the layers in the map frame against a text embedding."""
-    q = unit_query(text_embedding)
+    return score_layers_many(placed, np.asarray(text_embedding)[None, :], now_s, config)[0]
+
+
+def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.floating],
+                      now_s: float, config: MappingConfig) -> list[CellScores]:
+    """Score every cell against k text embeddings (k x D) in one pass over the map.
+
+    Reading the cell embeddings is the cost of a query; k queries read them once (a k-column
+    matrix product instead of k dot-product passes), so concurrent questions share the work.
+    """
+    queries = np.stack([unit_query(q) for q in np.atleast_2d(text_embeddings)])
     fusion = config.fusion
     parts: dict[str, list[NDArray]] = {k: [] for k in (
-        "cells", "qs", "s_norm", "cohw", "weight", "mask", "entry_layer", "entry_chunk",
-        "entry_slot")}
+        "cells", "qs", "s_norm", "cohw", "weight", "mask", "entry_chunk", "entry_slot")}
     chunk_table: list[tuple[int, tuple[int, int]]] = []
     for layer_index, p in enumerate(placed):
         layer = p.layer
-        if layer.dim != q.shape[0]:
-            raise ValueError(f"query width {q.shape[0]} != map's {layer.dim}")
-        q_t = torch.from_numpy(q.astype(layer.dtype))
+        if layer.dim != queries.shape[1]:
+            raise ValueError(f"query width {queries.shape[1]} != map's {layer.dim}")
+        q_t = torch.from_numpy(np.ascontiguousarray(queries.T.astype(layer.dtype)))
         shift = _bin_shift(p.map_T_layer, fusion.viewpoint_bins)
         for chunk in layer:
             if chunk.size == 0:
@@ -114,20 +123,18 @@ def score_layers(placed: list[PlacedLayer], text_embedding: NDArray[np.floating]
             lam_s = lam if (p.decays and fusion.decay_embedding) else np.ones(n)
             s_norm = chunk.s_norm[:n] * lam_s
             parts["cells"].append(_to_map(chunk.cells(), layer.resolution_m, p.map_T_layer))
-
-            parts["qs"].append(dots * s_norm)
+            parts["qs"].append(dots * s_norm[:, None].astype(np.float32))
             parts["s_norm"].append(s_norm)
             parts["cohw"].append(chunk.coherence_weight[:n] * lam_s)
             parts["weight"].append(chunk.weight[:n] * lam)
             mask = chunk.viewpoints[:n]
             parts["mask"].append(rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
                                  if shift else mask)
-            parts["entry_layer"].append(np.full(n, layer_index, np.int32))
             parts["entry_chunk"].append(np.full(n, len(chunk_table), np.int32))
             parts["entry_slot"].append(np.arange(n, dtype=np.int32))
             chunk_table.append((layer_index, chunk.key))
     if not parts["cells"]:
-        return _empty_scores(config.fusion.resolution_m)
+        return [_empty_scores(config.fusion.resolution_m) for _ in queries]
     flat = {k: np.concatenate(v) for k, v in parts.items()}
     alive = flat["weight"] >= (fusion.stm_min_weight if any(p.decays for p in placed) else 0.0)
     alive &= flat["s_norm"] > 0
@@ -139,20 +146,22 @@ def score_layers(placed: list[PlacedLayer], text_embedding: NDArray[np.floating]
 
     coh = rules.shaped_coherence(rules.coherence(merged["s_norm"], merged["cohw"]),
                                  config.promotion)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cosine = np.where(merged["s_norm"] > 0, merged["qs"] / merged["s_norm"], 0.0)
-    cosine = np.clip(cosine, -1.0, 1.0)
     confidence = rules.cell_confidence(merged["weight"], merged["mask"], fusion)
-    heat = cosine * coh
     quantile = config.query.target_contrast_quantile
-    background = 0.0
-    if quantile is not None and cosine.size:
-        k = min(cosine.size - 1, int(quantile * cosine.size))
-        background = float(np.partition(cosine, k)[k])
-    return CellScores(
-        cells=merged["cells"], cosine=cosine, coherence=coh, confidence=confidence, heat=heat,
-        rank=np.maximum(cosine - background, 0.0) * coh * confidence,
-        resolution_m=config.fusion.resolution_m)
+    out = []
+    for j in range(queries.shape[0]):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cosine = np.where(merged["s_norm"] > 0, merged["qs"][:, j] / merged["s_norm"], 0.0)
+        cosine = np.clip(cosine, -1.0, 1.0)
+        background = 0.0
+        if quantile is not None and cosine.size:
+            k = min(cosine.size - 1, int(quantile * cosine.size))
+            background = float(np.partition(cosine, k)[k])
+        out.append(CellScores(
+            cells=merged["cells"], cosine=cosine, coherence=coh, confidence=confidence,
+            heat=cosine * coh, rank=np.maximum(cosine - background, 0.0) * coh * confidence,
+            resolution_m=config.fusion.resolution_m))
+    return out
 
 
 def fuse_memories(stm: CellScores, ltm: CellScores) -> CellScores:
@@ -164,11 +173,15 @@ def fuse_memories(stm: CellScores, ltm: CellScores) -> CellScores:
     fields = ("cosine", "coherence", "confidence", "heat", "rank")
     cells = np.concatenate([stm.cells, ltm.cells])
     values = {f: np.concatenate([getattr(stm, f), getattr(ltm, f)]) for f in fields}
-    order = np.lexsort((-values["rank"], cells[:, 1], cells[:, 0]))
-    cells = cells[order]
-    first = np.r_[True, np.any(cells[1:] != cells[:-1], axis=1)]
-    return CellScores(cells=cells[first], resolution_m=stm.resolution_m,
-                      **{f: v[order][first] for f, v in values.items()})
+    # Better rank first, then a stable sort by cell: each cell's first entry is its best.
+    by_rank = np.argsort(-values["rank"], kind="stable")
+    keys = pack_cells(cells[by_rank])
+    by_cell = np.argsort(keys, kind="stable")
+    order, sorted_keys = by_rank[by_cell], keys[by_cell]
+    first = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
+    chosen = order[first]
+    return CellScores(cells=cells[chosen], resolution_m=stm.resolution_m,
+                      **{f: v[chosen] for f, v in values.items()})
 
 
 def restrict(scores: CellScores, region_m: tuple[float, float, float, float]) -> CellScores:
@@ -244,14 +257,16 @@ def _merge_overlaps(flat: dict[str, NDArray], placed: list[PlacedLayer],
     cells = flat["cells"]
     if cells.shape[0] == 0:
         return flat
-    keys = (cells[:, 0] << 32) ^ (cells[:, 1] & 0xFFFFFFFF)
+    keys = pack_cells(cells)
     unique, first, inverse, counts = np.unique(keys, return_index=True, return_inverse=True,
                                                return_counts=True)
     if unique.size == keys.size:
         return flat
+    qs = np.stack([np.bincount(inverse, weights=flat["qs"][:, j], minlength=unique.size)
+                   for j in range(flat["qs"].shape[1])], axis=1)
     out = {
         "cells": cells[first],
-        "qs": np.bincount(inverse, weights=flat["qs"], minlength=unique.size),
+        "qs": qs,
         "cohw": np.bincount(inverse, weights=flat["cohw"], minlength=unique.size),
         "weight": np.bincount(inverse, weights=flat["weight"], minlength=unique.size),
         "s_norm": flat["s_norm"][first].astype(np.float64),
