@@ -303,6 +303,10 @@ class MapperNode:
                 return
             self.fleet.set_map_T_odom(correction.rover_id, correction.map_T_odom_matrix())
             self.corrections_applied += 1
+            if correction.applies_from_s is not None:
+                # Layers are not split by time yet: the correction moves all of the rover's
+                # evidence. Counted, so a SLAM that relies on partial corrections is visible.
+                self.drops.add("correction_applied_to_all")
         logger.info("map<-odom of %s corrected", correction.rover_id)
 
     def _commit(self) -> None:
