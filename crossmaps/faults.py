@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from crossmaps.shared import wire
+from crossmaps.stack import free_port
 
 logger = logging.getLogger(__name__)
 
@@ -49,12 +50,6 @@ class FaultScenarioError(RuntimeError):
 
 # --------------------------------------------------------------------------------------------
 # Processes
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass

@@ -10,7 +10,6 @@ from __future__ import annotations
 import base64
 import concurrent.futures
 import json
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -38,6 +37,7 @@ from crossmaps.shared.config import ConfigError
 from crossmaps.shared.sim.scenario import load_scenario
 from crossmaps.shared.sim.world import SimWorld
 from crossmaps.shared.transport import ZenohFlags, open_session
+from crossmaps.stack import free_port
 
 if TYPE_CHECKING:
     from tests.conftest import Pipeline
@@ -242,12 +242,6 @@ class LiveServer:
     def service(self) -> QueryService:
         """The service the app's lifespan made."""
         return self.app.state.service
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _settings(endpoint: str, **options: object) -> QuerySettings:

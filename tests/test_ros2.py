@@ -8,7 +8,6 @@ router on 127.0.0.1 (multicast off) and must come out of `ros2:` as the bag's fr
 from __future__ import annotations
 
 import math
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -28,6 +27,7 @@ from crossmaps.services.bridge.sources.ros2 import Ros2Source, list_topics, open
 from crossmaps.services.bridge.sources.rosbag import TfTree
 from crossmaps.shared.geometry import Intrinsics, pose_matrix, se2_matrix
 from crossmaps.shared.transport import run_router
+from crossmaps.stack import free_port
 from tests.bags import (
     TYPESTORE,
     BagSpec,
@@ -156,16 +156,10 @@ def test_options_are_checked_before_connecting() -> None:
 # ------------------------------------------------------------------------ on a real router
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
 def router() -> Iterator[str]:
     """A Zenoh router on loopback for this module's rovers and sources."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     stop = threading.Event()
     thread = threading.Thread(target=run_router, args=([endpoint],), kwargs={"stop": stop},
                               daemon=True)
@@ -435,7 +429,7 @@ def test_lyrical_images_wait_for_a_subscription(router: str) -> None:
 @pytest.mark.integration
 def test_unreachable_router_is_an_error() -> None:
     with pytest.raises(SourceError):
-        open_source(f"ros2:tcp/127.0.0.1:{_free_port()}", connect_timeout_s=0.3)
+        open_source(f"ros2:tcp/127.0.0.1:{free_port()}", connect_timeout_s=0.3)
 
 
 @pytest.mark.integration

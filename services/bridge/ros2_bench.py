@@ -12,28 +12,22 @@ from __future__ import annotations
 
 import logging
 import os
-import socket
 import subprocess
 import sys
 import time
 from typing import Any
 
 from crossmaps.services.bridge.sources.ros2 import Ros2Source, Ros2SourceConfig
+from crossmaps.stack import free_port
 
 logger = logging.getLogger(__name__)
 
 _CAMERA_RATE_HZ = 30.0
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _one_pass(frames: int, width: int, height: int, rate_hz: float, release: str,
               shared_memory: bool) -> dict[str, Any]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     # the rover sends more than we read, so every measured frame comes while the stream flows
     # (a stream's last colour image would otherwise wait for the idle timeout to be settled)
     sent = 2 * frames if rate_hz <= 0 else frames + 3

@@ -24,8 +24,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crossmaps.services.mapper import scoring
-from crossmaps.services.mapper.fleet import MEMORIES, QueryResult
-from crossmaps.services.mapper.fusion import ProjectedFrame, pack_cells, project_frame
+from crossmaps.services.mapper.cells import pack_cells
+from crossmaps.services.mapper.fleet import MEMORIES, QueryResult, query_result
+from crossmaps.services.mapper.fusion import ProjectedFrame, project_frame
 from crossmaps.shared.config import MappingConfig
 from crossmaps.shared.geometry import Intrinsics, cell_centre, cell_of, validate_pose
 from crossmaps.shared.tiles import TileLayout
@@ -189,12 +190,8 @@ class BaselineMap(abc.ABC):
     def query(self, text_embedding: NDArray[np.floating], memory: str = "ltm",
               top_k: int | None = None, region_m: tuple[float, float, float, float] | None = None,
               now_s: float | None = None) -> QueryResult:
-        scores = self.scores(text_embedding, memory, now_s)
-        if region_m is not None:
-            scores = scoring.restrict(scores, region_m)
-        k = self.config.query.top_k if top_k is None else top_k
-        targets = scoring.top_targets(scores, k, self.config.query.target_separation_m, memory)
-        return QueryResult(memory, scores, targets)
+        return query_result(self.scores(text_embedding, memory, now_s), memory, self.config,
+                            top_k, region_m)
 
     def cell_counts(self) -> dict[str, int]:
         cells = sum(len(layer) for layer in self.layers.values())

@@ -162,11 +162,7 @@ class FleetMap:
     def targets(self, scores: scoring.CellScores, memory: str, top_k: int | None = None,
                 region_m: tuple[float, float, float, float] | None = None) -> QueryResult:
         """Targets (and the scores they came from) of one query's cell scores."""
-        if region_m is not None:
-            scores = scoring.restrict(scores, region_m)
-        k = self.config.query.top_k if top_k is None else top_k
-        targets = scoring.top_targets(scores, k, self.config.query.target_separation_m, memory)
-        return QueryResult(memory, scores, targets)
+        return query_result(scores, memory, self.config, top_k, region_m)
 
     def cell_counts(self) -> dict[str, int]:
         """Stored cells per memory, over all rovers."""
@@ -174,6 +170,17 @@ class FleetMap:
 
     def nbytes(self) -> int:
         return sum(r.stm.nbytes() + r.ltm.nbytes() for r in self.rovers.values())
+
+
+def query_result(scores: scoring.CellScores, memory: str, config: MappingConfig,
+                 top_k: int | None = None,
+                 region_m: tuple[float, float, float, float] | None = None) -> QueryResult:
+    """A query's answer from its cell scores: restricted to a region, then the top-k places."""
+    if region_m is not None:
+        scores = scoring.restrict(scores, region_m)
+    k = config.query.top_k if top_k is None else top_k
+    return QueryResult(memory, scores, scoring.top_targets(
+        scores, k, config.query.target_separation_m, memory))
 
 
 def _apply(pose: NDArray[np.float64], xy: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -26,14 +25,10 @@ from typing import Any
 
 import httpx
 
+from crossmaps.stack import free_port
+
 DEFAULT_SCENARIO = "office-noisy"
 """75 s of frames per rover at real time: longer than a benchmark with its start-up."""
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _synthetic_mapper(endpoint: str, cells: int, ready: Any, stop: Any) -> None:
@@ -102,8 +97,8 @@ def bench_query_http(cells: int = 100_000, clients: int = 8, seconds: float = 10
     from crossmaps.shared.sim.scenario import load_scenario
 
     texts = [q.text for q in load_scenario(scenario).queries] or ["a chair"]
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    http_port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    http_port = free_port()
     url = f"http://127.0.0.1:{http_port}"
     context = multiprocessing.get_context("spawn")
     ready, stop = context.Event(), context.Event()
