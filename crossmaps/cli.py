@@ -74,6 +74,13 @@ def _bench_query_http(args: argparse.Namespace) -> dict:
                             rovers=args.rovers, memory=args.memory, include_heatmap=args.heatmap)
 
 
+def _bench_soak(args: argparse.Namespace) -> dict:
+    from crossmaps.soak import bench_soak
+
+    return bench_soak(minutes=args.minutes, rovers=args.rovers,
+                      shared_memory=not args.no_shm)
+
+
 def _bench_faults(args: argparse.Namespace) -> dict:
     from crossmaps.faults import bench_faults
 
@@ -167,7 +174,13 @@ def _register_benches() -> None:
         p.add_argument("--heatmap", action="store_true")
 
     BENCHES["query-http"] = (query_http_args, _bench_query_http)
+    def soak_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--minutes", type=float, default=10.0)
+        p.add_argument("--rovers", type=int, default=4)
+        p.add_argument("--no-shm", action="store_true", help="Zenoh shared memory off")
+
     BENCHES["faults"] = (faults_args, _bench_faults)
+    BENCHES["soak"] = (soak_args, _bench_soak)
     BENCHES["pipeline"] = (pipeline_args, _bench_pipeline)
     BENCHES["ros2-ingest"] = (ros2_args, _bench_ros2_ingest)
     BENCHES["fusion"] = (fusion_args, _bench_fusion)
@@ -311,6 +324,12 @@ def _cmd_query(args: argparse.Namespace) -> int:
     return run_from_args(args)
 
 
+def _cmd_certs(args: argparse.Namespace) -> int:
+    from crossmaps.certs import certs_main
+
+    return certs_main(args)
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from crossmaps.evaluation import main as evaluation_main
 
@@ -401,6 +420,13 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
     export.add_argument("--embedder-option", action="append", default=None,
                         metavar="KEY=VALUE")
     export.set_defaults(func=_cmd_map_export)
+
+    from crossmaps.certs import add_certs_arguments
+
+    certs = sub.add_parser("certs", help="a fleet CA, router, service and rover certificates "
+                           "for mutual TLS, and the router's access-control config")
+    add_certs_arguments(certs)
+    certs.set_defaults(func=_cmd_certs)
 
     from crossmaps.stack import add_up_arguments
 

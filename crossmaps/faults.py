@@ -619,9 +619,9 @@ def bench_faults(fuzz_payloads: int = 100_000, power_losses: int = 30,
     """Every fault scenario once; the figures `crossmaps bench faults --json` prints.
 
     Targets: crashes = 0 and corrupt = 0 over >= 100,000 payloads and >= 30 power losses,
-    max_resume_s <= 1.5. `unauthorised_writes_accepted` is None: the access-control scenario
-    (mutual TLS + ACL) is not implemented yet.
+    max_resume_s <= 1.5, unauthorised_writes_accepted = 0 (mutual TLS + access control).
     """
+    from crossmaps.certs import count_unauthorised_writes
     from crossmaps.services.mapper.crashvfs import run_power_losses
 
     started = time.perf_counter()
@@ -660,5 +660,5 @@ def bench_faults(fuzz_payloads: int = 100_000, power_losses: int = 30,
         "decode_us_p99": round(fuzz.decode_us_p99, 1),
         "decode_us_max": round(fuzz.decode_us_max, 1),
         "fuzz_s": round(fuzz_s, 2),
-        "unauthorised_writes_accepted": None,
+        "unauthorised_writes_accepted": count_unauthorised_writes(),
     }

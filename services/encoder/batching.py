@@ -134,7 +134,8 @@ class MicroBatcher:
                 raise BatcherError(f"{len(self._pending)} frames pending: encoder overloaded")
             self._frames_in += 1
             if replaced is not None:
-                self._pending.remove(replaced)
+                # by identity: equality would compare the frames' numpy arrays
+                del self._pending[next(i for i, p in enumerate(self._pending) if p is replaced)]
                 self._replaced += 1
             self._pending.append(item)
             if key is not None and self.config.replace_pending:
