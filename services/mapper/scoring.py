@@ -99,8 +99,9 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
                       now_s: float, config: MappingConfig) -> list[CellScores]:
     """Score every cell against k text embeddings (k x D) in one pass over the map.
 
-    Reading the cell embeddings is the cost of a query; k queries read them once (a k-column
-    matrix product instead of k dot-product passes), so concurrent questions share the work.
+    The per-cell bookkeeping (decay, coherence, confidence, overlaps) is shared by the k
+    queries; the dot products are k float16 matrix-vector products per chunk, which torch runs
+    at memory speed on a CPU (a float16 matrix-matrix product there is 5x slower than k of them).
     """
     queries = np.stack([unit_query(q) for q in np.atleast_2d(text_embeddings)])
     fusion = config.fusion
@@ -111,18 +112,25 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
         layer = p.layer
         if layer.dim != queries.shape[1]:
             raise ValueError(f"query width {queries.shape[1]} != map's {layer.dim}")
-        q_t = torch.from_numpy(np.ascontiguousarray(queries.T.astype(layer.dtype)))
+        q_t = [torch.from_numpy(q.astype(layer.dtype)) for q in queries]
         shift = _bin_shift(p.map_T_layer, fusion.viewpoint_bins)
+        in_place = np.array_equal(p.map_T_layer, np.eye(4))
         for chunk in layer:
             if chunk.size == 0:
                 continue
             n = chunk.size
-            dots = (torch.from_numpy(chunk.direction[:n]) @ q_t).numpy().astype(np.float32)
+            directions = torch.from_numpy(chunk.direction[:n])
+            if len(q_t) == 1:
+                dots = (directions @ q_t[0]).numpy().astype(np.float32)[:, None]
+            else:
+                dots = np.stack([(directions @ q).numpy() for q in q_t], axis=1).astype(
+                    np.float32)
             lam = (rules.decay_factor(now_s - chunk.last_seen_s[:n], fusion.stm_half_life_s)
                    if p.decays else np.ones(n))
             lam_s = lam if (p.decays and fusion.decay_embedding) else np.ones(n)
             s_norm = chunk.s_norm[:n] * lam_s
-            parts["cells"].append(_to_map(chunk.cells(), layer.resolution_m, p.map_T_layer))
+            parts["cells"].append(chunk.cells() if in_place else
+                                  _to_map(chunk.cells(), layer.resolution_m, p.map_T_layer))
             parts["qs"].append(dots * s_norm[:, None].astype(np.float32))
             parts["s_norm"].append(s_norm)
             parts["cohw"].append(chunk.coherence_weight[:n] * lam_s)
