@@ -92,12 +92,18 @@ def project_frame(
     cells = cell_of(points, config.fusion.resolution_m)
     tiles = layout.tiles_of_pixels(samples.u_px, samples.v_px)
     # Distinct (coarse, fine) pairs: at most one per fine tile when the grids nest.
+    # Keys are small (< tiles^2): a presence table finds the distinct pairs without sorting.
     pair_keys = tiles[:, 0] * layout.tile_count + tiles[:, 1]
-    unique_keys, pair = np.unique(pair_keys, return_inverse=True)
+    present = np.zeros(layout.tile_count * layout.tile_count, bool)
+    present[pair_keys] = True
+    unique_keys = np.flatnonzero(present)
+    index_of_key = np.zeros(present.size, np.int64)
+    index_of_key[unique_keys] = np.arange(unique_keys.size)
+    pair = index_of_key[pair_keys]
     coarse_idx, fine_idx = unique_keys // layout.tile_count, unique_keys % layout.tile_count
     w = config.tiling.coarse_weight
-    mixed = rules.normalise_rows(w * rules.normalise_rows(embeddings[coarse_idx])
-                                 + (1.0 - w) * rules.normalise_rows(embeddings[fine_idx]))
+    unit = rules.normalise_rows(embeddings)
+    mixed = rules.normalise_rows(w * unit[coarse_idx] + (1.0 - w) * unit[fine_idx])
     coarse, fine = layout.scales
     boost = w * coarse.boost + (1.0 - w) * fine.boost
     confidence = rules.point_confidence(samples.z_m, boost, config.fusion)
