@@ -11,10 +11,11 @@ from typing import Any
 
 import cv2
 import numpy as np
+import pytest
 from rosbags import rosbag2
 from rosbags.typesys import Stores, get_typestore
 
-from crossmaps.shared.geometry import matrix_to_quaternion, se2_matrix
+from crossmaps.shared.geometry import Intrinsics, matrix_to_quaternion, se2_matrix
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 T = TYPESTORE.types
@@ -177,3 +178,15 @@ def write_bag(path: Path, spec: BagSpec) -> BagSpec:
 
 def expected_pose(spec: BagSpec, stamp: float) -> np.ndarray:
     return odom_T_base(stamp - spec.t0_s) @ base_T_camera()
+
+
+def assert_frames_match_bag(frames: list[Any], spec: BagSpec) -> None:
+    """Each source frame carries the image, depth, intrinsics and pose written for it."""
+    for frame, stamp, rgb, depth in zip(frames, spec.stamps_s, spec.rgb_images, spec.depth_m,
+                                        strict=True):
+        assert frame.stamp_s == pytest.approx(stamp, abs=1e-9)
+        np.testing.assert_array_equal(frame.rgb, rgb)
+        np.testing.assert_allclose(frame.depth_m, depth, rtol=1e-6, equal_nan=True)
+        assert frame.depth_units_per_m == 1000.0
+        assert frame.intrinsics == Intrinsics(30.0, 31.0, 15.5, 11.5, 32, 24, spec.d)
+        np.testing.assert_allclose(frame.odom_T_camera, expected_pose(spec, stamp), atol=1e-6)

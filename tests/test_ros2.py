@@ -25,15 +25,15 @@ from crossmaps.services.bridge.ros2.emulator import EmulatedRover, replay_bag
 from crossmaps.services.bridge.sources import SourceError, open_source
 from crossmaps.services.bridge.sources.ros2 import Ros2Source, list_topics, open_ros_session
 from crossmaps.services.bridge.sources.rosbag import TfTree
-from crossmaps.shared.geometry import Intrinsics, pose_matrix, se2_matrix
+from crossmaps.shared.geometry import pose_matrix, se2_matrix
 from crossmaps.shared.transport import run_router
 from crossmaps.stack import free_port
 from tests.bags import (
     TYPESTORE,
     BagSpec,
     T,
+    assert_frames_match_bag,
     base_T_camera,
-    expected_pose,
     header_msg,
     odom_T_base,
     transform_msg,
@@ -195,15 +195,8 @@ def _assert_bag_frames(frames: list[Any], spec: BagSpec, stats: dict[str, int]) 
     assert stats["unpaired_depth"] == 1  # the bag's extra depth image
     assert {k: stats[k] for k in FAILURES} == dict.fromkeys(FAILURES, 0)
     assert [f.seq for f in frames] == [0, 1, 2, 3]
-    for frame, stamp, rgb, depth in zip(frames, spec.stamps_s, spec.rgb_images, spec.depth_m,
-                                        strict=True):
-        assert frame.stamp_s == pytest.approx(stamp, abs=1e-9)
-        np.testing.assert_array_equal(frame.rgb, rgb)
-        np.testing.assert_allclose(frame.depth_m, depth, rtol=1e-6, equal_nan=True)
-        assert frame.depth_units_per_m == 1000.0
-        assert frame.intrinsics == Intrinsics(30.0, 31.0, 15.5, 11.5, 32, 24, spec.d)
-        np.testing.assert_allclose(frame.odom_T_camera, expected_pose(spec, stamp), atol=1e-6)
-        assert frame.map_T_odom is None
+    assert_frames_match_bag(frames, spec)
+    assert all(frame.map_T_odom is None for frame in frames)
     assert np.linalg.norm(frames[-1].odom_T_camera[:3, 3] - frames[0].odom_T_camera[:3, 3]) > 0.2
 
 

@@ -22,7 +22,7 @@ from crossmaps.services.bridge.sources import (
 from crossmaps.services.bridge.sources.rosbag import StampPairer, TfTree
 from crossmaps.shared import wire
 from crossmaps.shared.geometry import Intrinsics, pose_matrix, se2_matrix
-from tests.bags import BagSpec, base_T_camera, expected_pose, write_bag
+from tests.bags import BagSpec, assert_frames_match_bag, base_T_camera, expected_pose, write_bag
 
 TUM_DIR = Path(__file__).parent / "data" / "tum-fr1-xyz-4"
 
@@ -194,14 +194,7 @@ def test_rosbag_round_trip(tmp_path: Path) -> None:
     assert stats["frames"] == 4 and stats["rgb_frames"] == 4
     assert stats["unpaired_depth"] == 1 and stats["no_pose"] == 0 and stats["no_depth"] == 0
     assert [f.seq for f in frames] == [0, 1, 2, 3]
-    for frame, stamp, rgb, depth in zip(frames, spec.stamps_s, spec.rgb_images, spec.depth_m,
-                                        strict=True):
-        assert frame.stamp_s == pytest.approx(stamp, abs=1e-9)
-        np.testing.assert_array_equal(frame.rgb, rgb)
-        np.testing.assert_allclose(frame.depth_m, depth, rtol=1e-6, equal_nan=True)
-        assert frame.depth_units_per_m == 1000.0
-        assert frame.intrinsics == Intrinsics(30.0, 31.0, 15.5, 11.5, 32, 24, spec.d)
-        np.testing.assert_allclose(frame.odom_T_camera, expected_pose(spec, stamp), atol=1e-6)
+    assert_frames_match_bag(frames, spec)
     # the poses moved: a constant pose would also pass a sloppy check above
     assert np.linalg.norm(frames[-1].odom_T_camera[:3, 3] - frames[0].odom_T_camera[:3, 3]) > 0.2
     message = frames[1].to_wire("bag-rover")
