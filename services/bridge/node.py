@@ -71,6 +71,8 @@ class BridgeConfig:
     progress_interval_s: float = 5.0
     max_frames: int | None = None
     """Stop after this many frames (None: the whole source)."""
+    subscriber_wait_s: float = 5.0
+    """At start, how long to wait for a subscriber of our frames (an encoder, the mapper)."""
 
     def __post_init__(self) -> None:
         wire.validate_rover_id(self.rover_id)
@@ -132,6 +134,7 @@ class Bridge:
         health = HealthResponder(self.session, keys, "bridge", cfg.rover_id,
                                  lambda: {**vars(self.stats), "put_ms_max": int(
                                      self.stats.put_ms_max), **source.stats()})
+        self._wait_for_subscribers(frames, stop)
         start_wall = time.monotonic()
         first_stamp: float | None = None
         last_progress = start_wall
@@ -175,6 +178,17 @@ class Bridge:
         logger.info("%s: done, %d frames sent, source %s", cfg.rover_id, self.stats.frames_sent,
                     source.stats())
         return self.stats
+
+    def _wait_for_subscribers(self, frames: zenoh.Publisher, stop: threading.Event) -> None:
+        """Give the network up to `subscriber_wait_s` to route our frames somewhere: a put
+        before any subscriber is known goes nowhere, and a replay would lose its first frames."""
+        deadline = time.monotonic() + self.config.subscriber_wait_s
+        while not frames.matching_status.matching and not stop.is_set():
+            if time.monotonic() >= deadline:
+                logger.warning("%s: no subscriber to our frames yet; streaming anyway",
+                               self.config.rover_id)
+                return
+            stop.wait(0.05)
 
     def _wait_for_window(self, seq: int, stop: threading.Event) -> None:
         deadline = time.monotonic() + self.config.in_flight_timeout_s
