@@ -7,11 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from crossmaps.services.mapper import fusion as fusion_module
 from crossmaps.services.mapper import rules
 from crossmaps.services.mapper.cells import CellLayer
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.services.mapper.fusion import (
     ProjectedFrame,
+    distinct_cells,
     fuse_frame,
     project_frame,
     promote,
@@ -122,9 +124,13 @@ def _compare(fleet_layer, reference_cells, rtol):
         assert data["last_seen_s"][row] == ref.last_seen_s
 
 
+@pytest.mark.parametrize("max_table_cells", [fusion_module.MAX_TABLE_CELLS, 0],
+                         ids=["presence-table", "sorted"])
 @pytest.mark.parametrize("decay_embedding", [True, False])
 @pytest.mark.parametrize("dtype,rtol", [("float32", 2e-5), ("float16", 2e-2)])
-def test_vectorised_fusion_matches_reference(decay_embedding, dtype, rtol):
+def test_vectorised_fusion_matches_reference(decay_embedding, dtype, rtol, max_table_cells,
+                                              monkeypatch):
+    monkeypatch.setattr(fusion_module, "MAX_TABLE_CELLS", max_table_cells)
     config = small_config().replace(
         fusion={"decay_embedding": decay_embedding, "embedding_dtype": dtype,
                 "stm_weight_cap": 3.0, "stm_half_life_s": 5.0},
@@ -145,6 +151,17 @@ def test_vectorised_fusion_matches_reference(decay_embedding, dtype, rtol):
     assert len(rover.ltm) > 0, "the test must exercise promotion"
     _compare(rover.stm, reference.stm, rtol)
     _compare(rover.ltm, reference.ltm, rtol * 5)
+
+
+@pytest.mark.parametrize("max_table_cells", [fusion_module.MAX_TABLE_CELLS, 0])
+def test_distinct_cells_by_table_and_by_sorting(max_table_cells, monkeypatch):
+    monkeypatch.setattr(fusion_module, "MAX_TABLE_CELLS", max_table_cells)
+    rng = np.random.default_rng(3)
+    cells = rng.integers(-40, 40, size=(500, 2)) + np.array([-2**31 + 50, 2**31 - 50])
+    distinct, index = distinct_cells(cells)
+    assert len({tuple(c) for c in distinct.tolist()}) == len(distinct)
+    assert {tuple(c) for c in distinct.tolist()} == {tuple(c) for c in cells.tolist()}
+    np.testing.assert_array_equal(distinct[index], cells)
 
 
 frames_strategy = st.lists(

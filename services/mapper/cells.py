@@ -25,6 +25,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from numpy.typing import NDArray
 
 SCALAR_FIELDS: dict[str, type] = {
@@ -39,13 +40,39 @@ SCALAR_FIELDS: dict[str, type] = {
 }
 
 
+SCALAR_RECORD = np.dtype(list(SCALAR_FIELDS.items()), align=True)
+"""A chunk keeps its scalar fields as one record array: one gather or scatter moves them all."""
+
+STATE_FIELDS = tuple(name for name in SCALAR_FIELDS if name != "local")
+"""The scalar fields fusion reads and writes (`local` only says where a slot lives)."""
+
+
 def pack_cells(cells: NDArray[np.int64]) -> NDArray[np.int64]:
     """One int64 key per (ix, iy) cell (each index must fit in 32 bits)."""
     return (cells[:, 0] << 32) | (cells[:, 1] & 0xFFFFFFFF)
 
 
+class _ScalarField:
+    """A chunk's scalar field by name: a (strided, writable) view of its record array."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, chunk: Chunk, owner: type | None = None) -> NDArray[np.generic]:
+        return chunk.scalars[self.name]
+
+
 class Chunk:
     """The occupied cells of one chunk, as compact growable arrays."""
+
+    s_norm = _ScalarField()
+    weight = _ScalarField()
+    coherence_weight = _ScalarField()
+    count = _ScalarField()
+    viewpoints = _ScalarField()
+    first_seen_s = _ScalarField()
+    last_seen_s = _ScalarField()
+    local = _ScalarField()
 
     def __init__(self, key: tuple[int, int], chunk_cells: int, dim: int, dtype: np.dtype) -> None:
         self.key = key
@@ -56,8 +83,7 @@ class Chunk:
         self._slot_of_local = np.full(chunk_cells * chunk_cells, -1, np.int32)
         capacity = 16
         self.direction = np.zeros((capacity, dim), dtype)
-        for name, kind in SCALAR_FIELDS.items():
-            setattr(self, name, np.zeros(capacity, kind))
+        self.scalars = np.zeros(capacity, SCALAR_RECORD)
 
     @property
     def capacity(self) -> int:
@@ -72,11 +98,9 @@ class Chunk:
         direction = np.zeros((capacity, self.dim), self.direction.dtype)
         direction[: self.size] = self.direction[: self.size]
         self.direction = direction
-        for name in SCALAR_FIELDS:
-            old = getattr(self, name)
-            new = np.zeros(capacity, old.dtype)
-            new[: self.size] = old[: self.size]
-            setattr(self, name, new)
+        scalars = np.zeros(capacity, SCALAR_RECORD)
+        scalars[: self.size] = self.scalars[: self.size]
+        self.scalars = scalars
 
     def lookup(self, local: NDArray[np.integer]) -> NDArray[np.int32]:
         """Slots of local cell ids, -1 where the cell is empty."""
@@ -107,18 +131,6 @@ class Chunk:
             self._cells = np.stack([self.key[0] * n + local % n, self.key[1] * n + local // n],
                                    axis=1)
         return self._cells
-
-    def remove(self, keep: NDArray[np.bool_]) -> None:
-        """Keep only the slots where `keep` is true (compacting the arrays)."""
-        idx = np.nonzero(keep[: self.size])[0]
-        self._slot_of_local[self.local[: self.size]] = -1
-        self.direction[: idx.size] = self.direction[idx]
-        for name in SCALAR_FIELDS:
-            arr = getattr(self, name)
-            arr[: idx.size] = arr[idx]
-        self.size = int(idx.size)
-        self._cells = None
-        self._slot_of_local[self.local[: self.size]] = np.arange(self.size, dtype=np.int32)
 
     def arrays(self) -> dict[str, NDArray[np.generic]]:
         """The chunk's state as plain arrays (views, trimmed to the occupied slots)."""
@@ -163,6 +175,58 @@ class CellRefs:
     """For each group, the positions (into the caller's cell list) that fall in that chunk."""
     slots: list[NDArray[np.int32]]
     """For each group, the slots of those cells in the chunk (-1 where absent on lookup)."""
+
+
+class CellBlock:
+    """A working copy of some cells' state as flat arrays, and where to store it back.
+
+    The cells are distinct and reordered so that each chunk's cells form one contiguous run: a
+    block is loaded with one gather per chunk for the vectors and one for the scalar records,
+    and stored back with one scatter each.
+    """
+
+    def __init__(self, layer: CellLayer, cells: NDArray[np.int64], order: NDArray[np.int64],
+                 chunks: list[Chunk], bounds: NDArray[np.int64],
+                 slots: list[NDArray[np.int32]]) -> None:
+        self.layer = layer
+        self.cells = cells
+        """(C, 2) the cells, in run order."""
+        self.order = order
+        """Position of each run-ordered cell in the caller's list: `cells = given[order]`."""
+        self._runs = [(chunk, int(bounds[r]), int(bounds[r + 1]), slots[r],
+                       torch.from_numpy(slots[r].astype(np.int64)))
+                      for r, chunk in enumerate(chunks)]
+        n = int(order.shape[0])
+        # Vectors move through torch: numpy's float16 casts are 10x slower on this CPU.
+        self._direction = torch.empty((n, layer.dim), dtype=torch.float32)
+        self._records = np.empty(n, SCALAR_RECORD)
+        for chunk, start, end, run_slots, run_index in self._runs:
+            stored = torch.from_numpy(chunk.direction).index_select(0, run_index)
+            self._direction.narrow(0, start, end - start).copy_(stored)
+            self._records[start:end] = chunk.scalars[run_slots]
+        self.direction = self._direction.numpy()
+
+    def __len__(self) -> int:
+        return int(self.order.shape[0])
+
+    def state(self) -> dict[str, NDArray[np.generic]]:
+        """Every field as loaded (direction as float32), in run order."""
+        return {"direction": self.direction,
+                **{name: self._records[name].copy() for name in STATE_FIELDS}}
+
+    def write(self, update: dict[str, NDArray[np.generic]]) -> None:
+        """Store new values of some fields (flat, in run order); mark the chunks dirty."""
+        for name, values in update.items():
+            if name == "direction":
+                self.direction[...] = values
+            else:
+                self._records[name] = values
+        for chunk, start, end, run_slots, run_index in self._runs:
+            stored = torch.from_numpy(chunk.direction)
+            stored.index_copy_(0, run_index,
+                               self._direction.narrow(0, start, end - start).to(stored.dtype))
+            chunk.scalars[run_slots] = self._records[start:end]
+        self.layer.mark_dirty([run[0].key for run in self._runs])
 
 
 class CellLayer:
@@ -217,6 +281,14 @@ class CellLayer:
             groups.append(members)
             slots.append(found)
         return CellRefs(keys, groups, slots)
+
+    def block(self, cells: NDArray[np.int64], stamp_s: float) -> CellBlock:
+        """Find or create distinct cells and order them by chunk (see `CellBlock`)."""
+        refs = self.locate(cells, create=True, stamp_s=stamp_s)
+        order = np.concatenate(refs.groups) if refs.groups else np.zeros(0, np.int64)
+        bounds = np.cumsum([0, *(group.size for group in refs.groups)])
+        return CellBlock(self, cells[order], order, [self.chunks[k] for k in refs.chunk_keys],
+                         bounds, refs.slots)
 
     def mark_dirty(self, keys: list[tuple[int, int]]) -> None:
         self.dirty.update(keys)

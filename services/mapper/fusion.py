@@ -21,13 +21,15 @@ of a group share one embedding, so the group's confidences are summed before tou
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from numpy.typing import NDArray
 
 from crossmaps.services.mapper import rules
-from crossmaps.services.mapper.cells import SCALAR_FIELDS, CellLayer, CellRefs, pack_cells
+from crossmaps.services.mapper.cells import CellBlock, CellLayer, pack_cells
 from crossmaps.shared.config import FusionConfig, MappingConfig, PromotionConfig
 from crossmaps.shared.geometry import (
     Intrinsics,
@@ -38,6 +40,10 @@ from crossmaps.shared.geometry import (
     transform_points,
 )
 from crossmaps.shared.tiles import TileLayout
+
+# Fusion uses only CSR x dense products, stable for years; the beta notice would fill the logs.
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta",
+                        category=UserWarning)
 
 
 class FrameError(ValueError):
@@ -134,43 +140,37 @@ def fuse_frame(layer: CellLayer, frame: ProjectedFrame, fusion: FusionConfig) ->
         return FusionResult(np.zeros((0, 2), np.int64), 0, {})
     if frame.pair_embeddings.shape[1] != layer.dim:
         raise FrameError(f"embedding width {frame.pair_embeddings.shape[1]} != map's {layer.dim}")
-    n_pairs = frame.pair_embeddings.shape[0]
-    cell_keys = pack_cells(frame.cells)
-    _, first, cell_inv = np.unique(cell_keys, return_index=True, return_inverse=True)
-    cells = frame.cells[first]
-    n_cells = cells.shape[0]
-    # Confidence summed per (cell, tile pair): a dense C x P matrix. Every point of a group
-    # shares one embedding, so the vector work is two small matrix products, C x P x D.
-    pair_conf = np.bincount(cell_inv * n_pairs + frame.pair, weights=frame.confidence,
-                            minlength=n_cells * n_pairs).reshape(n_cells, n_pairs)
-    points_per_cell = np.bincount(cell_inv, minlength=n_cells)
-
     t = frame.stamp_s
-    refs = layer.locate(cells, create=True, stamp_s=t)
-    state = _read(layer, refs, n_cells)
+    cells, cell_of_point, block = _locate_distinct(layer, frame.cells, t)
+    n_cells, n_pairs = cells.shape[0], frame.pair_embeddings.shape[0]
+    # Every point of a (cell, tile pair) group shares one embedding: sum the group's
+    # confidences first, then touch vectors once per group (G x D work, G ~ 2 C, not C x P x D).
+    summed = np.bincount(cell_of_point * n_pairs + frame.pair, weights=frame.confidence,
+                         minlength=n_cells * n_pairs)
+    groups = _CellPairGroups(summed.reshape(n_cells, n_pairs))
+    points_per_cell = np.bincount(cell_of_point, minlength=n_cells)
 
+    state = block.state()
     lam = rules.decay_factor(t - state["last_seen_s"], fusion.stm_half_life_s)
     lam_s = lam if fusion.decay_embedding else np.ones_like(lam)
-    occupied = np.flatnonzero(state["s_norm"] > 0)
-
-    pair_emb = frame.pair_embeddings
-    direction = state["direction"]
-    if occupied.size:
-        cos = direction[occupied] @ pair_emb.T
-        rows, cols = np.nonzero(pair_conf[occupied])
-        pair_conf[occupied[rows], cols] *= rules.gate_multiplier(cos[rows, cols], fusion)
-    added_weight = pair_conf.sum(axis=1)
-    s_vec = direction * (state["s_norm"] * lam_s).astype(np.float32)[:, None]
-    s_vec += pair_conf.astype(np.float32) @ pair_emb
+    direction = torch.from_numpy(state["direction"])
+    pair_emb = torch.from_numpy(frame.pair_embeddings)
+    occupied = state["s_norm"][groups.cell] > 0
+    if np.any(occupied):
+        cos = groups.sampled_products(direction, pair_emb)
+        groups.weight[occupied] *= rules.gate_multiplier(cos[occupied], fusion)
+    added_weight = groups.row_sums()
+    s_vec = direction * torch.from_numpy((state["s_norm"] * lam_s).astype(np.float32))[:, None]
+    s_vec += groups.weighted_sums(pair_emb)
+    s_vec = s_vec.numpy()
     weight = state["weight"] * lam + added_weight
     coh_weight = state["coherence_weight"] * lam_s + added_weight
     scale = np.where(weight > fusion.stm_weight_cap, fusion.stm_weight_cap / weight, 1.0)
     weight *= scale
     coh_weight *= scale
 
-    s_norm = np.sqrt(np.einsum("cd,cd->c", s_vec, s_vec))
-    inv = np.divide(1.0, s_norm, out=np.zeros_like(s_norm), where=s_norm > 0)
-    s_vec *= inv[:, None]
+    s_norm = np.sqrt(np.vecdot(s_vec, s_vec))
+    s_vec *= _inverse(s_norm)[:, None]
     centres = cell_centre(cells, layer.resolution_m)
     view_bit = np.left_shift(1, rules.viewpoint_bin(centres, frame.camera_xy_m,
                                                     fusion.viewpoint_bins)).astype(np.uint8)
@@ -183,10 +183,83 @@ def fuse_frame(layer: CellLayer, frame: ProjectedFrame, fusion: FusionConfig) ->
         "viewpoints": state["viewpoints"] | view_bit,
         "last_seen_s": np.maximum(state["last_seen_s"], t),
     }
-    _write(layer, refs, update)
-    layer.mark_dirty(refs.chunk_keys)
+    block.write(update)
     update["first_seen_s"] = state["first_seen_s"]
     return FusionResult(cells, len(frame), update)
+
+
+class _CellPairGroups:
+    """The nonzero (cell, tile pair) groups of a frame as a sparse C x P matrix of weights.
+
+    Both vector steps of fusion are sparse products over it (torch's CSR kernels): the gate's
+    cosines are (directions @ pairs.T) sampled at the groups, and the added evidence is
+    weights @ pairs. Groups are ordered by cell, then pair.
+    """
+
+    def __init__(self, dense_weight: NDArray[np.float64]) -> None:
+        self.shape = dense_weight.shape
+        flat = dense_weight.ravel()
+        group = np.flatnonzero(flat != 0)  # a boolean scan: 10x faster than on floats
+        self.cell, self.pair = np.divmod(group, self.shape[1])
+        self.weight = flat[group]
+        """(G,) float64, editable until the products are taken."""
+        row_starts = np.searchsorted(self.cell, np.arange(self.shape[0] + 1))
+        self._row_starts = torch.from_numpy(row_starts)
+        self._columns = torch.from_numpy(self.pair)
+
+    def _matrix(self, values: NDArray[np.floating]) -> torch.Tensor:
+        return torch.sparse_csr_tensor(self._row_starts, self._columns,
+                                       torch.from_numpy(values.astype(np.float32)), self.shape,
+                                       check_invariants=False)
+
+    def sampled_products(self, rows: torch.Tensor, pairs: torch.Tensor) -> NDArray[np.float64]:
+        """(G,) rows[cell] . pairs[pair] for every group."""
+        pattern = self._matrix(self.weight)
+        products = torch.sparse.sampled_addmm(pattern, rows, pairs.T, beta=0.0)
+        return products.values().numpy().astype(np.float64)
+
+    def weighted_sums(self, pairs: torch.Tensor) -> torch.Tensor:
+        """(C, D) sum over each cell's groups of weight * pairs[pair]."""
+        return self._matrix(self.weight) @ pairs
+
+    def row_sums(self) -> NDArray[np.float64]:
+        return np.bincount(self.cell, weights=self.weight, minlength=self.shape[0])
+
+
+MAX_TABLE_CELLS = 1 << 22
+"""Largest frame bounding box (in cells) for which distinct cells come from a presence table."""
+
+
+def _locate_distinct(layer: CellLayer, point_cells: NDArray[np.int64], stamp_s: float
+                     ) -> tuple[NDArray[np.int64], NDArray[np.int64], CellBlock]:
+    """The distinct cells of a frame's points (found or created, in chunk-run order) and, for
+    each point, the index of its cell among them."""
+    distinct, cell_of_point = distinct_cells(point_cells)
+    block = layer.block(distinct, stamp_s)
+    position = np.empty(len(block), np.int64)
+    position[block.order] = np.arange(len(block))
+    return block.cells, position[cell_of_point], block
+
+
+def distinct_cells(cells: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Distinct rows of (N, 2) cells, and each row's index among them.
+
+    A frame covers a bounded patch (the depth range bounds it), so a presence table over its
+    bounding box finds the distinct cells without sorting; np.unique serves larger boxes.
+    """
+    low = cells.min(axis=0)
+    span = cells.max(axis=0) - low + 1
+    if int(span[0]) * int(span[1]) > MAX_TABLE_CELLS:
+        _, first, inverse = np.unique(pack_cells(cells), return_index=True, return_inverse=True)
+        return cells[first], inverse
+    key = (cells[:, 0] - low[0]) * span[1] + (cells[:, 1] - low[1])
+    present = np.zeros(int(span[0] * span[1]), bool)
+    present[key] = True
+    found = np.flatnonzero(present)
+    index_of_key = np.empty(present.size, np.int64)
+    index_of_key[found] = np.arange(found.size)
+    distinct = np.stack(np.divmod(found, span[1]), axis=1) + low
+    return distinct, index_of_key[key]
 
 
 def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: MappingConfig,
@@ -237,26 +310,27 @@ def _accumulate_landmarks(ltm: CellLayer, cells: NDArray[np.int64], mean_vec: ND
                           evidence: NDArray[np.float64], stm_direction: NDArray[np.floating],
                           viewpoints: NDArray[np.uint8], stamp_s: float,
                           prom: PromotionConfig) -> None:
-    refs = ltm.locate(cells, create=True, stamp_s=stamp_s)
-    old = _read(ltm, refs, cells.shape[0])
+    block = ltm.block(cells, stamp_s)
+    order = block.order
+    mean_vec, evidence, viewpoints = mean_vec[order], evidence[order], viewpoints[order]
+    stm_direction = stm_direction[order]
+    old = block.state()
     existing = old["s_norm"] > 0
-    cos = np.einsum("nd,nd->n", stm_direction.astype(np.float32),
-                    old["direction"].astype(np.float32))
+    cos = np.vecdot(stm_direction.astype(np.float32), old["direction"])
     replace = existing & (cos < prom.contradiction_cos)
     keep = (~replace).astype(np.float32)
     ev = np.where(replace, evidence * prom.replacement_gain, evidence)
 
-    old_s = old["direction"].astype(np.float32) * (old["s_norm"] * keep)[:, None]
+    old_s = old["direction"] * (old["s_norm"] * keep)[:, None]
     s_vec = old_s + mean_vec * ev.astype(np.float32)[:, None]
     weight = old["weight"] * keep + ev
     coh_weight = old["coherence_weight"] * keep + ev
     scale = np.where(weight > prom.ltm_weight_cap, prom.ltm_weight_cap / weight, 1.0)
     s_vec *= scale.astype(np.float32)[:, None]
     weight, coh_weight = weight * scale, coh_weight * scale
-    s_norm = np.linalg.norm(s_vec, axis=1)
+    s_norm = np.sqrt(np.vecdot(s_vec, s_vec))
     update = {
-        "direction": np.divide(s_vec, s_norm[:, None], out=np.zeros_like(s_vec),
-                               where=s_norm[:, None] > 0),
+        "direction": s_vec * _inverse(s_norm).astype(np.float32)[:, None],
         "s_norm": s_norm,
         "weight": weight,
         "coherence_weight": coh_weight,
@@ -265,31 +339,9 @@ def _accumulate_landmarks(ltm: CellLayer, cells: NDArray[np.int64], mean_vec: ND
         "first_seen_s": np.where(replace, stamp_s, old["first_seen_s"]),
         "last_seen_s": np.maximum(old["last_seen_s"], stamp_s),
     }
-    _write(ltm, refs, update)
-    ltm.mark_dirty(refs.chunk_keys)
+    block.write(update)
 
 
-def _read(layer: CellLayer, refs: CellRefs, n: int) -> dict[str, NDArray[np.generic]]:
-    """Gather the state of n located cells into flat arrays (zeros where a cell is absent)."""
-    out: dict[str, NDArray[np.generic]] = {
-        "direction": np.zeros((n, layer.dim), np.float32),
-    }
-    for name, kind in SCALAR_FIELDS.items():
-        out[name] = np.zeros(n, kind)
-    for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots, strict=True):
-        chunk = layer.chunks.get(key)
-        if chunk is None:
-            continue
-        present = slots >= 0
-        idx, sl = members[present], slots[present]
-        out["direction"][idx] = chunk.direction[sl]
-        for name in SCALAR_FIELDS:
-            out[name][idx] = getattr(chunk, name)[sl]
-    return out
-
-
-def _write(layer: CellLayer, refs: CellRefs, update: dict[str, NDArray[np.generic]]) -> None:
-    for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots, strict=True):
-        chunk = layer.chunks[key]
-        for name, values in update.items():
-            getattr(chunk, name)[slots] = values[members]
+def _inverse(norm: NDArray[np.floating]) -> NDArray[np.floating]:
+    """1 / norm, and 0 where the norm is 0 (an empty accumulator stays empty)."""
+    return np.divide(1.0, norm, out=np.zeros_like(norm), where=norm > 0)

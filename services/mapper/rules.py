@@ -105,5 +105,6 @@ def normalise_rows(x: NDArray[np.floating]) -> NDArray[np.floating]:
     x = np.asarray(x)
     if not np.issubdtype(x.dtype, np.floating):
         x = x.astype(np.float64)
-    norm = np.sqrt(np.einsum("...d,...d->...", x, x))[..., None]
-    return np.divide(x, norm, out=np.zeros_like(x), where=norm > 0)
+    norm = np.sqrt(np.vecdot(x, x))
+    inverse = np.divide(1.0, norm, out=np.zeros_like(norm), where=norm > 0)
+    return x * inverse[..., None]
