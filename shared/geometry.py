@@ -167,14 +167,15 @@ def sample_depth(depth_m: NDArray[np.float32], sampling: DepthSamplingConfig) ->
     their blocks) whose depth lies within [min_depth_m, max_depth_m]."""
     stride = sampling.stride_px
     offset = stride // 2
-    grid = depth_m[offset::stride, offset::stride]
+    grid = np.ascontiguousarray(depth_m[offset::stride, offset::stride], np.float32)
     with np.errstate(invalid="ignore"):
         valid = (grid >= sampling.min_depth_m) & (grid <= sampling.max_depth_m)
-    rows, cols = np.nonzero(valid)
+    index = np.flatnonzero(valid)
+    rows, cols = np.divmod(index, grid.shape[1])
     return SampledPoints(
         u_px=(cols * stride + offset).astype(np.int32),
         v_px=(rows * stride + offset).astype(np.int32),
-        z_m=grid[rows, cols].astype(np.float32),
+        z_m=grid.ravel()[index],
     )
 
 

@@ -40,7 +40,12 @@ class ZenohFlags:
     """More `key=json5` settings, applied last."""
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+def add_zenoh_arguments(parser: argparse.ArgumentParser,
+                        shared_memory_default: bool = True) -> None:
+    """The Zenoh flags of a service. `shared_memory_default` is off for processes that restart
+    while their receivers live on (the rover bridge): a receiver keeps every SHM segment it
+    ever mapped for its whole life (eclipse-zenoh/zenoh#2787), so a mapper that served rebooting
+    bridges over SHM would grow by a segment per reboot."""
     group = parser.add_argument_group("zenoh")
     group.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                        help=f"endpoint to connect to (repeatable; default "
@@ -51,8 +56,9 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
                        help="a Zenoh JSON5 config file; the flags above override it")
     group.add_argument("--mode", default="client", choices=("client", "peer"),
                        help="Zenoh session mode (default client of a router)")
-    group.add_argument("--no-shm", action="store_true",
-                       help="disable Zenoh's shared-memory transport")
+    group.add_argument("--shm", dest="shared_memory", action=argparse.BooleanOptionalAction,
+                       default=shared_memory_default,
+                       help="Zenoh's shared-memory transport to processes on this host")
 
 
 def flags_from_args(args: argparse.Namespace) -> ZenohFlags:
@@ -61,7 +67,7 @@ def flags_from_args(args: argparse.Namespace) -> ZenohFlags:
         listen=tuple(args.listen or ()),
         config_file=args.zenoh_config,
         mode=args.mode,
-        shared_memory=not args.no_shm,
+        shared_memory=args.shared_memory,
     )
 
 

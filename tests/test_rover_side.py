@@ -23,3 +23,20 @@ def test_bridge_imports_no_torch():
     out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True,
                          timeout=120, check=True)
     assert out.stdout.strip() == "light", out.stdout + out.stderr
+
+
+def test_bridge_offers_no_shared_memory_unless_asked():
+    """Receivers keep every SHM segment they ever mapped (eclipse-zenoh/zenoh#2787): a bridge,
+    which reboots with its rover, must not hand the mapper a new segment each time."""
+    from crossmaps.cli import build_parser
+    from crossmaps.shared.transport import flags_from_args
+
+    parser = build_parser()
+
+    def shm(*argv: str) -> bool:
+        return flags_from_args(parser.parse_args(list(argv))).shared_memory
+
+    assert not shm("bridge", "--source", "sim:small-clean")
+    assert shm("bridge", "--source", "sim:small-clean", "--shm")
+    assert shm("mapper")
+    assert not shm("mapper", "--no-shm")

@@ -37,7 +37,7 @@ def _tum_frames(root: Path, count: int) -> list[tuple[float, np.ndarray, np.ndar
     return frames
 
 
-def bench_fusion(dim: int = 768, frames: int = 10, reference_frames: int = 3,
+def bench_fusion(dim: int = 768, frames: int = 10, reference_frames: int = 5,
                  tum_dir: str | None = None, threads: int = 1) -> dict:
     """Median ms to fuse one 640x480 frame (stride 8, 160 tiles) into the STM and promote,
     against the per-point reference on the same frames."""
@@ -56,18 +56,18 @@ def bench_fusion(dim: int = 768, frames: int = 10, reference_frames: int = 3,
     layout = TileLayout.from_config(config.tiling, 640, 480)
     embeddings = [rng.normal(size=(layout.tile_count, dim)).astype(np.float32) for _ in data]
 
-    fleet = FleetMap(config, dim)
-    times, points = [], []
-    for (stamp, depth, pose), emb in zip(data, embeddings, strict=True):
+    # The reference fuses the first frames interleaved with the fast path, so that both see
+    # the same machine load and the speedup is a ratio of like with like.
+    fleet, reference = FleetMap(config, dim), ReferenceMap(config, dim)
+    times, points, ref_times = [], [], []
+    for i, ((stamp, depth, pose), emb) in enumerate(zip(data, embeddings, strict=True)):
         start = time.perf_counter()
         points.append(fleet.integrate("bench", stamp, depth, intrinsics, pose, emb, layout))
         times.append((time.perf_counter() - start) * 1e3)
-    reference = ReferenceMap(config, dim)
-    ref_times = []
-    for (stamp, depth, pose), emb in list(zip(data, embeddings, strict=True))[:reference_frames]:
-        start = time.perf_counter()
-        reference.integrate(depth, intrinsics, pose, emb, layout, stamp)
-        ref_times.append((time.perf_counter() - start) * 1e3)
+        if i < reference_frames:
+            start = time.perf_counter()
+            reference.integrate(depth, intrinsics, pose, emb, layout, stamp)
+            ref_times.append((time.perf_counter() - start) * 1e3)
     ms = statistics.median(times[1:] if len(times) > 1 else times)
     ref_ms = statistics.median(ref_times)
     return {

@@ -182,7 +182,7 @@ class CellBlock:
 
     The cells are distinct and reordered so that each chunk's cells form one contiguous run: a
     block is loaded with one gather per chunk for the vectors and one for the scalar records,
-    and stored back with one scatter each.
+    and stored back with one scatter each; the float16 <-> float32 casts happen once per block.
     """
 
     def __init__(self, layer: CellLayer, cells: NDArray[np.int64], order: NDArray[np.int64],
@@ -193,18 +193,16 @@ class CellBlock:
         """(C, 2) the cells, in run order."""
         self.order = order
         """Position of each run-ordered cell in the caller's list: `cells = given[order]`."""
-        self._runs = [(chunk, int(bounds[r]), int(bounds[r + 1]), slots[r],
-                       torch.from_numpy(slots[r].astype(np.int64)))
+        self._runs = [(chunk, int(bounds[r]), int(bounds[r + 1]), slots[r])
                       for r, chunk in enumerate(chunks)]
         n = int(order.shape[0])
-        # Vectors move through torch: numpy's float16 casts are 10x slower on this CPU.
-        self._direction = torch.empty((n, layer.dim), dtype=torch.float32)
+        stored = np.empty((n, layer.dim), layer.dtype)
         self._records = np.empty(n, SCALAR_RECORD)
-        for chunk, start, end, run_slots, run_index in self._runs:
-            stored = torch.from_numpy(chunk.direction).index_select(0, run_index)
-            self._direction.narrow(0, start, end - start).copy_(stored)
-            self._records[start:end] = chunk.scalars[run_slots]
-        self.direction = self._direction.numpy()
+        for chunk, start, end, run_slots in self._runs:
+            np.take(chunk.direction, run_slots, axis=0, out=stored[start:end])
+            np.take(chunk.scalars, run_slots, out=self._records[start:end])
+        self.direction = _cast(stored, np.float32)
+        """(C, D) float32 unit directions (a working copy)."""
 
     def __len__(self) -> int:
         return int(self.order.shape[0])
@@ -218,15 +216,25 @@ class CellBlock:
         """Store new values of some fields (flat, in run order); mark the chunks dirty."""
         for name, values in update.items():
             if name == "direction":
-                self.direction[...] = values
+                self.direction = values
             else:
                 self._records[name] = values
-        for chunk, start, end, run_slots, run_index in self._runs:
-            stored = torch.from_numpy(chunk.direction)
-            stored.index_copy_(0, run_index,
-                               self._direction.narrow(0, start, end - start).to(stored.dtype))
+        stored = _cast(self.direction, self.layer.dtype)
+        for chunk, start, end, run_slots in self._runs:
+            chunk.direction[run_slots] = stored[start:end]
             chunk.scalars[run_slots] = self._records[start:end]
         self.layer.mark_dirty([run[0].key for run in self._runs])
+
+
+_TORCH_FLOATS = {np.dtype(np.float16): torch.float16, np.dtype(np.float32): torch.float32}
+
+
+def _cast(values: NDArray[np.floating], dtype: np.dtype | type) -> NDArray[np.floating]:
+    """`values` as `dtype`, through torch: numpy's float16 casts are 10x slower on this CPU."""
+    if values.dtype == dtype:
+        return values
+    tensor = torch.from_numpy(np.ascontiguousarray(values))
+    return tensor.to(_TORCH_FLOATS[np.dtype(dtype)]).numpy()
 
 
 class CellLayer:
