@@ -88,6 +88,15 @@ def _bench_faults(args: argparse.Namespace) -> dict:
                         router_restarts=args.router_restarts)
 
 
+def _bench_lossy_link(args: argparse.Namespace) -> dict:
+    from crossmaps.lossylink import bench_lossy_link
+
+    return bench_lossy_link(speed=args.speed, lossy_s=args.lossy_s, blackout_s=args.blackout_s,
+                            one_way_delay_s=args.delay_ms / 1e3, loss_fraction=args.loss,
+                            seed=args.seed, capacity_probe_s=args.capacity_probe_s,
+                            tcp_congestion_control=args.tcp_cc)
+
+
 def _bench_persistence(args: argparse.Namespace) -> dict:
     from crossmaps.services.mapper.bench import bench_persistence
 
@@ -123,7 +132,7 @@ def _register_benches() -> None:
     def fusion_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--dim", type=int, default=768)
         p.add_argument("--frames", type=int, default=30)
-        p.add_argument("--reference-frames", type=int, default=3)
+        p.add_argument("--reference-frames", type=int, default=5)
         p.add_argument("--tum", default=None, help="TUM RGB-D folder (default ../shared/data)")
 
     def query_args(p: argparse.ArgumentParser) -> None:
@@ -165,6 +174,19 @@ def _register_benches() -> None:
         p.add_argument("--power-losses", type=int, default=30)
         p.add_argument("--router-restarts", type=int, default=5)
 
+    def lossy_link_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--speed", type=float, default=1.0, help="replay speed of the rover")
+        p.add_argument("--lossy-s", type=float, default=10.0, help="lossy link before the blackout")
+        p.add_argument("--blackout-s", type=float, default=15.0)
+        p.add_argument("--delay-ms", type=float, default=100.0, help="one-way delay")
+        p.add_argument("--loss", type=float, default=0.10, help="packet loss each way")
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--capacity-probe-s", type=float, default=10.0,
+                       help="bulk TCP probe of the link afterwards (0: none)")
+        p.add_argument("--tcp-cc", default=None,
+                       help="TCP congestion control on both ends (e.g. reno; one of "
+                            "net.ipv4.tcp_allowed_congestion_control; default: the kernel's)")
+
     def query_http_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--cells", type=int, default=100_000)
         p.add_argument("--clients", type=int, default=8)
@@ -180,6 +202,7 @@ def _register_benches() -> None:
         p.add_argument("--no-shm", action="store_true", help="Zenoh shared memory off")
 
     BENCHES["faults"] = (faults_args, _bench_faults)
+    BENCHES["lossy-link"] = (lossy_link_args, _bench_lossy_link)
     BENCHES["soak"] = (soak_args, _bench_soak)
     BENCHES["pipeline"] = (pipeline_args, _bench_pipeline)
     BENCHES["ros2-ingest"] = (ros2_args, _bench_ros2_ingest)
@@ -380,7 +403,7 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
     encoder.set_defaults(func=_cmd_encoder)
 
     bridge = sub.add_parser("bridge", help="the rover-side bridge (no torch)")
-    add_zenoh_arguments(bridge)
+    add_zenoh_arguments(bridge, shared_memory_default=False)
     bridge.add_argument("--source", required=True,
                         help="sim:SCENARIO, tum:DIR, rosbag:PATH or ros2[:ENDPOINT]")
     bridge.add_argument("--source-option", action="append", type=_parse_option,

@@ -118,6 +118,19 @@ def services(log_dir: str | Path | None = None) -> Iterator[Services]:
             procs.stop()
 
 
+def alive_client(session: object, procs: Services) -> object:
+    """A MapClient on `session` once the mapper and an encoder answer (or FaultScenarioError,
+    with the services' logs)."""
+    from crossmaps.shared.client import MapClient, ServiceError
+
+    client = MapClient(session, timeout_s=2.0)
+    try:
+        client.wait_until_alive(STARTUP_TIMEOUT_S)
+    except ServiceError as exc:
+        raise FaultScenarioError(f"{exc}\n{procs.logs()}") from exc
+    return client
+
+
 def wait_port(port: int, timeout_s: float = 30.0) -> float:
     """Wall time (time.time()) at which 127.0.0.1:`port` first accepts a TCP connection."""
     deadline = time.monotonic() + timeout_s
@@ -201,7 +214,7 @@ class _UpdateLog:
         return min(later) if later else None
 
 
-def _wait_until(predicate: Callable[[], object], timeout_s: float, period_s: float = 0.05,
+def wait_until(predicate: Callable[[], object], timeout_s: float, period_s: float = 0.05,
                 what: str = "condition") -> object:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -212,13 +225,19 @@ def _wait_until(predicate: Callable[[], object], timeout_s: float, period_s: flo
     raise FaultScenarioError(f"{what} not reached within {timeout_s} s")
 
 
-def _counted_losses(mapper: dict[str, int], encoder: dict[str, int]) -> int:
-    mapper_lost = sum(v for k, v in mapper.items()
-                      if k.startswith(("join.orphan", "join.late", "join.evicted", "drop.")))
-    return mapper_lost + sum(v for k, v in encoder.items() if k.startswith("drop."))
+MAPPER_FRAME_LOSSES = ("join.orphan_frame", "join.evicted_frame", "drop.queue_full",
+                       "drop.frame_invalid", "drop.model_mismatch", "drop.store_mismatch",
+                       "drop.fusion_error")
+"""Mapper counters that each stand for one frame that reached it and was not fused. Late and
+duplicate parts belong to frames already counted, tile orphans to frames it never got, and an
+encoder's drop shows up here as the frame's orphan: counting those too would count twice."""
 
 
-def _health(client: object, service: str) -> dict[str, int]:
+def mapper_frame_losses(counters: dict[str, int]) -> int:
+    return sum(counters.get(k, 0) for k in MAPPER_FRAME_LOSSES)
+
+
+def health_counters(client: object, service: str) -> dict[str, int]:
     for _ in range(10):
         replies = client.health(service)  # type: ignore[attr-defined]
         if replies:
@@ -246,7 +265,7 @@ def run_router_restarts(restarts: int = 5, interval_s: float = 2.5, down_s: floa
         declare_correction_publisher,
         declare_update_subscriber,
     )
-    from crossmaps.shared.client import MapClient, ServiceError
+    from crossmaps.shared.client import ServiceError
     from crossmaps.shared.sim.world import SimWorld
     from crossmaps.shared.transport import ZenohFlags, open_session
 
@@ -266,11 +285,7 @@ def run_router_restarts(restarts: int = 5, interval_s: float = 2.5, down_s: floa
         procs.spawn("encoder", "encoder", "--connect", endpoint, "--encoder", "oracle")
         session = open_session(ZenohFlags(connect=(endpoint,)))
         try:
-            client = MapClient(session, timeout_s=2.0)
-            try:
-                client.wait_until_alive(STARTUP_TIMEOUT_S)
-            except ServiceError as exc:
-                raise FaultScenarioError(f"{exc}\n{procs.logs()}") from exc
+            client = alive_client(session, procs)
             keys = client.keys
             updates = declare_update_subscriber(session, keys, log.on_sample, log.on_miss)
             publishers = {r: declare_correction_publisher(session, keys, r)
@@ -278,8 +293,8 @@ def run_router_restarts(restarts: int = 5, interval_s: float = 2.5, down_s: floa
             time.sleep(0.5)  # the update subscriber is known to the mapper
             procs.spawn("bridge", "bridge", "--connect", endpoint, "--source", f"sim:{scenario}",
                         "--rover-id", rover, "--speed", str(speed))
-            _wait_until(lambda: log.fused, 60.0, what="first fused frame")
-            corrections_before = _health(client, "mapper").get("corrections", 0)
+            wait_until(lambda: log.fused, 60.0, what="first fused frame")
+            corrections_before = health_counters(client, "mapper").get("corrections", 0)
             published = 0
             for i in range(restarts):
                 time.sleep(interval_s)
@@ -295,7 +310,7 @@ def run_router_restarts(restarts: int = 5, interval_s: float = 2.5, down_s: floa
                 if i == 2:
                     publishers["fault-b"].put(wire.encode(_correction("fault-b")))
                     published += 1
-                first = _wait_until(lambda up=up: log.first_fused_after(up), 30.0,
+                first = wait_until(lambda up=up: log.first_fused_after(up), 30.0,
                                     period_s=0.01, what=f"traffic after restart {i + 1}")
                 resume.append(float(first) - up)
                 answered = _answered_after(client, up)
@@ -310,11 +325,9 @@ def run_router_restarts(restarts: int = 5, interval_s: float = 2.5, down_s: floa
                 raise FaultScenarioError(f"bridge exited with {bridge_code}\n{procs.logs()}")
             # Let the last parts join or expire as orphans (join timeout 5 s), then read counts.
             _settle(client, rover)
-            mapper = _health(client, "mapper")
-            encoder = _health(client, "encoder")
-            _wait_until(lambda: _health(client, "mapper").get("corrections", 0)
+            wait_until(lambda: health_counters(client, "mapper").get("corrections", 0)
                         - corrections_before >= published, 10.0, what="corrections applied")
-            mapper = _health(client, "mapper")
+            mapper = health_counters(client, "mapper")
             frames_fused = next((r.frames_fused for r in client.stats().rovers
                                  if r.rover_id == rover), 0)
             exits = procs.exited("mapper", "encoder")
@@ -331,7 +344,7 @@ def run_router_restarts(restarts: int = 5, interval_s: float = 2.5, down_s: floa
     return RouterRestartReport(
         router_restarts=len(ups), resume_s=resume, stats_answer_s=stats_answer,
         score_answered=score_answered, frames_sent=sent, frames_fused=frames_fused,
-        frames_counted=_counted_losses(mapper, encoder), frames_lost_in_outages=len(in_outage),
+        frames_counted=mapper_frame_losses(mapper), frames_lost_in_outages=len(in_outage),
         frames_unexplained=len(missing) - len(in_outage), updates_received=log.received,
         updates_distinct=len(log.fused),
         updates_missed=log.missed, corrections_published=published,
@@ -394,7 +407,6 @@ def run_start_order(speed: float = 4.0, scenario: str = SCENARIO,
     is lost (sent before the encoder subscribed) stalls at one frame per `in_flight_timeout_s`
     (Bridge._wait_for_window keeps one frame outstanding after a timeout; see the report).
     """
-    from crossmaps.shared.client import MapClient, ServiceError
     from crossmaps.shared.sim.world import SimWorld
     from crossmaps.shared.transport import ZenohFlags, open_session
 
@@ -412,11 +424,7 @@ def run_start_order(speed: float = 4.0, scenario: str = SCENARIO,
         procs.spawn("router", "router", "--listen", endpoint)
         up = wait_port(port)
         with open_session(ZenohFlags(connect=(endpoint,))) as session:
-            client = MapClient(session, timeout_s=2.0)
-            try:
-                client.wait_until_alive(STARTUP_TIMEOUT_S)
-            except ServiceError as exc:
-                raise FaultScenarioError(f"{exc}\n{procs.logs()}") from exc
+            client = alive_client(session, procs)
             alive_s = time.time() - up
             stream_s = world.frame_count / world.scenario.camera.fps / speed
             code = procs.running["bridge"].wait(stream_s + 60.0)

@@ -175,8 +175,8 @@ class Bridge:
             frames.undeclare()
             corrections.undeclare()
             token.undeclare()
-        logger.info("%s: done, %d frames sent, source %s", cfg.rover_id, self.stats.frames_sent,
-                    source.stats())
+        logger.info("%s: done, %d frames sent, put_ms_max %.3f, source %s", cfg.rover_id,
+                    self.stats.frames_sent, self.stats.put_ms_max, source.stats())
         return self.stats
 
     def _wait_for_subscribers(self, frames: zenoh.Publisher, stop: threading.Event) -> None:
