@@ -61,8 +61,8 @@ from crossmaps.services.encoder.embedder import FrameForEncoding
 from crossmaps.services.encoder.oracle import LabelOracleEmbedder, class_embeddings, class_phrase
 from crossmaps.services.mapper import scoring
 from crossmaps.services.mapper.baselines import BASELINES
+from crossmaps.services.mapper.cells import pack_cells
 from crossmaps.services.mapper.fleet import MEMORIES, FleetMap, QueryResult
-from crossmaps.services.mapper.fusion import pack_cells
 from crossmaps.shared.config import MappingConfig, TileScale, TilingConfig
 from crossmaps.shared.geometry import Intrinsics, cell_centre
 from crossmaps.shared.sim.scenario import (

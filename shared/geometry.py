@@ -110,15 +110,28 @@ def pose_matrix(translation_m: NDArray[np.floating] | tuple[float, ...],
     return pose
 
 
+ORTHONORMAL_TOLERANCE = 1e-4
+"""Largest deviation of R R^T from the identity a pose's rotation may have."""
+
+
 def validate_pose(pose: NDArray[np.floating]) -> NDArray[np.float64]:
     """A finite rigid 4x4 transform, or GeometryError."""
     p = np.asarray(pose, np.float64)
-    if p.shape != (4, 4) or not np.all(np.isfinite(p)):
+    if p.shape != (4, 4):
         raise GeometryError("pose must be a finite 4x4 matrix")
-    rotation = p[:3, :3]
-    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4) or np.linalg.det(rotation) < 0:
+    # Plain floats: a 3x3 check costs microseconds this way, and it runs once per frame.
+    rows = p.tolist()
+    if not all(math.isfinite(v) for row in rows for v in row):
+        raise GeometryError("pose must be a finite 4x4 matrix")
+    r = [row[:3] for row in rows[:3]]
+    gram_error = max(abs(sum(a * b for a, b in zip(r[i], r[j], strict=True)) - (i == j))
+                     for i in range(3) for j in range(i, 3))
+    det = (r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+           - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+           + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]))
+    if gram_error > ORTHONORMAL_TOLERANCE or det < 0:
         raise GeometryError("pose rotation must be orthonormal and right-handed")
-    if not np.allclose(p[3], [0, 0, 0, 1]):
+    if max(abs(a - b) for a, b in zip(rows[3], (0.0, 0.0, 0.0, 1.0), strict=True)) > 1e-8:
         raise GeometryError("pose last row must be 0 0 0 1")
     return p
 
@@ -162,21 +175,35 @@ class SampledPoints:
         return int(self.z_m.shape[0])
 
 
-def sample_depth(depth_m: NDArray[np.float32], sampling: DepthSamplingConfig) -> SampledPoints:
-    """Every `stride_px`-th pixel in x and y (offset by half a stride so samples sit centred in
-    their blocks) whose depth lies within [min_depth_m, max_depth_m]."""
+def sampling_grid(height_px: int, width_px: int,
+                  stride_px: int) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+    """Pixel coordinates (u, v) of every `stride_px`-th pixel in x and y, offset by half a
+    stride so that samples sit centred in their blocks; row-major, as `sample_grid` indexes."""
+    stride = stride_px
+    offset = stride // 2
+    v, u = np.meshgrid(np.arange(offset, height_px, stride, dtype=np.int32),
+                       np.arange(offset, width_px, stride, dtype=np.int32), indexing="ij")
+    return u.ravel(), v.ravel()
+
+
+def sample_grid(depth_m: NDArray[np.float32],
+                sampling: DepthSamplingConfig) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+    """The samples of `sampling_grid` whose depth lies within [min_depth_m, max_depth_m]: their
+    flat indices into the grid and their depths (NaN never passes)."""
     stride = sampling.stride_px
     offset = stride // 2
-    grid = np.ascontiguousarray(depth_m[offset::stride, offset::stride], np.float32)
+    grid = np.ascontiguousarray(depth_m[offset::stride, offset::stride], np.float32).ravel()
     with np.errstate(invalid="ignore"):
         valid = (grid >= sampling.min_depth_m) & (grid <= sampling.max_depth_m)
     index = np.flatnonzero(valid)
-    rows, cols = np.divmod(index, grid.shape[1])
-    return SampledPoints(
-        u_px=(cols * stride + offset).astype(np.int32),
-        v_px=(rows * stride + offset).astype(np.int32),
-        z_m=grid.ravel()[index],
-    )
+    return index, grid[index]
+
+
+def sample_depth(depth_m: NDArray[np.float32], sampling: DepthSamplingConfig) -> SampledPoints:
+    """The valid samples of `sampling_grid` (see `sample_grid`) with their pixel coordinates."""
+    index, z = sample_grid(depth_m, sampling)
+    u, v = sampling_grid(*depth_m.shape, sampling.stride_px)
+    return SampledPoints(u_px=u[index], v_px=v[index], z_m=z)
 
 
 def back_project(points: SampledPoints, intrinsics: Intrinsics) -> NDArray[np.float64]:

@@ -7,13 +7,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from crossmaps.services.mapper import fusion as fusion_module
+from crossmaps.services.mapper import cells as cells_module
 from crossmaps.services.mapper import rules
 from crossmaps.services.mapper.cells import CellLayer
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.services.mapper.fusion import (
     ProjectedFrame,
-    distinct_cells,
     fuse_frame,
     project_frame,
     promote,
@@ -124,13 +123,13 @@ def _compare(fleet_layer, reference_cells, rtol):
         assert data["last_seen_s"][row] == ref.last_seen_s
 
 
-@pytest.mark.parametrize("max_table_cells", [fusion_module.MAX_TABLE_CELLS, 0],
+@pytest.mark.parametrize("max_table_cells", [cells_module.MAX_TABLE_CELLS, 0],
                          ids=["presence-table", "sorted"])
 @pytest.mark.parametrize("decay_embedding", [True, False])
 @pytest.mark.parametrize("dtype,rtol", [("float32", 2e-5), ("float16", 2e-2)])
 def test_vectorised_fusion_matches_reference(decay_embedding, dtype, rtol, max_table_cells,
                                               monkeypatch):
-    monkeypatch.setattr(fusion_module, "MAX_TABLE_CELLS", max_table_cells)
+    monkeypatch.setattr(cells_module, "MAX_TABLE_CELLS", max_table_cells)
     config = small_config().replace(
         fusion={"decay_embedding": decay_embedding, "embedding_dtype": dtype,
                 "stm_weight_cap": 3.0, "stm_half_life_s": 5.0},
@@ -153,15 +152,21 @@ def test_vectorised_fusion_matches_reference(decay_embedding, dtype, rtol, max_t
     _compare(rover.ltm, reference.ltm, rtol * 5)
 
 
-@pytest.mark.parametrize("max_table_cells", [fusion_module.MAX_TABLE_CELLS, 0])
-def test_distinct_cells_by_table_and_by_sorting(max_table_cells, monkeypatch):
-    monkeypatch.setattr(fusion_module, "MAX_TABLE_CELLS", max_table_cells)
+@pytest.mark.parametrize("max_table_cells", [cells_module.MAX_TABLE_CELLS, 0])
+def test_block_of_points_by_table_and_by_sorting(max_table_cells, monkeypatch):
+    monkeypatch.setattr(cells_module, "MAX_TABLE_CELLS", max_table_cells)
     rng = np.random.default_rng(3)
-    cells = rng.integers(-40, 40, size=(500, 2)) + np.array([-2**31 + 50, 2**31 - 50])
-    distinct, index = distinct_cells(cells)
-    assert len({tuple(c) for c in distinct.tolist()}) == len(distinct)
-    assert {tuple(c) for c in distinct.tolist()} == {tuple(c) for c in cells.tolist()}
-    np.testing.assert_array_equal(distinct[index], cells)
+    points = rng.integers(-40, 40, size=(500, 2)) + np.array([-2**31 + 50, 2**31 - 50])
+    layer = CellLayer(4, 0.1, 8, "float32")
+    block, index = layer.block_of_points(points, stamp_s=2.0)
+    cells = block.cells
+    assert len({tuple(c) for c in cells.tolist()}) == len(cells)
+    assert {tuple(c) for c in cells.tolist()} == {tuple(c) for c in points.tolist()}
+    np.testing.assert_array_equal(cells[index], points)
+    # every run's cells live in its chunk, at the slots the chunk gives them
+    for chunk, start, end, slots in block._runs:
+        np.testing.assert_array_equal(chunk.cells()[slots], cells[start:end])
+    assert len(layer) == len(cells)
 
 
 frames_strategy = st.lists(

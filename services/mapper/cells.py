@@ -21,6 +21,7 @@ Values are stored "as of last_seen_s": decay to another time is applied when rea
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -42,6 +43,9 @@ SCALAR_FIELDS: dict[str, type] = {
 
 SCALAR_RECORD = np.dtype(list(SCALAR_FIELDS.items()), align=True)
 """A chunk keeps its scalar fields as one record array: one gather or scatter moves them all."""
+
+MAX_TABLE_CELLS = 1 << 22
+"""Largest bounding box (in cells) for which `block_of_points` uses a presence table."""
 
 STATE_FIELDS = tuple(name for name in SCALAR_FIELDS if name != "local")
 """The scalar fields fusion reads and writes (`local` only says where a slot lives)."""
@@ -297,6 +301,52 @@ class CellLayer:
         bounds = np.cumsum([0, *(group.size for group in refs.groups)])
         return CellBlock(self, cells[order], order, [self.chunks[k] for k in refs.chunk_keys],
                          bounds, refs.slots)
+
+    def block_of_points(self, point_cells: NDArray[np.int64],
+                        stamp_s: float) -> tuple[CellBlock, NDArray[np.int64]]:
+        """The distinct cells of (N, 2) points, found or created, as a block; and each point's
+        index into the block.
+
+        A frame covers a bounded patch (its depth range bounds it), so a presence table over
+        its bounding box, laid out chunk by chunk, finds the distinct cells already grouped
+        into chunk runs, with no sorting. A box too large to tabulate is sorted instead.
+        """
+        n = self.chunk_cells
+        chunk_xy = np.floor_divide(point_cells, n)
+        low = chunk_xy.min(axis=0)
+        span = chunk_xy.max(axis=0) - low + 1
+        per_chunk = n * n
+        if int(span[0]) * int(span[1]) * per_chunk > MAX_TABLE_CELLS:
+            _, first, inverse = np.unique(pack_cells(point_cells), return_index=True,
+                                          return_inverse=True)
+            block = self.block(point_cells[first], stamp_s)
+            position = np.empty(len(block), np.int64)
+            position[block.order] = np.arange(len(block))
+            return block, position[inverse]
+        rem = point_cells - chunk_xy * n
+        key = (((chunk_xy[:, 0] - low[0]) * span[1] + (chunk_xy[:, 1] - low[1])) * per_chunk
+               + rem[:, 0] + rem[:, 1] * n)
+        present = np.zeros(int(span[0] * span[1]) * per_chunk, bool)
+        present[key] = True
+        found = np.flatnonzero(present)
+        index_of_key = np.empty(present.size, np.int64)
+        index_of_key[found] = np.arange(found.size)
+        found_chunk, found_local = np.divmod(found, per_chunk)
+        bounds = np.flatnonzero(np.r_[True, found_chunk[1:] != found_chunk[:-1], True])
+        chunks, slots = [], []
+        for start, end in itertools.pairwise(bounds.tolist()):
+            cx, cy = divmod(int(found_chunk[start]), int(span[1]))
+            chunk_key = (int(low[0]) + cx, int(low[1]) + cy)
+            chunk = self.chunks.get(chunk_key)
+            if chunk is None:
+                chunk = self.chunks[chunk_key] = Chunk(chunk_key, n, self.dim, self.dtype)
+            chunks.append(chunk)
+            slots.append(chunk.allocate(found_local[start:end], stamp_s))
+        chunk_x, chunk_y = np.divmod(found_chunk, span[1])
+        cells = np.stack([(chunk_x + low[0]) * n + found_local % n,
+                          (chunk_y + low[1]) * n + found_local // n], axis=1)
+        block = CellBlock(self, cells, np.arange(found.size), chunks, bounds, slots)
+        return block, index_of_key[key]
 
     def mark_dirty(self, keys: list[tuple[int, int]]) -> None:
         self.dirty.update(keys)

@@ -21,6 +21,7 @@ of a group share one embedding, so the group's confidences are summed before tou
 
 from __future__ import annotations
 
+import functools
 import warnings
 from dataclasses import dataclass
 
@@ -29,14 +30,16 @@ import torch
 from numpy.typing import NDArray
 
 from crossmaps.services.mapper import rules
-from crossmaps.services.mapper.cells import CellBlock, CellLayer, pack_cells
+from crossmaps.services.mapper.cells import CellLayer
 from crossmaps.shared.config import FusionConfig, MappingConfig, PromotionConfig
 from crossmaps.shared.geometry import (
     Intrinsics,
+    SampledPoints,
     back_project,
     cell_centre,
     cell_of,
-    sample_depth,
+    sample_grid,
+    sampling_grid,
     transform_points,
 )
 from crossmaps.shared.tiles import TileLayout
@@ -62,12 +65,36 @@ class ProjectedFrame:
     confidence: NDArray[np.float64]
     """(N,) geometric point confidence."""
     pair_embeddings: NDArray[np.float32]
-    """(P, D) unit point embedding of each distinct tile pair."""
+    """(P, D) unit point embedding of each (coarse, fine) tile pair of the sampling grid."""
     camera_xy_m: NDArray[np.float64]
     """Camera position in the layer's frame (for the viewpoint bins)."""
 
     def __len__(self) -> int:
         return int(self.pair.shape[0])
+
+
+@dataclass(frozen=True)
+class _PixelGrid:
+    """What never changes between frames of one camera: per sample of the strided grid, its
+    ray (camera frame, z = 1) and its (coarse, fine) tile pair. At most one pair per fine tile
+    when the grids nest."""
+
+    rays: NDArray[np.float64]
+    """(G, 3) back-projection of each grid pixel at unit depth."""
+    pair: NDArray[np.int64]
+    """(G,) index of each grid pixel's tile pair into `coarse` and `fine`."""
+    coarse: NDArray[np.int64]
+    fine: NDArray[np.int64]
+
+
+@functools.lru_cache(maxsize=32)
+def _pixel_grid(intrinsics: Intrinsics, layout: TileLayout, stride_px: int) -> _PixelGrid:
+    u, v = sampling_grid(intrinsics.height, intrinsics.width, stride_px)
+    rays = back_project(SampledPoints(u, v, np.ones(u.shape, np.float32)), intrinsics)
+    tiles = layout.tiles_of_pixels(u, v)
+    keys, pair = np.unique(tiles[:, 0] * layout.tile_count + tiles[:, 1], return_inverse=True)
+    coarse, fine = np.divmod(keys, layout.tile_count)
+    return _PixelGrid(rays, pair.astype(np.int64), coarse, fine)
 
 
 def project_frame(
@@ -93,30 +120,20 @@ def project_frame(
     if not np.all(np.isfinite(embeddings)):
         raise FrameError("tile embeddings must be finite")
 
-    samples = sample_depth(depth_m, config.depth)
-    points = transform_points(layer_T_camera, back_project(samples, intrinsics))
+    grid = _pixel_grid(intrinsics, layout, config.depth.stride_px)
+    index, z = sample_grid(depth_m, config.depth)
+    points = transform_points(layer_T_camera, grid.rays[index] * z[:, None])
     cells = cell_of(points, config.fusion.resolution_m)
-    tiles = layout.tiles_of_pixels(samples.u_px, samples.v_px)
-    # Distinct (coarse, fine) pairs: at most one per fine tile when the grids nest.
-    # Keys are small (< tiles^2): a presence table finds the distinct pairs without sorting.
-    pair_keys = tiles[:, 0] * layout.tile_count + tiles[:, 1]
-    present = np.zeros(layout.tile_count * layout.tile_count, bool)
-    present[pair_keys] = True
-    unique_keys = np.flatnonzero(present)
-    index_of_key = np.zeros(present.size, np.int64)
-    index_of_key[unique_keys] = np.arange(unique_keys.size)
-    pair = index_of_key[pair_keys]
-    coarse_idx, fine_idx = unique_keys // layout.tile_count, unique_keys % layout.tile_count
     w = config.tiling.coarse_weight
     unit = rules.normalise_rows(embeddings)
-    mixed = rules.normalise_rows(w * unit[coarse_idx] + (1.0 - w) * unit[fine_idx])
+    mixed = rules.normalise_rows(w * unit[grid.coarse] + (1.0 - w) * unit[grid.fine])
     coarse, fine = layout.scales
     boost = w * coarse.boost + (1.0 - w) * fine.boost
-    confidence = rules.point_confidence(samples.z_m, boost, config.fusion)
+    confidence = rules.point_confidence(z, boost, config.fusion)
     return ProjectedFrame(
         stamp_s=float(stamp_s),
         cells=cells,
-        pair=pair.astype(np.int64),
+        pair=grid.pair[index],
         confidence=confidence,
         pair_embeddings=mixed.astype(np.float32),
         camera_xy_m=np.asarray(layer_T_camera[:2, 3], np.float64),
@@ -141,7 +158,8 @@ def fuse_frame(layer: CellLayer, frame: ProjectedFrame, fusion: FusionConfig) ->
     if frame.pair_embeddings.shape[1] != layer.dim:
         raise FrameError(f"embedding width {frame.pair_embeddings.shape[1]} != map's {layer.dim}")
     t = frame.stamp_s
-    cells, cell_of_point, block = _locate_distinct(layer, frame.cells, t)
+    block, cell_of_point = layer.block_of_points(frame.cells, t)
+    cells = block.cells
     n_cells, n_pairs = cells.shape[0], frame.pair_embeddings.shape[0]
     # Every point of a (cell, tile pair) group shares one embedding: sum the group's
     # confidences first, then touch vectors once per group (G x D work, G ~ 2 C, not C x P x D).
@@ -224,42 +242,6 @@ class _CellPairGroups:
 
     def row_sums(self) -> NDArray[np.float64]:
         return np.bincount(self.cell, weights=self.weight, minlength=self.shape[0])
-
-
-MAX_TABLE_CELLS = 1 << 22
-"""Largest frame bounding box (in cells) for which distinct cells come from a presence table."""
-
-
-def _locate_distinct(layer: CellLayer, point_cells: NDArray[np.int64], stamp_s: float
-                     ) -> tuple[NDArray[np.int64], NDArray[np.int64], CellBlock]:
-    """The distinct cells of a frame's points (found or created, in chunk-run order) and, for
-    each point, the index of its cell among them."""
-    distinct, cell_of_point = distinct_cells(point_cells)
-    block = layer.block(distinct, stamp_s)
-    position = np.empty(len(block), np.int64)
-    position[block.order] = np.arange(len(block))
-    return block.cells, position[cell_of_point], block
-
-
-def distinct_cells(cells: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Distinct rows of (N, 2) cells, and each row's index among them.
-
-    A frame covers a bounded patch (the depth range bounds it), so a presence table over its
-    bounding box finds the distinct cells without sorting; np.unique serves larger boxes.
-    """
-    low = cells.min(axis=0)
-    span = cells.max(axis=0) - low + 1
-    if int(span[0]) * int(span[1]) > MAX_TABLE_CELLS:
-        _, first, inverse = np.unique(pack_cells(cells), return_index=True, return_inverse=True)
-        return cells[first], inverse
-    key = (cells[:, 0] - low[0]) * span[1] + (cells[:, 1] - low[1])
-    present = np.zeros(int(span[0] * span[1]), bool)
-    present[key] = True
-    found = np.flatnonzero(present)
-    index_of_key = np.empty(present.size, np.int64)
-    index_of_key[found] = np.arange(found.size)
-    distinct = np.stack(np.divmod(found, span[1]), axis=1) + low
-    return distinct, index_of_key[key]
 
 
 def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: MappingConfig,
