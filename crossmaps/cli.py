@@ -132,7 +132,8 @@ def _register_benches() -> None:
     def fusion_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--dim", type=int, default=768)
         p.add_argument("--frames", type=int, default=30)
-        p.add_argument("--reference-frames", type=int, default=5)
+        p.add_argument("--reference-frames", type=int, default=None,
+                       help="frames the per-point reference fuses too (default all)")
         p.add_argument("--tum", default=None, help="TUM RGB-D folder (default ../shared/data)")
 
     def query_args(p: argparse.ArgumentParser) -> None:

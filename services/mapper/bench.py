@@ -37,10 +37,11 @@ def _tum_frames(root: Path, count: int) -> list[tuple[float, np.ndarray, np.ndar
     return frames
 
 
-def bench_fusion(dim: int = 768, frames: int = 10, reference_frames: int = 5,
+def bench_fusion(dim: int = 768, frames: int = 10, reference_frames: int | None = None,
                  tum_dir: str | None = None, threads: int = 1) -> dict:
-    """Median ms to fuse one 640x480 frame (stride 8, 160 tiles) into the STM and promote,
-    against the per-point reference on the same frames."""
+    """Median ms to fuse one 640x480 frame (stride 8, 160 tiles) into the STM and promote, and
+    the speedup over the per-point reference on the same frames (the first
+    `reference_frames` of them; all by default)."""
     torch.set_num_threads(threads)
     config = MappingConfig()
     root = Path(tum_dir) if tum_dir else DEFAULT_TUM
@@ -54,29 +55,37 @@ def bench_fusion(dim: int = 768, frames: int = 10, reference_frames: int = 5,
                 for i in range(frames)]
         source = "synthetic"
     layout = TileLayout.from_config(config.tiling, 640, 480)
-    embeddings = [rng.normal(size=(layout.tile_count, dim)).astype(np.float32) for _ in data]
+    frames_data = [(stamp, depth, pose,
+                    rng.normal(size=(layout.tile_count, dim)).astype(np.float32))
+                   for stamp, depth, pose in data]
 
-    # The reference fuses the first frames interleaved with the fast path, so that both see
-    # the same machine load and the speedup is a ratio of like with like.
-    fleet, reference = FleetMap(config, dim), ReferenceMap(config, dim)
-    times, points, ref_times = [], [], []
-    for i, ((stamp, depth, pose), emb) in enumerate(zip(data, embeddings, strict=True)):
+    # One pass each over the same frames (interleaving them would let the reference's dicts of
+    # float64 vectors evict the fast path's working set from the caches between frames).
+    fleet = FleetMap(config, dim)
+    times, points = [], []
+    for stamp, depth, pose, emb in frames_data:
         start = time.perf_counter()
         points.append(fleet.integrate("bench", stamp, depth, intrinsics, pose, emb, layout))
         times.append((time.perf_counter() - start) * 1e3)
-        if i < reference_frames:
-            start = time.perf_counter()
-            reference.integrate(depth, intrinsics, pose, emb, layout, stamp)
-            ref_times.append((time.perf_counter() - start) * 1e3)
+    reference = ReferenceMap(config, dim)
+    ref_times = []
+    for stamp, depth, pose, emb in frames_data[:reference_frames]:
+        start = time.perf_counter()
+        reference.integrate(depth, intrinsics, pose, emb, layout, stamp)
+        ref_times.append((time.perf_counter() - start) * 1e3)
+    # Medians leave the first frame (a warm-up for both) out; the speedup is over the same frames.
+    same = slice(1, len(ref_times)) if len(ref_times) > 1 else slice(0, 1)
     ms = statistics.median(times[1:] if len(times) > 1 else times)
-    ref_ms = statistics.median(ref_times)
+    ref_ms = statistics.median(ref_times[same])
+    fast_ms = statistics.median(times[same])
     return {
         "ms_per_frame": round(ms, 3),
         "points_per_frame": int(statistics.median(points)),
         "tiles": layout.tile_count,
         "dim": dim,
         "ref_ms_per_frame": round(ref_ms, 1),
-        "speedup": round(ref_ms / ms, 1),
+        "speedup": round(ref_ms / fast_ms, 1),
+        "speedup_frames": len(ref_times[same]),
         "frames": len(data),
         "source": source,
         "threads": threads,
