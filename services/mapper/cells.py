@@ -47,6 +47,9 @@ SCALAR_RECORD = np.dtype(list(SCALAR_FIELDS.items()), align=True)
 MAX_TABLE_CELLS = 1 << 22
 """Largest bounding box (in cells) for which `block_of_points` uses a presence table."""
 
+_RECORD_BYTES = np.dtype((np.void, SCALAR_RECORD.itemsize))
+"""Records as opaque bytes: numpy moves those 10x faster than a structured dtype."""
+
 STATE_FIELDS = tuple(name for name in SCALAR_FIELDS if name != "local")
 """The scalar fields fusion reads and writes (`local` only says where a slot lives)."""
 
@@ -202,9 +205,10 @@ class CellBlock:
         n = int(order.shape[0])
         stored = np.empty((n, layer.dim), layer.dtype)
         self._records = np.empty(n, SCALAR_RECORD)
+        records = self._records.view(_RECORD_BYTES)
         for chunk, start, end, run_slots in self._runs:
             np.take(chunk.direction, run_slots, axis=0, out=stored[start:end])
-            np.take(chunk.scalars, run_slots, out=self._records[start:end])
+            np.take(chunk.scalars.view(_RECORD_BYTES), run_slots, out=records[start:end])
         self.direction = _cast(stored, np.float32)
         """(C, D) float32 unit directions (a working copy)."""
 
@@ -224,9 +228,10 @@ class CellBlock:
             else:
                 self._records[name] = values
         stored = _cast(self.direction, self.layer.dtype)
+        records = self._records.view(_RECORD_BYTES)
         for chunk, start, end, run_slots in self._runs:
             chunk.direction[run_slots] = stored[start:end]
-            chunk.scalars[run_slots] = self._records[start:end]
+            chunk.scalars.view(_RECORD_BYTES)[run_slots] = records[start:end]
         self.layer.mark_dirty([run[0].key for run in self._runs])
 
 
@@ -313,8 +318,9 @@ class CellLayer:
         """
         n = self.chunk_cells
         chunk_xy = np.floor_divide(point_cells, n)
-        low = chunk_xy.min(axis=0)
-        span = chunk_xy.max(axis=0) - low + 1
+        columns = np.ascontiguousarray(chunk_xy.T)  # numpy reduces rows far faster than columns
+        low = columns.min(axis=1)
+        span = columns.max(axis=1) - low + 1
         per_chunk = n * n
         if int(span[0]) * int(span[1]) * per_chunk > MAX_TABLE_CELLS:
             _, first, inverse = np.unique(pack_cells(point_cells), return_index=True,

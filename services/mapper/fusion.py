@@ -85,6 +85,21 @@ class _PixelGrid:
     """(G,) index of each grid pixel's tile pair into `coarse` and `fine`."""
     coarse: NDArray[np.int64]
     fine: NDArray[np.int64]
+    columns: NDArray[np.int64]
+    """(2P,) coarse and fine tile of each pair, interleaved: the mixing matrix's columns."""
+
+    def mix(self, tiles: NDArray[np.float32], coarse_weight: float) -> NDArray[np.float32]:
+        """(P, D) w * unit(coarse tile) + (1 - w) * unit(fine tile) for every pair: one sparse
+        product (two entries a row) that folds the tiles' normalisation into its weights."""
+        inverse_norm = _inverse(np.sqrt(np.vecdot(tiles, tiles)))
+        weights = np.stack([coarse_weight * inverse_norm[self.coarse],
+                            (1.0 - coarse_weight) * inverse_norm[self.fine]], axis=1)
+        pairs = self.coarse.size
+        matrix = torch.sparse_csr_tensor(
+            torch.arange(0, 2 * pairs + 1, 2), torch.from_numpy(self.columns),
+            torch.from_numpy(weights.ravel().astype(np.float32)), (pairs, tiles.shape[0]),
+            check_invariants=False)
+        return (matrix @ torch.from_numpy(tiles)).numpy()
 
 
 @functools.lru_cache(maxsize=32)
@@ -94,7 +109,8 @@ def _pixel_grid(intrinsics: Intrinsics, layout: TileLayout, stride_px: int) -> _
     tiles = layout.tiles_of_pixels(u, v)
     keys, pair = np.unique(tiles[:, 0] * layout.tile_count + tiles[:, 1], return_inverse=True)
     coarse, fine = np.divmod(keys, layout.tile_count)
-    return _PixelGrid(rays, pair.astype(np.int64), coarse, fine)
+    return _PixelGrid(rays, pair.astype(np.int64), coarse, fine,
+                      np.stack([coarse, fine], axis=1).ravel())
 
 
 def project_frame(
@@ -125,8 +141,7 @@ def project_frame(
     points = transform_points(layer_T_camera, grid.rays[index] * z[:, None])
     cells = cell_of(points, config.fusion.resolution_m)
     w = config.tiling.coarse_weight
-    unit = rules.normalise_rows(embeddings)
-    mixed = rules.normalise_rows(w * unit[grid.coarse] + (1.0 - w) * unit[grid.fine])
+    mixed = rules.normalise_rows(grid.mix(embeddings, w))
     coarse, fine = layout.scales
     boost = w * coarse.boost + (1.0 - w) * fine.boost
     confidence = rules.point_confidence(z, boost, config.fusion)
@@ -135,7 +150,7 @@ def project_frame(
         cells=cells,
         pair=grid.pair[index],
         confidence=confidence,
-        pair_embeddings=mixed.astype(np.float32),
+        pair_embeddings=mixed,
         camera_xy_m=np.asarray(layer_T_camera[:2, 3], np.float64),
     )
 
