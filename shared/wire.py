@@ -413,6 +413,7 @@ _ROVER_ID = _Str(1, 64, _CHUNK_RE, reason="rover_id")
 _ENCODER_ID = _Str(1, 64, _CHUNK_RE)
 _MODEL_ID = _Str(1, MAX_ID_CHARS)
 _SEQ = _Int(0, 2**63 - 1)
+_STREAM_ID = _Int(0, 2**63 - 1)
 _STAMP = _Float(0.0, MAX_STAMP_S)
 _COUNT = _Int(0, 2**63 - 1)
 _DIM = _Int(1, MAX_EMBEDDING_DIM)
@@ -606,6 +607,7 @@ class Frame(Message):
         "depth_png": _Bytes(MAX_BYTES),
         "class_png": _Optional(_Bytes(MAX_BYTES)),
         "class_names": _Seq(_Str(1, MAX_CLASS_NAME_CHARS), 0, MAX_CLASS_NAMES),
+        "stream_id": _STREAM_ID,
     }
 
     rover_id: str
@@ -618,6 +620,9 @@ class Frame(Message):
     depth_png: bytes
     class_png: bytes | None = None
     class_names: tuple[str, ...] = ()
+    stream_id: int = 0
+    """Drawn at random by each bridge process: (rover_id, stream_id, seq) names a frame, so the
+    frames of a rebooted rover, whose seq starts over, are not taken for duplicates."""
 
     def _validate(self) -> None:
         if self.class_png is None and self.class_names:
@@ -676,6 +681,7 @@ class TileEmbeddings(Message):
         "embeddings": _Bytes(MAX_BYTES),
         "encoder_id": _ENCODER_ID,
         "encode_ms": _Float(0.0, 1e7),
+        "stream_id": _STREAM_ID,
     }
 
     rover_id: str
@@ -687,6 +693,8 @@ class TileEmbeddings(Message):
     embeddings: bytes
     encoder_id: str
     encode_ms: float
+    stream_id: int = 0
+    """The frame's `stream_id`."""
 
     def _validate(self) -> None:
         expected = self.layout.tile_count * self.dim * 2
@@ -699,7 +707,7 @@ class TileEmbeddings(Message):
     @classmethod
     def build(cls, *, rover_id: str, seq: int, stamp_s: float, model_id: str, layout: TileLayout,
               embeddings: NDArray[np.floating], encoder_id: str,
-              encode_ms: float) -> TileEmbeddings:
+              encode_ms: float, stream_id: int = 0) -> TileEmbeddings:
         """From a (layout.tile_count, dim) float array."""
         array = np.asarray(embeddings)
         if array.ndim != 2 or array.shape[0] != layout.tile_count:
@@ -708,7 +716,7 @@ class TileEmbeddings(Message):
         return cls(rover_id=rover_id, seq=seq, stamp_s=stamp_s, model_id=model_id,
                    dim=int(array.shape[1]), layout=layout,
                    embeddings=array.astype("<f2").tobytes(), encoder_id=encoder_id,
-                   encode_ms=encode_ms)
+                   encode_ms=encode_ms, stream_id=stream_id)
 
     def embeddings_array(self) -> NDArray[np.float32]:
         """(T, dim) float32."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -99,6 +100,8 @@ class Bridge:
         self.config = config
         self.keys = wire.Keys(config.key_prefix)
         self.stats = BridgeStats()
+        self.stream_id = secrets.randbits(63)
+        """This process's frames are (rover_id, stream_id, seq): see wire.Frame.stream_id."""
         self._acked = threading.Condition()
         self._last_acked_seq = -1
 
@@ -154,7 +157,8 @@ class Bridge:
                 if correction is not None:
                     corrections.put(wire.encode(correction))
                     self.stats.corrections_sent += 1
-                payload = wire.encode(frame.to_wire(cfg.rover_id, cfg.jpeg_quality))
+                payload = wire.encode(frame.to_wire(cfg.rover_id, cfg.jpeg_quality,
+                                                    self.stream_id))
                 put_start = time.perf_counter()
                 frames.put(payload)
                 self.stats.put_ms_max = max(self.stats.put_ms_max,

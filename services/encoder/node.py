@@ -174,7 +174,8 @@ class EncoderNode:
         message = wire.TileEmbeddings.build(
             rover_id=frame.rover_id, seq=frame.seq, stamp_s=frame.stamp_s,
             model_id=self.embedder.model_id, layout=layout, embeddings=embeddings,
-            encoder_id=self.config.encoder_id, encode_ms=(time.perf_counter() - started) * 1e3)
+            encoder_id=self.config.encoder_id, encode_ms=(time.perf_counter() - started) * 1e3,
+            stream_id=frame.stream_id)
         self.session.put(self.keys.tiles(frame.rover_id), wire.encode(message),
                          encoding=self._tiles_encoding)
         self.frames_encoded += 1

@@ -2,9 +2,9 @@
 
 The bridge publishes a frame (depth, pose, intrinsics) and an encoder later publishes that
 frame's tile embeddings; the mapper needs both. Parts wait in a bounded buffer keyed by
-(rover id, sequence number) for at most `timeout_s` of wall time; what never finds its partner is
-counted as an orphan, what arrives after its partner's entry expired is counted as late, and the
-oldest entry is evicted (and counted) when the buffer is full.
+(rover id, stream id, sequence number) for at most `timeout_s` of wall time; what never finds its
+partner is counted as an orphan, what arrives after its partner's entry expired is counted as
+late, and the oldest entry is evicted (and counted) when the buffer is full.
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ from typing import Generic, TypeVar
 FrameT = TypeVar("FrameT")
 TilesT = TypeVar("TilesT")
 
-Key = tuple[str, int]
+Key = tuple[str, int, int]
+"""(rover id, stream id, sequence number): see wire.Frame.stream_id."""
 
 
 @dataclass
@@ -28,7 +29,7 @@ class _Entry(Generic[FrameT, TilesT]):
 
 
 class JoinBuffer(Generic[FrameT, TilesT]):
-    """A bounded, thread-safe (rover, seq) join with a timeout."""
+    """A bounded, thread-safe (rover, stream, seq) join with a timeout."""
 
     def __init__(self, max_entries: int = 256, timeout_s: float = 5.0) -> None:
         if max_entries < 1 or timeout_s <= 0:

@@ -213,12 +213,14 @@ class MapperNode:
     def _on_frame(self, sample: zenoh.Sample) -> None:
         frame = self._decode(sample, wire.Frame)
         if frame is not None:
-            self._join(self.join.add_frame((frame.rover_id, frame.seq), frame, time.monotonic()))
+            key = (frame.rover_id, frame.stream_id, frame.seq)
+            self._join(self.join.add_frame(key, frame, time.monotonic()))
 
     def _on_tiles(self, sample: zenoh.Sample) -> None:
         tiles = self._decode(sample, wire.TileEmbeddings)
         if tiles is not None:
-            self._join(self.join.add_tiles((tiles.rover_id, tiles.seq), tiles, time.monotonic()))
+            key = (tiles.rover_id, tiles.stream_id, tiles.seq)
+            self._join(self.join.add_tiles(key, tiles, time.monotonic()))
 
     def _on_correction(self, sample: zenoh.Sample) -> None:
         correction = self._decode(sample, wire.MapCorrection)

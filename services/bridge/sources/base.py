@@ -57,7 +57,7 @@ class SourceFrame:
     class_names: tuple[str, ...] = ()
     map_T_odom: NDArray[np.float64] | None = None
 
-    def to_wire(self, rover_id: str, jpeg_quality: int = 90) -> wire.Frame:
+    def to_wire(self, rover_id: str, jpeg_quality: int = 90, stream_id: int = 0) -> wire.Frame:
         """The frame as a wire message (JPEG colour, 16-bit PNG depth)."""
         images = wire.encode_frame_images(self.rgb, self.depth_m, self.depth_units_per_m,
                                           self.class_image, jpeg_quality)
@@ -67,6 +67,7 @@ class SourceFrame:
             odom_T_camera=tuple(float(v) for v in self.odom_T_camera.reshape(-1)),
             rgb_jpeg=images.rgb_jpeg, depth_png=images.depth_png, class_png=images.class_png,
             class_names=self.class_names if images.class_png is not None else (),
+            stream_id=stream_id,
         )
 
     def correction_message(self, rover_id: str,
