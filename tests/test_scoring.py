@@ -1,6 +1,7 @@
 """Queries: cosine, H = s * coh, targets, heatmaps, and exact composition of layers."""
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -128,3 +129,120 @@ def test_targets_rank_against_the_maps_background():
     best = scoring.top_targets(scoring.score_layers(placed, q, 0.0, contrast), 1, 0.5, "stm")[0]
     assert raw.x_m < 2.1
     assert best.x_m == pytest.approx(4.05)
+
+
+def _random_layer(rng, n, dim, dtype, spread, stamp_max_s=0.0):
+    layer = CellLayer(dim, 0.1, 8, dtype)
+    cells = np.unique(rng.integers(-spread, spread, (n, 2)), axis=0)
+    refs = layer.locate(cells, create=True)
+    for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots, strict=True):
+        chunk = layer.chunks[key]
+        v = rng.normal(size=(members.size, dim))
+        chunk.direction[slots] = v / np.linalg.norm(v, axis=1, keepdims=True)
+        chunk.s_norm[slots] = rng.uniform(0.1, 5.0, members.size)
+        chunk.weight[slots] = rng.uniform(0.0, 10.0, members.size)
+        chunk.coherence_weight[slots] = chunk.s_norm[slots] * rng.uniform(1.0, 3.0, members.size)
+        chunk.viewpoints[slots] = rng.integers(0, 256, members.size)
+        chunk.last_seen_s[slots] = rng.uniform(0.0, stamp_max_s, members.size)
+    return layer
+
+
+def _fleet_of_layers(rng, dtype, decays, dim=16):
+    """Four overlapping layers, three of them rotated: many cells are seen by several entries."""
+    poses = [np.eye(4), se2_matrix(0.2, -0.1, math.radians(30)),
+             se2_matrix(-0.3, 0.2, math.radians(90)), se2_matrix(0.05, 0.05, math.radians(200))]
+    return [scoring.PlacedLayer(_random_layer(rng, 300, dim, dtype, 12, 20.0), pose, decays)
+            for pose in poses]
+
+
+@pytest.mark.parametrize("dtype", ["float16", "float32"])
+@pytest.mark.parametrize("decays", [False, True])
+def test_overlaps_compose_as_the_dense_sum(dtype, decays):
+    # Ground truth: per map cell, S = sum of s_norm * direction over every layer's entries
+    # that land there, in float64; cosine = q . S / |S|.
+    rng = np.random.default_rng(7)
+    placed = _fleet_of_layers(rng, dtype, decays)
+    config = RAW.replace(fusion={"embedding_dtype": dtype, "stm_min_weight": 0.0})
+    q = rng.normal(size=16)
+    now = 25.0
+    sums: dict[tuple[int, int], np.ndarray] = {}
+    depth: dict[tuple[int, int], int] = {}
+    for p in placed:
+        for chunk in p.layer:
+            n = chunk.size
+            lam = np.exp(-math.log(2) * (now - chunk.last_seen_s[:n])
+                         / config.fusion.stm_half_life_s) if decays else np.ones(n)
+            s = chunk.direction[:n].astype(np.float64) * (chunk.s_norm[:n] * lam)[:, None]
+            cells = scoring._to_map(chunk.cells(), 0.1, p.map_T_layer)
+            for cell, vec in zip(map(tuple, cells), s, strict=True):
+                sums[cell] = sums.get(cell, 0.0) + vec
+                depth[cell] = depth.get(cell, 0) + 1
+    scores = scoring.score_layers(placed, q, now, config)
+    assert len(scores) == len(sums)
+    assert max(depth.values()) > 2, "the layers must overlap three deep somewhere"
+    unit = q / np.linalg.norm(q)
+    expected = np.array([unit @ sums[tuple(c)] / np.linalg.norm(sums[tuple(c)])
+                         for c in scores.cells])
+    tolerance = 2e-3 if dtype == "float16" else 1e-5
+    assert np.allclose(scores.cosine, expected, atol=tolerance)
+
+
+@pytest.mark.parametrize("dtype", ["float16", "float32"])
+def test_a_batch_scores_as_its_queries_do_alone(dtype):
+    rng = np.random.default_rng(3)
+    placed = _fleet_of_layers(rng, dtype, decays=True)
+    config = MappingConfig().replace(fusion={"embedding_dtype": dtype})
+    queries = rng.normal(size=(scoring.GEMM_MIN_QUERIES + 2, 16))
+    batch = scoring.score_layers_many(placed, queries, 25.0, config)
+    with ThreadPoolExecutor(2) as pool:
+        parallel = scoring.score_layers_many(placed, queries, 25.0, config, pool)
+    # Batched products are rounded to the storage dtype as a single query's are: at most one
+    # float16 step apart.
+    tolerance = 1e-3 if dtype == "float16" else 1e-6
+    for q, together, threaded in zip(queries, batch, parallel, strict=True):
+        alone = scoring.score_layers(placed, q, 25.0, config)
+        assert np.array_equal(alone.cells, together.cells)
+        assert np.array_equal(alone.coherence, together.coherence)
+        assert np.array_equal(alone.confidence, together.confidence)
+        assert np.allclose(alone.cosine, together.cosine, atol=tolerance)
+        assert np.allclose(alone.rank, together.rank, atol=tolerance)
+        assert ([(t.x_m, t.y_m) for t in scoring.top_targets(alone, 5, 0.5, "ltm")]
+                == [(t.x_m, t.y_m) for t in scoring.top_targets(together, 5, 0.5, "ltm")])
+        for field in ("cells", "cosine", "coherence", "confidence", "heat", "rank"):
+            assert np.array_equal(getattr(together, field), getattr(threaded, field)), field
+
+
+def test_kth_smallest_is_exact():
+    rng = np.random.default_rng(5)
+    n = scoring.KTH_SAMPLE * 20
+    arrays = {
+        "normal": rng.normal(size=n),
+        "ties": np.round(rng.normal(size=n), 1),
+        "sorted": np.sort(rng.normal(size=n)),
+        "periodic": np.tile(rng.normal(size=7), n // 7 + 1)[:n],  # fools a strided sample
+        "small": rng.normal(size=100),
+    }
+    with_nan = rng.normal(size=n)
+    with_nan[rng.integers(0, n, n // 10)] = np.nan
+    arrays["nan"] = with_nan
+    for name, values in arrays.items():
+        for k in (0, values.size // 2, values.size - 1, int(rng.integers(0, values.size))):
+            expected = np.partition(values, k)[k]
+            found = scoring.kth_smallest(values, k)
+            assert found == expected or (np.isnan(found) and np.isnan(expected)), (name, k)
+
+
+def test_a_nan_rank_displaces_no_candidate():
+    # 400 cells by falling rank, all within the separation of the best but the 320th: the
+    # 320 candidates of k = 5 reach it, so it is the second target. A NaN rank elsewhere (a
+    # corrupt vector) must not take its place among the candidates.
+    n = 400
+    cells = np.stack([np.arange(n) % 3, np.zeros(n, np.int64)], axis=1).astype(np.int64)
+    cells[319] = [100, 0]
+    rank = np.linspace(1.0, 0.1, n)
+    rank[350] = np.nan
+    ones = np.ones(n)
+    scores = scoring.CellScores(cells=cells, cosine=ones, coherence=ones, confidence=ones,
+                                heat=rank, rank=rank, resolution_m=0.1)
+    targets = scoring.top_targets(scores, 5, 0.5, "ltm")
+    assert [round(t.x_m, 2) for t in targets] == [0.05, 10.05]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -141,18 +142,20 @@ class FleetMap:
         return self.scores_many(np.asarray(text_embedding)[None, :], memory, now_s)[0]
 
     def scores_many(self, text_embeddings: NDArray[np.floating], memory: str,
-                    now_s: float | None = None) -> list[scoring.CellScores]:
-        """Scores for k text embeddings (k x D) at once: one pass over the map serves them all."""
+                    now_s: float | None = None,
+                    executor: Executor | None = None) -> list[scoring.CellScores]:
+        """Scores for k text embeddings (k x D) at once: one pass over the map serves them all
+        (on `executor`'s threads as well, when given)."""
         if memory not in MEMORIES:
             raise ValueError(f"unknown memory {memory!r}; expected one of {MEMORIES}")
         now = self.last_update_s if now_s is None else now_s
         now = 0.0 if not math.isfinite(now) else now
         if memory == "fused":
-            stm = self.scores_many(text_embeddings, "stm", now)
-            ltm = self.scores_many(text_embeddings, "ltm", now)
+            stm = self.scores_many(text_embeddings, "stm", now, executor)
+            ltm = self.scores_many(text_embeddings, "ltm", now, executor)
             return [scoring.fuse_memories(s, m) for s, m in zip(stm, ltm, strict=True)]
         return scoring.score_layers_many(self.placed_layers(memory), text_embeddings, now,
-                                         self.config)
+                                         self.config, executor)
 
     def query(self, text_embedding: NDArray[np.floating], memory: str = "ltm",
               top_k: int | None = None, region_m: tuple[float, float, float, float] | None = None,

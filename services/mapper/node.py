@@ -11,10 +11,11 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +26,7 @@ import zenoh.ext as zext
 from crossmaps.services.mapper.config import MapperConfig
 from crossmaps.services.mapper.fleet import FleetMap, QueryResult
 from crossmaps.services.mapper.join import JoinBuffer
+from crossmaps.services.mapper.scoring import CellScores
 from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.store import (
     BackgroundCommitter,
@@ -45,6 +47,13 @@ HEARTBEAT_S = 0.5
 """Period of the advanced publishers' heartbeats, by which a subscriber detects a lost tail."""
 SCORE_BATCH = 16
 """Most score requests answered by one pass over the map."""
+SCORE_GATHER_S = 0.025
+"""How long a batch may wait for the clients of the last one to come back (`_run_scorer`)."""
+SCORE_SWITCH_INTERVAL_S = 0.001
+"""A pass is hundreds of short numpy and torch calls, each taking the GIL back; while the
+fusion thread runs Python code each take may wait out the interpreter's switch interval
+(5 ms by default). At 1 ms the 99th percentile of answers under a streaming fleet fell by
+about a fifth (`crossmaps bench query-http`)."""
 LIVE_CLOCK_S = 3600.0
 """A frame stamped within this of our wall clock comes from a live sensor clock: its update
 reports a latency. Replays (sensor time from a recording or a simulator) report none."""
@@ -328,21 +337,39 @@ class MapperNode:
 
     def _run_scorer(self) -> None:
         """Answer score queries in batches: whatever arrived while the last batch was scored
-        (up to SCORE_BATCH) is scored in one pass over the map."""
-        while not self._stop.is_set():
-            try:
-                first = self._score_queue.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            batch = [first]
-            while len(batch) < SCORE_BATCH:
-                try:
-                    batch.append(self._score_queue.get_nowait())
-                except queue.Empty:
-                    break
-            self._answer_scores(batch)
+        (up to SCORE_BATCH) is scored in one pass over the map.
 
-    def _answer_scores(self, queries: list[zenoh.Query]) -> None:
+        The clients in flight are about those of the last batch plus those that queued
+        meanwhile; the next batch waits (up to SCORE_GATHER_S) until that many have come
+        back. Without that wait, concurrent clients split into groups that take turns (each
+        waiting for the others' pass as well as its own) or the first to return is scored
+        alone at the cost of a whole pass. A lone client never waits.
+
+        A pass uses `query_threads` threads of its own (not the stats pool: a stats query
+        waits for the map lock that a pass holds)."""
+        company = 1
+        with ThreadPoolExecutor(self.config.query_threads,
+                                thread_name_prefix="mapper-score") as pool:
+            while not self._stop.is_set():
+                try:
+                    first = self._score_queue.get(timeout=0.1)
+                except queue.Empty:
+                    company = 1
+                    continue
+                batch = [first]
+                deadline = time.monotonic() + SCORE_GATHER_S
+                while len(batch) < SCORE_BATCH:
+                    wait_s = deadline - time.monotonic() if len(batch) < company else 0.0
+                    try:
+                        batch.append(self._score_queue.get(timeout=wait_s) if wait_s > 0
+                                     else self._score_queue.get_nowait())
+                    except queue.Empty:
+                        break
+                self._answer_scores(batch, pool)
+                company = min(SCORE_BATCH, len(batch) + self._score_queue.qsize())
+
+    def _answer_scores(self, queries: list[zenoh.Query], executor: Executor | None = None
+                       ) -> None:
         requests: list[tuple[zenoh.Query, wire.ScoreRequest]] = []
         for query in queries:
             try:
@@ -357,7 +384,7 @@ class MapperNode:
             groups.setdefault((request.memory, request.dim), []).append((query, request))
         for group in groups.values():
             try:
-                replies = self.score_many([request for _, request in group])
+                replies = self.score_many([request for _, request in group], executor)
             except wire.WireError as exc:
                 self.drops.record(exc)
                 replies = [exc] * len(group)
@@ -392,8 +419,10 @@ class MapperNode:
     def score(self, request: wire.ScoreRequest) -> wire.ScoreReply:
         return self.score_many([request])[0]
 
-    def score_many(self, requests: list[wire.ScoreRequest]) -> list[wire.ScoreReply]:
-        """Answer requests of one memory and width with one pass over the map."""
+    def score_many(self, requests: list[wire.ScoreRequest],
+                   executor: Executor | None = None) -> list[wire.ScoreReply]:
+        """Answer requests of one memory and width with one pass over the map (on the
+        executor's threads as well, when there is one)."""
         with self.lock:
             fleet = self.fleet
             if fleet is None:
@@ -403,11 +432,17 @@ class MapperNode:
                 raise wire.WireError("shape", f"query width {requests[0].dim} != map's "
                                               f"{fleet.dim}")
             embeddings = np.stack([r.embedding_array() for r in requests])
-            scores = fleet.scores_many(embeddings, requests[0].memory)
+            scores = fleet.scores_many(embeddings, requests[0].memory, executor=executor)
             stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
+
         # Targets and rasters need only these per-query arrays: fusion may go on meanwhile.
-        return [self._reply(fleet.targets(s, r.memory, r.top_k, r.region_m), r, stamp)
-                for s, r in zip(scores, requests, strict=True)]
+        def answer(pair: tuple[CellScores, wire.ScoreRequest]) -> wire.ScoreReply:
+            s, r = pair
+            return self._reply(fleet.targets(s, r.memory, r.top_k, r.region_m), r, stamp)
+
+        pairs = list(zip(scores, requests, strict=True))
+        return list(executor.map(answer, pairs) if executor is not None and len(pairs) > 1
+                    else map(answer, pairs))
 
     def _reply(self, result: QueryResult, request: wire.ScoreRequest,
                stamp: float | None) -> wire.ScoreReply:
@@ -460,7 +495,14 @@ def _extent(fleet: FleetMap) -> tuple[float, float, float, float] | None:
     return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
 
+def tune_interpreter() -> None:
+    """Settings for a process whose one job is the mapper: a shorter switch interval (see
+    SCORE_SWITCH_INTERVAL_S). It is process-wide, so the entry point calls it, not the node."""
+    sys.setswitchinterval(min(sys.getswitchinterval(), SCORE_SWITCH_INTERVAL_S))
+
+
 def serve(session: zenoh.Session, config: MapperConfig, stop: threading.Event) -> None:
-    """Run the mapper until `stop` is set."""
+    """Run the mapper until `stop` is set, as the process's one job."""
+    tune_interpreter()
     with MapperNode(session, config):
         stop.wait()

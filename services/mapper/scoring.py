@@ -4,22 +4,36 @@ A map may hold several layers (one per rover and memory), each in its own frame 
 map frame by a planar transform. Scoring composes them exactly: where layers overlap in one map
 cell, their accumulators add (S = sum S_l, W = sum W_l, masks OR), so the cosine is
 q . sum S_l / |sum S_l|. Only the overlapping cells need their vectors gathered; every other cell
-costs one float16 dot product, done with torch at memory speed.
+costs one read of its float16 vector per batch of queries: a matrix-vector product per query at
+memory speed for a few queries, one float32 matrix product for more (`_dots`).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Callable
+from concurrent.futures import Executor, Future, wait
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
 
 from crossmaps.services.mapper import rules
-from crossmaps.services.mapper.cells import CellLayer, pack_cells
+from crossmaps.services.mapper.cells import CellLayer, Chunk, pack_cells
 from crossmaps.shared.config import MappingConfig
 from crossmaps.shared.geometry import cell_centre, cell_of, yaw_of
+
+T = TypeVar("T")
+
+GEMM_MIN_QUERIES = 4
+"""From this many queries on, a pass over a chunk converts its vectors to float32 once and does
+one matrix product for all the queries; below it, one matrix-vector product per query in the
+storage dtype is cheaper (measured on a 2-core AMD EPYC: even at 3 queries)."""
+KTH_SAMPLE = 2048
+"""Values sampled to bracket a quantile (`kth_smallest`)."""
 
 
 @dataclass(frozen=True)
@@ -96,80 +110,223 @@ def score_layers(placed: list[PlacedLayer], text_embedding: NDArray[np.floating]
 
 
 def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.floating],
-                      now_s: float, config: MappingConfig) -> list[CellScores]:
+                      now_s: float, config: MappingConfig,
+                      executor: Executor | None = None) -> list[CellScores]:
     """Score every cell against k text embeddings (k x D) in one pass over the map.
 
-    The per-cell bookkeeping (decay, coherence, confidence, overlaps) is shared by the k
-    queries; the dot products are k float16 matrix-vector products per chunk, which torch runs
-    at memory speed on a CPU (a float16 matrix-matrix product there is 5x slower than k of them).
+    The per-cell bookkeeping (decay, coherence, confidence, overlaps) is done once per layer
+    on its chunks' concatenated records and shared by the k queries; the dot products are one
+    pass over each chunk's vectors whatever k is (see `_dots`). With an `executor`, the dot
+    products run beside the bookkeeping and the k queries' scores are finished in parallel
+    (numpy and torch release the GIL): the same numbers, sooner.
     """
     queries = np.stack([unit_query(q) for q in np.atleast_2d(text_embeddings)])
-    fusion = config.fusion
-    parts: dict[str, list[NDArray]] = {k: [] for k in (
-        "cells", "qs", "s_norm", "cohw", "weight", "mask", "entry_chunk", "entry_slot")}
-    chunk_table: list[tuple[int, tuple[int, int]]] = []
-    for layer_index, p in enumerate(placed):
-        layer = p.layer
-        if layer.dim != queries.shape[1]:
-            raise ValueError(f"query width {queries.shape[1]} != map's {layer.dim}")
-        q_t = [torch.from_numpy(q.astype(layer.dtype)) for q in queries]
-        shift = _bin_shift(p.map_T_layer, fusion.viewpoint_bins)
-        in_place = np.array_equal(p.map_T_layer, np.eye(4))
-        for chunk in layer:
-            if chunk.size == 0:
-                continue
-            n = chunk.size
-            directions = torch.from_numpy(chunk.direction[:n])
-            if len(q_t) == 1:
-                dots = (directions @ q_t[0]).numpy().astype(np.float32)[:, None]
-            else:
-                dots = np.stack([(directions @ q).numpy() for q in q_t], axis=1).astype(
-                    np.float32)
-            lam = (rules.decay_factor(now_s - chunk.last_seen_s[:n], fusion.stm_half_life_s)
-                   if p.decays else np.ones(n))
-            lam_s = lam if (p.decays and fusion.decay_embedding) else np.ones(n)
-            s_norm = chunk.s_norm[:n] * lam_s
-            parts["cells"].append(chunk.cells() if in_place else
-                                  _to_map(chunk.cells(), layer.resolution_m, p.map_T_layer))
-            parts["qs"].append(dots * s_norm[:, None].astype(np.float32))
-            parts["s_norm"].append(s_norm)
-            parts["cohw"].append(chunk.coherence_weight[:n] * lam_s)
-            parts["weight"].append(chunk.weight[:n] * lam)
-            mask = chunk.viewpoints[:n]
-            parts["mask"].append(rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
-                                 if shift else mask)
-            parts["entry_chunk"].append(np.full(n, len(chunk_table), np.int32))
-            parts["entry_slot"].append(np.arange(n, dtype=np.int32))
-            chunk_table.append((layer_index, chunk.key))
-    if not parts["cells"]:
+    layers: list[tuple[PlacedLayer, list[Chunk]]] = []
+    for p in placed:
+        if p.layer.dim != queries.shape[1]:
+            raise ValueError(f"query width {queries.shape[1]} != map's {p.layer.dim}")
+        chunks = [chunk for chunk in p.layer if chunk.size]
+        if chunks:
+            layers.append((p, chunks))
+    if not layers:
         return [_empty_scores(config.fusion.resolution_m) for _ in queries]
-    flat = {k: np.concatenate(v) for k, v in parts.items()}
-    alive = flat["weight"] >= (fusion.stm_min_weight if any(p.decays for p in placed) else 0.0)
-    alive &= flat["s_norm"] > 0
-    if not np.all(alive):
-        flat = {k: v[alive] for k, v in flat.items()}
-    # One layer moved without rotation keeps distinct cells distinct: nothing to merge.
-    single = len(placed) == 1 and np.allclose(placed[0].map_T_layer[:2, :2], np.eye(2))
-    merged = flat if single else _merge_overlaps(flat, placed, chunk_table)
-
-    coh = rules.shaped_coherence(rules.coherence(merged["s_norm"], merged["cohw"]),
-                                 config.promotion)
-    confidence = rules.cell_confidence(merged["weight"], merged["mask"], fusion)
+    dots = _start(executor, lambda: np.concatenate(
+        [_dots(chunks, queries, p.layer.dtype, sum(c.size for c in chunks))
+         for p, chunks in layers], axis=1))
+    try:
+        state = _cell_state(layers, now_s, config, any(p.decays for p in placed))
+    except BaseException:
+        wait([dots])  # the caller's lock must cover every read of the map
+        raise
+    qs = dots.result()
+    qs *= state.scale
+    if state.alive is not None:
+        qs = qs[:, state.alive]
+    if state.merge is not None:
+        qs = state.merge.apply(qs)
+    flat = state.cells
+    s_norm = flat["s_norm"]
+    coh = rules.shaped_coherence(rules.coherence(s_norm, flat["cohw"]), config.promotion)
+    confidence = rules.cell_confidence(flat["weight"], flat["mask"], config.fusion)
+    positive = s_norm > 0
+    everywhere = bool(np.all(positive))
     quantile = config.query.target_contrast_quantile
-    out = []
-    for j in range(queries.shape[0]):
+
+    def finish(j: int) -> CellScores:
         with np.errstate(divide="ignore", invalid="ignore"):
-            cosine = np.where(merged["s_norm"] > 0, merged["qs"][:, j] / merged["s_norm"], 0.0)
-        cosine = np.clip(cosine, -1.0, 1.0)
+            cosine = qs[j] / s_norm
+        if not everywhere:
+            cosine = np.where(positive, cosine, 0.0)
+        np.clip(cosine, -1.0, 1.0, out=cosine)
         background = 0.0
         if quantile is not None and cosine.size:
             k = min(cosine.size - 1, int(quantile * cosine.size))
-            background = float(np.partition(cosine, k)[k])
-        out.append(CellScores(
-            cells=merged["cells"], cosine=cosine, coherence=coh, confidence=confidence,
-            heat=cosine * coh, rank=np.maximum(cosine - background, 0.0) * coh * confidence,
-            resolution_m=config.fusion.resolution_m))
-    return out
+            background = kth_smallest(cosine, k)
+        rank = cosine - background
+        np.maximum(rank, 0.0, out=rank)
+        rank *= coh
+        rank *= confidence
+        return CellScores(cells=flat["cells"], cosine=cosine, coherence=coh,
+                          confidence=confidence, heat=cosine * coh, rank=rank,
+                          resolution_m=config.fusion.resolution_m)
+
+    jobs = range(queries.shape[0])
+    return list(executor.map(finish, jobs) if executor is not None and len(jobs) > 1
+                else map(finish, jobs))
+
+
+def _start(executor: Executor | None, work: Callable[[], T]) -> Future[T]:
+    """`work` on the executor, or done now without one."""
+    if executor is not None:
+        return executor.submit(work)
+    future: Future[T] = Future()
+    future.set_result(work())
+    return future
+
+
+@dataclass(frozen=True)
+class _Merge:
+    """How the entries' per-query sums fold into map cells (see `_merge_overlaps`)."""
+
+    first: NDArray[np.int64]
+    steps: list[tuple[NDArray[np.int64], NDArray[np.int64]]]
+
+    def apply(self, qs: NDArray[np.float32]) -> NDArray[np.float64]:
+        merged = qs[:, self.first].astype(np.float64)
+        for at, into in self.steps:
+            merged[:, into] += qs[:, at]
+        return merged
+
+
+@dataclass(frozen=True)
+class _CellState:
+    """What a pass needs of the cells whatever the queries: one entry per map cell."""
+
+    cells: dict[str, NDArray]
+    """cells, s_norm, cohw, weight, mask."""
+    scale: NDArray[np.float32]
+    """Per entry (every occupied slot, in layer and chunk order): the dot products' factor."""
+    alive: NDArray[np.bool_] | None
+    """Entries kept, None for all."""
+    merge: _Merge | None
+    """How kept entries fold into cells, None where each is a cell of its own."""
+
+
+def _cell_state(layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
+                config: MappingConfig, any_decays: bool) -> _CellState:
+    fusion = config.fusion
+    parts: dict[str, list[NDArray]] = {k: [] for k in ("cells", "s_norm", "cohw", "weight",
+                                                       "mask")}
+    chunk_table: list[Chunk] = []
+    rotated = False
+    for p, chunks in layers:
+        layer = p.layer
+        # As bytes: numpy concatenates (and copies) record arrays field by field, 10x slower.
+        records = np.concatenate([chunk.scalars[:chunk.size].view(np.uint8)
+                                  for chunk in chunks]).view(chunks[0].scalars.dtype)
+        cells = np.concatenate([chunk.cells() for chunk in chunks])
+        if not np.array_equal(p.map_T_layer, np.eye(4)):
+            cells = _to_map(cells, layer.resolution_m, p.map_T_layer)
+        rotated |= not np.allclose(p.map_T_layer[:2, :2], np.eye(2))
+        s_norm = records["s_norm"].astype(np.float64)
+        cohw = records["coherence_weight"].astype(np.float64)
+        weight = records["weight"].astype(np.float64)
+        if p.decays:
+            lam = rules.decay_factor(now_s - records["last_seen_s"], fusion.stm_half_life_s)
+            weight *= lam
+            if fusion.decay_embedding:
+                s_norm *= lam
+                cohw *= lam
+        shift = _bin_shift(p.map_T_layer, fusion.viewpoint_bins)
+        mask = records["viewpoints"]
+        parts["cells"].append(cells)
+        parts["s_norm"].append(s_norm)
+        parts["cohw"].append(cohw)
+        parts["weight"].append(weight)
+        parts["mask"].append(rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
+                             if shift else mask)
+        chunk_table += chunks
+    flat = {k: np.concatenate(v) for k, v in parts.items()}
+    scale = flat["s_norm"].astype(np.float32)
+    entries = np.arange(scale.size)
+    alive: NDArray[np.bool_] | None = flat["weight"] >= (fusion.stm_min_weight if any_decays
+                                                         else 0.0)
+    alive &= flat["s_norm"] > 0
+    if np.all(alive):
+        alive = None
+    else:
+        flat = {k: v[alive] for k, v in flat.items()}
+        entries = entries[alive]
+    merge = None
+    # One layer moved without rotation keeps distinct cells distinct: nothing to merge.
+    if len(layers) > 1 or rotated:
+        flat, merge = _merge_overlaps(flat, entries, chunk_table)
+    return _CellState(flat, scale, alive, merge)
+
+
+def _dots(chunks: list[Chunk], queries: NDArray[np.float32], dtype: np.dtype,
+          total: int) -> NDArray[np.float32]:
+    """(Q, total) dot products of each query with each occupied slot's direction, in chunk order.
+
+    One query: a torch matrix-vector product per chunk in the storage dtype (for float16 it
+    converts and multiplies in one pass at memory speed). Several: each chunk's vectors are
+    converted once into a reused float32 buffer and multiplied by all the queries in one BLAS
+    matrix product, so Q queries cost about one conversion pass (a float16 matrix product is
+    5x slower on a CPU, and torch's float32 one is slow for narrow right-hand sides: numpy's
+    BLAS is used). Queries and products are rounded to the storage dtype, as the
+    matrix-vector product rounds them, so that a query scores the same (to one rounding step
+    of that dtype) however it is batched.
+    """
+    count = queries.shape[0]
+    stored = torch.from_numpy(np.zeros(0, dtype)).dtype
+    if count < GEMM_MIN_QUERIES:
+        out = torch.empty((count, total), dtype=stored)
+        for j, query in enumerate(queries):
+            q = torch.from_numpy(query.astype(dtype))
+            start = 0
+            for chunk in chunks:
+                n = chunk.size
+                torch.mv(torch.from_numpy(chunk.direction[:n]), q, out=out[j, start:start + n])
+                start += n
+        return out.float().numpy()
+    rounds = stored != torch.float32
+    q_t = torch.from_numpy(queries).to(stored).float().numpy().T.copy()
+    products = np.empty((total, count), np.float32)
+    buffer = torch.empty((max(chunk.size for chunk in chunks), queries.shape[1])) if rounds \
+        else None
+    start = 0
+    for chunk in chunks:
+        n = chunk.size
+        if buffer is None:
+            block = chunk.direction[:n]
+        else:
+            buffer[:n].copy_(torch.from_numpy(chunk.direction[:n]))
+            block = buffer[:n].numpy()
+        np.matmul(block, q_t, out=products[start:start + n])
+        start += n
+    if rounds:
+        products = torch.from_numpy(products).to(stored).float().numpy()
+    return np.ascontiguousarray(products.T)
+
+
+def kth_smallest(values: NDArray[np.float64], k: int) -> float:
+    """`np.partition(values, k)[k]`, about 4x faster on large arrays: a strided sample brackets
+    the k-th value, one pass counts what lies below the bracket and only the values inside it
+    are partitioned. A bracket that missed (unlucky sample, NaN) falls back to the full
+    partition, so the answer is always exact."""
+    n = values.size
+    if n < KTH_SAMPLE * 8:
+        return float(np.partition(values, k)[k])
+    sample = np.sort(values[:: n // KTH_SAMPLE])
+    at = k * sample.size // n
+    margin = 2 * int(math.sqrt(sample.size)) + 1  # >= 4 standard deviations of a sample rank
+    lo = sample[max(0, at - margin)]
+    hi = sample[min(sample.size - 1, at + margin)]
+    below = int(np.count_nonzero(values < lo))
+    inside = np.compress((values >= lo) & (values <= hi), values)  # 3x faster than [mask]
+    if below <= k < below + inside.size:
+        return float(np.partition(inside, k - below)[k - below])
+    return float(np.partition(values, k)[k])
 
 
 def fuse_memories(stm: CellScores, ltm: CellScores) -> CellScores:
@@ -209,7 +366,11 @@ def top_targets(scores: CellScores, k: int, separation_m: float, memory: str) ->
     if len(scores) == 0 or k <= 0:
         return []
     candidates = min(len(scores), max(64, 64 * k))
-    best = np.argpartition(-scores.rank, candidates - 1)[:candidates]
+    # torch's top-k is 4x faster than a full argpartition; NaN ranks (which it puts first
+    # and argpartition last) take the slow road.
+    best = torch.topk(torch.from_numpy(scores.rank), candidates, sorted=False).indices.numpy()
+    if np.isnan(scores.rank[best]).any():
+        best = np.argpartition(-scores.rank, candidates - 1)[:candidates]
     best = best[np.lexsort((scores.cells[best, 1], scores.cells[best, 0], -scores.rank[best]))]
     centres = cell_centre(scores.cells[best], scores.resolution_m)
     chosen: list[int] = []
@@ -259,46 +420,81 @@ def _bin_shift(map_T_layer: NDArray[np.float64], bins: int) -> int:
     return round(yaw_of(map_T_layer) / (2.0 * math.pi / bins)) % bins
 
 
-def _merge_overlaps(flat: dict[str, NDArray], placed: list[PlacedLayer],
-                    chunk_table: list[tuple[int, tuple[int, int]]]) -> dict[str, NDArray]:
-    """Sum the accumulators of entries that land in the same map cell."""
+def _merge_overlaps(flat: dict[str, NDArray], entries: NDArray[np.int64],
+                    chunk_table: list[Chunk]) -> tuple[dict[str, NDArray], _Merge | None]:
+    """Sum the accumulators of entries that land in the same map cell.
+
+    `entries` gives each entry's position in `chunk_table`'s slots laid end to end. Entries are
+    grouped by a stable sort of their cells, so each group's sums run in entry order (as a
+    `bincount` would add them) one position at a time: cells seen by one layer are copied.
+    """
     cells = flat["cells"]
     if cells.shape[0] == 0:
-        return flat
+        return flat, None
     keys = pack_cells(cells)
-    unique, first, inverse, counts = np.unique(keys, return_index=True, return_inverse=True,
-                                               return_counts=True)
-    if unique.size == keys.size:
-        return flat
-    qs = np.stack([np.bincount(inverse, weights=flat["qs"][:, j], minlength=unique.size)
-                   for j in range(flat["qs"].shape[1])], axis=1)
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    starts_new = np.empty(keys.size, bool)
+    starts_new[0] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=starts_new[1:])
+    if np.all(starts_new):
+        return flat, None
+    starts = np.flatnonzero(starts_new)
+    first = order[starts]
+    # Per entry in sorted order: its group (map cell) and its place in the group.
+    group = np.cumsum(starts_new) - 1
+    position = np.arange(keys.size) - starts[group]
     out = {
         "cells": cells[first],
-        "qs": qs,
-        "cohw": np.bincount(inverse, weights=flat["cohw"], minlength=unique.size),
-        "weight": np.bincount(inverse, weights=flat["weight"], minlength=unique.size),
-        "s_norm": flat["s_norm"][first].astype(np.float64),
-        "mask": np.zeros(unique.size, np.uint8),
+        "cohw": flat["cohw"][first],
+        "weight": flat["weight"][first],
+        "s_norm": flat["s_norm"][first],
+        "mask": np.bitwise_or.reduceat(flat["mask"][order], starts),
     }
-    np.bitwise_or.at(out["mask"], inverse, flat["mask"])
-    shared = counts[inverse] > 1
-    if np.any(shared):
-        entries = np.flatnonzero(shared)
-        dim = placed[0].layer.dim
-        vectors = np.zeros((entries.size, dim), np.float32)
-        entry_chunk = flat["entry_chunk"][entries]
-        for chunk_id in np.unique(entry_chunk):
-            rows = np.flatnonzero(entry_chunk == chunk_id)
-            layer_index, key = chunk_table[chunk_id]
-            chunk = placed[layer_index].layer.chunks[key]
-            slots = flat["entry_slot"][entries[rows]]
-            vectors[rows] = (chunk.direction[slots].astype(np.float32)
-                             * flat["s_norm"][entries[rows]].astype(np.float32)[:, None])
-        groups, group_of_entry = np.unique(inverse[entries], return_inverse=True)
-        sums = np.zeros((groups.size, dim), np.float32)
-        np.add.at(sums, group_of_entry, vectors)
-        out["s_norm"][groups] = np.linalg.norm(sums, axis=1)
-    return out
+    steps = [(order[position == r], group[position == r]) for r in range(1, position.max() + 1)]
+    for at, into in steps:
+        out["cohw"][into] += flat["cohw"][at]
+        out["weight"][into] += flat["weight"][at]
+    # |sum S_l| needs the vectors of the cells seen by several layers.
+    counts = np.diff(np.append(starts, keys.size))
+    several = counts > 1
+    in_shared = np.flatnonzero(several[group])
+    out["s_norm"][several] = _shared_norms(
+        flat["s_norm"], entries, chunk_table, order[in_shared], position[in_shared],
+        (np.cumsum(several) - 1)[group[in_shared]], int(np.count_nonzero(several)))
+    return out, _Merge(first, steps)
+
+
+def _shared_norms(s_norm: NDArray[np.float64], entries: NDArray[np.int64],
+                  chunk_table: list[Chunk], rows: NDArray[np.int64],
+                  position: NDArray[np.int64], target: NDArray[np.int64],
+                  count: int) -> NDArray[np.float32]:
+    """|sum of S = s_norm * direction| (float32) over the `rows` of each of `count` cells.
+
+    Row i goes into cell `target[i]` as its `position[i]`-th term. The vectors are gathered
+    one chunk and one position at a time (first terms copied, later ones added in position
+    order), so no (rows x D) array is ever built: each block is converted and added in cache.
+    """
+    starts = np.cumsum([0] + [chunk.size for chunk in chunk_table])
+    where = entries[rows]
+    chunk_of = np.searchsorted(starts, where, side="right") - 1
+    by = np.lexsort((chunk_of, position))
+    chunk_of, position = chunk_of[by], position[by]
+    bounds = np.flatnonzero(np.diff(position * len(chunk_table) + chunk_of, prepend=-1,
+                                    append=-1))
+    local = torch.from_numpy(where[by] - starts[chunk_of])
+    scale = torch.from_numpy(s_norm[rows[by]].astype(np.float32))
+    into = torch.from_numpy(target[by])
+    sums = torch.empty((count, chunk_table[0].dim))
+    for lo, hi in itertools.pairwise(bounds):
+        block = torch.from_numpy(chunk_table[int(chunk_of[lo])].direction).index_select(
+            0, local[lo:hi]).float()
+        block *= scale[lo:hi, None]
+        if position[lo] == 0:
+            sums.index_copy_(0, into[lo:hi], block)
+        else:
+            sums.index_add_(0, into[lo:hi], block)
+    return np.linalg.norm(sums.numpy(), axis=1)
 
 
 def _empty_scores(resolution_m: float) -> CellScores:

@@ -40,7 +40,7 @@ def _synthetic_mapper(endpoint: str, cells: int, ready: Any, stop: Any) -> None:
     from crossmaps.services.mapper.bench import synthetic_layer
     from crossmaps.services.mapper.config import MapperConfig
     from crossmaps.services.mapper.fleet import FleetMap
-    from crossmaps.services.mapper.node import MapperNode
+    from crossmaps.services.mapper.node import MapperNode, tune_interpreter
     from crossmaps.shared.transport import ZenohFlags, open_session
 
     config = MapperConfig()
@@ -50,6 +50,7 @@ def _synthetic_mapper(endpoint: str, cells: int, ready: Any, stop: Any) -> None:
     rover.stm = synthetic_layer(cells, TEXT_DIM, config.mapping, rng)
     rover.ltm = synthetic_layer(cells, TEXT_DIM, config.mapping, rng)
     fleet.last_update_s = 0.0
+    tune_interpreter()  # as `serve` does for the real mapper process
     with open_session(ZenohFlags(connect=(endpoint,))) as session:
         node = MapperNode(session, config)
         node.fleet, node.model_id = fleet, f"oracle:{TEXT_MODEL_NAME}"

@@ -39,11 +39,13 @@ PAGE_POLICY = ("default-src 'self'; img-src 'self' blob: data:; style-src 'self'
                "script-src 'self' 'unsafe-inline'; frame-ancestors 'none'")
 
 
-def get_service(request: Request) -> QueryService:
+# Dependencies are coroutines: FastAPI runs a plain function dependency on a worker thread,
+# two thread hops per request for an attribute lookup.
+async def get_service(request: Request) -> QueryService:
     return request.app.state.service
 
 
-def get_limiter(request: Request) -> anyio.CapacityLimiter:
+async def get_limiter(request: Request) -> anyio.CapacityLimiter:
     return request.app.state.limiter
 
 

@@ -1,0 +1,87 @@
+"""The mapper's scorer thread: how score requests are gathered into batches.
+
+The scorer runs alone here (no Zenoh session): `_answer_scores` is replaced by a recorder, and
+the test plays the clients by putting requests on the scorer's queue.
+"""
+
+import queue
+import threading
+
+import pytest
+
+from crossmaps.services.mapper import node as mapper_node
+from crossmaps.services.mapper.config import MapperConfig
+from crossmaps.services.mapper.node import MapperNode
+
+WAIT_S = 10.0
+"""How long a test waits for the scorer: far longer than any batch should take."""
+
+
+class Recorder:
+    """Stands in for `_answer_scores`: records each batch, runs a hook, signals."""
+
+    def __init__(self) -> None:
+        self.batches: queue.Queue[list[object]] = queue.Queue()
+        self.hooks: list = []
+
+    def __call__(self, batch: list[object], executor: object = None) -> None:
+        if self.hooks:
+            self.hooks.pop(0)()
+        self.batches.put(list(batch))
+
+    def next(self) -> list[object]:
+        return self.batches.get(timeout=WAIT_S)
+
+
+@pytest.fixture
+def scorer(monkeypatch: pytest.MonkeyPatch):
+    # A long gathering window, so that a batch formed early shows it did not wait for it.
+    monkeypatch.setattr(mapper_node, "SCORE_GATHER_S", 30.0)
+    node = MapperNode(None, MapperConfig())  # type: ignore[arg-type]  # no session needed
+    recorder = Recorder()
+    node._answer_scores = recorder  # type: ignore[method-assign]
+    yield node, recorder
+    node._stop.set()
+    for _ in range(mapper_node.SCORE_BATCH):  # fill a batch that may be gathering
+        node._score_queue.put(None)
+    node._scorer.join(WAIT_S)
+    assert not node._scorer.is_alive()
+
+
+def test_a_lone_client_never_waits(scorer) -> None:
+    node, recorder = scorer
+    node._scorer.start()
+    for i in range(3):
+        node._score_queue.put(i)
+        assert recorder.next() == [i]
+
+
+def test_a_batch_waits_for_the_clients_in_flight(scorer) -> None:
+    node, recorder = scorer
+    for i in range(3):  # three clients asked at once
+        node._score_queue.put(i)
+    # While their batch is scored, two more clients queue: five are in flight.
+    recorder.hooks.append(lambda: [node._score_queue.put(i) for i in (3, 4)])
+    node._scorer.start()
+    assert recorder.next() == [0, 1, 2]
+    # The queued two start the next batch, which waits for the first three to come back.
+    for i in (5, 6, 7):
+        threading.Timer(0.05 * (i - 4), node._score_queue.put, (i,)).start()
+    assert recorder.next() == [3, 4, 5, 6, 7]
+    # Five in flight and none queued: a batch still gathers five.
+    for i in range(8, 13):
+        threading.Timer(0.05 * (i - 7), node._score_queue.put, (i,)).start()
+    assert recorder.next() == list(range(8, 13))
+
+
+def test_a_batch_takes_at_most_score_batch(scorer) -> None:
+    node, recorder = scorer
+    cap = mapper_node.SCORE_BATCH
+    for i in range(cap + 3):
+        node._score_queue.put(i)
+    node._scorer.start()
+    assert recorder.next() == list(range(cap))
+    # The first batch's clients come back: the next batch is full again, not larger.
+    for i in range(cap + 3, 2 * cap + 3):
+        node._score_queue.put(i)
+    assert recorder.next() == list(range(cap, 2 * cap))
