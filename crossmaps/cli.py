@@ -71,7 +71,8 @@ def _bench_query_http(args: argparse.Namespace) -> dict:
     from crossmaps.services.query.bench import bench_query_http
 
     return bench_query_http(cells=args.cells, clients=args.clients, seconds=args.seconds,
-                            rovers=args.rovers, memory=args.memory, include_heatmap=args.heatmap)
+                            rovers=args.rovers, memory=args.memory, include_heatmap=args.heatmap,
+                            unique_texts=args.unique_texts)
 
 
 def _bench_soak(args: argparse.Namespace) -> dict:
@@ -197,6 +198,8 @@ def _register_benches() -> None:
         p.add_argument("--rovers", type=int, default=4)
         p.add_argument("--memory", default="ltm", choices=("stm", "ltm", "fused"))
         p.add_argument("--heatmap", action="store_true")
+        p.add_argument("--unique-texts", action="store_true",
+                       help="every question new: embedded, then multiplied with every cell")
 
     BENCHES["query-http"] = (query_http_args, _bench_query_http)
     def soak_args(p: argparse.ArgumentParser) -> None:

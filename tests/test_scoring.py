@@ -248,11 +248,12 @@ def test_a_nan_rank_displaces_no_candidate():
     assert [round(t.x_m, 2) for t in targets] == [0.05, 10.05]
 
 
-def test_a_cached_pass_scores_as_a_fresh_one_after_every_change():
+@pytest.mark.parametrize("decays", [True, False])
+def test_a_cached_pass_scores_as_a_fresh_one_after_every_change(decays):
     # A pass with the cache must score as a pass without it, however the map changed since the
     # cache's last pass: vectors rewritten, a layer moved, a layer gone, time gone by.
     rng = np.random.default_rng(11)
-    placed = _fleet_of_layers(rng, "float16", decays=True)
+    placed = _fleet_of_layers(rng, "float16", decays=decays)
     config = RAW.replace(fusion={"embedding_dtype": "float16", "stm_min_weight": 0.0})
     q = rng.normal(size=16)
     cache = scoring.ScoringCache()
@@ -271,7 +272,7 @@ def test_a_cached_pass_scores_as_a_fresh_one_after_every_change():
     agree(placed)
     assert cache.reused == 1, "an unchanged map reuses the state"
     agree(placed, now_s=26.0)
-    assert cache.reused == 1, "decayed layers at another time do not"
+    assert cache.reused == (1 if decays else 2), "decayed layers at another time do not"
     assert cosines.misses == len(cosines), "but every cosine is reused"
     # New vectors for a few cells of one layer: only their chunk's pairs are computed again.
     layer = placed[1].layer
@@ -292,3 +293,61 @@ def test_a_cached_pass_scores_as_a_fresh_one_after_every_change():
     reused = cache.reused
     agree(placed, now_s=30.0)
     assert cache.reused == reused + 1
+
+
+def test_a_question_asked_again_is_multiplied_only_with_the_chunks_that_changed():
+    rng = np.random.default_rng(13)
+    placed = _fleet_of_layers(rng, "float16", decays=False)
+    config = RAW.replace(fusion={"embedding_dtype": "float16"})
+    queries = rng.normal(size=(scoring.GEMM_MIN_QUERIES + 1, 16))
+    cache = scoring.ScoringCache()
+    dots = cache.dots
+    chunks = sum(1 for p in placed for chunk in p.layer if chunk.size)
+    asked = len(queries) * chunks
+
+    def same(a: list[scoring.CellScores], b: list[scoring.CellScores]) -> bool:
+        return all(np.array_equal(x.cells, y.cells) and np.array_equal(x.cosine, y.cosine)
+                   and np.array_equal(x.rank, y.rank) for x, y in zip(a, b, strict=True))
+
+    first = scoring.score_layers_many(placed, queries, 25.0, config, cache=cache)
+    assert (dots.hits, dots.misses, len(dots)) == (0, asked, len(queries))
+    assert same(first, scoring.score_layers_many(placed, queries, 25.0, config, cache=cache))
+    assert (dots.hits, dots.misses) == (asked, asked), "an unchanged map computes no product"
+    # New vectors in one chunk: its products alone are computed again.
+    layer = placed[1].layer
+    block = layer.block(next(iter(layer)).cells()[:5], 0.0)
+    v = rng.normal(size=(len(block), 16))
+    block.write({"direction": (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32)})
+    changed = scoring.score_layers_many(placed, queries, 25.0, config, cache=cache)
+    assert dots.misses == asked + len(queries)
+    assert same(changed, scoring.score_layers_many(placed, queries, 25.0, config))
+    # A known question beside a new one: the new one is computed with every chunk, and each
+    # scores as it does alone (to one float16 step: the known one's products came from a
+    # batch).
+    new = rng.normal(size=16)
+    misses = dots.misses
+    mixed = scoring.score_layers_many(placed, np.stack([queries[0], new]), 25.0, config,
+                                      cache=cache)
+    assert dots.misses == misses + chunks
+    for q, scores in zip([queries[0], new], mixed, strict=True):
+        alone = scoring.score_layers(placed, q, 25.0, config)
+        assert np.allclose(alone.cosine, scores.cosine, atol=1e-3)
+
+
+def test_the_dot_cache_keeps_the_latest_questions_within_its_budget():
+    rng = np.random.default_rng(17)
+    placed = _fleet_of_layers(rng, "float32", decays=False)
+    config = RAW
+    slots = sum(chunk.size for p in placed for chunk in p.layer)
+    cache = scoring.ScoringCache()
+    cache.dots.budget_bytes = 2 * slots * 4  # two questions' products
+    a, b, c = rng.normal(size=(3, 16))
+    for q in (a, b, c):
+        scoring.score_layers_many(placed, q[None, :], 25.0, config, cache=cache)
+    assert len(cache.dots) == 2 and cache.dots.nbytes <= cache.dots.budget_bytes
+    hits = cache.dots.hits
+    scoring.score_layers_many(placed, c[None, :], 25.0, config, cache=cache)
+    assert cache.dots.hits > hits, "the latest question is kept"
+    hits = cache.dots.hits
+    scoring.score_layers_many(placed, a[None, :], 25.0, config, cache=cache)
+    assert cache.dots.hits == hits, "the oldest one left"

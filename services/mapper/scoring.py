@@ -5,7 +5,8 @@ map frame by a planar transform. Scoring composes them exactly: where layers ove
 cell, their accumulators add (S = sum S_l, W = sum W_l, masks OR), so the cosine is
 q . sum S_l / |sum S_l|. Only the overlapping cells need their vectors gathered; every other cell
 costs one read of its float16 vector per batch of queries: a matrix-vector product per query at
-memory speed for a few queries, one float32 matrix product for more (`_dots`).
+memory speed for a few queries, one float32 matrix product for more (`_chunk_dots`), and none
+for a question asked again while the cell's chunk is unchanged (`DotCache`).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Executor, Future, wait
 from dataclasses import dataclass
@@ -24,7 +26,7 @@ from numpy.typing import NDArray
 
 from crossmaps.services.mapper import rules
 from crossmaps.services.mapper.cells import CellLayer, Chunk, pack_cells
-from crossmaps.shared.config import MappingConfig
+from crossmaps.shared.config import FusionConfig, MappingConfig
 from crossmaps.shared.geometry import cell_centre, cell_of, yaw_of
 
 T = TypeVar("T")
@@ -122,10 +124,12 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
 
     The per-cell bookkeeping (decay, coherence, confidence, overlaps) is done once per layer
     on its chunks' concatenated records and shared by the k queries; the dot products are one
-    pass over each chunk's vectors whatever k is (see `_dots`). With an `executor`, the dot
-    products run in DOT_PARTS parts beside the bookkeeping, and the k queries' scores are
+    pass over each chunk's vectors whatever k is (see `_chunk_dots`). With an `executor`, the
+    dot products run in DOT_PARTS parts beside the bookkeeping, and the k queries' scores are
     finished in parallel (numpy and torch release the GIL): the same numbers, sooner. With a
-    `cache`, the bookkeeping is done again only where the map changed since its last pass.
+    `cache`, the bookkeeping is done again only for the layers that changed since its last
+    pass (the merge of overlaps for the whole map), and a question asked before is multiplied
+    only with the chunks that changed since.
     """
     queries = np.stack([unit_query(q) for q in np.atleast_2d(text_embeddings)])
     for p in placed:
@@ -134,15 +138,25 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     layers = _occupied(placed)
     if not layers:
         return [_empty_scores(config.fusion.resolution_m) for _ in queries]
-    dots = [_start(executor, functools.partial(_dots_of_part, part, queries))
-            for part in _dot_parts(layers, DOT_PARTS if executor is not None else 1)]
+    chunks = [chunk for _, layer_chunks in layers for chunk in layer_chunks]
+    # Products in the storage dtype, as its matrix-vector product gives them (see _chunk_dots).
+    dtype = np.result_type(*(p.layer.dtype for p, _ in layers))
+    products = np.empty((queries.shape[0], sum(chunk.size for chunk in chunks)), dtype)
+    jobs = (cache.dots.recall(queries, chunks, products) if cache is not None
+            else _all_dot_jobs(chunks, queries.shape[0]))
+    parts = _split_jobs(jobs, queries.shape[0], DOT_PARTS if executor is not None else 1)
+    dots = [_start(executor, functools.partial(_run_dot_jobs, part, queries, products))
+            for part in parts]
     try:
         state = (cache.state(layers, now_s, config) if cache is not None
                  else _cell_state(layers, now_s, config))
-    except BaseException:
+    finally:
         wait(dots)  # the caller's lock must cover every read of the map
-        raise
-    qs = np.concatenate([part.result() for part in dots], axis=1)
+    for part in dots:
+        part.result()
+    if cache is not None:
+        cache.dots.remember(queries, chunks, products)
+    qs = torch.from_numpy(products).float().numpy()  # numpy's float16 casts are 10x slower
     qs *= state.scale
     if state.alive is not None:
         qs = qs[:, state.alive]
@@ -168,35 +182,58 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
                           confidence=state.confidence, heat=cosine * state.coherence, rank=rank,
                           resolution_m=config.fusion.resolution_m)
 
-    jobs = range(queries.shape[0])
-    return list(executor.map(finish, jobs) if executor is not None and len(jobs) > 1
-                else map(finish, jobs))
+    each = range(queries.shape[0])
+    return list(executor.map(finish, each) if executor is not None and len(each) > 1
+                else map(finish, each))
 
 
-DotPart = list[tuple[np.dtype, list[Chunk]]]
-"""Consecutive chunks of the map, as runs of one layer's chunks with the layer's dtype."""
+@dataclass(frozen=True)
+class _DotJob:
+    """Dot products still to compute: some queries (`rows`, None for all) with one chunk's
+    occupied slots, into the pass's products from column `start`."""
+
+    chunk: Chunk
+    start: int
+    rows: NDArray[np.int64] | None
+
+    def cost(self, queries: int) -> int:
+        return self.chunk.size * (queries if self.rows is None else self.rows.size)
 
 
-def _dot_parts(layers: list[tuple[PlacedLayer, list[Chunk]]], parts: int) -> list[DotPart]:
-    """The layers' chunks in order, cut into at most `parts` parts of about as many slots."""
-    total = sum(chunk.size for _, chunks in layers for chunk in chunks)
-    cut: list[DotPart] = [[] for _ in range(parts)]
-    done = 0
-    for p, chunks in layers:
-        current = -1
-        for chunk in chunks:
-            part = min(parts - 1, done * parts // total)
-            if part != current:
-                cut[part].append((p.layer.dtype, []))
-                current = part
-            cut[part][-1][1].append(chunk)
-            done += chunk.size
-    return [part for part in cut if part]
+def _all_dot_jobs(chunks: list[Chunk], queries: int) -> list[_DotJob]:
+    jobs, start = [], 0
+    for chunk in chunks:
+        jobs.append(_DotJob(chunk, start, None))
+        start += chunk.size
+    return jobs
 
 
-def _dots_of_part(part: DotPart, queries: NDArray[np.float32]) -> NDArray[np.float32]:
-    return np.concatenate([_dots(chunks, queries, dtype, sum(c.size for c in chunks))
-                           for dtype, chunks in part], axis=1)
+def _split_jobs(jobs: list[_DotJob], queries: int, parts: int) -> list[list[_DotJob]]:
+    """`jobs` in order, cut into at most `parts` runs of about as much work each."""
+    costs = np.cumsum([job.cost(queries) for job in jobs])
+    if not jobs or costs[-1] == 0:
+        return [jobs] if jobs else []
+    part_of = np.minimum(parts - 1, (costs - 1) * parts // costs[-1])
+    return [[job for job, at in zip(jobs, part_of, strict=True) if at == part]
+            for part in range(parts) if np.any(part_of == part)]
+
+
+def _run_dot_jobs(jobs: list[_DotJob], queries: NDArray[np.float32],
+                  products: NDArray[np.floating]) -> None:
+    """Each job's products into `products` (the jobs' columns only: jobs never overlap)."""
+    out = torch.from_numpy(products)
+    rounded = torch.from_numpy(queries).to(out.dtype)
+    largest = max((job.chunk.size for job in jobs), default=0)
+    buffer = torch.empty((largest, queries.shape[1]))
+    for job in jobs:
+        span = slice(job.start, job.start + job.chunk.size)
+        if job.rows is None:
+            _chunk_dots(job.chunk, rounded, out[:, span], buffer)
+        else:
+            rows = torch.from_numpy(job.rows)
+            some = torch.empty((job.rows.size, job.chunk.size), dtype=out.dtype)
+            _chunk_dots(job.chunk, rounded[rows], some, buffer)
+            out[rows, span] = some
 
 
 def _start(executor: Executor | None, work: Callable[[], T]) -> Future[T]:
@@ -254,45 +291,70 @@ def _occupied(placed: list[PlacedLayer]) -> list[tuple[PlacedLayer, list[Chunk]]
     return layers
 
 
+@dataclass(frozen=True)
+class _LayerPart:
+    """One placed layer's entries as a pass needs them, in its chunks' order (read-only)."""
+
+    chunks: list[Chunk]
+    cells: NDArray[np.int64]
+    """(n, 2) map-frame cells."""
+    s_norm: NDArray[np.float64]
+    cohw: NDArray[np.float64]
+    weight: NDArray[np.float64]
+    """Decayed to the pass's time where the layer decays, as s_norm and cohw may be."""
+    mask: NDArray[np.integer]
+    """Viewpoint bins turned to the map frame."""
+    order: NDArray[np.int64]
+    """A stable argsort of the cells' packed keys: the whole map's sort merges these runs."""
+    rotated: bool
+
+
+def _layer_part(p: PlacedLayer, chunks: list[Chunk], now_s: float,
+                fusion: FusionConfig) -> _LayerPart:
+    layer = p.layer
+    # As bytes: numpy concatenates (and copies) record arrays field by field, 10x slower.
+    records = np.concatenate([chunk.scalars[:chunk.size].view(np.uint8)
+                              for chunk in chunks]).view(chunks[0].scalars.dtype)
+    cells = np.concatenate([chunk.cells() for chunk in chunks])
+    if not np.array_equal(p.map_T_layer, np.eye(4)):
+        cells = _to_map(cells, layer.resolution_m, p.map_T_layer)
+    s_norm = records["s_norm"].astype(np.float64)
+    cohw = records["coherence_weight"].astype(np.float64)
+    weight = records["weight"].astype(np.float64)
+    if p.decays:
+        lam = rules.decay_factor(now_s - records["last_seen_s"], fusion.stm_half_life_s)
+        weight *= lam
+        if fusion.decay_embedding:
+            s_norm *= lam
+            cohw *= lam
+    shift = _bin_shift(p.map_T_layer, fusion.viewpoint_bins)
+    mask = records["viewpoints"]
+    if shift:
+        mask = rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
+    part = _LayerPart(chunks, cells, s_norm, cohw, weight, mask,
+                      np.argsort(pack_cells(cells), kind="stable"),
+                      not np.allclose(p.map_T_layer[:2, :2], np.eye(2)))
+    for array in (cells, s_norm, cohw, weight, mask, part.order):
+        array.flags.writeable = False
+    return part
+
+
 def _cell_state(layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
-                config: MappingConfig, cosines: PairCosines | None = None) -> _CellState:
+                config: MappingConfig, cosines: PairCosines | None = None,
+                parts: list[_LayerPart] | None = None) -> _CellState:
     """The queries' shared part of a pass: per map cell, its composed accumulators, coherence
     and confidence; per entry, the factor of its dot products (read-only arrays: a cache may
-    hand them to many passes)."""
+    hand them to many passes). `parts` are the layers' `_layer_part`s where already known."""
     fusion = config.fusion
     any_decays = any(p.decays for p, _ in layers)
-    parts: dict[str, list[NDArray]] = {k: [] for k in ("cells", "s_norm", "cohw", "weight",
-                                                       "mask")}
-    chunk_table: list[Chunk] = []
-    rotated = False
-    for p, chunks in layers:
-        layer = p.layer
-        # As bytes: numpy concatenates (and copies) record arrays field by field, 10x slower.
-        records = np.concatenate([chunk.scalars[:chunk.size].view(np.uint8)
-                                  for chunk in chunks]).view(chunks[0].scalars.dtype)
-        cells = np.concatenate([chunk.cells() for chunk in chunks])
-        if not np.array_equal(p.map_T_layer, np.eye(4)):
-            cells = _to_map(cells, layer.resolution_m, p.map_T_layer)
-        rotated |= not np.allclose(p.map_T_layer[:2, :2], np.eye(2))
-        s_norm = records["s_norm"].astype(np.float64)
-        cohw = records["coherence_weight"].astype(np.float64)
-        weight = records["weight"].astype(np.float64)
-        if p.decays:
-            lam = rules.decay_factor(now_s - records["last_seen_s"], fusion.stm_half_life_s)
-            weight *= lam
-            if fusion.decay_embedding:
-                s_norm *= lam
-                cohw *= lam
-        shift = _bin_shift(p.map_T_layer, fusion.viewpoint_bins)
-        mask = records["viewpoints"]
-        parts["cells"].append(cells)
-        parts["s_norm"].append(s_norm)
-        parts["cohw"].append(cohw)
-        parts["weight"].append(weight)
-        parts["mask"].append(rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
-                             if shift else mask)
-        chunk_table += chunks
-    flat = {k: np.concatenate(v) for k, v in parts.items()}
+    if parts is None:
+        parts = [_layer_part(p, chunks, now_s, fusion) for p, chunks in layers]
+    fields = ("cells", "s_norm", "cohw", "weight", "mask")
+    flat = {k: np.concatenate([getattr(part, k) for part in parts]) for k in fields}
+    chunk_table = [chunk for part in parts for chunk in part.chunks]
+    offsets = np.cumsum([0] + [part.s_norm.size for part in parts])
+    presorted = np.concatenate([part.order + offset
+                                for part, offset in zip(parts, offsets, strict=False)])
     scale = flat["s_norm"].astype(np.float32)
     entries = np.arange(scale.size)
     alive: NDArray[np.bool_] | None = flat["weight"] >= (fusion.stm_min_weight if any_decays
@@ -303,10 +365,12 @@ def _cell_state(layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
     else:
         flat = {k: v[alive] for k, v in flat.items()}
         entries = entries[alive]
+        kept_at = np.cumsum(alive) - 1
+        presorted = kept_at[presorted[alive[presorted]]]
     merge = None
     # One layer moved without rotation keeps distinct cells distinct: nothing to merge.
-    if len(layers) > 1 or rotated:
-        flat, merge = _merge_overlaps(flat, entries, chunk_table, cosines)
+    if len(layers) > 1 or any(part.rotated for part in parts):
+        flat, merge = _merge_overlaps(flat, entries, chunk_table, cosines, presorted)
     coherence = rules.shaped_coherence(rules.coherence(flat["s_norm"], flat["cohw"]),
                                        config.promotion)
     confidence = rules.cell_confidence(flat["weight"], flat["mask"], fusion)
@@ -320,47 +384,32 @@ def _cell_state(layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
     return state
 
 
-def _dots(chunks: list[Chunk], queries: NDArray[np.float32], dtype: np.dtype,
-          total: int) -> NDArray[np.float32]:
-    """(Q, total) dot products of each query with each occupied slot's direction, in chunk order.
+def _chunk_dots(chunk: Chunk, queries: torch.Tensor, out: torch.Tensor,
+                buffer: torch.Tensor) -> None:
+    """Dot products of each query with each occupied slot's direction, into `out` (queries x
+    size), where queries and products are in the storage dtype.
 
-    One query: a torch matrix-vector product per chunk in the storage dtype (for float16 it
-    converts and multiplies in one pass at memory speed). Several: each chunk's vectors are
-    converted once into a reused float32 buffer and multiplied by all the queries in one BLAS
-    matrix product, so Q queries cost about one conversion pass (a float16 matrix product is
-    5x slower on a CPU; queries x vectors^T is 3x faster in torch than vectors x queries^T,
-    and 10 % faster than numpy's). Queries and products are rounded to the storage dtype, as the
-    matrix-vector product rounds them, so that a query scores the same (to one rounding step
-    of that dtype) however it is batched.
+    Few queries: a torch matrix-vector product per query in the storage dtype (for float16 it
+    converts and multiplies in one pass at memory speed). More: the vectors are converted once
+    into the float32 `buffer` (reused, so it stays in cache) and multiplied by all the queries
+    in one BLAS matrix product (a float16 matrix product is 5x slower on a CPU; queries x
+    vectors^T is 3x faster in torch than vectors x queries^T, and 10 % faster than numpy's),
+    whose products are rounded to the storage dtype as the matrix-vector product rounds them:
+    a query scores the same (to one rounding step of that dtype) however it is batched.
     """
-    count = queries.shape[0]
-    stored = torch.from_numpy(np.zeros(0, dtype)).dtype
-    if count < GEMM_MIN_QUERIES:
-        out = torch.empty((count, total), dtype=stored)
-        for j, query in enumerate(queries):
-            q = torch.from_numpy(query.astype(dtype))
-            start = 0
-            for chunk in chunks:
-                n = chunk.size
-                torch.mv(torch.from_numpy(chunk.direction[:n]), q, out=out[j, start:start + n])
-                start += n
-        return out.float().numpy()
-    rounds = stored != torch.float32
-    q = torch.from_numpy(queries).to(stored).float()
-    products = torch.empty((count, total))
-    buffer = torch.empty((max(chunk.size for chunk in chunks), queries.shape[1])) if rounds \
-        else None
-    start = 0
-    for chunk in chunks:
-        n = chunk.size
-        block = torch.from_numpy(chunk.direction[:n])
-        if buffer is not None:
-            block = buffer[:n].copy_(block)
-        torch.mm(q, block.T, out=products[:, start:start + n])
-        start += n
-    if rounds:
-        products = products.to(stored).float()
-    return products.numpy()
+    n = chunk.size
+    block = torch.from_numpy(chunk.direction[:n])
+    if block.dtype != out.dtype:  # a layer stored in another dtype than the map's others
+        wide = torch.empty(out.shape, dtype=block.dtype)
+        _chunk_dots(chunk, queries.to(block.dtype), wide, buffer)
+        out.copy_(wide)
+    elif queries.shape[0] < GEMM_MIN_QUERIES:
+        for j in range(queries.shape[0]):
+            torch.mv(block, queries[j], out=out[j])
+    elif block.dtype == torch.float32:
+        torch.mm(queries, block.T, out=out)
+    else:
+        out.copy_(torch.mm(queries.float(), buffer[:n].copy_(block).T))
 
 
 def kth_smallest(values: NDArray[np.floating], k: int) -> float:
@@ -475,19 +524,21 @@ def _bin_shift(map_T_layer: NDArray[np.float64], bins: int) -> int:
 
 
 def _merge_overlaps(flat: dict[str, NDArray], entries: NDArray[np.int64],
-                    chunk_table: list[Chunk], cosines: PairCosines | None
-                    ) -> tuple[dict[str, NDArray], _Merge | None]:
+                    chunk_table: list[Chunk], cosines: PairCosines | None,
+                    presorted: NDArray[np.int64]) -> tuple[dict[str, NDArray], _Merge | None]:
     """Sum the accumulators of entries that land in the same map cell.
 
     `entries` gives each entry's position in `chunk_table`'s slots laid end to end. Entries are
     grouped by a stable sort of their cells, so each group's sums run in entry order (as a
     `bincount` would add them) one position at a time: cells seen by one layer are copied.
+    `presorted` orders the entries as runs (one per layer, in entry order) of ascending cells,
+    each run stable: the stable sort of the whole then merges runs instead of sorting anew.
     """
     cells = flat["cells"]
     if cells.shape[0] == 0:
         return flat, None
     keys = pack_cells(cells)
-    order = np.argsort(keys, kind="stable")
+    order = presorted[np.argsort(keys[presorted], kind="stable")]
     sorted_keys = keys[order]
     starts_new = np.empty(keys.size, bool)
     starts_new[0] = True
@@ -531,10 +582,108 @@ def _merge_overlaps(flat: dict[str, NDArray], entries: NDArray[np.int64],
     return out, _Merge(first, steps)
 
 
+DOT_CACHE_BYTES = 64 << 20
+"""Most bytes of dot products a `DotCache` keeps (a 100k-cell float16 memory's are 200 kB a
+question)."""
+
+
+@dataclass(frozen=True)
+class _KnownDots:
+    """One query's products with every slot of a pass, and where each chunk's begin."""
+
+    values: NDArray[np.floating]
+    """In the storage dtype, as a pass computes them."""
+    start_of: dict[tuple[int, int], int]
+    """(stamp, size) of a chunk -> its first column in `values`."""
+
+
+class DotCache:
+    """The dot products of the last questions with the map's vectors, reused while a chunk is
+    unchanged.
+
+    Planners ask the same questions again and again (a target list refreshed every second, a
+    page that polls), and between two asks of a question only the chunks that fused a frame
+    change. A query's products are kept per chunk version, its (stamp, size) as `Chunk.stamp`
+    says, so a question asked again is multiplied only with the chunks that changed. Whole
+    queries are kept, the least recently asked leaving first, up to `budget_bytes`. One pass
+    at a time.
+    """
+
+    def __init__(self, budget_bytes: int = DOT_CACHE_BYTES) -> None:
+        self.budget_bytes = budget_bytes
+        self._known: OrderedDict[bytes, _KnownDots] = OrderedDict()
+        self.hits = 0
+        """Products of a chunk with a query reused."""
+        self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._known)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(known.values.nbytes for known in self._known.values())
+
+    def recall(self, queries: NDArray[np.float32], chunks: list[Chunk],
+               products: NDArray[np.floating]) -> list[_DotJob]:
+        """Fill `products` (queries x every chunk's slots in order) where known, and return
+        the jobs that compute the rest."""
+        missing: list[list[int]] = [[] for _ in chunks]
+        for j, query in enumerate(queries):
+            key = query.tobytes()
+            known = self._known.get(key)
+            if known is None:
+                for rows in missing:
+                    rows.append(j)
+                continue
+            self._known.move_to_end(key)
+            runs: list[list[int]] = []  # [to, from, length]: unchanged chunks copy in runs
+            start = 0
+            for c, chunk in enumerate(chunks):
+                at = known.start_of.get((chunk.stamp, chunk.size))
+                if at is None:
+                    missing[c].append(j)
+                elif runs and runs[-1][0] + runs[-1][2] == start and \
+                        runs[-1][1] + runs[-1][2] == at:
+                    runs[-1][2] += chunk.size
+                else:
+                    runs.append([start, at, chunk.size])
+                start += chunk.size
+            for to, source, length in runs:
+                products[j, to:to + length] = known.values[source:source + length]
+        jobs = []
+        start = 0
+        for chunk, rows in zip(chunks, missing, strict=True):
+            self.hits += queries.shape[0] - len(rows)
+            self.misses += len(rows)
+            if rows:
+                jobs.append(_DotJob(chunk, start, None if len(rows) == queries.shape[0]
+                                    else np.array(rows)))
+            start += chunk.size
+        return jobs
+
+    def remember(self, queries: NDArray[np.float32], chunks: list[Chunk],
+                 products: NDArray[np.floating]) -> None:
+        """Keep each query's products of this pass (all of them: `recall` filled the rest)."""
+        if products.shape[1] * products.itemsize > self.budget_bytes:
+            return
+        start_of: dict[tuple[int, int], int] = {}
+        start = 0
+        for chunk in chunks:
+            start_of[(chunk.stamp, chunk.size)] = start
+            start += chunk.size
+        for j, query in enumerate(queries):
+            key = query.tobytes()
+            self._known[key] = _KnownDots(products[j].copy(), start_of)
+            self._known.move_to_end(key)
+        while self.nbytes > self.budget_bytes:
+            self._known.popitem(last=False)
+
+
 class ScoringCache:
     """What the passes over one memory of a map share: the last pass's per-cell state (see
-    `_cell_state`) while the map is unchanged, and the cosines of overlapping cells' vectors
-    (`PairCosines`) where it changed.
+    `_cell_state`) while the map is unchanged; where it changed, the parts of the layers that
+    did not (`_LayerPart`) and the cosines of overlapping cells' vectors (`PairCosines`); and
+    the recent questions' dot products (`DotCache`).
 
     The state depends on the layers' chunks (their stamps and sizes), their placement, the
     configuration and, where layers decay, the time; a pass with all of these as before reuses
@@ -544,8 +693,11 @@ class ScoringCache:
 
     def __init__(self) -> None:
         self.cosines = PairCosines()
+        self.dots = DotCache()
         self._signature: tuple | None = None
         self._state: _CellState | None = None
+        self._parts: dict[tuple, _LayerPart] = {}
+        """The last pass's layers' parts by the layer's signature (see `_refresh`)."""
         self.reused = 0
         """Passes that found the state ready."""
 
@@ -567,11 +719,18 @@ class ScoringCache:
         """Make the state current; whether that took computing it."""
         signature = (config, now_s if any(p.decays for p, _ in layers) else None,
                      tuple((p.layer, p.map_T_layer.tobytes(), p.decays,
+                            now_s if p.decays else None,
                             tuple((chunk.stamp, chunk.size) for chunk in chunks))
                            for p, chunks in layers))
         if self._state is not None and signature == self._signature:
             return False
-        self._state = _cell_state(layers, now_s, config, self.cosines)
+        parts = []
+        for (p, chunks), layer_signature in zip(layers, signature[2], strict=True):
+            part = self._parts.get(layer_signature)
+            parts.append(part if part is not None
+                         else _layer_part(p, chunks, now_s, config.fusion))
+        self._parts = dict(zip(signature[2], parts, strict=True))
+        self._state = _cell_state(layers, now_s, config, self.cosines, parts)
         self._signature = signature
         return True
 

@@ -6,7 +6,10 @@ synthetic map of `cells` cells in STM and as many in LTM (built in its own proce
 `synthetic_layer`, since no CLI option makes one). `clients` threads then ask over HTTP, each
 one question after another, for `seconds`; every answer is timed end to end (request to last
 byte). Questions cycle through the scenario's texts, so after a warm-up every embedding comes
-from the query service's cache and the figure is the service plus the mapper's scoring.
+from the query service's cache and the figure is the service plus the mapper's scoring, as a
+fleet of planners that refresh their targets sees it. With `unique_texts` every question is new
+(the scenario's text with a number): each one is embedded by the encoder and multiplied with
+every cell of the map, the figure of questions never asked before.
 """
 
 from __future__ import annotations
@@ -92,7 +95,7 @@ def _percentile(values: list[float], q: float) -> float:
 
 def bench_query_http(cells: int = 100_000, clients: int = 8, seconds: float = 10.0,
                      rovers: int = 4, memory: str = "ltm", include_heatmap: bool = False,
-                     scenario: str = DEFAULT_SCENARIO) -> dict:
+                     scenario: str = DEFAULT_SCENARIO, unique_texts: bool = False) -> dict:
     """End-to-end HTTP query latency (ms p50/p99) and throughput with `clients` concurrent
     clients, over a `cells`-cell map that `rovers` real-time rovers keep updating."""
     from crossmaps.shared.sim.scenario import load_scenario
@@ -129,7 +132,8 @@ def bench_query_http(cells: int = 100_000, clients: int = 8, seconds: float = 10
                 for text in texts:  # warm the text cache
                     client.post("/api/v1/query", json={**body, "text": text}).raise_for_status()
                 before = _frames_fused(client)
-                latencies, errors, elapsed = _run_clients(url, body, texts, clients, seconds)
+                latencies, errors, elapsed = _run_clients(url, body, texts, clients, seconds,
+                                                          unique_texts)
                 after = _frames_fused(client)
                 stats = client.get("/api/v1/map").json()
             if procs.failed():
@@ -154,6 +158,7 @@ def bench_query_http(cells: int = 100_000, clients: int = 8, seconds: float = 10
         "cells_ltm": stats["cells"].get("ltm", 0),
         "cells": cells, "clients": clients, "seconds": seconds, "rovers": rovers,
         "memory": memory, "include_heatmap": include_heatmap, "scenario": scenario,
+        "unique_texts": unique_texts,
         "cpu_count": os.cpu_count(),
     }
 
@@ -192,7 +197,7 @@ def _wait_streaming(client: httpx.Client, procs: _Processes, rovers: int,
 
 
 def _run_clients(url: str, body: dict[str, Any], texts: list[str], clients: int,
-                 seconds: float) -> tuple[list[float], int, float]:
+                 seconds: float, unique_texts: bool) -> tuple[list[float], int, float]:
     """(latencies in ms, failed requests, wall seconds) of `clients` threads asking in turn."""
     latencies: list[list[float]] = [[] for _ in range(clients)]
     errors = [0] * clients
@@ -206,6 +211,8 @@ def _run_clients(url: str, body: dict[str, Any], texts: list[str], clients: int,
             while not done.is_set():
                 began = time.perf_counter()
                 text = texts[i % len(texts)]
+                if unique_texts:
+                    text = f"{text} number {index}.{i}"
                 response = client.post("/api/v1/query", json={**body, "text": text})
                 _ = response.content
                 if response.status_code == 200:
