@@ -5,13 +5,15 @@ with a liveliness token, watches the others', and encodes only the frames whose 
 falls to its rank among the live encoders, so in steady state each frame is encoded exactly once
 (the mapper counts a duplicate, and a frame nobody encoded as an orphan, while membership changes).
 Within its share, each rover's newest frame wins: an older frame still waiting for a batch is
-dropped (and counted) when a newer one arrives. Frames of all rovers are batched together.
+dropped (and counted) when a newer one arrives. Frames of all rovers are batched together, and
+so are the texts of the questions that arrive while the text model is busy.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import queue
 import re
 import socket
 import threading
@@ -31,6 +33,9 @@ from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
+
+TEXT_BATCH = 64
+"""Most texts embedded by one call of the text model."""
 
 
 def default_encoder_id() -> str:
@@ -69,6 +74,12 @@ class EncoderNode:
         self._declared: list = []
         self.frames_encoded = 0
         self.frames_skipped_other_shard = 0
+        self.text_batches = 0
+        self.texts_embedded = 0
+        self._text_queries: queue.Queue[zenoh.Query] = queue.Queue()
+        self._stop = threading.Event()
+        self._text_worker = threading.Thread(target=self._run_text, name="encoder-text",
+                                             daemon=True)
 
     def start(self) -> EncoderNode:
         keys, s = self.keys, self.session
@@ -80,6 +91,7 @@ class EncoderNode:
             s.declare_queryable(keys.encoder_text(), self._on_text),
         ]
         self._tiles_encoding = zenoh.Encoding(wire.encoding_of(wire.TileEmbeddings))
+        self._text_worker.start()
         self._health = HealthResponder(s, keys, "encoder", self.config.encoder_id, self.counters)
         logger.info("encoder %s ready (%s, dim %d)", self.config.encoder_id,
                     self.embedder.model_id, self.embedder.dim)
@@ -94,6 +106,7 @@ class EncoderNode:
                 "batch_fill_percent": int(100 * stats.batch_fill),
                 "queue_wait_p50_us": int(1000 * stats.queue_wait_p50_ms),
                 "queue_wait_p99_us": int(1000 * stats.queue_wait_p99_ms),
+                "text_batches": self.text_batches, "texts_embedded": self.texts_embedded,
                 **with_prefix("drop", self.drops.snapshot())}
 
     def close(self) -> None:
@@ -101,6 +114,9 @@ class EncoderNode:
         for entity in self._declared:
             entity.undeclare()
         self._declared.clear()
+        self._stop.set()
+        if self._text_worker.is_alive():
+            self._text_worker.join(timeout=10)
         self.batcher.close()
         self._token.undeclare()
 
@@ -183,21 +199,64 @@ class EncoderNode:
     # -- text ---------------------------------------------------------------------------
 
     def _on_text(self, query: zenoh.Query) -> None:
-        threading.Thread(target=self._answer_text, args=(query,), daemon=True).start()
+        self._text_queries.put(query)
 
-    def _answer_text(self, query: zenoh.Query) -> None:
-        with query:
+    def _run_text(self) -> None:
+        """Answer text queries in batches: whatever arrived while the model embedded the last
+        batch is embedded by one call (up to TEXT_BATCH texts). A lone question never waits;
+        concurrent ones cost little more than one, as a transformer's call on a few short
+        texts costs about what it does on one."""
+        while not self._stop.is_set():
             try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-                request = wire.decode(payload, wire.TextEmbeddingRequest)
-                vectors = np.asarray(self.embedder.embed_text(list(request.texts)), np.float32)
-                reply = wire.TextEmbeddingReply.build(self.embedder.model_id, vectors,
-                                                      self.config.text_dtype)
-                query.reply(query.key_expr, wire.encode(reply),
-                            encoding=zenoh.Encoding(wire.encoding_of(wire.TextEmbeddingReply)))
-            except wire.WireError as exc:
-                self.drops.record(exc)
+                batch = [self._text_queries.get(timeout=0.1)]
+            except queue.Empty:
+                continue
+            requests = [r for r in map(self._text_request, batch) if r is not None]
+            while sum(len(r.texts) for _, r in requests) < TEXT_BATCH:
+                try:
+                    request = self._text_request(self._text_queries.get_nowait())
+                except queue.Empty:
+                    break
+                if request is not None:
+                    requests.append(request)
+            if requests:
+                self._answer_texts(requests)
+
+    def _text_request(self, query: zenoh.Query
+                      ) -> tuple[zenoh.Query, wire.TextEmbeddingRequest] | None:
+        """The query's request, or None once a bad one is answered with its error."""
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            return query, wire.decode(payload, wire.TextEmbeddingRequest)
+        except wire.WireError as exc:
+            self.drops.record(exc)
+            with query:
                 query.reply_err(f"{exc.reason}: {exc}")
-            except Exception as exc:
-                logger.exception("text embedding failed")
-                query.reply_err(f"internal: {type(exc).__name__}")
+            return None
+
+    def _answer_texts(self, requests: list[tuple[zenoh.Query, wire.TextEmbeddingRequest]]
+                      ) -> None:
+        texts = [text for _, request in requests for text in request.texts]
+        try:
+            vectors = np.asarray(self.embedder.embed_text(texts), np.float32)
+        except Exception as exc:
+            logger.exception("text embedding failed")
+            for query, _ in requests:
+                with query:
+                    query.reply_err(f"internal: {type(exc).__name__}")
+            return
+        self.text_batches += 1
+        self.texts_embedded += len(texts)
+        start = 0
+        for query, request in requests:
+            with query:
+                try:
+                    reply = wire.TextEmbeddingReply.build(
+                        self.embedder.model_id, vectors[start:start + len(request.texts)],
+                        self.config.text_dtype)
+                    query.reply(query.key_expr, wire.encode(reply), encoding=zenoh.Encoding(
+                        wire.encoding_of(wire.TextEmbeddingReply)))
+                except wire.WireError as exc:
+                    self.drops.record(exc)
+                    query.reply_err(f"{exc.reason}: {exc}")
+            start += len(request.texts)
