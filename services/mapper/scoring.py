@@ -159,32 +159,30 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     qs = torch.from_numpy(products).float().numpy()  # numpy's float16 casts are 10x slower
     qs *= state.scale
     if state.alive is not None:
-        qs = qs[:, state.alive]
+        qs = np.compress(state.alive, qs, axis=1)
     if state.merge is not None:
         qs = state.merge.apply(qs)
-    norm = state.norm
+    # The k queries' scores as rows of one array each: a handful of numpy calls for all.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cosine = np.divide(qs, state.norm, out=qs)
+    if not state.everywhere_positive:
+        cosine = np.where(state.norm > 0, cosine, np.float32(0.0))
+    np.clip(cosine, -1.0, 1.0, out=cosine)
     quantile = config.query.target_contrast_quantile
-
-    def finish(j: int) -> CellScores:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cosine = qs[j] / norm
-        if not state.everywhere_positive:
-            cosine = np.where(norm > 0, cosine, np.float32(0.0))
-        np.clip(cosine, -1.0, 1.0, out=cosine)
-        background = 0.0
-        if quantile is not None and cosine.size:
-            k = min(cosine.size - 1, int(quantile * cosine.size))
-            background = kth_smallest(cosine, k)
-        rank = cosine - background
-        np.maximum(rank, 0.0, out=rank)
-        rank *= state.rank_weight
-        return CellScores(cells=state.cells["cells"], cosine=cosine, coherence=state.coherence,
-                          confidence=state.confidence, heat=cosine * state.coherence, rank=rank,
-                          resolution_m=config.fusion.resolution_m)
-
-    each = range(queries.shape[0])
-    return list(executor.map(finish, each) if executor is not None and len(each) > 1
-                else map(finish, each))
+    backgrounds = np.zeros((cosine.shape[0], 1), np.float32)
+    if quantile is not None and cosine.shape[1]:
+        k = min(cosine.shape[1] - 1, int(quantile * cosine.shape[1]))
+        rows = range(cosine.shape[0])
+        backgrounds[:, 0] = list(executor.map(lambda j: kth_smallest(cosine[j], k), rows)
+                                 if executor is not None and len(rows) > 1
+                                 else (kth_smallest(cosine[j], k) for j in rows))
+    rank = cosine - backgrounds
+    np.maximum(rank, 0.0, out=rank)
+    rank *= state.rank_weight
+    heat = cosine * state.coherence
+    return [CellScores(cells=state.cells["cells"], cosine=cosine[j], coherence=state.coherence,
+                       confidence=state.confidence, heat=heat[j], rank=rank[j],
+                       resolution_m=config.fusion.resolution_m) for j in range(len(queries))]
 
 
 @dataclass(frozen=True)
@@ -253,9 +251,13 @@ class _Merge:
     steps: list[tuple[NDArray[np.int64], NDArray[np.int64]]]
 
     def apply(self, qs: NDArray[np.float32]) -> NDArray[np.float32]:
-        merged = qs[:, self.first]
+        # np.take and torch's index_add_ (one addition per cell and step, as += does): 2-3x
+        # faster than numpy's indexing along the second axis.
+        merged = np.take(qs, self.first, axis=1)
+        into_cells, entries = torch.from_numpy(merged), torch.from_numpy(qs)
         for at, into in self.steps:
-            merged[:, into] += qs[:, at]
+            into_cells.index_add_(1, torch.from_numpy(into),
+                                  torch.index_select(entries, 1, torch.from_numpy(at)))
         return merged
 
 
@@ -363,7 +365,8 @@ def _cell_state(layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
     if np.all(alive):
         alive = None
     else:
-        flat = {k: v[alive] for k, v in flat.items()}
+        # np.compress (and np.take below): 10x faster than indexing on (n, 2) cells.
+        flat = {k: np.compress(alive, v, axis=0) for k, v in flat.items()}
         entries = entries[alive]
         kept_at = np.cumsum(alive) - 1
         presorted = kept_at[presorted[alive[presorted]]]
@@ -458,7 +461,8 @@ def restrict(scores: CellScores, region_m: tuple[float, float, float, float]) ->
     centre = cell_centre(scores.cells, scores.resolution_m)
     inside = ((centre[:, 0] >= x0) & (centre[:, 0] <= x1)
               & (centre[:, 1] >= y0) & (centre[:, 1] <= y1))
-    return CellScores(cells=scores.cells[inside], resolution_m=scores.resolution_m,
+    return CellScores(cells=np.compress(inside, scores.cells, axis=0),
+                      resolution_m=scores.resolution_m,
                       **{f: getattr(scores, f)[inside] for f in (
                           "cosine", "coherence", "confidence", "heat", "rank")})
 
@@ -551,13 +555,17 @@ def _merge_overlaps(flat: dict[str, NDArray], entries: NDArray[np.int64],
     group = np.cumsum(starts_new) - 1
     position = np.arange(keys.size) - starts[group]
     out = {
-        "cells": cells[first],
+        "cells": np.take(cells, first, axis=0),
         "cohw": flat["cohw"][first],
         "weight": flat["weight"][first],
         "s_norm": flat["s_norm"][first],
         "mask": np.bitwise_or.reduceat(flat["mask"][order], starts),
     }
-    steps = [(order[position == r], group[position == r]) for r in range(1, position.max() + 1)]
+    # Entries past their cell's first, by position (a stable sort keeps them in cell order).
+    later = np.flatnonzero(position)
+    later = later[np.argsort(position[later], kind="stable")]
+    bounds = np.searchsorted(position[later], np.arange(1, position.max() + 2))
+    steps = [(order[later[lo:hi]], group[later[lo:hi]]) for lo, hi in itertools.pairwise(bounds)]
     for at, into in steps:
         out["cohw"][into] += flat["cohw"][at]
         out["weight"][into] += flat["weight"][at]

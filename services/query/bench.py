@@ -98,9 +98,11 @@ def bench_query_http(cells: int = 100_000, clients: int = 8, seconds: float = 10
                      scenario: str = DEFAULT_SCENARIO, unique_texts: bool = False) -> dict:
     """End-to-end HTTP query latency (ms p50/p99) and throughput with `clients` concurrent
     clients, over a `cells`-cell map that `rovers` real-time rovers keep updating."""
+    from crossmaps.services.mapper.bench import machine_probe_ms
     from crossmaps.shared.sim.scenario import load_scenario
 
     texts = [q.text for q in load_scenario(scenario).queries] or ["a chair"]
+    probe_ms = machine_probe_ms()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     http_port = free_port()
     url = f"http://127.0.0.1:{http_port}"
@@ -159,7 +161,7 @@ def bench_query_http(cells: int = 100_000, clients: int = 8, seconds: float = 10
         "cells": cells, "clients": clients, "seconds": seconds, "rovers": rovers,
         "memory": memory, "include_heatmap": include_heatmap, "scenario": scenario,
         "unique_texts": unique_texts,
-        "cpu_count": os.cpu_count(),
+        "cpu_count": os.cpu_count(), "machine_probe_ms": probe_ms,
     }
 
 
