@@ -1,6 +1,6 @@
 """The mapper's scorer thread: how score requests are gathered into batches.
 
-The scorer runs alone here (no Zenoh session): `_answer_scores` is replaced by a recorder, and
+The scorer runs alone here (no Zenoh session): `_score_batch` is replaced by a recorder, and
 the test plays the clients by putting requests on the scorer's queue.
 """
 
@@ -18,16 +18,17 @@ WAIT_S = 10.0
 
 
 class Recorder:
-    """Stands in for `_answer_scores`: records each batch, runs a hook, signals."""
+    """Stands in for `_score_batch`: records each batch, runs a hook, signals; sends nothing."""
 
     def __init__(self) -> None:
         self.batches: queue.Queue[list[object]] = queue.Queue()
         self.hooks: list = []
 
-    def __call__(self, batch: list[object], executor: object = None) -> None:
+    def __call__(self, batch: list[object], executor: object = None) -> list:
         if self.hooks:
             self.hooks.pop(0)()
         self.batches.put(list(batch))
+        return []
 
     def next(self) -> list[object]:
         return self.batches.get(timeout=WAIT_S)
@@ -39,7 +40,7 @@ def scorer(monkeypatch: pytest.MonkeyPatch):
     monkeypatch.setattr(mapper_node, "SCORE_GATHER_S", 30.0)
     node = MapperNode(None, MapperConfig())  # type: ignore[arg-type]  # no session needed
     recorder = Recorder()
-    node._answer_scores = recorder  # type: ignore[method-assign]
+    node._score_batch = recorder  # type: ignore[method-assign]
     yield node, recorder
     node._stop.set()
     for _ in range(mapper_node.SCORE_BATCH):  # fill a batch that may be gathering

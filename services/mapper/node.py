@@ -8,6 +8,7 @@ thread pool under the same lock, so embeddings never cross the network per query
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import queue
@@ -346,8 +347,10 @@ class MapperNode:
         back. Without that wait, concurrent clients split into groups that take turns (each
         waiting for the others' pass as well as its own) or the first to return is scored
         alone at the cost of a whole pass. A lone client never waits. While a batch gathers,
-        the pass's query-independent part is done (`_prepare_pass`), and its replies go out
-        one by one as they are ready.
+        the pass's query-independent part is done (`_prepare_pass`); the map lock is held from
+        then to the end of the pass, so no frame fused in between makes the pass do it again
+        (fusion waits at most SCORE_GATHER_S and a pass). The replies go out one by one as they
+        are ready, after the lock is released.
 
         A pass uses `query_threads` threads of its own (not the stats pool: a stats query
         waits for the map lock that a pass holds)."""
@@ -362,15 +365,18 @@ class MapperNode:
                     continue
                 batch = [first]
                 deadline = time.monotonic() + SCORE_GATHER_S
-                self._prepare_pass()
-                while len(batch) < SCORE_BATCH:
-                    wait_s = deadline - time.monotonic() if len(batch) < company else 0.0
-                    try:
-                        batch.append(self._score_queue.get(timeout=wait_s) if wait_s > 0
-                                     else self._score_queue.get_nowait())
-                    except queue.Empty:
-                        break
-                self._answer_scores(batch, pool)
+                with self.lock:  # no frame lands between the preparation and the pass
+                    self._prepare_pass()
+                    while len(batch) < SCORE_BATCH:
+                        wait_s = deadline - time.monotonic() if len(batch) < company else 0.0
+                        try:
+                            batch.append(self._score_queue.get(timeout=wait_s) if wait_s > 0
+                                         else self._score_queue.get_nowait())
+                        except queue.Empty:
+                            break
+                    replies = self._score_batch(batch, pool)
+                for send in replies:  # targets and rasters need no lock: fusion goes on
+                    send()
                 company = min(SCORE_BATCH, len(batch) + self._score_queue.qsize())
 
     def _prepare_pass(self) -> None:
@@ -384,8 +390,11 @@ class MapperNode:
         except Exception:  # the pass will do it again, and say why
             logger.exception("preparing a pass failed")
 
-    def _answer_scores(self, queries: list[zenoh.Query], executor: Executor | None = None
-                       ) -> None:
+    def _score_batch(self, queries: list[zenoh.Query], executor: Executor | None = None
+                     ) -> list[Callable[[], None]]:
+        """Decode a batch and do its passes (one per memory and width); return what sends
+        their replies. The caller holds the map lock for the passes and sends the replies
+        after releasing it: their targets and rasters need only the passes' scores."""
         requests: list[tuple[zenoh.Query, wire.ScoreRequest]] = []
         for query in queries:
             try:
@@ -400,21 +409,38 @@ class MapperNode:
             groups.setdefault((request.memory, request.dim), []).append((query, request))
         if requests:
             self._last_memory = requests[-1][1].memory
+        sends: list[Callable[[], None]] = []
         for group in groups.values():
-            unanswered = iter(group)
             try:
-                # Each reply goes out as soon as it is ready, while the others are finished.
                 replies = self.score_many([request for _, request in group], executor)
-                for reply in replies:
-                    self._send_score(next(unanswered)[0], reply)
             except wire.WireError as exc:
                 self.drops.record(exc)
-                for query, _ in unanswered:
-                    self._send_score(query, exc)
+                replies = iter(())
+                failure: Exception = exc
             except Exception as exc:  # never leave a query unanswered
                 logger.exception("scoring failed")
-                for query, _ in unanswered:
-                    self._send_score(query, RuntimeError(f"internal: {type(exc).__name__}"))
+                replies = iter(())
+                failure = RuntimeError(f"internal: {type(exc).__name__}")
+            else:
+                failure = RuntimeError("internal: no reply")
+            sends.append(functools.partial(self._send_scores, group, replies, failure))
+        return sends
+
+    def _send_scores(self, group: list[tuple[zenoh.Query, wire.ScoreRequest]],
+                     replies: Iterator[wire.ScoreReply], failure: Exception) -> None:
+        """Each reply as soon as it is ready; `failure` (or what went wrong) to the rest."""
+        unanswered = iter(group)
+        try:
+            for reply in replies:
+                self._send_score(next(unanswered)[0], reply)
+        except wire.WireError as exc:
+            self.drops.record(exc)
+            failure = exc
+        except Exception as exc:  # never leave a query unanswered
+            logger.exception("scoring failed")
+            failure = RuntimeError(f"internal: {type(exc).__name__}")
+        for query, _ in unanswered:
+            self._send_score(query, failure)
 
     def _send_score(self, query: zenoh.Query, reply: wire.ScoreReply | Exception) -> None:
         with query:
