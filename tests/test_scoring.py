@@ -185,6 +185,9 @@ def test_overlaps_compose_as_the_dense_sum(dtype, decays):
                          for c in scores.cells])
     tolerance = 2e-3 if dtype == "float16" else 1e-5
     assert np.allclose(scores.cosine, expected, atol=tolerance)
+    batch = scoring.score_layers_many(placed, np.stack([q] * scoring.GEMM_MIN_QUERIES), now,
+                                      config)
+    assert np.allclose(batch[-1].cosine, expected, atol=tolerance), "the batched products too"
 
 
 @pytest.mark.parametrize("dtype", ["float16", "float32"])

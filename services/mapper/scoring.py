@@ -5,7 +5,7 @@ map frame by a planar transform. Scoring composes them exactly: where layers ove
 cell, their accumulators add (S = sum S_l, W = sum W_l, masks OR), so the cosine is
 q . sum S_l / |sum S_l|. Only the overlapping cells need their vectors gathered; every other cell
 costs one read of its float16 vector per batch of queries: a matrix-vector product per query at
-memory speed for a few queries, one float32 matrix product for more (`_chunk_dots`), and none
+memory speed for a few queries, one float32 matrix product for more (`_run_dot_jobs`), and none
 for a question asked again while the cell's chunk is unchanged (`DotCache`).
 """
 
@@ -124,7 +124,7 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
 
     The per-cell bookkeeping (decay, coherence, confidence, overlaps) is done once per layer
     on its chunks' concatenated records and shared by the k queries; the dot products are one
-    pass over each chunk's vectors whatever k is (see `_chunk_dots`). With an `executor`, the
+    pass over each chunk's vectors whatever k is (see `_run_dot_jobs`). With an `executor`, the
     dot products run in DOT_PARTS parts beside the bookkeeping, and the k queries' scores are
     finished in parallel (numpy and torch release the GIL): the same numbers, sooner. With a
     `cache`, the bookkeeping is done again only for the layers that changed since its last
@@ -139,8 +139,10 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     if not layers:
         return [_empty_scores(config.fusion.resolution_m) for _ in queries]
     chunks = [chunk for _, layer_chunks in layers for chunk in layer_chunks]
-    # Products in the storage dtype, as its matrix-vector product gives them (see _chunk_dots).
-    dtype = np.result_type(*(p.layer.dtype for p, _ in layers))
+    # Products in the storage dtype, as its matrix-vector product gives them (see _run_dot_jobs).
+    dtype = layers[0][0].layer.dtype
+    if any(p.layer.dtype != dtype for p, _ in layers):
+        raise ValueError("the layers of one map must share one storage dtype")
     products = np.empty((queries.shape[0], sum(chunk.size for chunk in chunks)), dtype)
     jobs = (cache.dots.recall(queries, chunks, products) if cache is not None
             else _all_dot_jobs(chunks, queries.shape[0]))
@@ -218,20 +220,39 @@ def _split_jobs(jobs: list[_DotJob], queries: int, parts: int) -> list[list[_Dot
 
 def _run_dot_jobs(jobs: list[_DotJob], queries: NDArray[np.float32],
                   products: NDArray[np.floating]) -> None:
-    """Each job's products into `products` (the jobs' columns only: jobs never overlap)."""
+    """Each job's products into `products` (the jobs' columns only: jobs never overlap).
+
+    Queries and products are in the storage dtype. Few queries: a torch matrix-vector product
+    per query in that dtype (for float16 it converts and multiplies in one pass at memory
+    speed). More: each chunk's vectors are converted once into a reused float32 buffer (it
+    stays in cache) and multiplied by all the queries in one BLAS matrix product (a float16
+    matrix product is 5x slower on a CPU; queries x vectors^T is 3x faster in torch than
+    vectors x queries^T, and 10 % faster than numpy's), whose products are rounded to the
+    storage dtype as the matrix-vector product rounds them: a query scores the same (to one
+    rounding step of that dtype) however it is batched. One loop, no call per chunk: a pass
+    over a 100k-cell map is a hundred chunks.
+    """
     out = torch.from_numpy(products)
     rounded = torch.from_numpy(queries).to(out.dtype)
-    largest = max((job.chunk.size for job in jobs), default=0)
-    buffer = torch.empty((largest, queries.shape[1]))
+    rows_of_all = list(rounded)
+    buffer = torch.empty((max((job.chunk.size for job in jobs), default=0), queries.shape[1]))
     for job in jobs:
-        span = slice(job.start, job.start + job.chunk.size)
+        n = job.chunk.size
+        block = torch.from_numpy(job.chunk.direction[:n])
         if job.rows is None:
-            _chunk_dots(job.chunk, rounded, out[:, span], buffer)
+            target, q, rows = out[:, job.start:job.start + n], rounded, rows_of_all
         else:
-            rows = torch.from_numpy(job.rows)
-            some = torch.empty((job.rows.size, job.chunk.size), dtype=out.dtype)
-            _chunk_dots(job.chunk, rounded[rows], some, buffer)
-            out[rows, span] = some
+            q = rounded[torch.from_numpy(job.rows)]
+            target, rows = torch.empty((q.shape[0], n), dtype=out.dtype), list(q)
+        if len(rows) < GEMM_MIN_QUERIES:
+            for j, row in enumerate(rows):
+                torch.mv(block, row, out=target[j])
+        elif block.dtype == torch.float32:
+            torch.mm(q, block.T, out=target)
+        else:
+            target.copy_(torch.mm(q.float(), buffer[:n].copy_(block).T))
+        if job.rows is not None:
+            out[torch.from_numpy(job.rows), job.start:job.start + n] = target
 
 
 def _start(executor: Executor | None, work: Callable[[], T]) -> Future[T]:
@@ -293,7 +314,7 @@ def _occupied(placed: list[PlacedLayer]) -> list[tuple[PlacedLayer, list[Chunk]]
     return layers
 
 
-@dataclass(frozen=True)
+@dataclass
 class _LayerPart:
     """One placed layer's entries as a pass needs them, in its chunks' order (read-only)."""
 
@@ -306,9 +327,16 @@ class _LayerPart:
     """Decayed to the pass's time where the layer decays, as s_norm and cohw may be."""
     mask: NDArray[np.integer]
     """Viewpoint bins turned to the map frame."""
-    order: NDArray[np.int64]
-    """A stable argsort of the cells' packed keys: the whole map's sort merges these runs."""
     rotated: bool
+    _order: NDArray[np.int64] | None = None
+
+    def order(self) -> NDArray[np.int64]:
+        """A stable argsort of the cells' packed keys (computed once, when overlaps are
+        merged): the whole map's sort merges these runs."""
+        if self._order is None:
+            self._order = np.argsort(pack_cells(self.cells), kind="stable")
+            self._order.flags.writeable = False
+        return self._order
 
 
 def _layer_part(p: PlacedLayer, chunks: list[Chunk], now_s: float,
@@ -334,9 +362,8 @@ def _layer_part(p: PlacedLayer, chunks: list[Chunk], now_s: float,
     if shift:
         mask = rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
     part = _LayerPart(chunks, cells, s_norm, cohw, weight, mask,
-                      np.argsort(pack_cells(cells), kind="stable"),
                       not np.allclose(p.map_T_layer[:2, :2], np.eye(2)))
-    for array in (cells, s_norm, cohw, weight, mask, part.order):
+    for array in (cells, s_norm, cohw, weight, mask):
         array.flags.writeable = False
     return part
 
@@ -354,9 +381,6 @@ def _cell_state(layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
     fields = ("cells", "s_norm", "cohw", "weight", "mask")
     flat = {k: np.concatenate([getattr(part, k) for part in parts]) for k in fields}
     chunk_table = [chunk for part in parts for chunk in part.chunks]
-    offsets = np.cumsum([0] + [part.s_norm.size for part in parts])
-    presorted = np.concatenate([part.order + offset
-                                for part, offset in zip(parts, offsets, strict=False)])
     scale = flat["s_norm"].astype(np.float32)
     entries = np.arange(scale.size)
     alive: NDArray[np.bool_] | None = flat["weight"] >= (fusion.stm_min_weight if any_decays
@@ -368,11 +392,14 @@ def _cell_state(layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
         # np.compress (and np.take below): 10x faster than indexing on (n, 2) cells.
         flat = {k: np.compress(alive, v, axis=0) for k, v in flat.items()}
         entries = entries[alive]
-        kept_at = np.cumsum(alive) - 1
-        presorted = kept_at[presorted[alive[presorted]]]
     merge = None
     # One layer moved without rotation keeps distinct cells distinct: nothing to merge.
     if len(layers) > 1 or any(part.rotated for part in parts):
+        offsets = np.cumsum([0] + [part.s_norm.size for part in parts])
+        presorted = np.concatenate([part.order() + offset
+                                    for part, offset in zip(parts, offsets, strict=False)])
+        if alive is not None:
+            presorted = (np.cumsum(alive) - 1)[presorted[alive[presorted]]]
         flat, merge = _merge_overlaps(flat, entries, chunk_table, cosines, presorted)
     coherence = rules.shaped_coherence(rules.coherence(flat["s_norm"], flat["cohw"]),
                                        config.promotion)
@@ -385,34 +412,6 @@ def _cell_state(layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
                   state.rank_weight):
         array.flags.writeable = False
     return state
-
-
-def _chunk_dots(chunk: Chunk, queries: torch.Tensor, out: torch.Tensor,
-                buffer: torch.Tensor) -> None:
-    """Dot products of each query with each occupied slot's direction, into `out` (queries x
-    size), where queries and products are in the storage dtype.
-
-    Few queries: a torch matrix-vector product per query in the storage dtype (for float16 it
-    converts and multiplies in one pass at memory speed). More: the vectors are converted once
-    into the float32 `buffer` (reused, so it stays in cache) and multiplied by all the queries
-    in one BLAS matrix product (a float16 matrix product is 5x slower on a CPU; queries x
-    vectors^T is 3x faster in torch than vectors x queries^T, and 10 % faster than numpy's),
-    whose products are rounded to the storage dtype as the matrix-vector product rounds them:
-    a query scores the same (to one rounding step of that dtype) however it is batched.
-    """
-    n = chunk.size
-    block = torch.from_numpy(chunk.direction[:n])
-    if block.dtype != out.dtype:  # a layer stored in another dtype than the map's others
-        wide = torch.empty(out.shape, dtype=block.dtype)
-        _chunk_dots(chunk, queries.to(block.dtype), wide, buffer)
-        out.copy_(wide)
-    elif queries.shape[0] < GEMM_MIN_QUERIES:
-        for j in range(queries.shape[0]):
-            torch.mv(block, queries[j], out=out[j])
-    elif block.dtype == torch.float32:
-        torch.mm(queries, block.T, out=out)
-    else:
-        out.copy_(torch.mm(queries.float(), buffer[:n].copy_(block).T))
 
 
 def kth_smallest(values: NDArray[np.floating], k: int) -> float:
