@@ -145,7 +145,7 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
         raise ValueError("the layers of one map must share one storage dtype")
     products = np.empty((queries.shape[0], sum(chunk.size for chunk in chunks)), dtype)
     jobs = (cache.dots.recall(queries, chunks, products) if cache is not None
-            else _all_dot_jobs(chunks, queries.shape[0]))
+            else _all_dot_jobs(chunks))
     parts = _split_jobs(jobs, queries.shape[0], DOT_PARTS if executor is not None else 1)
     dots = [_start(executor, functools.partial(_run_dot_jobs, part, queries, products))
             for part in parts]
@@ -200,7 +200,8 @@ class _DotJob:
         return self.chunk.size * (queries if self.rows is None else self.rows.size)
 
 
-def _all_dot_jobs(chunks: list[Chunk], queries: int) -> list[_DotJob]:
+def _all_dot_jobs(chunks: list[Chunk]) -> list[_DotJob]:
+    """Every query with every chunk: a pass without a `DotCache`."""
     jobs, start = [], 0
     for chunk in chunks:
         jobs.append(_DotJob(chunk, start, None))
