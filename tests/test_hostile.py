@@ -87,7 +87,14 @@ def test_zenoh_drops_messages_over_our_max_message_size(router_endpoint):
     with open_session(flags) as sub_session, open_session(flags) as pub_session:
         subscriber = sub_session.declare_subscriber(
             "crossmaps/test/size", lambda s: sizes.append(len(s.payload.to_bytes())))
-        time.sleep(0.5)
+        # The router learns of the subscriber asynchronously; probe until it routes to it,
+        # so a slow machine cannot turn a late declaration into a "lost" 1 MiB message.
+        probe_size = 7
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and probe_size not in sizes:
+            pub_session.put("crossmaps/test/size", b"\x00" * probe_size)
+            time.sleep(0.1)
+        assert probe_size in sizes, "the subscriber never became reachable through the router"
         big = MAX_MESSAGE_SIZE_BYTES + 1024 * 1024  # 17 MiB
         for size in (1024 * 1024, big, 1024):
             pub_session.put("crossmaps/test/size", b"\x00" * size)
