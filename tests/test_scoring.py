@@ -2,6 +2,7 @@
 
 import math
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -215,6 +216,37 @@ def test_a_batch_scores_as_its_queries_do_alone(dtype):
             assert np.array_equal(getattr(together, field), getattr(threaded, field)), field
 
 
+def _places(targets: list[scoring.Target]) -> list[tuple[float, float]]:
+    return [(t.x_m, t.y_m) for t in targets]
+
+
+def test_targets_among_a_batchs_candidates_are_a_lone_querys():
+    # The mapper finds a batch's candidates in one top-k, for the largest top_k it was asked:
+    # every query's targets, whatever its own k, must be those of the query scored alone.
+    rng = np.random.default_rng(4)
+    placed = _fleet_of_layers(rng, "float32", decays=False)
+    config = MappingConfig().replace(fusion={"embedding_dtype": "float32"})
+    queries = rng.normal(size=(6, 16))
+    count = scoring.candidate_count(5)
+    batch = scoring.score_layers_many(placed, queries, 25.0, config, candidates=count)
+    assert len(batch[0]) > count, "the map must hold more cells than the candidates"
+    for q, together in zip(queries, batch, strict=True):
+        assert together.candidates is not None and together.candidates.size == count
+        assert np.unique(together.candidates).size == count
+        assert np.array_equal(np.sort(together.rank[together.candidates]),
+                              np.sort(together.rank)[-count:]), "the best-ranked cells"
+        alone = scoring.score_layers(placed, q, 25.0, config)
+        assert alone.candidates is None
+        for k in (1, 2, 5):  # batched products may differ in the last float32 digit
+            assert (_places(scoring.top_targets(together, k, 0.5, "ltm"))
+                    == _places(scoring.top_targets(alone, k, 0.5, "ltm"))), k
+    small = scoring.with_candidates(batch, scoring.candidate_count(1))
+    assert all(s.candidates.size == scoring.candidate_count(1) for s in small)
+    for together in small:  # too few for k = 5: that query finds its own
+        assert (scoring.top_targets(together, 5, 0.5, "ltm")
+                == scoring.top_targets(replace(together, candidates=None), 5, 0.5, "ltm"))
+
+
 def test_kth_smallest_is_exact():
     rng = np.random.default_rng(5)
     n = scoring.KTH_SAMPLE * 20
@@ -249,6 +281,9 @@ def test_a_nan_rank_displaces_no_candidate():
                                 heat=rank, rank=rank, resolution_m=0.1)
     targets = scoring.top_targets(scores, 5, 0.5, "ltm")
     assert [round(t.x_m, 2) for t in targets] == [0.05, 10.05]
+    found = scoring.with_candidates([scores], scoring.candidate_count(5))[0]
+    assert np.isnan(found.rank[found.candidates]).any(), "top-k puts the NaN first"
+    assert scoring.top_targets(found, 5, 0.5, "ltm") == targets
 
 
 @pytest.mark.parametrize("decays", [True, False])

@@ -144,20 +144,27 @@ class FleetMap:
         return self.scores_many(np.asarray(text_embedding)[None, :], memory, now_s)[0]
 
     def scores_many(self, text_embeddings: NDArray[np.floating], memory: str,
-                    now_s: float | None = None,
-                    executor: Executor | None = None) -> list[scoring.CellScores]:
+                    now_s: float | None = None, executor: Executor | None = None,
+                    candidates: int = 0) -> list[scoring.CellScores]:
         """Scores for k text embeddings (k x D) at once: one pass over the map serves them all
-        (on `executor`'s threads as well, when given). One pass at a time: passes share a
-        cache per memory."""
+        (on `executor`'s threads as well, when given), and finds each one's `candidates`
+        best-ranked cells (`target_candidates`) for all at once. One pass at a time: passes
+        share a cache per memory."""
         if memory not in MEMORIES:
             raise ValueError(f"unknown memory {memory!r}; expected one of {MEMORIES}")
         now = self._now(now_s)
         if memory == "fused":
             stm = self.scores_many(text_embeddings, "stm", now, executor)
             ltm = self.scores_many(text_embeddings, "ltm", now, executor)
-            return [scoring.fuse_memories(s, m) for s, m in zip(stm, ltm, strict=True)]
+            return scoring.with_candidates(
+                [scoring.fuse_memories(s, m) for s, m in zip(stm, ltm, strict=True)], candidates)
         return scoring.score_layers_many(self.placed_layers(memory), text_embeddings, now,
-                                         self.config, executor, self._score_caches[memory])
+                                         self.config, executor, self._score_caches[memory],
+                                         candidates)
+
+    def target_candidates(self, top_k: int | None = None) -> int:
+        """The best-ranked cells that `targets` looks among for `top_k` targets."""
+        return scoring.candidate_count(self.config.query.top_k if top_k is None else top_k)
 
     def prepare_scores(self, memory: str, now_s: float | None = None) -> None:
         """Do the query-independent part of the next pass over `memory` now: a server can do

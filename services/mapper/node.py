@@ -485,7 +485,11 @@ class MapperNode:
                 raise wire.WireError("shape", f"query width {requests[0].dim} != map's "
                                               f"{fleet.dim}")
             embeddings = np.stack([r.embedding_array() for r in requests])
-            scores = fleet.scores_many(embeddings, requests[0].memory, executor=executor)
+            # Targets in a region look among that region's cells: none found for the map.
+            candidates = max((fleet.target_candidates(r.top_k) for r in requests
+                              if r.region_m is None), default=0)
+            scores = fleet.scores_many(embeddings, requests[0].memory, executor=executor,
+                                       candidates=candidates)
             stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
 
         # Targets and rasters need only these per-query arrays: fusion may go on meanwhile.

@@ -17,7 +17,7 @@ import math
 from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Executor, Future, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TypeVar
 
 import numpy as np
@@ -68,6 +68,9 @@ class CellScores:
     rank: NDArray[np.float32]
     """max(0, cosine - background) * coherence * confidence: how targets are ordered."""
     resolution_m: float
+    candidates: NDArray[np.int64] | None = None
+    """Where known, the indices of the best-ranked cells in no order (`best_ranked`), found
+    for a whole batch of queries in one call: `top_targets` looks among them."""
 
     def __len__(self) -> int:
         return int(self.cells.shape[0])
@@ -119,7 +122,8 @@ def score_layers(placed: list[PlacedLayer], text_embedding: NDArray[np.floating]
 def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.floating],
                       now_s: float, config: MappingConfig,
                       executor: Executor | None = None,
-                      cache: ScoringCache | None = None) -> list[CellScores]:
+                      cache: ScoringCache | None = None,
+                      candidates: int = 0) -> list[CellScores]:
     """Score every cell against k text embeddings (k x D) in one pass over the map.
 
     The per-cell bookkeeping (decay, coherence, confidence, overlaps) is done once per layer
@@ -129,7 +133,8 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     finished in parallel (numpy and torch release the GIL): the same numbers, sooner. With a
     `cache`, the bookkeeping is done again only for the layers that changed since its last
     pass (the merge of overlaps for the whole map), and a question asked before is multiplied
-    only with the chunks that changed since.
+    only with the chunks that changed since. With `candidates`, each query's that many
+    best-ranked cells are found for all k at once (`best_ranked`).
     """
     queries = np.stack([unit_query(q) for q in np.atleast_2d(text_embeddings)])
     for p in placed:
@@ -182,9 +187,37 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     np.maximum(rank, 0.0, out=rank)
     rank *= state.rank_weight
     heat = cosine * state.coherence
+    best = best_ranked(rank, candidates)
     return [CellScores(cells=state.cells["cells"], cosine=cosine[j], coherence=state.coherence,
                        confidence=state.confidence, heat=heat[j], rank=rank[j],
-                       resolution_m=config.fusion.resolution_m) for j in range(len(queries))]
+                       resolution_m=config.fusion.resolution_m,
+                       candidates=None if best is None else best[j])
+            for j in range(len(queries))]
+
+
+def candidate_count(k: int) -> int:
+    """How many of the best-ranked cells `top_targets` looks among for k targets: enough that
+    cells skipped for lying near a better target rarely exhaust them."""
+    return max(64, 64 * k)
+
+
+def best_ranked(rank: NDArray[np.float32], count: int) -> NDArray[np.int64] | None:
+    """Per row of (k, N) ranks, the indices of its `count` (at most N) highest, in no order;
+    None for no count. One torch top-k over the rows is 2x faster than one call per row, and
+    4x faster than argpartition."""
+    count = min(count, rank.shape[1])
+    if count <= 0:
+        return None
+    return torch.topk(torch.from_numpy(rank), count, dim=1, sorted=False).indices.numpy()
+
+
+def with_candidates(scores: list[CellScores], count: int) -> list[CellScores]:
+    """`scores` with their `count` best-ranked cells found in one call (rows of one size)."""
+    if count <= 0 or not scores or len({len(s) for s in scores}) != 1 or len(scores[0]) == 0:
+        return scores
+    best = best_ranked(np.stack([s.rank for s in scores]), count)
+    assert best is not None
+    return [replace(s, candidates=b) for s, b in zip(scores, best, strict=True)]
 
 
 @dataclass(frozen=True)
@@ -472,13 +505,16 @@ def top_targets(scores: CellScores, k: int, separation_m: float, memory: str) ->
     better target."""
     if len(scores) == 0 or k <= 0:
         return []
-    candidates = min(len(scores), max(64, 64 * k))
-    # torch's top-k is 4x faster than a full argpartition; NaN ranks (which it puts first
-    # and argpartition last) take the slow road.
-    best = torch.topk(torch.from_numpy(scores.rank), candidates, sorted=False).indices.numpy()
+    candidates = min(len(scores), candidate_count(k))
+    best = scores.candidates
+    if best is None or best.size < candidates:
+        best = best_ranked(scores.rank[None, :], candidates)[0]  # type: ignore[index]
+    # torch's top-k puts NaN ranks first and argpartition last: those take the slow road.
     if np.isnan(scores.rank[best]).any():
         best = np.argpartition(-scores.rank, candidates - 1)[:candidates]
-    best = best[np.lexsort((scores.cells[best, 1], scores.cells[best, 0], -scores.rank[best]))]
+    # Best first (ties by cell); candidates found for a larger k are cut to this k's own.
+    best = best[np.lexsort((scores.cells[best, 1], scores.cells[best, 0],
+                            -scores.rank[best]))][:candidates]
     centres = cell_centre(scores.cells[best], scores.resolution_m)
     chosen: list[int] = []
     for i in range(best.size):
