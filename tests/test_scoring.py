@@ -312,14 +312,15 @@ def test_a_cached_pass_scores_as_a_fresh_one_after_every_change(decays):
     agree(placed, now_s=26.0)
     assert cache.reused == (1 if decays else 2), "decayed layers at another time do not"
     assert cosines.misses == len(cosines), "but every cosine is reused"
-    # New vectors for a few cells of one layer: only their chunk's pairs are computed again.
+    # New vectors for 5 cells of one layer: only their pairs are computed again, not those of
+    # the rest of their chunk (22 pairs here), as a cell holds at most 5 entries here.
     layer = placed[1].layer
     block = layer.block(next(iter(layer)).cells()[:5], 0.0)
     v = rng.normal(size=(len(block), 16))
     block.write({"direction": (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32)})
     misses = cosines.misses
     agree(placed, now_s=26.0)
-    assert misses < cosines.misses < misses + len(cosines)
+    assert misses < cosines.misses <= misses + 5 * 4
     moved = [placed[0], scoring.PlacedLayer(layer, se2_matrix(1.0, 0.3, 0.4), True), *placed[2:]]
     agree(moved)
     agree(placed[:2])

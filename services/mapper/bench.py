@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crossmaps.services.mapper.cells import STAMPS, CellLayer
+from crossmaps.services.mapper.cells import CellLayer
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.services.mapper.reference import ReferenceMap
 from crossmaps.shared.config import MappingConfig
@@ -172,7 +172,7 @@ def bench_query(cells: int = 100_000, dim: int = 768, queries: int = 20, top_k: 
     for i in range(2 * queries):
         changed = i % 2 == 0
         if changed:
-            some_chunk.stamp = next(STAMPS)  # as a block written by fusion leaves it
+            some_chunk.touch()  # as a block written by fusion leaves it
         q = rng.normal(size=dim).astype(np.float32)
         start = time.perf_counter()
         result = fleet.query(q, "stm", top_k=top_k)

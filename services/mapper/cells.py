@@ -98,7 +98,16 @@ class Chunk:
         self.stamp = next(STAMPS)
         """New whenever a block stores into this chunk (`CellBlock.write`, vectors and records
         together): caches of what a chunk gives (`scoring.ScoringCache`) know it unchanged while
-        its stamp and its size stay. Code that writes the arrays in place must take a new one."""
+        its stamp and its size stay. Code that writes the arrays in place must `touch` it."""
+        self.slot_stamps = np.full(capacity, self.stamp, np.int64)
+        """Per slot, the stamp the chunk took when that slot was last stored: a cache of what
+        one slot gives knows it unchanged while its stamp stays (stamps are never reused, so
+        a stamp and a slot name one vector of one chunk)."""
+
+    def touch(self, slots: NDArray[np.integer] | slice = slice(None)) -> None:
+        """Take a new stamp, for the chunk and for the `slots` written (all by default)."""
+        self.stamp = next(STAMPS)
+        self.slot_stamps[slots] = self.stamp
 
     @property
     def capacity(self) -> int:
@@ -116,6 +125,9 @@ class Chunk:
         scalars = np.zeros(capacity, SCALAR_RECORD)
         scalars[: self.size] = self.scalars[: self.size]
         self.scalars = scalars
+        slot_stamps = np.full(capacity, self.stamp, np.int64)
+        slot_stamps[: self.size] = self.slot_stamps[: self.size]
+        self.slot_stamps = slot_stamps
 
     def lookup(self, local: NDArray[np.integer]) -> NDArray[np.int32]:
         """Slots of local cell ids, -1 where the cell is empty."""
@@ -241,7 +253,7 @@ class CellBlock:
         records = self._records.view(_RECORD_BYTES)
         for chunk, start, end, run_slots in self._runs:
             _row_bytes(chunk.direction)[run_slots] = stored[start:end]
-            chunk.stamp = next(STAMPS)
+            chunk.touch(run_slots)
             chunk.scalars.view(_RECORD_BYTES)[run_slots] = records[start:end]
         self.layer.mark_dirty([run[0].key for run in self._runs])
 

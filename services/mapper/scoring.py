@@ -39,6 +39,8 @@ one matrix product for all the queries; below it, one matrix-vector product per 
 storage dtype is cheaper (measured on a 2-core AMD EPYC: even at 3 queries)."""
 KTH_SAMPLE = 2048
 """Values sampled to bracket a quantile (`kth_smallest`)."""
+SLOT_BITS = 20
+"""An entry's uid is its slot's stamp << SLOT_BITS | its slot (so chunk_cells <= 1024)."""
 
 
 @dataclass(frozen=True)
@@ -363,6 +365,7 @@ class _LayerPart:
     """Viewpoint bins turned to the map frame."""
     rotated: bool
     _order: NDArray[np.int64] | None = None
+    _uids: NDArray[np.int64] | None = None
 
     def order(self) -> NDArray[np.int64]:
         """A stable argsort of the cells' packed keys (computed once, when overlaps are
@@ -371,6 +374,16 @@ class _LayerPart:
             self._order = np.argsort(pack_cells(self.cells), kind="stable")
             self._order.flags.writeable = False
         return self._order
+
+    def uids(self) -> NDArray[np.int64]:
+        """Per entry, its vector's version: its slot's stamp << SLOT_BITS | its slot (computed
+        when overlaps are first merged; a part is used only while its chunks keep their
+        stamps, and so their slots' stamps)."""
+        if self._uids is None:
+            self._uids = np.concatenate([(chunk.slot_stamps[:chunk.size] << SLOT_BITS)
+                                         | np.arange(chunk.size) for chunk in self.chunks])
+            self._uids.flags.writeable = False
+        return self._uids
 
 
 def _layer_part(p: PlacedLayer, chunks: list[Chunk], now_s: float,
@@ -414,7 +427,6 @@ def _cell_state(layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
         parts = [_layer_part(p, chunks, now_s, fusion) for p, chunks in layers]
     fields = ("cells", "s_norm", "cohw", "weight", "mask")
     flat = {k: np.concatenate([getattr(part, k) for part in parts]) for k in fields}
-    chunk_table = [chunk for part in parts for chunk in part.chunks]
     scale = flat["s_norm"].astype(np.float32)
     entries = np.arange(scale.size)
     alive: NDArray[np.bool_] | None = flat["weight"] >= (fusion.stm_min_weight if any_decays
@@ -434,7 +446,9 @@ def _cell_state(layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
                                     for part, offset in zip(parts, offsets, strict=False)])
         if alive is not None:
             presorted = (np.cumsum(alive) - 1)[presorted[alive[presorted]]]
-        flat, merge = _merge_overlaps(flat, entries, chunk_table, cosines, presorted)
+        chunk_table = [chunk for part in parts for chunk in part.chunks]
+        uids = np.concatenate([part.uids() for part in parts])
+        flat, merge = _merge_overlaps(flat, entries, chunk_table, uids, cosines, presorted)
     coherence = rules.shaped_coherence(rules.coherence(flat["s_norm"], flat["cohw"]),
                                        config.promotion)
     confidence = rules.cell_confidence(flat["weight"], flat["mask"], fusion)
@@ -564,11 +578,13 @@ def _bin_shift(map_T_layer: NDArray[np.float64], bins: int) -> int:
 
 
 def _merge_overlaps(flat: dict[str, NDArray], entries: NDArray[np.int64],
-                    chunk_table: list[Chunk], cosines: PairCosines | None,
+                    chunk_table: list[Chunk], uids: NDArray[np.int64],
+                    cosines: PairCosines | None,
                     presorted: NDArray[np.int64]) -> tuple[dict[str, NDArray], _Merge | None]:
     """Sum the accumulators of entries that land in the same map cell.
 
-    `entries` gives each entry's position in `chunk_table`'s slots laid end to end. Entries are
+    `entries` gives each entry's position in `chunk_table`'s slots laid end to end, whose
+    vectors' versions are `uids` (`_LayerPart.uids`). Entries are
     grouped by a stable sort of their cells, so each group's sums run in entry order (as a
     `bincount` would add them) one position at a time: cells seen by one layer are copied.
     `presorted` orders the entries as runs (one per layer, in entry order) of ascending cells,
@@ -620,7 +636,7 @@ def _merge_overlaps(flat: dict[str, NDArray], entries: NDArray[np.int64],
             pair_cell.append(into)
     a, b, cell = (np.concatenate(x) for x in (pair_a, pair_b, pair_cell))
     cosine = _pair_cosines(blocks, entries[a], entries[b], sorted_keys[starts][cell],
-                           chunk_table, cosines)
+                           chunk_table, uids, cosines)
     square += 2.0 * np.bincount(cell, weights=s[a] * s[b] * cosine, minlength=square.size)
     out["s_norm"] = np.sqrt(np.maximum(square, 0.0))
     return out, _Merge(first, steps)
@@ -787,9 +803,10 @@ class PairCosines:
     `_merge_overlaps`); gathering those vectors costs more than the pass's dot products with
     the queries. Between passes only the chunks that fused a frame change, so nearly every
     cosine can be reused. A pair is found by its cell and the two terms' positions there, and
-    reused only while both terms are the same vectors: an entry's uid is its chunk's stamp
-    (new whenever the chunk is written, see `Chunk.stamp`) and its slot. The cache holds the
-    last pass's pairs and nothing else. One pass at a time.
+    reused only while both terms are the same vectors: an entry's uid is its slot's stamp
+    (new whenever fusion stores that slot, see `Chunk.slot_stamps`) and its slot, so a frame
+    that writes a few cells of a chunk costs the cosines of those cells' pairs alone. The
+    cache holds the last pass's pairs and nothing else. One pass at a time.
     """
 
     def __init__(self) -> None:
@@ -821,24 +838,17 @@ class PairCosines:
         self._blocks = blocks
 
 
-SLOT_BITS = 20
-"""An entry's uid is its chunk's stamp << SLOT_BITS | its slot (so chunk_cells <= 1024)."""
-
-
 def _pair_cosines(blocks: list[tuple[tuple[int, int], int]], at_p: NDArray[np.int64],
                   at_r: NDArray[np.int64], cells: NDArray[np.int64], chunk_table: list[Chunk],
-                  cache: PairCosines | None) -> NDArray[np.float64]:
+                  uids: NDArray[np.int64], cache: PairCosines | None) -> NDArray[np.float64]:
     """d . d' of each pair of terms sharing a cell: from the cache where both vectors are
     unchanged since its last pass, computed otherwise.
 
     The pairs come in `blocks` of (positions (p, r) in their cells, how many), each with its
     cells' packed keys ascending; `at_p` and `at_r` give the two terms' positions in
-    `chunk_table`'s slots laid end to end."""
-    sizes = np.array([chunk.size for chunk in chunk_table])
-    starts = np.concatenate([[0], np.cumsum(sizes)])
-    stamps = np.array([chunk.stamp for chunk in chunk_table], np.int64)
-    uid_of_slot = np.repeat((stamps << SLOT_BITS) - starts[:-1], sizes) + np.arange(starts[-1])
-    uid_p, uid_r = uid_of_slot[at_p], uid_of_slot[at_r]
+    `chunk_table`'s slots laid end to end, whose versions are `uids`."""
+    starts = np.concatenate([[0], np.cumsum([chunk.size for chunk in chunk_table])])
+    uid_p, uid_r = uids[at_p], uids[at_r]
     bounds = np.cumsum([0] + [count for _, count in blocks])
     spans = [(positions, slice(lo, hi))
              for (positions, _), lo, hi in zip(blocks, bounds[:-1], bounds[1:], strict=True)]
