@@ -25,7 +25,13 @@ from numpy.typing import NDArray
 
 from crossmaps.services.mapper import rules, scoring
 from crossmaps.services.mapper.cells import CellLayer
-from crossmaps.services.mapper.fusion import FusionResult, fuse_frame, project_frame, promote
+from crossmaps.services.mapper.fusion import (
+    FusionResult,
+    ProjectedFrame,
+    fuse_frame,
+    project_frame,
+    promote,
+)
 from crossmaps.shared.config import MappingConfig
 from crossmaps.shared.geometry import Intrinsics, cell_centre, cell_of, validate_pose, yaw_of
 from crossmaps.shared.tiles import TileLayout
@@ -83,16 +89,17 @@ class FleetMap:
                   intrinsics: Intrinsics, odom_T_camera: NDArray[np.floating],
                   tile_embeddings: NDArray[np.floating], layout: TileLayout) -> int:
         """Fuse one frame of a rover into its STM and promote what qualifies; returns points."""
-        if not math.isfinite(stamp_s):
-            raise ValueError("frame stamp must be finite")
+        return self.integrate_projected(rover_id, project(
+            self.config, stamp_s, depth_m, intrinsics, odom_T_camera, tile_embeddings, layout))
+
+    def integrate_projected(self, rover_id: str, frame: ProjectedFrame) -> int:
+        """`integrate` of a frame that `project` prepared (with this map's config)."""
         rover = self.rover(rover_id)
-        frame = project_frame(depth_m, intrinsics, validate_pose(odom_T_camera), tile_embeddings,
-                              layout, self.config, stamp_s)
         result = fuse_frame(rover.stm, frame, self.config.fusion)
-        self._promote(rover, result, stamp_s)
+        self._promote(rover, result, frame.stamp_s)
         rover.frames_fused += 1
-        rover.last_stamp_s = max(rover.last_stamp_s, stamp_s)
-        self.last_update_s = max(self.last_update_s, stamp_s)
+        rover.last_stamp_s = max(rover.last_stamp_s, frame.stamp_s)
+        self.last_update_s = max(self.last_update_s, frame.stamp_s)
         return result.points
 
     def _promote(self, rover: RoverState, fused: FusionResult, stamp_s: float) -> None:
@@ -195,6 +202,17 @@ class FleetMap:
 
     def nbytes(self) -> int:
         return sum(r.stm.nbytes() + r.ltm.nbytes() for r in self.rovers.values())
+
+
+def project(config: MappingConfig, stamp_s: float, depth_m: NDArray[np.float32],
+            intrinsics: Intrinsics, odom_T_camera: NDArray[np.floating],
+            tile_embeddings: NDArray[np.floating], layout: TileLayout) -> ProjectedFrame:
+    """A rover's frame back-projected into its odom frame, ready to fuse. It reads nothing of
+    the map, so a server does it before taking its map lock."""
+    if not math.isfinite(stamp_s):
+        raise ValueError("frame stamp must be finite")
+    return project_frame(depth_m, intrinsics, validate_pose(odom_T_camera), tile_embeddings,
+                         layout, config, stamp_s)
 
 
 def query_result(scores: scoring.CellScores, memory: str, config: MappingConfig,

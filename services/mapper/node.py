@@ -25,7 +25,7 @@ import zenoh
 import zenoh.ext as zext
 
 from crossmaps.services.mapper.config import MapperConfig
-from crossmaps.services.mapper.fleet import FleetMap, QueryResult
+from crossmaps.services.mapper.fleet import FleetMap, QueryResult, project
 from crossmaps.services.mapper.join import JoinBuffer
 from crossmaps.services.mapper.scoring import CellScores
 from crossmaps.services.mapper.scoring import heatmap as rasterise
@@ -277,9 +277,15 @@ class MapperNode:
 
     def _fuse(self, frame: wire.Frame, tiles: wire.TileEmbeddings) -> None:
         try:
-            depth = frame.decode_depth_m()
+            projected = project(self.config.mapping, frame.stamp_s, frame.decode_depth_m(),
+                                frame.intrinsics, frame.odom_T_camera_matrix(),
+                                tiles.embeddings_array(), tiles.layout)
         except wire.WireError as exc:
             self.drops.record(exc)
+            return
+        except ValueError as exc:
+            logger.warning("frame %s/%d refused: %s", frame.rover_id, frame.seq, exc)
+            self.drops.add("frame_invalid")
             return
         with self.lock:
             if self.fleet is None:
@@ -293,9 +299,7 @@ class MapperNode:
                 self.drops.add("model_mismatch")
                 return
             try:
-                self.fleet.integrate(frame.rover_id, frame.stamp_s, depth, frame.intrinsics,
-                                     frame.odom_T_camera_matrix(), tiles.embeddings_array(),
-                                     tiles.layout)
+                self.fleet.integrate_projected(frame.rover_id, projected)
             except ValueError as exc:
                 logger.warning("frame %s/%d refused: %s", frame.rover_id, frame.seq, exc)
                 self.drops.add("frame_invalid")
