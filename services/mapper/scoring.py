@@ -611,16 +611,17 @@ def _merge_overlaps(flat: dict[str, NDArray], entries: NDArray[np.int64],
         "cohw": flat["cohw"][first],
         "weight": flat["weight"][first],
         "s_norm": flat["s_norm"][first],
-        "mask": np.bitwise_or.reduceat(flat["mask"][order], starts),
+        "mask": flat["mask"][first],
     }
     # Entries past their cell's first, by position (a stable sort keeps them in cell order).
     later = np.flatnonzero(position)
     later = later[np.argsort(position[later], kind="stable")]
     bounds = np.searchsorted(position[later], np.arange(1, position.max() + 2))
     steps = [(order[later[lo:hi]], group[later[lo:hi]]) for lo, hi in itertools.pairwise(bounds)]
-    for at, into in steps:
+    for at, into in steps:  # one position at a time: `into` has no cell twice
         out["cohw"][into] += flat["cohw"][at]
         out["weight"][into] += flat["weight"][at]
+        out["mask"][into] |= flat["mask"][at]
     # |sum S_l| of a cell seen by several entries, from the terms' norms s_i and the cosines of
     # their unit directions: |sum s_i d_i|^2 = sum s_i^2 + 2 sum_{i<j} s_i s_j (d_i . d_j).
     s = flat["s_norm"]
