@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import queue
 import signal
 import threading
 from dataclasses import dataclass, field
@@ -111,6 +112,26 @@ def zenoh_config(flags: ZenohFlags) -> zenoh.Config:
     for key, value in flags.extra.items():
         config.insert_json5(key, value)
     return config
+
+
+def refuse_queued(queries: queue.Queue[zenoh.Query], reason: str) -> int:
+    """Answer every query still queued (a service closing) with `unavailable: reason`: its
+    client hears at once instead of waiting out its timeout. Returns how many."""
+    refused = 0
+    while True:
+        try:
+            query = queries.get_nowait()
+        except queue.Empty:
+            break
+        try:
+            with query:
+                query.reply_err(f"unavailable: {reason}")
+        except zenoh.ZError:  # the client has gone: nobody to tell
+            logger.debug("a queued query could not be refused", exc_info=True)
+        refused += 1
+    if refused:
+        logger.info("%d queued queries refused: %s", refused, reason)
+    return refused
 
 
 def open_session(flags: ZenohFlags) -> zenoh.Session:

@@ -99,6 +99,28 @@ def test_a_failing_model_answers_every_waiting_question_with_an_error() -> None:
                for outcome in outcomes), outcomes
 
 
+def test_questions_queued_when_the_encoder_closes_hear_so_at_once() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(ZenohFlags(connect=(), listen=(endpoint,), mode="peer")) as server, \
+            open_session(ZenohFlags(connect=(endpoint,))) as session:
+        node = EncoderNode(server, SlowTextEmbedder(call_s=1.0),
+                           EncoderConfig(encoder_id="enc-closing")).start()
+        client = MapClient(session, timeout_s=10.0)
+        with ThreadPoolExecutor(3) as pool:
+            busy = pool.submit(client.embed_text, ["keeps the model busy"])
+            time.sleep(0.3)
+            queued = [pool.submit(_error_of, client, text) for text in ("b", "c")]
+            time.sleep(0.3)
+            started = time.monotonic()
+            node.close()  # waits for the model's call, then refuses the rest
+            outcomes = [future.result() for future in queued]
+            waited_s = time.monotonic() - started
+            assert busy.result()[1].shape == (1, DIM), "the call in progress still answers"
+    assert all(o is not None and "unavailable: the encoder is closing" in o for o in outcomes), \
+        outcomes
+    assert waited_s < 5.0, "refused at close, not left to time out"
+
+
 def _error_of(client: MapClient, text: str) -> str | None:
     try:
         client.embed_text([text])

@@ -1,17 +1,24 @@
 """The mapper's scorer thread: how score requests are gathered into batches.
 
 The scorer runs alone here (no Zenoh session): `_score_batch` is replaced by a recorder, and
-the test plays the clients by putting requests on the scorer's queue.
+the test plays the clients by putting requests on the scorer's queue. The last test asks over
+real Zenoh sessions on 127.0.0.1.
 """
 
 import queue
 import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import pytest
 
 from crossmaps.services.mapper import node as mapper_node
 from crossmaps.services.mapper.config import MapperConfig
 from crossmaps.services.mapper.node import MapperNode
+from crossmaps.shared.client import MapClient, ServiceError
+from crossmaps.shared.transport import ZenohFlags, open_session
+from crossmaps.stack import free_port
 
 WAIT_S = 10.0
 """How long a test waits for the scorer: far longer than any batch should take."""
@@ -86,3 +93,38 @@ def test_a_batch_takes_at_most_score_batch(scorer) -> None:
     for i in range(cap + 3, 2 * cap + 3):
         node._score_queue.put(i)
     assert recorder.next() == list(range(cap, 2 * cap))
+
+
+def test_questions_queued_when_the_mapper_closes_hear_so_at_once() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def slow_batch(batch: list, executor: object = None) -> list:
+        time.sleep(1.0)  # a long pass: the next questions queue meanwhile
+        return [lambda q=q: q.reply_err("scored") for q in batch]
+
+    with open_session(ZenohFlags(connect=(), listen=(endpoint,), mode="peer")) as server, \
+            open_session(ZenohFlags(connect=(endpoint,))) as session:
+        node = MapperNode(server, MapperConfig())
+        node._score_batch = slow_batch  # type: ignore[method-assign]
+        node.start()
+        client = MapClient(session, timeout_s=10.0)
+
+        def error_of(_: int) -> str:
+            try:
+                client.score(np.ones(8, np.float32), memory="ltm")
+            except ServiceError as exc:
+                return str(exc)
+            return "answered"
+
+        with ThreadPoolExecutor(3) as pool:
+            scored = pool.submit(error_of, 0)
+            time.sleep(0.3)
+            queued = [pool.submit(error_of, i) for i in (1, 2)]
+            time.sleep(0.3)
+            started = time.monotonic()
+            node.close()  # waits for the pass in progress, then refuses the rest
+            outcomes = [future.result() for future in queued]
+            waited_s = time.monotonic() - started
+            assert "scored" in scored.result(), "the pass in progress still answers"
+    assert all("unavailable: the mapper is closing" in o for o in outcomes), outcomes
+    assert waited_s < 5.0, "refused at close, not left to time out"

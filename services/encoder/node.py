@@ -31,6 +31,7 @@ from crossmaps.shared import wire
 from crossmaps.shared.config import TilingConfig
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.tiles import TileLayout
+from crossmaps.shared.transport import refuse_queued
 
 logger = logging.getLogger(__name__)
 
@@ -117,6 +118,7 @@ class EncoderNode:
         self._stop.set()
         if self._text_worker.is_alive():
             self._text_worker.join(timeout=10)
+        refuse_queued(self._text_queries, "the encoder is closing")
         self.batcher.close()
         self._token.undeclare()
 

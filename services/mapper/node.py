@@ -39,6 +39,7 @@ from crossmaps.services.mapper.store import (
 from crossmaps.shared import wire
 from crossmaps.shared.geometry import cell_centre
 from crossmaps.shared.health import HealthResponder, with_prefix
+from crossmaps.shared.transport import refuse_queued
 
 logger = logging.getLogger(__name__)
 
@@ -192,6 +193,7 @@ class MapperNode:
         for entity in self._declared:
             entity.undeclare()
         self._declared.clear()
+        refuse_queued(self._score_queue, "the mapper is closing")
         if hasattr(self, "_health"):
             self._health.close()
             self._token.undeclare()
