@@ -511,9 +511,42 @@ def test_upstream_unavailable_is_503_and_timeout_is_504(two_rover_map: Pipeline)
             queryable.undeclare()
         assert slow.status_code == 504 and slow.json()["error"] == "upstream_timeout"
         assert held
+        # The same outcomes from the mapper: a stand-in encoder answers at once, and then no
+        # mapper, a failing one, a silent one.
+        keys = wire.Keys(prefix)
+
+        def embed(query: zenoh.Query) -> None:
+            with query:
+                reply = wire.TextEmbeddingReply.build("stand-in", np.ones((1, 8), np.float32))
+                query.reply(query.key_expr, wire.encode(reply))
+
+        def fail(query: zenoh.Query) -> None:
+            with query:
+                query.reply_err("mapper broke")
+
+        with open_session(ZenohFlags(connect=(two_rover_map.endpoint,))) as session:
+            encoder = session.declare_queryable(keys.encoder_text(), embed)
+            time.sleep(0.3)
+            no_mapper = client.post("/api/v1/query", json=question)
+            failing = session.declare_queryable(keys.map_score(), fail)
+            time.sleep(0.3)
+            broken = client.post("/api/v1/query", json=question)
+            failing.undeclare()
+            silent = session.declare_queryable(keys.map_score(), held.append)
+            time.sleep(0.3)
+            mute = client.post("/api/v1/query", json=question)
+            silent.undeclare()
+            encoder.undeclare()
+        assert no_mapper.status_code == 503 and "mapper" in no_mapper.json()["detail"]
+        assert broken.status_code == 502 and "mapper broke" in broken.json()["detail"]
+        assert mute.status_code == 504 and "mapper" in mute.json()["detail"]
         metrics = client.get("/metrics").text
-        assert 'crossmaps_query_upstream_errors_total{service="encoder",kind="timeout"} 1' \
-            in metrics
+        expected = {("encoder", "unavailable"): 1, ("encoder", "timeout"): 1,
+                    ("mapper", "unavailable"): 2,  # the map statistics, then the question
+                    ("mapper", "error"): 1, ("mapper", "timeout"): 1}
+        for (service, kind), count in expected.items():
+            assert (f'crossmaps_query_upstream_errors_total{{service="{service}",kind="{kind}"}}'
+                    f' {count}') in metrics, (service, kind)
 
 
 @pytest.mark.integration
