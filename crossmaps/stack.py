@@ -77,6 +77,9 @@ class Stack:
                 logger.warning("%s did not stop; killing it", name)
                 proc.kill()
                 proc.wait()
+                continue
+            if proc.returncode != 0:
+                logger.warning("%s stopped with exit status %s", name, proc.returncode)
 
 
 def up(args: argparse.Namespace) -> int:

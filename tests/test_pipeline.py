@@ -4,8 +4,10 @@ sharing a stream, recorded sources, and garbage on every subscribed key."""
 from __future__ import annotations
 
 import json
+import logging
 import math
 import subprocess
+import sys
 import threading
 import time
 from collections import Counter
@@ -227,3 +229,15 @@ def test_rosbag_source_written_with_rosbags(camera_stack, tmp_path):
     proc = _bridge(camera_stack, "bag", f"rosbag:{tmp_path / 'bag'}")
     assert proc.wait(60) == 0
     assert _wait_fused(camera_stack.client, "bag", spec.frames, timeout_s=60) == spec.frames
+
+
+def test_stop_reports_a_service_that_ended_badly(caplog: pytest.LogCaptureFixture) -> None:
+    # `crossmaps up` once hid a query service that aborted at exit: its status is now said.
+    stack = Stack("tcp/127.0.0.1:1")
+    stack.processes["crashed"] = subprocess.Popen([sys.executable, "-c", "raise SystemExit(3)"])
+    stack.processes["clean"] = subprocess.Popen([sys.executable, "-c", "pass"])
+    for proc in stack.processes.values():  # both ended before the stop, as a bridge does
+        proc.wait(30)
+    with caplog.at_level(logging.WARNING, logger="crossmaps.stack"):
+        stack.stop()
+    assert [r.getMessage() for r in caplog.records] == ["crashed stopped with exit status 3"]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -23,6 +24,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import NoReturn
 
 import numpy as np
 import zenoh
@@ -410,14 +412,27 @@ def add_query_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how long to wait for the encoder and the mapper (default 5)")
 
 
-def run_from_args(args: argparse.Namespace) -> int:
-    """`crossmaps query`: serve with the parsed flags."""
+def run_from_args(args: argparse.Namespace) -> NoReturn:
+    """`crossmaps query`: serve with the parsed flags, then end the process."""
     from crossmaps.shared.transport import flags_from_args
 
     host, port = parse_http_address(args.http)
     serve(flags_from_args(args), host, port, args.token_file,
           upstream_timeout_s=args.upstream_timeout_s)
-    return 0
+    _end_process(0)
+
+
+def _end_process(code: int) -> NoReturn:
+    """Exit without finalizing the interpreter, once everything is closed.
+
+    After the Zenoh session closes, its callback threads may still be releasing Python
+    objects. An interpreter that finalizes under them kills such a thread inside Rust code,
+    and the process aborts (`FATAL: exception not rethrown`, SIGABRT). That happened in 1 of 4
+    stops of `crossmaps up`."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def build_parser() -> argparse.ArgumentParser:
