@@ -289,7 +289,7 @@ def _tf(stamp_s: float, parent: str, child: str, pose: np.ndarray) -> Any:
 class _Camera:
     """The publishers of a small camera rover, for scripted tests."""
 
-    def __init__(self, rover: EmulatedRover) -> None:
+    def __init__(self, rover: EmulatedRover, static: bool = True) -> None:
         self.rover = rover
         self.rgb = rover.advertise("camera/color/image_raw", IMAGE)
         self.depth = rover.advertise("camera/aligned_depth_to_color/image_raw", IMAGE)
@@ -297,6 +297,11 @@ class _Camera:
                                     transient_local=True)
         self.tf = rover.advertise("/tf", TF)
         self.tf_static = rover.advertise("/tf_static", TF, transient_local=True)
+        if static:
+            self.publish_static()
+
+    def publish_static(self) -> None:
+        """CameraInfo and base <- camera on /tf_static (both kept for late subscribers)."""
         self.info.publish(_camera_info(0.0))
         self.tf_static.publish(_tf(0.0, "base_link", "camera_color_optical_frame",
                                    base_T_camera()))
@@ -344,6 +349,32 @@ def test_bad_samples_and_missing_transforms_are_counted(router: str) -> None:
     assert stats["no_attachment"] == 1 and stats["bad_attachment"] == 1
     assert stats["lost_samples"] == 1  # the depth publisher's sample without attachment
     assert stats["no_depth"] == 0 and stats["unpaired_depth"] == 0
+
+
+@pytest.mark.integration
+def test_a_frame_waits_for_its_camera_info_and_static_transform(router: str) -> None:
+    # A new subscriber fetches CameraInfo and /tf_static from the publishers' caches, and the
+    # first live images may come first (as they did under load in CI): the frame waits.
+    with EmulatedRover([router], release="jazzy", domain_id=34) as rover, \
+            open_source(f"ros2:{router}", domain_id=34, release="jazzy", pose_wait_s=2.0,
+                        idle_timeout_s=0.5, duration_s=20.0) as source:
+        camera = _Camera(rover, static=False)
+
+        def script() -> None:
+            assert rover.wait_for_subscribers(5.0)
+            for t in np.arange(-0.1, 0.26, 0.05):
+                camera.odom(float(t))
+            camera.frame(0.0)
+            camera.depth.publish(_image(0.05, "16UC1"))  # a later depth settles the pair
+            time.sleep(0.3)  # the frame is paired and its odometry known, but not its camera
+            camera.publish_static()
+            camera.frame(0.1)
+
+        frames = _iterate_while(source, script)
+        stats = source.stats()
+    assert [f.stamp_s for f in frames] == pytest.approx([0.0, 0.1])
+    assert stats["no_pose"] == 0 and stats["no_camera_info"] == 0
+    assert stats["unpaired_depth"] == 1
 
 
 @pytest.mark.integration

@@ -15,7 +15,9 @@ with rosbags and the rosbag source's converters.
 Poses: the camera optical frame in odom at the colour stamp, odom <- base from /tf
 (`pose_source="tf"`) or an Odometry topic (`"odom"`), composed with base <- camera from
 /tf_static (received from the publishers' caches, as transient-local subscriptions are). A frame
-waits up to `pose_wait_s` for a pose sample at or after its stamp, then is interpolated (slerp)
+waits up to `pose_wait_s` for a pose sample at or after its stamp, and for the CameraInfo and
+static transforms (a new subscriber fetches those from the publishers' caches, and its first live
+samples may come first); then it is interpolated (slerp)
 between the samples either side within `max_pose_gap_s`, or takes the nearest within it, or is
 counted in `no_pose`. The map <- odom transform SLAM publishes on /tf rides on the next frame as
 `SourceFrame.map_T_odom` whenever it has moved by more than the configured change.
@@ -133,7 +135,8 @@ class Ros2SourceConfig:
     max_pose_gap_s: float = 0.1
     interpolate_pose: bool = True
     pose_wait_s: float = 0.2
-    """Longest wall time a paired frame waits for a pose sample at or after its stamp."""
+    """Longest wall time a paired frame waits for a pose sample at or after its stamp (and for
+    its CameraInfo and static transforms)."""
     fx: float | None = None
     fy: float | None = None
     cx: float | None = None
@@ -552,6 +555,14 @@ class Ros2Source(FrameSource):
             return None
         return matrix
 
+    def _has_camera(self, stamp_s: float, rgb_msg: Any) -> bool:
+        """Whether the frame's intrinsics and camera pose are known (the cached CameraInfo and
+        /tf_static reach a new subscriber after its first live samples may have)."""
+        if self.config.fx is None and self._intrinsics is None:
+            return False
+        camera_frame = self.config.camera_frame or rgb_msg.header.frame_id.lstrip("/")
+        return self._camera_pose(stamp_s, camera_frame) is not None
+
     def _assemble(self, stamp_s: float, rgb_msg: Any, depth_msg: Any | None) -> SourceFrame | None:
         if depth_msg is None:
             self._count("no_depth")
@@ -623,8 +634,8 @@ class Ros2Source(FrameSource):
         now = time.monotonic()
         while self._waiting:
             stamp, rgb_msg, depth_msg, settled_at = self._waiting[0]
-            if not (final or depth_msg is None or self._latest_pose_stamp_s >= stamp
-                    or now - settled_at >= self.config.pose_wait_s):
+            if not (final or depth_msg is None or now - settled_at >= self.config.pose_wait_s
+                    or (self._latest_pose_stamp_s >= stamp and self._has_camera(stamp, rgb_msg))):
                 return
             self._waiting.popleft()
             frame = self._assemble(stamp, rgb_msg, depth_msg)
