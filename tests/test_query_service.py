@@ -504,9 +504,10 @@ def test_upstream_unavailable_is_503_and_timeout_is_504(two_rover_map: Pipeline)
         assert gone.status_code == 503 and gone.json()["error"] == "upstream_unavailable"
         assert client.get("/api/v1/map").status_code == 503
         held: list[zenoh.Query] = []
+        seen_by = server.service._session  # the service's own view of the network
         with open_session(ZenohFlags(connect=(two_rover_map.endpoint,))) as session:
             queryable = session.declare_queryable(wire.Keys(prefix).encoder_text(), held.append)
-            time.sleep(0.3)
+            _wait_matching(seen_by, wire.Keys(prefix).encoder_text(), True)
             slow = client.post("/api/v1/query", json=question)
             queryable.undeclare()
         assert slow.status_code == 504 and slow.json()["error"] == "upstream_timeout"
@@ -526,14 +527,15 @@ def test_upstream_unavailable_is_503_and_timeout_is_504(two_rover_map: Pipeline)
 
         with open_session(ZenohFlags(connect=(two_rover_map.endpoint,))) as session:
             encoder = session.declare_queryable(keys.encoder_text(), embed)
-            time.sleep(0.3)
+            _wait_matching(seen_by, keys.encoder_text(), True)
             no_mapper = client.post("/api/v1/query", json=question)
             failing = session.declare_queryable(keys.map_score(), fail)
-            time.sleep(0.3)
+            _wait_matching(seen_by, keys.map_score(), True)
             broken = client.post("/api/v1/query", json=question)
             failing.undeclare()
+            _wait_matching(seen_by, keys.map_score(), False)
             silent = session.declare_queryable(keys.map_score(), held.append)
-            time.sleep(0.3)
+            _wait_matching(seen_by, keys.map_score(), True)
             mute = client.post("/api/v1/query", json=question)
             silent.undeclare()
             encoder.undeclare()
@@ -547,6 +549,19 @@ def test_upstream_unavailable_is_503_and_timeout_is_504(two_rover_map: Pipeline)
         for (service, kind), count in expected.items():
             assert (f'crossmaps_query_upstream_errors_total{{service="{service}",kind="{kind}"}}'
                     f' {count}') in metrics, (service, kind)
+
+
+def _wait_matching(session: zenoh.Session, key: str, matching: bool) -> None:
+    """Until `session` sees a queryable on `key` (or, for False, none): the router passes
+    declarations on asynchronously, and a fixed sleep loses that race on a loaded machine."""
+    querier = session.declare_querier(key)
+    try:
+        deadline = time.monotonic() + 10.0
+        while querier.matching_status.matching != matching:
+            assert time.monotonic() < deadline, f"{key}: matching never became {matching}"
+            time.sleep(0.02)
+    finally:
+        querier.undeclare()
 
 
 @pytest.mark.integration
