@@ -114,9 +114,9 @@ def zenoh_config(flags: ZenohFlags) -> zenoh.Config:
     return config
 
 
-def refuse_queued(queries: queue.Queue[zenoh.Query], reason: str) -> int:
+def refuse_queued(queries: queue.Queue[zenoh.Query], reason: str) -> None:
     """Answer every query still queued (a service closing) with `unavailable: reason`: its
-    client hears at once instead of waiting out its timeout. Returns how many."""
+    client hears at once instead of waiting out its timeout."""
     refused = 0
     while True:
         try:
@@ -131,7 +131,6 @@ def refuse_queued(queries: queue.Queue[zenoh.Query], reason: str) -> int:
         refused += 1
     if refused:
         logger.info("%d queued queries refused: %s", refused, reason)
-    return refused
 
 
 def open_session(flags: ZenohFlags) -> zenoh.Session:
