@@ -22,11 +22,6 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 
-def init_logging(level: str) -> None:
-    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-
-
 def _limit_threads(threads: int) -> None:
     """Pin BLAS and torch to `threads` threads (before numpy/torch are imported)."""
     for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -42,33 +37,33 @@ def _print_json(result: dict) -> None:
 
 
 def _bench_fusion(args: argparse.Namespace) -> dict:
-    from crossmaps.services.mapper.bench import bench_fusion
+    from crossmaps.bench.mapping import bench_fusion
 
     return bench_fusion(dim=args.dim, frames=args.frames, reference_frames=args.reference_frames,
                         tum_dir=args.tum, threads=args.threads, rounds=args.rounds)
 
 
 def _bench_query(args: argparse.Namespace) -> dict:
-    from crossmaps.services.mapper.bench import bench_query
+    from crossmaps.bench.mapping import bench_query
 
     return bench_query(cells=args.cells, dim=args.dim, queries=args.queries, threads=args.threads)
 
 
 def _bench_pipeline(args: argparse.Namespace) -> dict:
-    from crossmaps.pipeline_bench import bench_pipeline
+    from crossmaps.bench.pipeline import bench_pipeline
 
     return bench_pipeline(rovers=args.rovers, fps=args.fps, seconds=args.seconds,
                           shared_memory=not args.no_shm)
 
 
 def _bench_ros2_ingest(args: argparse.Namespace) -> dict:
-    from crossmaps.services.bridge.ros2_bench import bench_ros2_ingest
+    from crossmaps.bench.ros2_ingest import bench_ros2_ingest
 
     return bench_ros2_ingest(frames=args.frames, width=args.width, height=args.height)
 
 
 def _bench_query_http(args: argparse.Namespace) -> dict:
-    from crossmaps.services.query.bench import bench_query_http
+    from crossmaps.bench.query_http import bench_query_http
 
     return bench_query_http(cells=args.cells, clients=args.clients, seconds=args.seconds,
                             rovers=args.rovers, memory=args.memory, include_heatmap=args.heatmap,
@@ -76,21 +71,21 @@ def _bench_query_http(args: argparse.Namespace) -> dict:
 
 
 def _bench_soak(args: argparse.Namespace) -> dict:
-    from crossmaps.soak import bench_soak
+    from crossmaps.bench.soak import bench_soak
 
     return bench_soak(minutes=args.minutes, rovers=args.rovers,
                       shared_memory=not args.no_shm)
 
 
 def _bench_faults(args: argparse.Namespace) -> dict:
-    from crossmaps.faults import bench_faults
+    from crossmaps.tools.faults import bench_faults
 
     return bench_faults(fuzz_payloads=args.fuzz_payloads, power_losses=args.power_losses,
                         router_restarts=args.router_restarts)
 
 
 def _bench_lossy_link(args: argparse.Namespace) -> dict:
-    from crossmaps.lossylink import bench_lossy_link
+    from crossmaps.tools.lossylink import bench_lossy_link
 
     return bench_lossy_link(speed=args.speed, lossy_s=args.lossy_s, blackout_s=args.blackout_s,
                             one_way_delay_s=args.delay_ms / 1e3, loss_fraction=args.loss,
@@ -99,14 +94,14 @@ def _bench_lossy_link(args: argparse.Namespace) -> dict:
 
 
 def _bench_persistence(args: argparse.Namespace) -> dict:
-    from crossmaps.services.mapper.bench import bench_persistence
+    from crossmaps.bench.mapping import bench_persistence
 
     return bench_persistence(cells=args.cells, kills=args.kills)
 
 
 def _bench_encoder(args: argparse.Namespace) -> dict:
     os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")  # fewer page faults on tile tensors
-    from crossmaps.services.encoder.bench import bench_encoder
+    from crossmaps.bench.encoder import bench_encoder
 
     pretrained = None if args.pretrained.lower() == "none" else args.pretrained
     return bench_encoder(model=args.model, pretrained=pretrained, batch=args.batch,
@@ -114,13 +109,13 @@ def _bench_encoder(args: argparse.Namespace) -> dict:
 
 
 def _bench_render(args: argparse.Namespace) -> dict:
-    from crossmaps.shared.sim import bench_render
+    from crossmaps.bench.components import bench_render
 
     return bench_render(args.scenario, frames=args.frames)
 
 
 def _bench_oracle(args: argparse.Namespace) -> dict:
-    from crossmaps.services.encoder.oracle import benchmark_oracle
+    from crossmaps.bench.components import benchmark_oracle
 
     return benchmark_oracle(frames=args.frames)
 
@@ -348,31 +343,31 @@ def _list_ros2_topics(source: str, options: dict, timeout_s: float) -> int:
 
 
 def _cmd_query(args: argparse.Namespace) -> int:
-    from crossmaps.services.query.node import run_from_args
+    from crossmaps.services.query.main import run_from_args
 
     return run_from_args(args)
 
 
 def _cmd_certs(args: argparse.Namespace) -> int:
-    from crossmaps.certs import certs_main
+    from crossmaps.tools.certs import certs_main
 
     return certs_main(args)
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from crossmaps.evaluation import main as evaluation_main
+    from crossmaps.tools.evaluation import main as evaluation_main
 
     return evaluation_main(args.extra)
 
 
 def _cmd_map_export(args: argparse.Namespace) -> int:
-    from crossmaps.export import run_export
+    from crossmaps.tools.export import run_export
 
     return run_export(args, dict(_parse_option(o) for o in args.embedder_option or []))
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
-    from crossmaps.stack import up
+    from crossmaps.tools.stack import up
 
     return up(args)
 
@@ -424,7 +419,7 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
     bridge.add_argument("--list-timeout-s", type=float, default=2.0)
     bridge.set_defaults(func=_cmd_bridge)
 
-    from crossmaps.services.query.node import add_query_arguments
+    from crossmaps.services.query.main import add_query_arguments
 
     query = sub.add_parser("query", help="the query service: heatmaps and targets over HTTP "
                            "(FastAPI) and Zenoh")
@@ -450,14 +445,14 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
                         metavar="KEY=VALUE")
     export.set_defaults(func=_cmd_map_export)
 
-    from crossmaps.certs import add_certs_arguments
+    from crossmaps.tools.certs import add_certs_arguments
 
     certs = sub.add_parser("certs", help="a fleet CA, router, service and rover certificates "
                            "for mutual TLS, and the router's access-control config")
     add_certs_arguments(certs)
     certs.set_defaults(func=_cmd_certs)
 
-    from crossmaps.stack import add_up_arguments
+    from crossmaps.tools.stack import add_up_arguments
 
     up = sub.add_parser("up", help="the whole stack on this machine, as separate processes")
     add_up_arguments(up)
@@ -480,6 +475,8 @@ def main(argv: list[str] | None = None) -> int:
         args.extra = extra  # `crossmaps eval` has its own parser
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    from crossmaps.shared.logs import init_logging
+
     init_logging(args.log_level)
     if args.command == "bench":
         _limit_threads(args.threads)

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from crossmaps.stack import free_port
+from crossmaps.tools.procs import free_port
 
 STARTUP_TIMEOUT_S = 90.0
 SCENARIO = "small-clean"

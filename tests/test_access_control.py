@@ -2,7 +2,7 @@
 
 A real `crossmaps router` process listens on tls/127.0.0.1 with the rules that
 `router_access_control` generates (the same as deploy/secure/router.json5's); the clients are
-Zenoh sessions in this process presenting certificates made here by `crossmaps.certs` (a CA,
+Zenoh sessions in this process presenting certificates made here by `crossmaps.tools.certs` (a CA,
 the router's, rover0's, rover1's and the services'). Multicast scouting is off everywhere.
 """
 
@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from crossmaps import certs
 from crossmaps.shared import wire
+from crossmaps.tools import acl, certs
 
 pytestmark = pytest.mark.integration
 
@@ -29,7 +29,7 @@ KEYS = wire.Keys()
 
 @pytest.fixture(scope="module")
 def router(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, Path]:
-    with certs.secure_router(tmp_path_factory.mktemp("acl"), ROVERS) as started:
+    with acl.secure_router(tmp_path_factory.mktemp("acl"), ROVERS) as started:
         yield started
 
 
@@ -115,12 +115,12 @@ def test_a_client_without_a_fleet_certificate_cannot_connect(router, tmp_path):
     with pytest.raises(zenoh.ZError):
         _open_without_certificate(endpoint, tls_dir, (rogue.certificate, rogue.private_key))
     # The fleet's own certificate opens (the two refusals are the certificates' doing).
-    with certs.open_identity(endpoint, tls_dir, "rover0", timeout_ms=3000):
+    with acl.open_identity(endpoint, tls_dir, "rover0", timeout_ms=3000):
         pass
 
 
 def test_a_rover_writes_only_under_its_own_key(router):
-    report = certs.run_access_control(*router, attempts=10)
+    report = acl.run_access_control(*router, attempts=10)
     assert report.authorised_sent > 0
     assert report.authorised_received == report.authorised_sent
     assert report.unauthorised_sent > 0
@@ -129,16 +129,16 @@ def test_a_rover_writes_only_under_its_own_key(router):
 
 
 def test_without_rules_the_probe_sees_the_unauthorised_writes(tmp_path):
-    with certs.secure_router(tmp_path, ROVERS, access_control=False) as (endpoint, tls_dir):
-        report = certs.run_access_control(endpoint, tls_dir, attempts=3)
+    with acl.secure_router(tmp_path, ROVERS, access_control=False) as (endpoint, tls_dir):
+        report = acl.run_access_control(endpoint, tls_dir, attempts=3)
     assert report.unauthorised_received == report.unauthorised_sent
     assert report.unauthorised_tokens_seen == 1
 
 
 def test_a_rover_reads_map_updates_but_not_other_rovers_nor_the_map(router):
     endpoint, tls_dir = router
-    with certs.open_identity(endpoint, tls_dir, "crossmaps-services") as service, \
-            certs.open_identity(endpoint, tls_dir, "rover0") as rover:
+    with acl.open_identity(endpoint, tls_dir, "crossmaps-services") as service, \
+            acl.open_identity(endpoint, tls_dir, "rover0") as rover:
         inbox = Inbox()
         subscribers = [rover.declare_subscriber(key, inbox) for key in (
             KEYS.tiles("rover1"), KEYS.frame(wire.ANY), KEYS.map_update())]
@@ -180,8 +180,8 @@ def test_advanced_publishers_recover_through_the_rules(router):
                                     map_T_odom=tuple(float(v) for v in
                                                      (1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0,
                                                       0, 0, 0, 1)))
-    with certs.open_identity(endpoint, tls_dir, "crossmaps-services") as service, \
-            certs.open_identity(endpoint, tls_dir, "rover0") as rover:
+    with acl.open_identity(endpoint, tls_dir, "crossmaps-services") as service, \
+            acl.open_identity(endpoint, tls_dir, "rover0") as rover:
         corrections = declare_correction_publisher(rover, KEYS, "rover0")
         corrections.put(wire.encode(correction))
         time.sleep(0.5)
@@ -202,8 +202,8 @@ def test_advanced_publishers_recover_through_the_rules(router):
 
 
 def test_the_stack_fuses_frames_over_tls_with_rules(router, tmp_path):
-    from crossmaps.faults import services
     from crossmaps.shared.client import MapClient
+    from crossmaps.tools.procs import services
 
     endpoint, tls_dir = router
     service_conf = certs.write_config(tmp_path / "service.json5", certs.client_config(
@@ -212,7 +212,7 @@ def test_the_stack_fuses_frames_over_tls_with_rules(router, tmp_path):
         tls_dir, "rover0", (endpoint,)))
     zenoh_argv = ["--connect", endpoint, "--config", str(service_conf)]
     with services(tmp_path) as procs, \
-            certs.open_identity(endpoint, tls_dir, "crossmaps-services") as session:
+            acl.open_identity(endpoint, tls_dir, "crossmaps-services") as session:
         procs.spawn("mapper", "mapper", *zenoh_argv)
         procs.spawn("encoder", "encoder", *zenoh_argv, "--encoder", "oracle")
         client = MapClient(session)

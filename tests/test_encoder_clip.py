@@ -255,7 +255,7 @@ def test_gpu_matches_cpu(checkpoint: Path, embedder: OpenClipEmbedder) -> None:
 
 
 def test_bench_reports_its_figures() -> None:
-    from crossmaps.services.encoder.bench import bench_encoder
+    from crossmaps.bench.encoder import bench_encoder
 
     tiling = TilingConfig(coarse=LAYOUT.scales[0], fine=LAYOUT.scales[1])
     result = bench_encoder(MODEL, "none", batch=16, frames=2, device="cpu", width=64,

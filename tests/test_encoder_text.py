@@ -17,7 +17,7 @@ from crossmaps.services.encoder.node import EncoderConfig, EncoderNode
 from crossmaps.shared import wire
 from crossmaps.shared.client import MapClient, ServiceError
 from crossmaps.shared.transport import ZenohFlags, open_session
-from crossmaps.stack import free_port
+from crossmaps.tools.procs import free_port
 
 DIM = 8
 

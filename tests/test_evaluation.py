@@ -8,7 +8,14 @@ import math
 import numpy as np
 import pytest
 
-from crossmaps.evaluation import (
+from crossmaps.services.mapper.baselines import LatestMap, MeanMap, frame_cell_sums
+from crossmaps.services.mapper.fusion import ProjectedFrame
+from crossmaps.services.mapper.scoring import CellScores, Target
+from crossmaps.shared.config import MappingConfig, TileScale, TilingConfig
+from crossmaps.shared.geometry import Intrinsics
+from crossmaps.shared.sim.scenario import ROOM_CLASSES, PlacedObject
+from crossmaps.shared.tiles import TileLayout
+from crossmaps.tools.evaluation import (
     FUSIONS,
     TABLE_MARKERS,
     BestClasses,
@@ -25,13 +32,6 @@ from crossmaps.evaluation import (
     target_distance_m,
     update_readme_table,
 )
-from crossmaps.services.mapper.baselines import LatestMap, MeanMap, frame_cell_sums
-from crossmaps.services.mapper.fusion import ProjectedFrame
-from crossmaps.services.mapper.scoring import CellScores, Target
-from crossmaps.shared.config import MappingConfig, TileScale, TilingConfig
-from crossmaps.shared.geometry import Intrinsics
-from crossmaps.shared.sim.scenario import ROOM_CLASSES, PlacedObject
-from crossmaps.shared.tiles import TileLayout
 
 NAMES = (*ROOM_CLASSES, "chair", "table")
 FLOOR, WALL, CEILING, CHAIR, TABLE = range(5)

@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from crossmaps.export import export, load_map
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.services.mapper.store import MapStore, snapshot_dirty
 from crossmaps.shared.config import MappingConfig
+from crossmaps.tools.export import export, load_map
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,6 @@
 """Router crashes under a live stream, and services started before their router (issue 9).
 
-A real stack of processes on 127.0.0.1 (crossmaps.faults starts it): the router is SIGKILLed
+A real stack of processes on 127.0.0.1 (crossmaps.tools.faults starts it): the router is SIGKILLed
 and restarted on its port five times while one simulated rover streams at real-time speed. No
 service is restarted; traffic and the mapper's queryables must come back each time, every frame
 must be fused or accounted for, and corrections published while the router is down (or just
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import pytest
 
-from crossmaps.faults import run_router_restarts, run_start_order
+from crossmaps.tools.faults import run_router_restarts, run_start_order
 
 pytestmark = pytest.mark.integration
 

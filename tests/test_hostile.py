@@ -18,7 +18,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from crossmaps.faults import (
+from crossmaps.shared import wire
+from crossmaps.shared.transport import MAX_MESSAGE_SIZE_BYTES, ZenohFlags, open_session, run_router
+from crossmaps.tools.faults import (
     HOSTILE_KINDS,
     check_hostile,
     hostile_payload,
@@ -26,9 +28,7 @@ from crossmaps.faults import (
     run_fuzz,
     sample_messages,
 )
-from crossmaps.shared import wire
-from crossmaps.shared.transport import MAX_MESSAGE_SIZE_BYTES, ZenohFlags, open_session, run_router
-from crossmaps.stack import free_port
+from crossmaps.tools.procs import free_port
 
 EXAMPLES = int(os.environ.get("CROSSMAPS_FUZZ_EXAMPLES", "300"))
 SEEDS = sample_messages()

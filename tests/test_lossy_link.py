@@ -19,7 +19,7 @@ import time
 
 import pytest
 
-from crossmaps.lossylink import (
+from crossmaps.tools.lossylink import (
     BASE_IP,
     DIRECTIONS,
     ROVER_IP,

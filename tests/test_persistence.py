@@ -12,7 +12,8 @@ import pytest
 
 from crossmaps.shared.client import MapClient, ServiceError
 from crossmaps.shared.transport import ZenohFlags, open_session
-from crossmaps.stack import Stack, free_port
+from crossmaps.tools.procs import free_port
+from crossmaps.tools.stack import Stack
 
 pytestmark = pytest.mark.integration
 LOSS_BUDGET_S = 2.0

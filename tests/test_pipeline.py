@@ -24,7 +24,8 @@ from crossmaps.shared.config import TileScale
 from crossmaps.shared.sim.world import SimWorld
 from crossmaps.shared.tiles import TileLayout
 from crossmaps.shared.transport import ZenohFlags, open_session
-from crossmaps.stack import Stack, free_port
+from crossmaps.tools.procs import free_port
+from crossmaps.tools.stack import Stack
 from tests.bags import BagSpec, write_bag
 
 pytestmark = pytest.mark.integration
@@ -238,6 +239,6 @@ def test_stop_reports_a_service_that_ended_badly(caplog: pytest.LogCaptureFixtur
     stack.processes["clean"] = subprocess.Popen([sys.executable, "-c", "pass"])
     for proc in stack.processes.values():  # both ended before the stop, as a bridge does
         proc.wait(30)
-    with caplog.at_level(logging.WARNING, logger="crossmaps.stack"):
+    with caplog.at_level(logging.WARNING, logger="crossmaps.tools.stack"):
         stack.stop()
     assert [r.getMessage() for r in caplog.records] == ["crashed stopped with exit status 3"]

@@ -8,7 +8,7 @@ import random
 import apsw
 import pytest
 
-from crossmaps.services.mapper.crashvfs import CrashVFS, PowerCutError, run_power_losses
+from crossmaps.tools.crashvfs import CrashVFS, PowerCutError, run_power_losses
 
 POWER_LOSSES = 30
 

@@ -37,7 +37,7 @@ from crossmaps.shared.config import ConfigError
 from crossmaps.shared.sim.scenario import load_scenario
 from crossmaps.shared.sim.world import SimWorld
 from crossmaps.shared.transport import ZenohFlags, open_session
-from crossmaps.stack import free_port
+from crossmaps.tools.procs import free_port
 
 if TYPE_CHECKING:
     from tests.conftest import Pipeline
@@ -183,7 +183,7 @@ def _exec_argv(unit: Path, env: dict[str, str]) -> list[str]:
 @pytest.mark.parametrize("service", sorted(UNIT_HOSTS))
 def test_systemd_units_run_valid_commands(service: str) -> None:
     from crossmaps.cli import build_parser
-    from crossmaps.services.query.node import build_parser as query_parser
+    from crossmaps.services.query.main import build_parser as query_parser
 
     unit = DEPLOY / "systemd" / f"crossmaps-{service}.service"
     env = _env_file(DEPLOY / "hosts" / f"{UNIT_HOSTS[service]}.env")
@@ -573,7 +573,7 @@ def test_token_is_enforced_and_sigterm_stops_the_service(two_rover_map: Pipeline
     port = free_port()
     processes = two_rover_map.processes
     processes.spawn("query", "--connect", two_rover_map.endpoint, "--http", f"127.0.0.1:{port}",
-                    "--token-file", str(token_file), module="crossmaps.services.query.node")
+                    "--token-file", str(token_file), module="crossmaps.services.query.main")
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 30
     with httpx.Client(base_url=url, timeout=30) as client:

@@ -1,6 +1,6 @@
 """The live ROS 2 source: wire formats of every release, and an emulated rover on a real router.
 
-The emulator (`crossmaps.services.bridge.ros2.emulator`) publishes as rmw_zenoh Humble..Rolling
+The emulator (`crossmaps.tools.ros2_emulator`) publishes as rmw_zenoh Humble..Rolling
 and zenoh-bridge-ros2dds do; bags written here with rosbags are replayed through it on a Zenoh
 router on 127.0.0.1 (multicast off) and must come out of `ros2:` as the bag's frames.
 """
@@ -21,13 +21,13 @@ from hypothesis import strategies as st
 from zenoh.ext import Int64, z_serialize
 
 from crossmaps.services.bridge.ros2 import keys
-from crossmaps.services.bridge.ros2.emulator import EmulatedRover, replay_bag
 from crossmaps.services.bridge.sources import SourceError, open_source
 from crossmaps.services.bridge.sources.ros2 import Ros2Source, list_topics, open_ros_session
 from crossmaps.services.bridge.sources.rosbag import TfTree
 from crossmaps.shared.geometry import pose_matrix, se2_matrix
 from crossmaps.shared.transport import run_router
-from crossmaps.stack import free_port
+from crossmaps.tools.procs import free_port
+from crossmaps.tools.ros2_emulator import EmulatedRover, replay_bag
 from tests.bags import (
     TYPESTORE,
     BagSpec,

@@ -18,7 +18,7 @@ from crossmaps.services.mapper.config import MapperConfig
 from crossmaps.services.mapper.node import MapperNode
 from crossmaps.shared.client import MapClient, ServiceError
 from crossmaps.shared.transport import ZenohFlags, open_session
-from crossmaps.stack import free_port
+from crossmaps.tools.procs import free_port
 
 WAIT_S = 10.0
 """How long a test waits for the scorer: far longer than any batch should take."""

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from crossmaps.bench.components import bench_render
 from crossmaps.shared.config import DepthSamplingConfig
 from crossmaps.shared.geometry import (
     SampledPoints,
@@ -23,7 +24,6 @@ from crossmaps.shared.sim import (
     Scenario,
     ScenarioError,
     SimWorld,
-    bench_render,
     load_scenario,
     parse_scenario,
     scenario_from_toml,

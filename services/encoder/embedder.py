@@ -8,6 +8,7 @@ backend lives in a module of its own and imports its heavy dependencies lazily.
 from __future__ import annotations
 
 import abc
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -94,7 +95,11 @@ def available_embedders() -> list[str]:
     return sorted(_REGISTRY)
 
 
+_BACKEND_MODULES = ("crossmaps.services.encoder.clip", "crossmaps.services.encoder.oracle")
+
+
 def _import_backends() -> None:
     # Each backend module registers itself on import; the imports are cheap (heavy packages are
     # imported inside the backends' constructors).
-    from crossmaps.services.encoder import clip, oracle  # noqa: F401
+    for module in _BACKEND_MODULES:
+        importlib.import_module(module)

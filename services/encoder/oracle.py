@@ -24,7 +24,6 @@ import os
 import threading
 import time
 from collections import OrderedDict
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,7 +34,6 @@ from crossmaps.services.encoder.embedder import (
     FrameForEncoding,
     register_embedder,
 )
-from crossmaps.shared.config import TilingConfig
 from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
@@ -260,59 +258,3 @@ class LabelOracleEmbedder(Embedder):
 
 # --------------------------------------------------------------------------------------------
 # Benchmark.
-
-SYNONYM_PAIRS: tuple[tuple[str, str], ...] = (
-    ("a seat", "chair"), ("something to sit on", "chair"), ("a place to sleep", "bed"),
-    ("a houseplant", "plant"), ("a couch", "sofa"), ("a light", "lamp"),
-    ("a bookcase", "shelf"), ("a computer screen", "monitor"), ("a carpet", "rug"),
-)
-BENCH_CLASSES: tuple[str, ...] = (
-    "floor", "wall", "ceiling", "chair", "table", "plant", "sofa", "bed", "door", "window",
-    "lamp", "shelf", "monitor", "rug",
-)
-
-
-def benchmark_oracle(width_px: int = 320, height_px: int = 240, frames: int = 200,
-                     label_noise: float = 0.1, seed: int = 0) -> dict[str, Any]:
-    """Encode time per frame with the default 8x4 + 16x8 tiling, and the query/class margins.
-
-    Frames are blocky synthetic class images over `BENCH_CLASSES`. The margin of a query is the
-    cosine to its intended class minus the cosine to the best other class (positive = ranked
-    first). The one-time model load is reported apart from the per-frame time.
-    """
-    started = time.perf_counter()
-    embedder = LabelOracleEmbedder(label_noise=label_noise, seed=seed)
-    build_s = time.perf_counter() - started
-    layout = TileLayout.from_config(TilingConfig(), width_px, height_px)
-    rng = np.random.default_rng(seed)
-    blocks = rng.integers(0, len(BENCH_CLASSES), size=(frames, 12, 16), dtype=np.int32)
-    rows = np.arange(height_px) * 12 // height_px
-    cols = np.arange(width_px) * 16 // width_px
-    batch = [FrameForEncoding(rgb=np.zeros((height_px, width_px, 3), np.uint8),
-                              class_image=blocks[i][rows[:, None], cols[None, :]],
-                              class_names=BENCH_CLASSES, stamp_s=0.1 * i)
-             for i in range(frames)]
-    embedder.embed_tiles(batch[:1], layout)  # first use: class embeddings and pixel map
-    times_ms = []
-    for frame in batch:
-        t0 = time.perf_counter()
-        embedder.embed_tiles([frame], layout)
-        times_ms.append(1e3 * (time.perf_counter() - t0))
-
-    names = class_embeddings(BENCH_CLASSES)
-    queries = embedder.embed_text([q for q, _ in SYNONYM_PAIRS])
-    margins = {}
-    for (query, target), sims in zip(SYNONYM_PAIRS, queries @ names.T, strict=True):
-        i = BENCH_CLASSES.index(target)
-        margins[f"{query} -> {target}"] = round(float(sims[i] - np.delete(sims, i).max()), 4)
-    return {
-        "model_id": embedder.model_id,
-        "width_px": width_px, "height_px": height_px, "tiles": layout.tile_count,
-        "classes": len(BENCH_CLASSES), "frames": frames, "label_noise": label_noise,
-        "model_load_s": round(build_s, 3),
-        "ms_per_frame_mean": round(float(np.mean(times_ms)), 3),
-        "ms_per_frame_p95": round(float(np.percentile(times_ms, 95)), 3),
-        "frames_per_s": round(1e3 / float(np.mean(times_ms)), 1),
-        "synonym_margins": margins,
-        "synonym_margin_min": min(margins.values()),
-    }

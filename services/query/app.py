@@ -15,6 +15,7 @@ from __future__ import annotations
 import base64
 import binascii
 import hmac
+import importlib.metadata
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -29,7 +30,6 @@ from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from crossmaps import __version__ as crossmaps_version
 from crossmaps.services.query.config import QuerySettings, load_token
 from crossmaps.services.query.metrics import QueryMetrics
 from crossmaps.services.query.node import QueryService, UpstreamError
@@ -143,7 +143,7 @@ def create_app(settings: QuerySettings) -> FastAPI:
             await anyio.to_thread.run_sync(service.close)
 
     app = FastAPI(
-        title="CrossMaps query service", version=crossmaps_version,
+        title="CrossMaps query service", version=importlib.metadata.version("crossmaps"),
         description="Ask a rover fleet's shared semantic map where things are, in words. "
                     "Coordinates are map-frame metres; heatmap row 0 is the lowest y.",
         lifespan=lifespan, docs_url=None, redoc_url=None,

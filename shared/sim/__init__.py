@@ -2,7 +2,7 @@
 drives a scenario and yields frames with poses and ground truth. numpy only (no torch): the
 bridge runs it on the rover side."""
 
-from crossmaps.shared.sim.render import RenderedView, Renderer, bench_render
+from crossmaps.shared.sim.render import RenderedView, Renderer
 from crossmaps.shared.sim.scenario import (
     PlacedObject,
     QuerySpec,
@@ -24,7 +24,6 @@ __all__ = [
     "ScenarioError",
     "SimFrame",
     "SimWorld",
-    "bench_render",
     "load_scenario",
     "odom_offset",
     "parse_scenario",

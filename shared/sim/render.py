@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -265,34 +264,3 @@ def apply_sensor_model(view: RenderedView, noise: NoiseSpec, rgb_gain: Sequence[
         depth[rng.random(depth.shape, dtype=np.float32) < noise.depth_dropout] = np.nan
     return RenderedView(rgb=np.clip(rgb + 0.5, 0, 255).astype(np.uint8), depth_m=depth,
                         class_image=view.class_image)
-
-
-def bench_render(scenario_path: str | None = None,
-                 frames: int = 100) -> dict[str, float | int | str]:
-    """Frames per second of the whole simulated sensor (ray casting plus noise) on one core.
-
-    `scenario_path` is a TOML file or a shipped scenario name (default "office-noisy"); the
-    frames are taken along the rover's path, cycling if the scenario has fewer.
-    """
-    # Imported here: world.py builds on this module.
-    from crossmaps.shared.sim.world import SimWorld
-
-    if frames < 1:
-        raise ValueError("frames must be >= 1")
-    world = SimWorld(scenario_path or "office-noisy")
-    world.frame(0)  # warm caches outside the timing
-    start = time.perf_counter()
-    for i in range(frames):
-        world.frame(i % world.frame_count)
-    elapsed = time.perf_counter() - start
-    result: dict[str, float | int | str] = {
-        "scenario": world.scenario.name,
-        "frames": frames,
-        "width": world.scenario.camera.width,
-        "height": world.scenario.camera.height,
-        "objects": len(world.scenario.objects),
-        "frames_per_s": frames / elapsed,
-        "ms_per_frame": 1000.0 * elapsed / frames,
-    }
-    logger.info("render bench: %s", result)
-    return result

@@ -21,7 +21,7 @@ are counted from the sequence numbers that reached the base), or counted by the 
 mapper's stored map must equal the map rebuilt offline, with the same core and the oracle
 encoder, from exactly the frames it fused, in the order it fused them.
 
-`python -m crossmaps.lossylink forward ...` is the forwarder process (started by `LossyLink`).
+`python -m crossmaps.tools.lossylink forward ...` is the forwarder process (started by `LossyLink`).
 """
 
 from __future__ import annotations
@@ -53,15 +53,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from crossmaps.faults import (
+from crossmaps.tools.faults import (
     STARTUP_TIMEOUT_S,
     FaultScenarioError,
-    Services,
     alive_client,
     health_counters,
     mapper_frame_losses,
     wait_until,
 )
+from crossmaps.tools.procs import Services
 
 logger = logging.getLogger(__name__)
 
@@ -362,7 +362,7 @@ def socket_in(netns: str, family: int = socket.AF_INET,
 
 def forward_main(argv: list[str] | None = None) -> int:
     """The forwarder process: create both TUNs, announce readiness, forward until SIGTERM."""
-    parser = argparse.ArgumentParser(prog="python -m crossmaps.lossylink forward")
+    parser = argparse.ArgumentParser(prog="python -m crossmaps.tools.lossylink forward")
     parser.add_argument("--rover-netns", required=True)
     parser.add_argument("--base-netns", required=True)
     parser.add_argument("--control", required=True, help="Unix socket path for commands")
@@ -498,7 +498,7 @@ class LossyLink:
         cfg = self.config
         with (self.log_dir / "forwarder.log").open("ab") as log:
             self._forwarder = subprocess.Popen(
-                [sys.executable, "-m", "crossmaps.lossylink", "forward",
+                [sys.executable, "-m", "crossmaps.tools.lossylink", "forward",
                  "--rover-netns", self.rover_netns, "--base-netns", self.base_netns,
                  "--control", self.control.path, "--delay-s", repr(cfg.one_way_delay_s),
                  "--loss", repr(cfg.loss_fraction), "--seed", str(cfg.seed)],
@@ -1078,7 +1078,7 @@ def bench_lossy_link(speed: float = 1.0, lossy_s: float = 10.0, blackout_s: floa
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] != "forward":
-        print("usage: python -m crossmaps.lossylink forward --rover-netns NS --base-netns NS "
+        print("usage: python -m crossmaps.tools.lossylink forward --rover-netns NS --base-netns NS "
               "--control PATH [--delay-s S] [--loss P] [--seed N]", file=sys.stderr)
         return 2
     return forward_main(argv[1:])

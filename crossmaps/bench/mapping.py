@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import statistics
 import time
 from pathlib import Path
@@ -10,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from crossmaps.bench.probe import machine_probe_ms
 from crossmaps.services.mapper.cells import CellLayer
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.services.mapper.reference import ReferenceMap
@@ -102,32 +102,6 @@ def bench_fusion(dim: int = 768, frames: int = 10, reference_frames: int | None 
         "source": source,
         "threads": threads,
     }
-
-
-def machine_probe_ms(repeats: int = 5) -> float:
-    """The best of `repeats` timings of one fixed piece of a query pass: 8 questions' float32
-    products with 100 chunks of 1024 float16 vectors of 384, on one thread.
-
-    The VM this project measures on changes speed by tens of percent from one half hour to
-    the next (the same probe has read 15 ms and 25 ms). Benchmarks that depend on it report
-    this figure beside theirs, so that runs are compared at the same speed."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        rng = np.random.default_rng(0)
-        chunks = [torch.from_numpy(rng.normal(size=(1024, 384)).astype(np.float16))
-                  for _ in range(100)]
-        queries = torch.from_numpy(rng.normal(size=(8, 384)).astype(np.float32))
-        buffer = torch.empty((1024, 384))
-        best = math.inf
-        for _ in range(repeats):
-            start = time.perf_counter()
-            for chunk in chunks:
-                torch.mm(queries, buffer.copy_(chunk).T)
-            best = min(best, time.perf_counter() - start)
-        return round(best * 1e3, 2)
-    finally:
-        torch.set_num_threads(previous)
 
 
 def synthetic_layer(cells: int, dim: int, config: MappingConfig,
@@ -258,7 +232,8 @@ def _kill_trials(kills: int) -> list[float]:
 
     from crossmaps.shared.client import MapClient, ServiceError
     from crossmaps.shared.transport import ZenohFlags, open_session
-    from crossmaps.stack import Stack, free_port
+    from crossmaps.tools.procs import free_port
+    from crossmaps.tools.stack import Stack
 
     rng = random.Random(11)
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -35,10 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from crossmaps.faults import Services, services, wait_port
 from crossmaps.shared.client import MapClient
 from crossmaps.shared.transport import ZenohFlags, open_session
-from crossmaps.stack import free_port
+from crossmaps.tools.procs import Services, free_port, services, wait_port
 
 logger = logging.getLogger(__name__)
 

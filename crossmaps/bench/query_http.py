@@ -28,7 +28,7 @@ from typing import Any
 
 import httpx
 
-from crossmaps.stack import free_port
+from crossmaps.tools.procs import free_port
 
 DEFAULT_SCENARIO = "office-noisy"
 """75 s of frames per rover at real time: longer than a benchmark with its start-up."""
@@ -39,8 +39,8 @@ def _synthetic_mapper(endpoint: str, cells: int, ready: Any, stop: Any) -> None:
     for the oracle encoder's model so that the rovers' frames fuse into the same map."""
     import numpy as np
 
+    from crossmaps.bench.mapping import synthetic_layer
     from crossmaps.services.encoder.oracle import TEXT_DIM, TEXT_MODEL_NAME
-    from crossmaps.services.mapper.bench import synthetic_layer
     from crossmaps.services.mapper.config import MapperConfig
     from crossmaps.services.mapper.fleet import FleetMap
     from crossmaps.services.mapper.node import MapperNode, tune_interpreter
@@ -98,7 +98,7 @@ def bench_query_http(cells: int = 100_000, clients: int = 8, seconds: float = 10
                      scenario: str = DEFAULT_SCENARIO, unique_texts: bool = False) -> dict:
     """End-to-end HTTP query latency (ms p50/p99) and throughput with `clients` concurrent
     clients, over a `cells`-cell map that `rovers` real-time rovers keep updating."""
-    from crossmaps.services.mapper.bench import machine_probe_ms
+    from crossmaps.bench.probe import machine_probe_ms
     from crossmaps.shared.sim.scenario import load_scenario
 
     texts = [q.text for q in load_scenario(scenario).queries] or ["a chair"]
@@ -117,7 +117,7 @@ def bench_query_http(cells: int = 100_000, clients: int = 8, seconds: float = 10
             mapper.start()
             procs.spawn("encoder", ["encoder", "--connect", endpoint, "--encoder", "oracle"])
             procs.spawn("query", ["--connect", endpoint, "--http", f"127.0.0.1:{http_port}"],
-                        module="crossmaps.services.query.node")
+                        module="crossmaps.services.query.main")
             if not ready.wait(120):
                 raise RuntimeError("the synthetic mapper did not start")
             with httpx.Client(base_url=url, timeout=30.0) as client:

@@ -7,7 +7,7 @@ transient-local topics served from an advanced publisher's cache, Lyrical and Ro
 publishers that stay silent until a subscription token appears (and send on `_buf_cpu` when the
 token names the CPU backend), and the ros2dds layout (namespace prefix, no domain, type, hash or
 attachment). `replay_bag` plays a ROS 2 bag through it; `stream_synthetic` (also
-`python -m crossmaps.services.bridge.ros2.emulator`) sends a camera at a fixed rate.
+`python -m crossmaps.tools.ros2_emulator`) sends a camera at a fixed rate.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ measurements the benchmark prints:
   hop and drops a put with no route silently). Corrections are published during and just after
   outages through the bridge's advanced publisher and must each be applied once.
 - `run_start_order`: services started before their router converge once it comes up.
-- `run_power_losses` (services/mapper/crashvfs.py): the map store through a crash VFS.
+- `run_power_losses` (crossmaps/tools/crashvfs.py): the map store through a crash VFS.
 - `run_fuzz`: every wire message type against random, mutated and lying payloads.
 - `run_access_control` (deploy/secure): mutual TLS plus ACL rules, unauthorised puts counted.
 """
@@ -20,23 +20,16 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import random
-import signal
-import socket
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 import tracemalloc
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from crossmaps.shared import wire
-from crossmaps.stack import free_port
+from crossmaps.tools.procs import Services, free_port, services, wait_port
 
 logger = logging.getLogger(__name__)
 
@@ -52,72 +45,6 @@ class FaultScenarioError(RuntimeError):
 # Processes
 
 
-@dataclass
-class Services:
-    """`python -m crossmaps.cli` processes, each logging to a file of its own."""
-
-    log_dir: Path
-    running: dict[str, subprocess.Popen] = field(default_factory=dict)
-
-    def spawn(self, name: str, *argv: str) -> subprocess.Popen:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
-        with (self.log_dir / f"{name}.log").open("ab") as log:
-            self.running[name] = subprocess.Popen(
-                [sys.executable, "-m", "crossmaps.cli", *argv], stdout=log,
-                stderr=subprocess.STDOUT, env=env)
-        return self.running[name]
-
-    def kill(self, name: str) -> None:
-        """SIGKILL (no clean-up at all: what a crash or a power cut does to a process)."""
-        proc = self.running[name]
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-
-    def exited(self, *names: str) -> dict[str, int]:
-        """Exit codes of the named processes (all by default) that are no longer running."""
-        return {n: code for n in names or tuple(self.running)
-                if (code := self.running[n].poll()) is not None}
-
-    def wait_log(self, name: str, text: str, timeout_s: float) -> None:
-        """Wait until `name`'s log holds `text` (a start-up milestone)."""
-        deadline = time.monotonic() + timeout_s
-        path = self.log_dir / f"{name}.log"
-        while text not in path.read_text(errors="replace"):
-            if time.monotonic() > deadline or self.exited(name):
-                raise FaultScenarioError(f"{name} never logged {text!r}\n{self.logs()}")
-            time.sleep(0.1)
-
-    def logs(self, lines: int = 12) -> str:
-        out = []
-        for name in self.running:
-            text = (self.log_dir / f"{name}.log").read_text(errors="replace").splitlines()
-            out.append(f"--- {name}\n" + "\n".join(text[-lines:]))
-        return "\n".join(out)
-
-    def stop(self, timeout_s: float = 10.0) -> None:
-        for proc in reversed(list(self.running.values())):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout_s
-        for proc in self.running.values():
-            try:
-                proc.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-
-
-@contextmanager
-def services(log_dir: str | Path | None = None) -> Iterator[Services]:
-    with tempfile.TemporaryDirectory(prefix="crossmaps-faults-") as tmp:
-        procs = Services(Path(log_dir or tmp))
-        procs.log_dir.mkdir(parents=True, exist_ok=True)
-        try:
-            yield procs
-        finally:
-            procs.stop()
-
-
 def alive_client(session: object, procs: Services) -> object:
     """A MapClient on `session` once the mapper and an encoder answer (or FaultScenarioError,
     with the services' logs)."""
@@ -129,18 +56,6 @@ def alive_client(session: object, procs: Services) -> object:
     except ServiceError as exc:
         raise FaultScenarioError(f"{exc}\n{procs.logs()}") from exc
     return client
-
-
-def wait_port(port: int, timeout_s: float = 30.0) -> float:
-    """Wall time (time.time()) at which 127.0.0.1:`port` first accepts a TCP connection."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.1):
-                return time.time()
-        except OSError:
-            time.sleep(0.005)
-    raise FaultScenarioError(f"nothing listens on port {port} after {timeout_s} s")
 
 
 # --------------------------------------------------------------------------------------------
@@ -629,8 +544,8 @@ def bench_faults(fuzz_payloads: int = 100_000, power_losses: int = 30,
     Targets: crashes = 0 and corrupt = 0 over >= 100,000 payloads and >= 30 power losses,
     max_resume_s <= 1.5, unauthorised_writes_accepted = 0 (mutual TLS + access control).
     """
-    from crossmaps.certs import count_unauthorised_writes
-    from crossmaps.services.mapper.crashvfs import run_power_losses
+    from crossmaps.tools.acl import count_unauthorised_writes
+    from crossmaps.tools.crashvfs import run_power_losses
 
     started = time.perf_counter()
     fuzz = run_fuzz(count=fuzz_payloads)

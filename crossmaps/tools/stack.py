@@ -12,22 +12,17 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
 
+from crossmaps.tools.procs import free_port
+
 logger = logging.getLogger(__name__)
 
 DEFAULT_SCENARIO = "office-noisy"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def add_up_arguments(parser: argparse.ArgumentParser) -> None:

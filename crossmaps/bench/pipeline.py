@@ -20,7 +20,8 @@ import zenoh
 from crossmaps.shared import wire
 from crossmaps.shared.client import MapClient
 from crossmaps.shared.transport import ZenohFlags, open_session
-from crossmaps.stack import Stack, free_port
+from crossmaps.tools.procs import free_port
+from crossmaps.tools.stack import Stack
 
 SCENARIO = "fleet-bench"
 

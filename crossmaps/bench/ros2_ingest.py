@@ -1,6 +1,6 @@
 """How fast the `ros2` source turns a live RGB-D stream into SourceFrames, and at what CPU cost.
 
-An emulated rover (`python -m crossmaps.services.bridge.ros2.emulator`, in a process of its own
+An emulated rover (`python -m crossmaps.tools.ros2_emulator`, in a process of its own
 that also runs the Zenoh router) sends 640x480 rgb8 colour, 16UC1 depth, CameraInfo, /tf and
 /tf_static as rmw_zenoh does; this process runs only the source. Two passes: as fast as the
 rover can send (throughput of the source, which keeps the newest frames when it falls behind),
@@ -18,7 +18,7 @@ import time
 from typing import Any
 
 from crossmaps.services.bridge.sources.ros2 import Ros2Source, Ros2SourceConfig
-from crossmaps.stack import free_port
+from crossmaps.tools.procs import free_port
 
 logger = logging.getLogger(__name__)
 
@@ -31,7 +31,7 @@ def _one_pass(frames: int, width: int, height: int, rate_hz: float, release: str
     # the rover sends more than we read, so every measured frame comes while the stream flows
     # (a stream's last colour image would otherwise wait for the idle timeout to be settled)
     sent = 2 * frames if rate_hz <= 0 else frames + 3
-    argv = [sys.executable, "-m", "crossmaps.services.bridge.ros2.emulator", "--listen", endpoint,
+    argv = [sys.executable, "-m", "crossmaps.tools.ros2_emulator", "--listen", endpoint,
             "--connect", endpoint, "--frames", str(sent), "--width", str(width), "--height",
             str(height), "--rate-hz", str(rate_hz), "--release", release, "--linger-s", "3"]
     if shared_memory:

@@ -1,4 +1,4 @@
-"""GPU throughput of the CLIP encoder, as JSON: `python -m crossmaps.services.encoder.gpu_check`.
+"""GPU throughput of the CLIP encoder, as JSON: `python -m crossmaps.bench.gpu_check`.
 
 Random weights (nothing to download). Measures, on CUDA:
 
