@@ -2,7 +2,10 @@
 
 Nothing else in the code base spells a key or packs a payload, so no two services can disagree.
 
-Messages are small frozen dataclasses. On the wire each one is a msgpack map
+Messages are frozen pydantic v2 dataclasses, declared once: their annotated field types (the
+vocabulary below: `RoverId`, `Stamp`, `Pose`, `Count`, ...) say the type, range and shape of every
+field, and pydantic checks them (mostly in its Rust core) on construction and on decoding alike,
+so an invalid message can be neither sent nor received. On the wire each one is a msgpack map
 ``{"v": SCHEMA_VERSION, "type": <name>, <field>: <value>, ...}`` with exactly the dataclass's
 fields; units are in the field names; images travel as JPEG/PNG bytes and arrays as little-endian
 bytes with their shape declared beside them. Nothing is ever pickled.
@@ -10,8 +13,22 @@ bytes with their shape declared beside them. Nothing is ever pickled.
 `decode(payload, expected_type)` is the one door from the network into the code: it is total (any
 byte string gives either a valid message of the expected type or a `WireError`) and bounded (the
 payload size is checked before decoding, msgpack runs with tight per-type limits and an element
-budget, so a small payload cannot expand into a large object graph). Local construction runs the
-same checks, so an invalid message can be neither sent nor received.
+budget, so a small payload cannot expand into a large object graph, and ext types are refused).
+
+To declare a message: a class under `@_record` deriving from `Message` (`_Record` for a record
+nested in messages), with `TYPE` (its name on the wire) and, where the defaults do not fit,
+`MAX_BYTES`, `MAX_ARRAY_LEN` and `MAX_ELEMENTS` (the decoder's limits). Annotate each field with a
+type of the vocabulary below (`RoverId`, `Seq`, `Stamp`, `Coord`, `Count`, `Pose`, `Box`,
+`Memory`, ...) or `Annotated[<python type>, <marker>]` with one of its markers (`FloatIn`, `IntIn`,
+`Chars`, `MaxBytes`, `Items`, `Exactly`, `KeyChunk`); `| None`, another record and (in top-level
+messages only) defaults are fine. Checks across fields go in `_validate`, raising `WireError`.
+Then give it a sample in `crossmaps/tools/faults.py` (`sample_messages`) and in tests/test_wire.py
+(`samples`). Every declaration gets for free: exact fields on decoding (missing, extra, and absent
+despite a default, all refused as ``fields``); strict types (no bool for a number, no float for
+an integer, no string for either; numpy scalars and arrays are taken on construction); finite
+floats within their bounds; lengths of strings, bytes, lists and maps; fixed shapes; the same
+checks on construction as on decoding, every failure a `WireError` with its reason; and its
+fields encoded in declaration order.
 
 `WireError.reason` is one of `REASONS`, short and machine-readable, so services count drops by
 reason (`DropCounter`):
@@ -35,22 +52,39 @@ reason (`DropCounter`):
 
 from __future__ import annotations
 
-import abc
 import collections
+import dataclasses
+import functools
 import logging
 import math
-import numbers
 import re
 import threading
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields
-from typing import Any, ClassVar, NamedTuple, Self, TypeVar
+from collections.abc import Callable, Iterator, Sequence
+from typing import (
+    Annotated,
+    Any,
+    ClassVar,
+    Literal,
+    NamedTuple,
+    Self,
+    TypeVar,
+    dataclass_transform,
+    get_args,
+)
 
+import annotated_types
 import cv2
 import msgpack
 import numpy as np
+import pydantic
+import pydantic.dataclasses
+from annotated_types import MaxLen
 from numpy.typing import NDArray
+from pydantic import AfterValidator, BeforeValidator, ConfigDict, Field, Strict, WithJsonSchema
+from pydantic.types import AllowInfNan
+from pydantic_core import PydanticCustomError, core_schema
+from typing_extensions import TypedDict
 
 from crossmaps.shared.config import ConfigError, TileScale
 from crossmaps.shared.geometry import GeometryError, Intrinsics, decode_depth, validate_pose
@@ -71,7 +105,12 @@ REASONS = (
 ANY = "*"
 """Wildcard for one key chunk: `Keys().frame(ANY)` selects the frames of every rover."""
 
-MEMORIES = ("stm", "ltm", "fused")
+Memory = Literal["stm", "ltm", "fused"]
+"""stm: recent evidence (decays); ltm: promoted, multi-view evidence; fused: both combined."""
+MEMORIES: tuple[str, ...] = get_args(Memory)
+Service = Literal["bridge", "encoder", "mapper", "query"]
+SERVICES: tuple[str, ...] = get_args(Service)
+MAX_COUNTERS = 128
 MAX_IMAGE_SIDE_PX = 4096
 MAX_DISTORTION_COEFFS = 14
 """OpenCV's longest distortion model (k1..k6, p1, p2, s1..s4, tx, ty)."""
@@ -120,319 +159,361 @@ def validate_rover_id(rover_id: object) -> str:
     return rover_id
 
 
+def _validate_instance_id(instance_id: object, what: str) -> str:
+    """An encoder or service instance id that is one key chunk, or WireError("range")."""
+    if not isinstance(instance_id, str):
+        raise WireError("type", f"{what} must be a string")
+    if not _CHUNK_RE.fullmatch(instance_id):
+        raise WireError("range", f"{what} must match {_CHUNK_RE.pattern}: {instance_id[:80]!r}")
+    return instance_id
+
+
 # --------------------------------------------------------------------------------------------
-# Field checks: each turns a wire value (or the equivalent Python value) into the field's
-# in-memory value or raises WireError, and turns the in-memory value back into msgpack data.
+# Field types: the vocabulary every message is declared with. A field's type is
+# `Annotated[python type, marker...]`; each marker below unpacks into pydantic's own constraints
+# (checked in Rust, and shown in the HTTP API's JSON Schema) plus, where pydantic has no word for
+# a rule (numpy inputs, a length before the items, fixed shapes, rigid poses, key chunks), a
+# small function that refuses with one of our reasons as the error type.
 
 
-class _Field(abc.ABC):
-    @abc.abstractmethod
-    def check(self, value: Any, path: str) -> Any:
-        """The in-memory value of a wire or Python value, or WireError."""
-
-    def dump(self, value: Any) -> Any:
-        """The msgpack-ready form of a checked value."""
-        return value
+def _python_scalar(value: Any) -> Any:
+    """A numpy scalar as the Python value it holds (code passes them; msgpack never does)."""
+    return value.item() if isinstance(value, np.generic) else value
 
 
-class _Str(_Field):
-    def __init__(self, min_len: int, max_len: int, pattern: re.Pattern[str] | None = None,
-                 reason: str = "range") -> None:
-        self.min_len, self.max_len, self.pattern, self.reason = min_len, max_len, pattern, reason
-
-    def check(self, value: Any, path: str) -> str:
-        if not isinstance(value, str):
-            raise WireError("type", f"{path} must be a string")
-        if not self.min_len <= len(value) <= self.max_len:
-            raise WireError(self.reason,
-                            f"{path} must have {self.min_len}..{self.max_len} characters")
-        if self.pattern is not None and not self.pattern.fullmatch(value):
-            raise WireError(self.reason, f"{path} must match {self.pattern.pattern}")
-        try:
-            value.encode("utf-8")
-        except UnicodeEncodeError:
-            raise WireError("type", f"{path} is not encodable as UTF-8") from None
-        return str(value)
+def _as_bytes(value: Any) -> Any:
+    return bytes(value) if isinstance(value, bytearray | memoryview) else value
 
 
-class _Int(_Field):
-    def __init__(self, lo: int, hi: int) -> None:
-        self.lo, self.hi = lo, hi
-
-    def check(self, value: Any, path: str) -> int:
-        if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Integral):
-            raise WireError("type", f"{path} must be an integer")
-        number = int(value)
-        if not self.lo <= number <= self.hi:
-            raise WireError("range", f"{path} must lie in [{self.lo}, {self.hi}]")
-        return number
-
-
-class _Float(_Field):
-    """A finite float in [lo, hi]; `positive` excludes 0. Integers are accepted (some msgpack
-    writers pack 1.0 as 1) and become floats."""
-
-    def __init__(self, lo: float = -math.inf, hi: float = math.inf, positive: bool = False) -> None:
-        self.lo, self.hi, self.positive = lo, hi, positive
-
-    def check(self, value: Any, path: str) -> float:
-        if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
-            raise WireError("type", f"{path} must be a number")
-        try:
-            number = float(value)
-        except (OverflowError, ValueError, TypeError):
-            raise WireError("range", f"{path} is not representable as a float") from None
-        if not math.isfinite(number):
-            raise WireError("range", f"{path} must be finite")
-        if not self.lo <= number <= self.hi or (self.positive and number <= 0.0):
-            bound = "(0" if self.positive else f"[{self.lo}"
-            raise WireError("range", f"{path} must lie in {bound}, {self.hi}]")
-        return number
-
-
-class _Bool(_Field):
-    def check(self, value: Any, path: str) -> bool:
-        if not isinstance(value, bool | np.bool_):
-            raise WireError("type", f"{path} must be a boolean")
-        return bool(value)
-
-
-class _Bytes(_Field):
-    def __init__(self, max_len: int) -> None:
-        self.max_len = max_len
-
-    def check(self, value: Any, path: str) -> bytes:
-        if not isinstance(value, bytes | bytearray | memoryview):
-            raise WireError("type", f"{path} must be bytes")
-        data = bytes(value)
-        if len(data) > self.max_len:
-            raise WireError("range", f"{path} longer than {self.max_len} bytes")
-        return data
-
-
-class _OneOf(_Field):
-    def __init__(self, choices: tuple[str, ...]) -> None:
-        self.choices = choices
-
-    def check(self, value: Any, path: str) -> str:
-        if not isinstance(value, str):
-            raise WireError("type", f"{path} must be a string")
-        if value not in self.choices:
-            raise WireError("range", f"{path} must be one of {list(self.choices)}")
-        return value
-
-
-class _Optional(_Field):
-    def __init__(self, inner: _Field) -> None:
-        self.inner = inner
-
-    def check(self, value: Any, path: str) -> Any:
-        return None if value is None else self.inner.check(value, path)
-
-    def dump(self, value: Any) -> Any:
-        return None if value is None else self.inner.dump(value)
-
-
-class _Seq(_Field):
-    """A list on the wire, a tuple in memory. A fixed length (min == max) is a shape."""
-
-    def __init__(self, item: _Field, min_len: int, max_len: int) -> None:
-        self.item, self.min_len, self.max_len = item, min_len, max_len
-
-    def check(self, value: Any, path: str) -> tuple[Any, ...]:
-        if isinstance(value, np.ndarray):
-            value = value.tolist()
-        if not isinstance(value, list | tuple):
-            raise WireError("type", f"{path} must be a list")
-        if not self.min_len <= len(value) <= self.max_len:
-            reason = "shape" if self.min_len == self.max_len else "range"
-            raise WireError(reason, f"{path} must have {self.min_len}..{self.max_len} items")
-        return tuple(self.item.check(v, f"{path}[{i}]") for i, v in enumerate(value))
-
-    def dump(self, value: Any) -> list[Any]:
-        return [self.item.dump(v) for v in value]
-
-
-class _Pose(_Field):
-    """A rigid 4x4 transform as 16 floats, row-major; accepts a 4x4 array."""
-
-    _numbers = _Seq(_Float(-MAX_COORD_M, MAX_COORD_M), 16, 16)
-
-    def check(self, value: Any, path: str) -> tuple[float, ...]:
-        if isinstance(value, np.ndarray):
-            value = value.reshape(-1) if value.size == 16 else value
-        numbers16 = self._numbers.check(value, path)
-        try:
-            validate_pose(np.asarray(numbers16, np.float64).reshape(4, 4))
-        except GeometryError as exc:
-            raise WireError("range", f"{path}: {exc}") from None
-        return numbers16
-
-
-class _Box(_Field):
-    """[x0, y0, x1, y1] in metres with x0 < x1 and y0 < y1 (or <= when not `strict`)."""
-
-    def __init__(self, strict: bool) -> None:
-        self.strict = strict
-        self._numbers = _Seq(_Float(-MAX_COORD_M, MAX_COORD_M), 4, 4)
-
-    def check(self, value: Any, path: str) -> tuple[float, ...]:
-        x0, y0, x1, y1 = self._numbers.check(value, path)
-        ordered = (x0 < x1 and y0 < y1) if self.strict else (x0 <= x1 and y0 <= y1)
-        if not ordered:
-            raise WireError("range", f"{path} must be [x0, y0, x1, y1] with x0 < x1, y0 < y1")
-        return (x0, y0, x1, y1)
-
-
-class _RecordField(_Field):
-    def __init__(self, record: type[_Record]) -> None:
-        self.record = record
-
-    def check(self, value: Any, path: str) -> _Record:
-        if isinstance(value, self.record):
-            return value
-        return self.record.load(value, path)
-
-    def dump(self, value: Any) -> dict[str, Any]:
-        return value.dump()
-
-
-_INTRINSICS_KEYS = frozenset({"fx", "fy", "cx", "cy", "width", "height", "distortion"})
-
-
-class _IntrinsicsField(_Field):
-    _focal = _Float(0.0, 1e6, positive=True)
-    _centre = _Float(-1e6, 1e6)
-    _side = _Int(1, MAX_IMAGE_SIDE_PX)
-    _distortion = _Seq(_Float(-1e6, 1e6), 0, MAX_DISTORTION_COEFFS)
-
-    def check(self, value: Any, path: str) -> Intrinsics:
-        if isinstance(value, Intrinsics):
-            value = self.dump(value)
-        data = _exact_map(value, _INTRINSICS_KEYS, path)
-        try:
-            return Intrinsics(
-                fx=self._focal.check(data["fx"], f"{path}.fx"),
-                fy=self._focal.check(data["fy"], f"{path}.fy"),
-                cx=self._centre.check(data["cx"], f"{path}.cx"),
-                cy=self._centre.check(data["cy"], f"{path}.cy"),
-                width=self._side.check(data["width"], f"{path}.width"),
-                height=self._side.check(data["height"], f"{path}.height"),
-                distortion=self._distortion.check(data["distortion"], f"{path}.distortion"),
-            )
-        except GeometryError as exc:
-            raise WireError("range", f"{path}: {exc}") from None
-
-    def dump(self, value: Any) -> dict[str, Any]:
-        return {"fx": value.fx, "fy": value.fy, "cx": value.cx, "cy": value.cy,
-                "width": value.width, "height": value.height,
-                "distortion": list(value.distortion)}
-
-
-_LAYOUT_KEYS = frozenset({"width", "height", "scales"})
-
-
-class _LayoutField(_Field):
-    """A TileLayout; scales travel as [name, cols, rows, boost]."""
-
-    _side = _Int(1, MAX_IMAGE_SIDE_PX)
-    _name = _Str(1, 32)
-    _grid = _Int(1, MAX_TILE_GRID)
-    _boost = _Float(0.0, 1.0, positive=True)
-
-    def check(self, value: Any, path: str) -> TileLayout:
-        if isinstance(value, TileLayout):
-            value = self.dump(value)
-        data = _exact_map(value, _LAYOUT_KEYS, path)
-        scales_raw = data["scales"]
-        if not isinstance(scales_raw, list | tuple):
-            raise WireError("type", f"{path}.scales must be a list")
-        if not 1 <= len(scales_raw) <= MAX_TILE_SCALES:
-            raise WireError("range", f"{path}.scales must have 1..{MAX_TILE_SCALES} scales")
-        scales = []
-        for i, raw in enumerate(scales_raw):
-            where = f"{path}.scales[{i}]"
-            if not isinstance(raw, list | tuple):
-                raise WireError("type", f"{where} must be [name, cols, rows, boost]")
-            if len(raw) != 4:
-                raise WireError("shape", f"{where} must be [name, cols, rows, boost]")
-            try:
-                scales.append(TileScale(
-                    name=self._name.check(raw[0], f"{where}.name"),
-                    cols=self._grid.check(raw[1], f"{where}.cols"),
-                    rows=self._grid.check(raw[2], f"{where}.rows"),
-                    boost=self._boost.check(raw[3], f"{where}.boost"),
-                ))
-            except ConfigError as exc:
-                raise WireError("range", f"{where}: {exc}") from None
-        layout = TileLayout(width=self._side.check(data["width"], f"{path}.width"),
-                            height=self._side.check(data["height"], f"{path}.height"),
-                            scales=tuple(scales))
-        if layout.tile_count > MAX_TILES:
-            raise WireError("range", f"{path} has more than {MAX_TILES} tiles")
-        return layout
-
-    def dump(self, value: Any) -> dict[str, Any]:
-        return {"width": value.width, "height": value.height,
-                "scales": [[s.name, s.cols, s.rows, s.boost] for s in value.scales]}
-
-
-class _Counts(_Field):
-    """A small map name -> count (cells per memory, a service's counters)."""
-
-    _key = _Str(1, 64)
-    _count = _Int(0, 2**63 - 1)
-
-    def __init__(self, max_entries: int = MAX_MEMORY_COUNTS) -> None:
-        self.max_entries = max_entries
-
-    def check(self, value: Any, path: str) -> dict[str, int]:
-        if not isinstance(value, dict):
-            raise WireError("type", f"{path} must be a map")
-        if len(value) > self.max_entries:
-            raise WireError("range", f"{path} has more than {self.max_entries} entries")
-        return {self._key.check(k, f"{path} key"): self._count.check(v, f"{path}[{k!r}]")
-                for k, v in value.items()}
-
-    def dump(self, value: Any) -> dict[str, int]:
-        return dict(value)
-
-
-def _exact_map(value: Any, keys: frozenset[str], path: str) -> dict[str, Any]:
-    if not isinstance(value, dict):
-        raise WireError("type", f"{path} must be a map")
-    present = set(value)
-    if present != keys:
-        missing = sorted(keys - present)
-        extra = sorted(repr(k)[:40] for k in present - keys)
-        raise WireError("fields", f"{path}: missing {missing}, extra {extra}")
+def _as_list(value: Any) -> list[Any] | tuple[Any, ...]:
+    """Sequences are lists on the wire and tuples in memory; a numpy array counts as its list."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if not isinstance(value, list | tuple):
+        raise PydanticCustomError("type", "must be a list")
     return value
 
 
-_ROVER_ID = _Str(1, 64, _CHUNK_RE, reason="rover_id")
-_ENCODER_ID = _Str(1, 64, _CHUNK_RE)
-_MODEL_ID = _Str(1, MAX_ID_CHARS)
-_SEQ = _Int(0, 2**63 - 1)
-_STREAM_ID = _Int(0, 2**63 - 1)
-_STAMP = _Float(0.0, MAX_STAMP_S)
-_COUNT = _Int(0, 2**63 - 1)
-_DIM = _Int(1, MAX_EMBEDDING_DIM)
-_COORD = _Float(-MAX_COORD_M, MAX_COORD_M)
-_MEMORY = _OneOf(MEMORIES)
+@dataclasses.dataclass(frozen=True)
+class FloatIn(annotated_types.GroupedMetadata):
+    """A finite float in [lo, hi] ((0, hi] when `positive`). Integers are taken (some msgpack
+    writers pack 1.0 as 1) and become floats; booleans and strings are refused."""
+
+    lo: float
+    hi: float
+    positive: bool = False
+
+    def __iter__(self) -> Iterator[Any]:
+        yield Strict()
+        yield annotated_types.Gt(0.0) if self.positive else annotated_types.Ge(self.lo)
+        yield annotated_types.Le(self.hi)
+        yield AllowInfNan(False)
+        yield BeforeValidator(_python_scalar)
+
+
+@dataclasses.dataclass(frozen=True)
+class IntIn(annotated_types.GroupedMetadata):
+    """An integer in [lo, hi]; booleans, floats and strings are refused."""
+
+    lo: int
+    hi: int
+
+    def __iter__(self) -> Iterator[Any]:
+        yield Strict()
+        yield annotated_types.Ge(self.lo)
+        yield annotated_types.Le(self.hi)
+        yield BeforeValidator(_python_scalar)
+
+
+@dataclasses.dataclass(frozen=True)
+class Chars(annotated_types.GroupedMetadata):
+    """A string of lo..hi characters (valid UTF-8: msgpack refuses anything else)."""
+
+    lo: int
+    hi: int
+
+    def __iter__(self) -> Iterator[Any]:
+        yield Strict()
+        yield annotated_types.MinLen(self.lo)
+        yield annotated_types.MaxLen(self.hi)
+
+
+@dataclasses.dataclass(frozen=True)
+class MaxBytes(annotated_types.GroupedMetadata):
+    """Bytes, at most `limit` of them (a bytearray or memoryview is taken)."""
+
+    limit: int
+
+    def __iter__(self) -> Iterator[Any]:
+        yield Strict()
+        yield annotated_types.MaxLen(self.limit)
+        yield BeforeValidator(_as_bytes)
+
+
+@dataclasses.dataclass(frozen=True)
+class Items(annotated_types.GroupedMetadata):
+    """A list on the wire, a tuple in memory (a numpy array is taken), of lo..hi items. The
+    length is checked before the items, so a list too long is refused without looking inside."""
+
+    lo: int
+    hi: int
+
+    def __iter__(self) -> Iterator[Any]:
+        yield annotated_types.MinLen(self.lo)
+        yield annotated_types.MaxLen(self.hi)
+        yield BeforeValidator(self._check)
+
+    def _check(self, value: Any) -> Any:
+        value = _as_list(value)
+        if not self.lo <= len(value) <= self.hi:
+            raise PydanticCustomError("range", "must have {lo}..{hi} items",
+                                      {"lo": self.lo, "hi": self.hi})
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class Exactly(annotated_types.GroupedMetadata):
+    """A list of exactly `count` items, refused as ``shape`` otherwise; with `flatten`, an array
+    of `count` numbers (a 4x4 pose) counts as its row-major list."""
+
+    count: int
+    flatten: bool = False
+
+    def __iter__(self) -> Iterator[Any]:
+        yield annotated_types.MinLen(self.count)
+        yield annotated_types.MaxLen(self.count)
+        yield BeforeValidator(self._check)
+
+    def _check(self, value: Any) -> Any:
+        if self.flatten and isinstance(value, np.ndarray) and value.size == self.count:
+            value = value.reshape(-1)
+        value = _as_list(value)
+        if len(value) != self.count:
+            raise PydanticCustomError("shape", "must have {count} items", {"count": self.count})
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class KeyChunk(annotated_types.GroupedMetadata):
+    """One Zenoh key chunk (`^[A-Za-z0-9_-]{1,64}$`), refused as `reason` otherwise."""
+
+    reason: str
+
+    def __iter__(self) -> Iterator[Any]:
+        yield Strict()
+        yield AfterValidator(self._check)
+        yield WithJsonSchema({"type": "string", "pattern": f"^{_CHUNK_RE.pattern}$"})
+
+    def _check(self, value: str) -> str:
+        if not _CHUNK_RE.fullmatch(value):
+            raise PydanticCustomError(self.reason, "must match {pattern}",
+                                      {"pattern": _CHUNK_RE.pattern})
+        return value
+
+
+def _rigid(pose: tuple[float, ...]) -> tuple[float, ...]:
+    try:
+        validate_pose(np.asarray(pose, np.float64).reshape(4, 4))
+    except GeometryError as exc:
+        raise PydanticCustomError("range", "{detail}", {"detail": str(exc)}) from None
+    return pose
+
+
+def _strictly_ordered(box: tuple[float, ...]) -> tuple[float, ...]:
+    x0, y0, x1, y1 = box
+    if not (x0 < x1 and y0 < y1):
+        raise PydanticCustomError("range", "must be [x0, y0, x1, y1] with x0 < x1, y0 < y1")
+    return box
+
+
+def _ordered(box: tuple[float, ...]) -> tuple[float, ...]:
+    x0, y0, x1, y1 = box
+    if not (x0 <= x1 and y0 <= y1):
+        raise PydanticCustomError("range", "must be [x0, y0, x1, y1] with x0 <= x1, y0 <= y1")
+    return box
+
+
+RoverId = Annotated[str, KeyChunk("rover_id")]
+"""A rover id: one key chunk; anything else is refused as ``rover_id``."""
+InstanceId = Annotated[str, KeyChunk("range")]
+"""An encoder's or a service instance's id: one key chunk."""
+ModelId = Annotated[str, Chars(1, MAX_ID_CHARS)]
+Text = Annotated[str, Chars(1, MAX_TEXT_CHARS)]
+"""A question, or a text to embed."""
+Seq = Annotated[int, IntIn(0, 2**63 - 1)]
+StreamId = Annotated[int, IntIn(0, 2**63 - 1)]
+Count = Annotated[int, IntIn(0, 2**63 - 1)]
+Dim = Annotated[int, IntIn(1, MAX_EMBEDDING_DIM)]
+"""The width of an embedding."""
+TopK = Annotated[int, IntIn(1, MAX_TOP_K)]
+ImageSide = Annotated[int, IntIn(1, MAX_IMAGE_SIDE_PX)]
+Stamp = Annotated[float, FloatIn(0.0, MAX_STAMP_S)]
+"""Seconds since an epoch (sensor or wall time)."""
+Coord = Annotated[float, FloatIn(-MAX_COORD_M, MAX_COORD_M)]
+"""A coordinate in metres."""
+Resolution = Annotated[float, FloatIn(0.0, 1e4, positive=True)]
+"""The side of a grid cell, in metres."""
+HeatmapSide = Annotated[int, IntIn(1, MAX_HEATMAP_SIDE)]
+Flag = Annotated[bool, Strict(), BeforeValidator(_python_scalar)]
+Pose = Annotated[tuple[Coord, ...], Exactly(16, flatten=True), AfterValidator(_rigid)]
+"""A rigid 4x4 transform as 16 floats, row-major; a 4x4 array is taken."""
+Box = Annotated[tuple[Coord, ...], Exactly(4), AfterValidator(_strictly_ordered)]
+"""[x0, y0, x1, y1] in metres with x0 < x1 and y0 < y1."""
+Extent = Annotated[tuple[Coord, ...], Exactly(4), AfterValidator(_ordered)]
+"""[x0, y0, x1, y1] in metres with x0 <= x1 and y0 <= y1."""
+CounterName = Annotated[str, Chars(1, 64)]
+TextDtype = Literal["float16", "float32"]
+
+
+class _Converted:
+    """Annotation of a field whose in-memory type belongs to another module (`Intrinsics`,
+    `TileLayout`): it travels as the record `on_wire`, is validated as that, then `build` makes
+    the value (its own errors refused as ``range``); `dump` turns a value back into the record."""
+
+    def __init__(self, on_wire: Any, build: Callable[[Any], Any],
+                 dump: Callable[[Any], dict[str, Any]]) -> None:
+        self.on_wire, self.build, self.dump = on_wire, build, dump
+
+    def __get_pydantic_core_schema__(self, source: Any,
+                                     handler: pydantic.GetCoreSchemaHandler) -> Any:
+        def from_value(value: Any) -> Any:
+            return self.dump(value) if isinstance(value, source) else value
+
+        def build(data: Any) -> Any:
+            try:
+                return self.build(data)
+            except (ConfigError, GeometryError) as exc:
+                raise PydanticCustomError("range", "{detail}", {"detail": str(exc)}) from None
+
+        return core_schema.no_info_before_validator_function(
+            from_value,
+            core_schema.no_info_after_validator_function(build,
+                                                         handler.generate_schema(self.on_wire)),
+            serialization=core_schema.plain_serializer_function_ser_schema(self.dump))
+
+
+_Focal = Annotated[float, FloatIn(0.0, 1e6, positive=True)]
+_PrincipalPoint = Annotated[float, FloatIn(-1e6, 1e6)]
+_Distortion = Annotated[float, FloatIn(-1e6, 1e6)]
+
+
+@pydantic.with_config(ConfigDict(extra="forbid"))
+class _IntrinsicsOnWire(TypedDict):
+    fx: _Focal
+    fy: _Focal
+    cx: _PrincipalPoint
+    cy: _PrincipalPoint
+    width: ImageSide
+    height: ImageSide
+    distortion: Annotated[tuple[_Distortion, ...], Items(0, MAX_DISTORTION_COEFFS)]
+
+
+def _dump_intrinsics(value: Intrinsics) -> dict[str, Any]:
+    return {"fx": value.fx, "fy": value.fy, "cx": value.cx, "cy": value.cy,
+            "width": value.width, "height": value.height, "distortion": list(value.distortion)}
+
+
+CameraIntrinsics = Annotated[Intrinsics, _Converted(
+    _IntrinsicsOnWire, lambda data: Intrinsics(**data), _dump_intrinsics)]
+"""Pinhole intrinsics: {fx, fy, cx, cy, width, height, distortion} on the wire."""
+
+_TileGrid = Annotated[int, IntIn(1, MAX_TILE_GRID)]
+_ScaleOnWire = Annotated[tuple[Annotated[str, Chars(1, 32)], _TileGrid, _TileGrid,
+                               Annotated[float, FloatIn(0.0, 1.0, positive=True)]], Exactly(4)]
+"""[name, cols, rows, boost]"""
+
+
+@pydantic.with_config(ConfigDict(extra="forbid"))
+class _LayoutOnWire(TypedDict):
+    width: ImageSide
+    height: ImageSide
+    scales: Annotated[tuple[_ScaleOnWire, ...], Items(1, MAX_TILE_SCALES)]
+
+
+def _build_layout(data: dict[str, Any]) -> TileLayout:
+    layout = TileLayout(width=data["width"], height=data["height"],
+                        scales=tuple(TileScale(*scale) for scale in data["scales"]))
+    if layout.tile_count > MAX_TILES:
+        raise ConfigError(f"more than {MAX_TILES} tiles")
+    return layout
+
+
+def _dump_layout(value: TileLayout) -> dict[str, Any]:
+    return {"width": value.width, "height": value.height,
+            "scales": [[s.name, s.cols, s.rows, s.boost] for s in value.scales]}
+
+
+Layout = Annotated[TileLayout, _Converted(_LayoutOnWire, _build_layout, _dump_layout)]
+"""A TileLayout; its scales travel as [name, cols, rows, boost]."""
 
 
 # --------------------------------------------------------------------------------------------
 # Records and messages
 
+_FIELD_ERRORS = frozenset({
+    "missing", "extra_forbidden", "unexpected_keyword_argument", "unexpected_positional_argument",
+    "missing_argument", "missing_keyword_only_argument", "missing_positional_only_argument",
+    "multiple_argument_values",
+})
+_RANGE_ERRORS = frozenset({
+    "greater_than", "greater_than_equal", "less_than", "less_than_equal", "finite_number",
+    "string_too_short", "string_too_long", "bytes_too_short", "bytes_too_long", "too_short",
+    "too_long", "string_pattern_mismatch",
+})
+
+
+def _reason_of(error: Any) -> str:
+    """Our reason for one of pydantic's errors."""
+    kind = error["type"]
+    if kind in REASONS:  # raised here as PydanticCustomError(reason, ...)
+        return kind
+    if kind in _FIELD_ERRORS:
+        return "fields"
+    if kind in _RANGE_ERRORS:
+        return "range"
+    if kind.endswith("_type") or kind == "string_unicode":
+        return "type"
+    if kind == "literal_error":  # a closed set of strings: another string is out of range
+        return "range" if isinstance(error.get("input"), str) else "type"
+    if kind == "value_error":
+        cause = error.get("ctx", {}).get("error")
+        return cause.reason if isinstance(cause, WireError) else "range"
+    return "internal"
+
+
+def _wire_error(exc: pydantic.ValidationError) -> WireError:
+    """The WireError of a refused record: its first error, in field order, except that a record
+    with missing or extra fields is refused as "fields" before anything inside it is looked at
+    (as `_Record.load` does for a message)."""
+    errors = exc.errors(include_url=False)
+    error = errors[0]
+    for candidate in errors:
+        record = candidate["loc"][:-1]
+        if (_reason_of(candidate) == "fields"
+                and error["loc"][:len(record)] == record
+                and (_reason_of(error) != "fields" or len(record) < len(error["loc"]) - 1)):
+            error = candidate
+    reason = _reason_of(error)
+    cause = error.get("ctx", {}).get("error")
+    if isinstance(cause, WireError):
+        return cause
+    if reason == "internal":
+        logger.error("pydantic error without a wire reason: %s", errors[:4])
+    where = ".".join(str(part) for part in error["loc"])
+    return WireError(reason, f"{where}: {error['msg']}" if where else error["msg"])
+
 
 class _Record:
-    """A frozen dataclass whose fields are checked by `SPEC` on construction and on decoding."""
+    """A frozen pydantic dataclass (`@_record`) whose fields are checked on construction and on
+    decoding, the same way."""
 
-    SPEC: ClassVar[dict[str, _Field]] = {}
+    SPEC: ClassVar[dict[str, Any]] = {}
+    """The declared fields in wire order: name -> pydantic's FieldInfo."""
+    _FIELD_NAMES: ClassVar[frozenset[str]] = frozenset()
+    __pydantic_validator__: ClassVar[Any]
+    __pydantic_serializer__: ClassVar[Any]
 
     def __post_init__(self) -> None:
-        for name, spec in self.SPEC.items():
-            object.__setattr__(self, name, spec.check(getattr(self, name), name))
         self._validate()
 
     def _validate(self) -> None:
@@ -440,13 +521,22 @@ class _Record:
 
     def dump(self) -> dict[str, Any]:
         """The record as msgpack-ready data (lists, bytes, numbers, strings)."""
-        return {name: spec.dump(getattr(self, name)) for name, spec in self.SPEC.items()}
+        return self.__pydantic_serializer__.to_python(self)
 
     @classmethod
     def load(cls, data: Any, path: str = "") -> Self:
         """Build from decoded msgpack data with exactly this record's fields."""
-        checked = _exact_map(data, frozenset(cls.SPEC), path or cls.__name__)
-        return cls(**checked)
+        where = path or cls.__name__
+        if not isinstance(data, dict):
+            raise WireError("type", f"{where} must be a map")
+        if data.keys() != cls._FIELD_NAMES:
+            missing = sorted(cls._FIELD_NAMES - data.keys())
+            extra = sorted(repr(k)[:40] for k in data.keys() - cls._FIELD_NAMES)
+            raise WireError("fields", f"{where}: missing {missing}, extra {extra}")
+        try:
+            return cls.__pydantic_validator__.validate_python(data)
+        except pydantic.ValidationError as exc:
+            raise _wire_error(exc) from None
 
 
 class Message(_Record):
@@ -463,17 +553,44 @@ MESSAGE_TYPES: dict[str, type[Message]] = {}
 
 R = TypeVar("R", bound=type[_Record])
 
+_RECORD_CONFIG = ConfigDict(extra="forbid", revalidate_instances="never")
 
+
+@dataclass_transform(frozen_default=True, field_specifiers=(Field,))
 def _record(cls: R) -> R:
-    """Check that a record's SPEC names exactly its dataclass fields; register messages."""
-    names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
-    if names != set(cls.SPEC) or {"v", "type"} & names:
-        raise TypeError(f"{cls.__name__}: SPEC does not match its fields")
-    if issubclass(cls, Message):
-        if cls.TYPE in MESSAGE_TYPES:
-            raise TypeError(f"message type {cls.TYPE} defined twice")
-        MESSAGE_TYPES[cls.TYPE] = cls
-    return cls
+    """Make a record class a frozen pydantic dataclass whose errors are WireErrors, check its
+    declaration and register it when it is a message."""
+    record = pydantic.dataclasses.dataclass(frozen=True, config=_RECORD_CONFIG)(cls)
+    spec = dict(record.__pydantic_fields__)  # type: ignore[attr-defined]
+    if {"v", "type"} & set(spec):
+        raise TypeError(f"{cls.__name__}: 'v' and 'type' are the envelope's")
+    if not issubclass(record, Message) and not all(f.is_required() for f in spec.values()):
+        # load() checks a message's keys itself; inside a message a default would fill in for
+        # a field the payload left out.
+        raise TypeError(f"{cls.__name__}: a nested record's fields may not have defaults")
+    record.SPEC = spec
+    record._FIELD_NAMES = frozenset(spec)
+    construct = record.__init__
+
+    @functools.wraps(construct)
+    def checked_init(self: Any, *args: Any, **kwargs: Any) -> None:
+        try:
+            construct(self, *args, **kwargs)
+        except pydantic.ValidationError as exc:
+            for error in exc.errors(include_url=False):
+                if len(error["loc"]) <= 1 and error["type"] in _FIELD_ERRORS:
+                    # Arguments that do not fit the signature: a bug of the caller, as with
+                    # any dataclass.
+                    raise TypeError(f"{cls.__name__}(): {error['msg']} "
+                                    f"({'.'.join(map(str, error['loc']))})") from None
+            raise _wire_error(exc) from None
+
+    record.__init__ = checked_init  # type: ignore[method-assign]
+    if issubclass(record, Message):
+        if record.TYPE in MESSAGE_TYPES:
+            raise TypeError(f"message type {record.TYPE} defined twice")
+        MESSAGE_TYPES[record.TYPE] = record
+    return record
 
 
 def _png_header(data: bytes) -> tuple[int, int, int, int] | None:
@@ -580,8 +697,10 @@ def encode_frame_images(rgb: NDArray[np.uint8], depth_m: NDArray[np.floating],
     return FrameImages(jpeg.tobytes(), _encode_png16(raw_depth, "depth"), class_png)
 
 
+_FRAME_MAX_BYTES = 32 * 1024 * 1024
+
+
 @_record
-@dataclass(frozen=True)
 class Frame(Message):
     """One RGB-D frame from a rover, with its odometry pose at the sensor stamp.
 
@@ -593,34 +712,22 @@ class Frame(Message):
     """
 
     TYPE: ClassVar[str] = "frame"
-    MAX_BYTES: ClassVar[int] = 32 * 1024 * 1024
+    MAX_BYTES: ClassVar[int] = _FRAME_MAX_BYTES
     MAX_ARRAY_LEN: ClassVar[int] = MAX_CLASS_NAMES
     MAX_ELEMENTS: ClassVar[int] = 2 * MAX_CLASS_NAMES
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "rover_id": _ROVER_ID,
-        "seq": _SEQ,
-        "stamp_s": _STAMP,
-        "intrinsics": _IntrinsicsField(),
-        "depth_units_per_m": _Float(0.0, 1e6, positive=True),
-        "odom_T_camera": _Pose(),
-        "rgb_jpeg": _Bytes(MAX_BYTES),
-        "depth_png": _Bytes(MAX_BYTES),
-        "class_png": _Optional(_Bytes(MAX_BYTES)),
-        "class_names": _Seq(_Str(1, MAX_CLASS_NAME_CHARS), 0, MAX_CLASS_NAMES),
-        "stream_id": _STREAM_ID,
-    }
 
-    rover_id: str
-    seq: int
-    stamp_s: float
-    intrinsics: Intrinsics
-    depth_units_per_m: float
-    odom_T_camera: tuple[float, ...]
-    rgb_jpeg: bytes
-    depth_png: bytes
-    class_png: bytes | None = None
-    class_names: tuple[str, ...] = ()
-    stream_id: int = 0
+    rover_id: RoverId
+    seq: Seq
+    stamp_s: Stamp
+    intrinsics: CameraIntrinsics
+    depth_units_per_m: Annotated[float, FloatIn(0.0, 1e6, positive=True)]
+    odom_T_camera: Pose
+    rgb_jpeg: Annotated[bytes, MaxBytes(_FRAME_MAX_BYTES)]
+    depth_png: Annotated[bytes, MaxBytes(_FRAME_MAX_BYTES)]
+    class_png: Annotated[bytes, MaxBytes(_FRAME_MAX_BYTES)] | None = None
+    class_names: Annotated[tuple[Annotated[str, Chars(1, MAX_CLASS_NAME_CHARS)], ...],
+                           Items(0, MAX_CLASS_NAMES)] = ()
+    stream_id: StreamId = 0
     """Drawn at random by each bridge process: (rover_id, stream_id, seq) names a frame, so the
     frames of a rebooted rover, whose seq starts over, are not taken for duplicates."""
 
@@ -661,8 +768,10 @@ class Frame(Message):
         return raw.astype(np.int32)
 
 
+_TILES_MAX_BYTES = 16 * 1024 * 1024
+
+
 @_record
-@dataclass(frozen=True)
 class TileEmbeddings(Message):
     """The encoder's tile embeddings of one frame (seq, stamp_s refer to that frame).
 
@@ -670,30 +779,18 @@ class TileEmbeddings(Message):
     """
 
     TYPE: ClassVar[str] = "tile_embeddings"
-    MAX_BYTES: ClassVar[int] = 16 * 1024 * 1024
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "rover_id": _ROVER_ID,
-        "seq": _SEQ,
-        "stamp_s": _STAMP,
-        "model_id": _MODEL_ID,
-        "dim": _DIM,
-        "layout": _LayoutField(),
-        "embeddings": _Bytes(MAX_BYTES),
-        "encoder_id": _ENCODER_ID,
-        "encode_ms": _Float(0.0, 1e7),
-        "stream_id": _STREAM_ID,
-    }
+    MAX_BYTES: ClassVar[int] = _TILES_MAX_BYTES
 
-    rover_id: str
-    seq: int
-    stamp_s: float
-    model_id: str
-    dim: int
-    layout: TileLayout
-    embeddings: bytes
-    encoder_id: str
-    encode_ms: float
-    stream_id: int = 0
+    rover_id: RoverId
+    seq: Seq
+    stamp_s: Stamp
+    model_id: ModelId
+    dim: Dim
+    layout: Layout
+    embeddings: Annotated[bytes, MaxBytes(_TILES_MAX_BYTES)]
+    encoder_id: InstanceId
+    encode_ms: Annotated[float, FloatIn(0.0, 1e7)]
+    stream_id: StreamId = 0
     """The frame's `stream_id`."""
 
     def _validate(self) -> None:
@@ -725,7 +822,6 @@ class TileEmbeddings(Message):
 
 
 @_record
-@dataclass(frozen=True)
 class MapCorrection(Message):
     """A new map <- odom transform for a rover (a loop closure or relocalisation).
 
@@ -734,24 +830,17 @@ class MapCorrection(Message):
     """
 
     TYPE: ClassVar[str] = "map_correction"
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "rover_id": _ROVER_ID,
-        "stamp_s": _STAMP,
-        "map_T_odom": _Pose(),
-        "applies_from_s": _Optional(_STAMP),
-    }
 
-    rover_id: str
-    stamp_s: float
-    map_T_odom: tuple[float, ...]
-    applies_from_s: float | None = None
+    rover_id: RoverId
+    stamp_s: Stamp
+    map_T_odom: Pose
+    applies_from_s: Stamp | None = None
 
     def map_T_odom_matrix(self) -> NDArray[np.float64]:
         return np.asarray(self.map_T_odom, np.float64).reshape(4, 4)
 
 
 @_record
-@dataclass(frozen=True)
 class MapUpdate(Message):
     """Published by the mapper after fusing one frame.
 
@@ -761,64 +850,45 @@ class MapUpdate(Message):
     """
 
     TYPE: ClassVar[str] = "map_update"
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "rover_id": _ROVER_ID,
-        "seq": _SEQ,
-        "stamp_s": _STAMP,
-        "cells_updated": _COUNT,
-        "cells_stm": _COUNT,
-        "cells_ltm": _COUNT,
-        "fused_wall_s": _STAMP,
-        "latency_ms": _Optional(_Float(-1e9, 1e9)),
-    }
 
-    rover_id: str
-    seq: int
-    stamp_s: float
-    cells_updated: int
-    cells_stm: int
-    cells_ltm: int
-    fused_wall_s: float
-    latency_ms: float | None = None
+    rover_id: RoverId
+    seq: Seq
+    stamp_s: Stamp
+    cells_updated: Count
+    cells_stm: Count
+    cells_ltm: Count
+    fused_wall_s: Stamp
+    latency_ms: Annotated[float, FloatIn(-1e9, 1e9)] | None = None
 
 
 _TEXT_DTYPES = {"float16": "<f2", "float32": "<f4"}
 
 
 @_record
-@dataclass(frozen=True)
 class TextEmbeddingRequest(Message):
     """Texts to embed (1..64 of them, 1..1000 characters each)."""
 
     TYPE: ClassVar[str] = "text_embedding_request"
     MAX_BYTES: ClassVar[int] = MAX_TEXTS * MAX_STR_BYTES + 1024
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "texts": _Seq(_Str(1, MAX_TEXT_CHARS), 1, MAX_TEXTS),
-    }
 
-    texts: tuple[str, ...]
+    texts: Annotated[tuple[Text, ...], Items(1, MAX_TEXTS)]
+
+
+_TEXT_REPLY_MAX_BYTES = MAX_TEXTS * MAX_EMBEDDING_DIM * 4 + 1024
 
 
 @_record
-@dataclass(frozen=True)
 class TextEmbeddingReply(Message):
     """`count` x `dim` unit embeddings, little-endian `dtype` ("float16" or "float32")."""
 
     TYPE: ClassVar[str] = "text_embedding_reply"
-    MAX_BYTES: ClassVar[int] = MAX_TEXTS * MAX_EMBEDDING_DIM * 4 + 1024
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "model_id": _MODEL_ID,
-        "dim": _DIM,
-        "dtype": _OneOf(tuple(_TEXT_DTYPES)),
-        "count": _Int(1, MAX_TEXTS),
-        "embeddings": _Bytes(MAX_BYTES),
-    }
+    MAX_BYTES: ClassVar[int] = _TEXT_REPLY_MAX_BYTES
 
-    model_id: str
-    dim: int
-    dtype: str
-    count: int
-    embeddings: bytes
+    model_id: ModelId
+    dim: Dim
+    dtype: TextDtype
+    count: Annotated[int, IntIn(1, MAX_TEXTS)]
+    embeddings: Annotated[bytes, MaxBytes(_TEXT_REPLY_MAX_BYTES)]
 
     def _validate(self) -> None:
         numpy_dtype = np.dtype(_TEXT_DTYPES[self.dtype])
@@ -849,7 +919,6 @@ class TextEmbeddingReply(Message):
 
 
 @_record
-@dataclass(frozen=True)
 class ScoreRequest(Message):
     """Score the map against one text embedding (`dim` little-endian float32).
 
@@ -858,21 +927,13 @@ class ScoreRequest(Message):
 
     TYPE: ClassVar[str] = "score_request"
     MAX_BYTES: ClassVar[int] = MAX_EMBEDDING_DIM * 4 + 1024
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "text_embedding": _Bytes(MAX_EMBEDDING_DIM * 4),
-        "dim": _DIM,
-        "memory": _MEMORY,
-        "top_k": _Int(1, MAX_TOP_K),
-        "region_m": _Optional(_Box(strict=True)),
-        "include_heatmap": _Bool(),
-    }
 
-    text_embedding: bytes
-    dim: int
-    memory: str
-    top_k: int
-    region_m: tuple[float, ...] | None
-    include_heatmap: bool
+    text_embedding: Annotated[bytes, MaxBytes(MAX_EMBEDDING_DIM * 4)]
+    dim: Dim
+    memory: Memory
+    top_k: TopK
+    region_m: Box | None
+    include_heatmap: Flag
 
     def _validate(self) -> None:
         if len(self.text_embedding) != self.dim * 4:
@@ -900,7 +961,6 @@ class ScoreRequest(Message):
 
 
 @_record
-@dataclass(frozen=True)
 class TextQueryRequest(Message):
     """Ask the query service a question in words; it answers with a `ScoreReply`.
 
@@ -911,61 +971,36 @@ class TextQueryRequest(Message):
 
     TYPE: ClassVar[str] = "text_query_request"
     MAX_BYTES: ClassVar[int] = MAX_STR_BYTES + 1024
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "text": _Str(1, MAX_TEXT_CHARS),
-        "memory": _MEMORY,
-        "top_k": _Int(1, MAX_TOP_K),
-        "region_m": _Optional(_Box(strict=True)),
-        "include_heatmap": _Bool(),
-    }
 
-    text: str
-    memory: str = "fused"
-    top_k: int = 5
-    region_m: tuple[float, ...] | None = None
-    include_heatmap: bool = False
+    text: Text
+    memory: Memory = "fused"
+    top_k: TopK = 5
+    region_m: Box | None = None
+    include_heatmap: Flag = False
 
 
 @_record
-@dataclass(frozen=True)
 class Target(_Record):
     """A navigation target: a cell centre in map metres, its score and its confidence."""
 
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "x_m": _COORD,
-        "y_m": _COORD,
-        "score": _Float(-1e6, 1e6),
-        "confidence": _Float(0.0, 1.0),
-        "memory": _MEMORY,
-    }
-
-    x_m: float
-    y_m: float
-    score: float
-    confidence: float
-    memory: str
+    x_m: Coord
+    y_m: Coord
+    score: Annotated[float, FloatIn(-1e6, 1e6)]
+    confidence: Annotated[float, FloatIn(0.0, 1.0)]
+    memory: Memory
 
 
 @_record
-@dataclass(frozen=True)
 class Heatmap(_Record):
     """Scores on a grid: `values` is height x width little-endian float32, row-major, NaN where
     unobserved; values[iy, ix] is the cell whose lower-left corner is
     origin_m + (ix, iy) * resolution_m (nav2's convention)."""
 
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "origin_m": _Seq(_COORD, 2, 2),
-        "resolution_m": _Float(0.0, 1e4, positive=True),
-        "width": _Int(1, MAX_HEATMAP_SIDE),
-        "height": _Int(1, MAX_HEATMAP_SIDE),
-        "values": _Bytes(MAX_HEATMAP_CELLS * 4),
-    }
-
-    origin_m: tuple[float, ...]
-    resolution_m: float
-    width: int
-    height: int
-    values: bytes
+    origin_m: Annotated[tuple[Coord, ...], Exactly(2)]
+    resolution_m: Resolution
+    width: HeatmapSide
+    height: HeatmapSide
+    values: Annotated[bytes, MaxBytes(MAX_HEATMAP_CELLS * 4)]
 
     def _validate(self) -> None:
         cells = self.width * self.height
@@ -994,7 +1029,6 @@ class Heatmap(_Record):
 
 
 @_record
-@dataclass(frozen=True)
 class ScoreReply(Message):
     """Targets (best first) and optionally a heatmap; map_stamp_s None when the map is empty."""
 
@@ -1002,49 +1036,32 @@ class ScoreReply(Message):
     MAX_BYTES: ClassVar[int] = MAX_HEATMAP_CELLS * 4 + 64 * 1024
     MAX_ARRAY_LEN: ClassVar[int] = MAX_TOP_K
     MAX_ELEMENTS: ClassVar[int] = 8 * MAX_TOP_K + 64
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "memory": _MEMORY,
-        "targets": _Seq(_RecordField(Target), 0, MAX_TOP_K),
-        "heatmap": _Optional(_RecordField(Heatmap)),
-        "cells_scored": _COUNT,
-        "map_stamp_s": _Optional(_STAMP),
-    }
 
-    memory: str
-    targets: tuple[Target, ...]
+    memory: Memory
+    targets: Annotated[tuple[Target, ...], Items(0, MAX_TOP_K)]
     heatmap: Heatmap | None
-    cells_scored: int
-    map_stamp_s: float | None
+    cells_scored: Count
+    map_stamp_s: Stamp | None
 
 
 @_record
-@dataclass(frozen=True)
 class MapStatsRequest(Message):
     """Ask the mapper for `MapStats`; it has no fields."""
 
     TYPE: ClassVar[str] = "map_stats_request"
     MAX_BYTES: ClassVar[int] = 1024
-    SPEC: ClassVar[dict[str, _Field]] = {}
 
 
 @_record
-@dataclass(frozen=True)
 class RoverStats(_Record):
     """What the map holds from one rover; last_stamp_s None before its first fused frame."""
 
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "rover_id": _ROVER_ID,
-        "frames_fused": _COUNT,
-        "last_stamp_s": _Optional(_STAMP),
-    }
-
-    rover_id: str
-    frames_fused: int
-    last_stamp_s: float | None
+    rover_id: RoverId
+    frames_fused: Count
+    last_stamp_s: Annotated[Stamp | None, Field(description="null before its first fused frame")]
 
 
 @_record
-@dataclass(frozen=True)
 class MapStats(Message):
     """The map's extent (None when empty), cells per memory, rovers and model.
 
@@ -1055,21 +1072,13 @@ class MapStats(Message):
     MAX_BYTES: ClassVar[int] = 512 * 1024
     MAX_ARRAY_LEN: ClassVar[int] = MAX_ROVERS
     MAX_ELEMENTS: ClassVar[int] = 4 * MAX_ROVERS + 128
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "extent_m": _Optional(_Box(strict=False)),
-        "cells": _Counts(),
-        "rovers": _Seq(_RecordField(RoverStats), 0, MAX_ROVERS),
-        "last_update_s": _Optional(_STAMP),
-        "model_id": _Optional(_MODEL_ID),
-        "dim": _Optional(_DIM),
-    }
 
-    extent_m: tuple[float, ...] | None
-    cells: dict[str, int]
-    rovers: tuple[RoverStats, ...]
-    last_update_s: float | None
-    model_id: str | None
-    dim: int | None
+    extent_m: Extent | None
+    cells: Annotated[dict[CounterName, Count], MaxLen(MAX_MEMORY_COUNTS)]
+    rovers: Annotated[tuple[RoverStats, ...], Items(0, MAX_ROVERS)]
+    last_update_s: Stamp | None
+    model_id: ModelId | None
+    dim: Dim | None
 
     def _validate(self) -> None:
         if (self.model_id is None) != (self.dim is None):
@@ -1079,40 +1088,26 @@ class MapStats(Message):
             raise WireError("fields", "a rover is listed twice")
 
 
-SERVICES = ("bridge", "encoder", "mapper", "query")
-MAX_COUNTERS = 128
-
-
 @_record
-@dataclass(frozen=True)
 class HealthRequest(Message):
     """Ask a service for its `ServiceHealth`; it has no fields."""
 
     TYPE: ClassVar[str] = "health_request"
     MAX_BYTES: ClassVar[int] = 1024
-    SPEC: ClassVar[dict[str, _Field]] = {}
 
 
 @_record
-@dataclass(frozen=True)
 class ServiceHealth(Message):
     """A service's counters: work done and payloads dropped, by reason (e.g. "drop.msgpack")."""
 
     TYPE: ClassVar[str] = "service_health"
     MAX_ELEMENTS: ClassVar[int] = MAX_COUNTERS + 16
-    SPEC: ClassVar[dict[str, _Field]] = {
-        "service": _OneOf(SERVICES),
-        "instance_id": _ENCODER_ID,
-        "uptime_s": _Float(0.0, MAX_STAMP_S),
-        "rss_mb": _Float(0.0, 1e7),
-        "counters": _Counts(MAX_COUNTERS),
-    }
 
-    service: str
-    instance_id: str
-    uptime_s: float
-    rss_mb: float
-    counters: dict[str, int]
+    service: Service
+    instance_id: InstanceId
+    uptime_s: Annotated[float, FloatIn(0.0, MAX_STAMP_S)]
+    rss_mb: Annotated[float, FloatIn(0.0, 1e7)]
+    counters: Annotated[dict[CounterName, Count], MaxLen(MAX_COUNTERS)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -1274,7 +1269,7 @@ class Keys:
 
     def encoder_alive(self, encoder_id: str) -> str:
         if encoder_id != ANY:
-            _ENCODER_ID.check(encoder_id, "encoder_id")
+            _validate_instance_id(encoder_id, "encoder_id")
         return f"{self.prefix}/encoder/{encoder_id}/alive"
 
     def mapper_alive(self) -> str:
@@ -1289,7 +1284,7 @@ class Keys:
         if service != ANY and service not in SERVICES:
             raise WireError("key", f"unknown service {service!r:.40}")
         if instance_id != ANY:
-            _ENCODER_ID.check(instance_id, "instance_id")
+            _validate_instance_id(instance_id, "instance_id")
         return f"{self.prefix}/health/{service}/{instance_id}"
 
     def rover_id_from_key(self, key: str) -> str:

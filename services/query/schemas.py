@@ -1,5 +1,10 @@
 """Request and response models of the HTTP API (pydantic v2), and their wire conversions.
 
+What the API says in the wire's words it says with the wire's own declarations (`shared/wire.py`):
+targets and rovers are the wire's records, and memories, texts, coordinates, stamps, counts and
+grid sizes are the wire's field types, so the two cannot drift apart. The API's own models cover
+what JSON says differently (a region as named bounds, a heatmap as rows of numbers).
+
 Coordinates are map-frame metres (REP 103: x forward/east, y left/north). Heatmap rows follow
 nav2's convention: `values[row][col]` is the cell whose lower-left corner is
 `origin_m + (col, row) * resolution_m`, so row 0 is the southernmost row (the PNG is flipped so
@@ -15,21 +20,17 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_valida
 
 from crossmaps.shared import wire
 
-Memory = Literal["stm", "ltm", "fused"]
-"""stm: recent evidence (decays); ltm: promoted, multi-view evidence; fused: both combined."""
+Memory = wire.Memory
 
 TEXT_PATTERN = r"\S"
 """At least one character that is not white space."""
 
 HEATMAP_DECIMALS = 6
 
-Coordinate = Annotated[float, Field(ge=-wire.MAX_COORD_M, le=wire.MAX_COORD_M,
-                                    allow_inf_nan=False)]
-QueryText = Annotated[str, Field(min_length=1, max_length=wire.MAX_TEXT_CHARS,
-                                 pattern=TEXT_PATTERN,
-                                 description="What to look for, in words (1..1000 characters, "
-                                             "not only white space).",
-                                 examples=["a chair"])]
+QueryText = Annotated[wire.Text, Field(pattern=TEXT_PATTERN,
+                                       description="What to look for, in words (1..1000 "
+                                                   "characters, not only white space).",
+                                       examples=["a chair"])]
 
 
 def _integral(value: object) -> object:
@@ -39,7 +40,7 @@ def _integral(value: object) -> object:
     return value
 
 
-TopK = Annotated[int, Field(ge=1, le=wire.MAX_TOP_K, description="How many targets, best first."),
+TopK = Annotated[wire.TopK, Field(description="How many targets, best first."),
                  BeforeValidator(_integral)]
 
 
@@ -48,10 +49,10 @@ class Region(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    x_min_m: Coordinate
-    y_min_m: Coordinate
-    x_max_m: Coordinate
-    y_max_m: Coordinate
+    x_min_m: wire.Coord
+    y_min_m: wire.Coord
+    x_max_m: wire.Coord
+    y_max_m: wire.Coord
 
     @model_validator(mode="after")
     def _ordered(self) -> Self:
@@ -86,23 +87,14 @@ class QueryRequest(BaseModel):
             include_heatmap=self.include_heatmap)
 
 
-class TargetModel(BaseModel):
-    """A place to go: a cell centre, its score (cosine x coherence) and its confidence."""
-
-    x_m: float
-    y_m: float
-    score: float
-    confidence: float = Field(ge=0.0, le=1.0)
-    memory: Memory
-
-
 class HeatmapModel(BaseModel):
     """Scores on a grid over the scored cells; null where the map has nothing."""
 
-    origin_m: tuple[float, float] = Field(description="Lower-left corner of cell (0, 0).")
-    resolution_m: float = Field(gt=0)
-    width: int = Field(ge=1, description="Columns (x).")
-    height: int = Field(ge=1, description="Rows (y); row 0 is the lowest y (south).")
+    origin_m: tuple[wire.Coord, wire.Coord] = Field(
+        description="Lower-left corner of cell (0, 0).")
+    resolution_m: wire.Resolution
+    width: wire.HeatmapSide = Field(description="Columns (x).")
+    height: wire.HeatmapSide = Field(description="Rows (y); row 0 is the lowest y (south).")
     values: list[list[float | None]] = Field(
         description="height rows of width values, row 0 first; null = unobserved.")
 
@@ -120,28 +112,21 @@ class QueryResponse(BaseModel):
     """The answer to a question: targets best first, and the heatmap when asked for."""
 
     memory: Memory
-    targets: list[TargetModel]
+    targets: list[wire.Target] = Field(
+        description="Places to go, best first: a cell centre, its score (cosine x coherence) "
+                    "and its confidence.")
     heatmap: HeatmapModel | None = Field(
         description="null when not asked for, or when no cell was scored.")
-    cells_scored: int = Field(ge=0)
-    map_stamp_s: float | None = Field(
+    cells_scored: wire.Count
+    map_stamp_s: wire.Stamp | None = Field(
         description="Sensor time of the map's last update; null while the map is empty.")
 
     @classmethod
     def from_wire(cls, reply: wire.ScoreReply) -> QueryResponse:
         return cls(
-            memory=reply.memory,  # type: ignore[arg-type]
-            targets=[TargetModel(x_m=t.x_m, y_m=t.y_m, score=t.score, confidence=t.confidence,
-                                 memory=t.memory)  # type: ignore[arg-type]
-                     for t in reply.targets],
+            memory=reply.memory, targets=list(reply.targets),
             heatmap=None if reply.heatmap is None else HeatmapModel.from_wire(reply.heatmap),
             cells_scored=reply.cells_scored, map_stamp_s=reply.map_stamp_s)
-
-
-class RoverModel(BaseModel):
-    rover_id: str
-    frames_fused: int = Field(ge=0)
-    last_stamp_s: float | None = Field(description="null before the rover's first frame.")
 
 
 class MapResponse(BaseModel):
@@ -149,19 +134,20 @@ class MapResponse(BaseModel):
 
     extent: Region | None = Field(description="Bounding box of every stored cell; null when "
                                               "the map is empty.")
-    cells: dict[str, int] = Field(description="Stored cells per memory (summed over rovers).")
-    rovers: list[RoverModel]
-    last_update_s: float | None
-    model_id: str | None = Field(description="The embedding model the map was built with.")
-    dim: int | None
+    cells: dict[wire.CounterName, wire.Count] = Field(
+        description="Stored cells per memory (summed over rovers).")
+    rovers: list[wire.RoverStats]
+    last_update_s: wire.Stamp | None
+    model_id: wire.ModelId | None = Field(
+        description="The embedding model the map was built with.")
+    dim: wire.Dim | None
 
     @classmethod
     def from_wire(cls, stats: wire.MapStats) -> MapResponse:
         return cls(
             extent=None if stats.extent_m is None else Region.from_box(stats.extent_m),
             cells=dict(stats.cells),
-            rovers=[RoverModel(rover_id=r.rover_id, frames_fused=r.frames_fused,
-                               last_stamp_s=r.last_stamp_s) for r in stats.rovers],
+            rovers=list(stats.rovers),
             last_update_s=stats.last_update_s, model_id=stats.model_id, dim=stats.dim)
 
 
