@@ -84,6 +84,12 @@ def _bench_faults(args: argparse.Namespace) -> dict:
                         router_restarts=args.router_restarts)
 
 
+def _bench_wire(args: argparse.Namespace) -> dict:
+    from crossmaps.bench.wire import bench_wire
+
+    return bench_wire(fuzz_payloads=args.fuzz_payloads, rounds=args.rounds)
+
+
 def _bench_lossy_link(args: argparse.Namespace) -> dict:
     from crossmaps.tools.lossylink import bench_lossy_link
 
@@ -173,6 +179,10 @@ def _register_benches() -> None:
         p.add_argument("--power-losses", type=int, default=30)
         p.add_argument("--router-restarts", type=int, default=5)
 
+    def wire_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--fuzz-payloads", type=int, default=20_000)
+        p.add_argument("--rounds", type=int, default=3, help="rounds; each figure is the best")
+
     def lossy_link_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--speed", type=float, default=1.0, help="replay speed of the rover")
         p.add_argument("--lossy-s", type=float, default=10.0, help="lossy link before the blackout")
@@ -203,6 +213,7 @@ def _register_benches() -> None:
         p.add_argument("--no-shm", action="store_true", help="Zenoh shared memory off")
 
     BENCHES["faults"] = (faults_args, _bench_faults)
+    BENCHES["wire"] = (wire_args, _bench_wire)
     BENCHES["lossy-link"] = (lossy_link_args, _bench_lossy_link)
     BENCHES["soak"] = (soak_args, _bench_soak)
     BENCHES["pipeline"] = (pipeline_args, _bench_pipeline)
