@@ -275,7 +275,7 @@ def _cmd_mapper(args: argparse.Namespace) -> int:
     config = load_mapper_config(args.mapper_config, **overrides)
     stop = _stop_on_signals()
     with open_session(flags_from_args(args)) as session:
-        serve(session, config, stop)
+        serve(session, config, stop, metrics_address=args.metrics)
     return 0
 
 
@@ -283,6 +283,7 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     from crossmaps.services.encoder.batching import BatcherConfig
     from crossmaps.services.encoder.embedder import make_embedder
     from crossmaps.services.encoder.node import EncoderConfig, EncoderNode
+    from crossmaps.shared.metrics import metrics_server
     from crossmaps.shared.transport import flags_from_args, open_session
 
     options = dict(args.embedder_option or [])
@@ -294,7 +295,8 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     with make_embedder(args.encoder, **options) as embedder, \
             open_session(flags_from_args(args)) as session, \
-            EncoderNode(session, embedder, config):
+            EncoderNode(session, embedder, config) as node, \
+            metrics_server(args.metrics, node.metrics_registry):
         stop.wait()
     return 0
 
@@ -324,6 +326,7 @@ def _speed(text: str) -> float:
 def _cmd_bridge(args: argparse.Namespace) -> int:
     from crossmaps.services.bridge.node import Bridge, BridgeConfig
     from crossmaps.services.bridge.sources import open_source
+    from crossmaps.shared.metrics import metrics_server
     from crossmaps.shared.transport import flags_from_args, open_session
 
     options = dict(args.source_option or [])
@@ -333,9 +336,11 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
     config = BridgeConfig(rover_id=args.rover_id, speed=args.speed, max_frames=args.max_frames)
     with open_source(args.source, **options) as source, \
             open_session(flags_from_args(args)) as session:
+        bridge = Bridge(session, config)
         # A live source may block waiting for data: closing it from here ends its iteration.
         threading.Thread(target=lambda: (stop.wait(), source.close()), daemon=True).start()
-        Bridge(session, config).run(source, stop)
+        with metrics_server(args.metrics, lambda: bridge.metrics_registry(source)):
+            bridge.run(source, stop)
     return 0
 
 
@@ -384,6 +389,12 @@ def _cmd_up(args: argparse.Namespace) -> int:
 
 
 def _add_services(sub: argparse._SubParsersAction) -> None:
+    from crossmaps.shared.metrics import (
+        BRIDGE_METRICS_PORT,
+        ENCODER_METRICS_PORT,
+        MAPPER_METRICS_PORT,
+        add_metrics_argument,
+    )
     from crossmaps.shared.transport import add_zenoh_arguments
 
     router = sub.add_parser("router", help="a Zenoh router (no zenohd binary is needed)")
@@ -398,6 +409,7 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
                         help="mapper settings: [mapping.*] sections and [rovers.<id>] placements")
     mapper.add_argument("--store", default=None, metavar="FILE",
                         help="SQLite map file (restored at start, committed incrementally)")
+    add_metrics_argument(mapper, MAPPER_METRICS_PORT)
     mapper.set_defaults(func=_cmd_mapper)
 
     encoder = sub.add_parser("encoder", help="the encoder service (tile and text embeddings)")
@@ -412,6 +424,7 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
                          help="coarse and fine tile grids (default 8x4,16x8)")
     encoder.add_argument("--max-batch-tiles", type=int, default=640)
     encoder.add_argument("--max-wait-ms", type=float, default=10.0)
+    add_metrics_argument(encoder, ENCODER_METRICS_PORT)
     encoder.set_defaults(func=_cmd_encoder)
 
     bridge = sub.add_parser("bridge", help="the rover-side bridge (no torch)")
@@ -428,6 +441,7 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
     bridge.add_argument("--list", action="store_true",
                         help="with --source ros2: print the rover's ROS 2 topics and types")
     bridge.add_argument("--list-timeout-s", type=float, default=2.0)
+    add_metrics_argument(bridge, BRIDGE_METRICS_PORT)
     bridge.set_defaults(func=_cmd_bridge)
 
     from crossmaps.services.query.main import add_query_arguments

@@ -225,3 +225,17 @@ class MappingConfig:
         for name, changes in sections.items():
             updated[name] = dataclasses.replace(getattr(self, name), **changes)
         return dataclasses.replace(self, **updated)
+
+
+def parse_http_address(text: str) -> tuple[str, int]:
+    """HOST:PORT (or [v6-address]:PORT) -> (host, port): where a service's HTTP API or its
+    metrics listen."""
+    host, sep, port_text = text.rpartition(":")
+    if not sep or not host or not port_text.isdigit():
+        raise ConfigError(f"expected HOST:PORT, got {text!r}")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    port = int(port_text)
+    if not 0 <= port <= 65535:
+        raise ConfigError(f"port must lie in [0, 65535], got {port}")
+    return host, port

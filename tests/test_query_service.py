@@ -114,20 +114,33 @@ def test_heatmap_png_is_north_up_and_transparent_where_unobserved() -> None:
 
 
 def test_metrics_text_format() -> None:
+    from prometheus_client.parser import text_string_to_metric_families
+
     metrics = QueryMetrics()
-    metrics.queries.inc("ltm", "http", "200")
-    metrics.queries.inc("ltm", "http", "200")
-    metrics.latency.observe(0.03, "ltm")
-    metrics.latency.observe(20.0, "ltm")
-    text = metrics.render()
-    assert 'crossmaps_query_queries_total{memory="ltm",interface="http",status="200"} 2' in text
-    assert 'crossmaps_query_latency_seconds_bucket{memory="ltm",le="0.025"} 0' in text
-    assert 'crossmaps_query_latency_seconds_bucket{memory="ltm",le="0.05"} 1' in text
-    assert 'crossmaps_query_latency_seconds_bucket{memory="ltm",le="+Inf"} 2' in text
-    assert 'crossmaps_query_latency_seconds_count{memory="ltm"} 2' in text
+    metrics.queries.labels("ltm", "http", "200").inc()
+    metrics.queries.labels("ltm", "http", "200").inc()
+    metrics.latency.labels("ltm").observe(0.03)
+    metrics.latency.labels("ltm").observe(20.0)
+    body, content_type = metrics.render()
+    assert content_type.startswith("text/plain; version=0.0.4")
+    text = body.decode()
     assert "# TYPE crossmaps_query_latency_seconds histogram" in text
+    samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
+               for family in text_string_to_metric_families(text) for s in family.samples}
+    ltm = ("memory", "ltm")
+    assert samples["crossmaps_query_queries_total", (
+        ("interface", "http"), ltm, ("status", "200"))] == 2
+    assert samples["crossmaps_query_latency_seconds_bucket", (("le", "0.025"), ltm)] == 0
+    assert samples["crossmaps_query_latency_seconds_bucket", (("le", "0.05"), ltm)] == 1
+    assert samples["crossmaps_query_latency_seconds_bucket", (("le", "+Inf"), ltm)] == 2
+    assert samples["crossmaps_query_latency_seconds_count", (ltm,)] == 2
+    assert samples["crossmaps_query_latency_seconds_sum", (ltm,)] == pytest.approx(20.03)
+    assert not any(name.endswith("_created") for name, _ in samples)
     with pytest.raises(ValueError):
-        metrics.queries.inc("ltm")
+        metrics.queries.labels("ltm")
+    body, content_type = metrics.render("application/openmetrics-text; version=1.0.0")
+    assert content_type.startswith("application/openmetrics-text")
+    assert body.decode().endswith("# EOF\n")
 
 
 def test_token_file_and_authorization_header(tmp_path: Path) -> None:
@@ -206,6 +219,29 @@ def test_systemd_units_run_valid_commands(service: str) -> None:
 
         assert set(load_mapper_config(DEPLOY / "hosts" / "mapper.toml").map_T_odom) == {
             "rover0", "rover1"}
+
+
+def test_prometheus_scrapes_every_service() -> None:
+    """deploy/prometheus.yml has a job per service, at the port its unit serves metrics on."""
+    from crossmaps.cli import build_parser
+    from crossmaps.services.query.main import build_parser as query_parser
+
+    jobs = {job["job_name"]: job for job in
+            yaml.safe_load((DEPLOY / "prometheus.yml").read_text())["scrape_configs"]}
+    services = ("query", "mapper", "encoder", "bridge")
+    assert set(jobs) == {f"crossmaps-{service}" for service in services}
+    for service in services:
+        env = _env_file(DEPLOY / "hosts" / f"{UNIT_HOSTS[service]}.env")
+        argv = _exec_argv(DEPLOY / "systemd" / f"crossmaps-{service}.service", env)
+        args = (query_parser().parse_args(argv[2:]) if service == "query"
+                else build_parser().parse_args(argv[1:]))
+        _, port = parse_http_address(args.http if service == "query" else args.metrics)
+        job = jobs[f"crossmaps-{service}"]
+        targets = [t for config in job["static_configs"] for t in config["targets"]]
+        assert targets and all(t.endswith(f":{port}") for t in targets), (service, targets)
+        assert job.get("metrics_path", "/metrics") == "/metrics"
+        if UNIT_HOSTS[service] == "map-host":
+            assert targets == [f"map-host.lan:{port}"], service
 
 
 # ------------------------------------------------------------------------------ live server
@@ -422,8 +458,9 @@ def test_zenoh_queryable_answers_as_http_does(live: LiveServer, http: httpx.Clie
         assert health[0].counters["queries.200"] >= 3
         assert health[0].counters["drop.msgpack"] >= 1
     metrics = http.get("/metrics").text
-    assert 'interface="zenoh",status="200"' in metrics
-    assert 'memory="invalid",interface="zenoh",status="422"' in metrics
+    # prometheus_client writes labels in alphabetical order
+    assert 'interface="zenoh",memory="ltm",status="200"' in metrics
+    assert 'interface="zenoh",memory="invalid",status="422"' in metrics
 
 
 @pytest.mark.integration
@@ -441,8 +478,8 @@ def test_metrics_count_queries_without_their_text(live: LiveServer, http: httpx.
         found = [ln for ln in metrics.splitlines() if ln.startswith(line + " ")]
         return float(found[0].split()[-1]) if found else 0.0
 
-    ok = 'crossmaps_query_queries_total{memory="stm",interface="http",status="200"}'
-    invalid = 'crossmaps_query_queries_total{memory="invalid",interface="http",status="422"}'
+    ok = 'crossmaps_query_queries_total{interface="http",memory="stm",status="200"}'
+    invalid = 'crossmaps_query_queries_total{interface="http",memory="invalid",status="422"}'
     assert value(after, ok) == value(before, ok) + 1
     assert value(after, invalid) == value(before, invalid) + 1
     assert value(after, 'crossmaps_query_latency_seconds_count{memory="stm"}') >= 1
@@ -547,7 +584,7 @@ def test_upstream_unavailable_is_503_and_timeout_is_504(two_rover_map: Pipeline)
                     ("mapper", "unavailable"): 2,  # the map statistics, then the question
                     ("mapper", "error"): 1, ("mapper", "timeout"): 1}
         for (service, kind), count in expected.items():
-            assert (f'crossmaps_query_upstream_errors_total{{service="{service}",kind="{kind}"}}'
+            assert (f'crossmaps_query_upstream_errors_total{{kind="{kind}",service="{service}"}}'
                     f' {count}') in metrics, (service, kind)
 
 

@@ -18,10 +18,12 @@ from dataclasses import dataclass
 
 import zenoh
 import zenoh.ext as zext
+from prometheus_client.registry import CollectorRegistry
 
 from crossmaps.services.bridge.sources import FrameSource
 from crossmaps.shared import wire
-from crossmaps.shared.health import HealthResponder
+from crossmaps.shared.health import HealthResponder, with_prefix
+from crossmaps.shared.metrics import Series, service_registry
 
 logger = logging.getLogger(__name__)
 
@@ -92,6 +94,25 @@ class BridgeStats:
     put_ms_max: float = 0.0
 
 
+METRICS = (
+    Series("frames_sent", "crossmaps_bridge_frames_sent_total", "Frames published."),
+    Series("corrections_sent", "crossmaps_bridge_corrections_sent_total",
+           "Map <- odom corrections published."),
+    Series("frames_acknowledged", "crossmaps_bridge_frames_acknowledged_total",
+           "Frames the mapper reported fused (at --speed max)."),
+    Series("in_flight_timeouts", "crossmaps_bridge_in_flight_timeouts_total",
+           "Times the bridge stopped waiting for an acknowledgement (at --speed max)."),
+    Series("updates_missed", "crossmaps_bridge_updates_missed_total",
+           "Map-update events lost beyond recovery (at --speed max)."),
+    Series("put_ms_max", "crossmaps_bridge_put_seconds_max", "The longest put of a frame.",
+           kind="gauge", scale=1e-3),
+    Series("source.", "crossmaps_bridge_source_events_total",
+           "What the source counted: frames yielded, frames and samples skipped by cause "
+           "(its stats()).", prefix=True, label="event"),
+)
+"""The bridge's counters as Prometheus metrics (`shared/metrics.py`)."""
+
+
 class Bridge:
     """Streams one source as one rover."""
 
@@ -104,6 +125,13 @@ class Bridge:
         """This process's frames are (rover_id, stream_id, seq): see wire.Frame.stream_id."""
         self._acked = threading.Condition()
         self._last_acked_seq = -1
+
+    def metrics_registry(self, source: FrameSource) -> CollectorRegistry:
+        """The bridge's Prometheus metrics while it streams `source`: its counts and the
+        source's (`METRICS`), and the process's."""
+        return service_registry(
+            "bridge", self.config.rover_id,
+            lambda: {**vars(self.stats), **with_prefix("source", source.stats())}, METRICS)
 
     def _on_update(self, sample: zenoh.Sample) -> None:
         try:

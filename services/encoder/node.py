@@ -24,12 +24,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
+from prometheus_client.registry import CollectorRegistry
 
 from crossmaps.services.encoder.batching import BatcherConfig, BatcherError, MicroBatcher
 from crossmaps.services.encoder.embedder import Embedder, FrameForEncoding
 from crossmaps.shared import wire
 from crossmaps.shared.config import TilingConfig
 from crossmaps.shared.health import HealthResponder, with_prefix
+from crossmaps.shared.metrics import Series, service_registry
 from crossmaps.shared.tiles import TileLayout
 from crossmaps.shared.transport import refuse_queued
 
@@ -59,6 +61,30 @@ class EncoderConfig:
 def owner_rank(rover_id: str, seq: int, encoders: int) -> int:
     """Which of `encoders` live encoders (sorted by id) encodes a frame."""
     return zlib.crc32(f"{rover_id}/{seq}".encode()) % encoders
+
+
+METRICS = (
+    Series("frames_encoded", "crossmaps_encoder_frames_encoded_total",
+           "Frames whose tile embeddings this encoder published."),
+    Series("frames_other_shard", "crossmaps_encoder_frames_other_shard_total",
+           "Frames left to another live encoder (its share of the stream)."),
+    Series("batches", "crossmaps_encoder_batches_total", "Batches of tiles through the model."),
+    Series("tiles_done", "crossmaps_encoder_tiles_total", "Tiles embedded."),
+    Series("tiles_per_s", "crossmaps_encoder_tiles_per_second",
+           "Tiles embedded per second, lately.", kind="gauge"),
+    Series("batch_fill_percent", "crossmaps_encoder_batch_fill_ratio",
+           "How full the model's batches are, lately (1 = every batch full).", kind="gauge",
+           scale=0.01),
+    Series("queue_wait_p50_us", "crossmaps_encoder_queue_wait_p50_seconds",
+           "Median wait of a frame for its batch, lately.", kind="gauge", scale=1e-6),
+    Series("queue_wait_p99_us", "crossmaps_encoder_queue_wait_p99_seconds",
+           "99th percentile of a frame's wait for its batch, lately.", kind="gauge", scale=1e-6),
+    Series("text_batches", "crossmaps_encoder_text_batches_total", "Calls of the text model."),
+    Series("texts_embedded", "crossmaps_encoder_texts_embedded_total", "Texts embedded."),
+    Series("drop.", "crossmaps_encoder_dropped_total", "Payloads and frames dropped, by reason.",
+           prefix=True, label="reason"),
+)
+"""The encoder's health counters as Prometheus metrics (`shared/metrics.py`)."""
 
 
 class EncoderNode:
@@ -109,6 +135,10 @@ class EncoderNode:
                 "queue_wait_p99_us": int(1000 * stats.queue_wait_p99_ms),
                 "text_batches": self.text_batches, "texts_embedded": self.texts_embedded,
                 **with_prefix("drop", self.drops.snapshot())}
+
+    def metrics_registry(self) -> CollectorRegistry:
+        """The encoder's Prometheus metrics: its health counters (`METRICS`), the process's."""
+        return service_registry("encoder", self.config.encoder_id, self.counters, METRICS)
 
     def close(self) -> None:
         self._health.close()

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 import zenoh.ext as zext
+from prometheus_client.registry import CollectorRegistry
 
 from crossmaps.services.mapper.config import MapperConfig
 from crossmaps.services.mapper.fleet import FleetMap, QueryResult, project
@@ -39,6 +40,7 @@ from crossmaps.services.mapper.store import (
 from crossmaps.shared import wire
 from crossmaps.shared.geometry import cell_centre
 from crossmaps.shared.health import HealthResponder, with_prefix
+from crossmaps.shared.metrics import Series, metrics_server, service_registry
 from crossmaps.shared.transport import refuse_queued
 
 logger = logging.getLogger(__name__)
@@ -184,6 +186,10 @@ class MapperNode:
                 **with_prefix("join", self.join.snapshot()),
                 **with_prefix("drop", self.drops.snapshot()),
                 **with_prefix("missed", self.missed.snapshot())}
+
+    def metrics_registry(self) -> CollectorRegistry:
+        """The mapper's Prometheus metrics: its health counters (`METRICS`), the process's."""
+        return service_registry("mapper", "mapper", self.counters, METRICS)
 
     def close(self) -> None:
         self._stop.set()
@@ -564,8 +570,40 @@ def tune_interpreter() -> None:
     sys.setswitchinterval(min(sys.getswitchinterval(), SCORE_SWITCH_INTERVAL_S))
 
 
-def serve(session: zenoh.Session, config: MapperConfig, stop: threading.Event) -> None:
-    """Run the mapper until `stop` is set, as the process's one job."""
+METRICS = (
+    Series("frames_fused", "crossmaps_mapper_frames_fused_total", "Frames fused into the map."),
+    Series("corrections", "crossmaps_mapper_corrections_total",
+           "Map <- odom corrections applied."),
+    Series("commits", "crossmaps_mapper_commits_total", "Commits of the map file."),
+    Series("commit_errors", "crossmaps_mapper_commit_errors_total",
+           "Commits of the map file that failed."),
+    Series("commit_ms_total", "crossmaps_mapper_commit_seconds_total",
+           "Time the map file's writer spent committing.", scale=1e-3),
+    Series("restored_stamp_ms.", "crossmaps_mapper_restored_stamp_seconds",
+           "Per rover, the sensor stamp of the last frame restored from the map file.",
+           kind="gauge", prefix=True, label="rover_id", scale=1e-3),
+    Series("queue", "crossmaps_mapper_queue_frames", "Joined frames waiting for fusion.",
+           kind="gauge"),
+    Series("join_pending", "crossmaps_mapper_join_pending",
+           "Frames and tile embeddings waiting for their other half.", kind="gauge"),
+    Series("cells_", "crossmaps_mapper_cells", "Cells in the map, by memory.", kind="gauge",
+           prefix=True, label="memory"),
+    Series("join.", "crossmaps_mapper_join_total",
+           "Frames and tile embeddings at the join, by outcome (joined, late, duplicate, "
+           "evicted, orphan).", prefix=True, label="outcome"),
+    Series("drop.", "crossmaps_mapper_dropped_total", "Payloads and frames dropped, by reason.",
+           prefix=True, label="reason"),
+    Series("missed.", "crossmaps_mapper_missed_total",
+           "Events lost beyond recovery, by kind.", prefix=True, label="kind"),
+)
+"""The mapper's health counters as Prometheus metrics (`shared/metrics.py`)."""
+
+
+def serve(session: zenoh.Session, config: MapperConfig, stop: threading.Event,
+          metrics_address: str | None = None) -> None:
+    """Run the mapper until `stop` is set, as the process's one job; its metrics are served on
+    `metrics_address` (HOST:PORT) when one is given."""
     tune_interpreter()
-    with MapperNode(session, config):
+    with MapperNode(session, config) as node, \
+            metrics_server(metrics_address, node.metrics_registry):
         stop.wait()

@@ -173,7 +173,7 @@ def create_app(settings: QuerySettings) -> FastAPI:
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
         if request.url.path in QUERY_PATHS:
-            metrics.queries.inc(_memory_of(request, exc), "http", "422")
+            metrics.queries.labels(_memory_of(request, exc), "http", "422").inc()
         # FastAPI's shape (HTTPValidationError) without the echoed input, which may be large
         # or hold characters that cannot be encoded.
         errors = [{"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")),

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from crossmaps.shared.config import ConfigError
+from crossmaps.shared.config import parse_http_address as parse_http_address  # re-exported
 from crossmaps.shared.transport import ZenohFlags
 from crossmaps.shared.wire import DEFAULT_PREFIX, Keys
 
@@ -62,19 +63,6 @@ class QuerySettings:
             raise ConfigError("text_cache_entries >= 0, upstream_concurrency >= 1, "
                               "zenoh_query_threads >= 1 and max_body_bytes >= 1024 required")
         Keys(self.key_prefix).health("query", self.instance_id)  # validates prefix and id
-
-
-def parse_http_address(text: str) -> tuple[str, int]:
-    """HOST:PORT (or [v6-address]:PORT) -> (host, port)."""
-    host, sep, port_text = text.rpartition(":")
-    if not sep or not host or not port_text.isdigit():
-        raise ConfigError(f"expected HOST:PORT, got {text!r}")
-    if host.startswith("[") and host.endswith("]"):
-        host = host[1:-1]
-    port = int(port_text)
-    if not 0 <= port <= 65535:
-        raise ConfigError(f"port must lie in [0, 65535], got {port}")
-    return host, port
 
 
 def load_token(path: str | os.PathLike[str]) -> str:

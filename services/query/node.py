@@ -29,6 +29,7 @@ from crossmaps.services.query.config import QuerySettings
 from crossmaps.services.query.metrics import QueryMetrics
 from crossmaps.shared import wire
 from crossmaps.shared.health import HealthResponder, with_prefix
+from crossmaps.shared.metrics import label_totals
 from crossmaps.shared.transport import open_session
 
 logger = logging.getLogger(__name__)
@@ -203,9 +204,10 @@ class QueryService:
     def counters(self) -> dict[str, int]:
         """For `crossmaps/health/query/<id>`: answers by status, cache use, drops by reason."""
         by_status: dict[str, int] = {}
-        for (_, _, status), count in self.metrics.queries.snapshot().items():
+        for (_, _, status), count in label_totals(self.metrics.queries).items():
             by_status[status] = by_status.get(status, 0) + int(count)
-        cache = {result: int(count) for (result,), count in self.metrics.cache.snapshot().items()}
+        cache = {result: int(count)
+                 for (result,), count in label_totals(self.metrics.cache).items()}
         return {**with_prefix("queries", by_status), **with_prefix("cache", cache),
                 "cache.entries": len(self.cache), **with_prefix("drop", self.drops.snapshot())}
 
@@ -240,7 +242,7 @@ class QueryService:
         except wire.WireError as exc:
             self.drops.record(exc)
             return
-        self.metrics.map_updates.inc(update.rover_id)
+        self.metrics.map_updates.labels(update.rover_id).inc()
         if update.latency_ms is not None:
             self.metrics.fusion_latency.observe(update.latency_ms / 1e3)
         with self._lock:
@@ -291,15 +293,15 @@ class QueryService:
                     timed_out |= text == "Timeout"
                     errors.append(text[:300])
         except zenoh.ZError as exc:
-            self.metrics.upstream_errors.inc(service, "unavailable")
+            self.metrics.upstream_errors.labels(service, "unavailable").inc()
             raise UpstreamUnavailableError(service, f"Zenoh query failed: {exc}") from exc
         if timed_out or (not errors and time.monotonic() - started >= 0.95 * timeout_s):
-            self.metrics.upstream_errors.inc(service, "timeout")
+            self.metrics.upstream_errors.labels(service, "timeout").inc()
             raise UpstreamTimeoutError(service, f"no answer within {timeout_s:g} s")
         if not errors:
-            self.metrics.upstream_errors.inc(service, "unavailable")
+            self.metrics.upstream_errors.labels(service, "unavailable").inc()
             raise UpstreamUnavailableError(service, "no service answers on " + key)
-        self.metrics.upstream_errors.inc(service, "error")
+        self.metrics.upstream_errors.labels(service, "error").inc()
         raise UpstreamError(service, "; ".join(errors))
 
     def _embed_uncached(self, text: str) -> NDArray[np.float32]:
@@ -312,7 +314,7 @@ class QueryService:
     def embed(self, text: str) -> NDArray[np.float32]:
         """The text's embedding, from the cache or an encoder."""
         vector, hit = self.cache.get(text, self._embed_uncached)
-        self.metrics.cache.inc("hit" if hit else "miss")
+        self.metrics.cache.labels("hit" if hit else "miss").inc()
         return vector
 
     def query(self, request: wire.TextQueryRequest, interface: str = "http") -> wire.ScoreReply:
@@ -325,14 +327,14 @@ class QueryService:
                                             include_heatmap=request.include_heatmap)
             reply = self._ask("mapper", self.keys.map_score(), score, wire.ScoreReply)
         except UpstreamError as exc:
-            self.metrics.queries.inc(request.memory, interface, str(exc.status))
+            self.metrics.queries.labels(request.memory, interface, str(exc.status)).inc()
             raise
         except wire.WireError as exc:  # an embedding the score request refuses
-            self.metrics.queries.inc(request.memory, interface, "502")
-            self.metrics.upstream_errors.inc("encoder", "error")
+            self.metrics.queries.labels(request.memory, interface, "502").inc()
+            self.metrics.upstream_errors.labels("encoder", "error").inc()
             raise UpstreamError("encoder", f"unusable embedding: {exc}") from exc
-        self.metrics.queries.inc(request.memory, interface, "200")
-        self.metrics.latency.observe(time.perf_counter() - started, request.memory)
+        self.metrics.queries.labels(request.memory, interface, "200").inc()
+        self.metrics.latency.labels(request.memory).observe(time.perf_counter() - started)
         return reply
 
     def stats(self) -> wire.MapStats:
@@ -350,7 +352,7 @@ class QueryService:
                 request = wire.decode(payload, wire.TextQueryRequest)
             except wire.WireError as exc:
                 self.drops.record(exc)
-                self.metrics.queries.inc("invalid", "zenoh", "422")
+                self.metrics.queries.labels("invalid", "zenoh", "422").inc()
                 query.reply_err(f"{exc.reason}: {exc}")
                 return
             try:

@@ -18,7 +18,6 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from numpy.typing import NDArray
 
-from crossmaps.services.query.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from crossmaps.services.query.node import QueryService
 from crossmaps.services.query.schemas import (
     ErrorResponse,
@@ -163,10 +162,14 @@ async def readyz(service: ServiceDep) -> Response:
 
 
 @ops.get("/metrics", tags=["ops"], summary="Prometheus metrics", response_class=Response,
-         responses={200: {"content": {METRICS_CONTENT_TYPE.split(";")[0]: {
-             "schema": {"type": "string"}}}, "description": "Prometheus text format 0.0.4."}})
-async def metrics(service: ServiceDep) -> Response:
-    return Response(service.metrics.render(), media_type=METRICS_CONTENT_TYPE)
+         responses={200: {"content": {"text/plain": {"schema": {"type": "string"}},
+                                      "application/openmetrics-text": {
+                                          "schema": {"type": "string"}}},
+                          "description": "Prometheus text format 0.0.4, or OpenMetrics when "
+                                         "the Accept header asks for it."}})
+async def metrics(request: Request, service: ServiceDep) -> Response:
+    body, content_type = service.metrics.render(request.headers.get("accept"))
+    return Response(body, media_type=content_type)
 
 
 @ops.get("/", tags=["page"], summary="The map page", response_class=HTMLResponse)
