@@ -20,15 +20,17 @@ nested in messages), with `TYPE` (its name on the wire) and, where the defaults 
 `MAX_BYTES`, `MAX_ARRAY_LEN` and `MAX_ELEMENTS` (the decoder's limits). Annotate each field with a
 type of the vocabulary below (`RoverId`, `Seq`, `Stamp`, `Coord`, `Count`, `Pose`, `Box`,
 `Memory`, ...) or `Annotated[<python type>, <marker>]` with one of its markers (`FloatIn`, `IntIn`,
-`Chars`, `MaxBytes`, `Items`, `Exactly`, `KeyChunk`); `| None`, another record and (in top-level
-messages only) defaults are fine. Checks across fields go in `_validate`, raising `WireError`.
-Then give it a sample in `crossmaps/tools/faults.py` (`sample_messages`) and in tests/test_wire.py
-(`samples`). Every declaration gets for free: exact fields on decoding (missing, extra, and absent
-despite a default, all refused as ``fields``); strict types (no bool for a number, no float for
-an integer, no string for either; numpy scalars and arrays are taken on construction); finite
-floats within their bounds; lengths of strings, bytes, lists and maps; fixed shapes; the same
-checks on construction as on decoding, every failure a `WireError` with its reason; and its
-fields encoded in declaration order.
+`Chars`, `MaxBytes`, `Items`, `Exactly`, `KeyChunk`); `| None`, another record and defaults
+(for the code that builds it: a payload still names every field) are fine. Checks across fields
+go in `_validate`, raising `WireError`. Then give it a sample in `crossmaps/tools/faults.py`
+(`sample_messages`) and in tests/test_wire.py (`samples`).
+
+Every declaration gets for free: exact fields on decoding (missing, extra, and absent despite a
+default, all refused as ``fields``); strict types (no bool for a number, no float for an integer,
+no string for either; numpy scalars and arrays are taken on construction); finite floats within
+their bounds; lengths of strings, bytes, lists and maps; fixed shapes; the same checks on
+construction as on decoding, every failure a `WireError` with its reason; and its fields
+encoded in declaration order.
 
 `WireError.reason` is one of `REASONS`, short and machine-readable, so services count drops by
 reason (`DropCounter`):
@@ -55,6 +57,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
+import inspect
 import logging
 import math
 import re
@@ -481,6 +484,13 @@ def _reason_of(error: Any) -> str:
     return "internal"
 
 
+def _record_of(fields_error: Any) -> tuple[Any, ...]:
+    """Where the record is whose fields a "fields" error is about: pydantic's errors name the
+    missing or extra field, ours (`_every_field`) the record."""
+    loc = tuple(fields_error["loc"])
+    return loc if fields_error["type"] == "fields" else loc[:-1]
+
+
 def _wire_error(exc: pydantic.ValidationError) -> WireError:
     """The WireError of a refused record: its first error, in field order, except that a record
     with missing or extra fields is refused as "fields" before anything inside it is looked at
@@ -488,10 +498,11 @@ def _wire_error(exc: pydantic.ValidationError) -> WireError:
     errors = exc.errors(include_url=False)
     error = errors[0]
     for candidate in errors:
-        record = candidate["loc"][:-1]
-        if (_reason_of(candidate) == "fields"
-                and error["loc"][:len(record)] == record
-                and (_reason_of(error) != "fields" or len(record) < len(error["loc"]) - 1)):
+        if _reason_of(candidate) != "fields":
+            continue
+        record = _record_of(candidate)
+        if error["loc"][:len(record)] == record and (
+                _reason_of(error) != "fields" or len(record) < len(_record_of(error))):
             error = candidate
     reason = _reason_of(error)
     cause = error.get("ctx", {}).get("error")
@@ -556,18 +567,33 @@ R = TypeVar("R", bound=type[_Record])
 _RECORD_CONFIG = ConfigDict(extra="forbid", revalidate_instances="never")
 
 
+def _every_field(cls: type[_Record], data: Any) -> Any:
+    """A nested record's map on the wire names every field, those with defaults too."""
+    if isinstance(data, dict) and data.keys() != cls._FIELD_NAMES:
+        raise PydanticCustomError("fields", "must have exactly the fields {names}",
+                                  {"names": sorted(cls._FIELD_NAMES)})
+    return data
+
+
+def _has_defaults(cls: type) -> bool:
+    """Whether a class body gives a field (not a ClassVar) a default."""
+    return any(name in cls.__dict__ and "ClassVar" not in str(annotation)
+               for name, annotation in inspect.get_annotations(cls).items())
+
+
 @dataclass_transform(frozen_default=True, field_specifiers=(Field,))
 def _record(cls: R) -> R:
     """Make a record class a frozen pydantic dataclass whose errors are WireErrors, check its
     declaration and register it when it is a message."""
+    if not issubclass(cls, Message) and _has_defaults(cls):
+        # `load` checks a message's keys itself; inside a message, a default would otherwise
+        # fill in for a field the payload left out.
+        cls._every_field = pydantic.model_validator(mode="before")(  # type: ignore[attr-defined]
+            classmethod(_every_field))
     record = pydantic.dataclasses.dataclass(frozen=True, config=_RECORD_CONFIG)(cls)
     spec = dict(record.__pydantic_fields__)  # type: ignore[attr-defined]
     if {"v", "type"} & set(spec):
         raise TypeError(f"{cls.__name__}: 'v' and 'type' are the envelope's")
-    if not issubclass(record, Message) and not all(f.is_required() for f in spec.values()):
-        # load() checks a message's keys itself; inside a message a default would fill in for
-        # a field the payload left out.
-        raise TypeError(f"{cls.__name__}: a nested record's fields may not have defaults")
     record.SPEC = spec
     record._FIELD_NAMES = frozenset(spec)
     construct = record.__init__

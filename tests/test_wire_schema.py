@@ -11,6 +11,7 @@ import hashlib
 import zlib
 from typing import Annotated, ClassVar
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -193,12 +194,36 @@ def test_messages_are_frozen_dataclasses() -> None:
     assert hash(message) == hash(wire.TextQueryRequest("a chair"))
 
 
-def test_declaration_rules() -> None:
-    with pytest.raises(TypeError, match="defaults"):
-        @wire._record
-        class Nested(wire._Record):  # a default would fill in for a field a payload left out
-            x_m: wire.Coord = 0.0
+@wire._record
+class Place(wire._Record):
+    """A nested record with a default (a record, not a message: it is registered nowhere)."""
 
+    x_m: wire.Coord
+    label: Annotated[str, wire.Chars(1, 8)] | None = None
+
+
+def test_a_default_never_fills_in_for_a_field_a_payload_left_out() -> None:
+    @wire._record
+    class PlacesTest(wire.Message):
+        TYPE: ClassVar[str] = "places_test"
+        places: Annotated[tuple[Place, ...], wire.Items(0, 4)]
+        note: Annotated[str, wire.Chars(0, 8)] = ""
+
+    try:
+        message = PlacesTest(places=(Place(1.0), Place(2.0, "door")))
+        assert message.places[0].label is None and message.note == ""
+        assert wire.decode(wire.encode(message), PlacesTest) == message
+        raw = msgpack.unpackb(wire.encode(message))
+        for incomplete in ({**raw, "places": [{"x_m": 1.0}]},
+                           {key: value for key, value in raw.items() if key != "note"}):
+            with pytest.raises(wire.WireError) as info:
+                wire.decode(msgpack.packb(incomplete), PlacesTest)
+            assert info.value.reason == "fields"
+    finally:
+        del wire.MESSAGE_TYPES["places_test"]
+
+
+def test_declaration_rules() -> None:
     with pytest.raises(TypeError, match="envelope"):
         @wire._record
         class Enveloped(wire.Message):
