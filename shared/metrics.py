@@ -22,13 +22,15 @@ import contextlib
 import logging
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Literal
-
-import prometheus_client
-from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
-from prometheus_client.registry import Collector, CollectorRegistry
+from types import ModuleType
+from typing import TYPE_CHECKING, Literal
 
 from crossmaps.shared.config import ConfigError, parse_http_address
+
+if TYPE_CHECKING:
+    import prometheus_client
+    from prometheus_client.core import Metric
+    from prometheus_client.registry import CollectorRegistry
 
 logger = logging.getLogger(__name__)
 
@@ -37,9 +39,17 @@ ENCODER_METRICS_PORT = 9102
 BRIDGE_METRICS_PORT = 9103
 """The ports deploy/ gives each service's `--metrics` (the query service's are on its API)."""
 
-# The `_created` series (each counter's creation time, as a second sample) double what is
-# scraped and say nothing the start time does not: off for every registry of this process.
-prometheus_client.disable_created_metrics()
+
+
+def _client() -> ModuleType:
+    """prometheus_client, imported when a process first serves metrics: its import costs about
+    0.1 s, which a process that serves none (a bridge without --metrics) need not pay at start."""
+    import prometheus_client
+
+    # The `_created` series (each counter's creation time, as a second sample) double what is
+    # scraped and say nothing the start time does not: off for every registry of the process.
+    prometheus_client.disable_created_metrics()
+    return prometheus_client
 
 
 @dataclass(frozen=True)
@@ -65,11 +75,13 @@ class Series:
             raise ValueError(f"counter {self.name} must end in _total")
 
     def family(self) -> Metric:
+        from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+
         kind = CounterMetricFamily if self.kind == "counter" else GaugeMetricFamily
         return kind(self.name, self.help, labels=[self.label] if self.label else None)
 
 
-class HealthCollector(Collector):
+class HealthCollector:
     """A service's health counters as the metric families its `series` declare, read at each
     scrape. A counter that no series names is still exposed, in
     `crossmaps_<service>_undeclared{name=...}`, so nothing counted is hidden; every counter of
@@ -94,6 +106,9 @@ class HealthCollector(Collector):
         return sorted(k for k in counters if self._series_of(k) is None)
 
     def collect(self) -> Iterator[Metric]:
+        """The metric families (prometheus_client's collector protocol)."""
+        from prometheus_client.core import GaugeMetricFamily
+
         try:
             counters = self._read()
         except Exception:  # a scrape must never take a service down
@@ -118,8 +133,9 @@ class HealthCollector(Collector):
 def process_registry() -> CollectorRegistry:
     """A registry of one service's metrics, with the process's own: resident memory, CPU time,
     open files, start time (`process_*`)."""
-    registry = CollectorRegistry()
-    prometheus_client.ProcessCollector(registry=registry)
+    client = _client()
+    registry = client.CollectorRegistry()
+    client.ProcessCollector(registry=registry)
     return registry
 
 
@@ -129,7 +145,7 @@ def service_registry(service: str, instance_id: str,
     """The registry of one service process: its health counters (`series`), which instance it is
     (`crossmaps_service_info`), and the process's own metrics."""
     registry = process_registry()
-    prometheus_client.Info("crossmaps_service", "Which CrossMaps service this process is.",
+    _client().Info("crossmaps_service", "Which CrossMaps service this process is.",
                            registry=registry).info({"service": service,
                                                     "instance_id": instance_id})
     registry.register(HealthCollector(service, counters, series))
@@ -153,7 +169,7 @@ class MetricsServer:
     def __init__(self, address: str, registry: CollectorRegistry) -> None:
         host, port = parse_http_address(address)
         try:
-            self._server, self._thread = prometheus_client.start_http_server(
+            self._server, self._thread = _client().start_http_server(
                 port, addr=host, registry=registry)
         except OSError as exc:
             raise ConfigError(f"cannot serve metrics on {address}: {exc}") from exc

@@ -50,6 +50,13 @@ def test_sigkill_at_random_moments_loses_at_most_the_budget(tmp_path):
             bridge = stack.spawn("bridge", ["bridge", "--connect", endpoint, "--source",
                                             "sim:small-clean", "--rover-id", "r0",
                                             "--speed", "1.0"])
+            # The random moments fall in the stream: on a loaded machine the bridge and the
+            # encoder may take seconds before the first frame reaches the map, and a kill before
+            # it would leave nothing to restore.
+            deadline = time.monotonic() + 60.0
+            while "r0" not in _rover_stamp(client):
+                assert time.monotonic() < deadline, "no frame of r0 reached the map"
+                time.sleep(0.1)
             losses = []
             for _ in range(3):
                 time.sleep(rng.uniform(1.5, 3.0))

@@ -15,15 +15,18 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import zenoh
 import zenoh.ext as zext
-from prometheus_client.registry import CollectorRegistry
 
 from crossmaps.services.bridge.sources import FrameSource
 from crossmaps.shared import wire
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import Series, service_registry
+
+if TYPE_CHECKING:
+    from prometheus_client.registry import CollectorRegistry
 
 logger = logging.getLogger(__name__)
 

@@ -21,10 +21,10 @@ import time
 import zlib
 from concurrent.futures import CancelledError, Future
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
-from prometheus_client.registry import CollectorRegistry
 
 from crossmaps.services.encoder.batching import BatcherConfig, BatcherError, MicroBatcher
 from crossmaps.services.encoder.embedder import Embedder, FrameForEncoding
@@ -34,6 +34,9 @@ from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import Series, service_registry
 from crossmaps.shared.tiles import TileLayout
 from crossmaps.shared.transport import refuse_queued
+
+if TYPE_CHECKING:
+    from prometheus_client.registry import CollectorRegistry
 
 logger = logging.getLogger(__name__)
 

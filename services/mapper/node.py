@@ -19,11 +19,11 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
 import zenoh.ext as zext
-from prometheus_client.registry import CollectorRegistry
 
 from crossmaps.services.mapper.config import MapperConfig
 from crossmaps.services.mapper.fleet import FleetMap, QueryResult, project
@@ -42,6 +42,9 @@ from crossmaps.shared.geometry import cell_centre
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import Series, metrics_server, service_registry
 from crossmaps.shared.transport import refuse_queued
+
+if TYPE_CHECKING:
+    from prometheus_client.registry import CollectorRegistry
 
 logger = logging.getLogger(__name__)
 
