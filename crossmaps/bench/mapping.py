@@ -17,7 +17,18 @@ from crossmaps.shared.config import MappingConfig
 from crossmaps.shared.geometry import TUM_DEPTH_UNITS_PER_M, Intrinsics, decode_depth, pose_matrix
 from crossmaps.shared.tiles import TileLayout
 
-DEFAULT_TUM = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "tum-fr1-xyz-37"
+DEFAULT_TUM = Path(__file__).resolve().parent / "data" / "tum-fr1-xyz-30"
+"""The TUM RGB-D frames shipped with the package (30 depth frames of fr1/xyz, CC BY 4.0)."""
+
+
+def tum_root(tum_dir: str | None) -> Path:
+    """The TUM folder a bench reads (`DEFAULT_TUM` by default), or FileNotFoundError that says
+    what is missing."""
+    root = Path(tum_dir) if tum_dir else DEFAULT_TUM
+    for name in ("depth.txt", "groundtruth.txt"):
+        if not (root / name).is_file():
+            raise FileNotFoundError(f"{root}: not a TUM RGB-D folder (no {name})")
+    return root
 
 
 def _tum_frames(root: Path, count: int) -> list[tuple[float, np.ndarray, np.ndarray]]:
@@ -52,16 +63,11 @@ def bench_fusion(dim: int = 768, frames: int = 10, reference_frames: int | None 
         raise ValueError("rounds >= 1")
     torch.set_num_threads(threads)
     config = MappingConfig()
-    root = Path(tum_dir) if tum_dir else DEFAULT_TUM
+    root = tum_root(tum_dir)
     rng = np.random.default_rng(0)
     intrinsics = Intrinsics(517.3, 516.5, 318.6, 255.3, 640, 480)
-    if (root / "depth.txt").exists():
-        data = _tum_frames(root, frames)
-        source = f"tum:{root.name}"
-    else:
-        data = [(i * 0.1, rng.uniform(0.5, 4.0, (480, 640)).astype(np.float32), np.eye(4))
-                for i in range(frames)]
-        source = "synthetic"
+    data = _tum_frames(root, frames)
+    source = f"tum:{root.name}"
     layout = TileLayout.from_config(config.tiling, 640, 480)
     frames_data = [(stamp, depth, pose,
                     rng.normal(size=(layout.tile_count, dim)).astype(np.float32))
@@ -176,8 +182,7 @@ def bench_persistence(cells: int = 100_000, dim: int = 768, frames: int = 30,
     config = MappingConfig()
     rng = np.random.default_rng(2)
     intrinsics = Intrinsics(517.3, 516.5, 318.6, 255.3, 640, 480)
-    root = Path(tum_dir) if tum_dir else DEFAULT_TUM
-    data = _tum_frames(root, frames)
+    data = _tum_frames(tum_root(tum_dir), frames)
     layout = TileLayout.from_config(config.tiling, 640, 480)
     with tempfile.TemporaryDirectory() as tmp:
         fleet = FleetMap(config, dim)
