@@ -85,8 +85,11 @@ def _bench_faults(args: argparse.Namespace) -> dict:
 
 
 def _bench_lossy_link(args: argparse.Namespace) -> dict:
-    from crossmaps.tools.lossylink import bench_lossy_link
+    from crossmaps.tools.lossylink import bench_lossy_link, unavailable_reason
 
+    reason = unavailable_reason()
+    if reason is not None:
+        raise BenchUnavailableError(f"the lossy link cannot be built here: {reason}")
     return bench_lossy_link(speed=args.speed, lossy_s=args.lossy_s, blackout_s=args.blackout_s,
                             one_way_delay_s=args.delay_ms / 1e3, loss_fraction=args.loss,
                             seed=args.seed, capacity_probe_s=args.capacity_probe_s,
@@ -96,7 +99,8 @@ def _bench_lossy_link(args: argparse.Namespace) -> dict:
 def _bench_persistence(args: argparse.Namespace) -> dict:
     from crossmaps.bench.mapping import bench_persistence
 
-    return bench_persistence(cells=args.cells, kills=args.kills)
+    return bench_persistence(cells=args.cells, kills=args.kills, frames=args.frames,
+                             tum_dir=args.tum)
 
 
 def _bench_encoder(args: argparse.Namespace) -> dict:
@@ -130,7 +134,8 @@ def _register_benches() -> None:
         p.add_argument("--frames", type=int, default=30)
         p.add_argument("--reference-frames", type=int, default=None,
                        help="frames the per-point reference fuses too (default all)")
-        p.add_argument("--tum", default=None, help="TUM RGB-D folder (default ../shared/data)")
+        p.add_argument("--tum", default=None, help="TUM RGB-D folder (default: the 30 frames "
+                       "shipped in crossmaps/bench/data)")
         p.add_argument("--rounds", type=int, default=3,
                        help="rounds of both passes; each side's best round counts (default 3)")
 
@@ -142,6 +147,9 @@ def _register_benches() -> None:
     def persistence_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--cells", type=int, default=100_000)
         p.add_argument("--kills", type=int, default=5, help="SIGKILL trials of a real mapper")
+        p.add_argument("--frames", type=int, default=30, help="TUM frames fused and committed")
+        p.add_argument("--tum", default=None, help="TUM RGB-D folder (default: the 30 frames "
+                       "shipped in crossmaps/bench/data)")
 
     def encoder_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--model", default="ViT-L-14")
@@ -224,6 +232,33 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         add_args(p)
         p.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
         p.add_argument("--json", action="store_true", help="print JSON (the only output format)")
+        p.add_argument("--quick", action="store_true",
+                       help="a small run that only shows the bench works (CI): its figures are "
+                            "not worth quoting")
+
+
+class BenchUnavailableError(RuntimeError):
+    """A bench that this machine cannot run (its reason says why); exit status BENCH_SKIPPED."""
+
+
+BENCH_SKIPPED = 77
+"""Exit status of a bench that cannot run here (automake's "skipped")."""
+
+BENCH_QUICK: dict[str, dict[str, object]] = {
+    "fusion": {"frames": 3, "reference_frames": 2, "rounds": 1},
+    "query": {"cells": 5000, "queries": 4},
+    "persistence": {"cells": 5000, "kills": 1, "frames": 10},
+    "pipeline": {"rovers": 1, "seconds": 3.0},
+    "encoder": {"batch": 16, "frames": 1},
+    "ros2-ingest": {"frames": 10},
+    "query-http": {"cells": 5000, "clients": 2, "seconds": 2.0, "rovers": 1},
+    "faults": {"fuzz_payloads": 500, "power_losses": 2, "router_restarts": 1},
+    "lossy-link": {"speed": 4.0, "lossy_s": 2.0, "blackout_s": 2.0, "capacity_probe_s": 1.0},
+    "soak": {"minutes": 0.1, "rovers": 1},
+    "render": {"frames": 5},
+    "oracle": {"frames": 5},
+}
+"""What `--quick` sets, per bench: the README's commands run with it in CI (`.ci/benches`)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -468,6 +503,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _run_bench(args: argparse.Namespace) -> int:
+    """One bench, its JSON on stdout; with --quick, its small settings over the command's."""
+    if args.quick:
+        vars(args).update(BENCH_QUICK.get(args.bench, {}))
+    _limit_threads(args.threads)
+    try:
+        result = BENCHES[args.bench][1](args)
+    except BenchUnavailableError as exc:
+        print(f"crossmaps bench {args.bench}: skipped: {exc}", file=sys.stderr)
+        return BENCH_SKIPPED
+    except FileNotFoundError as exc:
+        print(f"crossmaps bench {args.bench}: {exc}", file=sys.stderr)
+        return 2
+    _print_json({**result, "quick": True} if args.quick else result)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
@@ -479,9 +531,7 @@ def main(argv: list[str] | None = None) -> int:
 
     init_logging(args.log_level)
     if args.command == "bench":
-        _limit_threads(args.threads)
-        _print_json(BENCHES[args.bench][1](args))
-        return 0
+        return _run_bench(args)
     return int(args.func(args) or 0)
 
 
