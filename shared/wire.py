@@ -1079,6 +1079,121 @@ class MapStats(Message):
             raise WireError("fields", "a rover is listed twice")
 
 
+MAX_TRACK_POINTS = 2000
+"""Most points of one rover's track in a `RoverPoses` answer."""
+
+
+@_record
+@dataclass(frozen=True)
+class RoverPosesRequest(Message):
+    """Ask the mapper where each rover is and has been (`RoverPoses`): up to `max_points` of
+    each track."""
+
+    TYPE: ClassVar[str] = "rover_poses_request"
+    MAX_BYTES: ClassVar[int] = 1024
+    SPEC: ClassVar[dict[str, _Field]] = {
+        "max_points": _Int(1, MAX_TRACK_POINTS),
+    }
+
+    max_points: int = 500
+
+
+@_record
+@dataclass(frozen=True)
+class RoverTrack(_Record):
+    """A rover's camera in the map frame at its newest fused frame (`stamp_s`, sensor time),
+    its heading about z (0 = +x, counter-clockwise), and its recent track: `point_count`
+    little-endian float32 (x, y) pairs in map metres, oldest first, the newest pose last."""
+
+    SPEC: ClassVar[dict[str, _Field]] = {
+        "rover_id": _ROVER_ID,
+        "stamp_s": _STAMP,
+        "x_m": _COORD,
+        "y_m": _COORD,
+        "yaw_rad": _Float(-math.pi - 1e-6, math.pi + 1e-6),
+        "point_count": _Int(1, MAX_TRACK_POINTS),
+        "points_m": _Bytes(MAX_TRACK_POINTS * 8),
+    }
+
+    rover_id: str
+    stamp_s: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    point_count: int
+    points_m: bytes
+
+    def _validate(self) -> None:
+        if len(self.points_m) != self.point_count * 8:
+            raise WireError("shape", f"points_m holds {len(self.points_m)} bytes, "
+                                     f"{self.point_count} float32 pairs need "
+                                     f"{self.point_count * 8}")
+        if not np.all(np.isfinite(np.frombuffer(self.points_m, "<f4"))):
+            raise WireError("range", "track points must be finite")
+
+    @classmethod
+    def build(cls, *, rover_id: str, stamp_s: float, x_m: float, y_m: float, yaw_rad: float,
+              points_m: NDArray[np.floating]) -> RoverTrack:
+        """From an (n, 2) array of map-frame points."""
+        points = np.asarray(points_m)
+        if points.ndim != 2 or points.shape[1] != 2:
+            raise WireError("shape", f"track points must be (n, 2), got {points.shape}")
+        return cls(rover_id=rover_id, stamp_s=stamp_s, x_m=x_m, y_m=y_m, yaw_rad=yaw_rad,
+                   point_count=int(points.shape[0]), points_m=points.astype("<f4").tobytes())
+
+    def points_array(self) -> NDArray[np.float32]:
+        """(point_count, 2) float32 map metres."""
+        return np.frombuffer(self.points_m, "<f4").astype(np.float32).reshape(-1, 2)
+
+
+@_record
+@dataclass(frozen=True)
+class RoverPoses(Message):
+    """Every rover the mapper has fused a frame of, placed in the map frame."""
+
+    TYPE: ClassVar[str] = "rover_poses"
+    MAX_BYTES: ClassVar[int] = MAX_ROVERS * (MAX_TRACK_POINTS * 8 + 512)
+    MAX_ARRAY_LEN: ClassVar[int] = MAX_ROVERS
+    MAX_ELEMENTS: ClassVar[int] = 8 * MAX_ROVERS + 64
+    SPEC: ClassVar[dict[str, _Field]] = {
+        "rovers": _Seq(_RecordField(RoverTrack), 0, MAX_ROVERS),
+    }
+
+    rovers: tuple[RoverTrack, ...]
+
+    def _validate(self) -> None:
+        ids = [r.rover_id for r in self.rovers]
+        if len(set(ids)) != len(ids):
+            raise WireError("fields", "a rover is listed twice")
+
+
+@_record
+@dataclass(frozen=True)
+class LandmarksRequest(Message):
+    """Ask the mapper for the LTM's landmarks (`Landmarks`); it has no fields."""
+
+    TYPE: ClassVar[str] = "landmarks_request"
+    MAX_BYTES: ClassVar[int] = 1024
+    SPEC: ClassVar[dict[str, _Field]] = {}
+
+
+@_record
+@dataclass(frozen=True)
+class Landmarks(Message):
+    """The LTM's cells in the map frame: `confidence` is a grid of their composed confidence
+    (NaN where the LTM holds nothing; None when it is empty), `cells` how many it holds."""
+
+    TYPE: ClassVar[str] = "landmarks"
+    MAX_BYTES: ClassVar[int] = MAX_HEATMAP_CELLS * 4 + 1024
+    SPEC: ClassVar[dict[str, _Field]] = {
+        "cells": _COUNT,
+        "confidence": _Optional(_RecordField(Heatmap)),
+    }
+
+    cells: int
+    confidence: Heatmap | None
+
+
 SERVICES = ("bridge", "encoder", "mapper", "query")
 MAX_COUNTERS = 128
 
@@ -1267,6 +1382,14 @@ class Keys:
     def map_score(self) -> str:
         """Queryable: ScoreRequest -> ScoreReply."""
         return f"{self.prefix}/map/score"
+
+    def map_poses(self) -> str:
+        """Queryable: RoverPosesRequest -> RoverPoses."""
+        return f"{self.prefix}/map/poses"
+
+    def map_landmarks(self) -> str:
+        """Queryable: LandmarksRequest -> Landmarks."""
+        return f"{self.prefix}/map/landmarks"
 
     def encoder_text(self) -> str:
         """Queryable: TextEmbeddingRequest -> TextEmbeddingReply."""

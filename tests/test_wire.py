@@ -97,6 +97,16 @@ def samples() -> list[wire.Message]:
         wire.HealthRequest(),
         wire.ServiceHealth(service="mapper", instance_id="mapper", uptime_s=12.5, rss_mb=310.2,
                            counters={"frames_fused": 40, "drop.msgpack": 2}),
+        wire.RoverPosesRequest(max_points=20),
+        wire.RoverPoses(rovers=(
+            wire.RoverTrack.build(rover_id="r1", stamp_s=5.0, x_m=1.0, y_m=2.0, yaw_rad=0.5,
+                                  points_m=np.array([[0.0, 0.0], [1.0, 2.0]])),
+            wire.RoverTrack.build(rover_id="r2", stamp_s=3.0, x_m=-1.0, y_m=0.0,
+                                  yaw_rad=-3.0, points_m=np.array([[-1.0, 0.0]])))),
+        wire.RoverPoses(rovers=()),
+        wire.LandmarksRequest(),
+        wire.Landmarks(cells=3, confidence=wire.Heatmap.build((-0.5, -0.5), 0.1, heat)),
+        wire.Landmarks(cells=0, confidence=None),
     ]
 
 
@@ -137,7 +147,7 @@ def _decodes_or_refuses(payload: bytes, expected: type[wire.Message]) -> None:
 
 def test_every_message_type_has_a_sample() -> None:
     assert {type(m) for m in SAMPLES} == set(wire.MESSAGE_TYPES.values())
-    assert len(wire.MESSAGE_TYPES) == 13
+    assert len(wire.MESSAGE_TYPES) == 17
 
 
 @pytest.mark.parametrize("message", SAMPLES, ids=lambda m: type(m).__name__)

@@ -405,6 +405,13 @@ def sample_messages() -> list[wire.Message]:
         wire.HealthRequest(),
         wire.ServiceHealth(service="mapper", instance_id="mapper", uptime_s=1.0, rss_mb=10.0,
                            counters={"frames_fused": 1}),
+        wire.RoverPosesRequest(max_points=3),
+        wire.RoverPoses(rovers=(wire.RoverTrack.build(
+            rover_id="r1", stamp_s=1.0, x_m=1.0, y_m=2.0, yaw_rad=0.5,
+            points_m=rng.normal(size=(3, 2))),)),
+        wire.LandmarksRequest(),
+        wire.Landmarks(cells=12, confidence=wire.Heatmap.build((0.0, 0.0), 0.1,
+                                                               rng.uniform(size=(3, 4)))),
     ]
     missing = set(wire.MESSAGE_TYPES.values()) - {type(m) for m in messages}
     if missing:  # a new message type needs a seed here

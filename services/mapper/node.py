@@ -27,6 +27,7 @@ import zenoh.ext as zext
 from crossmaps.services.mapper.config import MapperConfig
 from crossmaps.services.mapper.fleet import FleetMap, QueryResult, project
 from crossmaps.services.mapper.join import JoinBuffer
+from crossmaps.services.mapper.overview import Trajectories, landmarks
 from crossmaps.services.mapper.scoring import CellScores
 from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.store import (
@@ -124,6 +125,8 @@ class MapperNode:
         """Per rover, the sensor stamp of the last frame restored from the map file."""
         self._early_poses: dict[str, tuple[float, ...]] = {}
         """Corrections that arrived before the map existed."""
+        self.trajectories = Trajectories()
+        """Each rover's camera track in its odom frame (what `crossmaps/map/poses` serves)."""
         if config.store_path:
             self._open_existing_store()
 
@@ -159,6 +162,8 @@ class MapperNode:
             corrections_missed, corrections,
             s.declare_queryable(keys.map_stats(), self._on_stats_query),
             s.declare_queryable(keys.map_score(), self._on_score_query),
+            s.declare_queryable(keys.map_poses(), self._on_poses_query),
+            s.declare_queryable(keys.map_landmarks(), self._on_landmarks_query),
         ]
         self._updates = declare_update_publisher(s, keys)
         self._token = s.liveliness().declare_token(keys.mapper_alive())
@@ -307,6 +312,7 @@ class MapperNode:
                 self.drops.add("frame_invalid")
                 return
             self.frames_fused += 1
+            self.trajectories.record(frame.rover_id, frame.stamp_s, frame.odom_T_camera_matrix())
             counts = self.fleet.cell_counts()
         now = time.time()
         update = wire.MapUpdate(
@@ -521,6 +527,37 @@ class MapperNode:
 
     def _answer_stats(self, query: zenoh.Query) -> None:
         self._answer(query, wire.MapStatsRequest, lambda _: self.stats())
+
+    def _on_poses_query(self, query: zenoh.Query) -> None:
+        self._pool.submit(self._answer, query, wire.RoverPosesRequest, self.poses)
+
+    def _on_landmarks_query(self, query: zenoh.Query) -> None:
+        self._pool.submit(self._answer, query, wire.LandmarksRequest,
+                          lambda _: self.landmarks())
+
+    def poses(self, request: wire.RoverPosesRequest) -> wire.RoverPoses:
+        """Every rover's newest camera pose and recent track, through its current map <- odom."""
+        with self.lock:
+            placements = {rover_id: r.map_T_odom.copy()
+                          for rover_id, r in (self.fleet.rovers.items() if self.fleet else ())}
+            tracks = [self.trajectories.placed(rover_id, placements.get(rover_id, np.eye(4)),
+                                               request.max_points)
+                      for rover_id in self.trajectories.rovers()]
+        return wire.RoverPoses(rovers=tuple(
+            wire.RoverTrack.build(rover_id=t.rover_id, stamp_s=t.stamp_s, x_m=t.x_m, y_m=t.y_m,
+                                  yaw_rad=t.yaw_rad, points_m=t.points_m) for t in tracks))
+
+    def landmarks(self) -> wire.Landmarks:
+        """The LTM's cells in the map frame, as a confidence grid."""
+        with self.lock:
+            if self.fleet is None:
+                return wire.Landmarks(cells=0, confidence=None)
+            cells = landmarks(self.fleet)
+        if len(cells) == 0:
+            return wire.Landmarks(cells=0, confidence=None)
+        origin, grid = cells.raster()
+        return wire.Landmarks(cells=len(cells), confidence=wire.Heatmap.build(
+            origin, cells.resolution_m, grid))
 
     def _answer(self, query: zenoh.Query, kind: type[wire.M],
                 handle: Callable[[wire.Message], wire.Message]) -> None:
