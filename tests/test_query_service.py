@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import concurrent.futures
 import json
+import math
 import threading
 import time
 from collections.abc import Iterator
@@ -29,7 +30,11 @@ from crossmaps.services.query.app import _authorized, create_app
 from crossmaps.services.query.config import QuerySettings, load_token, parse_http_address
 from crossmaps.services.query.metrics import QueryMetrics
 from crossmaps.services.query.node import QueryService, TextEmbeddingCache
-from crossmaps.services.query.routes import render_heatmap_png
+from crossmaps.services.query.routes import (
+    LEGEND_MIN_WIDTH_PX,
+    LEGEND_PX,
+    render_heatmap_png,
+)
 from crossmaps.services.query.schemas import QueryResponse
 from crossmaps.shared import wire
 from crossmaps.shared.client import MapClient
@@ -111,6 +116,29 @@ def test_heatmap_png_is_north_up_and_transparent_where_unobserved() -> None:
     viridis = cv2.applyColorMap(np.array([[0, 255]], np.uint8), cv2.COLORMAP_VIRIDIS)[0]
     assert np.array_equal(image[2, 0, :3], viridis[0])  # bottom-left of the image: south-west
     assert np.array_equal(image[0, 3, :3], viridis[1])  # top-right of the image: north-east
+
+
+def test_heatmap_png_scale_and_legend() -> None:
+    values = np.full((3, 4), np.nan, np.float32)
+    values[0, 0], values[2, 3], values[1, 1] = -0.5, 0.9, 0.2
+    heat = wire.Heatmap.build((1.0, 2.0), 0.1, values)
+    plain = cv2.imdecode(np.frombuffer(render_heatmap_png(heat)[0], np.uint8),
+                         cv2.IMREAD_UNCHANGED)
+    png, lo, hi = render_heatmap_png(heat, scale=5)
+    scaled = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert scaled.shape == (15, 20, 4) and (lo, hi) == pytest.approx((-0.5, 0.9))
+    assert np.array_equal(scaled, np.repeat(np.repeat(plain, 5, axis=0), 5, axis=1))
+    png, _, _ = render_heatmap_png(heat, scale=5, legend=True)
+    legend = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    # The map keeps the top-left corner; the strip under it is as wide as its numbers need.
+    assert legend.shape == (15 + LEGEND_PX, LEGEND_MIN_WIDTH_PX, 4)
+    assert np.array_equal(legend[:15, :20], scaled) and not legend[:15, 20:].any()
+    strip = legend[15:]
+    assert (strip[..., 3] == 255).all()
+    viridis = cv2.applyColorMap(np.array([[0, 255]], np.uint8), cv2.COLORMAP_VIRIDIS)[0]
+    bar = strip[12, 12:LEGEND_MIN_WIDTH_PX - 12, :3]
+    assert np.array_equal(bar[0], viridis[0]) and np.array_equal(bar[-1], viridis[1])
+    assert (strip[24:40, :, :3] > 200).any()  # the numbers, drawn in light grey
 
 
 def test_metrics_text_format() -> None:
@@ -288,6 +316,63 @@ def test_health_ready_and_map(live: LiveServer, http: httpx.Client) -> None:
     extent = stats["extent"]
     assert extent["x_min_m"] < extent["x_max_m"] and extent["y_min_m"] < extent["y_max_m"]
     assert stats["last_update_s"] is not None and stats["dim"] == 384
+
+
+@pytest.mark.integration
+def test_rovers_are_where_the_simulator_put_their_cameras(http: httpx.Client) -> None:
+    from crossmaps.services.mapper.overview import camera_heading
+
+    rovers = http.get("/api/v1/rovers", params={"points": 50}).json()["rovers"]
+    assert sorted(r["rover_id"] for r in rovers) == ["rover0", "rover1"]
+    for rover in rovers:
+        index = int(rover["rover_id"][-1])
+        world = SimWorld("small-clean", rover_index=index, rover_count=2)
+        seq = round(rover["stamp_s"] * world.scenario.camera.fps)
+        truth = world.map_T_camera_true(seq)
+        assert math.dist((rover["x_m"], rover["y_m"]), truth[:2, 3]) < 0.05, (rover, seq)
+        turn = math.remainder(rover["yaw_rad"] - camera_heading(truth), 2 * math.pi)
+        assert abs(turn) < math.radians(2)
+        track = rover["trajectory"]
+        assert 2 < len(track) <= 50 and track[-1] == pytest.approx([rover["x_m"], rover["y_m"]],
+                                                                   abs=1e-3)
+        assert rover["update_age_s"] is None or rover["update_age_s"] >= 0
+    assert http.get("/api/v1/rovers", params={"points": 0}).status_code == 422
+
+
+@pytest.mark.integration
+def test_landmarks_are_the_ltm_cells_a_query_scores(http: httpx.Client) -> None:
+    body = http.get("/api/v1/landmarks").json()
+    grid = body["confidence"]
+    stored = http.get("/api/v1/map").json()["cells"]["ltm"]
+    assert 0 < body["cells"] <= stored  # overlaps of the two rovers' LTMs are one cell
+    answer = http.post("/api/v1/query", json={"text": "a chair", "memory": "ltm"}).json()
+    heat = answer["heatmap"]
+    assert answer["cells_scored"] == body["cells"]
+    assert (grid["origin_m"], grid["width"], grid["height"]) == \
+        (heat["origin_m"], heat["width"], heat["height"])
+    assert [[v is None for v in row] for row in grid["values"]] == \
+        [[v is None for v in row] for row in heat["values"]]
+    confidence = [v for row in grid["values"] for v in row if v is not None]
+    assert len(confidence) == body["cells"] and all(0 < c <= 1 for c in confidence)
+
+
+@pytest.mark.integration
+def test_heatmap_png_scale_and_legend_over_http(http: httpx.Client) -> None:
+    params = {"text": "a plant", "memory": "ltm"}
+    plain = http.get("/api/v1/heatmap.png", params=params)
+    big = http.get("/api/v1/heatmap.png", params={**params, "scale": 4, "legend": "true"})
+    assert big.status_code == 200
+    small = cv2.imdecode(np.frombuffer(plain.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    image = cv2.imdecode(np.frombuffer(big.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    h, w = small.shape[:2]
+    assert image.shape[0] == 4 * h + LEGEND_PX == 4 * h + int(big.headers["x-heatmap-legend-px"])
+    assert np.array_equal(image[:4 * h, :4 * w], np.repeat(np.repeat(small, 4, 0), 4, 1))
+    assert big.headers["x-heatmap-scale-px"] == "4"
+    assert float(big.headers["x-heatmap-resolution-m"]) == pytest.approx(0.1 / 4)
+    assert big.headers["x-heatmap-min"] == plain.headers["x-heatmap-min"]
+    for scale in (0, 33, "x"):
+        assert http.get("/api/v1/heatmap.png", params={**params, "scale": scale}).status_code \
+            == 422
 
 
 @pytest.mark.integration
@@ -475,9 +560,20 @@ def test_metrics_follow_the_map_updates(live: LiveServer, http: httpx.Client) ->
 def test_page_and_openapi_document(http: httpx.Client) -> None:
     page = http.get("/")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
-    for needle in ("<canvas", "api/v1/heatmap.png", 'value="stm"', 'value="ltm"',
-                   'value="fused"', 'id="text"'):
+    for needle in ("<canvas", 'src="static/page.js"', 'value="stm"', 'value="ltm"',
+                   'value="fused"', 'id="text"', 'rel="icon"'):
         assert needle in page.text
+    assert "script-src 'self';" in page.headers["content-security-policy"]
+    for name in ("page.js", "mapview.js", "page.css", "favicon.svg"):
+        asset = http.get(f"/static/{name}")
+        assert asset.status_code == 200 and asset.content, name
+        text = asset.text.replace('xmlns="http://www.w3.org/2000/svg"', "")  # a name, no fetch
+        assert "http://" not in text and "https://" not in text and "//cdn" not in text, name
+    assert "api/v1/query" in http.get("/static/page.js").text
+    assert http.get("/static/page.js").headers["content-type"].startswith("text/javascript")
+    for missing in ("nothing.js", ".hidden.js", "page.html", "..%2Fapp.py"):
+        assert http.get(f"/static/{missing}").status_code == 404, missing
+    assert http.get("/favicon.ico").headers["content-type"] == "image/svg+xml"
     assert "http://" not in page.text and "https://" not in page.text and "//cdn" not in page.text
     document = http.get("/openapi.json").json()
     paths = document["paths"]
@@ -648,10 +744,10 @@ def test_api_against_its_openapi_document(live: LiveServer, mode: schemathesis.G
     schema = schemathesis.openapi.from_url(f"{live.url}/openapi.json")
     schema.hook("map_body")(_ordered_region)
     operations = [result.ok() for result in schema.get_all_operations()]
-    assert len(operations) == 7
+    assert len(operations) == 11
     if mode is schemathesis.GenerationMode.NEGATIVE:  # nothing to get wrong without inputs
         operations = [op for op in operations if len(op.query) + len(op.body) > 0]
-        assert len(operations) == 2
+        assert len(operations) == 3
     failures: list[str] = []
     for operation in operations:
         @given(case=operation.as_strategy(generation_mode=mode))

@@ -132,6 +132,8 @@ class QueryService:
         self._opener = threading.Thread(target=self._open, name="query-zenoh-open", daemon=True)
         self._last_update: tuple[float, wire.MapUpdate] | None = None
         """(monotonic time received, the newest map/update event)."""
+        self._rover_updates: dict[str, float] = {}
+        """Per rover, the monotonic time its last map/update event was received."""
         observe = self.metrics.add_observed
         observe("crossmaps_query_upstream_alive",
                 "Liveliness tokens seen, by service (mapper, encoder).", ("service",),
@@ -245,6 +247,7 @@ class QueryService:
             self.metrics.fusion_latency.observe(update.latency_ms / 1e3)
         with self._lock:
             self._last_update = (time.monotonic(), update)
+            self._rover_updates[update.rover_id] = self._last_update[0]
 
     def _map_cells(self) -> dict[tuple[str, ...], float]:
         with self._lock:
@@ -337,6 +340,20 @@ class QueryService:
 
     def stats(self) -> wire.MapStats:
         return self._ask("mapper", self.keys.map_stats(), wire.MapStatsRequest(), wire.MapStats)
+
+    def poses(self, max_points: int) -> wire.RoverPoses:
+        return self._ask("mapper", self.keys.map_poses(),
+                         wire.RoverPosesRequest(max_points=max_points), wire.RoverPoses)
+
+    def landmarks(self) -> wire.Landmarks:
+        return self._ask("mapper", self.keys.map_landmarks(), wire.LandmarksRequest(),
+                         wire.Landmarks)
+
+    def update_ages(self) -> dict[str, float]:
+        """Per rover, wall seconds since this service received its last map update."""
+        now = time.monotonic()
+        with self._lock:
+            return {rover: now - seen for rover, seen in self._rover_updates.items()}
 
     # -- the Zenoh queryable ----------------------------------------------------------------
 

@@ -23,12 +23,14 @@ from crossmaps.services.query.node import QueryService
 from crossmaps.services.query.schemas import (
     ErrorResponse,
     HealthResponse,
+    LandmarksResponse,
     MapResponse,
     Memory,
     QueryRequest,
     QueryResponse,
     QueryText,
     ReadyResponse,
+    RoversResponse,
 )
 from crossmaps.shared import wire
 
@@ -36,7 +38,13 @@ T = TypeVar("T")
 
 PAGE_HTML = resources.files("crossmaps.services.query").joinpath("page.html")
 PAGE_POLICY = ("default-src 'self'; img-src 'self' blob: data:; style-src 'self' 'unsafe-inline'; "
-               "script-src 'self' 'unsafe-inline'; frame-ancestors 'none'")
+               "script-src 'self'; frame-ancestors 'none'")
+STATIC = resources.files("crossmaps.services.query").joinpath("static")
+STATIC_TYPES = {".js": "text/javascript", ".css": "text/css", ".svg": "image/svg+xml"}
+"""The page's files (`static/`): plain ES modules, a style sheet and the icon; no build step."""
+MAX_PNG_PIXELS = 4096 * 4096
+LEGEND_PX = 44
+LEGEND_MIN_WIDTH_PX = 280
 
 
 # Dependencies are coroutines: FastAPI runs a plain function dependency on a worker thread,
@@ -69,7 +77,10 @@ _HEADER = {"schema": {"type": "string"}}
 HEATMAP_HEADERS = {
     "X-Heatmap-Origin-M": {"description": "x,y of the lower-left corner of the grid, metres",
                            **_HEADER},
-    "X-Heatmap-Resolution-M": {"description": "metres per pixel", **_HEADER},
+    "X-Heatmap-Resolution-M": {"description": "metres per pixel (cell size / scale)", **_HEADER},
+    "X-Heatmap-Scale-Px": {"description": "pixels per cell side", **_HEADER},
+    "X-Heatmap-Legend-Px": {"description": "height of the legend strip under the map (0: none)",
+                            **_HEADER},
     "X-Heatmap-Min": {"description": "score drawn as the first colour", **_HEADER},
     "X-Heatmap-Max": {"description": "score drawn as the last colour", **_HEADER},
 }
@@ -92,9 +103,12 @@ async def post_query(body: QueryRequest, service: ServiceDep, limiter: LimiterDe
     return Response(answer.model_dump_json(), media_type="application/json")
 
 
-def render_heatmap_png(heat: wire.Heatmap) -> tuple[bytes, float, float]:
+def render_heatmap_png(heat: wire.Heatmap, scale: int = 1,
+                       legend: bool = False) -> tuple[bytes, float, float]:
     """(RGBA PNG, min, max): viridis from the lowest to the highest observed score, alpha 0
-    where unobserved, rows flipped so that north (+y) is up."""
+    where unobserved, rows flipped so that north (+y) is up, `scale` pixels per cell side; with
+    `legend`, a colour bar with its numbers in a strip under the map (the map keeps the top-left
+    corner: an image narrower than the strip is padded on the right, transparent)."""
     values = heat.array()
     observed = ~np.isnan(values)
     lo = float(np.min(values[observed]))
@@ -105,10 +119,38 @@ def render_heatmap_png(heat: wire.Heatmap) -> tuple[bytes, float, float]:
     levels = np.rint(scaled * 255.0).astype(np.uint8)
     bgra = cv2.cvtColor(cv2.applyColorMap(levels, cv2.COLORMAP_VIRIDIS), cv2.COLOR_BGR2BGRA)
     bgra[..., 3] = np.where(observed, 255, 0).astype(np.uint8)
-    ok, png = cv2.imencode(".png", np.ascontiguousarray(bgra[::-1]))
+    image = np.ascontiguousarray(bgra[::-1])
+    if scale > 1:
+        image = np.repeat(np.repeat(image, scale, axis=0), scale, axis=1)
+    if legend:
+        image = _with_legend(image, lo, hi)
+    ok, png = cv2.imencode(".png", image)
     if not ok:
         raise RuntimeError("OpenCV could not encode the heatmap")
     return png.tobytes(), lo, hi
+
+
+def _with_legend(image: NDArray[np.uint8], lo: float, hi: float) -> NDArray[np.uint8]:
+    """The BGRA map with a strip under it: the viridis bar from `lo` to `hi` and 5 numbers."""
+    width = max(image.shape[1], LEGEND_MIN_WIDTH_PX)
+    out = np.zeros((image.shape[0] + LEGEND_PX, width, 4), np.uint8)
+    out[:image.shape[0], :image.shape[1]] = image
+    strip = out[image.shape[0]:]
+    strip[:] = (30, 26, 24, 255)
+    left, right = 12, width - 12
+    ramp = np.rint(np.linspace(0, 255, right - left)).astype(np.uint8)[None, :]
+    bar = cv2.applyColorMap(np.repeat(ramp, 12, axis=0), cv2.COLORMAP_VIRIDIS)
+    strip[6:18, left:right, :3] = bar
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for i in range(5):
+        x = left + round(i * (right - left - 1) / 4)
+        strip[18:22, x] = (230, 230, 230, 255)
+        label = f"{lo + i * (hi - lo) / 4:.3g}"
+        (text_w, _), _ = cv2.getTextSize(label, font, 0.4, 1)
+        at = min(max(0, x - text_w // 2), width - text_w)
+        cv2.putText(strip, label, (at, 36), font, 0.4, (230, 230, 230, 255), 1, cv2.LINE_AA)
+    strip[..., 3] = 255  # anti-aliased text blends the alpha channel too
+    return out
 
 
 @api.get(
@@ -116,26 +158,40 @@ def render_heatmap_png(heat: wire.Heatmap) -> tuple[bytes, float, float]:
     response_class=Response,
     responses={**UPSTREAM_ERRORS,
                200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
-                     "description": "RGBA PNG, one pixel per map cell, north (+y) up: image "
-                                    "row 0 is the grid's last (northernmost) row. Viridis from "
-                                    "the lowest to the highest score; transparent where "
-                                    "unobserved.",
+                     "description": "RGBA PNG, `scale` x `scale` pixels per map cell, north "
+                                    "(+y) up: image row 0 is the grid's last (northernmost) "
+                                    "row. Viridis from the lowest to the highest score; "
+                                    "transparent where unobserved. With `legend`, a colour bar "
+                                    "with numbers in a strip under the map.",
                      "headers": HEATMAP_HEADERS},
+               400: {"model": ErrorResponse, "description": "An image too large at this "
+                                                            "scale."},
                404: {"model": ErrorResponse, "description": "No cell of this memory is "
                                                             "observed yet."}})
-async def get_heatmap_png(text: Annotated[QueryText, Query()], service: ServiceDep,
-                          limiter: LimiterDep,
-                          memory: Annotated[Memory, Query()] = "fused") -> Response:
+async def get_heatmap_png(
+        text: Annotated[QueryText, Query()], service: ServiceDep, limiter: LimiterDep,
+        memory: Annotated[Memory, Query()] = "fused",
+        scale: Annotated[int, Query(ge=1, le=32, description="pixels per cell side")] = 1,
+        legend: Annotated[bool, Query(description="a colour bar with numbers under the "
+                                                  "map")] = False) -> Response:
     request = wire.TextQueryRequest(text=text, memory=memory, top_k=1, include_heatmap=True)
     reply = await in_thread(limiter, service.query, request)
     if reply.heatmap is None:
         return JSONResponse(ErrorResponse(error="empty", detail=f"no {memory} cell is observed "
                                           "yet").model_dump(), status_code=404)
-    png, lo, hi = await in_thread(limiter, render_heatmap_png, reply.heatmap)
     heat = reply.heatmap
+    pixels = heat.width * heat.height * scale * scale
+    if pixels > MAX_PNG_PIXELS:
+        return JSONResponse(ErrorResponse(
+            error="bad_request", detail=f"scale {scale} makes a {heat.width * scale} x "
+            f"{heat.height * scale} image; at most {MAX_PNG_PIXELS} pixels").model_dump(),
+            status_code=400)
+    png, lo, hi = await in_thread(limiter, render_heatmap_png, heat, scale, legend)
     return Response(png, media_type="image/png", headers={
         "X-Heatmap-Origin-M": f"{heat.origin_m[0]!r},{heat.origin_m[1]!r}",
-        "X-Heatmap-Resolution-M": repr(heat.resolution_m),
+        "X-Heatmap-Resolution-M": repr(heat.resolution_m / scale),
+        "X-Heatmap-Scale-Px": str(scale),
+        "X-Heatmap-Legend-Px": str(LEGEND_PX if legend else 0),
         "X-Heatmap-Min": repr(lo), "X-Heatmap-Max": repr(hi)})
 
 
@@ -144,6 +200,28 @@ async def get_heatmap_png(text: Annotated[QueryText, Query()], service: ServiceD
 async def get_map(service: ServiceDep, limiter: LimiterDep) -> MapResponse:
     """Extent, cells per memory, the rovers seen (frames fused each) and the last update."""
     return MapResponse.from_wire(await in_thread(limiter, service.stats))
+
+
+@api.get("/rovers", response_model=RoversResponse, tags=["map"],
+         summary="Where the rovers are and have been", responses=UPSTREAM_ERRORS)
+async def get_rovers(service: ServiceDep, limiter: LimiterDep,
+                     points: Annotated[int, Query(ge=1, le=wire.MAX_TRACK_POINTS,
+                                                  description="most track points per "
+                                                              "rover")] = 500
+                     ) -> RoversResponse:
+    """Each rover's camera position and heading at its newest fused frame, in the map frame
+    (through its current map <- odom, so a correction moves the track too), its recent
+    track, and how long ago its last map update arrived."""
+    poses = await in_thread(limiter, service.poses, points)
+    return RoversResponse.from_wire(poses, service.update_ages())
+
+
+@api.get("/landmarks", response_model=LandmarksResponse, tags=["map"],
+         summary="The long-term memory's landmarks", responses=UPSTREAM_ERRORS)
+async def get_landmarks(service: ServiceDep, limiter: LimiterDep) -> LandmarksResponse:
+    """The cells promoted to the LTM (confident, coherent, seen from several sides), in the map
+    frame, with their confidence."""
+    return LandmarksResponse.from_wire(await in_thread(limiter, service.landmarks))
 
 
 @ops.get("/healthz", response_model=HealthResponse, tags=["ops"], summary="Liveness")
@@ -171,6 +249,25 @@ async def metrics(service: ServiceDep) -> Response:
 
 @ops.get("/", tags=["page"], summary="The map page", response_class=HTMLResponse)
 async def page() -> HTMLResponse:
-    """A text box, the heatmap over the map, the targets, and an STM/LTM/fused switch."""
+    """The live map: rovers and their tracks, landmarks, a question's heatmap and targets."""
     return HTMLResponse(PAGE_HTML.read_text(encoding="utf-8"), headers={
         "Content-Security-Policy": PAGE_POLICY, "Cache-Control": "no-cache"})
+
+
+@ops.get("/static/{name}", tags=["page"], summary="The page's scripts, style and icon",
+         response_class=Response, responses={404: {"model": ErrorResponse}})
+async def static_file(name: str) -> Response:
+    """A file of the page (`static/`): only names listed there, nothing below it."""
+    suffix = name[name.rfind("."):] if "." in name else ""
+    target = STATIC.joinpath(name)
+    if "/" in name or name.startswith(".") or suffix not in STATIC_TYPES or not target.is_file():
+        return JSONResponse(ErrorResponse(error="not_found", detail=f"no file {name!r:.80}")
+                            .model_dump(), status_code=404)
+    return Response(target.read_bytes(), media_type=STATIC_TYPES[suffix],
+                    headers={"Cache-Control": "no-cache"})
+
+
+@ops.get("/favicon.ico", tags=["page"], summary="The page's icon", response_class=Response)
+async def favicon() -> Response:
+    return Response(STATIC.joinpath("favicon.svg").read_bytes(), media_type="image/svg+xml",
+                    headers={"Cache-Control": "max-age=86400"})

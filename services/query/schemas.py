@@ -165,6 +165,53 @@ class MapResponse(BaseModel):
             last_update_s=stats.last_update_s, model_id=stats.model_id, dim=stats.dim)
 
 
+class RoverPoseModel(BaseModel):
+    """A rover's camera in the map frame at its newest fused frame, and its recent track."""
+
+    rover_id: str
+    stamp_s: float = Field(description="Sensor time of the rover's newest fused frame.")
+    x_m: float
+    y_m: float
+    yaw_rad: float = Field(description="Heading about z: 0 along +x, counter-clockwise.")
+    trajectory: list[tuple[float, float]] = Field(
+        description="Recent camera positions (x, y) in map metres, oldest first, thinned to "
+                    "one per 5 cm or 10 degrees; the newest pose is the last.")
+    update_age_s: float | None = Field(
+        description="Wall seconds since the query service last received a map update from "
+                    "this rover; null when it has received none since it started.")
+
+
+class RoversResponse(BaseModel):
+    """Where each rover is and has been (every rover the mapper has fused a frame of)."""
+
+    rovers: list[RoverPoseModel]
+
+    @classmethod
+    def from_wire(cls, poses: wire.RoverPoses, ages: dict[str, float]) -> RoversResponse:
+        def rounded(points: np.ndarray) -> list[tuple[float, float]]:
+            return [(x, y) for x, y in np.round(points.astype(np.float64), 4).tolist()]
+
+        return cls(rovers=[RoverPoseModel(
+            rover_id=r.rover_id, stamp_s=r.stamp_s, x_m=r.x_m, y_m=r.y_m, yaw_rad=r.yaw_rad,
+            trajectory=rounded(r.points_array()),
+            update_age_s=None if r.rover_id not in ages else round(ages[r.rover_id], 3))
+            for r in poses.rovers])
+
+
+class LandmarksResponse(BaseModel):
+    """The long-term memory's cells (landmarks) in the map frame."""
+
+    cells: int = Field(ge=0, description="LTM cells in the map (overlaps composed).")
+    confidence: HeatmapModel | None = Field(
+        description="Their composed confidence in [0, 1] on a grid, null where the LTM holds "
+                    "nothing; null while the LTM is empty.")
+
+    @classmethod
+    def from_wire(cls, landmarks: wire.Landmarks) -> LandmarksResponse:
+        return cls(cells=landmarks.cells, confidence=None if landmarks.confidence is None
+                   else HeatmapModel.from_wire(landmarks.confidence))
+
+
 class HealthResponse(BaseModel):
     status: Literal["ok"] = "ok"
 
