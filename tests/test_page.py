@@ -1,0 +1,266 @@
+"""The map page at `/` in a real browser (Debian's chromium through chromedriver) against a real
+stack: router, mapper, oracle encoder, query service and two simulated rovers, each a process.
+
+It asks through the page's own controls and checks what the page drew against what the API
+answers: the numbered rings sit on the API's targets (their positions and their pixels), the
+table lists them in order, the legend spans the heatmap's scores, rovers appear and move while
+they stream, and an error (the mapper stopped) shows in the error style with the stale answer
+cleared. Screenshots go to $CROSSMAPS_SCREENSHOTS (CI sets it) or the test's temporary folder.
+The test skips, saying why, only where chromium, chromedriver or selenium cannot be had.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from crossmaps.tools.procs import free_port
+from tests.conftest import STARTUP_TIMEOUT_S, Processes
+
+pytestmark = pytest.mark.integration
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+SCENARIO = "small-clean"
+SPEED = "3"
+REFRESH_MS = 400
+RING_RED = (0x52, 0x52, 0xFF)  # BGR of the best target's ring (#ff5252)
+
+
+def _browser_missing() -> str | None:
+    try:
+        import selenium  # noqa: F401
+    except ImportError:
+        return "selenium is not installed (pip install .[test])"
+    if CHROMIUM is None or CHROMEDRIVER is None:
+        return "no chromium/chromedriver (apt-get install chromium chromium-driver)"
+    return None
+
+
+@pytest.fixture(scope="module")
+def screenshots(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = Path(os.environ.get("CROSSMAPS_SCREENSHOTS") or tmp_path_factory.mktemp("shots"))
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Processes, str, str]]:
+    """Router, mapper, oracle encoder and the query service (a process of its own), ready."""
+    from crossmaps.shared.sim.scenario import load_scenario
+
+    processes = Processes(tmp_path_factory.mktemp("page-services"))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    url = f"http://127.0.0.1:{free_port()}"
+    noise = load_scenario(SCENARIO).noise.label_noise
+    try:
+        processes.spawn("router", "router", "--listen", endpoint)
+        processes.spawn("encoder", "encoder", "--connect", endpoint, "--encoder", "oracle",
+                        "--embedder-option", f"label_noise={noise}")
+        processes.spawn("mapper", "mapper", "--connect", endpoint)
+        processes.spawn("query", "query", "--connect", endpoint, "--http", url[7:])
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        with httpx.Client(base_url=url, timeout=5.0) as client:
+            while True:
+                processes.check_running()
+                try:
+                    if client.get("/readyz").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the query service is not ready\n{processes.logs()}")
+                time.sleep(0.3)
+        yield processes, endpoint, url
+    finally:
+        processes.stop()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    reason = _browser_missing()
+    if reason:
+        pytest.skip(reason)
+    from selenium import webdriver
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                 "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage",
+                 "--window-size=1280,900", "--force-device-scale-factor=1"):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(options=options,
+                              service=webdriver.ChromeService(executable_path=CHROMEDRIVER))
+    driver.set_script_timeout(30)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def _until(what: str, check: Callable[[], Any], timeout_s: float = 30.0,
+           period_s: float = 0.2) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = check()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(period_s)
+
+
+def _page_state(driver: Any) -> dict:
+    return driver.execute_script("return window.crossmaps.state()")
+
+
+def _screenshot(driver: Any, folder: Path, name: str) -> np.ndarray:
+    path = folder / name
+    png = driver.get_screenshot_as_png()
+    path.write_bytes(png)
+    print(f"screenshot: {path}")
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+
+
+def _canvas_offset(driver: Any) -> tuple[float, float]:
+    rect = driver.execute_script(
+        "const r = document.getElementById('map').getBoundingClientRect();"
+        "return [r.left, r.top];")
+    return float(rect[0]), float(rect[1])
+
+
+def test_live_page_in_a_real_browser(stack, browser, screenshots) -> None:
+    from selenium.webdriver.common.by import By
+
+    processes, endpoint, url = stack
+    driver = browser
+    driver.get(f"{url}/?refresh_ms={REFRESH_MS}")
+    _until("the page's script", lambda: driver.execute_script("return !!window.crossmaps"))
+    # Before the first question: a hint, an empty legend, no target, the favicon served.
+    assert driver.find_element(By.ID, "hint").is_displayed()
+    assert "no question yet" in driver.find_element(By.ID, "legend-ticks").text
+    assert driver.find_element(By.ID, "alert").is_displayed() is False
+    with httpx.Client(base_url=url, timeout=30.0) as http:
+        assert http.get("/favicon.ico").status_code == 200
+        _screenshot(driver, screenshots, "page-before-question.png")
+
+        # Rovers appear and move while they stream.
+        for i in range(2):
+            processes.spawn(f"bridge{i}", "bridge", "--connect", endpoint, "--source",
+                            f"sim:{SCENARIO}", "--source-option", f"rover_index={i}",
+                            "--source-option", "rover_count=2", "--speed", SPEED,
+                            "--rover-id", f"rover{i}")
+        first = _until("two rovers drawn", lambda: (
+            (s := _page_state(driver))["drawn"] and len(s["drawn"]["rovers"]) == 2 and s),
+            timeout_s=60.0)
+        time.sleep(2.5)
+        later = _page_state(driver)
+        moved = [math.dist((a["x_m"], a["y_m"]), (b["x_m"], b["y_m"]))
+                 for a, b in zip(first["drawn"]["rovers"], later["drawn"]["rovers"], strict=True)]
+        assert max(moved) > 0.2, moved
+        api_rovers = http.get("/api/v1/rovers").json()["rovers"]
+        assert sorted(r["rover_id"] for r in api_rovers) == \
+            sorted(r["rover_id"] for r in later["drawn"]["rovers"]) == ["rover0", "rover1"]
+        assert all(len(r["trajectory"]) > 2 for r in later["rovers"])
+        _screenshot(driver, screenshots, "page-rovers-streaming.png")
+
+        # When the rovers are done the map stands still: ask through the page's controls.
+        for i in range(2):
+            assert processes.wait(f"bridge{i}", 120.0) == 0
+        _settle(http)
+        driver.find_element(By.CSS_SELECTOR, "input[name=memory][value=ltm]").click()
+        box = driver.find_element(By.ID, "text")
+        box.clear()
+        box.send_keys("a chair")
+        driver.find_element(By.ID, "ask-button").click()
+        state = _until("the answer drawn", lambda: (
+            (s := _page_state(driver))["answer"] and s["answer"]["text"] == "a chair"
+            and s["drawn"]["targets"] and s), timeout_s=30.0)
+        api = http.post("/api/v1/query", json={"text": "a chair", "memory": "ltm",
+                                               "top_k": 5, "include_heatmap": True}).json()
+        assert api["targets"], api
+        assert state["answer"]["targets"] == api["targets"]
+        drawn = state["drawn"]["targets"]
+        assert [(d["rank"], d["x_m"], d["y_m"]) for d in drawn] == \
+            [(i + 1, t["x_m"], t["y_m"]) for i, t in enumerate(api["targets"])]
+        rows = driver.find_elements(By.CSS_SELECTOR, "#targets tr")
+        assert [r.find_elements(By.TAG_NAME, "td")[1].text for r in rows] == \
+            [f"{t['x_m']:.2f}" for t in api["targets"]]
+        # The legend spans the heatmap's scores; grid, scale bar and landmarks are drawn.
+        values = [v for row in api["heatmap"]["values"] for v in row if v is not None]
+        ticks = driver.find_elements(By.CSS_SELECTOR, "#legend-ticks span")
+        labels = [t.text for t in ticks]
+        assert len(labels) == 5
+        assert (labels[0], labels[-1]) == (f"{min(values):.3f}", f"{max(values):.3f}")
+        assert state["drawn"]["grid_step_m"] and state["drawn"]["scale_bar_m"]
+        assert state["landmarks"] and state["landmarks"] > 0
+        assert state["live"] in ("polling", "events")
+        assert "a chair" in driver.find_element(By.ID, "question").text
+        image = _screenshot(driver, screenshots, "page-answer.png")
+        assert _overflowing(driver) == []
+        # The best target's ring is where its map position falls on the canvas.
+        left, top = _canvas_offset(driver)
+        best = drawn[0]
+        px, py = round(left + best["x_px"] + 10), round(top + best["y_px"])
+        ring = image[py - 1:py + 2, px - 1:px + 2].reshape(-1, 3).astype(int)
+        assert any(np.abs(p - RING_RED).max() <= 40 for p in ring), ring
+
+        # At phone width the page still shows the map and the table.
+        driver.set_window_size(390, 844)
+        time.sleep(0.5)
+        _screenshot(driver, screenshots, "page-phone.png")
+        assert driver.find_element(By.ID, "map").size["width"] <= 390
+        assert _overflowing(driver) == []
+        driver.set_window_size(1280, 900)
+
+        # An error shows as an error, in words, and the stale answer is not left on screen.
+        processes.stop("mapper")
+        box = driver.find_element(By.ID, "text")
+        box.clear()
+        box.send_keys("a table")
+        driver.find_element(By.ID, "ask-button").click()
+        alert = _until("the error", lambda: (
+            (a := driver.find_element(By.ID, "alert")).is_displayed() and a), timeout_s=40.0)
+        assert "error" in alert.get_attribute("class").split()
+        assert "map cannot answer" in alert.text or "did not answer" in alert.text, alert.text
+        assert alert.value_of_css_property("background-color") == "rgba(59, 18, 20, 1)"
+        assert "could not be answered" in driver.find_element(By.ID, "question").text
+        failed = _page_state(driver)
+        assert failed["answer"] is None and failed["drawn"]["targets"] == []
+        assert "No target" in driver.find_element(By.ID, "targets").text or \
+            "Ask a question" in driver.find_element(By.ID, "targets").text
+        _screenshot(driver, screenshots, "page-error.png")
+
+
+def _overflowing(driver: Any) -> list[str]:
+    """With a horizontal scroll bar on the page, the elements that stick out on the right."""
+    return driver.execute_script("""
+        const root = document.documentElement, out = [];
+        if (root.scrollWidth <= root.clientWidth) return out;
+        for (const e of document.body.querySelectorAll('*')) {
+          const r = e.getBoundingClientRect();
+          if (r.width && r.right > root.clientWidth + 1) out.push(`${e.tagName}#${e.id}`);
+        }
+        return out;""")
+
+
+def _settle(http: httpx.Client) -> None:
+    """Wait until the map stops changing (the last frames leave the encoder and the mapper)."""
+    previous = -1
+    for _ in range(40):
+        fused = sum(r["frames_fused"] for r in http.get("/api/v1/map").json()["rovers"])
+        if fused == previous:
+            return
+        previous = fused
+        time.sleep(0.5)
