@@ -46,6 +46,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import re
 import sys
 import time
@@ -65,6 +66,8 @@ from crossmaps.services.mapper.cells import pack_cells
 from crossmaps.services.mapper.fleet import MEMORIES, FleetMap, QueryResult
 from crossmaps.shared.config import MappingConfig, TileScale, TilingConfig
 from crossmaps.shared.geometry import Intrinsics, cell_centre
+from crossmaps.shared.progress import QUIET_ENV
+from crossmaps.shared.progress import progress as progress_bar
 from crossmaps.shared.sim.scenario import (
     ROOM_CLASSES,
     PlacedObject,
@@ -339,30 +342,6 @@ class EncodedStream:
     encode_s: float
 
 
-class _Progress:
-    """A one-line progress report on stderr, redrawn at most 5 times a second."""
-
-    def __init__(self, label: str, total: int, enabled: bool) -> None:
-        self.label, self.total, self.enabled = label, total, enabled
-        self.started = self.drawn = time.perf_counter()
-
-    def update(self, done: int) -> None:
-        now = time.perf_counter()
-        if not self.enabled or (now - self.drawn < 0.2 and done < self.total):
-            return
-        self.drawn = now
-        width = 30
-        filled = width * done // max(1, self.total)
-        sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
-                         f"{done}/{self.total} frames {now - self.started:5.1f} s")
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
-
-
 def _embedders(spec: Scenario, rovers: int) -> list[LabelOracleEmbedder]:
     return [LabelOracleEmbedder(label_noise=spec.noise.label_noise, seed=spec.seed + i)
             for i in range(rovers)]
@@ -503,9 +482,10 @@ def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
             event.at_s, spec.placed_objects(event.at_s)[event.object_index],
             spec.class_names.index(event.class_name), embedders[0].embed_text([text])[0]))
 
-    bar = _Progress(f"{spec.name} {fusion}", total, progress)
+    bar = progress_bar(total=total, desc=f"{spec.name} {fusion}", unit="step",
+                       enabled=True if progress else None)
     frames, end_s = 0, 0.0
-    for done, step in enumerate(steps, start=1):
+    for step in steps:
         t0 = time.perf_counter()
         for frame in step:
             rover_id = rover_ids[frame.rover_index]
@@ -520,7 +500,7 @@ def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
             tracker.step(semantic_map, step)
         clock["fuse"] += t1 - t0
         clock["track"] += time.perf_counter() - t1
-        bar.update(done)
+        bar.update()
     bar.close()
 
     t0 = time.perf_counter()
@@ -726,13 +706,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fusion", choices=FUSIONS, default="crossmaps")
     parser.add_argument("--rovers", type=int, default=1)
     parser.add_argument("--max-frames", type=int, default=None)
-    parser.add_argument("--progress", action="store_true", help="a progress line on stderr")
+    parser.add_argument("--progress", action="store_true",
+                        help="a progress bar even where stderr is not a terminal")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--json", action="store_true", help="print JSON (the default output)")
     parser.add_argument("--table", action="store_true",
                         help="run all fusions on all shipped scenarios; print the Markdown table")
     parser.add_argument("--update-readme", metavar="README", default=None,
                         help="rewrite the table between the README's eval-table markers")
     args = parser.parse_args(argv)
+    if args.quiet:
+        os.environ[QUIET_ENV] = "1"
     if args.update_readme:
         print(update_readme_table(args.update_readme))
     elif args.table:

@@ -22,6 +22,7 @@ import zenoh.ext as zext
 from crossmaps.services.bridge.sources import FrameSource
 from crossmaps.shared import wire
 from crossmaps.shared.health import HealthResponder
+from crossmaps.shared.progress import progress
 
 logger = logging.getLogger(__name__)
 
@@ -147,6 +148,7 @@ class Bridge:
         start_wall = time.monotonic()
         first_stamp: float | None = None
         last_progress = start_wall
+        bar = progress(total=_length(source, cfg.max_frames), desc=cfg.rover_id, unit="frame")
         try:
             for frame in source:
                 if stop.is_set() or (cfg.max_frames is not None
@@ -170,6 +172,7 @@ class Bridge:
                 self.stats.put_ms_max = max(self.stats.put_ms_max,
                                             (time.perf_counter() - put_start) * 1e3)
                 self.stats.frames_sent += 1
+                bar.update()
                 if on_frame is not None:
                     on_frame(frame.seq)
                 now = time.monotonic()
@@ -178,6 +181,7 @@ class Bridge:
                                 source.stats())
                     last_progress = now
         finally:
+            bar.close()
             if updates is not None:
                 for entity in reversed(updates):
                     entity.undeclare()
@@ -213,3 +217,12 @@ class Bridge:
                     self.stats.frames_acknowledged = self.stats.frames_sent
                     return
                 self._acked.wait(remaining)
+
+
+def _length(source: FrameSource, max_frames: int | None) -> int | None:
+    """Frames the bridge will send, where the source knows (a recording; not a live topic)."""
+    try:
+        total = len(source)  # type: ignore[arg-type]
+    except TypeError:
+        return max_frames
+    return total if max_frames is None else min(total, max_frames)

@@ -68,6 +68,10 @@ class SimSource(FrameSource):
         self._corrections = 0
         self._preloaded = list(self.world) if config.preload else None
 
+    def __len__(self) -> int:
+        """Frames of the lap (a progress bar's total)."""
+        return len(self.world)
+
     def __iter__(self) -> Iterator[SourceFrame]:
         self._frames = self._corrections = 0
         for frame in self._preloaded if self._preloaded is not None else self.world:
