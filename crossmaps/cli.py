@@ -470,11 +470,13 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
     map_parser = sub.add_parser("map", help="work with a map file offline")
     map_commands = map_parser.add_subparsers(dest="map_command", required=True)
     export = map_commands.add_parser("export", help="heatmap and confidence grids of a query "
-                                     "(npz, png, or a nav2 map_server YAML + image)")
+                                     "(npz, png, a nav2 map_server YAML + image, or a Rerun "
+                                     "recording)")
     export.add_argument("--store", required=True, help="the mapper's SQLite map file")
     export.add_argument("--memory", choices=("stm", "ltm", "fused"), default="ltm")
-    export.add_argument("--text", required=True, help="what to look for")
-    export.add_argument("--format", choices=("npz", "png", "nav2"), default="npz")
+    export.add_argument("--text", required=True, action="append",
+                        help="what to look for (rrd: repeat it for several questions)")
+    export.add_argument("--format", choices=("npz", "png", "nav2", "rrd"), default="npz")
     export.add_argument("--out", required=True, help="output path (its suffix is set)")
     export.add_argument("--embedder-option", action="append", default=None,
                         metavar="KEY=VALUE")
@@ -497,10 +499,24 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="crossmaps", description=__doc__)
     parser.add_argument("--log-level", default=os.environ.get("CROSSMAPS_LOG", "info"))
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress bars (they are drawn only where stderr is a terminal)")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_bench(sub)
     _add_services(sub)
+    _accept_quiet_anywhere(parser)
     return parser
+
+
+def _accept_quiet_anywhere(parser: argparse.ArgumentParser) -> None:
+    """--quiet after the subcommand too (`crossmaps up --quiet`), not only before it."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, child in action.choices.items():
+                if name != "eval":  # eval parses its own options (and has --quiet)
+                    child.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS,
+                                       help="no progress bars")
+                    _accept_quiet_anywhere(child)
 
 
 def _run_bench(args: argparse.Namespace) -> int:
@@ -508,8 +524,11 @@ def _run_bench(args: argparse.Namespace) -> int:
     if args.quick:
         vars(args).update(BENCH_QUICK.get(args.bench, {}))
     _limit_threads(args.threads)
+    from crossmaps.shared.progress import ElapsedBar
+
     try:
-        result = BENCHES[args.bench][1](args)
+        with ElapsedBar(f"bench {args.bench}"):
+            result = BENCHES[args.bench][1](args)
     except BenchUnavailableError as exc:
         print(f"crossmaps bench {args.bench}: skipped: {exc}", file=sys.stderr)
         return BENCH_SKIPPED
@@ -528,7 +547,10 @@ def main(argv: list[str] | None = None) -> int:
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     from crossmaps.shared.logs import init_logging
+    from crossmaps.shared.progress import QUIET_ENV
 
+    if args.quiet:
+        os.environ[QUIET_ENV] = "1"  # child processes (up's services, benches' stacks) too
     init_logging(args.log_level)
     if args.command == "bench":
         return _run_bench(args)

@@ -57,6 +57,15 @@ class MapClient:
     def stats(self) -> wire.MapStats:
         return self._ask(self.keys.map_stats(), wire.MapStatsRequest(), wire.MapStats)
 
+    def poses(self, max_points: int = 500) -> wire.RoverPoses:
+        """Every rover's newest camera pose and recent track in the map frame."""
+        return self._ask(self.keys.map_poses(), wire.RoverPosesRequest(max_points=max_points),
+                         wire.RoverPoses)
+
+    def landmarks(self) -> wire.Landmarks:
+        """The LTM's cells in the map frame, as a confidence grid."""
+        return self._ask(self.keys.map_landmarks(), wire.LandmarksRequest(), wire.Landmarks)
+
     def health(self, service: str = wire.ANY, timeout_s: float = 2.0) -> list[wire.ServiceHealth]:
         """Every answering service's counters (all services by default)."""
         out = []

@@ -82,3 +82,75 @@ def test_load_map_is_read_only(map_file):
     assert model_id.startswith("oracle:")
     assert len(fleet.rovers["r0"].ltm) == 3
     assert map_file.read_bytes() == before
+
+
+
+@pytest.fixture(scope="module")
+def room_file(tmp_path_factory):
+    """Two rovers' LTMs: a chair in a room of floor cells, rover r1 placed 0.7 m east."""
+    from crossmaps.services.encoder.oracle import LabelOracleEmbedder, class_embeddings
+
+    oracle = LabelOracleEmbedder()
+    config = MappingConfig()
+    fleet = FleetMap(config, oracle.dim)
+    chair, floor = class_embeddings(["chair", "floor"])
+    for rover, cells in (("r0", [(x, y) for x in range(10) for y in range(6)]),
+                         ("r1", [(x, y) for x in range(4) for y in range(6)])):
+        layer = fleet.rover(rover).ltm
+        refs = layer.locate(np.array(cells), create=True)
+        for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots, strict=True):
+            chunk = layer.chunks[key]
+            for m, slot in zip(members, slots, strict=True):
+                is_chair = rover == "r0" and cells[m] in ((2, 2), (2, 3))
+                chunk.direction[slot] = chair if is_chair else floor
+                chunk.s_norm[slot] = chunk.weight[slot] = chunk.coherence_weight[slot] = 5.0
+                chunk.viewpoints[slot] = 0b11
+        layer.mark_dirty(refs.chunk_keys)
+        fleet.rover(rover).frames_fused = 1
+    fleet.set_map_T_odom("r1", np.array([[1, 0, 0, 0.7], [0, 1, 0, 0], [0, 0, 1, 0],
+                                         [0, 0, 0, 1]], float))
+    path = tmp_path_factory.mktemp("room") / "room.sqlite"
+    with MapStore(path, config, oracle.dim, oracle.model_id) as store:
+        store.commit(*snapshot_dirty(fleet))
+    return path
+
+
+def test_rrd_recording_loads_back_with_every_entity(room_file, tmp_path):
+    from crossmaps.services.encoder.oracle import LabelOracleEmbedder
+    from crossmaps.services.mapper.overview import landmarks
+    from crossmaps.tools.export import export_rrd
+    from crossmaps.tools.recording import read_entities
+
+    texts = ["a chair", "a plant"]
+    path = export_rrd(room_file, texts, "ltm", tmp_path / "map")
+    assert path.suffix == ".rrd"
+    entities = read_entities(path)
+    fleet, _ = load_map(room_file)
+    with LabelOracleEmbedder() as oracle:
+        queries = oracle.embed_text(texts)
+    expected_targets = [len(fleet.query(q, "ltm").targets) for q in queries]
+    assert expected_targets[0] >= 1
+    assert set(entities) == {
+        "/__properties", "/map", "/map/landmarks", "/map/confidence/ltm",
+        "/map/heatmap/ltm/a\\ chair", "/map/heatmap/ltm/a\\ plant",
+        "/map/targets/ltm/a\\ chair", "/map/targets/ltm/a\\ plant"}
+    assert entities["/map"]["Transform3D:scale"] == 1
+    # Every LTM cell, the rovers' overlap composed: 10 x 6 + 4 x 6 cells, 3 x 6 of them shared.
+    assert len(landmarks(fleet)) == 10 * 6 + 6 == entities["/map/landmarks"]["Points2D:positions"]
+    for text, count in zip(texts, expected_targets, strict=True):
+        name = text.replace(" ", "\\ ")
+        assert entities[f"/map/targets/ltm/{name}"]["Points2D:positions"] == count
+        heat = entities[f"/map/heatmap/ltm/{name}"]
+        assert heat["Image:buffer"] == heat["Image:format"] == 1  # one image
+        assert heat["Transform3D:translation"] == heat["Transform3D:scale"] == 1
+    assert entities["/map/confidence/ltm"]["Image:buffer"] == 1
+    # The images are the grids: read back the heatmap's pixels and placement.
+    from rerun.chunk import RrdReader
+
+    batch = next(c for c in RrdReader(str(path)).stream()
+                 if c.entity_path == "/map/heatmap/ltm/a\\ chair").to_record_batch()
+    image_format = batch.column("Image:format").to_pylist()[0][0]
+    assert (image_format["width"], image_format["height"]) == (11, 6)
+    assert batch.column("Transform3D:translation").to_pylist()[0][0] == pytest.approx(
+        [0.0, 0.0, 0.0])
+    assert batch.column("Transform3D:scale").to_pylist()[0][0] == pytest.approx([0.1, 0.1, 1])

@@ -7,6 +7,8 @@ Formats:
 - `png`: the heatmap coloured (turbo), transparent where unobserved, +y up in the image.
 - `nav2`: a map_server YAML and its PNG (mode `scale`: heat as occupancy probability, transparent
   = unknown; origin = the pose of the lower-left pixel, so the image is flipped vertically).
+- `rrd`: a Rerun recording (`crossmaps/tools/recording.py`): the heatmap and targets of every
+  `--text`, the STM's and the LTM's confidence, and the LTM's landmarks, in map metres.
 The query text is embedded by the model that built the map, loaded locally.
 """
 
@@ -132,8 +134,53 @@ def write_nav2(heat: NDArray[np.float32], origin_m: tuple[float, float], resolut
     return [yaml, png]
 
 
+def export_rrd(store_path: Path, texts: list[str], memory: str, out: Path,
+               embedder_options: dict | None = None) -> Path:
+    """A Rerun recording of the map file: each text's heatmap and targets (in `memory`), the
+    STM's and LTM's confidence and the LTM's landmarks, at the map's last sensor time."""
+    from crossmaps.services.mapper.overview import landmarks
+    from crossmaps.shared.progress import progress
+    from crossmaps.tools.recording import MapRecording
+
+    fleet, model_id = load_map(store_path)
+    res = fleet.config.fusion.resolution_m
+    path = out.with_suffix(".rrd")
+    with progress(total=len(texts) + 3, desc="export rrd", unit="step") as bar:
+        with embedder_for(model_id, **(embedder_options or {})) as embedder:
+            queries = embedder.embed_text(list(texts))
+        bar.update()
+        with MapRecording(path, recording_name=f"{store_path.name}") as recording:
+            recording.at(fleet.last_update_s if np.isfinite(fleet.last_update_s) else 0.0)
+            for text, query in zip(texts, queries, strict=True):
+                scores = fleet.scores(query, memory)
+                if len(scores):
+                    heat = scoring.heatmap(scores)
+                    recording.heatmap(memory, text, heat.values, heat.origin_m, res)
+                result = fleet.targets(scores, memory)
+                recording.targets(memory, text, np.array([(t.x_m, t.y_m)
+                                                          for t in result.targets]))
+                bar.update()
+            for part in ("stm", "ltm"):
+                scores = fleet.scores(queries[0], part)
+                if len(scores):
+                    origin = (float(scores.cells[:, 0].min()) * res,
+                              float(scores.cells[:, 1].min()) * res)
+                    recording.confidence(part, grids(scores)["confidence"], origin, res)
+            bar.update()
+            marks = landmarks(fleet)
+            recording.landmarks(marks.centres_m(), marks.confidence, res)
+            bar.update()
+    return path
+
+
 def run_export(args: argparse.Namespace, options: dict) -> int:
-    paths = export(Path(args.store), args.text, args.memory, args.format, Path(args.out), options)
+    texts = list(args.text)
+    if args.format == "rrd":
+        print(export_rrd(Path(args.store), texts, args.memory, Path(args.out), options))
+        return 0
+    if len(texts) != 1:
+        raise SystemExit(f"--format {args.format} takes one --text (rrd takes several)")
+    paths = export(Path(args.store), texts[0], args.memory, args.format, Path(args.out), options)
     for path in paths:
         print(path)
     return 0

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import subprocess
 import sys
@@ -45,6 +46,9 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-shm", action="store_true", help="disable Zenoh shared memory")
     parser.add_argument("--exit-when-done", action="store_true",
                         help="stop everything once the rovers have finished")
+    parser.add_argument("--rerun", default=None, metavar="FILE|spawn",
+                        help="record the live map for Rerun: into an .rrd file, or to a viewer "
+                             "it spawns")
 
 
 @dataclass
@@ -82,6 +86,11 @@ def up(args: argparse.Namespace) -> int:
     zenoh_argv = ["--connect", endpoint] + (["--no-shm"] if args.no_shm else [])
     stack = Stack(endpoint)
     stop = threading.Event()
+    from crossmaps.shared.progress import QUIET_ENV, progress_enabled
+
+    show_progress = progress_enabled()
+    os.environ[QUIET_ENV] = "1"  # one bar, up's own, not one per service
+    watcher = None
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
@@ -102,6 +111,10 @@ def up(args: argparse.Namespace) -> int:
         if args.http:
             stack.spawn("query", ["query", *zenoh_argv, "--http", args.http])
         _wait_for_services(endpoint, stop)
+        from crossmaps.tools.watch import StackWatcher
+
+        watcher = StackWatcher(endpoint, _frame_total(scenario, args.rovers), args.rerun,
+                               show_progress)
         bridges = []
         if scenario is not None:
             for i in range(args.rovers):
@@ -116,20 +129,44 @@ def up(args: argparse.Namespace) -> int:
                                                    "--speed", args.speed]))
         while not stop.is_set() and any(b.poll() is None for b in bridges):
             stop.wait(0.5)
+            watcher.step()
             for name, proc in stack.processes.items():
                 if not name.startswith("bridge") and proc.poll() is not None:
                     logger.error("%s exited with %s; stopping the stack", name, proc.returncode)
                     return 1
         if not stop.is_set():
             time.sleep(1.0)  # let the last frames through the encoder and the mapper
+            watcher.bar.close()
             _report(endpoint, scenario)
+            watcher.record_answers(_scenario_texts(scenario))
+            watcher.close()
+            watcher = None
             if not args.exit_when_done:
                 if args.http:
                     logger.info("query service on http://%s (Ctrl-C to stop)", args.http)
                 stop.wait()
         return 0
     finally:
+        if watcher is not None:
+            watcher.close()
         stack.stop()
+
+
+def _frame_total(scenario: str | None, rovers: int) -> int | None:
+    """Frames the simulated rovers will send (None for a recorded source)."""
+    if scenario is None:
+        return None
+    from crossmaps.shared.sim.world import SimWorld
+
+    return sum(len(SimWorld(scenario, rover_index=i, rover_count=rovers)) for i in range(rovers))
+
+
+def _scenario_texts(scenario: str | None) -> list[str]:
+    if scenario is None:
+        return []
+    from crossmaps.shared.sim.scenario import load_scenario
+
+    return [spec.text for spec in load_scenario(scenario).queries]
 
 
 def _scenario_label_noise(scenario: str) -> float:
