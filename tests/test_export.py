@@ -110,8 +110,10 @@ def room_file(tmp_path_factory):
     fleet.set_map_T_odom("r1", np.array([[1, 0, 0, 0.7], [0, 1, 0, 0], [0, 0, 1, 0],
                                          [0, 0, 0, 1]], float))
     path = tmp_path_factory.mktemp("room") / "room.sqlite"
+    tracks = [("r0", 1.0, 0.1, 0.1, 0.0), ("r0", 2.0, 0.5, 0.1, 0.0), ("r0", 3.0, 0.5, 0.4, 1.5),
+              ("r1", 2.0, 0.2, 0.3, 3.0)]
     with MapStore(path, config, oracle.dim, oracle.model_id) as store:
-        store.commit(*snapshot_dirty(fleet))
+        store.commit(*snapshot_dirty(fleet), tracks)
     return path
 
 
@@ -133,7 +135,9 @@ def test_rrd_recording_loads_back_with_every_entity(room_file, tmp_path):
     assert set(entities) == {
         "/__properties", "/map", "/map/landmarks", "/map/confidence/ltm",
         "/map/heatmap/ltm/a\\ chair", "/map/heatmap/ltm/a\\ plant",
-        "/map/targets/ltm/a\\ chair", "/map/targets/ltm/a\\ plant"}
+        "/map/targets/ltm/a\\ chair", "/map/targets/ltm/a\\ plant",
+        "/map/rovers/r0/track", "/map/rovers/r0/pose", "/map/rovers/r1/track",
+        "/map/rovers/r1/pose"}
     assert entities["/map"]["Transform3D:scale"] == 1
     # Every LTM cell, the rovers' overlap composed: 10 x 6 + 4 x 6 cells, 3 x 6 of them shared.
     assert len(landmarks(fleet)) == 10 * 6 + 6 == entities["/map/landmarks"]["Points2D:positions"]
@@ -154,3 +158,11 @@ def test_rrd_recording_loads_back_with_every_entity(room_file, tmp_path):
     assert batch.column("Transform3D:translation").to_pylist()[0][0] == pytest.approx(
         [0.0, 0.0, 0.0])
     assert batch.column("Transform3D:scale").to_pylist()[0][0] == pytest.approx([0.1, 0.1, 1])
+    # The tracks as the map file kept them, r1's placed 0.7 m east by its map <- odom.
+    def column(entity, name):
+        chunk = next(c for c in RrdReader(str(path)).stream() if c.entity_path == entity)
+        return chunk.to_record_batch().column(name).to_pylist()[0]
+
+    np.testing.assert_allclose(column("/map/rovers/r0/track", "LineStrips2D:strips")[0],
+                               [[0.1, 0.1], [0.5, 0.1], [0.5, 0.4]], atol=1e-6)
+    assert column("/map/rovers/r1/pose", "Points2D:positions")[0] == pytest.approx([0.9, 0.3])

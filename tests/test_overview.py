@@ -128,3 +128,19 @@ def test_an_empty_ltm_has_no_landmarks() -> None:
     fleet.rover("a")
     marks = landmarks(fleet)
     assert len(marks) == 0 and marks.raster()[1].shape == (0, 0)
+
+
+def test_kept_points_go_to_the_map_file_once_and_come_back() -> None:
+    tracks = Trajectories(min_step_m=0.05)
+    for i in range(6):
+        tracks.record("r", float(i), _camera(0.03 * i, 0.0))
+    rows = tracks.take_unsaved()
+    assert [r[:3] for r in rows] == [("r", 0.0, 0.0), ("r", 2.0, 0.06), ("r", 4.0, 0.12)]
+    assert tracks.take_unsaved() == []
+    tracks.record("r", 6.0, _camera(0.18, 0.0))
+    assert [r[1] for r in tracks.take_unsaved()] == [6.0]
+    restored = Trajectories()
+    restored.restore("r", [r[1:] for r in rows])
+    placed = restored.placed("r", np.eye(4), max_points=10)
+    np.testing.assert_allclose(placed.points_m[:, 0], [0.0, 0.06, 0.12], atol=1e-12)
+    assert placed.stamp_s == 4.0

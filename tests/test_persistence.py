@@ -8,6 +8,7 @@ import random
 import signal
 import time
 
+import numpy as np
 import pytest
 
 from crossmaps.shared.client import MapClient, ServiceError
@@ -65,6 +66,7 @@ def test_sigkill_at_random_moments_loses_at_most_the_budget(tmp_path):
             final = client.stats()
             probe = client.embed_text(["a chair"])[1][0]
             answer = client.score(probe, memory="fused", top_k=5)
+            track = client.poses(max_points=100).rovers[0].points_array()
             os.kill(stack.processes["mapper"].pid, signal.SIGKILL)
             stack.processes["mapper"].wait()
             stack.spawn("mapper", mapper_argv)
@@ -73,6 +75,11 @@ def test_sigkill_at_random_moments_loses_at_most_the_budget(tmp_path):
             assert restored.cells == final.cells
             assert restored.rovers == final.rovers
             assert client.score(probe, memory="fused", top_k=5).targets == answer.targets
+            # The rover's track comes back too, up to its last kept point (the newest pose,
+            # within a step or a turn of it, is not kept in the file).
+            back = client.poses(max_points=100).rovers[0].points_array()
+            assert len(back) > 10
+            assert np.array_equal(back, track) or np.array_equal(back, track[:-1])
     finally:
         stack.stop()
     assert all(loss <= LOSS_BUDGET_S for loss in losses), losses

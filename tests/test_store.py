@@ -97,3 +97,24 @@ def test_model_mismatch_is_refused(tmp_path):
     MapStore(path, small_config(), DIM, "model-a").close()
     with pytest.raises(StoreError, match="model-a"):
         MapStore(path, small_config(), DIM, "model-b")
+
+
+def test_tracks_round_trip_and_an_older_file_has_none(tmp_path):
+    path = tmp_path / "map.sqlite"
+    fleet = _fleet(frames=1)
+    rows = [("a", float(i), 0.1 * i, 0.0, 0.5) for i in range(5)] + [("b", 2.0, 1.0, 2.0, -1.0)]
+    with MapStore(path, fleet.config, DIM, "test-model") as store:
+        store.commit(*snapshot_dirty(fleet), rows[:3])
+        store.commit([], [], rows[3:])
+        store.commit([], [], rows[:1])  # the same point again replaces it
+    with MapStore(path, fleet.config, DIM, "test-model", read_only=True) as store:
+        assert store.load_tracks(last=10) == {
+            "a": [r[1:] for r in rows[:5]], "b": [rows[5][1:]]}
+        assert store.load_tracks(last=2) == {"a": [r[1:] for r in rows[3:5]], "b": [rows[5][1:]]}
+    with sqlite3.connect(path) as db:  # as a file written before tracks were kept
+        db.execute("DROP TABLE tracks")
+    with MapStore(path, fleet.config, DIM, "test-model", read_only=True) as store:
+        assert store.load_tracks(last=10) == {}
+    with MapStore(path, fleet.config, DIM, "test-model") as store:  # a mapper adds the table
+        store.commit([], [], rows[5:])
+        assert store.load_tracks(last=10) == {"b": [rows[5][1:]]}

@@ -8,7 +8,8 @@ Formats:
 - `nav2`: a map_server YAML and its PNG (mode `scale`: heat as occupancy probability, transparent
   = unknown; origin = the pose of the lower-left pixel, so the image is flipped vertically).
 - `rrd`: a Rerun recording (`crossmaps/tools/recording.py`): the heatmap and targets of every
-  `--text`, the STM's and the LTM's confidence, and the LTM's landmarks, in map metres.
+  `--text`, the STM's and the LTM's confidence, the LTM's landmarks and each rover's track (as
+  the map file kept it, placed through the rover's map <- odom), in map metres.
 The query text is embedded by the model that built the map, loaded locally.
 """
 
@@ -138,11 +139,15 @@ def export_rrd(store_path: Path, texts: list[str], memory: str, out: Path,
                embedder_options: dict | None = None) -> Path:
     """A Rerun recording of the map file: each text's heatmap and targets (in `memory`), the
     STM's and LTM's confidence and the LTM's landmarks, at the map's last sensor time."""
-    from crossmaps.services.mapper.overview import landmarks
+    from crossmaps.services.mapper.overview import Trajectories, landmarks
     from crossmaps.shared.progress import progress
     from crossmaps.tools.recording import MapRecording
 
     fleet, model_id = load_map(store_path)
+    tracks = Trajectories()
+    with MapStore(store_path, fleet.config, fleet.dim, model_id, read_only=True) as store:
+        for rover_id, points in store.load_tracks(tracks.max_points).items():
+            tracks.restore(rover_id, points)
     res = fleet.config.fusion.resolution_m
     path = out.with_suffix(".rrd")
     with progress(total=len(texts) + 3, desc="export rrd", unit="step") as bar:
@@ -169,6 +174,11 @@ def export_rrd(store_path: Path, texts: list[str], memory: str, out: Path,
             bar.update()
             marks = landmarks(fleet)
             recording.landmarks(marks.centres_m(), marks.confidence, res)
+            for rover_id in tracks.rovers():
+                placement = fleet.rovers[rover_id].map_T_odom if rover_id in fleet.rovers \
+                    else np.eye(4)
+                track = tracks.placed(rover_id, placement, tracks.max_points)
+                recording.rover(rover_id, track.x_m, track.y_m, track.yaw_rad, track.points_m)
             bar.update()
     return path
 

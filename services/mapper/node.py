@@ -145,6 +145,8 @@ class MapperNode:
         if self.config.store_path:
             store = MapStore(self.config.store_path, self.config.mapping, dim, model_id)
             chunks = store.load_into(fleet)
+            for rover_id, points in store.load_tracks(self.trajectories.max_points).items():
+                self.trajectories.restore(rover_id, points)
             self.writer = BackgroundCommitter(store)
             self.restored_stamps = {r.rover_id: r.last_stamp_s for r in fleet.rovers.values()
                                     if math.isfinite(r.last_stamp_s)}
@@ -339,7 +341,7 @@ class MapperNode:
         """Snapshot what changed and hand it to the writer (if it is idle; else next time)."""
         if self.writer is None or self.fleet is None or not self.writer.idle():
             return
-        self.writer.submit(*snapshot_dirty(self.fleet))
+        self.writer.submit(*snapshot_dirty(self.fleet), self.trajectories.take_unsaved())
         self._last_commit = time.monotonic()
 
     # -- queries --------------------------------------------------------------------------

@@ -64,6 +64,8 @@ class Trajectories:
         self._kept: dict[str, deque[tuple[float, float, float, float]]] = {}
         """Per rover, thinned (stamp_s, x_m, y_m, yaw_rad) in odom."""
         self._newest: dict[str, tuple[float, float, float, float]] = {}
+        self._unsaved: list[tuple[str, float, float, float, float]] = []
+        """Kept points not yet handed to the map file (`take_unsaved`)."""
 
     def record(self, rover_id: str, stamp_s: float, odom_T_camera: NDArray[np.floating]) -> None:
         """One fused frame's camera pose; frames older than the rover's newest only extend the
@@ -81,6 +83,22 @@ class Trajectories:
                     and turn < self.min_turn_rad:
                 return
         kept.append(point)
+        self._unsaved.append((rover_id, *point))
+
+    def take_unsaved(self) -> list[tuple[str, float, float, float, float]]:
+        """The points kept since the last call, as (rover_id, stamp_s, x_m, y_m, yaw_rad) rows
+        for the map file (thinned: a rover standing still adds none; the newest pose is
+        within a step or a turn of the last kept point)."""
+        rows, self._unsaved = self._unsaved, []
+        return rows
+
+    def restore(self, rover_id: str, points: list[tuple[float, float, float, float]]) -> None:
+        """A rover's track as a map file kept it, oldest first (its last point the newest)."""
+        if not points:
+            return
+        kept = self._kept.setdefault(rover_id, deque(maxlen=self.max_points))
+        kept.extend(points)
+        self._newest[rover_id] = points[-1]
 
     def rovers(self) -> list[str]:
         return list(self._newest)

@@ -21,6 +21,7 @@ import queue
 import sqlite3
 import threading
 import time
+from collections.abc import Sequence
 from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +60,23 @@ CREATE TABLE chunks (
     PRIMARY KEY (rover_id, memory, cx, cy)
 );
 """
+
+
+_TRACKS = """
+CREATE TABLE IF NOT EXISTS tracks (
+    rover_id TEXT NOT NULL,
+    stamp_s REAL NOT NULL,
+    x_m REAL NOT NULL,
+    y_m REAL NOT NULL,
+    yaw_rad REAL NOT NULL,
+    PRIMARY KEY (rover_id, stamp_s)
+)
+"""
+"""Each rover's thinned camera track in its odom frame (`overview.Trajectories`). A file written
+before it had the table gets it when a mapper opens it; a reader finds none in an older file."""
+
+TrackPoint = tuple[str, float, float, float, float]
+"""(rover_id, stamp_s, x_m, y_m, yaw_rad) of a track point, in the rover's odom frame."""
 
 
 class StoreError(RuntimeError):
@@ -143,6 +161,7 @@ class MapStore:
             self._db.executescript(_SCHEMA)
             self._put_meta({"model_id": model_id, "dim": str(dim),
                             "config": json.dumps(config.to_dict(), sort_keys=True)})
+        self._db.execute(_TRACKS)
         self._check_model(model_id, dim)
 
     def _check_model(self, model_id: str, dim: int) -> None:
@@ -162,8 +181,10 @@ class MapStore:
     def _transaction(self):
         return _Transaction(self._db)
 
-    def commit(self, chunks: list[ChunkRecord], rovers: list[RoverRecord]) -> None:
-        """Write changed chunks and rover records in one transaction (durable on return)."""
+    def commit(self, chunks: list[ChunkRecord], rovers: list[RoverRecord],
+               tracks: Sequence[TrackPoint] = ()) -> None:
+        """Write changed chunks, rover records and new track points in one transaction
+        (durable on return)."""
         rows = [(c.rover_id, c.memory, c.key[0], c.key[1], c.cells,
                  *(c.arrays[name] for name in _ARRAY_COLUMNS)) for c in chunks]
         marks = ", ".join("?" for _ in range(5 + len(_ARRAY_COLUMNS)))
@@ -173,6 +194,25 @@ class MapStore:
                 "INSERT OR REPLACE INTO rovers VALUES (?, ?, ?, ?)",
                 [(r.rover_id, np.asarray(r.map_T_odom, "<f8").tobytes(), r.frames_fused,
                   r.last_stamp_s) for r in rovers])
+            if tracks:
+                self._db.executemany("INSERT OR REPLACE INTO tracks VALUES (?, ?, ?, ?, ?)",
+                                     tracks)
+
+    def load_tracks(self, last: int) -> dict[str, list[tuple[float, float, float, float]]]:
+        """Per rover, its newest `last` track points (stamp_s, x_m, y_m, yaw_rad), oldest
+        first; none from a file written before tracks were kept."""
+        known = self._db.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND "
+                                 "name = 'tracks'").fetchone()
+        if known is None:
+            return {}
+        out: dict[str, list[tuple[float, float, float, float]]] = {}
+        rows = self._db.execute(
+            "SELECT rover_id, stamp_s, x_m, y_m, yaw_rad FROM (SELECT *, ROW_NUMBER() OVER "
+            "(PARTITION BY rover_id ORDER BY stamp_s DESC) AS newest FROM tracks) "
+            "WHERE newest <= ? ORDER BY rover_id, stamp_s", (last,))
+        for rover_id, *point in rows:
+            out.setdefault(rover_id, []).append(tuple(float(v) for v in point))
+        return out
 
     def load_into(self, fleet: FleetMap) -> int:
         """Fill an empty FleetMap from the file; returns the number of chunks read."""
@@ -264,18 +304,19 @@ class BackgroundCommitter:
         self.errors = 0
         self._idle = threading.Event()
         self._idle.set()
-        self._work: queue.Queue[tuple[list[ChunkRecord], list[RoverRecord]] | None] = \
-            queue.Queue(maxsize=1)
+        self._work: queue.Queue[tuple[list[ChunkRecord], list[RoverRecord],
+                                      Sequence[TrackPoint]] | None] = queue.Queue(maxsize=1)
         self._thread = threading.Thread(target=self._run, name="map-writer", daemon=True)
         self._thread.start()
 
     def idle(self) -> bool:
         return self._idle.is_set()
 
-    def submit(self, chunks: list[ChunkRecord], rovers: list[RoverRecord]) -> None:
+    def submit(self, chunks: list[ChunkRecord], rovers: list[RoverRecord],
+               tracks: Sequence[TrackPoint] = ()) -> None:
         """Hand a snapshot over; call only when `idle()`."""
         self._idle.clear()
-        self._work.put((chunks, rovers))
+        self._work.put((chunks, rovers, tracks))
 
     def flush(self, timeout_s: float = 30.0) -> bool:
         return self._idle.wait(timeout_s)
