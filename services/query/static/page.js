@@ -427,6 +427,7 @@ window.crossmaps = {
                  drawn: state.drawn, live: state.live, stale: state.stale,
                  rovers: state.rovers, errors: state.errors,
                  landmarks: state.landmarks ? state.landmarks.cells : null}),
+  answeredAt: () => (state.answer ? state.answer.received_ms : null),
 };
 resize();
 renderLegend(); listTargets(); listRovers();
