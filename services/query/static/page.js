@@ -304,7 +304,8 @@ async function followLive(question) {
   try {
     response = await fetch("api/v1/views", {
       method: "POST", headers: {"Content-Type": "application/json"},
-      body: JSON.stringify({texts: [question.text], memory: question.memory, top_k: TOP_K})});
+      body: JSON.stringify({texts: [question.text], memory: question.memory, top_k: TOP_K,
+                            intent: "inspect", min_interval_s: 1})});
   } catch (e) { response = null; }
   if (state.asking !== question) return;
   if (response && response.ok) {
@@ -320,7 +321,7 @@ async function followLive(question) {
     state.live = "events";
     answerTimer = setInterval(() => fetchAnswer(question, false), ANSWER_WITH_EVENTS_MS);
   } else {
-    state.live = "polling";  // 404: this service has no views
+    state.live = "polling";  // 404: this service has no views (or it refused this one)
     answerTimer = setInterval(() => fetchAnswer(question, false), ANSWER_POLL_MS);
   }
   describeAnswer();
