@@ -89,11 +89,17 @@ def colour_png(heat: NDArray[np.float32]) -> NDArray[np.uint8]:
 
 def export(store_path: Path, text: str, memory: str, fmt: str, out: Path,
            embedder_options: dict | None = None) -> list[Path]:
-    fleet, model_id = load_map(store_path)
-    with embedder_for(model_id, **(embedder_options or {})) as embedder:
-        query = embedder.embed_text([text])[0]
-    scores = fleet.scores(query, memory)
-    layers = grids(scores)
+    from crossmaps.shared.progress import progress
+
+    with progress(total=3, desc=f"export {fmt}", unit="step") as bar:
+        fleet, model_id = load_map(store_path)
+        bar.update()
+        with embedder_for(model_id, **(embedder_options or {})) as embedder:
+            query = embedder.embed_text([text])[0]
+        bar.update()
+        scores = fleet.scores(query, memory)
+        layers = grids(scores)
+        bar.update()
     res = fleet.config.fusion.resolution_m
     origin = ((float(scores.cells[:, 0].min()) * res, float(scores.cells[:, 1].min()) * res)
               if len(scores) else (0.0, 0.0))
