@@ -20,6 +20,13 @@ def progress_enabled() -> bool:
     return os.environ.get(QUIET_ENV, "") not in ("1", "true") and sys.stderr.isatty()
 
 
+def quiet_library_bars() -> None:
+    """Where our bars are off, the Hugging Face libraries' too ("Loading weights" bars that
+    would otherwise land in a service's log); call before they are imported."""
+    if not progress_enabled():
+        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+
+
 def progress(iterable: Iterable[Any] | None = None, *, total: float | None = None,
              desc: str = "", unit: str = "it", enabled: bool | None = None,
              **options: Any) -> tqdm:

@@ -67,3 +67,12 @@ def test_cli_quiet_before_or_after_the_subcommand():
 def test_pytest_itself_draws_no_bar():
     assert not progress_enabled()  # stderr is captured here, not a terminal
     assert progress(range(3)).disable
+
+
+def test_the_text_models_loading_bar_stays_out_of_a_log():
+    """sentence-transformers draws its own "Loading weights" bar, terminal or not."""
+    env = {k: v for k, v in os.environ.items() if k not in (QUIET_ENV,
+                                                            "HF_HUB_DISABLE_PROGRESS_BARS")}
+    code = ("from crossmaps.services.encoder.oracle import LabelOracleEmbedder\n"
+            "LabelOracleEmbedder().embed_text(['a chair'])\n")
+    assert "Loading weights" not in _stderr_of([sys.executable, "-c", code], env, False)
