@@ -74,7 +74,7 @@ def _bench_soak(args: argparse.Namespace) -> dict:
     from crossmaps.bench.soak import bench_soak
 
     return bench_soak(minutes=args.minutes, rovers=args.rovers,
-                      shared_memory=not args.no_shm)
+                      shared_memory=not args.no_shm, scenario=args.scenario, speed=args.speed)
 
 
 def _bench_faults(args: argparse.Namespace) -> dict:
@@ -209,6 +209,10 @@ def _register_benches() -> None:
         p.add_argument("--minutes", type=float, default=10.0)
         p.add_argument("--rovers", type=int, default=4)
         p.add_argument("--no-shm", action="store_true", help="Zenoh shared memory off")
+        p.add_argument("--scenario", default="fleet-bench",
+                       help="what the rovers drive (their laps are rendered before the clock "
+                            "starts)")
+        p.add_argument("--speed", type=float, default=1.0, help="replay speed over sensor time")
 
     BENCHES["faults"] = (faults_args, _bench_faults)
     BENCHES["lossy-link"] = (lossy_link_args, _bench_lossy_link)
@@ -254,7 +258,7 @@ BENCH_QUICK: dict[str, dict[str, object]] = {
     "query-http": {"cells": 5000, "clients": 2, "seconds": 2.0, "rovers": 1},
     "faults": {"fuzz_payloads": 500, "power_losses": 2, "router_restarts": 1},
     "lossy-link": {"speed": 4.0, "lossy_s": 2.0, "blackout_s": 2.0, "capacity_probe_s": 1.0},
-    "soak": {"minutes": 0.1, "rovers": 1},
+    "soak": {"minutes": 0.1, "rovers": 1, "scenario": "small-clean", "speed": 4.0},
     "render": {"frames": 5},
     "oracle": {"frames": 5},
 }
