@@ -262,7 +262,8 @@ BENCH_QUICK: dict[str, dict[str, object]] = {
     "render": {"frames": 5},
     "oracle": {"frames": 5},
 }
-"""What `--quick` sets, per bench: the README's commands run with it in CI (`.ci/benches`)."""
+"""What `--quick` sets, per bench: the README's commands run with it in CI
+(`.ci/readme_benches.py`)."""
 
 
 # ---------------------------------------------------------------------------------------------
