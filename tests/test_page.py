@@ -305,12 +305,13 @@ def test_live_page_in_a_real_browser(stack, browser, screenshots) -> None:
         box.clear()
         box.send_keys("a table")
         driver.find_element(By.ID, "ask-button").click()
-        alert = _until("the error", lambda: (
-            (a := driver.find_element(By.ID, "alert")).is_displayed() and a), timeout_s=40.0)
-        assert "error" in alert.get_attribute("class").split()
+        _until("the question's failure", lambda: "could not be answered" in driver.find_element(
+            By.ID, "question").text, timeout_s=40.0)
+        alert = driver.find_element(By.ID, "alert")
+        assert alert.is_displayed() and "error" in alert.get_attribute("class").split()
+        assert "refreshed" not in alert.text  # the question's own error, not a refresh's
         assert "map cannot answer" in alert.text or "did not answer" in alert.text, alert.text
         assert alert.value_of_css_property("background-color") == "rgba(59, 18, 20, 1)"
-        assert "could not be answered" in driver.find_element(By.ID, "question").text
         failed = _page_state(driver)
         assert failed["answer"] is None and failed["drawn"]["targets"] == []
         assert "No target" in driver.find_element(By.ID, "targets").text or \

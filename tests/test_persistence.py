@@ -51,6 +51,14 @@ def test_sigkill_at_random_moments_loses_at_most_the_budget(tmp_path):
             bridge = stack.spawn("bridge", ["bridge", "--connect", endpoint, "--source",
                                             "sim:small-clean", "--rover-id", "r0",
                                             "--speed", "1.0"])
+            # The first kill comes after the first commit: a mapper killed before it has
+            # fused and committed anything restores nothing (on a loaded machine the encoder
+            # and the mapper may take seconds over the first frames).
+            deadline = time.monotonic() + 60.0
+            while _rover_stamp(client).get("r0", 0.0) <= 0.0:
+                assert time.monotonic() < deadline, "no frame of r0 fused"
+                time.sleep(0.2)
+            time.sleep(1.0)  # one commit interval (0.5 s) and a commit
             losses = []
             for _ in range(3):
                 time.sleep(rng.uniform(1.5, 3.0))

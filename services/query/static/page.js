@@ -337,6 +337,7 @@ async function ask(event) {
   const memory = document.querySelector("input[name=memory]:checked").value;
   const question = {text, memory};
   state.asking = question; state.answer = null; state.stale = false; state.failed = false;
+  clearAlert();  // an earlier question's error is not this one's
   stopLive();
   describeAnswer(); listTargets(); renderLegend(); render();
   $("hint").hidden = true;
