@@ -74,7 +74,7 @@ def _bench_soak(args: argparse.Namespace) -> dict:
     from crossmaps.bench.soak import bench_soak
 
     return bench_soak(minutes=args.minutes, rovers=args.rovers,
-                      shared_memory=not args.no_shm)
+                      shared_memory=not args.no_shm, scenario=args.scenario, speed=args.speed)
 
 
 def _bench_faults(args: argparse.Namespace) -> dict:
@@ -91,8 +91,11 @@ def _bench_wire(args: argparse.Namespace) -> dict:
 
 
 def _bench_lossy_link(args: argparse.Namespace) -> dict:
-    from crossmaps.tools.lossylink import bench_lossy_link
+    from crossmaps.tools.lossylink import bench_lossy_link, unavailable_reason
 
+    reason = unavailable_reason()
+    if reason is not None:
+        raise BenchUnavailableError(f"the lossy link cannot be built here: {reason}")
     return bench_lossy_link(speed=args.speed, lossy_s=args.lossy_s, blackout_s=args.blackout_s,
                             one_way_delay_s=args.delay_ms / 1e3, loss_fraction=args.loss,
                             seed=args.seed, capacity_probe_s=args.capacity_probe_s,
@@ -102,7 +105,8 @@ def _bench_lossy_link(args: argparse.Namespace) -> dict:
 def _bench_persistence(args: argparse.Namespace) -> dict:
     from crossmaps.bench.mapping import bench_persistence
 
-    return bench_persistence(cells=args.cells, kills=args.kills)
+    return bench_persistence(cells=args.cells, kills=args.kills, frames=args.frames,
+                             tum_dir=args.tum)
 
 
 def _bench_encoder(args: argparse.Namespace) -> dict:
@@ -136,7 +140,8 @@ def _register_benches() -> None:
         p.add_argument("--frames", type=int, default=30)
         p.add_argument("--reference-frames", type=int, default=None,
                        help="frames the per-point reference fuses too (default all)")
-        p.add_argument("--tum", default=None, help="TUM RGB-D folder (default ../shared/data)")
+        p.add_argument("--tum", default=None, help="TUM RGB-D folder (default: the 30 frames "
+                       "shipped in crossmaps/bench/data)")
         p.add_argument("--rounds", type=int, default=3,
                        help="rounds of both passes; each side's best round counts (default 3)")
 
@@ -148,6 +153,9 @@ def _register_benches() -> None:
     def persistence_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--cells", type=int, default=100_000)
         p.add_argument("--kills", type=int, default=5, help="SIGKILL trials of a real mapper")
+        p.add_argument("--frames", type=int, default=30, help="TUM frames fused and committed")
+        p.add_argument("--tum", default=None, help="TUM RGB-D folder (default: the 30 frames "
+                       "shipped in crossmaps/bench/data)")
 
     def encoder_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--model", default="ViT-L-14")
@@ -211,6 +219,10 @@ def _register_benches() -> None:
         p.add_argument("--minutes", type=float, default=10.0)
         p.add_argument("--rovers", type=int, default=4)
         p.add_argument("--no-shm", action="store_true", help="Zenoh shared memory off")
+        p.add_argument("--scenario", default="fleet-bench",
+                       help="what the rovers drive (their laps are rendered before the clock "
+                            "starts)")
+        p.add_argument("--speed", type=float, default=1.0, help="replay speed over sensor time")
 
     BENCHES["faults"] = (faults_args, _bench_faults)
     BENCHES["wire"] = (wire_args, _bench_wire)
@@ -235,6 +247,35 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         add_args(p)
         p.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
         p.add_argument("--json", action="store_true", help="print JSON (the only output format)")
+        p.add_argument("--quick", action="store_true",
+                       help="a small run that only shows the bench works (CI): its figures are "
+                            "not worth quoting")
+
+
+class BenchUnavailableError(RuntimeError):
+    """A bench that this machine cannot run (its reason says why); exit status BENCH_SKIPPED."""
+
+
+BENCH_SKIPPED = 77
+"""Exit status of a bench that cannot run here (automake's "skipped")."""
+
+BENCH_QUICK: dict[str, dict[str, object]] = {
+    "fusion": {"frames": 3, "reference_frames": 2, "rounds": 1},
+    "query": {"cells": 5000, "queries": 4},
+    "persistence": {"cells": 5000, "kills": 1, "frames": 10},
+    "pipeline": {"rovers": 1, "seconds": 3.0},
+    "encoder": {"batch": 16, "frames": 1},
+    "ros2-ingest": {"frames": 10},
+    "query-http": {"cells": 5000, "clients": 2, "seconds": 2.0, "rovers": 1},
+    "faults": {"fuzz_payloads": 500, "power_losses": 2, "router_restarts": 1},
+    "lossy-link": {"speed": 4.0, "lossy_s": 2.0, "blackout_s": 2.0, "capacity_probe_s": 1.0},
+    "soak": {"minutes": 0.1, "rovers": 1, "scenario": "small-clean", "speed": 4.0},
+    "render": {"frames": 5},
+    "oracle": {"frames": 5},
+    "wire": {"fuzz_payloads": 500, "rounds": 1},
+}
+"""What `--quick` sets, per bench: the README's commands run with it in CI
+(`.ci/readme_benches.py`)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -460,11 +501,13 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
     map_parser = sub.add_parser("map", help="work with a map file offline")
     map_commands = map_parser.add_subparsers(dest="map_command", required=True)
     export = map_commands.add_parser("export", help="heatmap and confidence grids of a query "
-                                     "(npz, png, or a nav2 map_server YAML + image)")
+                                     "(npz, png, a nav2 map_server YAML + image, or a Rerun "
+                                     "recording)")
     export.add_argument("--store", required=True, help="the mapper's SQLite map file")
     export.add_argument("--memory", choices=("stm", "ltm", "fused"), default="ltm")
-    export.add_argument("--text", required=True, help="what to look for")
-    export.add_argument("--format", choices=("npz", "png", "nav2"), default="npz")
+    export.add_argument("--text", required=True, action="append",
+                        help="what to look for (rrd: repeat it for several questions)")
+    export.add_argument("--format", choices=("npz", "png", "nav2", "rrd"), default="npz")
     export.add_argument("--out", required=True, help="output path (its suffix is set)")
     export.add_argument("--embedder-option", action="append", default=None,
                         metavar="KEY=VALUE")
@@ -487,10 +530,44 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="crossmaps", description=__doc__)
     parser.add_argument("--log-level", default=os.environ.get("CROSSMAPS_LOG", "info"))
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress bars (they are drawn only where stderr is a terminal)")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_bench(sub)
     _add_services(sub)
+    _accept_quiet_anywhere(parser)
     return parser
+
+
+def _accept_quiet_anywhere(parser: argparse.ArgumentParser) -> None:
+    """--quiet after the subcommand too (`crossmaps up --quiet`), not only before it."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, child in action.choices.items():
+                if name != "eval":  # eval parses its own options (and has --quiet)
+                    child.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS,
+                                       help="no progress bars")
+                    _accept_quiet_anywhere(child)
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    """One bench, its JSON on stdout; with --quick, its small settings over the command's."""
+    if args.quick:
+        vars(args).update(BENCH_QUICK.get(args.bench, {}))
+    _limit_threads(args.threads)
+    from crossmaps.shared.progress import ElapsedBar
+
+    try:
+        with ElapsedBar(f"bench {args.bench}"):
+            result = BENCHES[args.bench][1](args)
+    except BenchUnavailableError as exc:
+        print(f"crossmaps bench {args.bench}: skipped: {exc}", file=sys.stderr)
+        return BENCH_SKIPPED
+    except FileNotFoundError as exc:
+        print(f"crossmaps bench {args.bench}: {exc}", file=sys.stderr)
+        return 2
+    _print_json({**result, "quick": True} if args.quick else result)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -501,12 +578,13 @@ def main(argv: list[str] | None = None) -> int:
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     from crossmaps.shared.logs import init_logging
+    from crossmaps.shared.progress import QUIET_ENV
 
+    if args.quiet:
+        os.environ[QUIET_ENV] = "1"  # child processes (up's services, benches' stacks) too
     init_logging(args.log_level)
     if args.command == "bench":
-        _limit_threads(args.threads)
-        _print_json(BENCHES[args.bench][1](args))
-        return 0
+        return _run_bench(args)
     return int(args.func(args) or 0)
 
 

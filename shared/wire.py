@@ -1114,6 +1114,95 @@ class MapStats(Message):
             raise WireError("fields", "a rover is listed twice")
 
 
+MAX_TRACK_POINTS = 2000
+"""Most points of one rover's track in a `RoverPoses` answer."""
+
+
+@_record
+class RoverPosesRequest(Message):
+    """Ask the mapper where each rover is and has been (`RoverPoses`): up to `max_points` of
+    each track."""
+
+    TYPE: ClassVar[str] = "rover_poses_request"
+    MAX_BYTES: ClassVar[int] = 1024
+
+    max_points: Annotated[int, IntIn(1, MAX_TRACK_POINTS)] = 500
+
+
+@_record
+class RoverTrack(_Record):
+    """A rover's camera in the map frame at its newest fused frame (`stamp_s`, sensor time),
+    its heading about z (0 = +x, counter-clockwise), and its recent track: `point_count`
+    little-endian float32 (x, y) pairs in map metres, oldest first, the newest pose last."""
+
+    rover_id: RoverId
+    stamp_s: Stamp
+    x_m: Coord
+    y_m: Coord
+    yaw_rad: Annotated[float, FloatIn(-math.pi - 1e-6, math.pi + 1e-6)]
+    point_count: Annotated[int, IntIn(1, MAX_TRACK_POINTS)]
+    points_m: Annotated[bytes, MaxBytes(MAX_TRACK_POINTS * 8)]
+
+    def _validate(self) -> None:
+        if len(self.points_m) != self.point_count * 8:
+            raise WireError("shape", f"points_m holds {len(self.points_m)} bytes, "
+                                     f"{self.point_count} float32 pairs need "
+                                     f"{self.point_count * 8}")
+        if not np.all(np.isfinite(np.frombuffer(self.points_m, "<f4"))):
+            raise WireError("range", "track points must be finite")
+
+    @classmethod
+    def build(cls, *, rover_id: str, stamp_s: float, x_m: float, y_m: float, yaw_rad: float,
+              points_m: NDArray[np.floating]) -> RoverTrack:
+        """From an (n, 2) array of map-frame points."""
+        points = np.asarray(points_m)
+        if points.ndim != 2 or points.shape[1] != 2:
+            raise WireError("shape", f"track points must be (n, 2), got {points.shape}")
+        return cls(rover_id=rover_id, stamp_s=stamp_s, x_m=x_m, y_m=y_m, yaw_rad=yaw_rad,
+                   point_count=int(points.shape[0]), points_m=points.astype("<f4").tobytes())
+
+    def points_array(self) -> NDArray[np.float32]:
+        """(point_count, 2) float32 map metres."""
+        return np.frombuffer(self.points_m, "<f4").astype(np.float32).reshape(-1, 2)
+
+
+@_record
+class RoverPoses(Message):
+    """Every rover the mapper has fused a frame of, placed in the map frame."""
+
+    TYPE: ClassVar[str] = "rover_poses"
+    MAX_BYTES: ClassVar[int] = MAX_ROVERS * (MAX_TRACK_POINTS * 8 + 512)
+    MAX_ARRAY_LEN: ClassVar[int] = MAX_ROVERS
+    MAX_ELEMENTS: ClassVar[int] = 8 * MAX_ROVERS + 64
+
+    rovers: Annotated[tuple[RoverTrack, ...], Items(0, MAX_ROVERS)]
+
+    def _validate(self) -> None:
+        ids = [r.rover_id for r in self.rovers]
+        if len(set(ids)) != len(ids):
+            raise WireError("fields", "a rover is listed twice")
+
+
+@_record
+class LandmarksRequest(Message):
+    """Ask the mapper for the LTM's landmarks (`Landmarks`); it has no fields."""
+
+    TYPE: ClassVar[str] = "landmarks_request"
+    MAX_BYTES: ClassVar[int] = 1024
+
+
+@_record
+class Landmarks(Message):
+    """The LTM's cells in the map frame: `confidence` is a grid of their composed confidence
+    (NaN where the LTM holds nothing; None when it is empty), `cells` how many it holds."""
+
+    TYPE: ClassVar[str] = "landmarks"
+    MAX_BYTES: ClassVar[int] = MAX_HEATMAP_CELLS * 4 + 1024
+
+    cells: Count
+    confidence: Heatmap | None
+
+
 @_record
 class HealthRequest(Message):
     """Ask a service for its `ServiceHealth`; it has no fields."""
@@ -1288,6 +1377,14 @@ class Keys:
     def map_score(self) -> str:
         """Queryable: ScoreRequest -> ScoreReply."""
         return f"{self.prefix}/map/score"
+
+    def map_poses(self) -> str:
+        """Queryable: RoverPosesRequest -> RoverPoses."""
+        return f"{self.prefix}/map/poses"
+
+    def map_landmarks(self) -> str:
+        """Queryable: LandmarksRequest -> Landmarks."""
+        return f"{self.prefix}/map/landmarks"
 
     def encoder_text(self) -> str:
         """Queryable: TextEmbeddingRequest -> TextEmbeddingReply."""

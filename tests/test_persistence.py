@@ -8,6 +8,7 @@ import random
 import signal
 import time
 
+import numpy as np
 import pytest
 
 from crossmaps.shared.client import MapClient, ServiceError
@@ -50,13 +51,14 @@ def test_sigkill_at_random_moments_loses_at_most_the_budget(tmp_path):
             bridge = stack.spawn("bridge", ["bridge", "--connect", endpoint, "--source",
                                             "sim:small-clean", "--rover-id", "r0",
                                             "--speed", "1.0"])
-            # The random moments fall in the stream: on a loaded machine the bridge and the
-            # encoder may take seconds before the first frame reaches the map, and a kill before
-            # it would leave nothing to restore.
+            # The first kill comes after the first commit: a mapper killed before it has
+            # fused and committed anything restores nothing (on a loaded machine the encoder
+            # and the mapper may take seconds over the first frames).
             deadline = time.monotonic() + 60.0
-            while "r0" not in _rover_stamp(client):
-                assert time.monotonic() < deadline, "no frame of r0 reached the map"
-                time.sleep(0.1)
+            while _rover_stamp(client).get("r0", 0.0) <= 0.0:
+                assert time.monotonic() < deadline, "no frame of r0 fused"
+                time.sleep(0.2)
+            time.sleep(1.0)  # one commit interval (0.5 s) and a commit
             losses = []
             for _ in range(3):
                 time.sleep(rng.uniform(1.5, 3.0))
@@ -72,6 +74,7 @@ def test_sigkill_at_random_moments_loses_at_most_the_budget(tmp_path):
             final = client.stats()
             probe = client.embed_text(["a chair"])[1][0]
             answer = client.score(probe, memory="fused", top_k=5)
+            track = client.poses(max_points=100).rovers[0].points_array()
             os.kill(stack.processes["mapper"].pid, signal.SIGKILL)
             stack.processes["mapper"].wait()
             stack.spawn("mapper", mapper_argv)
@@ -80,6 +83,11 @@ def test_sigkill_at_random_moments_loses_at_most_the_budget(tmp_path):
             assert restored.cells == final.cells
             assert restored.rovers == final.rovers
             assert client.score(probe, memory="fused", top_k=5).targets == answer.targets
+            # The rover's track comes back too, up to its last kept point (the newest pose,
+            # within a step or a turn of it, is not kept in the file).
+            back = client.poses(max_points=100).rovers[0].points_array()
+            assert len(back) > 10
+            assert np.array_equal(back, track) or np.array_equal(back, track[:-1])
     finally:
         stack.stop()
     assert all(loss <= LOSS_BUDGET_S for loss in losses), losses

@@ -88,6 +88,16 @@ def golden_messages() -> list[wire.Message]:
         wire.HealthRequest(),
         wire.ServiceHealth(service="mapper", instance_id="mapper", uptime_s=12.5, rss_mb=310.2,
                            counters={"frames_fused": 40, "drop.msgpack": 2}),
+        wire.RoverPosesRequest(max_points=500),
+        wire.RoverPoses(rovers=(wire.RoverTrack.build(
+            rover_id="r1", stamp_s=3.5, x_m=1.0, y_m=-2.0, yaw_rad=0.5,
+            points_m=np.array([[0.0, 0.0], [1.0, -2.0]])),)),
+        wire.RoverPoses(rovers=()),
+        wire.LandmarksRequest(),
+        wire.Landmarks(cells=2, confidence=wire.Heatmap(origin_m=(-0.5, -0.5), resolution_m=0.1,
+                                                          width=2, height=1,
+                                                          values=one_f32 + nan_f32)),
+        wire.Landmarks(cells=0, confidence=None),
     ]
 
 
@@ -115,6 +125,13 @@ GOLDEN_SHA256 = [
     "e253d719c1376b7b3f209f0056552ed70c784958932767ac35ed3f94ddfb29da",  # map_stats
     "9fe25c0a6ed6cada52bf6527435029bcbb6edac330eaf127205ea5f34591ca9d",  # health_request
     "e5f0e13f95ea6ad2cf401a948edfaee8cff2f72d155275f9e15749974d7d47fa",  # service_health
+    # Declared after the move (old-style on their branch, encoded there byte for byte alike):
+    "b8052316a32c7c23b5efcf16cabea3ef8c5c6756b4e91397a1ac8a08cc777d00",  # rover_poses_request
+    "c7409929f188d83edda52d72f65f01920b1a1f4ffc5b941c262be5c710b04fa4",  # rover_poses
+    "d604d80192eea901dae7e4a16254b184419c231acb56202d168e9c78501cf1b2",  # rover_poses
+    "0b3307a363ec76c98b0a9f2e1e8bc3e96cd8dacaf5d9a46855646f7fd5653cb5",  # landmarks_request
+    "be1fd9506fd48e3db6f80b9475bcf1228626fa61c25b6fc2d92c15050374393e",  # landmarks
+    "10a274af84107a9dd37c9cc3605b79815724c65cb04db09f7c9120f6a859efdf",  # landmarks
 ]
 
 

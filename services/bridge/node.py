@@ -24,6 +24,7 @@ from crossmaps.services.bridge.sources import FrameSource
 from crossmaps.shared import wire
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import Series, service_registry
+from crossmaps.shared.progress import progress
 
 if TYPE_CHECKING:
     from prometheus_client.registry import CollectorRegistry
@@ -178,6 +179,7 @@ class Bridge:
         start_wall = time.monotonic()
         first_stamp: float | None = None
         last_progress = start_wall
+        bar = progress(total=_length(source, cfg.max_frames), desc=cfg.rover_id, unit="frame")
         try:
             for frame in source:
                 if stop.is_set() or (cfg.max_frames is not None
@@ -201,6 +203,7 @@ class Bridge:
                 self.stats.put_ms_max = max(self.stats.put_ms_max,
                                             (time.perf_counter() - put_start) * 1e3)
                 self.stats.frames_sent += 1
+                bar.update()
                 if on_frame is not None:
                     on_frame(frame.seq)
                 now = time.monotonic()
@@ -209,6 +212,7 @@ class Bridge:
                                 source.stats())
                     last_progress = now
         finally:
+            bar.close()
             if updates is not None:
                 for entity in reversed(updates):
                     entity.undeclare()
@@ -244,3 +248,12 @@ class Bridge:
                     self.stats.frames_acknowledged = self.stats.frames_sent
                     return
                 self._acked.wait(remaining)
+
+
+def _length(source: FrameSource, max_frames: int | None) -> int | None:
+    """Frames the bridge will send, where the source knows (a recording; not a live topic)."""
+    try:
+        total = len(source)  # type: ignore[arg-type]
+    except TypeError:
+        return max_frames
+    return total if max_frames is None else min(total, max_frames)
