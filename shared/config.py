@@ -189,6 +189,29 @@ class QueryConfig:
 
 
 @dataclass(frozen=True)
+class SubmapConfig:
+    """Submaps: how a rover's evidence is cut along its trajectory so that corrections can bend
+    it (see `services/mapper/submaps.py`)."""
+
+    span_s: float = 5.0
+    """A new submap starts after this much sensor time in the current one (settled with
+    `crossmaps eval` on loop-closure, see README)."""
+    span_m: float = 4.0
+    """... or after this much travel of the camera (odom frame), whichever comes first."""
+    settle_s: float = 300.0
+    """A closed piece that no correction changed for this long (sensor time) is merged into
+    its rover's settled layers in the map frame: later corrections no longer move it."""
+    correction_tolerance_m: float = 0.05
+    """A correction that moves no cell of the live piece farther than this from where the
+    piece started keeps the piece whole (no split, its accumulators go on); half a cell."""
+
+    def __post_init__(self) -> None:
+        _check(self.span_s > 0.0 and self.span_m > 0.0, "span_s and span_m > 0 (inf: never)")
+        _check(self.settle_s > 0.0, "settle_s > 0 (inf: never)")
+        _check(self.correction_tolerance_m >= 0.0, "correction_tolerance_m >= 0")
+
+
+@dataclass(frozen=True)
 class MappingConfig:
     """The whole mapping core's configuration."""
 
@@ -197,6 +220,7 @@ class MappingConfig:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     promotion: PromotionConfig = field(default_factory=PromotionConfig)
     query: QueryConfig = field(default_factory=QueryConfig)
+    submaps: SubmapConfig = field(default_factory=SubmapConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -214,6 +238,7 @@ class MappingConfig:
             "fusion": FusionConfig(**data.get("fusion", {})),
             "promotion": PromotionConfig(**data.get("promotion", {})),
             "query": QueryConfig(**data.get("query", {})),
+            "submaps": SubmapConfig(**data.get("submaps", {})),
         }
         unknown = set(data) - set(sections)
         _check(not unknown, f"unknown config sections: {sorted(unknown)}")

@@ -1030,17 +1030,24 @@ class MapStatsRequest(Message):
 @_record
 @dataclass(frozen=True)
 class RoverStats(_Record):
-    """What the map holds from one rover; last_stamp_s None before its first fused frame."""
+    """What the map holds from one rover; last_stamp_s None before its first fused frame.
+
+    `placed` is False while the rover has no map <- odom (no configuration, no correction):
+    its evidence is kept but answers no query. `submaps` counts its submaps not yet settled."""
 
     SPEC: ClassVar[dict[str, _Field]] = {
         "rover_id": _ROVER_ID,
         "frames_fused": _COUNT,
         "last_stamp_s": _Optional(_STAMP),
+        "placed": _Bool(),
+        "submaps": _COUNT,
     }
 
     rover_id: str
     frames_fused: int
     last_stamp_s: float | None
+    placed: bool = True
+    submaps: int = 1
 
 
 @_record
@@ -1113,6 +1120,81 @@ class ServiceHealth(Message):
     uptime_s: float
     rss_mb: float
     counters: dict[str, int]
+
+
+# --------------------------------------------------------------------------------------------
+# Trajectory corrections: a rover's re-optimised path (one self-contained block)
+
+MAX_TRAJECTORY_POSES = 4096
+"""Most stamped poses one trajectory correction carries (an optimiser's keyframes; a longer
+path goes as its newest poses)."""
+_POSE_BYTES = 16 * 8
+
+
+@_record
+@dataclass(frozen=True)
+class TrajectoryCorrection(Message):
+    """A rover's corrected trajectory: the map <- odom that places its evidence at each of
+    strictly increasing sensor stamps (what a pose-graph optimiser knows after a loop closure:
+    its keyframes' corrected poses, each times the inverse of the rover's odometry there).
+
+    The mapper re-anchors every submap of the rover whose reference time lies within the
+    stamps, interpolating on SE(3) between the nearest two; `stamp_s` is when the correction
+    was made (the newest information wins where corrections overlap). `stamps_s` are
+    little-endian float64s, `map_T_odom` 16 little-endian float64s per stamp (row-major 4x4
+    rigid transforms).
+    """
+
+    TYPE: ClassVar[str] = "trajectory_correction"
+    MAX_BYTES: ClassVar[int] = MAX_TRAJECTORY_POSES * (8 + _POSE_BYTES) + 4096
+    SPEC: ClassVar[dict[str, _Field]] = {
+        "rover_id": _ROVER_ID,
+        "stamp_s": _STAMP,
+        "stamps_s": _Bytes(MAX_TRAJECTORY_POSES * 8),
+        "map_T_odom": _Bytes(MAX_TRAJECTORY_POSES * _POSE_BYTES),
+    }
+
+    rover_id: str
+    stamp_s: float
+    stamps_s: bytes
+    map_T_odom: bytes
+
+    def _validate(self) -> None:
+        if len(self.stamps_s) % 8 or len(self.map_T_odom) % _POSE_BYTES:
+            raise WireError("shape", "stamps_s must hold float64s and map_T_odom 4x4 float64s")
+        count = len(self.stamps_s) // 8
+        if count == 0 or count != len(self.map_T_odom) // _POSE_BYTES:
+            raise WireError("shape", "a trajectory needs one pose per stamp, at least one")
+        stamps = self.stamps_array()
+        if (not np.all(np.isfinite(stamps)) or np.any(stamps < 0)
+                or np.any(stamps > MAX_STAMP_S)):
+            raise WireError("range", f"stamps must be finite and within [0, {MAX_STAMP_S:g}]")
+        if np.any(np.diff(stamps) <= 0):
+            raise WireError("range", "stamps must increase strictly")
+        for i, pose in enumerate(self.poses_array()):
+            try:
+                validate_pose(pose)
+            except GeometryError as exc:
+                raise WireError("range", f"map_T_odom[{i}]: {exc}") from None
+
+    @classmethod
+    def build(cls, *, rover_id: str, stamp_s: float, stamps_s: Sequence[float],
+              map_T_odom: Sequence[NDArray[np.floating]]) -> TrajectoryCorrection:
+        return cls(rover_id=rover_id, stamp_s=stamp_s,
+                   stamps_s=np.asarray(stamps_s, "<f8").tobytes(),
+                   map_T_odom=np.asarray(map_T_odom, "<f8").reshape(-1, 4, 4).tobytes())
+
+    def stamps_array(self) -> NDArray[np.float64]:
+        return np.frombuffer(self.stamps_s, "<f8").astype(np.float64)
+
+    def poses_array(self) -> NDArray[np.float64]:
+        """(n, 4, 4) map <- odom per stamp."""
+        return np.frombuffer(self.map_T_odom, "<f8").astype(np.float64).reshape(-1, 4, 4)
+
+
+def trajectory_key(keys: Keys, rover_id: str) -> str:
+    """Where a rover's trajectory corrections go: `<prefix>/rover/<id>/trajectory`."""
+    return keys._rover(rover_id, "trajectory")
 
 
 # --------------------------------------------------------------------------------------------
@@ -1223,7 +1305,7 @@ class DropCounter:
 # --------------------------------------------------------------------------------------------
 # Key expressions
 
-_ROVER_KINDS = ("frame", "tiles", "correction", "alive")
+_ROVER_KINDS = ("frame", "tiles", "correction", "alive", "trajectory")
 
 
 class Keys:
@@ -1252,6 +1334,10 @@ class Keys:
 
     def correction(self, rover_id: str) -> str:
         return self._rover(rover_id, "correction")
+
+    def trajectory(self, rover_id: str) -> str:
+        """A rover's trajectory corrections (`TrajectoryCorrection`)."""
+        return trajectory_key(self, rover_id)
 
     def rover_alive(self, rover_id: str) -> str:
         """Liveliness token of a rover's bridge."""

@@ -232,7 +232,7 @@ def test_baselines_compose_rovers_in_the_map_frame() -> None:
         semantic_map.integrate("rover0", 0.0, depth, intrinsics, pose, np.stack([e1, e1]), layout)
         semantic_map.integrate("rover1", 1.0, depth, intrinsics, back, np.stack([e2, e2]), layout)
         scores = semantic_map.scores(e1, "ltm")
-        assert len(scores) == len(semantic_map.layers["rover0"])  # one map cell each
+        assert len(scores) == len(semantic_map.track("rover0").live.layers["map"])  # one each
         assert np.allclose(scores.cosine, expected)
 
 

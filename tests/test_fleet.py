@@ -114,11 +114,11 @@ def test_other_rovers_viewpoints_count_toward_promotion(oracle):
         frame = ProjectedFrame(0.0, np.array([[0, 0]] * 20), np.zeros(20, np.int64),
                                np.full(20, 1.0), e, np.array(camera))
         result = fuse_frame(layer, frame, fusion)
-    fleet._promote(fleet.rovers["b"], result, 0.0)
+    fleet._promote(fleet.rovers["b"].track.live, result, 0.0)
     assert len(fleet.rovers["b"].ltm) == 1
     alone = FleetMap(config, 4)
     alone.rovers = {"b": fleet.rovers["b"]}
     alone.rovers["b"].ltm = type(alone.rovers["b"].ltm)(4, fusion.resolution_m,
                                                         fusion.chunk_cells)
-    alone._promote(alone.rovers["b"], result, 0.0)
+    alone._promote(alone.rovers["b"].track.live, result, 0.0)
     assert len(alone.rovers["b"].ltm) == 0

@@ -121,6 +121,7 @@ def _compare(fleet_layer, reference_cells, rtol):
         assert data["viewpoints"][row] == ref.viewpoints
         assert data["first_seen_s"][row] == ref.first_seen_s
         assert data["last_seen_s"][row] == ref.last_seen_s
+        assert data["mean_seen_s"][row] == pytest.approx(ref.mean_seen_s, rel=rtol, abs=1e-6)
 
 
 @pytest.mark.parametrize("max_table_cells", [cells_module.MAX_TABLE_CELLS, 0],

@@ -174,7 +174,7 @@ def test_overlaps_compose_as_the_dense_sum(dtype, decays):
             lam = np.exp(-math.log(2) * (now - chunk.last_seen_s[:n])
                          / config.fusion.stm_half_life_s) if decays else np.ones(n)
             s = chunk.direction[:n].astype(np.float64) * (chunk.s_norm[:n] * lam)[:, None]
-            cells = scoring._to_map(chunk.cells(), 0.1, p.map_T_layer)
+            cells = scoring.place_cells(chunk.cells(), 0.1, p.map_T_layer)
             for cell, vec in zip(map(tuple, cells), s, strict=True):
                 sums[cell] = sums.get(cell, 0.0) + vec
                 depth[cell] = depth.get(cell, 0) + 1

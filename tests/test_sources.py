@@ -177,7 +177,7 @@ def test_source_frame_to_wire_round_trip() -> None:
     np.testing.assert_allclose(decoded.decode_depth_m(), frame.depth_m, equal_nan=True)
     assert np.abs(decoded.decode_rgb().astype(int) - frame.rgb).mean() < 4.0
     assert decoded.class_png is None and decoded.class_names == ()
-    assert frame.correction_message("tum-rover", None) is None
+    assert frame.correction_message("tum-rover") is None
 
 
 # ------------------------------------------------------------------------------- ROS 2 bags
@@ -324,7 +324,7 @@ def test_sim_source() -> None:
     np.testing.assert_allclose(frames[1].odom_T_camera, truth.odom_T_camera)
     assert frames[1].class_names == tuple(truth.class_names)
     np.testing.assert_allclose(frames[0].map_T_odom, world.initial_map_T_odom)
-    correction = frames[0].correction_message("sim-1", None)
+    correction = frames[0].correction_message("sim-1")
     assert correction is not None and correction.applies_from_s is None
     message = frames[1].to_wire("sim-1")
     back = wire.decode(wire.encode(message), wire.Frame)

@@ -87,7 +87,8 @@ def samples() -> list[wire.Message]:
                         map_stamp_s=None),
         wire.MapStatsRequest(),
         wire.MapStats(extent_m=(-1.0, -1.0, 4.0, 3.0), cells={"stm": 120, "ltm": 7},
-                      rovers=(wire.RoverStats("r1", 10, 5.0), wire.RoverStats("r2", 0, None)),
+                      rovers=(wire.RoverStats("r1", 10, 5.0),
+                              wire.RoverStats("r2", 0, None, placed=False, submaps=3)),
                       last_update_s=1.7e9, model_id="minilm", dim=384),
         wire.MapStats(extent_m=None, cells={}, rovers=(), last_update_s=None, model_id=None,
                       dim=None),
@@ -97,6 +98,9 @@ def samples() -> list[wire.Message]:
         wire.HealthRequest(),
         wire.ServiceHealth(service="mapper", instance_id="mapper", uptime_s=12.5, rss_mb=310.2,
                            counters={"frames_fused": 40, "drop.msgpack": 2}),
+        wire.TrajectoryCorrection.build(
+            rover_id="r1", stamp_s=3.0, stamps_s=[1.0, 2.0, 2.5],
+            map_T_odom=[np.eye(4), np.asarray(_pose()).reshape(4, 4), np.eye(4)]),
     ]
 
 
@@ -137,7 +141,7 @@ def _decodes_or_refuses(payload: bytes, expected: type[wire.Message]) -> None:
 
 def test_every_message_type_has_a_sample() -> None:
     assert {type(m) for m in SAMPLES} == set(wire.MESSAGE_TYPES.values())
-    assert len(wire.MESSAGE_TYPES) == 13
+    assert len(wire.MESSAGE_TYPES) == 14
 
 
 @pytest.mark.parametrize("message", SAMPLES, ids=lambda m: type(m).__name__)
@@ -360,6 +364,31 @@ def test_shapes_and_lying_lengths() -> None:
         assert _refused(lie, wire.MapUpdate).reason in ("msgpack", "fields", "type"), lie
 
 
+def test_a_trajectory_must_be_a_path_of_rigid_poses() -> None:
+    good = SAMPLES[-1]
+    assert isinstance(good, wire.TrajectoryCorrection)
+    np.testing.assert_array_equal(good.stamps_array(), [1.0, 2.0, 2.5])
+    np.testing.assert_array_equal(good.poses_array()[1], np.asarray(_pose()).reshape(4, 4))
+    raw = _raw(good)
+    raw["stamps_s"] = raw["stamps_s"][:-8]
+    assert _refused(_pack(raw), wire.TrajectoryCorrection).reason == "shape"
+    raw = _raw(good)
+    raw["map_T_odom"] = raw["map_T_odom"][:-3]
+    assert _refused(_pack(raw), wire.TrajectoryCorrection).reason == "shape"
+    for stamps in ([1.0, 1.0, 2.5], [2.0, 1.0, 2.5], [1.0, float("nan"), 2.5], [-1.0, 1.0, 2.0]):
+        raw = _raw(good)
+        raw["stamps_s"] = np.asarray(stamps, "<f8").tobytes()
+        assert _refused(_pack(raw), wire.TrajectoryCorrection).reason == "range", stamps
+    sheared = np.eye(4)
+    sheared[0, 1] = 0.5
+    raw = _raw(good)
+    raw["map_T_odom"] = np.stack([np.eye(4), sheared, np.eye(4)]).astype("<f8").tobytes()
+    assert _refused(_pack(raw), wire.TrajectoryCorrection).reason == "range"
+    raw = _raw(good)
+    raw["stamps_s"], raw["map_T_odom"] = b"", b""
+    assert _refused(_pack(raw), wire.TrajectoryCorrection).reason == "shape"
+
+
 def test_five_byte_length_bomb_is_refused() -> None:
     for bomb in (b"\xdd\xff\xff\xff\xff", b"\xdf\xff\xff\xff\xff", b"\xc6\xff\xff\xff\xff",
                  b"\xdb\xff\xff\xff\xff"):
@@ -501,6 +530,7 @@ def test_keys() -> None:
     assert keys.tiles("r1") == "crossmaps/rover/r1/tiles"
     assert keys.correction("r1") == "crossmaps/rover/r1/correction"
     assert keys.rover_alive("r1") == "crossmaps/rover/r1/alive"
+    assert keys.trajectory("r1") == "crossmaps/rover/r1/trajectory"
     assert keys.frame(wire.ANY) == "crossmaps/rover/*/frame"
     assert keys.map_update() == "crossmaps/map/update"
     assert keys.map_stats() == "crossmaps/map/stats"
@@ -511,7 +541,7 @@ def test_keys() -> None:
     assert keys.query() == "crossmaps/query"
     site = wire.Keys("site-a/fleet.2")
     assert site.tiles("r9") == "site-a/fleet.2/rover/r9/tiles"
-    for kind in (site.frame, site.tiles, site.correction, site.rover_alive):
+    for kind in (site.frame, site.tiles, site.correction, site.rover_alive, site.trajectory):
         assert site.rover_id_from_key(kind("r9")) == "r9"
     assert wire.rover_id_from_key("crossmaps/rover/abc_1/frame") == "abc_1"
 

@@ -3,8 +3,8 @@
 `run_eval` drives every frame of a shipped (or given) scenario through the label-oracle encoder
 (label noise from the scenario, seed = scenario seed + rover index) into a map: CrossMaps'
 `FleetMap` or a baseline from `services/mapper/baselines.py` (`mean`, `latest`), all fed the same
-projected points. Rover i is "rover{i}", placed by `initial_map_T_odom` and moved by every loop
-closure `correction`. It then scores the scenario's queries (embedded by the oracle's text model)
+projected points. Rover i is "rover{i}", placed by `initial_map_T_odom` and corrected by every
+loop closure. It then scores the scenario's queries (embedded by the oracle's text model)
 against the ground truth the simulator knows. Per memory (`stm`, `ltm`, `fused`; a baseline
 answers all three with its one map):
 
@@ -27,6 +27,10 @@ answers all three with its one map):
   applies the centre rule alone (no edge leniency) for comparison;
 - `calibration_ece`: expected calibration error (10 equal bins) of cell confidence as the
   probability that the cell's best class is a true class (confidence of the best class's score);
+- `landmark_error_m`: per query, the median distance from the memory's evidence of its class
+  (the cells whose best class it is) to the nearest cell of that class's footprint at the end
+  (`landmark_error_m`); per memory, the mean of those medians over the scorable queries: how
+  far a wrong placement (drift, corrections) put the evidence from the object;
 - `adaptation_frames`: frames fused since a move event until the memory's top-1 for the moved
   class first lies within 0.5 m of its new footprint (null: never, or no event);
   `adaptation_views` counts only the frames among those in which the moved class was in view
@@ -37,7 +41,11 @@ transient object's footprint whose best class is that transient's class, at the 
 `adaptation_frames` and `adaptation_views` (the STM's), `frames`, `seconds` (wall time of the
 run, the one-time text model load excluded; a run on a shared `stream` adds the stream's own
 render and encode time, so it reads as a standalone run), `timing_s` (where the time went),
-`fusion`, `scenario`, `rovers`, `config`, and per query the details behind the figures.
+`fusion`, `scenario`, `rovers`, `config`, `landmark_error_m` (the LTM's), and per query the
+details behind the figures. Corrections are applied as the mapper applies them: a loop
+closure's map <- odom from the closure's stamp on, its trajectory re-anchoring the submaps it
+spans (`apply_corrections`); the baselines get the same submaps and corrections, so the table
+compares fusion rules, not geometry.
 """
 
 from __future__ import annotations
@@ -96,6 +104,12 @@ class SemanticMap(Protocol):
     """What the harness needs of a map: `FleetMap` and the baselines all provide it."""
 
     def set_map_T_odom(self, rover_id: str, map_T_odom: NDArray[np.floating]) -> None: ...
+
+    def correct(self, rover_id: str, map_T_odom: NDArray[np.floating],
+                applies_from_s: float | None = None, stamp_s: float = -math.inf) -> None: ...
+
+    def correct_trajectory(self, rover_id: str, stamps_s: Sequence[float],
+                           map_T_odom: Sequence[NDArray[np.floating]], stamp_s: float) -> int: ...
 
     def integrate(self, rover_id: str, stamp_s: float, depth_m: NDArray[np.float32],
                   intrinsics: Intrinsics, odom_T_camera: NDArray[np.floating],
@@ -298,6 +312,23 @@ def precision_recall(found: BestClasses, truth: CellTruth,
     return precision, centre, hits / len(footprint)
 
 
+def landmark_error_m(cells: NDArray[np.int64], true_cells: Iterable[tuple[int, int]],
+                     resolution_m: float) -> float | None:
+    """Median distance (metres, centre to centre) from each of `cells` to the nearest of
+    `true_cells`: 0 for evidence on the object, about the drift for evidence a wrong placement
+    put beside it. None without evidence or without a true cell."""
+    truth = np.asarray(list(true_cells), np.int64).reshape(-1, 2)
+    if cells.shape[0] == 0 or truth.shape[0] == 0:
+        return None
+    nearest = np.full(cells.shape[0], np.inf)
+    truth_m = cell_centre(truth, resolution_m)
+    for lo in range(0, cells.shape[0], 1024):  # (1024 x T) distances at a time
+        part = cell_centre(cells[lo:lo + 1024], resolution_m)
+        gaps = np.linalg.norm(part[:, None, :] - truth_m[None, :, :], axis=2)
+        nearest[lo:lo + 1024] = gaps.min(axis=1)
+    return float(np.median(nearest))
+
+
 def cells_in(cells: NDArray[np.int64], wanted: Iterable[tuple[int, int]]) -> NDArray[np.bool_]:
     """Which of `cells` (N x 2) are in the set `wanted`."""
     wanted = list(wanted)
@@ -320,6 +351,9 @@ class EncodedFrame:
     intrinsics: Intrinsics
     odom_T_camera: NDArray[np.float64]
     correction: NDArray[np.float64] | None
+    """map <- odom valid from this frame's stamp on (a loop closure), else None."""
+    trajectory: tuple[tuple[float, NDArray[np.float64]], ...] | None
+    """(stamp, map <- odom) since the last closure (a loop closure's trajectory), else None."""
     tiles: NDArray[np.float32]
     class_pixels: NDArray[np.int64]
     """Pixels of each scenario class in the frame (to tell when a moved object is in view)."""
@@ -395,7 +429,8 @@ def _encoded_steps(worlds: Sequence[SimWorld],
             pixels = np.bincount(frame.class_image.reshape(-1),
                                  minlength=len(frame.class_names))
             step.append(EncodedFrame(i, frame.stamp_s, frame.depth_m, frame.intrinsics,
-                                     frame.odom_T_camera, frame.correction, tiles, pixels))
+                                     frame.odom_T_camera, frame.correction, frame.trajectory,
+                                     tiles, pixels))
         yield tuple(step)
 
 
@@ -509,8 +544,7 @@ def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
         t0 = time.perf_counter()
         for frame in step:
             rover_id = rover_ids[frame.rover_index]
-            if frame.correction is not None:
-                semantic_map.set_map_T_odom(rover_id, frame.correction)
+            apply_corrections(semantic_map, rover_id, frame)
             semantic_map.integrate(rover_id, frame.stamp_s, frame.depth_m, frame.intrinsics,
                                    frame.odom_T_camera, frame.tiles, layout)
             frames += 1
@@ -537,6 +571,16 @@ def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
         "timing_s": {k: round(v, 3) for k, v in clock.items()},
         **figures, "config": config.to_dict(),
     }
+
+
+def apply_corrections(semantic_map: SemanticMap, rover_id: str, frame: EncodedFrame) -> None:
+    """A frame's loop closure, as the mapper applies it: a map <- odom from the frame's stamp
+    on, or the trajectory since the last closure, both known at the frame's stamp."""
+    if frame.correction is not None:
+        semantic_map.correct(rover_id, frame.correction, frame.stamp_s, frame.stamp_s)
+    if frame.trajectory is not None:
+        semantic_map.correct_trajectory(rover_id, [t for t, _ in frame.trajectory],
+                                        [pose for _, pose in frame.trajectory], frame.stamp_s)
 
 
 def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
@@ -567,8 +611,10 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
         truth = cell_truth(found.cells, res, objects, names, spec.world.size_m)
         precision, precision_centre, recall = precision_recall(found, truth, footprint)
         correct = truth.allowed[np.arange(found.best.size), found.best]
-        hits, aps = [], []
+        hits, aps, errors = [], [], []
         for q, vector, detail in zip(spec.queries, query_vectors, per_query, strict=True):
+            evidence = found.cells[found.best == index[q.class_name]]
+            error = landmark_error_m(evidence, positives[q.class_name], res)
             result = semantic_map.query(vector, memory, top_k=1)
             target = result.targets[0] if result.targets else None
             distance = target_distance_m(target, objects, q.class_name)
@@ -579,10 +625,13 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
                                                           round(target.y_m, 3)],
                 "distance_m": None if distance is None else round(distance, 3),
                 "ap": round(ap, 4),
+                "landmark_error_m": None if error is None else round(error, 3),
             }
             if detail["present_at_end"]:
                 hits.append(distance is not None and distance <= TOP1_RADIUS_M)
                 aps.append(ap)
+                if error is not None:
+                    errors.append(error)
         out[memory] = {
             "top1_success": float(np.mean(hits)) if hits else None,
             "heatmap_ap": float(np.mean(aps)) if aps else None,
@@ -592,6 +641,7 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
             "calibration_ece": expected_calibration_error(found.confidence, correct),
             "adaptation_frames": _combine_adaptation([t.result(memory, 0) for t in trackers]),
             "adaptation_views": _combine_adaptation([t.result(memory, 1) for t in trackers]),
+            "landmark_error_m": float(np.mean(errors)) if errors else None,
             "cells": int(found.cells.shape[0]),
             "queries_scored": len(hits),
         }
@@ -606,6 +656,7 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
     out.update({
         "ltm_precision": out["ltm"]["precision"],
         "ltm_recall": out["ltm"]["recall"],
+        "landmark_error_m": out["ltm"]["landmark_error_m"],
         "transient_promotions": transient,
         "adaptation_frames": out["stm"]["adaptation_frames"],
         "adaptation_views": out["stm"]["adaptation_views"],

@@ -388,6 +388,8 @@ def sample_messages() -> list[wire.Message]:
                                   embeddings=rng.normal(size=(5, 8)), encoder_id="e",
                                   encode_ms=1.0, stream_id=2**62 + 7),
         wire.MapCorrection(rover_id="r1", stamp_s=1.0, map_T_odom=pose, applies_from_s=0.5),
+        wire.TrajectoryCorrection.build(rover_id="r1", stamp_s=1.0, stamps_s=[0.5, 1.0],
+                                        map_T_odom=[np.eye(4), np.eye(4)]),
         wire.MapUpdate(rover_id="r1", seq=1, stamp_s=1.0, cells_updated=1, cells_stm=2,
                        cells_ltm=3, fused_wall_s=2.0, latency_ms=1.0),
         wire.TextEmbeddingRequest(texts=("a chair", "une table")),

@@ -4,10 +4,17 @@ Publishing never blocks on a slow consumer: frames go out with congestion contro
 load the network drops the older sample and the newest wins. At `--speed max` the bridge keeps at
 most `max_in_flight` frames ahead of the map's update events for this rover (waiting at most
 `in_flight_timeout_s` for them), so a replay runs as fast as the pipeline takes it.
+
+Corrections (map <- odom, corrected trajectories) must never be lost and never hold the frames
+up: the frame loop hands them to a sender thread through a bounded queue (`CorrectionSender`),
+which puts them reliably (BLOCK) on advanced publishers whose caches let the mapper recover
+those sent while the link was down; each put is timed, and at the end the queue is drained
+for at most `correction_drain_s`. Nothing is dropped unless the queue overflows (counted).
 """
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import secrets
@@ -27,23 +34,108 @@ logger = logging.getLogger(__name__)
 
 CORRECTION_CACHE_SAMPLES = 64
 """Corrections a rover keeps for a mapper that missed some (sent while the router was down)."""
+TRAJECTORY_CACHE_SAMPLES = 16
+"""Trajectory corrections kept likewise (each up to `wire.MAX_TRAJECTORY_POSES` poses)."""
 HEARTBEAT_S = 0.5
 """Heartbeat of the correction publisher: how a mapper notices a correction it never got."""
+CORRECTION_QUEUE = 1024
+"""Corrections waiting for the sender thread; past this the oldest is dropped (and counted)."""
 
 
-def declare_correction_publisher(session: zenoh.Session, keys: wire.Keys,
-                                 rover_id: str) -> zext.AdvancedPublisher:
-    """A rover's map <- odom corrections, cached with heartbeat miss detection so that one put
-    while the router is down still reaches the mapper when the link is back (the mapper's
-    advanced subscriber recovers it). Pairs with the mapper's correction subscriber."""
+def declare_correction_publisher(session: zenoh.Session, keys: wire.Keys, rover_id: str,
+                                 trajectory: bool = False) -> zext.AdvancedPublisher:
+    """A rover's map <- odom corrections (or its trajectory corrections), cached with heartbeat
+    miss detection so that one put while the router is down still reaches the mapper when the
+    link is back (the mapper's advanced subscriber recovers it). Pairs with the mapper's
+    correction subscribers."""
+    kind = wire.TrajectoryCorrection if trajectory else wire.MapCorrection
     return zext.declare_advanced_publisher(
-        session, keys.correction(rover_id),
-        encoding=zenoh.Encoding(wire.encoding_of(wire.MapCorrection)),
+        session, keys.trajectory(rover_id) if trajectory else keys.correction(rover_id),
+        encoding=zenoh.Encoding(wire.encoding_of(kind)),
         congestion_control=zenoh.CongestionControl.BLOCK,
         reliability=zenoh.Reliability.RELIABLE,
-        cache=zext.CacheConfig(CORRECTION_CACHE_SAMPLES),
+        cache=zext.CacheConfig(TRAJECTORY_CACHE_SAMPLES if trajectory
+                               else CORRECTION_CACHE_SAMPLES),
         sample_miss_detection=zext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
         publisher_detection=True)
+
+
+class CorrectionSender:
+    """Puts a rover's corrections on a thread of its own, in order, so that the frame loop
+    never waits for them: `send` only queues (at most `capacity`, the oldest dropped and
+    counted past that); the thread's puts are reliable and cached (`declare_correction_
+    publisher`) and timed (`put_ms_max`). `close` drains what is queued for at most
+    `drain_s`, then counts the rest as dropped."""
+
+    def __init__(self, session: zenoh.Session, keys: wire.Keys, rover_id: str,
+                 capacity: int = CORRECTION_QUEUE) -> None:
+        self._publishers = {False: declare_correction_publisher(session, keys, rover_id),
+                            True: declare_correction_publisher(session, keys, rover_id, True)}
+        self._queue: collections.deque[tuple[bool, bytes]] = collections.deque()
+        self._capacity = capacity
+        self._ready = threading.Condition()
+        self._closing = False
+        self.sent = 0
+        self.trajectories_sent = 0
+        self.dropped = 0
+        self.put_ms_max = 0.0
+        self._busy = False
+        self._thread = threading.Thread(target=self._run, name="bridge-corrections",
+                                        daemon=True)
+        self._thread.start()
+
+    def send(self, message: wire.MapCorrection | wire.TrajectoryCorrection) -> None:
+        """Queue a correction (never blocks)."""
+        payload = wire.encode(message)
+        with self._ready:
+            if len(self._queue) >= self._capacity:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append((isinstance(message, wire.TrajectoryCorrection), payload))
+            self._ready.notify()
+
+    def pending(self) -> int:
+        with self._ready:
+            return len(self._queue) + self._busy
+
+    def _run(self) -> None:
+        while True:
+            with self._ready:
+                while not self._queue and not self._closing:
+                    self._ready.wait()
+                if not self._queue:
+                    return
+                trajectory, payload = self._queue.popleft()
+                self._busy = True
+            start = time.perf_counter()
+            try:
+                self._publishers[trajectory].put(payload)
+            except zenoh.ZError:
+                logger.exception("correction put failed")
+                with self._ready:
+                    self.dropped += 1
+            else:
+                with self._ready:
+                    self.sent += 1
+                    self.trajectories_sent += trajectory
+            finally:
+                with self._ready:
+                    self._busy = False
+                    self.put_ms_max = max(self.put_ms_max, (time.perf_counter() - start) * 1e3)
+                    self._ready.notify_all()
+
+    def close(self, drain_s: float = 10.0) -> None:
+        deadline = time.monotonic() + drain_s
+        with self._ready:
+            while (self._queue or self._busy) and time.monotonic() < deadline:
+                self._ready.wait(max(0.0, deadline - time.monotonic()))
+            self.dropped += len(self._queue)
+            self._queue.clear()
+            self._closing = True
+            self._ready.notify_all()
+        self._thread.join(timeout=max(1.0, deadline - time.monotonic()))
+        for publisher in self._publishers.values():
+            publisher.undeclare()
 
 
 def declare_update_subscriber(
@@ -74,6 +166,8 @@ class BridgeConfig:
     """Stop after this many frames (None: the whole source)."""
     subscriber_wait_s: float = 5.0
     """At start, how long to wait for a subscriber of our frames (an encoder, the mapper)."""
+    correction_drain_s: float = 10.0
+    """At the end, how long queued corrections may take to go out."""
 
     def __post_init__(self) -> None:
         wire.validate_rover_id(self.rover_id)
@@ -85,6 +179,11 @@ class BridgeConfig:
 class BridgeStats:
     frames_sent: int = 0
     corrections_sent: int = 0
+    """Corrections (map <- odom and trajectories) put on the network."""
+    trajectories_sent: int = 0
+    corrections_dropped: int = 0
+    """Corrections lost to an overflowing queue or a failed put (never silently)."""
+    correction_put_ms_max: float = 0.0
     frames_acknowledged: int = 0
     in_flight_timeouts: int = 0
     updates_missed: int = 0
@@ -136,13 +235,17 @@ class Bridge:
             keys.frame(cfg.rover_id), encoding=zenoh.Encoding(wire.encoding_of(wire.Frame)),
             congestion_control=(zenoh.CongestionControl.BLOCK if replay
                                 else zenoh.CongestionControl.DROP))
-        corrections = declare_correction_publisher(self.session, keys, cfg.rover_id)
+        corrections = CorrectionSender(self.session, keys, cfg.rover_id)
         updates = (declare_update_subscriber(self.session, keys, self._on_update,
                                              self._on_update_miss)
                    if replay else None)
-        health = HealthResponder(self.session, keys, "bridge", cfg.rover_id,
-                                 lambda: {**vars(self.stats), "put_ms_max": int(
-                                     self.stats.put_ms_max), **source.stats()})
+        def counters() -> dict[str, int]:
+            self._count_corrections(corrections)
+            return {**vars(self.stats), "put_ms_max": int(self.stats.put_ms_max),
+                    "correction_put_ms_max": int(self.stats.correction_put_ms_max),
+                    "corrections_pending": corrections.pending(), **source.stats()}
+
+        health = HealthResponder(self.session, keys, "bridge", cfg.rover_id, counters)
         self._wait_for_subscribers(frames, stop)
         start_wall = time.monotonic()
         first_stamp: float | None = None
@@ -159,10 +262,10 @@ class Bridge:
                 else:
                     due = start_wall + (frame.stamp_s - first_stamp) / cfg.speed
                     stop.wait(max(0.0, due - time.monotonic()))
-                correction = frame.correction_message(cfg.rover_id, applies_from_s=None)
-                if correction is not None:
-                    corrections.put(wire.encode(correction))
-                    self.stats.corrections_sent += 1
+                for correction in (frame.correction_message(cfg.rover_id),
+                                   frame.trajectory_message(cfg.rover_id)):
+                    if correction is not None:
+                        corrections.send(correction)
                 payload = wire.encode(frame.to_wire(cfg.rover_id, cfg.jpeg_quality,
                                                     self.stream_id))
                 put_start = time.perf_counter()
@@ -183,11 +286,18 @@ class Bridge:
                     entity.undeclare()
             health.close()
             frames.undeclare()
-            corrections.undeclare()
+            corrections.close(cfg.correction_drain_s)
+            self._count_corrections(corrections)
             token.undeclare()
         logger.info("%s: done, %d frames sent, put_ms_max %.3f, source %s", cfg.rover_id,
                     self.stats.frames_sent, self.stats.put_ms_max, source.stats())
         return self.stats
+
+    def _count_corrections(self, sender: CorrectionSender) -> None:
+        self.stats.corrections_sent = sender.sent
+        self.stats.trajectories_sent = sender.trajectories_sent
+        self.stats.corrections_dropped = sender.dropped
+        self.stats.correction_put_ms_max = sender.put_ms_max
 
     def _wait_for_subscribers(self, frames: zenoh.Publisher, stop: threading.Event) -> None:
         """Give the network up to `subscriber_wait_s` to route our frames somewhere: a put

@@ -7,9 +7,10 @@
 
 Both reuse `fusion.project_frame` for the geometry (depth sampling, back-projection, cells and
 the coarse/fine point embedding), so any difference in the figures comes from the fusion rule
-alone. Each keeps one layer per rover in that rover's odom frame, placed in the map by its
-map <- odom when scored, as `FleetMap` does. A baseline has a single map: it answers every memory
-name (`stm`, `ltm`, `fused`) with it. Its `CellScores` use H = cosine (coherence 1) and
+alone. Each keeps its rovers' evidence in the same submaps as `FleetMap` (`submaps.Track`: the
+same spans, the same corrections, the same splits by the mean time of a cell's evidence),
+placed in the map by their own map <- odom when scored. A baseline has a single map: it answers
+every memory name (`stm`, `ltm`, `fused`) with it. Its `CellScores` use H = cosine (coherence 1) and
 confidence 1, as VLMaps ranks by cosine alone; the scoring and metric code of CrossMaps then runs
 on them unchanged.
 """
@@ -19,24 +20,27 @@ from __future__ import annotations
 import abc
 import logging
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from crossmaps.services.mapper import scoring
 from crossmaps.services.mapper.cells import pack_cells
-from crossmaps.services.mapper.fleet import MEMORIES, QueryResult, query_result
+from crossmaps.services.mapper.fleet import IDENTITY, MEMORIES, QueryResult, query_result
 from crossmaps.services.mapper.fusion import ProjectedFrame, project_frame
+from crossmaps.services.mapper.submaps import Track
 from crossmaps.shared.config import MappingConfig
-from crossmaps.shared.geometry import Intrinsics, cell_centre, cell_of, validate_pose
+from crossmaps.shared.geometry import Intrinsics, validate_pose
 from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
 
 
 class BaselineLayer:
-    """One rover's baseline cells in its odom frame: an embedding vector and a last-seen stamp
-per cell (the mean keeps the sum of its points' embeddings: the sum's direction is the mean's)."""
+    """Baseline cells in one odom frame: an embedding vector, a last-seen stamp and the mean
+stamp of the cell's points per cell (the mean keeps the sum of its points' embeddings: the sum's
+direction is the mean's)."""
 
     def __init__(self, dim: int) -> None:
         self.dim = dim
@@ -48,6 +52,10 @@ per cell (the mean keeps the sum of its points' embeddings: the sum's direction 
         self.cells = np.zeros((16, 2), np.int64)
         self.vector = np.zeros((16, dim), np.float32)
         self.last_seen_s = np.zeros(16, np.float64)
+        self.mean_seen_s = np.zeros(16, np.float64)
+        """Mean stamp of the points fused (of the last frame's, for `latest`)."""
+        self.points = np.zeros(16, np.int64)
+        """Points fused (of the last frame, for `latest`)."""
 
     def __len__(self) -> int:
         return self.size
@@ -78,11 +86,80 @@ per cell (the mean keeps the sum of its points' embeddings: the sum's direction 
             return
         while capacity < needed:
             capacity *= 2
-        for name in ("cells", "vector", "last_seen_s"):
+        for name in ("cells", "vector", "last_seen_s", "mean_seen_s", "points"):
             old = getattr(self, name)
             new = np.zeros((capacity, *old.shape[1:]), old.dtype)
             new[: self.size] = old[: self.size]
             setattr(self, name, new)
+
+    def subset(self, rows: NDArray[np.int64]) -> BaselineLayer:
+        """A new layer of some of this one's rows (in their order)."""
+        out = BaselineLayer(self.dim)
+        out.rows(self.cells[rows])
+        for name in ("vector", "last_seen_s", "mean_seen_s", "points"):
+            getattr(out, name)[:rows.size] = getattr(self, name)[rows]
+        return out
+
+
+class BaselineLayerOps:
+    """How a `submaps.Track` splits, merges and measures a baseline's pieces."""
+
+    def __init__(self, owner: BaselineMap) -> None:
+        self.owner = owner
+
+    def new(self) -> dict[str, BaselineLayer]:
+        return {"map": BaselineLayer(self.owner.dim)}
+
+    def split(self, layers: dict[str, BaselineLayer],
+              starts_s: NDArray[np.float64]) -> list[dict[str, BaselineLayer]]:
+        layer = layers["map"]
+        run = np.clip(np.searchsorted(starts_s, layer.mean_seen_s[:layer.size], side="right") - 1,
+                      0, len(starts_s) - 1)
+        return [{"map": layer.subset(np.flatnonzero(run == r))} for r in range(len(starts_s))]
+
+    def merge(self, into: dict[str, BaselineLayer], layers: dict[str, BaselineLayer],
+              into_T_layers: NDArray[np.float64]) -> None:
+        """Add a settled piece to `into` by the baseline's own rule for cells that meet (as
+        its scores would compose the two)."""
+        source, target = layers["map"], into["map"]
+        n, m = source.size, target.size
+        if n == 0:
+            return
+        res = self.owner.config.fusion.resolution_m
+        cells = np.concatenate([target.cells[:m],
+                                scoring.place_cells(source.cells[:n], res, into_T_layers)])
+        keys = pack_cells(cells)
+
+        def both(name: str) -> NDArray:
+            return np.concatenate([getattr(target, name)[:m], getattr(source, name)[:n]])
+
+        last, mean, points = both("last_seen_s"), both("mean_seen_s"), both("points")
+        index, vectors = self.owner._merge(keys, both("vector"), last)
+        merged = BaselineLayer(target.dim)
+        rows = merged.rows(cells[index])
+        merged.vector[rows] = vectors
+        by_key = np.argsort(keys[index])
+        row_of = rows[by_key][np.searchsorted(keys[index][by_key], keys)]
+        size = merged.size
+        merged.last_seen_s[:size] = -np.inf
+        np.maximum.at(merged.last_seen_s, row_of, last)
+        weight = np.maximum(points, 1).astype(np.float64)
+        timed, total = np.zeros(size), np.zeros(size)
+        np.add.at(timed, row_of, weight * mean)
+        np.add.at(total, row_of, weight)
+        merged.mean_seen_s[:size] = timed / total
+        np.add.at(merged.points, row_of, points)
+        into["map"] = merged
+
+    def extent_m(self, layers: dict[str, BaselineLayer]
+                 ) -> tuple[float, float, float, float] | None:
+        layer = layers["map"]
+        if layer.size == 0:
+            return None
+        res = self.owner.config.fusion.resolution_m
+        lo, hi = layer.cells[:layer.size].min(axis=0), layer.cells[:layer.size].max(axis=0)
+        return (float(lo[0] * res), float(lo[1] * res), float((hi[0] + 1) * res),
+                float((hi[1] + 1) * res))
 
 
 def frame_cell_sums(frame: ProjectedFrame) -> tuple[NDArray[np.int64], NDArray[np.float32],
@@ -106,22 +183,33 @@ class BaselineMap(abc.ABC):
 
     name = "baseline"
 
-    def __init__(self, config: MappingConfig, dim: int) -> None:
+    def __init__(self, config: MappingConfig, dim: int,
+                 default_map_T_odom: NDArray[np.floating] | None = IDENTITY) -> None:
         self.config = config
         self.dim = dim
-        self.layers: dict[str, BaselineLayer] = {}
-        self.map_T_odom: dict[str, NDArray[np.float64]] = {}
+        self.default_map_T_odom = default_map_T_odom
+        self.tracks: dict[str, Track[dict[str, BaselineLayer]]] = {}
         self.last_update_s: float = -math.inf
+        self._ops = BaselineLayerOps(self)
+        self._last_stamp: dict[str, float] = {}
 
-    def layer(self, rover_id: str) -> BaselineLayer:
-        if rover_id not in self.layers:
-            self.layers[rover_id] = BaselineLayer(self.dim)
-            self.map_T_odom.setdefault(rover_id, np.eye(4))
-        return self.layers[rover_id]
+    def track(self, rover_id: str) -> Track[dict[str, BaselineLayer]]:
+        if rover_id not in self.tracks:
+            self.tracks[rover_id] = Track(self._ops, self.config.submaps,
+                                          self.default_map_T_odom)
+        return self.tracks[rover_id]
 
     def set_map_T_odom(self, rover_id: str, map_T_odom: NDArray[np.floating]) -> None:
-        self.layer(rover_id)
-        self.map_T_odom[rover_id] = validate_pose(map_T_odom)
+        """All of a rover's evidence placed by one map <- odom (as `FleetMap.set_map_T_odom`)."""
+        self.correct(rover_id, map_T_odom, None, self._last_stamp.get(rover_id, -math.inf))
+
+    def correct(self, rover_id: str, map_T_odom: NDArray[np.floating],
+                applies_from_s: float | None = None, stamp_s: float = -math.inf) -> None:
+        self.track(rover_id).correct(map_T_odom, applies_from_s, stamp_s)
+
+    def correct_trajectory(self, rover_id: str, stamps_s: Sequence[float],
+                           map_T_odom: Sequence[NDArray[np.floating]], stamp_s: float) -> int:
+        return self.track(rover_id).correct_trajectory(stamps_s, map_T_odom, stamp_s)
 
     def integrate(self, rover_id: str, stamp_s: float, depth_m: NDArray[np.float32],
                   intrinsics: Intrinsics, odom_T_camera: NDArray[np.floating],
@@ -129,21 +217,27 @@ class BaselineMap(abc.ABC):
         """Fuse one frame of a rover with the baseline rule; returns the points fused."""
         if not math.isfinite(stamp_s):
             raise ValueError("frame stamp must be finite")
-        frame = project_frame(depth_m, intrinsics, validate_pose(odom_T_camera),
-                              tile_embeddings, layout, self.config, stamp_s)
+        pose = validate_pose(odom_T_camera)
+        frame = project_frame(depth_m, intrinsics, pose, tile_embeddings, layout, self.config,
+                              stamp_s)
+        track = self.track(rover_id)
+        piece = track.note_frame(stamp_s, pose)
         if len(frame):
-            layer = self.layer(rover_id)
+            layer = piece.layers["map"]
             cells, sums, points = frame_cell_sums(frame)
             rows = layer.rows(cells)
-            self._update(layer, rows, sums, points)
-            layer.last_seen_s[rows] = stamp_s
+            self._update(layer, rows, sums, points, stamp_s)
+            layer.last_seen_s[rows] = np.maximum(layer.last_seen_s[rows], stamp_s)
         self.last_update_s = max(self.last_update_s, stamp_s)
+        self._last_stamp[rover_id] = max(self._last_stamp.get(rover_id, -math.inf), stamp_s)
+        track.settle(self._last_stamp[rover_id])
         return len(frame)
 
     @abc.abstractmethod
     def _update(self, layer: BaselineLayer, rows: NDArray[np.int64], sums: NDArray[np.float32],
-                points: NDArray[np.int64]) -> None:
-        """Fold one frame's per-cell point sums and counts into the layer's rows."""
+                points: NDArray[np.int64], stamp_s: float) -> None:
+        """Fold one frame's per-cell point sums and counts into the layer's rows (and their
+        mean stamps)."""
 
     @abc.abstractmethod
     def _merge(self, keys: NDArray[np.int64], vectors: NDArray[np.float32],
@@ -162,15 +256,17 @@ class BaselineMap(abc.ABC):
             raise ValueError(f"query width {q.shape[0]} != map's {self.dim}")
         res = self.config.fusion.resolution_m
         parts: dict[str, list[NDArray]] = {"cells": [], "vector": [], "stamp": []}
-        for rover_id, layer in self.layers.items():
-            n = layer.size
-            if n == 0:
-                continue
-            pose = self.map_T_odom[rover_id]
-            centres = cell_centre(layer.cells[:n], res) @ pose[:2, :2].T + pose[:2, 3]
-            parts["cells"].append(cell_of(centres, res))
-            parts["vector"].append(layer.vector[:n])
-            parts["stamp"].append(layer.last_seen_s[:n])
+        for track in self.tracks.values():
+            placed = [(piece.layers["map"], piece.map_T_odom) for piece in track.pieces]
+            assert track.settled is not None
+            placed.append((track.settled["map"], track.settled_T))
+            for layer, pose in placed:
+                n = layer.size
+                if n == 0 or pose is None:
+                    continue
+                parts["cells"].append(scoring.place_cells(layer.cells[:n], res, pose))
+                parts["vector"].append(layer.vector[:n])
+                parts["stamp"].append(layer.last_seen_s[:n])
         if not parts["cells"]:
             z = np.zeros(0, np.float32)
             return scoring.CellScores(np.zeros((0, 2), np.int64), z, z, z, z, z, res)
@@ -194,7 +290,10 @@ class BaselineMap(abc.ABC):
                             top_k, region_m)
 
     def cell_counts(self) -> dict[str, int]:
-        cells = sum(len(layer) for layer in self.layers.values())
+        cells = sum(len(piece.layers["map"]) for track in self.tracks.values()
+                    for piece in track.pieces)
+        cells += sum(len(track.settled["map"]) for track in self.tracks.values()
+                     if track.settled is not None)
         return {"stm": cells, "ltm": cells}
 
 
@@ -204,8 +303,12 @@ class MeanMap(BaselineMap):
     name = "mean"
 
     def _update(self, layer: BaselineLayer, rows: NDArray[np.int64], sums: NDArray[np.float32],
-                points: NDArray[np.int64]) -> None:
+                points: NDArray[np.int64], stamp_s: float) -> None:
         layer.vector[rows] += sums
+        before = layer.points[rows]
+        layer.mean_seen_s[rows] = ((before * layer.mean_seen_s[rows] + points * stamp_s)
+                                   / (before + points))
+        layer.points[rows] = before + points
 
     def _merge(self, keys: NDArray[np.int64], vectors: NDArray[np.float32],
                stamps: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
@@ -224,8 +327,10 @@ class LatestMap(BaselineMap):
     name = "latest"
 
     def _update(self, layer: BaselineLayer, rows: NDArray[np.int64], sums: NDArray[np.float32],
-                points: NDArray[np.int64]) -> None:
+                points: NDArray[np.int64], stamp_s: float) -> None:
         layer.vector[rows] = sums / points[:, None].astype(np.float32)
+        layer.mean_seen_s[rows] = stamp_s
+        layer.points[rows] = points
 
     def _merge(self, keys: NDArray[np.int64], vectors: NDArray[np.float32],
                stamps: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float32]]:

@@ -15,7 +15,8 @@ Per cell (one slot of a chunk):
   coherence = |S| / coherence_weight is the norm of the (confidence-weighted) mean of the unit
   embeddings fused, in [0, 1] by the triangle inequality whatever decay and caps do;
 - `count`: observations fused; `viewpoints`: bitmask of azimuth bins; `first_seen_s`,
-  `last_seen_s`: sensor time.
+  `last_seen_s`: sensor time; `mean_seen_s`: the mean sensor time of the evidence, weighted as
+  W is (where along its rover's trajectory the cell's evidence comes from: submaps split by it).
 Values are stored "as of last_seen_s": decay to another time is applied when read.
 """
 
@@ -37,6 +38,7 @@ SCALAR_FIELDS: dict[str, type] = {
     "viewpoints": np.uint8,
     "first_seen_s": np.float64,
     "last_seen_s": np.float64,
+    "mean_seen_s": np.float64,
     "local": np.int32,
 }
 
@@ -56,6 +58,8 @@ STATE_FIELDS = tuple(name for name in SCALAR_FIELDS if name != "local")
 
 STAMPS = itertools.count(1)
 """Process-wide, so that a stamp names one chunk's state as it was at one moment."""
+SERIALS = itertools.count(1)
+"""Process-wide creation order of chunks and layers: a canonical order for composing them."""
 
 
 def pack_cells(cells: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -83,12 +87,15 @@ class Chunk:
     viewpoints = _ScalarField()
     first_seen_s = _ScalarField()
     last_seen_s = _ScalarField()
+    mean_seen_s = _ScalarField()
     local = _ScalarField()
 
     def __init__(self, key: tuple[int, int], chunk_cells: int, dim: int, dtype: np.dtype) -> None:
         self.key = key
         self.chunk_cells = chunk_cells
         self.dim = dim
+        self.serial = next(SERIALS)
+        """When the chunk was made, among all chunks (see `SERIALS`)."""
         self.size = 0
         self._cells: NDArray[np.int64] | None = None
         self._slot_of_local = np.full(chunk_cells * chunk_cells, -1, np.int32)
@@ -146,6 +153,7 @@ class Chunk:
             self.local[new_slots] = fresh
             self.first_seen_s[new_slots] = stamp_s
             self.last_seen_s[new_slots] = stamp_s
+            self.mean_seen_s[new_slots] = stamp_s
             self.size += fresh.size
             slots[new] = new_slots
         return slots
@@ -283,6 +291,8 @@ class CellLayer:
         self.resolution_m = resolution_m
         self.chunk_cells = chunk_cells
         self.dtype = np.dtype(dtype)
+        self.serial = next(SERIALS)
+        """When the layer was made, among all layers and chunks (see `SERIALS`)."""
         self.chunks: dict[tuple[int, int], Chunk] = {}
         self.dirty: set[tuple[int, int]] = set()
         """Chunks changed since the last `take_dirty()` (what persistence must commit)."""

@@ -1,56 +1,236 @@
-"""One shared map for a fleet: per-rover layers in each rover's odom frame, composed in `map`.
+"""One shared map for a fleet: per-rover submaps in each rover's odom frame, composed in `map`.
 
 Design. Every rover's evidence is fused into layers (an STM and an LTM) kept in that rover's own
-odom frame, where its poses are continuous (REP 105). The rover's map <- odom transform, from
-configuration or from SLAM's correction messages, only places those layers in the map frame. A
-loop closure therefore changes one 4x4 matrix, not the evidence: queries compose the layers
-through the current transforms, so they reflect a correction at once, nothing is re-encoded or
-re-fused, and LTM landmarks (kept in the same odom frame) move with the rover that saw them.
-Where rovers' layers overlap, their accumulators add exactly in the composed view, and promotion
-counts the viewpoints and weight of every rover that saw a cell.
+odom frame, where its poses are continuous (REP 105), and cut along its trajectory into submaps
+(`submaps.py`): each submap is placed in the map frame by its own map <- odom, from
+configuration or from SLAM's corrections (map <- odom from a time on, or a re-optimised
+trajectory). A loop closure therefore changes 4x4 matrices, not the evidence: queries compose
+the layers through the current transforms, so they reflect a correction at once, nothing is
+re-encoded or re-fused, and LTM landmarks (kept in the same odom frame) move with the submap
+that saw them. Where layers overlap, their accumulators add exactly in the composed view, and
+promotion counts the viewpoints and weight of every other submap, of every rover, that saw a
+cell.
 
-The authors warp one grid with the latest transform; here each rover's evidence moves with its
-own correction and nothing is resampled in storage, so repeated corrections never blur the map.
+The authors warp one grid with the latest transform; here each submap's evidence moves with
+its own correction and nothing is resampled in storage until it settles, so repeated
+corrections never blur the map. A rover that has no placement yet (no configuration, no
+correction) keeps its evidence, unplaced: it answers no query until a correction places it.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from crossmaps.services.mapper import rules, scoring
-from crossmaps.services.mapper.cells import CellLayer
+from crossmaps.services.mapper.cells import CellLayer, Chunk
 from crossmaps.services.mapper.fusion import (
     FusionResult,
     ProjectedFrame,
+    Support,
     fuse_frame,
     project_frame,
     promote,
 )
-from crossmaps.shared.config import MappingConfig
+from crossmaps.services.mapper.submaps import Piece, Track
+from crossmaps.shared.config import FusionConfig, MappingConfig
 from crossmaps.shared.geometry import Intrinsics, cell_centre, cell_of, validate_pose, yaw_of
 from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
 
 MEMORIES = ("stm", "ltm", "fused")
+LAYER_MEMORIES = ("stm", "ltm")
+
+IDENTITY = np.eye(4)
+IDENTITY.flags.writeable = False
+
+Layers = dict[str, CellLayer]
+"""A piece's layers by memory (`stm`, `ltm`)."""
+
+
+class CellLayerOps:
+    """How a `Track` splits, merges and measures CrossMaps' pieces (an STM and an LTM)."""
+
+    def __init__(self, dim: int, fusion: FusionConfig) -> None:
+        self.dim = dim
+        self.fusion = fusion
+
+    def new_layer(self) -> CellLayer:
+        f = self.fusion
+        return CellLayer(self.dim, f.resolution_m, f.chunk_cells, f.embedding_dtype)
+
+    def new(self) -> Layers:
+        return {memory: self.new_layer() for memory in LAYER_MEMORIES}
+
+    def split(self, layers: Layers, starts_s: NDArray[np.float64]) -> list[Layers]:
+        parts: list[Layers] = [self.new() for _ in starts_s]
+        for memory in LAYER_MEMORIES:
+            for part, layer in zip(parts, split_layer(layers[memory], starts_s, self.new_layer),
+                                   strict=True):
+                part[memory] = layer
+        return parts
+
+    def merge(self, into: Layers, layers: Layers, into_T_layers: NDArray[np.float64]) -> None:
+        for memory in LAYER_MEMORIES:
+            merge_layer(into[memory], layers[memory], into_T_layers, memory == "stm",
+                        self.fusion)
+
+    def extent_m(self, layers: Layers) -> tuple[float, float, float, float] | None:
+        boxes = [box for box in (layer_extent_m(layers[m]) for m in LAYER_MEMORIES) if box]
+        if not boxes:
+            return None
+        x0, y0, x1, y1 = zip(*boxes, strict=True)
+        return (min(x0), min(y0), max(x1), max(y1))
+
+
+def split_layer(layer: CellLayer, starts_s: NDArray[np.float64],
+                new_layer: type[CellLayer] | object) -> list[CellLayer]:
+    """A layer's cells dealt out to runs by their mean evidence time: a cell goes to the last
+    run whose start is at or before its `mean_seen_s` (the first run for earlier ones). Cells
+    keep their coordinates and state exactly; only the chunks they live in are new."""
+    parts = [new_layer() for _ in starts_s]  # type: ignore[operator]
+    for chunk in layer:
+        n = chunk.size
+        if n == 0:
+            continue
+        run = np.clip(np.searchsorted(starts_s, chunk.mean_seen_s[:n], side="right") - 1,
+                      0, len(starts_s) - 1)
+        arrays = chunk.arrays()
+        for r in np.unique(run).tolist():
+            chosen = np.flatnonzero(run == r)
+            parts[r].chunks[chunk.key] = Chunk.from_arrays(
+                chunk.key, chunk.chunk_cells, {k: v[chosen] for k, v in arrays.items()})
+    for part in parts:
+        part.mark_dirty(list(part.chunks))
+    return parts
+
+
+def layer_extent_m(layer: CellLayer) -> tuple[float, float, float, float] | None:
+    """Bounding box of a layer's cells (their outer edges) in its frame; None when empty."""
+    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+    for chunk in layer:
+        if chunk.size:
+            cells = chunk.cells()
+            lo = np.minimum(lo, cells.min(axis=0))
+            hi = np.maximum(hi, cells.max(axis=0))
+    if not np.all(np.isfinite(lo)):
+        return None
+    res = layer.resolution_m
+    return (float(lo[0] * res), float(lo[1] * res), float((hi[0] + 1) * res),
+            float((hi[1] + 1) * res))
+
+
+def merge_layer(into: CellLayer, layer: CellLayer, into_T_layer: NDArray[np.float64],
+                decays: bool, fusion: FusionConfig) -> None:
+    """Add a layer's evidence to `into`, each cell placed by `into_T_layer` with the rounding
+    queries use (`scoring.place_cells`), so that the merged layer scores as the two composed:
+    accumulators add (STM ones decayed to the later of their stamps first, as a query decays
+    each), masks turn with the transform and OR, counts add."""
+    data = layer.gather()
+    if data["cells"].shape[0] == 0:
+        return
+    cells = scoring.place_cells(data["cells"], layer.resolution_m, into_T_layer)
+    shift = scoring.bin_shift(into_T_layer, fusion.viewpoint_bins)
+    mask = (rules.rotate_mask(data["viewpoints"], shift, fusion.viewpoint_bins) if shift
+            else data["viewpoints"])
+    _, first, unique_of = np.unique(scoring.pack_cells(cells), return_index=True,
+                                       return_inverse=True)
+    block = into.block(cells[first], float(data["last_seen_s"].min()))
+    position = np.empty(len(block), np.int64)
+    position[block.order] = np.arange(len(block))
+    target = position[unique_of.reshape(-1)]
+    old = block.state()
+    has_old = old["count"] > 0
+    last = np.where(has_old, old["last_seen_s"], -np.inf)
+    np.maximum.at(last, target, data["last_seen_s"])
+
+    def at_last(values: NDArray[np.floating], stamps: NDArray[np.float64],
+                to_s: NDArray[np.float64], embedding: bool) -> NDArray[np.float64]:
+        out = np.asarray(values, np.float64)
+        if decays and (fusion.decay_embedding or not embedding):
+            out = out * rules.decay_factor(to_s - stamps, fusion.stm_half_life_s)
+        return out
+
+    def summed(name: str, embedding: bool) -> NDArray[np.float64]:
+        total = at_last(old[name], old["last_seen_s"], last, embedding)
+        np.add.at(total, target, at_last(data[name], data["last_seen_s"], last[target],
+                                         embedding))
+        return total
+
+    old_s = at_last(old["s_norm"], old["last_seen_s"], last, True)
+    s_vec = old["direction"].astype(np.float64) * old_s[:, None]
+    src_s = at_last(data["s_norm"], data["last_seen_s"], last[target], True)
+    np.add.at(s_vec, target, data["direction"].astype(np.float64) * src_s[:, None])
+    weight = summed("weight", False)
+    timed = at_last(old["weight"], old["last_seen_s"], last, False) * old["mean_seen_s"]
+    np.add.at(timed, target, at_last(data["weight"], data["last_seen_s"], last[target], False)
+              * data["mean_seen_s"])
+    count = old["count"].astype(np.int64)
+    np.add.at(count, target, data["count"].astype(np.int64))
+    views = old["viewpoints"].copy()
+    np.bitwise_or.at(views, target, mask)
+    first_seen = np.where(has_old, old["first_seen_s"], np.inf)
+    np.minimum.at(first_seen, target, data["first_seen_s"])
+    s_norm = np.sqrt(np.einsum("ij,ij->i", s_vec, s_vec))
+    direction = np.divide(s_vec, s_norm[:, None], out=np.zeros_like(s_vec),
+                          where=s_norm[:, None] > 0)
+    block.write({
+        "direction": direction.astype(np.float32), "s_norm": s_norm, "weight": weight,
+        "coherence_weight": summed("coherence_weight", True),
+        "count": np.minimum(count, np.iinfo(np.uint32).max).astype(np.uint32),
+        "viewpoints": views, "first_seen_s": first_seen, "last_seen_s": last,
+        "mean_seen_s": np.divide(timed, weight, out=last.copy(), where=weight > 0),
+    })
 
 
 @dataclass
 class RoverState:
-    """A rover's layers and its place in the map frame."""
+    """A rover's submaps (in pieces of layers) and their places in the map frame."""
 
     rover_id: str
-    stm: CellLayer
-    ltm: CellLayer
-    map_T_odom: NDArray[np.float64] = field(default_factory=lambda: np.eye(4))
+    track: Track[Layers]
     frames_fused: int = 0
     last_stamp_s: float = -math.inf
+
+    @property
+    def stm(self) -> CellLayer:
+        """The newest piece's STM: where the rover's next frame fuses."""
+        return self.track.live.layers["stm"]
+
+    @stm.setter
+    def stm(self, layer: CellLayer) -> None:
+        self.track.live.layers["stm"] = layer
+
+    @property
+    def ltm(self) -> CellLayer:
+        return self.track.live.layers["ltm"]
+
+    @ltm.setter
+    def ltm(self, layer: CellLayer) -> None:
+        self.track.live.layers["ltm"] = layer
+
+    @property
+    def map_T_odom(self) -> NDArray[np.float64] | None:
+        """The placement new evidence takes (None: the rover is not placed yet)."""
+        return self.track.current
+
+    @property
+    def placed(self) -> bool:
+        return self.track.current is not None
+
+    def layers(self, memory: str) -> list[tuple[CellLayer, NDArray[np.float64] | None]]:
+        """Every layer of one memory with its placement: the pieces', then the settled one."""
+        out = [(piece.layers[memory], piece.map_T_odom) for piece in self.track.pieces]
+        assert self.track.settled is not None
+        out.append((self.track.settled[memory], self.track.settled_T))
+        return out
 
 
 @dataclass(frozen=True)
@@ -60,90 +240,200 @@ class QueryResult:
     targets: list[scoring.Target]
 
 
-class FleetMap:
-    """The shared semantic map of every rover, with STM and LTM per rover."""
+@dataclass
+class _LayerSummary:
+    """What promotion needs to know of a layer before looking into it."""
 
-    def __init__(self, config: MappingConfig, dim: int) -> None:
+    key: tuple
+    chunk_box: tuple[int, int, int, int]
+    newest_s: float
+    heaviest: float
+
+
+class FleetMap:
+    """The shared semantic map of every rover, with STM and LTM per rover and submap."""
+
+    def __init__(self, config: MappingConfig, dim: int,
+                 default_map_T_odom: NDArray[np.floating] | None = IDENTITY) -> None:
         self.config = config
         self.dim = dim
+        self.default_map_T_odom = (None if default_map_T_odom is None
+                                   else validate_pose(default_map_T_odom).copy())
+        """Where a rover never configured nor corrected is placed (None: nowhere, unplaced
+        until its first correction; the mapper service's choice)."""
         self.rovers: dict[str, RoverState] = {}
         self.last_update_s: float = -math.inf
         """Latest sensor stamp fused by any rover."""
         self._score_caches = {memory: scoring.ScoringCache() for memory in ("stm", "ltm")}
         """Per memory, what the last pass left for the next (see `scoring.ScoringCache`)."""
+        self.layer_ops = CellLayerOps(dim, config.fusion)
+        self._summaries: dict[int, _LayerSummary] = {}
 
     def rover(self, rover_id: str) -> RoverState:
         state = self.rovers.get(rover_id)
         if state is None:
-            fusion = self.config.fusion
-            make = lambda: CellLayer(self.dim, fusion.resolution_m, fusion.chunk_cells,  # noqa: E731
-                                     fusion.embedding_dtype)
-            state = self.rovers[rover_id] = RoverState(rover_id, make(), make())
+            state = self.rovers[rover_id] = RoverState(rover_id, Track(
+                self.layer_ops, self.config.submaps, self.default_map_T_odom))
         return state
 
     def set_map_T_odom(self, rover_id: str, map_T_odom: NDArray[np.floating]) -> None:
-        """Place a rover's odom frame in the map (a loop closure or relocalisation)."""
-        self.rover(rover_id).map_T_odom = validate_pose(map_T_odom)
+        """Place all of a rover's evidence by one map <- odom (a relocalisation, or the
+        configured placement): a correction of everything, known now."""
+        rover = self.rover(rover_id)
+        self.correct(rover_id, map_T_odom, None, rover.last_stamp_s)
+
+    def correct(self, rover_id: str, map_T_odom: NDArray[np.floating],
+                applies_from_s: float | None = None, stamp_s: float = -math.inf) -> None:
+        """A map <- odom for a rover's evidence stamped at or after `applies_from_s` (None:
+        all of it), known at sensor time `stamp_s` (see `submaps.Track.correct`)."""
+        self.rover(rover_id).track.correct(map_T_odom, applies_from_s, stamp_s)
+
+    def correct_trajectory(self, rover_id: str, stamps_s: Sequence[float],
+                           map_T_odom: Sequence[NDArray[np.floating]], stamp_s: float) -> int:
+        """A re-optimised trajectory of a rover: map <- odom at increasing stamps, known at
+        `stamp_s`; returns the submaps re-anchored (see `submaps.Track.correct_trajectory`)."""
+        return self.rover(rover_id).track.correct_trajectory(stamps_s, map_T_odom, stamp_s)
 
     def integrate(self, rover_id: str, stamp_s: float, depth_m: NDArray[np.float32],
                   intrinsics: Intrinsics, odom_T_camera: NDArray[np.floating],
                   tile_embeddings: NDArray[np.floating], layout: TileLayout) -> int:
         """Fuse one frame of a rover into its STM and promote what qualifies; returns points."""
         return self.integrate_projected(rover_id, project(
-            self.config, stamp_s, depth_m, intrinsics, odom_T_camera, tile_embeddings, layout))
+            self.config, stamp_s, depth_m, intrinsics, odom_T_camera, tile_embeddings, layout),
+            odom_T_camera)
 
-    def integrate_projected(self, rover_id: str, frame: ProjectedFrame) -> int:
-        """`integrate` of a frame that `project` prepared (with this map's config)."""
+    def integrate_projected(self, rover_id: str, frame: ProjectedFrame,
+                            odom_T_camera: NDArray[np.floating] | None = None) -> int:
+        """`integrate` of a frame that `project` prepared (with this map's config); the
+        camera pose (for submap boundaries and anchors) defaults to the frame's position."""
         rover = self.rover(rover_id)
-        result = fuse_frame(rover.stm, frame, self.config.fusion)
-        self._promote(rover, result, frame.stamp_s)
+        pose = np.eye(4)
+        if odom_T_camera is not None:
+            pose = np.asarray(odom_T_camera, np.float64)
+        else:
+            pose[:2, 3] = frame.camera_xy_m
+        piece = rover.track.note_frame(frame.stamp_s, pose)
+        result = fuse_frame(piece.layers["stm"], frame, self.config.fusion)
+        self._promote(piece, result, frame.stamp_s)
         rover.frames_fused += 1
         rover.last_stamp_s = max(rover.last_stamp_s, frame.stamp_s)
         self.last_update_s = max(self.last_update_s, frame.stamp_s)
+        rover.track.settle(rover.last_stamp_s)
         return result.points
 
-    def _promote(self, rover: RoverState, fused: FusionResult, stamp_s: float) -> None:
-        others = [r for r in self.rovers.values() if r is not rover and len(r.stm)]
+    def _promote(self, piece: Piece[Layers], fused: FusionResult, stamp_s: float) -> None:
+        """Promote the qualifying cells a frame touched into the piece's LTM."""
+        ltm = piece.layers["ltm"]
+        others = self._support_layers(piece, fused.cells, stamp_s)
         if not others:
-            promote(fused, rover.ltm, stamp_s, self.config)
+            promote(fused, ltm, stamp_s, self.config)
             return
-        # Other rovers' views of the same places count toward this rover's promotion: borrow
-        # their decayed weight and viewpoint bins (rotated into this rover's odom frame).
-        extra_weight, extra_mask = self._others_support(rover, others, fused.cells, stamp_s)
-        promote(fused, rover.ltm, stamp_s, self.config,
-                extra_weight=extra_weight, extra_viewpoints=extra_mask)
+        # Other submaps' views of the same places (this rover's other pieces, other rovers)
+        # count toward this promotion: borrow their decayed weight and viewpoint bins (turned
+        # into this piece's odom frame).
+        extra_mask, support = self._others_support(piece, others, fused.cells, stamp_s)
+        promote(fused, ltm, stamp_s, self.config, extra_viewpoints=extra_mask, support=support)
 
-    def _others_support(self, rover: RoverState, others: list[RoverState],
+    def _support_layers(self, piece: Piece[Layers], cells: NDArray[np.int64], stamp_s: float
+                        ) -> list[tuple[CellLayer, NDArray[np.float64]]]:
+        """The placed STM layers other than `piece`'s that may hold weight at `cells`."""
+        own = piece.map_T_odom
+        if own is None or cells.shape[0] == 0:
+            return []
+        fusion = self.config.fusion
+        n = fusion.chunk_cells
+        lo, hi = cells.min(axis=0), cells.max(axis=0)
+        box = _placed_box((lo[0], lo[1], hi[0] + 1, hi[1] + 1), own, fusion.resolution_m)
+        found = []
+        for rover in self.rovers.values():
+            for layer, pose in rover.layers("stm"):
+                if pose is None or layer is piece.layers["stm"] or not layer.chunks:
+                    continue
+                summary = self._summary(layer)
+                x0, y0, x1, y1 = summary.chunk_box
+                theirs = _placed_box((x0 * n, y0 * n, (x1 + 1) * n, (y1 + 1) * n), pose,
+                                     fusion.resolution_m)
+                if (theirs[0] > box[2] or theirs[2] < box[0] or theirs[1] > box[3]
+                        or theirs[3] < box[1]):
+                    continue
+                alive = summary.heaviest * rules.decay_factor(stamp_s - summary.newest_s,
+                                                              fusion.stm_half_life_s)
+                if alive < fusion.stm_min_weight:
+                    continue
+                found.append((layer, pose))
+        return found
+
+    def _summary(self, layer: CellLayer) -> _LayerSummary:
+        key = tuple((chunk.stamp, chunk.size) for chunk in layer)
+        summary = self._summaries.get(layer.serial)
+        if summary is None or summary.key != key:
+            keys = np.array(list(layer.chunks), np.int64).reshape(-1, 2)
+            newest = max((float(c.last_seen_s[:c.size].max()) for c in layer if c.size),
+                         default=-math.inf)
+            heaviest = max((float(c.weight[:c.size].max()) for c in layer if c.size),
+                           default=0.0)
+            summary = self._summaries[layer.serial] = _LayerSummary(
+                key, (int(keys[:, 0].min()), int(keys[:, 1].min()), int(keys[:, 0].max()),
+                      int(keys[:, 1].max())), newest, heaviest)
+        return summary
+
+    def _others_support(self, piece: Piece[Layers],
+                        others: list[tuple[CellLayer, NDArray[np.float64]]],
                         cells: NDArray[np.int64], stamp_s: float
-                        ) -> tuple[NDArray[np.float64], NDArray[np.uint8]]:
+                        ) -> tuple[NDArray[np.uint8], Callable[[NDArray[np.int64]], Support]]:
+        """The other layers' viewpoint bins at every cell of a frame (turned into the piece's
+        odom frame), and what gives their decayed S, W and coherence weight at some of them."""
         fusion = self.config.fusion
         res = fusion.resolution_m
-        weight = np.zeros(cells.shape[0])
         mask = np.zeros(cells.shape[0], np.uint8)
-        centres_map = _apply(rover.map_T_odom, cell_centre(cells, res))
-        for other in others:
-            other_T_map = np.linalg.inv(other.map_T_odom)
+        own = piece.map_T_odom
+        assert own is not None
+        centres_map = _apply(own, cell_centre(cells, res))
+        found: list[tuple[Chunk, NDArray[np.int64], NDArray[np.int32]]] = []
+        for layer, pose in others:
+            other_T_map = np.linalg.inv(pose)
             theirs = cell_of(_apply(other_T_map, centres_map), res)
-            refs = other.stm.locate(theirs, create=False)
-            shift = round((yaw_of(other.map_T_odom) - yaw_of(rover.map_T_odom))
-                          / (2 * math.pi / fusion.viewpoint_bins))
+            refs = layer.locate(theirs, create=False)
+            shift = round((yaw_of(pose) - yaw_of(own)) / (2 * math.pi / fusion.viewpoint_bins))
             for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots,
                                            strict=True):
-                chunk = other.stm.chunks.get(key)
+                chunk = layer.chunks.get(key)
                 present = slots >= 0
                 if chunk is None or not np.any(present):
                     continue
                 idx, sl = members[present], slots[present]
-                lam = rules.decay_factor(stamp_s - chunk.last_seen_s[sl], fusion.stm_half_life_s)
-                weight[idx] += chunk.weight[sl] * lam
                 mask[idx] |= rules.rotate_mask(chunk.viewpoints[sl], shift, fusion.viewpoint_bins)
-        return weight, mask
+                found.append((chunk, idx, sl))
+
+        def support(candidates: NDArray[np.int64]) -> Support:
+            at = np.full(cells.shape[0], -1, np.int64)
+            at[candidates] = np.arange(candidates.size)
+            weight = np.zeros(candidates.size)
+            cohw = np.zeros(candidates.size)
+            s_vector = np.zeros((candidates.size, self.dim))
+            for chunk, idx, sl in found:
+                rows = at[idx]
+                keep = rows >= 0
+                if not np.any(keep):
+                    continue
+                rows, sl = rows[keep], sl[keep]
+                lam = rules.decay_factor(stamp_s - chunk.last_seen_s[sl], fusion.stm_half_life_s)
+                lam_s = lam if fusion.decay_embedding else np.ones_like(lam)
+                np.add.at(weight, rows, chunk.weight[sl] * lam)
+                np.add.at(cohw, rows, chunk.coherence_weight[sl] * lam_s)
+                np.add.at(s_vector, rows, chunk.direction[sl].astype(np.float64)
+                          * (chunk.s_norm[sl] * lam_s)[:, None])
+            return Support(weight, cohw, s_vector)
+
+        return mask, support
 
     def placed_layers(self, memory: str) -> list[scoring.PlacedLayer]:
-        if memory not in ("stm", "ltm"):
+        """Every placed layer of one memory (pieces and settled layers of every rover)."""
+        if memory not in LAYER_MEMORIES:
             raise ValueError(f"unknown memory {memory!r}")
-        return [scoring.PlacedLayer(getattr(r, memory), r.map_T_odom, decays=(memory == "stm"))
-                for r in self.rovers.values()]
+        return [scoring.PlacedLayer(layer, pose, decays=(memory == "stm"))
+                for rover in self.rovers.values() for layer, pose in rover.layers(memory)
+                if pose is not None and layer.chunks]
 
     def scores(self, text_embedding: NDArray[np.floating], memory: str,
                now_s: float | None = None) -> scoring.CellScores:
@@ -197,11 +487,13 @@ class FleetMap:
         return query_result(scores, memory, self.config, top_k, region_m)
 
     def cell_counts(self) -> dict[str, int]:
-        """Stored cells per memory, over all rovers."""
-        return {m: sum(len(getattr(r, m)) for r in self.rovers.values()) for m in ("stm", "ltm")}
+        """Stored cells per memory, over all rovers and submaps (placed or not)."""
+        return {m: sum(len(layer) for r in self.rovers.values() for layer, _ in r.layers(m))
+                for m in LAYER_MEMORIES}
 
     def nbytes(self) -> int:
-        return sum(r.stm.nbytes() + r.ltm.nbytes() for r in self.rovers.values())
+        return sum(layer.nbytes() for r in self.rovers.values() for m in LAYER_MEMORIES
+                   for layer, _ in r.layers(m))
 
 
 def project(config: MappingConfig, stamp_s: float, depth_m: NDArray[np.float32],
@@ -228,3 +520,12 @@ def query_result(scores: scoring.CellScores, memory: str, config: MappingConfig,
 
 def _apply(pose: NDArray[np.float64], xy: NDArray[np.float64]) -> NDArray[np.float64]:
     return xy @ pose[:2, :2].T + pose[:2, 3]
+
+
+def _placed_box(cell_box: tuple[int, int, int, int], pose: NDArray[np.float64],
+                resolution_m: float) -> tuple[float, float, float, float]:
+    """The map-frame box (metres) around a box of cells [x0, x1) x [y0, y1) placed by pose."""
+    x0, y0, x1, y1 = (v * resolution_m for v in cell_box)
+    corners = _apply(pose, np.array([[x0, y0], [x0, y1], [x1, y0], [x1, y1]], np.float64))
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))

@@ -13,7 +13,8 @@ very same rules point by point):
 4. S <- S + sum c'_p e_p, W <- W + sum c'_p, coherence weight <- + sum c'_p, count <- + points.
 5. If W exceeds the cap, S, W and the coherence weight are scaled down together.
 6. The bin of the bearing from the cell centre to the camera is set in the viewpoint mask;
-   last_seen <- max(last_seen, t).
+   last_seen <- max(last_seen, t); the mean time of the evidence moves to t by the frame's share
+   of W before the cap: mean_seen <- (lambda W mean_seen + sum c'_p t) / (lambda W + sum c'_p).
 
 The work grows with the frame's distinct (cell, tile pair) groups, not with points x D: all points
 of a group share one embedding, so the group's confidences are summed before touching vectors.
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -204,7 +206,9 @@ def fuse_frame(layer: CellLayer, frame: ProjectedFrame, fusion: FusionConfig) ->
     s_vec = groups.weighted_sums(pair_emb)
     kept = torch.from_numpy((state["s_norm"] * lam_s).astype(np.float32))
     s_vec = s_vec.addcmul_(direction, kept[:, None]).numpy()
-    weight = state["weight"] * lam + added_weight
+    kept_weight = state["weight"] * lam
+    weight = kept_weight + added_weight
+    mean_seen = _mean_time(kept_weight, state["mean_seen_s"], added_weight, t)
     coh_weight = state["coherence_weight"] * lam_s + added_weight
     scale = np.where(weight > fusion.stm_weight_cap, fusion.stm_weight_cap / weight, 1.0)
     weight *= scale
@@ -223,6 +227,7 @@ def fuse_frame(layer: CellLayer, frame: ProjectedFrame, fusion: FusionConfig) ->
         "count": state["count"] + points_per_cell,
         "viewpoints": state["viewpoints"] | view_bit,
         "last_seen_s": np.maximum(state["last_seen_s"], t),
+        "mean_seen_s": mean_seen,
     }
     block.write(update)
     update["first_seen_s"] = state["first_seen_s"]
@@ -267,9 +272,23 @@ class _CellPairGroups:
         return np.bincount(self.cell, weights=self.weight, minlength=self.shape[0])
 
 
+@dataclass(frozen=True)
+class Support:
+    """Other layers' evidence at some cells of a frame, as of the frame's stamp: what the
+    composed map holds there beside the layer being promoted from."""
+
+    weight: NDArray[np.float64]
+    """(n,) decayed W."""
+    coherence_weight: NDArray[np.float64]
+    """(n,) decayed coherence weight."""
+    s_vector: NDArray[np.float64]
+    """(n, D) decayed S."""
+
+
 def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: MappingConfig,
-            extra_weight: NDArray[np.float64] | None = None,
-            extra_viewpoints: NDArray[np.uint8] | None = None) -> NDArray[np.bool_]:
+            extra_viewpoints: NDArray[np.uint8] | None = None,
+            support: Callable[[NDArray[np.int64]], Support] | None = None
+            ) -> NDArray[np.bool_]:
     """Promote the qualifying STM cells a frame touched into the LTM; returns which qualified.
 
     A cell qualifies when its confidence >= tau_c, shaped coherence >= tau_h, it was seen from at
@@ -279,8 +298,12 @@ def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: Mapping
     qualifying cell whose direction contradicts the landmark (cos < contradiction_cos) replaces it
     with evidence x replacement_gain. The LTM does not decay; last_seen is kept.
 
-    `extra_weight` and `extra_viewpoints` add other rovers' support for the same places (their
-    decayed W and viewpoint bins), so that every rover's views count toward promotion.
+    Where other layers hold the same places (other submaps of the rover, other rovers), the
+    tests run on the composed STM: `extra_viewpoints` are their bins (turned into this layer's
+    frame), and `support(candidates)` their decayed S, W and coherence weight at the cells
+    that pass the cheap tests; those add exactly to this layer's, so other views support a
+    promotion only as far as they agree with it (coherence of the sum), and the landmark
+    receives the composed mean vector.
     """
     cells = fused.cells
     qualifies = np.zeros(cells.shape[0], bool)
@@ -297,17 +320,25 @@ def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: Mapping
         return qualifies
     stm_weight = s["weight"][candidate] * rules.decay_factor(
         stamp_s - s["last_seen_s"][candidate], fusion.stm_half_life_s)
-    if extra_weight is not None:
-        stm_weight += extra_weight[candidate]
+    s_norm, coh_weight = s["s_norm"][candidate], s["coherence_weight"][candidate]
+    direction = s["direction"][candidate]
+    if support is not None:
+        extra = support(candidate)
+        s_vector = direction.astype(np.float64) * s_norm[:, None] + extra.s_vector
+        s_norm = np.sqrt(np.einsum("ij,ij->i", s_vector, s_vector))
+        direction = _scale_rows(s_vector.astype(np.float32),
+                                _inverse(s_norm).astype(np.float32))
+        stm_weight = stm_weight + extra.weight
+        coh_weight = coh_weight + extra.coherence_weight
     conf = rules.cell_confidence(stm_weight, views[candidate], fusion)
-    coh = rules.coherence(s["s_norm"][candidate], s["coherence_weight"][candidate])
+    coh = rules.coherence(s_norm, coh_weight)
     coh01 = rules.shaped_coherence(coh, prom)
     passed = (conf >= prom.min_confidence) & (coh01 >= prom.min_coherence)
     if not passed.any():
         return qualifies
     chosen = candidate[passed]
     qualifies[chosen] = True
-    _accumulate_landmarks(ltm, cells[chosen], s["direction"][chosen], coh[passed],
+    _accumulate_landmarks(ltm, cells[chosen], direction[passed], coh[passed],
                           (conf * coh01)[passed] * prom.gain, views[chosen], stamp_s, prom)
     return qualifies
 
@@ -326,7 +357,8 @@ def _accumulate_landmarks(ltm: CellLayer, cells: NDArray[np.int64],
     replace = (old["s_norm"] > 0) & (cos < prom.contradiction_cos)
     keep = ~replace
     ev = np.where(replace, evidence[order] * prom.replacement_gain, evidence[order])
-    weight = old["weight"] * keep + ev
+    kept_weight = old["weight"] * keep
+    weight = kept_weight + ev
     coh_weight = old["coherence_weight"] * keep + ev
     scale = np.where(weight > prom.ltm_weight_cap, prom.ltm_weight_cap / weight, 1.0)
     # S = scale * (kept old S + ev * STM mean vector), both terms as direction x length
@@ -343,7 +375,18 @@ def _accumulate_landmarks(ltm: CellLayer, cells: NDArray[np.int64],
         "viewpoints": np.where(replace, 0, old["viewpoints"]).astype(np.uint8) | viewpoints,
         "first_seen_s": np.where(replace, stamp_s, old["first_seen_s"]),
         "last_seen_s": np.maximum(old["last_seen_s"], stamp_s),
+        "mean_seen_s": _mean_time(kept_weight, old["mean_seen_s"], ev, stamp_s),
     })
+
+
+def _mean_time(kept_weight: NDArray[np.float64], kept_mean_s: NDArray[np.float64],
+               added_weight: NDArray[np.float64], stamp_s: float) -> NDArray[np.float64]:
+    """The mean time of W's evidence after `added_weight` at `stamp_s` joins `kept_weight`
+    whose mean time was `kept_mean_s` (the stamp itself where there is no weight at all)."""
+    total = kept_weight + added_weight
+    mean = np.divide(kept_weight * kept_mean_s + added_weight * stamp_s, total,
+                     out=np.full(total.shape, stamp_s, np.float64), where=total > 0)
+    return mean
 
 
 def _scale_rows(rows: NDArray[np.float32], factors: NDArray[np.float32]) -> NDArray[np.float32]:

@@ -63,7 +63,11 @@ reports a latency. Replays (sensor time from a recording or a simulator) report 
 
 @dataclass(frozen=True)
 class _Correction:
-    message: wire.MapCorrection
+    message: wire.MapCorrection | wire.TrajectoryCorrection
+
+
+EARLY_CORRECTIONS = 1024
+"""Corrections kept, in order, for rovers of a map that does not exist yet (no frame, no file)."""
 
 
 def declare_update_publisher(session: zenoh.Session, keys: wire.Keys) -> zext.AdvancedPublisher:
@@ -78,14 +82,15 @@ def declare_update_publisher(session: zenoh.Session, keys: wire.Keys) -> zext.Ad
 
 def declare_correction_subscriber(
         session: zenoh.Session, keys: wire.Keys, on_sample: Callable[[zenoh.Sample], None],
-        on_miss: Callable[[zext.Miss], None]) -> tuple[zext.AdvancedSubscriber,
-                                                       zext.SampleMissListener]:
-    """Every rover's map <- odom corrections: recovered from the rovers' publisher caches after
-    a reconnection (and the latest of a rover that was publishing before we came), and what
-    cannot be recovered reported to `on_miss`. Pairs with the bridge's correction publisher."""
+        on_miss: Callable[[zext.Miss], None], key_expr: str | None = None,
+        history: int = 1) -> tuple[zext.AdvancedSubscriber, zext.SampleMissListener]:
+    """Every rover's map <- odom corrections (or, with `key_expr`, its trajectory
+    corrections): recovered from the rovers' publisher caches after a reconnection (and the
+    latest `history` of a rover that was publishing before we came), and what cannot be
+    recovered reported to `on_miss`. Pairs with the bridge's correction publishers."""
     subscriber = zext.declare_advanced_subscriber(
-        session, keys.correction(wire.ANY), on_sample,
-        history=zext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+        session, key_expr or keys.correction(wire.ANY), on_sample,
+        history=zext.HistoryConfig(detect_late_publishers=True, max_samples=history),
         recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
     return subscriber, subscriber.sample_miss_listener(on_miss)
 
@@ -122,8 +127,8 @@ class MapperNode:
         self.corrections_applied = 0
         self.restored_stamps: dict[str, float] = {}
         """Per rover, the sensor stamp of the last frame restored from the map file."""
-        self._early_poses: dict[str, tuple[float, ...]] = {}
-        """Corrections that arrived before the map existed."""
+        self._early: list[wire.MapCorrection | wire.TrajectoryCorrection] = []
+        """Corrections that arrived before the map existed, in order."""
         if config.store_path:
             self._open_existing_store()
 
@@ -136,9 +141,11 @@ class MapperNode:
             self._create_map(meta["model_id"], int(meta["dim"]))
 
     def _create_map(self, model_id: str, dim: int) -> None:
-        fleet = FleetMap(self.config.mapping, dim)
-        for rover_id, pose in {**self.config.map_T_odom, **self._early_poses}.items():
-            fleet.set_map_T_odom(rover_id, np.asarray(pose, float).reshape(4, 4))
+        # A rover is placed by configuration or by its corrections, never assumed at the
+        # map's origin: until then its evidence is kept and answers no query.
+        fleet = FleetMap(self.config.mapping, dim, default_map_T_odom=None)
+        for rover_id, pose in self.config.map_T_odom.items():
+            fleet.correct(rover_id, np.asarray(pose, float).reshape(4, 4))
         if self.config.store_path:
             store = MapStore(self.config.store_path, self.config.mapping, dim, model_id)
             chunks = store.load_into(fleet)
@@ -148,15 +155,21 @@ class MapperNode:
             logger.info("restored %d chunks (%s) from %s", chunks, fleet.cell_counts(),
                         self.config.store_path)
         self.fleet, self.model_id = fleet, model_id
+        early, self._early = self._early, []
+        for correction in early:
+            self._apply_correction(correction)
 
     def start(self) -> MapperNode:
         keys, s = self.keys, self.session
         corrections, corrections_missed = declare_correction_subscriber(
             s, keys, self._on_correction, lambda miss: self.missed.add("correction", miss.nb))
+        trajectories, trajectories_missed = declare_correction_subscriber(
+            s, keys, self._on_trajectory, lambda miss: self.missed.add("trajectory", miss.nb),
+            key_expr=keys.trajectory(wire.ANY))
         self._declared += [
             s.declare_subscriber(keys.frame(wire.ANY), self._on_frame),
             s.declare_subscriber(keys.tiles(wire.ANY), self._on_tiles),
-            corrections_missed, corrections,
+            corrections_missed, corrections, trajectories_missed, trajectories,
             s.declare_queryable(keys.map_stats(), self._on_stats_query),
             s.declare_queryable(keys.map_score(), self._on_score_query),
         ]
@@ -177,8 +190,13 @@ class MapperNode:
             "commit_ms_total": int(self.writer.commit_ms_total)}
         restored = {f"restored_stamp_ms.{rover}": int(stamp * 1e3)
                     for rover, stamp in self.restored_stamps.items()}
+        with self.lock:
+            submaps: dict[str, int] = {}
+            for rover in (self.fleet.rovers.values() if self.fleet is not None else ()):
+                for name, count in rover.track.counts.items():
+                    submaps[name] = submaps.get(name, 0) + count
         return {"frames_fused": self.frames_fused, "corrections": self.corrections_applied,
-                **writer, **restored,
+                **writer, **restored, **with_prefix("submaps", submaps),
                 "queue": self._work.qsize(), "join_pending": self.join.pending(),
                 "cells_stm": cells["stm"], "cells_ltm": cells["ltm"],
                 **with_prefix("join", self.join.snapshot()),
@@ -238,6 +256,11 @@ class MapperNode:
 
     def _on_correction(self, sample: zenoh.Sample) -> None:
         correction = self._decode(sample, wire.MapCorrection)
+        if correction is not None:
+            self._enqueue(_Correction(correction))
+
+    def _on_trajectory(self, sample: zenoh.Sample) -> None:
+        correction = self._decode(sample, wire.TrajectoryCorrection)
         if correction is not None:
             self._enqueue(_Correction(correction))
 
@@ -301,7 +324,8 @@ class MapperNode:
                 self.drops.add("model_mismatch")
                 return
             try:
-                self.fleet.integrate_projected(frame.rover_id, projected)
+                self.fleet.integrate_projected(frame.rover_id, projected,
+                                               frame.odom_T_camera_matrix())
             except ValueError as exc:
                 logger.warning("frame %s/%d refused: %s", frame.rover_id, frame.seq, exc)
                 self.drops.add("frame_invalid")
@@ -316,18 +340,34 @@ class MapperNode:
             else None)
         self._updates.put(wire.encode(update))
 
-    def _apply_correction(self, correction: wire.MapCorrection) -> None:
+    def _apply_correction(self, correction: wire.MapCorrection | wire.TrajectoryCorrection
+                          ) -> None:
+        """A correction at its time (see `submaps.Track`): a map <- odom from
+        `applies_from_s` on, or a trajectory that re-anchors the submaps it spans."""
         with self.lock:
             if self.fleet is None:
-                self._early_poses[correction.rover_id] = tuple(correction.map_T_odom)
+                if len(self._early) >= EARLY_CORRECTIONS:
+                    self._early.pop(0)
+                    self.drops.add("early_correction_overflow")
+                self._early.append(correction)
                 return
-            self.fleet.set_map_T_odom(correction.rover_id, correction.map_T_odom_matrix())
+            try:
+                if isinstance(correction, wire.TrajectoryCorrection):
+                    moved = self.fleet.correct_trajectory(
+                        correction.rover_id, correction.stamps_array(),
+                        list(correction.poses_array()), correction.stamp_s)
+                    logger.info("trajectory of %s: %d submaps re-anchored",
+                                correction.rover_id, moved)
+                else:
+                    self.fleet.correct(correction.rover_id, correction.map_T_odom_matrix(),
+                                       correction.applies_from_s, correction.stamp_s)
+                    logger.info("map<-odom of %s corrected from %s", correction.rover_id,
+                                correction.applies_from_s)
+            except ValueError as exc:
+                logger.warning("correction of %s refused: %s", correction.rover_id, exc)
+                self.drops.add("correction_invalid")
+                return
             self.corrections_applied += 1
-            if correction.applies_from_s is not None:
-                # Layers are not split by time yet: the correction moves all of the rover's
-                # evidence. Counted, so a SLAM that relies on partial corrections is visible.
-                self.drops.add("correction_applied_to_all")
-        logger.info("map<-odom of %s corrected", correction.rover_id)
 
     def _commit(self) -> None:
         """Snapshot what changed and hand it to the writer (if it is idle; else next time)."""
@@ -466,7 +506,8 @@ class MapperNode:
                                      last_update_s=None, model_id=None, dim=None)
             rovers = tuple(wire.RoverStats(
                 rover_id=r.rover_id, frames_fused=r.frames_fused,
-                last_stamp_s=r.last_stamp_s if math.isfinite(r.last_stamp_s) else None)
+                last_stamp_s=r.last_stamp_s if math.isfinite(r.last_stamp_s) else None,
+                placed=r.placed, submaps=len(r.track.submaps))
                 for r in fleet.rovers.values())
             return wire.MapStats(
                 extent_m=_extent(fleet), cells=fleet.cell_counts(), rovers=rovers,
@@ -540,17 +581,18 @@ class MapperNode:
 
 
 def _extent(fleet: FleetMap) -> tuple[float, float, float, float] | None:
-    """Bounding box in map metres of every stored STM and LTM cell."""
+    """Bounding box in map metres of every placed STM and LTM cell."""
     lo = np.full(2, np.inf)
     hi = np.full(2, -np.inf)
     res = fleet.config.fusion.resolution_m
-    for rover in fleet.rovers.values():
-        for layer in (rover.stm, rover.ltm):
-            for chunk in layer:
+    for memory in ("stm", "ltm"):
+        for placed in fleet.placed_layers(memory):
+            pose = placed.map_T_layer
+            for chunk in placed.layer:
                 if chunk.size == 0:
                     continue
                 centres = cell_centre(chunk.cells(), res)
-                xy = centres @ rover.map_T_odom[:2, :2].T + rover.map_T_odom[:2, 3]
+                xy = centres @ pose[:2, :2].T + pose[:2, 3]
                 lo = np.minimum(lo, xy.min(axis=0) - res / 2)
                 hi = np.maximum(hi, xy.max(axis=0) + res / 2)
     if not np.all(np.isfinite(lo)):

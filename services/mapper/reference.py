@@ -28,6 +28,8 @@ class ReferenceCell:
     viewpoints: int = 0
     first_seen_s: float = 0.0
     last_seen_s: float = 0.0
+    mean_seen_s: float = 0.0
+    """Mean stamp of the evidence, weighted as W: each point moves it by its share of W."""
 
 
 @dataclass
@@ -76,7 +78,8 @@ class ReferenceMap:
                     cell = self.stm.get(key)
                     if cell is None:
                         cell = self.stm[key] = ReferenceCell(
-                            s=np.zeros(self.dim), first_seen_s=stamp_s, last_seen_s=stamp_s)
+                            s=np.zeros(self.dim), first_seen_s=stamp_s, last_seen_s=stamp_s,
+                            mean_seen_s=stamp_s)
                         before[key] = None
                     else:
                         lam = _decay(stamp_s - cell.last_seen_s, fusion.stm_half_life_s)
@@ -97,6 +100,8 @@ class ReferenceMap:
                             g *= fusion.gate_negative_factor
                         c *= g
                 cell.s = cell.s + c * e
+                cell.mean_seen_s = ((cell.weight * cell.mean_seen_s + c * stamp_s)
+                                    / (cell.weight + c))
                 cell.weight += c
                 cell.coherence_weight += c
                 cell.count += 1
@@ -138,7 +143,8 @@ class ReferenceMap:
             landmark = self.ltm.get(key)
             if landmark is None:
                 landmark = self.ltm[key] = ReferenceCell(
-                    s=np.zeros(self.dim), first_seen_s=stamp_s, last_seen_s=stamp_s)
+                    s=np.zeros(self.dim), first_seen_s=stamp_s, last_seen_s=stamp_s,
+                    mean_seen_s=stamp_s)
             old_norm = float(np.linalg.norm(landmark.s))
             cos = float(cell.s @ landmark.s) / (norm * old_norm) if old_norm > 0 else 1.0
             if cos < prom.contradiction_cos:
@@ -148,6 +154,8 @@ class ReferenceMap:
                 landmark.count = landmark.viewpoints = 0
                 landmark.first_seen_s = stamp_s
             landmark.s = landmark.s + evidence * mean_vec
+            landmark.mean_seen_s = ((landmark.weight * landmark.mean_seen_s + evidence * stamp_s)
+                                    / (landmark.weight + evidence))
             landmark.weight += evidence
             landmark.coherence_weight += evidence
             landmark.count += 1

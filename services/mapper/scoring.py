@@ -30,6 +30,7 @@ from crossmaps.shared.config import FusionConfig, MappingConfig
 from crossmaps.shared.geometry import cell_centre, cell_of, yaw_of
 
 T = TypeVar("T")
+_LN2 = math.log(2.0)
 
 DOT_PARTS = 2
 """With an executor, the dot products of a pass run as this many parts (one per core here)."""
@@ -128,15 +129,15 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
                       candidates: int = 0) -> list[CellScores]:
     """Score every cell against k text embeddings (k x D) in one pass over the map.
 
-    The per-cell bookkeeping (decay, coherence, confidence, overlaps) is done once per layer
-    on its chunks' concatenated records and shared by the k queries; the dot products are one
-    pass over each chunk's vectors whatever k is (see `_run_dot_jobs`). With an `executor`, the
-    dot products run in DOT_PARTS parts beside the bookkeeping, and the k queries' scores are
-    finished in parallel (numpy and torch release the GIL): the same numbers, sooner. With a
-    `cache`, the bookkeeping is done again only for the layers that changed since its last
-    pass (the merge of overlaps for the whole map), and a question asked before is multiplied
-    only with the chunks that changed since. With `candidates`, each query's that many
-    best-ranked cells are found for all k at once (`best_ranked`).
+    The per-cell bookkeeping (decay, coherence, confidence, overlaps) is done once per chunk
+    and map chunk and shared by the k queries; the dot products are one pass over each chunk's
+    vectors whatever k is (see `_run_dot_jobs`). With an `executor`, the dot products run in
+    DOT_PARTS parts beside the bookkeeping, and the k queries' scores are finished in parallel
+    (numpy and torch release the GIL): the same numbers, sooner. With a `cache`, the
+    bookkeeping is done again only for the chunks that changed since its last pass and the map
+    chunks their cells land in (`ScoringCache`), and a question asked before is multiplied only
+    with the chunks that changed since. With `candidates`, each query's that many best-ranked
+    cells are found for all k at once (`best_ranked`).
     """
     queries = np.stack([unit_query(q) for q in np.atleast_2d(text_embeddings)])
     for p in placed:
@@ -157,15 +158,18 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     dots = [_start(executor, functools.partial(_run_dot_jobs, part, queries, products))
             for part in parts]
     try:
-        state = (cache.state(layers, now_s, config) if cache is not None
-                 else _cell_state(layers, now_s, config))
+        state = (cache if cache is not None else ScoringCache()).state(layers, now_s, config)
     finally:
         wait(dots)  # the caller's lock must cover every read of the map
     for part in dots:
         part.result()
     if cache is not None:
         cache.dots.remember(queries, chunks, products)
-    qs = torch.from_numpy(products).float().numpy()  # numpy's float16 casts are 10x slower
+    if state.columns is not None:  # the kept entries in merge order
+        qs = torch.from_numpy(products).index_select(
+            1, torch.from_numpy(state.columns)).float().numpy()
+    else:
+        qs = torch.from_numpy(products).float().numpy()  # numpy's float16 casts: 10x slower
     qs *= state.scale
     if state.alive is not None:
         qs = np.compress(state.alive, qs, axis=1)
@@ -325,13 +329,16 @@ class _CellState:
     cells: dict[str, NDArray]
     """cells, s_norm, cohw, weight, mask."""
     scale: NDArray[np.float32]
-    """Per entry (every occupied slot, in layer and chunk order): the dot products' factor."""
+    """Per entry the pass gathers: the dot products' factor."""
     alive: NDArray[np.bool_] | None
-    """Entries kept, None for all."""
+    """Entries kept of every occupied slot (in layer and chunk order), None for all."""
+    columns: NDArray[np.int64] | None
+    """Where overlaps are composed: the product column of each entry, in merge order (the
+    entries `alive` would keep, gathered instead); None: every slot in order."""
     merge: _Merge | None
     """How kept entries fold into cells, None where each is a cell of its own."""
     norm: NDArray[np.float32]
-    """|S| per cell: what the cosines divide the dot products by."""
+    """|S| per cell (relative to the pass's reference time): the cosines' divisor."""
     coherence: NDArray[np.float32]
     confidence: NDArray[np.float32]
     rank_weight: NDArray[np.float32]
@@ -350,116 +357,513 @@ def _occupied(placed: list[PlacedLayer]) -> list[tuple[PlacedLayer, list[Chunk]]
     return layers
 
 
-@dataclass
-class _LayerPart:
-    """One placed layer's entries as a pass needs them, in its chunks' order (read-only)."""
+REFERENCE_HALF_LIVES = 64
+"""Decaying accumulators are kept relative to a reference time: the pass's time rounded down to
+this many half-lives. Decay factorises, 2^(-(now - t)/h) = 2^(-(now - ref)/h) 2^((t - ref)/h), so
+a cell's composed S, W and coherence weight are sums of terms that do not depend on `now` but
+through one common factor, which cancels in the cosine and the coherence: the composed state
+survives the clock moving on. The terms' factors stay within 2^64 (float64 and float32 hold
+them); the state is rebuilt when the reference moves (every 32 min at a 30 s half-life)."""
 
-    chunks: list[Chunk]
+
+def reference_time(now_s: float, half_life_s: float) -> float:
+    """The reference time of a pass at `now_s` (see REFERENCE_HALF_LIVES)."""
+    if not math.isfinite(half_life_s):
+        return 0.0
+    period = REFERENCE_HALF_LIVES * half_life_s
+    return math.floor(now_s / period) * period
+
+
+def _pid(layer: CellLayer, chunk: Chunk) -> int:
+    """A chunk of a layer as one integer, ordered as layers and chunks were made."""
+    return (layer.serial << 32) | chunk.serial
+
+
+@dataclass
+class _ChunkPart:
+    """One chunk's entries as a pass needs them, under one placement (read-only arrays)."""
+
+    pid: int
+    chunk: Chunk
+    version: tuple
     cells: NDArray[np.int64]
     """(n, 2) map-frame cells."""
+    keys: NDArray[np.int64]
+    """Packed map cells."""
     s_norm: NDArray[np.float64]
     cohw: NDArray[np.float64]
     weight: NDArray[np.float64]
-    """Decayed to the pass's time where the layer decays, as s_norm and cohw may be."""
+    """Relative to the reference time where the layer decays (see REFERENCE_HALF_LIVES)."""
     mask: NDArray[np.integer]
     """Viewpoint bins turned to the map frame."""
-    rotated: bool
-    _order: NDArray[np.int64] | None = None
+    decays: bool
+    coherence: NDArray[np.float32]
+    """Each entry's shaped coherence on its own (what a cell of one entry has)."""
+    _by_map_chunk: dict[int, NDArray[np.int64]] | None = None
+    _sorted_weight: NDArray[np.float64] | None = None
     _uids: NDArray[np.int64] | None = None
 
-    def order(self) -> NDArray[np.int64]:
-        """A stable argsort of the cells' packed keys (computed once, when overlaps are
-        merged): the whole map's sort merges these runs."""
-        if self._order is None:
-            self._order = np.argsort(pack_cells(self.cells), kind="stable")
-            self._order.flags.writeable = False
-        return self._order
+    def alive(self, threshold: float) -> NDArray[np.bool_]:
+        return (self.weight >= threshold) & (self.s_norm > 0)
+
+    def by_map_chunk(self, chunk_cells: int) -> dict[int, NDArray[np.int64]]:
+        """Entries (ascending) per packed map chunk they land in."""
+        if self._by_map_chunk is None:
+            where = pack_cells(np.floor_divide(self.cells, chunk_cells))
+            order = np.argsort(where, kind="stable")
+            bounds = np.flatnonzero(np.diff(where[order], prepend=where[order[0]] - 1,
+                                            append=where[order[-1]] + 1))
+            self._by_map_chunk = {int(where[order[lo]]): order[lo:hi]
+                                  for lo, hi in itertools.pairwise(bounds)}
+        return self._by_map_chunk
+
+    def crossing(self, a: float, b: float) -> NDArray[np.int64]:
+        """Entries whose weight lies in [min(a, b), max(a, b)): those alive at one threshold
+        and not at the other."""
+        if self._sorted_weight is None:
+            order = np.argsort(self.weight, kind="stable")
+            self._sorted_weight = np.stack([self.weight[order], order.astype(np.float64)])
+        lo, hi = min(a, b), max(a, b)
+        at = np.searchsorted(self._sorted_weight[0], [lo, hi])
+        return self._sorted_weight[1, at[0]:at[1]].astype(np.int64)
 
     def uids(self) -> NDArray[np.int64]:
-        """Per entry, its vector's version: its slot's stamp << SLOT_BITS | its slot (computed
-        when overlaps are first merged; a part is used only while its chunks keep their
-        stamps, and so their slots' stamps)."""
+        """Per entry, its vector's version: its slot's stamp << SLOT_BITS | its slot."""
         if self._uids is None:
-            self._uids = np.concatenate([(chunk.slot_stamps[:chunk.size] << SLOT_BITS)
-                                         | np.arange(chunk.size) for chunk in self.chunks])
-            self._uids.flags.writeable = False
+            n = self.chunk.size
+            self._uids = (self.chunk.slot_stamps[:n] << SLOT_BITS) | np.arange(n)
         return self._uids
 
 
-def _layer_part(p: PlacedLayer, chunks: list[Chunk], now_s: float,
-                fusion: FusionConfig) -> _LayerPart:
-    layer = p.layer
-    # As bytes: numpy concatenates (and copies) record arrays field by field, 10x slower.
-    records = np.concatenate([chunk.scalars[:chunk.size].view(np.uint8)
-                              for chunk in chunks]).view(chunks[0].scalars.dtype)
-    cells = np.concatenate([chunk.cells() for chunk in chunks])
-    if not np.array_equal(p.map_T_layer, np.eye(4)):
-        cells = _to_map(cells, layer.resolution_m, p.map_T_layer)
+def _chunk_part(p: PlacedLayer, chunk: Chunk, version: tuple, reference_s: float,
+                now_s: float, config: MappingConfig) -> _ChunkPart:
+    fusion = config.fusion
+    n = chunk.size
+    records = chunk.scalars[:n]
+    cells = place_cells(chunk.cells(), p.layer.resolution_m, p.map_T_layer)
     s_norm = records["s_norm"].astype(np.float64)
     cohw = records["coherence_weight"].astype(np.float64)
     weight = records["weight"].astype(np.float64)
-    if p.decays:
-        lam = rules.decay_factor(now_s - records["last_seen_s"], fusion.stm_half_life_s)
-        weight *= lam
+    if p.decays and math.isfinite(fusion.stm_half_life_s):
+        # A stamp after `now` decays nothing, as `rules.decay_factor` has it.
+        stamps = np.minimum(records["last_seen_s"], now_s)
+        factor = np.exp((stamps - reference_s) * (_LN2 / fusion.stm_half_life_s))
+        weight *= factor
         if fusion.decay_embedding:
-            s_norm *= lam
-            cohw *= lam
-    shift = _bin_shift(p.map_T_layer, fusion.viewpoint_bins)
+            s_norm *= factor
+            cohw *= factor
+    shift = bin_shift(p.map_T_layer, fusion.viewpoint_bins)
     mask = records["viewpoints"]
     if shift:
         mask = rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
-    part = _LayerPart(chunks, cells, s_norm, cohw, weight, mask,
-                      not np.allclose(p.map_T_layer[:2, :2], np.eye(2)))
-    for array in (cells, s_norm, cohw, weight, mask):
+    coherence = rules.shaped_coherence(rules.coherence(s_norm, cohw),
+                                       config.promotion).astype(np.float32)
+    part = _ChunkPart(_pid(p.layer, chunk), chunk, version, cells, pack_cells(cells), s_norm,
+                      cohw, weight, mask, p.decays, coherence)
+    for array in (cells, part.keys, s_norm, cohw, weight, mask, coherence):
         array.flags.writeable = False
     return part
 
 
-def _cell_state(layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
-                config: MappingConfig, cosines: PairCosines | None = None,
-                parts: list[_LayerPart] | None = None) -> _CellState:
-    """The queries' shared part of a pass: per map cell, its composed accumulators, coherence
-    and confidence; per entry, the factor of its dot products (read-only arrays: a cache may
-    hand them to many passes). `parts` are the layers' `_layer_part`s where already known."""
-    fusion = config.fusion
-    any_decays = any(p.decays for p, _ in layers)
-    if parts is None:
-        parts = [_layer_part(p, chunks, now_s, fusion) for p, chunks in layers]
-    fields = ("cells", "s_norm", "cohw", "weight", "mask")
-    flat = {k: np.concatenate([getattr(part, k) for part in parts]) for k in fields}
+@dataclass
+class _MapChunk:
+    """The composed state of the cells of one map-frame chunk: per cell the sums over every
+    entry landing there, and the entries in merge order (cell by cell, each cell's in the
+    canonical order of layers, chunks and slots)."""
+
+    cells: NDArray[np.int64]
+    s_norm: NDArray[np.float64]
+    cohw: NDArray[np.float64]
+    weight: NDArray[np.float64]
+    mask: NDArray[np.integer]
+    coherence: NDArray[np.float32]
+    entry_pid: NDArray[np.int64]
+    entry_slot: NDArray[np.int64]
+    entry_scale: NDArray[np.float32]
+    entry_cell: NDArray[np.int64]
+    """Each entry's cell, as an index into this map chunk's cells."""
+    entry_position: NDArray[np.int16]
+    """Each entry's place among its cell's entries (0 for the first)."""
+    pair_uids: NDArray[np.int64]
+    """(2, pairs) the uids of the two terms of each pair of entries sharing a cell."""
+    pair_cosine: NDArray[np.float64]
+
+
+class PairCosines:
+    """How many cosines between the stored directions of entries sharing a cell were reused
+    from the last pass (a pair is reused while both its terms are the same vectors: see
+    `_ChunkPart.uids`) or computed. The cosines themselves live with their map chunk."""
+
+    def __init__(self, count: Callable[[], int] = lambda: 0) -> None:
+        self.hits = 0
+        self.misses = 0
+        self._count = count
+
+    def __len__(self) -> int:
+        """Pairs kept (the current state's)."""
+        return self._count()
+
+
+class ScoringCache:
+    """What the passes over one memory of a map share, so that a pass costs what changed.
+
+    Per chunk and placement, its entries as a pass needs them (`_ChunkPart`, kept while the
+    chunk's stamp and size, the placement and the reference time stay); where layers overlap
+    or turn, the composed state of every map-frame chunk (`_MapChunk`), computed again only for
+    the map chunks where an entry changed, came, went or crossed the weight threshold as the
+    clock moved; the last pass's state while nothing changed at all (`prepare` lets a server
+    compute it while a batch of queries gathers); and the recent questions' dot products
+    (`DotCache`). A pass with a cache scores exactly (array_equal) as one without: both run
+    the same composition, one over what changed, the other over everything. One pass at a
+    time.
+    """
+
+    def __init__(self) -> None:
+        self.dots = DotCache()
+        self._parts: dict[int, _ChunkPart] = {}
+        self._map_chunks: dict[int, _MapChunk] = {}
+        self._members: dict[int, set[int]] = {}
+        """Per map chunk, the parts with entries there."""
+        self._thresholds: dict[bool, float] = {}
+        self._composed = False
+        """Whether the map chunks' states are those of `_parts` (the last pass composed)."""
+        self._context: tuple | None = None
+        self._signature: tuple | None = None
+        self._state: _CellState | None = None
+        self.cosines = PairCosines(lambda: sum(m.pair_cosine.size
+                                               for m in self._map_chunks.values()))
+        self.reused = 0
+        """Passes that found the state ready."""
+        self.map_chunks_composed = 0
+        """Map chunks whose composed state was computed (again)."""
+
+    def prepare(self, placed: list[PlacedLayer], now_s: float, config: MappingConfig) -> None:
+        """Compute now the state that a pass at `now_s` will need."""
+        layers = _occupied(placed)
+        if layers:
+            self._refresh(layers, now_s, config)
+
+    def state(self, layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
+              config: MappingConfig) -> _CellState:
+        if not self._refresh(layers, now_s, config):
+            self.reused += 1
+        assert self._state is not None
+        return self._state
+
+    def _refresh(self, layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
+                 config: MappingConfig) -> bool:
+        """Make the state current; whether that took computing anything."""
+        fusion = config.fusion
+        any_decays = any(p.decays for p, _ in layers)
+        half_life = fusion.stm_half_life_s
+        reference_s = reference_time(now_s, half_life) if any_decays else 0.0
+        # A pass's now matters only through the threshold, the confidence, and the stamps
+        # after it (which decay nothing): `late` names the chunks holding any.
+        signature = (config, now_s if any_decays else None, tuple(
+            (p.layer.serial, p.map_T_layer.tobytes(), p.decays,
+             tuple((chunk.serial, chunk.stamp, chunk.size) for chunk in chunks))
+            for p, chunks in layers))
+        if self._state is not None and signature == self._signature:
+            return False
+        context = (config, reference_s)
+        if context != self._context:
+            self._parts, self._map_chunks, self._members = {}, {}, {}
+            self._thresholds, self._composed = {}, False
+            self._context = context
+        parts: dict[int, _ChunkPart] = {}
+        order: list[_ChunkPart] = []
+        for p, chunks in layers:
+            pose = p.map_T_layer.tobytes()
+            for chunk in chunks:
+                late = p.decays and float(chunk.last_seen_s[:chunk.size].max()) > now_s
+                version = (chunk.stamp, chunk.size, pose, p.decays, now_s if late else None)
+                pid = _pid(p.layer, chunk)
+                part = self._parts.get(pid)
+                if part is None or part.version != version:
+                    part = _chunk_part(p, chunk, version, reference_s, now_s, config)
+                parts[pid] = part
+                order.append(part)
+        thresholds = {True: _threshold(True, any_decays, now_s, reference_s, fusion),
+                      False: _threshold(False, any_decays, now_s, reference_s, fusion)}
+        g = (math.exp((reference_s - now_s) * (_LN2 / half_life))
+             if any_decays and math.isfinite(half_life) else 1.0)
+        single = len(layers) == 1 and np.allclose(layers[0][0].map_T_layer[:2, :2], np.eye(2))
+        if single:
+            self._state = _single_layer_state(order, thresholds, g, config)
+            self._map_chunks, self._members, self._composed = {}, {}, False
+        else:
+            if not self._composed:  # the map chunks' states describe no earlier parts
+                self._parts, self._map_chunks, self._members = {}, {}, {}
+            self._compose(parts, thresholds, config)
+            self._composed = True
+            self._state = self._assemble(order, g, config)
+        self._parts = parts
+        self._thresholds = thresholds
+        self._signature = signature
+        return True
+
+    def _compose(self, parts: dict[int, _ChunkPart], thresholds: dict[bool, float],
+                 config: MappingConfig) -> None:
+        """Bring every map chunk's composed state up to date with `parts` at `thresholds`."""
+        n = config.fusion.chunk_cells
+        dirty: set[int] = set()
+        for pid, old in self._parts.items():
+            new = parts.get(pid)
+            if new is not old:
+                for key in old.by_map_chunk(n):
+                    self._members[key].discard(pid)
+                    dirty.add(key)
+        for pid, part in parts.items():
+            old = self._parts.get(pid)
+            groups = part.by_map_chunk(n)
+            if old is not part:
+                for key in groups:
+                    self._members.setdefault(key, set()).add(pid)
+                    dirty.add(key)
+                continue
+            before = self._thresholds.get(part.decays)
+            now = thresholds[part.decays]
+            if before is not None and before != now:
+                crossed = part.crossing(before, now)
+                if crossed.size:
+                    keys = pack_cells(np.floor_divide(part.cells[crossed], n))
+                    dirty.update(np.unique(keys).tolist())
+        for key in [k for k, members in self._members.items() if not members]:
+            del self._members[key]
+        if dirty:
+            computed = _compose_map_chunks(sorted(dirty), self._members, parts, thresholds,
+                                           self._map_chunks, config, self.cosines)
+            for key in dirty:
+                self._map_chunks.pop(key, None)
+            self._map_chunks.update(computed)
+            self.map_chunks_composed += len(dirty)
+
+    def _assemble(self, order: list[_ChunkPart], g: float, config: MappingConfig) -> _CellState:
+        """The pass's state: the map chunks' states laid end to end (by map chunk)."""
+        keys = sorted(self._map_chunks)
+        chunks = [self._map_chunks[k] for k in keys]
+        start_of = np.zeros(len(order), np.int64)
+        pids = np.array([part.pid for part in order], np.int64)
+        np.cumsum([part.chunk.size for part in order[:-1]], out=start_of[1:])
+        by_pid = np.argsort(pids)
+        if not chunks:
+            z = np.zeros(0)
+            return _finish({"cells": np.zeros((0, 2), np.int64), "s_norm": z, "cohw": z,
+                            "weight": z, "mask": np.zeros(0, np.uint8)},
+                           np.zeros(0, np.float32), None, np.zeros(0, np.int64), None,
+                           np.zeros(0, np.float32), g, config)
+        cells_before = np.cumsum([0] + [m.cells.shape[0] for m in chunks[:-1]])
+        entry_cell = np.concatenate([m.entry_cell + offset
+                                     for m, offset in zip(chunks, cells_before, strict=True)])
+        entry_pid = np.concatenate([m.entry_pid for m in chunks])
+        at = by_pid[np.searchsorted(pids, entry_pid, sorter=by_pid)]
+        columns = start_of[at] + np.concatenate([m.entry_slot for m in chunks])
+        position = np.concatenate([m.entry_position for m in chunks])
+        flat = {"cells": np.concatenate([m.cells for m in chunks]),
+                **{k: np.concatenate([getattr(m, k) for m in chunks])
+                   for k in ("s_norm", "cohw", "weight", "mask")}}
+        coherence = np.concatenate([m.coherence for m in chunks])
+        merge = _position_merge(entry_cell, position, flat["cells"].shape[0])
+        return _finish(flat, np.concatenate([m.entry_scale for m in chunks]), None, columns,
+                       merge, coherence, g, config)
+
+
+def _threshold(decays: bool, any_decays: bool, now_s: float, reference_s: float,
+               fusion: FusionConfig) -> float:
+    """The least stored weight an entry keeps in this pass: a decayed entry's W at now must
+    reach `stm_min_weight` (its stored weight is relative to the reference time)."""
+    if not any_decays:
+        return 0.0
+    if not decays or not math.isfinite(fusion.stm_half_life_s):
+        return fusion.stm_min_weight
+    return fusion.stm_min_weight * math.exp((now_s - reference_s)
+                                            * (_LN2 / fusion.stm_half_life_s))
+
+
+def _single_layer_state(order: list[_ChunkPart], thresholds: dict[bool, float], g: float,
+                        config: MappingConfig) -> _CellState:
+    """One layer without rotation keeps distinct cells distinct: its chunks' entries laid end
+    to end are the cells, nothing to merge."""
+    alive_parts = [part.alive(thresholds[part.decays]) for part in order]
+    alive: NDArray[np.bool_] | None = np.concatenate(alive_parts)
+    flat = {"cells": np.concatenate([part.cells for part in order]),
+            **{k: np.concatenate([getattr(part, k) for part in order])
+               for k in ("s_norm", "cohw", "weight", "mask")}}
+    coherence = np.concatenate([part.coherence for part in order])
     scale = flat["s_norm"].astype(np.float32)
-    entries = np.arange(scale.size)
-    alive: NDArray[np.bool_] | None = flat["weight"] >= (fusion.stm_min_weight if any_decays
-                                                         else 0.0)
-    alive &= flat["s_norm"] > 0
+    assert alive is not None
     if np.all(alive):
         alive = None
     else:
-        # np.compress (and np.take below): 10x faster than indexing on (n, 2) cells.
+        # np.compress: 10x faster than indexing on (n, 2) cells.
         flat = {k: np.compress(alive, v, axis=0) for k, v in flat.items()}
-        entries = entries[alive]
-    merge = None
-    # One layer moved without rotation keeps distinct cells distinct: nothing to merge.
-    if len(layers) > 1 or any(part.rotated for part in parts):
-        offsets = np.cumsum([0] + [part.s_norm.size for part in parts])
-        presorted = np.concatenate([part.order() + offset
-                                    for part, offset in zip(parts, offsets, strict=False)])
-        if alive is not None:
-            presorted = (np.cumsum(alive) - 1)[presorted[alive[presorted]]]
-        chunk_table = [chunk for part in parts for chunk in part.chunks]
-        uids = np.concatenate([part.uids() for part in parts])
-        flat, merge = _merge_overlaps(flat, entries, chunk_table, uids, cosines, presorted)
-    coherence = rules.shaped_coherence(rules.coherence(flat["s_norm"], flat["cohw"]),
-                                       config.promotion)
-    confidence = rules.cell_confidence(flat["weight"], flat["mask"], fusion)
-    state = _CellState(flat, scale, alive, merge, flat["s_norm"].astype(np.float32),
-                       coherence.astype(np.float32), confidence.astype(np.float32),
+        coherence = np.compress(alive, coherence)
+    return _finish(flat, scale, alive, None, None, coherence, g, config)
+
+
+def _finish(flat: dict[str, NDArray], scale: NDArray[np.float32],
+            alive: NDArray[np.bool_] | None, columns: NDArray[np.int64] | None,
+            merge: _Merge | None, coherence: NDArray[np.float32], g: float,
+            config: MappingConfig) -> _CellState:
+    """The state from the cells' composed sums: the confidence of their W at the pass's time
+    (g: the decay from the reference time to it)."""
+    weight = flat["weight"] * g if g != 1.0 else flat["weight"]
+    confidence = rules.cell_confidence(weight, flat["mask"], config.fusion)
+    state = _CellState(flat, scale, alive, columns, merge, flat["s_norm"].astype(np.float32),
+                       coherence, confidence.astype(np.float32),
                        (coherence * confidence).astype(np.float32),
                        bool(np.all(flat["s_norm"] > 0)))
     for array in (*flat.values(), scale, state.norm, state.coherence, state.confidence,
                   state.rank_weight):
         array.flags.writeable = False
     return state
+
+
+def _position_merge(entry_cell: NDArray[np.int64], position: NDArray[np.int16],
+                    cells: int) -> _Merge | None:
+    """How entries (in merge order) fold into cells: each cell's first, then one step per
+    position (a step has no cell twice: index_add adds in position order)."""
+    if entry_cell.size == cells:
+        return None if np.array_equal(entry_cell, np.arange(cells)) else _Merge(
+            np.argsort(entry_cell, kind="stable"), [])
+    by_position = np.argsort(position, kind="stable")
+    bounds = np.searchsorted(position[by_position], np.arange(int(position.max()) + 2))
+    first = by_position[bounds[0]:bounds[1]]
+    steps = [(by_position[lo:hi], entry_cell[by_position[lo:hi]])
+             for lo, hi in itertools.pairwise(bounds[1:])]
+    return _Merge(first, steps)
+
+
+def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
+                        parts: dict[int, _ChunkPart], thresholds: dict[bool, float],
+                        previous: dict[int, _MapChunk], config: MappingConfig,
+                        stats: PairCosines) -> dict[int, _MapChunk]:
+    """The composed state of the map chunks `keys` (ascending), all in one batch: the sums of
+    entries that share a cell run in the canonical order (layers and chunks as they were made,
+    slots in order) one position at a time, so a map chunk composes to the same bits whatever
+    else is in the batch; cosines of pairs are reused from `previous` where both terms are the
+    same vectors."""
+    pieces: list[tuple[int, _ChunkPart, NDArray[np.int64]]] = []
+    n = config.fusion.chunk_cells
+    for key in keys:
+        for pid in sorted(members.get(key, ())):
+            part = parts[pid]
+            entries = part.by_map_chunk(n)[key]
+            entries = entries[part.alive(thresholds[part.decays])[entries]]
+            if entries.size:
+                pieces.append((key, part, entries))
+    if not pieces:
+        return {}
+    sizes = [e.size for _, _, e in pieces]
+    map_key = np.repeat([key for key, _, _ in pieces], sizes)
+    pid = np.repeat([part.pid for _, part, _ in pieces], sizes)
+    slot = np.concatenate([e for _, _, e in pieces])
+    take = {name: np.concatenate([getattr(part, name)[e] for _, part, e in pieces])
+            for name in ("keys", "s_norm", "cohw", "weight", "mask")}
+    cells = np.concatenate([part.cells[e] for _, part, e in pieces])
+    uids = np.concatenate([part.uids()[e] for _, part, e in pieces])
+    # By map chunk, then cell; a cell's entries stay in canonical order (lexsort is stable).
+    order = np.lexsort((take["keys"], map_key))
+    sorted_keys = take["keys"][order]
+    starts_new = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
+    starts = np.flatnonzero(starts_new)
+    first = order[starts]
+    group = np.cumsum(starts_new) - 1
+    position = (np.arange(order.size) - starts[group]).astype(np.int16)
+    out = {"cells": cells[first], "cohw": take["cohw"][first].copy(),
+           "weight": take["weight"][first].copy(), "s_norm": take["s_norm"][first].copy(),
+           "mask": take["mask"][first].copy()}
+    later = np.flatnonzero(position)
+    later = later[np.argsort(position[later], kind="stable")]
+    bounds = np.searchsorted(position[later], np.arange(1, int(position.max()) + 2))
+    steps = [(order[later[lo:hi]], group[later[lo:hi]]) for lo, hi in itertools.pairwise(bounds)]
+    for at, into in steps:  # one position at a time: `into` has no cell twice
+        out["cohw"][into] += take["cohw"][at]
+        out["weight"][into] += take["weight"][at]
+        out["mask"][into] |= take["mask"][at]
+    # |sum S| of a cell seen by several entries, from the terms' norms s_i and the cosines of
+    # their unit directions: |sum s_i d_i|^2 = sum s_i^2 + 2 sum_{i<j} s_i s_j (d_i . d_j).
+    s = take["s_norm"]
+    square = out["s_norm"] ** 2
+    pair_a, pair_b, pair_cell = [], [], []
+    for r, (at, into) in enumerate(steps, start=1):
+        square[into] += s[at] ** 2
+        for p in range(r):  # the term at position r with each earlier one
+            pair_a.append(order[starts[into] + p])
+            pair_b.append(at)
+            pair_cell.append(into)
+    if pair_a:
+        a, b, cell = (np.concatenate(x) for x in (pair_a, pair_b, pair_cell))
+        cosine = _reused_cosines(uids[a], uids[b], [previous[k] for k in keys if k in previous],
+                                 pid, slot, a, b, parts, stats)
+        square += 2.0 * np.bincount(cell, weights=s[a] * s[b] * cosine, minlength=square.size)
+    else:
+        a = b = cell = np.zeros(0, np.int64)
+        cosine = np.zeros(0)
+    out["s_norm"] = np.sqrt(np.maximum(square, 0.0))
+    coherence = rules.shaped_coherence(rules.coherence(out["s_norm"], out["cohw"]),
+                                       config.promotion).astype(np.float32)
+    # Split the batch back into its map chunks (cells, entries and pairs come in their order).
+    cell_chunk = map_key[first]
+    chunk_bounds = np.flatnonzero(np.r_[True, cell_chunk[1:] != cell_chunk[:-1], True])
+    entry_bounds = [*starts[chunk_bounds[:-1]].tolist(), order.size]
+    pair_chunk = cell_chunk[cell]
+    pair_order = np.argsort(pair_chunk, kind="stable")
+    pair_bounds = np.searchsorted(pair_chunk[pair_order], cell_chunk[chunk_bounds[:-1]])
+    pair_bounds = [*pair_bounds.tolist(), pair_order.size]
+    scale = s.astype(np.float32)
+    result: dict[int, _MapChunk] = {}
+    for i in range(chunk_bounds.size - 1):
+        c0, c1 = int(chunk_bounds[i]), int(chunk_bounds[i + 1])
+        e0, e1 = entry_bounds[i], entry_bounds[i + 1]
+        entries = order[e0:e1]
+        pairs = pair_order[pair_bounds[i]:pair_bounds[i + 1]]
+        chunk_state = _MapChunk(
+            cells=out["cells"][c0:c1], s_norm=out["s_norm"][c0:c1],
+            cohw=out["cohw"][c0:c1], weight=out["weight"][c0:c1], mask=out["mask"][c0:c1],
+            coherence=coherence[c0:c1], entry_pid=pid[entries], entry_slot=slot[entries],
+            entry_scale=scale[entries], entry_cell=group[e0:e1] - c0,
+            entry_position=position[e0:e1],
+            pair_uids=np.stack([uids[a[pairs]], uids[b[pairs]]]), pair_cosine=cosine[pairs])
+        result[int(cell_chunk[c0])] = chunk_state
+    return result
+
+
+def _reused_cosines(uid_a: NDArray[np.int64], uid_b: NDArray[np.int64],
+                    previous: list[_MapChunk], pid: NDArray[np.int64],
+                    slot: NDArray[np.int64], a: NDArray[np.int64], b: NDArray[np.int64],
+                    parts: dict[int, _ChunkPart], stats: PairCosines) -> NDArray[np.float64]:
+    """d_a . d_b of each pair: the previous pass's cosine where it had the very pair (both
+    uids), computed from the stored vectors otherwise."""
+    cosine = np.zeros(uid_a.size)
+    found = np.zeros(uid_a.size, bool)
+    if previous:
+        old = np.concatenate([m.pair_uids for m in previous], axis=1)
+        old_cosine = np.concatenate([m.pair_cosine for m in previous])
+        if old_cosine.size:
+            # Dense ranks of every uid seen make each pair one sortable integer.
+            ranks, inverse = np.unique(np.concatenate([old[0], old[1], uid_a, uid_b]),
+                                       return_inverse=True)
+            m, k = old_cosine.size, uid_a.size
+            inverse = inverse.reshape(-1)
+            old_key = inverse[:m] * ranks.size + inverse[m:2 * m]
+            new_key = inverse[2 * m:2 * m + k] * ranks.size + inverse[2 * m + k:]
+            by_key = np.argsort(old_key, kind="stable")
+            at = np.minimum(np.searchsorted(old_key[by_key], new_key), m - 1)
+            found = old_key[by_key[at]] == new_key
+            cosine[found] = old_cosine[by_key[at[found]]]
+    stats.hits += int(np.count_nonzero(found))
+    stats.misses += int(found.size - np.count_nonzero(found))
+    missing = np.flatnonzero(~found)
+    if missing.size:
+        involved = np.unique(np.concatenate([pid[a[missing]], pid[b[missing]]]))
+        table = [parts[int(p)].chunk for p in involved]
+        starts = np.concatenate([[0], np.cumsum([chunk.size for chunk in table])])
+        position = starts[:-1]
+        at_a = position[np.searchsorted(involved, pid[a[missing]])] + slot[a[missing]]
+        at_b = position[np.searchsorted(involved, pid[b[missing]])] + slot[b[missing]]
+        cosine[missing] = _direction_cosines(at_a, at_b, table, starts)
+    return cosine
 
 
 def kth_smallest(values: NDArray[np.floating], k: int) -> float:
@@ -560,8 +964,11 @@ def heatmap(scores: CellScores) -> Heatmap:
     return Heatmap((float(lo[0] * res), float(lo[1] * res)), res, values)
 
 
-def _to_map(cells: NDArray[np.int64], resolution_m: float,
-            map_T_layer: NDArray[np.float64]) -> NDArray[np.int64]:
+def place_cells(cells: NDArray[np.int64], resolution_m: float,
+                map_T_layer: NDArray[np.float64]) -> NDArray[np.int64]:
+    """The map cells of a layer's cells: the cell holding each cell centre once placed. Under
+    a rotation two cells may land in one, and a cell moves by at most half a cell's diagonal
+    from where its centre lands."""
     if np.array_equal(map_T_layer, np.eye(4)):
         return cells
     if np.allclose(map_T_layer[:2, :2], np.eye(2)):
@@ -573,74 +980,9 @@ def _to_map(cells: NDArray[np.int64], resolution_m: float,
     return cell_of(moved, resolution_m)
 
 
-def _bin_shift(map_T_layer: NDArray[np.float64], bins: int) -> int:
+def bin_shift(map_T_layer: NDArray[np.float64], bins: int) -> int:
+    """Viewpoint bins a layer's masks turn by when placed in the map."""
     return round(yaw_of(map_T_layer) / (2.0 * math.pi / bins)) % bins
-
-
-def _merge_overlaps(flat: dict[str, NDArray], entries: NDArray[np.int64],
-                    chunk_table: list[Chunk], uids: NDArray[np.int64],
-                    cosines: PairCosines | None,
-                    presorted: NDArray[np.int64]) -> tuple[dict[str, NDArray], _Merge | None]:
-    """Sum the accumulators of entries that land in the same map cell.
-
-    `entries` gives each entry's position in `chunk_table`'s slots laid end to end, whose
-    vectors' versions are `uids` (`_LayerPart.uids`). Entries are
-    grouped by a stable sort of their cells, so each group's sums run in entry order (as a
-    `bincount` would add them) one position at a time: cells seen by one layer are copied.
-    `presorted` orders the entries as runs (one per layer, in entry order) of ascending cells,
-    each run stable: the stable sort of the whole then merges runs instead of sorting anew.
-    """
-    cells = flat["cells"]
-    if cells.shape[0] == 0:
-        return flat, None
-    keys = pack_cells(cells)
-    order = presorted[np.argsort(keys[presorted], kind="stable")]
-    sorted_keys = keys[order]
-    starts_new = np.empty(keys.size, bool)
-    starts_new[0] = True
-    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=starts_new[1:])
-    if np.all(starts_new):
-        return flat, None
-    starts = np.flatnonzero(starts_new)
-    first = order[starts]
-    # Per entry in sorted order: its group (map cell) and its place in the group.
-    group = np.cumsum(starts_new) - 1
-    position = np.arange(keys.size) - starts[group]
-    out = {
-        "cells": np.take(cells, first, axis=0),
-        "cohw": flat["cohw"][first],
-        "weight": flat["weight"][first],
-        "s_norm": flat["s_norm"][first],
-        "mask": flat["mask"][first],
-    }
-    # Entries past their cell's first, by position (a stable sort keeps them in cell order).
-    later = np.flatnonzero(position)
-    later = later[np.argsort(position[later], kind="stable")]
-    bounds = np.searchsorted(position[later], np.arange(1, position.max() + 2))
-    steps = [(order[later[lo:hi]], group[later[lo:hi]]) for lo, hi in itertools.pairwise(bounds)]
-    for at, into in steps:  # one position at a time: `into` has no cell twice
-        out["cohw"][into] += flat["cohw"][at]
-        out["weight"][into] += flat["weight"][at]
-        out["mask"][into] |= flat["mask"][at]
-    # |sum S_l| of a cell seen by several entries, from the terms' norms s_i and the cosines of
-    # their unit directions: |sum s_i d_i|^2 = sum s_i^2 + 2 sum_{i<j} s_i s_j (d_i . d_j).
-    s = flat["s_norm"]
-    square = out["s_norm"] ** 2
-    blocks: list[tuple[tuple[int, int], int]] = []
-    pair_a, pair_b, pair_cell = [], [], []
-    for r, (at, into) in enumerate(steps, start=1):
-        square[into] += s[at] ** 2
-        for p in range(r):  # the term at position r with each earlier one
-            blocks.append(((p, r), at.size))
-            pair_a.append(order[starts[into] + p])
-            pair_b.append(at)
-            pair_cell.append(into)
-    a, b, cell = (np.concatenate(x) for x in (pair_a, pair_b, pair_cell))
-    cosine = _pair_cosines(blocks, entries[a], entries[b], sorted_keys[starts][cell],
-                           chunk_table, uids, cosines)
-    square += 2.0 * np.bincount(cell, weights=s[a] * s[b] * cosine, minlength=square.size)
-    out["s_norm"] = np.sqrt(np.maximum(square, 0.0))
-    return out, _Merge(first, steps)
 
 
 DOT_CACHE_BYTES = 64 << 20
@@ -738,136 +1080,6 @@ class DotCache:
             self._known.move_to_end(key)
         while self.nbytes > self.budget_bytes:
             self._known.popitem(last=False)
-
-
-class ScoringCache:
-    """What the passes over one memory of a map share: the last pass's per-cell state (see
-    `_cell_state`) while the map is unchanged; where it changed, the parts of the layers that
-    did not (`_LayerPart`) and the cosines of overlapping cells' vectors (`PairCosines`); and
-    the recent questions' dot products (`DotCache`).
-
-    The state depends on the layers' chunks (their stamps and sizes), their placement, the
-    configuration and, where layers decay, the time; a pass with all of these as before reuses
-    it, and `prepare` lets a server compute it while a batch of queries gathers. One pass at
-    a time.
-    """
-
-    def __init__(self) -> None:
-        self.cosines = PairCosines()
-        self.dots = DotCache()
-        self._signature: tuple | None = None
-        self._state: _CellState | None = None
-        self._parts: dict[tuple, _LayerPart] = {}
-        """The last pass's layers' parts by the layer's signature (see `_refresh`)."""
-        self.reused = 0
-        """Passes that found the state ready."""
-
-    def prepare(self, placed: list[PlacedLayer], now_s: float, config: MappingConfig) -> None:
-        """Compute now the state that a pass at `now_s` will need."""
-        layers = _occupied(placed)
-        if layers:
-            self._refresh(layers, now_s, config)
-
-    def state(self, layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
-              config: MappingConfig) -> _CellState:
-        if not self._refresh(layers, now_s, config):
-            self.reused += 1
-        assert self._state is not None
-        return self._state
-
-    def _refresh(self, layers: list[tuple[PlacedLayer, list[Chunk]]], now_s: float,
-                 config: MappingConfig) -> bool:
-        """Make the state current; whether that took computing it."""
-        signature = (config, now_s if any(p.decays for p, _ in layers) else None,
-                     tuple((p.layer, p.map_T_layer.tobytes(), p.decays,
-                            now_s if p.decays else None,
-                            tuple((chunk.stamp, chunk.size) for chunk in chunks))
-                           for p, chunks in layers))
-        if self._state is not None and signature == self._signature:
-            return False
-        parts = []
-        for (p, chunks), layer_signature in zip(layers, signature[2], strict=True):
-            part = self._parts.get(layer_signature)
-            parts.append(part if part is not None
-                         else _layer_part(p, chunks, now_s, config.fusion))
-        self._parts = dict(zip(signature[2], parts, strict=True))
-        self._state = _cell_state(layers, now_s, config, self.cosines, parts)
-        self._signature = signature
-        return True
-
-
-class PairCosines:
-    """Cosines between the stored directions of entries that share a map cell, kept from one
-    pass over the map to the next.
-
-    Where layers overlap, every pass needs d_i . d_j for each pair of entries in a cell (see
-    `_merge_overlaps`); gathering those vectors costs more than the pass's dot products with
-    the queries. Between passes only the chunks that fused a frame change, so nearly every
-    cosine can be reused. A pair is found by its cell and the two terms' positions there, and
-    reused only while both terms are the same vectors: an entry's uid is its slot's stamp
-    (new whenever fusion stores that slot, see `Chunk.slot_stamps`) and its slot, so a frame
-    that writes a few cells of a chunk costs the cosines of those cells' pairs alone. The
-    cache holds the last pass's pairs and nothing else. One pass at a time.
-    """
-
-    def __init__(self) -> None:
-        self._blocks: dict[tuple[int, int], tuple[NDArray[np.int64], NDArray[np.int64],
-                                                  NDArray[np.int64], NDArray[np.float64]]] = {}
-        """Per (p, r): cells (ascending), uid at p, uid at r, cosine."""
-        self.hits = 0
-        self.misses = 0
-
-    def __len__(self) -> int:
-        return sum(block[0].size for block in self._blocks.values())
-
-    def lookup(self, positions: tuple[int, int], cells: NDArray[np.int64],
-               uid_p: NDArray[np.int64], uid_r: NDArray[np.int64]
-               ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        """(cosine, found) per pair; the cosine is meaningless where not found."""
-        cached = self._blocks.get(positions)
-        if cached is None or cached[0].size == 0:
-            return np.zeros(cells.size), np.zeros(cells.size, bool)
-        cached_cells, cached_p, cached_r, cached_cosine = cached
-        at = np.minimum(np.searchsorted(cached_cells, cells), cached_cells.size - 1)
-        found = (cached_cells[at] == cells) & (cached_p[at] == uid_p) & (cached_r[at] == uid_r)
-        return cached_cosine[at], found
-
-    def replace(self, blocks: dict[tuple[int, int], tuple[NDArray[np.int64], NDArray[np.int64],
-                                                          NDArray[np.int64], NDArray[np.float64]]]
-                ) -> None:
-        """Keep exactly these pairs (the current pass's)."""
-        self._blocks = blocks
-
-
-def _pair_cosines(blocks: list[tuple[tuple[int, int], int]], at_p: NDArray[np.int64],
-                  at_r: NDArray[np.int64], cells: NDArray[np.int64], chunk_table: list[Chunk],
-                  uids: NDArray[np.int64], cache: PairCosines | None) -> NDArray[np.float64]:
-    """d . d' of each pair of terms sharing a cell: from the cache where both vectors are
-    unchanged since its last pass, computed otherwise.
-
-    The pairs come in `blocks` of (positions (p, r) in their cells, how many), each with its
-    cells' packed keys ascending; `at_p` and `at_r` give the two terms' positions in
-    `chunk_table`'s slots laid end to end, whose versions are `uids`."""
-    starts = np.concatenate([[0], np.cumsum([chunk.size for chunk in chunk_table])])
-    uid_p, uid_r = uids[at_p], uids[at_r]
-    bounds = np.cumsum([0] + [count for _, count in blocks])
-    spans = [(positions, slice(lo, hi))
-             for (positions, _), lo, hi in zip(blocks, bounds[:-1], bounds[1:], strict=True)]
-    cosine = np.zeros(at_p.size)
-    found = np.zeros(at_p.size, bool)
-    if cache is not None:
-        for positions, span in spans:
-            cosine[span], found[span] = cache.lookup(positions, cells[span], uid_p[span],
-                                                     uid_r[span])
-        cache.hits += int(np.count_nonzero(found))
-        cache.misses += int(found.size - np.count_nonzero(found))
-    missing = np.flatnonzero(~found)
-    if missing.size:
-        cosine[missing] = _direction_cosines(at_p[missing], at_r[missing], chunk_table, starts)
-    if cache is not None:
-        cache.replace({positions: (cells[span], uid_p[span], uid_r[span], cosine[span])
-                       for positions, span in spans})
-    return cosine
 
 
 PAIR_BLOCK = 2048

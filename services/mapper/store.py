@@ -2,11 +2,14 @@
 
 Why SQLite: it is embedded, transactional and crash-safe in WAL mode, and its file is one
 self-describing, versioned artefact. Every chunk is one row of raw little-endian arrays keyed by
-(rover, memory, chunk x, chunk y), so a commit writes only the chunks that changed, and a chunk can
-be copied to, or served from, another host as it is. With `synchronous=FULL` an acknowledged
-commit survives a power loss (WAL + NORMAL can lose everything since the last checkpoint); one
-connection does every write, which also avoids SQLite's WAL-reset bug (3.7.0-3.51.2) that needs
-two writers.
+(rover, piece, memory, chunk x, chunk y), so a commit writes only the chunks that changed, and a
+chunk can be copied to, or served from, another host as it is. Each rover's submaps, pieces
+and transforms (`submaps.Track`) are rows beside them, rewritten in the same transaction as the
+chunks whenever they change, so a restart restores every placement with the evidence it
+places; a piece split or settled loses its rows in that same transaction. With
+`synchronous=FULL` an acknowledged commit survives a power loss (WAL + NORMAL can lose
+everything since the last checkpoint); one connection does every write, which also avoids
+SQLite's WAL-reset bug (3.7.0-3.51.2) that needs two writers.
 
 Opening checks, read-only and before anything is written, that the file is SQLite, that it is a
 CrossMaps map (application id) of a schema version we read, and that `PRAGMA quick_check`
@@ -29,15 +32,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crossmaps.services.mapper.cells import SCALAR_FIELDS, CellLayer, Chunk
-from crossmaps.services.mapper.fleet import FleetMap
+from crossmaps.services.mapper.fleet import FleetMap, Layers, RoverState
+from crossmaps.services.mapper.submaps import Piece, Submap, Track
 from crossmaps.shared.config import MappingConfig
 
 logger = logging.getLogger(__name__)
 
 APPLICATION_ID = 0x43524D50  # "CRMP"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: submaps (pieces of layers with their transforms); version 1 files (one layer pair and one
+map <- odom per rover) are refused: re-map from the rovers, or keep a build that reads them."""
 SQLITE_MAGIC = b"SQLite format 3\x00"
 _ARRAY_COLUMNS = ("direction", *SCALAR_FIELDS)
+SETTLED_PIECE = -1
+"""The piece id of a rover's settled layers (in the map frame)."""
 
 _SCHEMA = f"""
 PRAGMA application_id = {APPLICATION_ID};
@@ -45,18 +53,43 @@ PRAGMA user_version = {SCHEMA_VERSION};
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE rovers (
     rover_id TEXT PRIMARY KEY,
-    map_T_odom BLOB NOT NULL,
+    map_T_odom BLOB,
+    current_s REAL NOT NULL,
     frames_fused INTEGER NOT NULL,
-    last_stamp_s REAL NOT NULL
+    last_stamp_s REAL NOT NULL,
+    settled_T BLOB NOT NULL,
+    travel_m REAL NOT NULL,
+    last_xy BLOB,
+    last_frame_s REAL NOT NULL
+);
+CREATE TABLE pieces (
+    rover_id TEXT NOT NULL,
+    piece_id INTEGER NOT NULL,
+    position INTEGER NOT NULL,
+    origin BLOB,
+    changed_s REAL NOT NULL,
+    PRIMARY KEY (rover_id, piece_id)
+);
+CREATE TABLE submaps (
+    rover_id TEXT NOT NULL,
+    piece_id INTEGER NOT NULL,
+    position INTEGER NOT NULL,
+    start_s REAL NOT NULL,
+    map_T_odom BLOB,
+    placed_s REAL NOT NULL,
+    anchor BLOB,
+    first_frame_s REAL,
+    PRIMARY KEY (rover_id, piece_id, position)
 );
 CREATE TABLE chunks (
     rover_id TEXT NOT NULL,
+    piece_id INTEGER NOT NULL,
     memory TEXT NOT NULL CHECK (memory IN ('stm', 'ltm')),
     cx INTEGER NOT NULL,
     cy INTEGER NOT NULL,
     cells INTEGER NOT NULL,
     {", ".join(f"{c} BLOB NOT NULL" for c in _ARRAY_COLUMNS)},
-    PRIMARY KEY (rover_id, memory, cx, cy)
+    PRIMARY KEY (rover_id, piece_id, memory, cx, cy)
 );
 """
 
@@ -70,6 +103,7 @@ class ChunkRecord:
     """One chunk's arrays, copied out of the live map for the writer."""
 
     rover_id: str
+    piece_id: int
     memory: str
     key: tuple[int, int]
     arrays: dict[str, bytes]
@@ -78,10 +112,21 @@ class ChunkRecord:
 
 @dataclass(frozen=True)
 class RoverRecord:
+    """A rover's counters and, when its submaps changed since the last snapshot, all of its
+    track's rows (`pieces`, `submaps`; None: unchanged) and the pieces gone (`removed`)."""
+
     rover_id: str
-    map_T_odom: NDArray[np.float64]
+    map_T_odom: NDArray[np.float64] | None
+    current_s: float
     frames_fused: int
     last_stamp_s: float
+    settled_T: NDArray[np.float64]
+    travel_m: float
+    last_xy: tuple[float, float] | None
+    last_frame_s: float
+    pieces: list[tuple] | None = None
+    submaps: list[tuple] | None = None
+    removed: tuple[int, ...] = ()
 
 
 def check_map_file(path: Path) -> None:
@@ -164,38 +209,77 @@ class MapStore:
 
     def commit(self, chunks: list[ChunkRecord], rovers: list[RoverRecord]) -> None:
         """Write changed chunks and rover records in one transaction (durable on return)."""
-        rows = [(c.rover_id, c.memory, c.key[0], c.key[1], c.cells,
+        rows = [(c.rover_id, c.piece_id, c.memory, c.key[0], c.key[1], c.cells,
                  *(c.arrays[name] for name in _ARRAY_COLUMNS)) for c in chunks]
-        marks = ", ".join("?" for _ in range(5 + len(_ARRAY_COLUMNS)))
+        marks = ", ".join("?" for _ in range(6 + len(_ARRAY_COLUMNS)))
         with self._transaction():
+            for r in rovers:
+                self._db.executemany("DELETE FROM chunks WHERE rover_id = ? AND piece_id = ?",
+                                     [(r.rover_id, piece) for piece in r.removed])
+                if r.pieces is not None:
+                    self._db.execute("DELETE FROM pieces WHERE rover_id = ?", (r.rover_id,))
+                    self._db.execute("DELETE FROM submaps WHERE rover_id = ?", (r.rover_id,))
+                    self._db.executemany("INSERT INTO pieces VALUES (?, ?, ?, ?, ?)",
+                                         r.pieces)
+                    self._db.executemany("INSERT INTO submaps VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                                         r.submaps or [])
             self._db.executemany(f"INSERT OR REPLACE INTO chunks VALUES ({marks})", rows)
             self._db.executemany(
-                "INSERT OR REPLACE INTO rovers VALUES (?, ?, ?, ?)",
-                [(r.rover_id, np.asarray(r.map_T_odom, "<f8").tobytes(), r.frames_fused,
-                  r.last_stamp_s) for r in rovers])
+                "INSERT OR REPLACE INTO rovers VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [(r.rover_id, _pose_blob(r.map_T_odom), r.current_s, r.frames_fused,
+                  r.last_stamp_s, _pose_blob(r.settled_T), r.travel_m,
+                  None if r.last_xy is None else np.asarray(r.last_xy, "<f8").tobytes(),
+                  r.last_frame_s) for r in rovers])
 
     def load_into(self, fleet: FleetMap) -> int:
         """Fill an empty FleetMap from the file; returns the number of chunks read."""
         fusion = fleet.config.fusion
         dtype = np.dtype(fusion.embedding_dtype).newbyteorder("<")
-        for rover_id, pose, frames, last in self._db.execute("SELECT * FROM rovers"):
-            rover = fleet.rover(rover_id)
-            rover.map_T_odom = _array(pose, "<f8", 16, "map_T_odom").reshape(4, 4)
-            rover.frames_fused, rover.last_stamp_s = int(frames), float(last)
+        pieces: dict[str, list[tuple]] = {}
+        for row in self._db.execute("SELECT * FROM pieces ORDER BY rover_id, position"):
+            pieces.setdefault(row[0], []).append(row)
+        submaps: dict[tuple[str, int], list[Submap]] = {}
+        for rover_id, piece_id, _, start, pose, placed, anchor, first in self._db.execute(
+                "SELECT * FROM submaps ORDER BY rover_id, piece_id, position"):
+            submaps.setdefault((rover_id, piece_id), []).append(Submap(
+                start, _blob_pose(pose, "submap map_T_odom"), placed,
+                _blob_pose(anchor, "submap anchor"), first))
+        layers: dict[tuple[str, int], Layers] = {}
+        for (rover_id, current, current_s, frames, last, settled_t, travel, last_xy,
+             last_frame) in self._db.execute("SELECT * FROM rovers"):
+            track_pieces = []
+            for _, piece_id, _, origin, changed in pieces.get(rover_id, []):
+                found = submaps.get((rover_id, piece_id))
+                if not found:
+                    raise StoreError(f"{self.path}: piece {rover_id}/{piece_id} has no submaps")
+                layers[(rover_id, piece_id)] = fleet.layer_ops.new()
+                track_pieces.append(Piece(piece_id, layers[(rover_id, piece_id)], found,
+                                          _blob_pose(origin, "piece origin"), changed))
+            settled = layers[(rover_id, SETTLED_PIECE)] = fleet.layer_ops.new()
+            xy = None if last_xy is None else tuple(_array(last_xy, "<f8", 2, "last_xy"))
+            track = Track(fleet.layer_ops, fleet.config.submaps,
+                          _blob_pose(current, "map_T_odom"), current_s, track_pieces,
+                          settled, _blob_pose(settled_t, "settled_T"), travel, xy, last_frame)
+            rover = fleet.rovers[rover_id] = RoverState(rover_id, track, int(frames),
+                                                        float(last))
             fleet.last_update_s = max(fleet.last_update_s, rover.last_stamp_s)
         count = 0
         for row in self._db.execute("SELECT * FROM chunks"):
-            rover_id, memory, cx, cy, cells, *blobs = row
+            rover_id, piece_id, memory, cx, cy, cells, *blobs = row
             arrays = {"direction": _array(blobs[0], dtype, cells * fleet.dim, "direction")
                       .reshape(cells, fleet.dim)}
             for name, blob in zip(SCALAR_FIELDS, blobs[1:], strict=True):
                 arrays[name] = _array(blob, np.dtype(SCALAR_FIELDS[name]).newbyteorder("<"),
                                       cells, name)
-            layer: CellLayer = getattr(fleet.rover(rover_id), memory)
+            piece_layers = layers.get((rover_id, piece_id))
+            if piece_layers is None:
+                raise StoreError(f"{self.path}: chunk {rover_id}/{piece_id}/{memory}/{cx},{cy} "
+                                 "belongs to no piece")
+            layer: CellLayer = piece_layers[memory]
             try:
                 layer.chunks[(cx, cy)] = Chunk.from_arrays((cx, cy), fusion.chunk_cells, arrays)
             except ValueError as exc:
-                raise StoreError(f"{self.path}: chunk {rover_id}/{memory}/{cx},{cy}: "
+                raise StoreError(f"{self.path}: chunk {rover_id}/{piece_id}/{memory}/{cx},{cy}: "
                                  f"{exc}") from exc
             count += 1
         return count
@@ -224,21 +308,50 @@ class _Transaction:
 
 
 def snapshot_dirty(fleet: FleetMap) -> tuple[list[ChunkRecord], list[RoverRecord]]:
-    """Copy out every chunk changed since the last snapshot, and every rover's record."""
+    """Copy out every chunk changed since the last snapshot, and every rover's record (with
+    its track's rows where they changed)."""
     chunks: list[ChunkRecord] = []
+    rovers: list[RoverRecord] = []
     for rover in fleet.rovers.values():
-        for memory in ("stm", "ltm"):
-            layer: CellLayer = getattr(rover, memory)
-            for key in layer.take_dirty():
-                chunk = layer.chunks.get(key)
-                if chunk is None:
-                    continue
-                arrays = {name: np.ascontiguousarray(a).astype(a.dtype.newbyteorder("<"))
-                          .tobytes() for name, a in chunk.arrays().items()}
-                chunks.append(ChunkRecord(rover.rover_id, memory, key, arrays, chunk.size))
-    rovers = [RoverRecord(r.rover_id, r.map_T_odom.copy(), r.frames_fused, r.last_stamp_s)
-              for r in fleet.rovers.values()]
+        track = rover.track
+        assert track.settled is not None
+        owned = [(piece.piece_id, piece.layers) for piece in track.pieces]
+        owned.append((SETTLED_PIECE, track.settled))
+        for piece_id, layers in owned:
+            for memory in ("stm", "ltm"):
+                layer: CellLayer = layers[memory]
+                for key in layer.take_dirty():
+                    chunk = layer.chunks.get(key)
+                    if chunk is None:
+                        continue
+                    arrays = {name: np.ascontiguousarray(a).astype(a.dtype.newbyteorder("<"))
+                              .tobytes() for name, a in chunk.arrays().items()}
+                    chunks.append(ChunkRecord(rover.rover_id, piece_id, memory, key, arrays,
+                                              chunk.size))
+        pieces = submaps = None
+        if track.saved_version != track.version:
+            track.saved_version = track.version
+            pieces, submaps = [], []
+            for position, piece in enumerate(track.pieces):
+                pieces.append((rover.rover_id, piece.piece_id, position,
+                               _pose_blob(piece.origin), piece.changed_s))
+                submaps.extend((rover.rover_id, piece.piece_id, k, sm.start_s,
+                                _pose_blob(sm.map_T_odom), sm.placed_s, _pose_blob(sm.anchor),
+                                sm.first_frame_s) for k, sm in enumerate(piece.submaps))
+        rovers.append(RoverRecord(
+            rover.rover_id, None if track.current is None else track.current.copy(),
+            track.current_s, rover.frames_fused, rover.last_stamp_s, track.settled_T.copy(),
+            track.travel_m, track.last_xy, track.last_frame_s, pieces, submaps,
+            tuple(sorted(track.take_removed()))))
     return chunks, rovers
+
+
+def _pose_blob(pose: NDArray[np.float64] | None) -> bytes | None:
+    return None if pose is None else np.asarray(pose, "<f8").tobytes()
+
+
+def _blob_pose(blob: bytes | None, name: str) -> NDArray[np.float64] | None:
+    return None if blob is None else _array(blob, "<f8", 16, name).reshape(4, 4)
 
 
 def _array(blob: bytes, dtype: np.dtype | str, count: int, name: str) -> NDArray[np.generic]:

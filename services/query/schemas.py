@@ -142,13 +142,17 @@ class RoverModel(BaseModel):
     rover_id: str
     frames_fused: int = Field(ge=0)
     last_stamp_s: float | None = Field(description="null before the rover's first frame.")
+    placed: bool = Field(True, description="false while the rover has no map <- odom (no "
+                                            "configuration, no correction yet): its evidence "
+                                            "is kept but answers no query.")
+    submaps: int = Field(1, ge=0, description="Its submaps not yet settled.")
 
 
 class MapResponse(BaseModel):
     """What the map holds."""
 
-    extent: Region | None = Field(description="Bounding box of every stored cell; null when "
-                                              "the map is empty.")
+    extent: Region | None = Field(description="Bounding box of every placed cell; null when "
+                                              "the map has none.")
     cells: dict[str, int] = Field(description="Stored cells per memory (summed over rovers).")
     rovers: list[RoverModel]
     last_update_s: float | None
@@ -161,7 +165,8 @@ class MapResponse(BaseModel):
             extent=None if stats.extent_m is None else Region.from_box(stats.extent_m),
             cells=dict(stats.cells),
             rovers=[RoverModel(rover_id=r.rover_id, frames_fused=r.frames_fused,
-                               last_stamp_s=r.last_stamp_s) for r in stats.rovers],
+                               last_stamp_s=r.last_stamp_s, placed=r.placed,
+                               submaps=r.submaps) for r in stats.rovers],
             last_update_s=stats.last_update_s, model_id=stats.model_id, dim=stats.dim)
 
 

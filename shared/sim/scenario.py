@@ -39,7 +39,11 @@ period_s = 30.0
 yaw_deg_per_m = 0.5             # heading bias per metre driven
 xy_per_m = 0.02                 # scale error: metres over-counted per metre driven
 [loop_closure]
-every_s = 10.0                  # "SLAM" publishes the true map<-odom this often
+every_s = 10.0                  # "SLAM" closes a loop this often and publishes ...
+publish = "map_T_odom"          # ... the true map<-odom, valid from the closure on, or
+                                # "trajectory": the true map<-odom at keyframes since the last
+                                # closure (a re-optimised path: nav_msgs/Path)
+keyframe_every_s = 0.5          # keyframe spacing of a published trajectory
 [class_colours]
 chair = [200, 60, 40]           # RGB; classes not listed get a colour derived from their name
 [[objects]]
@@ -233,11 +237,17 @@ class DriftSpec:
         return self.yaw_deg_per_m != 0.0 or self.xy_per_m != 0.0
 
 
+LOOP_CLOSURE_PUBLISH = ("map_T_odom", "trajectory")
+
+
 @dataclass(frozen=True)
 class LoopClosureSpec:
-    """Periodic "SLAM" corrections that publish the true map<-odom (None: never)."""
+    """Periodic "SLAM" corrections (None: never): the true map<-odom valid from the closure on
+    (`map_T_odom`), or the true map<-odom at keyframes since the last closure (`trajectory`)."""
 
     every_s: float | None = None
+    publish: str = "map_T_odom"
+    keyframe_every_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -503,9 +513,14 @@ def _parse_drift(table: _Table) -> DriftSpec:
 
 def _parse_loop_closure(table: _Table) -> LoopClosureSpec:
     every = table.number("every_s") if table.has("every_s") else None
+    publish = table.text("publish", "map_T_odom")
+    keyframe = table.number("keyframe_every_s", 0.5)
     table.finish()
     _check(every is None or every > 0, "loop_closure.every_s must be positive")
-    return LoopClosureSpec(every_s=every)
+    _check(publish in LOOP_CLOSURE_PUBLISH,
+           f"loop_closure.publish must be one of {', '.join(LOOP_CLOSURE_PUBLISH)}")
+    _check(keyframe > 0, "loop_closure.keyframe_every_s must be positive")
+    return LoopClosureSpec(every_s=every, publish=publish, keyframe_every_s=keyframe)
 
 
 def _parse_colours(table: _Table, data: Mapping[str, Any]) -> dict[str, tuple[int, int, int]]:

@@ -10,8 +10,11 @@ transform (`initial_map_T_odom`: identity for rover 0, a distinct planar offset 
 that a deployment config would hold. Odometry integrates the true motion with the scenario's
 drift (a heading bias and a scale error per metre driven), so with drift the true map<-odom
 (`map_T_odom_true`) wanders while odom stays continuous; per-frame pose jitter is measurement
-noise on top and is not part of map<-odom. Loop closures publish the true map<-odom every
-`loop_closure.every_s` seconds as `correction`. Without drift and jitter,
+noise on top and is not part of map<-odom. Loop closures come every `loop_closure.every_s`
+seconds and publish either the true map<-odom at the closure as `correction` (valid from the
+closure's stamp on), or, with `publish = "trajectory"`, the true map<-odom at keyframes (every
+`keyframe_every_s`, and the closure itself) since the previous closure as `trajectory`: what a
+pose-graph optimiser knows after closing the loop. Without drift and jitter,
 map_T_odom_true @ odom_T_camera is the exact camera pose used to render.
 
 Determinism: all noise of frame `seq` comes from numpy Generators seeded with
@@ -63,6 +66,9 @@ class SimFrame:
     """Ground-truth placement of this rover's odom frame in the map at this frame."""
     correction: NDArray[np.float64] | None
     """map<-odom published at this frame by a loop closure, else None."""
+    trajectory: tuple[tuple[float, NDArray[np.float64]], ...] | None = None
+    """(stamp, true map<-odom) at keyframes since the last closure, published at this frame by
+    a loop closure of a `trajectory` scenario, else None."""
 
 
 def odom_offset(rover_index: int) -> NDArray[np.float64]:
@@ -152,7 +158,12 @@ class SimWorld:
         self._map_T_base = [se2_matrix(*loop.pose(phase_s + seq / camera.fps))
                             for seq in range(self._frame_count)]
         self._odom_T_base = self._integrate_odometry()
-        self._corrections = self._loop_closure_frames()
+        closures = self._loop_closure_frames()
+        if scenario.loop_closure.publish == "trajectory":
+            self._corrections: dict[int, NDArray[np.float64]] = {}
+            self._trajectories = self._closure_trajectories(sorted(closures))
+        else:
+            self._corrections, self._trajectories = closures, {}
         logger.debug("sim world %s rover %d/%d: %d frames over %.1f s", scenario.name,
                      rover_index, rover_count, self._frame_count, self._frame_count / camera.fps)
 
@@ -217,6 +228,7 @@ class SimWorld:
         view = self._renderer.render(self.map_T_camera_true(seq), self.objects_at(stamp))
         view = apply_sensor_model(view, scenario.noise, scenario.lighting.gains(stamp), render_rng)
         correction = self._corrections.get(seq)
+        trajectory = self._trajectories.get(seq)
         return SimFrame(
             seq=seq, stamp_s=stamp, rgb=view.rgb, depth_m=view.depth_m,
             class_image=view.class_image, class_names=self.class_names,
@@ -224,6 +236,8 @@ class SimWorld:
             odom_T_camera=self._believed_odom_T_base(seq) @ self._base_T_camera,
             map_T_odom_true=self.map_T_odom_true(seq),
             correction=None if correction is None else correction.copy(),
+            trajectory=None if trajectory is None else tuple(
+                (stamp, pose.copy()) for stamp, pose in trajectory),
         )
 
     def __iter__(self) -> Iterator[SimFrame]:
@@ -262,6 +276,23 @@ class SimWorld:
         jyaw = (rng.normal(0.0, math.radians(noise.pose_jitter_deg))
                 if noise.pose_jitter_deg else 0.0)
         return pose @ se2_matrix(float(jx), float(jy), float(jyaw))
+
+    def _closure_trajectories(self, closures: list[int]
+                              ) -> dict[int, tuple[tuple[float, NDArray[np.float64]], ...]]:
+        """Closure seq -> (stamp, true map<-odom) at the keyframes since the previous closure
+        (the first frame for the first), the closure's own frame last."""
+        step = self.scenario.loop_closure.keyframe_every_s
+        out = {}
+        previous = 0
+        for seq in closures:
+            keyframes, next_at = [], self.stamp_of(previous)
+            for k in range(previous, seq + 1):
+                if self.stamp_of(k) >= next_at - 1e-9 or k == seq:
+                    keyframes.append((self.stamp_of(k), self.map_T_odom_true(k)))
+                    next_at = self.stamp_of(k) + step
+            out[seq] = tuple(keyframes)
+            previous = seq
+        return out
 
     def _loop_closure_frames(self) -> dict[int, NDArray[np.float64]]:
         """Frame seq -> true map<-odom at the first frame of each every_s period but the first."""

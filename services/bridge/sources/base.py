@@ -40,7 +40,11 @@ class SourceFrame:
 
     `depth_units_per_m` is the depth PNG scale to use on the wire (the recording's own scale where
     it has one, so no precision is lost). `map_T_odom`, when set, is a map <- odom correction to
-    publish with this frame (simulated loop closures, the configured initial placement).
+    publish with this frame (simulated loop closures, SLAM's map -> odom, the configured initial
+    placement), made at `correction_stamp_s` (the frame's stamp when None) and valid for the
+    evidence stamped from `applies_from_s` on (None: all of the rover's evidence).
+    `trajectory`, when set, is a corrected trajectory to publish with this frame: the map <- odom
+    at increasing stamps (a re-optimised path), made at `correction_stamp_s`.
     """
 
     seq: int
@@ -56,6 +60,9 @@ class SourceFrame:
     class_image: NDArray[np.int32] | None = None
     class_names: tuple[str, ...] = ()
     map_T_odom: NDArray[np.float64] | None = None
+    applies_from_s: float | None = None
+    correction_stamp_s: float | None = None
+    trajectory: tuple[tuple[float, NDArray[np.float64]], ...] | None = None
 
     def to_wire(self, rover_id: str, jpeg_quality: int = 90, stream_id: int = 0) -> wire.Frame:
         """The frame as a wire message (JPEG colour, 16-bit PNG depth)."""
@@ -70,17 +77,28 @@ class SourceFrame:
             stream_id=stream_id,
         )
 
-    def correction_message(self, rover_id: str,
-                           applies_from_s: float | None) -> wire.MapCorrection | None:
-        """The correction carried by this frame as a wire message (None when it carries none);
-        `applies_from_s` None applies it to all of the rover's evidence."""
+    def correction_message(self, rover_id: str) -> wire.MapCorrection | None:
+        """The map <- odom correction carried by this frame as a wire message (None when it
+        carries none)."""
         if self.map_T_odom is None:
             return None
         return wire.MapCorrection(
-            rover_id=rover_id, stamp_s=self.stamp_s,
+            rover_id=rover_id,
+            stamp_s=self.stamp_s if self.correction_stamp_s is None else self.correction_stamp_s,
             map_T_odom=tuple(float(v) for v in self.map_T_odom.reshape(-1)),
-            applies_from_s=applies_from_s,
+            applies_from_s=self.applies_from_s,
         )
+
+    def trajectory_message(self, rover_id: str) -> wire.TrajectoryCorrection | None:
+        """The corrected trajectory carried by this frame as a wire message (its newest
+        `wire.MAX_TRAJECTORY_POSES` poses; None when it carries none)."""
+        if not self.trajectory:
+            return None
+        newest = self.trajectory[-wire.MAX_TRAJECTORY_POSES:]
+        return wire.TrajectoryCorrection.build(
+            rover_id=rover_id,
+            stamp_s=self.stamp_s if self.correction_stamp_s is None else self.correction_stamp_s,
+            stamps_s=[stamp for stamp, _ in newest], map_T_odom=[pose for _, pose in newest])
 
 
 class FrameSource(abc.ABC):

@@ -3,9 +3,11 @@
 SCENARIO is a scenario TOML path or the name of a shipped one (crossmaps/scenarios/<name>.toml).
 Frames carry the simulator's class image and class names (the oracle encoder reads them), the
 odometry the simulated rover believes (drift and jitter included) and, on loop-closure frames,
-the true map <- odom as `map_T_odom`. The first frame also carries the rover's configured
-initial map <- odom (what a deployment config would hold) unless `initial_correction` is off,
-so a fleet's odom frames land where they belong in the map.
+the true map <- odom as `map_T_odom` valid from the closure's stamp on, or (a `trajectory`
+scenario) the true map <- odom at keyframes since the last closure as `trajectory`. The first
+frame also carries the rover's configured initial map <- odom for all of its evidence (what a
+deployment config would hold) unless `initial_correction` is off, so a fleet's odom frames land
+where they belong in the map.
 
 The simulator is imported only when this source opens.
 """
@@ -71,20 +73,22 @@ class SimSource(FrameSource):
     def __iter__(self) -> Iterator[SourceFrame]:
         self._frames = self._corrections = 0
         for frame in self._preloaded if self._preloaded is not None else self.world:
-            correction = frame.correction
+            correction, applies_from = frame.correction, frame.stamp_s
             if correction is None and frame.seq == 0 and self.config.initial_correction:
-                correction = self.world.initial_map_T_odom
-            self._corrections += correction is not None
+                correction, applies_from = self.world.initial_map_T_odom, None
+            self._corrections += correction is not None or frame.trajectory is not None
             self._frames += 1
             yield SourceFrame(
                 seq=frame.seq, stamp_s=frame.stamp_s, rgb=frame.rgb, depth_m=frame.depth_m,
                 intrinsics=frame.intrinsics, odom_T_camera=frame.odom_T_camera,
                 depth_units_per_m=self.config.depth_units_per_m,
                 class_image=frame.class_image, class_names=tuple(frame.class_names),
-                map_T_odom=correction,
+                map_T_odom=correction, applies_from_s=applies_from,
+                trajectory=frame.trajectory,
             )
 
     def stats(self) -> dict[str, int]:
-        """frames (yielded), corrections (frames carrying a map <- odom), total (in the run)."""
+        """frames (yielded), corrections (frames carrying a map <- odom or a trajectory), total
+        (in the run)."""
         return {"frames": self._frames, "corrections": self._corrections,
                 "total": len(self.world)}
