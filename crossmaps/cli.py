@@ -46,7 +46,8 @@ def _bench_fusion(args: argparse.Namespace) -> dict:
 def _bench_query(args: argparse.Namespace) -> dict:
     from crossmaps.bench.mapping import bench_query
 
-    return bench_query(cells=args.cells, dim=args.dim, queries=args.queries, threads=args.threads)
+    return bench_query(cells=args.cells, dim=args.dim, queries=args.queries, threads=args.threads,
+                       submaps=args.submaps)
 
 
 def _bench_pipeline(args: argparse.Namespace) -> dict:
@@ -138,6 +139,9 @@ def _register_benches() -> None:
         p.add_argument("--cells", type=int, default=100_000)
         p.add_argument("--dim", type=int, default=768)
         p.add_argument("--queries", type=int, default=30)
+        p.add_argument("--submaps", type=int, default=0,
+                       help="also the same cells spread over this many overlapping submaps, "
+                            "beside the single layer in the same run")
 
     def persistence_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--cells", type=int, default=100_000)

@@ -98,6 +98,19 @@ def matrix_to_quaternion(rotation: NDArray[np.floating]) -> NDArray[np.float64]:
     return -quat if quat[3] < 0 else quat
 
 
+def slerp(q0: NDArray[np.float64], q1: NDArray[np.float64], f: float) -> NDArray[np.float64]:
+    """Spherical interpolation of unit quaternions (x, y, z, w) along the shorter arc."""
+    dot = float(np.dot(q0, q1))
+    if dot < 0.0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:  # nearly parallel: the linear blend is exact to float precision
+        q = q0 + f * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = math.acos(min(1.0, dot))
+    sin_theta = math.sin(theta)
+    return (math.sin((1.0 - f) * theta) * q0 + math.sin(f * theta) * q1) / sin_theta
+
+
 def pose_matrix(translation_m: NDArray[np.floating] | tuple[float, ...],
                 q_xyzw: NDArray[np.floating] | tuple[float, ...]) -> NDArray[np.float64]:
     """4x4 `parent_T_child` from a translation and a quaternion (x, y, z, w)."""

@@ -63,6 +63,18 @@ def odometry(stamp_s: float, pose: np.ndarray) -> Any:
             covariance=np.zeros(36)))
 
 
+def path_msg(stamp_s: float, keyframes: list[tuple[float, np.ndarray]]) -> Any:
+    """A nav_msgs/Path in "map" of (stamp, map <- base) keyframes."""
+    poses = []
+    for keyframe_s, pose in keyframes:
+        q = matrix_to_quaternion(pose[:3, :3])
+        poses.append(T["geometry_msgs/msg/PoseStamped"](
+            header=header_msg(keyframe_s, "map"), pose=T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=pose[0, 3], y=pose[1, 3], z=pose[2, 3]),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))))
+    return T["nav_msgs/msg/Path"](header=header_msg(stamp_s, "map"), poses=poses)
+
+
 @dataclass
 class BagSpec:
     """What a test bag holds, and so what the source must give back."""
@@ -82,6 +94,10 @@ class BagSpec:
     height: int = 24
     k: tuple[float, ...] = (30.0, 0.0, 15.5, 0.0, 31.0, 11.5, 0.0, 0.0, 1.0)
     d: tuple[float, ...] = (0.1, -0.05, 0.001, 0.002, 0.0)
+    map_T_odom: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    """SLAM's map -> odom on /tf: (stamp, pose)."""
+    paths: list[tuple[float, list[tuple[float, np.ndarray]]]] = field(default_factory=list)
+    """nav_msgs/Path messages on /map_path: (stamp, [(keyframe stamp, map <- base)])."""
     rgb_images: list[np.ndarray] = field(default_factory=list)
     depth_m: list[np.ndarray] = field(default_factory=list)
     stamps_s: list[float] = field(default_factory=list)
@@ -163,6 +179,18 @@ def write_bag(path: Path, spec: BagSpec) -> BagSpec:
                         header=header_msg(stamp, "odom"), child_frame_id="base_link",
                         transform=transform_msg(pose))])
             messages.append((stamp, pose_conn, msg))
+        if spec.map_T_odom:
+            tf_conn = (pose_conn if spec.pose == "tf"
+                       else connection("/tf", "tf2_msgs/msg/TFMessage"))
+            for stamp, pose in spec.map_T_odom:
+                messages.append((stamp, tf_conn, T["tf2_msgs/msg/TFMessage"](transforms=[
+                    T["geometry_msgs/msg/TransformStamped"](
+                        header=header_msg(stamp, "map"), child_frame_id="odom",
+                        transform=transform_msg(pose))])))
+        if spec.paths:
+            path_conn = connection("/map_path", "nav_msgs/msg/Path")
+            for stamp, keyframes in spec.paths:
+                messages.append((stamp, path_conn, path_msg(stamp, keyframes)))
         if spec.static_tf:
             static_conn = connection("/tf_static", "tf2_msgs/msg/TFMessage")
             messages.append((spec.t0_s - 1.0, static_conn, T["tf2_msgs/msg/TFMessage"](

@@ -218,7 +218,22 @@ def test_tum_source_over_real_frames(camera_stack):
     fused = _wait_fused(camera_stack.client, "tum", 4, timeout_s=60)
     # A string, which pytest prints whole (a dict's repr is cut short): which part was lost?
     assert fused == 4, json.dumps({h.service: h.counters for h in camera_stack.client.health()})
+    # Nothing places this rover (no configuration, no correction): its evidence is kept, it is
+    # listed as not placed, and it answers no query ...
     stats = camera_stack.client.stats()
+    (rover,) = [r for r in stats.rovers if r.rover_id == "tum"]
+    assert not rover.placed and stats.extent_m is None and stats.cells["stm"] > 0
+    probe = np.ones(stats.dim, np.float32)
+    assert camera_stack.client.score(probe, memory="stm").cells_scored == 0
+    # ... until a correction places it, at once and with all of its evidence.
+    camera_stack.session.put(camera_stack.client.keys.correction("tum"), wire.encode(
+        wire.MapCorrection(rover_id="tum", stamp_s=1.0, map_T_odom=np.eye(4).reshape(-1))))
+    deadline = time.monotonic() + 10.0
+    while not stats.rovers or not next(r for r in stats.rovers if r.rover_id == "tum").placed:
+        assert time.monotonic() < deadline, "the correction did not place the rover"
+        time.sleep(0.1)
+        stats = camera_stack.client.stats()
+    assert camera_stack.client.score(probe, memory="stm").cells_scored > 0
     # fr1/xyz looks at a desk about 1 m in front of a camera 1.6 m up, near (1.3, 0.6) m
     x0, y0, x1, y1 = stats.extent_m
     assert 0.0 < x1 - x0 < 5.0 and 0.0 < y1 - y0 < 5.0

@@ -36,6 +36,7 @@ from tests.bags import (
     base_T_camera,
     header_msg,
     odom_T_base,
+    path_msg,
     transform_msg,
     write_bag,
 )
@@ -408,6 +409,43 @@ def test_slam_correction_rides_on_frames_when_it_changes(router: str) -> None:
     for frame in frames:  # the correction leaves the odometry alone
         np.testing.assert_allclose(frame.odom_T_camera,
                                    odom_T_base(frame.stamp_s) @ base_T_camera(), atol=1e-6)
+
+
+@pytest.mark.integration
+def test_a_slam_path_becomes_a_trajectory_correction(router: str) -> None:
+    # Keyframes at 0.0, 0.2 and 0.4 s, re-optimised: map <- base there. The source divides each
+    # by the odometry it kept for that stamp: map <- odom at the keyframes.
+    truth = {0.2 * k: se2_matrix(0.3 * k, 0.05, 0.1 * k) for k in range(3)}
+    with EmulatedRover([router], release="jazzy", domain_id=35) as rover, \
+            open_source(f"ros2:{router}", domain_id=35, release="jazzy", pose_wait_s=0.3,
+                        idle_timeout_s=0.5, duration_s=20.0, path_topic="map_path",
+                        odometry_trail_step_s=0.05) as source:
+        camera = _Camera(rover)
+        path = rover.advertise("map_path", "nav_msgs/msg/Path")
+
+        def script() -> None:
+            assert rover.wait_for_subscribers(5.0)
+            for t in np.arange(-0.1, 1.0, 0.05):
+                camera.odom(float(t))
+            camera.frame(0.1)
+            time.sleep(0.1)
+            path.publish(path_msg(0.5, sorted(truth.items())))
+            time.sleep(0.1)
+            for t in (0.6, 0.7):
+                camera.frame(t)
+                time.sleep(0.05)
+
+        frames = _iterate_while(source, script)
+        stats = source.stats()
+    assert [f.stamp_s for f in frames] == pytest.approx([0.1, 0.6, 0.7])
+    assert frames[0].trajectory is None and frames[2].trajectory is None
+    message = frames[1].trajectory_message("rover")
+    assert stats["trajectories"] == 1 and stats["path_poses_without_odometry"] == 0
+    assert message.stamp_s == pytest.approx(0.5)
+    np.testing.assert_allclose(message.stamps_array(), sorted(truth))
+    for stamp, pose in zip(message.stamps_array(), message.poses_array(), strict=True):
+        np.testing.assert_allclose(pose @ odom_T_base(stamp), truth[round(stamp, 1)],
+                                   atol=1e-6)
 
 
 @pytest.mark.integration

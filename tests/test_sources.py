@@ -22,7 +22,14 @@ from crossmaps.services.bridge.sources import (
 from crossmaps.services.bridge.sources.rosbag import StampPairer, TfTree
 from crossmaps.shared import wire
 from crossmaps.shared.geometry import Intrinsics, pose_matrix, se2_matrix
-from tests.bags import BagSpec, assert_frames_match_bag, base_T_camera, expected_pose, write_bag
+from tests.bags import (
+    BagSpec,
+    assert_frames_match_bag,
+    base_T_camera,
+    expected_pose,
+    odom_T_base,
+    write_bag,
+)
 
 TUM_DIR = Path(__file__).parent / "data" / "tum-fr1-xyz-4"
 
@@ -268,6 +275,41 @@ def test_rosbag_topic_options(tmp_path: Path) -> None:
     assert frames[0].intrinsics == Intrinsics(40.0, 40.0, 16.0, 12.0, 32, 24)
     with pytest.raises(SourceError):
         open_source(f"rosbag:{tmp_path / 'missing'}")
+
+
+def test_rosbag_slam_corrections_and_path_ride_on_frames(tmp_path: Path) -> None:
+    # map -> odom at 0.1 s (before the first frame), a tiny change at 0.25 s (not sent), a move
+    # at 0.45 s; a path of three keyframes published at 0.5 s.
+    t0 = 1000.013
+    first, moved = se2_matrix(1.0, 2.0, 0.3), se2_matrix(1.3, 1.8, 0.4)
+    tiny = first.copy()
+    tiny[0, 3] += 0.001
+    truth = [se2_matrix(0.2 * k, -0.1, 0.05 * k) for k in range(3)]  # corrected map <- base
+    keyframes = [(t0 + 0.1 * k, truth[k]) for k in range(3)]
+    spec = write_bag(tmp_path / "bag", BagSpec(
+        frames=5, map_T_odom=[(t0 - 0.1, first), (t0 + 0.25, tiny), (t0 + 0.45, moved)],
+        paths=[(t0 + 0.5, keyframes)]))
+    with open_source(f"rosbag:{tmp_path / 'bag'}", path_topic="/map_path") as source:
+        frames = list(source)
+        stats = source.stats()
+    assert len(frames) == spec.frames
+    carried = [(f.stamp_s, f.applies_from_s) for f in frames if f.map_T_odom is not None]
+    # Each rides on the first frame at or after its stamp, valid from its own stamp.
+    assert carried == [(pytest.approx(t0), pytest.approx(t0 - 0.1)),
+                       (pytest.approx(t0 + 0.6), pytest.approx(t0 + 0.45))]
+    assert stats["corrections"] == 2 and stats["trajectories"] == 1
+    messages = [f.correction_message("bag") for f in frames if f.map_T_odom is not None]
+    np.testing.assert_allclose(messages[1].map_T_odom_matrix(), moved, atol=1e-9)
+    assert messages[1].applies_from_s == pytest.approx(t0 + 0.45)
+    (with_path,) = [f for f in frames if f.trajectory is not None]
+    assert with_path.stamp_s == pytest.approx(t0 + 0.6)
+    trajectory = with_path.trajectory_message("bag")
+    assert trajectory.stamp_s == pytest.approx(t0 + 0.5)
+    np.testing.assert_allclose(trajectory.stamps_array(), [s for s, _ in keyframes])
+    for stamp, expected, pose in zip(trajectory.stamps_array(), truth, trajectory.poses_array(),
+                                     strict=True):
+        # map <- odom = map <- base times the inverse of the bag's odometry at the stamp
+        np.testing.assert_allclose(pose @ odom_T_base(stamp - t0), expected, atol=1e-6)
 
 
 def test_stamp_pairer_is_one_to_one_and_nearest() -> None:

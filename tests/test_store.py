@@ -97,3 +97,59 @@ def test_model_mismatch_is_refused(tmp_path):
     MapStore(path, small_config(), DIM, "model-a").close()
     with pytest.raises(StoreError, match="model-a"):
         MapStore(path, small_config(), DIM, "model-b")
+
+
+def test_a_restart_restores_every_submap_and_transform(tmp_path):
+    """Corrections that split a rover's evidence into pieces, and one that settles: after
+    incremental commits (a split deletes its piece's rows in the same transaction), the
+    restored map has the same submaps, transforms and pieces, and scores the same."""
+    config = small_config().replace(submaps={"span_s": 1.0, "span_m": 100.0, "settle_s": 1.5})
+    fleet = FleetMap(config, DIM)
+    rng = np.random.default_rng(4)
+    path = tmp_path / "map.sqlite"
+    with MapStore(path, config, DIM, "m") as store:
+        for i in range(14):
+            stamp = 0.5 * i
+            if i in (4, 12):
+                fleet.correct("a", se2_matrix(0.5, 0.2, 0.01 * i), applies_from_s=stamp,
+                              stamp_s=stamp)
+            if i == 9:
+                fleet.correct_trajectory(
+                    "a", [1.0, 3.0, 4.5], [se2_matrix(0.1, 0.0, 0.0), se2_matrix(0.4, 0.1, 0.05),
+                                           se2_matrix(0.6, 0.3, 0.12)], stamp_s=stamp)
+            for rover in ("a", "b"):
+                depth, intrinsics, pose, emb, layout = random_frame(rng, config, DIM)
+                fleet.integrate(rover, stamp, depth, intrinsics, pose, emb, layout)
+            if i % 3 == 0:
+                store.commit(*snapshot_dirty(fleet))
+        store.commit(*snapshot_dirty(fleet))
+    track = fleet.rovers["a"].track
+    assert len(track.pieces) >= 2 and track.counts["settled"] >= 1, track.counts
+    assert fleet.rovers["b"].track.counts["splits"] == 0
+    restored = FleetMap(config, DIM)
+    with MapStore(path, config, DIM, "m") as store:
+        store.load_into(restored)
+    for rid, rover in fleet.rovers.items():
+        mine, theirs = rover.track, restored.rovers[rid].track
+        np.testing.assert_array_equal(mine.current, theirs.current)
+        np.testing.assert_array_equal(mine.settled_T, theirs.settled_T)
+        assert [p.piece_id for p in mine.pieces] == [p.piece_id for p in theirs.pieces]
+        for a, b in zip(mine.submaps, theirs.submaps, strict=True):
+            assert (a.start_s, a.placed_s, a.first_frame_s) == (b.start_s, b.placed_s,
+                                                                b.first_frame_s)
+            np.testing.assert_array_equal(a.map_T_odom, b.map_T_odom)
+            assert (a.anchor is None) == (b.anchor is None)
+    q = rng.normal(size=DIM)
+    for memory in ("stm", "ltm"):
+        a, b = fleet.scores(q, memory), restored.scores(q, memory)
+        order_a, order_b = np.lexsort(a.cells.T), np.lexsort(b.cells.T)
+        for field in ("cells", "cosine", "coherence", "confidence", "rank"):
+            np.testing.assert_array_equal(getattr(a, field)[order_a],
+                                          getattr(b, field)[order_b], err_msg=field)
+    # A version 1 file (one layer pair per rover) is refused with the versions named.
+    old = tmp_path / "old.sqlite"
+    MapStore(old, config, DIM, "m").close()
+    with sqlite3.connect(old) as db:
+        db.execute("PRAGMA user_version = 1")
+    with pytest.raises(StoreError, match="schema version 1; this build reads 2"):
+        MapStore(old, config, DIM, "m")

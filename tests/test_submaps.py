@@ -15,7 +15,7 @@ from crossmaps.services.mapper.cells import CellLayer
 from crossmaps.services.mapper.fleet import FleetMap, merge_layer
 from crossmaps.services.mapper.fusion import ProjectedFrame, fuse_frame, promote
 from crossmaps.shared.config import SubmapConfig
-from crossmaps.shared.geometry import matrix_to_quaternion, se2_matrix
+from crossmaps.shared.geometry import matrix_to_quaternion, se2_matrix, slerp
 from crossmaps.shared.sim.scenario import scenario_from_toml
 from crossmaps.shared.sim.world import SimWorld
 from crossmaps.shared.tiles import TileLayout
@@ -64,7 +64,7 @@ def test_slerp_and_interpolated_pose_by_hand():
     np.testing.assert_array_equal(
         submaps.interpolate_pose(np.array([0.0, 1.0]), [same, same.copy()], 0.37), same)
     # The shorter arc: from +170 to -170 degrees passes through 180, not 0.
-    q = submaps.slerp(matrix_to_quaternion(se2_matrix(0, 0, math.radians(170))[:3, :3]),
+    q = slerp(matrix_to_quaternion(se2_matrix(0, 0, math.radians(170))[:3, :3]),
                       matrix_to_quaternion(se2_matrix(0, 0, math.radians(-170))[:3, :3]), 0.5)
     assert abs(abs(q[2]) - 1.0) < 1e-9  # a rotation by 180 degrees about z
 

@@ -13,8 +13,15 @@ from crossmaps.bench.probe import machine_probe_ms
 from crossmaps.services.mapper.cells import CellLayer
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.services.mapper.reference import ReferenceMap
+from crossmaps.services.mapper.submaps import Piece, Submap
 from crossmaps.shared.config import MappingConfig
-from crossmaps.shared.geometry import TUM_DEPTH_UNITS_PER_M, Intrinsics, decode_depth, pose_matrix
+from crossmaps.shared.geometry import (
+    TUM_DEPTH_UNITS_PER_M,
+    Intrinsics,
+    decode_depth,
+    pose_matrix,
+    se2_matrix,
+)
 from crossmaps.shared.tiles import TileLayout
 
 DEFAULT_TUM = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "tum-fr1-xyz-37"
@@ -126,12 +133,59 @@ def synthetic_layer(cells: int, dim: int, config: MappingConfig,
     return layer
 
 
+def submap_pieces(cells: int, count: int, dim: int, config: MappingConfig,
+                  rng: np.random.Generator) -> list[tuple[CellLayer, np.ndarray]]:
+    """`cells` random cells spread over `count` overlapping submaps: square patches laid in two
+    tilings of one area, the second offset by half a patch, so that most map cells hold two
+    entries; each patch turned by up to 2 degrees about its centre and moved by up to 0.1 m,
+    as a trajectory correction leaves neighbouring submaps. Returns (layer, map <- layer)."""
+    fusion = config.fusion
+    res = fusion.resolution_m
+    per = max(1, cells // count)
+    side = int(np.ceil(np.sqrt(per)))
+    across = int(np.ceil(np.sqrt(count / 2)))
+    pieces = []
+    for i in range(count):
+        tiling, k = divmod(i, int(np.ceil(count / 2)))
+        row, col = divmod(k, across)
+        origin = (np.array([col, row]) * side + tiling * side / 2) * res
+        layer = synthetic_layer(per, dim, config, rng)
+        # map <- patch: turned about the patch's centre, which lands at its place (+ jitter).
+        pose = se2_matrix(0.0, 0.0, np.radians(rng.uniform(-2.0, 2.0)))
+        centre = np.full(2, side * res / 2)
+        pose[:2, 3] = origin + rng.uniform(-0.1, 0.1, 2) + centre - pose[:2, :2] @ centre
+        pieces.append((layer, pose))
+    return pieces
+
+
+def _timed_queries(fleet: FleetMap, touch: list, dim: int, rng: np.random.Generator,
+                   queries: int, top_k: int) -> dict[bool, list[float]]:
+    """ms per query (cosine, raster, top-k) on a map that changed since the last query (one
+    chunk written before it, as fusion leaves it) and on one that did not."""
+    from crossmaps.services.mapper.scoring import heatmap
+
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for i in range(2 * queries):
+        changed = i % 2 == 0
+        if changed:
+            touch[i // 2 % len(touch)].touch()  # as a block written by fusion leaves it
+        q = rng.normal(size=dim).astype(np.float32)
+        start = time.perf_counter()
+        result = fleet.query(q, "stm", top_k=top_k)
+        heatmap(result.scores)
+        times[changed].append((time.perf_counter() - start) * 1e3)
+    return times
+
+
 def bench_query(cells: int = 100_000, dim: int = 768, queries: int = 20, top_k: int = 5,
-                threads: int = 1) -> dict:
+                threads: int = 1, submaps: int = 0) -> dict:
     """Median ms for one query (cosine, heatmap raster and top-k targets) over an STM map that
     changed since the last query (`ms_per_query`: one chunk is written before each, so the
-    pass redoes its query-independent part, as it does while rovers stream), and over an
-    unchanged map (`ms_per_query_unchanged_map`: that part is reused)."""
+    pass redoes its query-independent part for what changed, as it does while rovers stream),
+    and over an unchanged map (`ms_per_query_unchanged_map`: that part is reused). With
+    `submaps`, the same figures for the same number of cells spread over that many overlapping
+    submaps of one rover, each placed by its own transform (`submap_pieces`), measured in turn
+    with the single layer in the same run: `submaps_cost_ratio` is theirs over its."""
     torch.set_num_threads(threads)
     config = MappingConfig()
     rng = np.random.default_rng(1)
@@ -139,30 +193,53 @@ def bench_query(cells: int = 100_000, dim: int = 768, queries: int = 20, top_k: 
     rover = fleet.rover("bench")
     rover.stm = synthetic_layer(cells, dim, config, rng)
     fleet.last_update_s = 0.0
-    from crossmaps.services.mapper.scoring import heatmap
-
-    some_chunk = next(iter(rover.stm))
-    times: dict[bool, list[float]] = {True: [], False: []}
-    for i in range(2 * queries):
-        changed = i % 2 == 0
-        if changed:
-            some_chunk.touch()  # as a block written by fusion leaves it
-        q = rng.normal(size=dim).astype(np.float32)
-        start = time.perf_counter()
-        result = fleet.query(q, "stm", top_k=top_k)
-        heatmap(result.scores)
-        times[changed].append((time.perf_counter() - start) * 1e3)
+    touch_single = [next(iter(rover.stm))]
+    split = None
+    if submaps:
+        split = FleetMap(config, dim)
+        track = split.rover("bench").track
+        pieces = submap_pieces(cells, submaps, dim, config, rng)
+        layers = split.layer_ops
+        track.pieces = [
+            Piece(i, {"stm": layer, "ltm": layers.new_layer()},
+                  [Submap(float(i), pose, 0.0)], pose) for i, (layer, pose) in enumerate(pieces)]
+        split.last_update_s = 0.0
+        touch_split = [next(iter(layer)) for layer, _ in pieces[::max(1, submaps // 10)]]
+    times = {True: [], False: []}
+    split_times = {True: [], False: []}
+    rounds = 4
+    for _ in range(rounds):  # in turns: the machine's speed drifts between them
+        part = _timed_queries(fleet, touch_single, dim, rng, max(1, queries // rounds), top_k)
+        for changed in (True, False):
+            times[changed] += part[changed]
+        if split is not None:
+            part = _timed_queries(split, touch_split, dim, rng, max(1, queries // rounds), top_k)
+            for changed in (True, False):
+                split_times[changed] += part[changed]
     stored = len(rover.stm)
-    return {
-        "ms_per_query": round(statistics.median(times[True][2:]), 3),
-        "ms_per_query_unchanged_map": round(statistics.median(times[False][2:]), 3),
+    out = {
+        "ms_per_query": round(statistics.median(times[True][1:]), 3),
+        "ms_per_query_unchanged_map": round(statistics.median(times[False][1:]), 3),
         "cells": stored,
         "dim": dim,
         "bytes_per_cell": round(rover.stm.nbytes() / stored, 1),
         "embedding_dtype": config.fusion.embedding_dtype,
         "threads": threads,
-        "machine_probe_ms": machine_probe_ms(),
     }
+    if split is not None:
+        composed = len(split.scores(rng.normal(size=dim), "stm"))
+        out.update({
+            "submaps": submaps,
+            "submap_cells": split.cell_counts()["stm"],
+            "map_cells_of_submaps": composed,
+            "entries_per_map_cell": round(split.cell_counts()["stm"] / composed, 2),
+            "ms_per_query_submaps": round(statistics.median(split_times[True][1:]), 3),
+            "ms_per_query_submaps_unchanged_map": round(
+                statistics.median(split_times[False][1:]), 3),
+        })
+        out["submaps_cost_ratio"] = round(out["ms_per_query_submaps"] / out["ms_per_query"], 3)
+    out["machine_probe_ms"] = machine_probe_ms()
+    return out
 
 
 def bench_persistence(cells: int = 100_000, dim: int = 768, frames: int = 30,

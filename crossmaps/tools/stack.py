@@ -4,7 +4,9 @@ By default it drives a simulated fleet through the label-oracle encoder (an eval
 that needs no GPU and no model download): a router on 127.0.0.1, the mapper, an encoder, the
 query service and one bridge per rover. When the rovers have finished it prints the map's
 statistics and answers the scenario's questions, then keeps serving until Ctrl-C (or exits, with
---exit-when-done). Ctrl-C stops every process cleanly.
+--exit-when-done). Ctrl-C stops every process cleanly. A recorded source (`--source`) is one
+rover whose recording's own frame is the map: the mapper is told so (rover0 placed at the
+identity), as a deployment's mapper config would place a rover that no SLAM corrects.
 """
 
 from __future__ import annotations
@@ -14,9 +16,11 @@ import logging
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from crossmaps.tools.procs import free_port
 
@@ -84,11 +88,16 @@ def up(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    placement = tempfile.TemporaryDirectory(prefix="crossmaps-up-")
     try:
         stack.spawn("router", ["router", "--listen", endpoint]
                     + (["--no-shm"] if args.no_shm else []))
-        stack.spawn("mapper", ["mapper", *zenoh_argv]
-                    + (["--store", args.store] if args.store else []))
+        mapper_argv = ["mapper", *zenoh_argv] + (["--store", args.store] if args.store else [])
+        if args.source is not None:
+            config = Path(placement.name) / "mapper.toml"
+            config.write_text("[rovers.rover0]\nxy_yaw = [0.0, 0.0, 0.0]\n")
+            mapper_argv += ["--mapper-config", str(config)]
+        stack.spawn("mapper", mapper_argv)
         encoder_argv = ["encoder", *zenoh_argv, "--encoder", args.encoder]
         for option in args.embedder_option or []:
             encoder_argv += ["--embedder-option", option]
@@ -130,6 +139,7 @@ def up(args: argparse.Namespace) -> int:
         return 0
     finally:
         stack.stop()
+        placement.cleanup()
 
 
 def _scenario_label_noise(scenario: str) -> float:
@@ -162,7 +172,8 @@ def _report(endpoint: str, scenario: str | None) -> None:
         client = MapClient(session)
         stats = client.stats()
         print(f"map: {stats.cells} cells, extent {stats.extent_m}, rovers "
-              + ", ".join(f"{r.rover_id} ({r.frames_fused} frames)" for r in stats.rovers))
+              + ", ".join(f"{r.rover_id} ({r.frames_fused} frames"
+                          f"{'' if r.placed else ', not placed yet'})" for r in stats.rovers))
         if scenario is None:
             return
         from crossmaps.shared.sim.scenario import load_scenario

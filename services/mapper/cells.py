@@ -293,6 +293,10 @@ class CellLayer:
         self.dtype = np.dtype(dtype)
         self.serial = next(SERIALS)
         """When the layer was made, among all layers and chunks (see `SERIALS`)."""
+        self.order_key: tuple = (self.serial,)
+        """Where the layer stands when layers are composed (its entries add to a shared cell in
+        this order): by default when it was made; an owner that restores layers from a file
+        gives them keys that survive it (`FleetMap`: rover, piece, memory)."""
         self.chunks: dict[tuple[int, int], Chunk] = {}
         self.dirty: set[tuple[int, int]] = set()
         """Chunks changed since the last `take_dirty()` (what persistence must commit)."""

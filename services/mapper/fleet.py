@@ -428,12 +428,22 @@ class FleetMap:
         return mask, support
 
     def placed_layers(self, memory: str) -> list[scoring.PlacedLayer]:
-        """Every placed layer of one memory (pieces and settled layers of every rover)."""
+        """Every placed layer of one memory (pieces and settled layers of every rover), each
+        keyed for composition by rover, piece and memory (a key a restart keeps)."""
         if memory not in LAYER_MEMORIES:
             raise ValueError(f"unknown memory {memory!r}")
-        return [scoring.PlacedLayer(layer, pose, decays=(memory == "stm"))
-                for rover in self.rovers.values() for layer, pose in rover.layers(memory)
-                if pose is not None and layer.chunks]
+        placed = []
+        for rover in self.rovers.values():
+            track = rover.track
+            owned = [(piece.piece_id, piece.layers, piece.map_T_odom) for piece in track.pieces]
+            assert track.settled is not None
+            owned.append((-1, track.settled, track.settled_T))
+            for piece_id, layers, pose in owned:
+                layer = layers[memory]
+                if pose is not None and layer.chunks:
+                    layer.order_key = (rover.rover_id, piece_id, memory)
+                    placed.append(scoring.PlacedLayer(layer, pose, decays=(memory == "stm")))
+        return placed
 
     def scores(self, text_embedding: NDArray[np.floating], memory: str,
                now_s: float | None = None) -> scoring.CellScores:

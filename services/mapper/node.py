@@ -68,6 +68,12 @@ class _Correction:
 
 EARLY_CORRECTIONS = 1024
 """Corrections kept, in order, for rovers of a map that does not exist yet (no frame, no file)."""
+CORRECTION_HISTORY = 64
+"""Corrections fetched from a rover's publisher cache when it is (re)discovered: all it keeps
+(the bridge's CORRECTION_CACHE_SAMPLES), so that several sent while the link was down all
+arrive (the advanced subscriber delivers each sample of a publisher once)."""
+TRAJECTORY_HISTORY = 16
+"""The same for trajectory corrections (the bridge's TRAJECTORY_CACHE_SAMPLES)."""
 
 
 def declare_update_publisher(session: zenoh.Session, keys: wire.Keys) -> zext.AdvancedPublisher:
@@ -83,11 +89,13 @@ def declare_update_publisher(session: zenoh.Session, keys: wire.Keys) -> zext.Ad
 def declare_correction_subscriber(
         session: zenoh.Session, keys: wire.Keys, on_sample: Callable[[zenoh.Sample], None],
         on_miss: Callable[[zext.Miss], None], key_expr: str | None = None,
-        history: int = 1) -> tuple[zext.AdvancedSubscriber, zext.SampleMissListener]:
+        history: int = CORRECTION_HISTORY) -> tuple[zext.AdvancedSubscriber,
+                                                    zext.SampleMissListener]:
     """Every rover's map <- odom corrections (or, with `key_expr`, its trajectory
-    corrections): recovered from the rovers' publisher caches after a reconnection (and the
-    latest `history` of a rover that was publishing before we came), and what cannot be
-    recovered reported to `on_miss`. Pairs with the bridge's correction publishers."""
+    corrections): the last `history` of its publisher's cache when a rover is discovered (before
+    we came, or again after a reconnection: each sample is delivered once), and what cannot be
+    recovered reported to `on_miss`. Pairs with the bridge's correction publishers. A
+    correction applied twice, or late, changes nothing: the newest information wins."""
     subscriber = zext.declare_advanced_subscriber(
         session, key_expr or keys.correction(wire.ANY), on_sample,
         history=zext.HistoryConfig(detect_late_publishers=True, max_samples=history),
@@ -165,7 +173,7 @@ class MapperNode:
             s, keys, self._on_correction, lambda miss: self.missed.add("correction", miss.nb))
         trajectories, trajectories_missed = declare_correction_subscriber(
             s, keys, self._on_trajectory, lambda miss: self.missed.add("trajectory", miss.nb),
-            key_expr=keys.trajectory(wire.ANY))
+            key_expr=keys.trajectory(wire.ANY), history=TRAJECTORY_HISTORY)
         self._declared += [
             s.declare_subscriber(keys.frame(wire.ANY), self._on_frame),
             s.declare_subscriber(keys.tiles(wire.ANY), self._on_tiles),

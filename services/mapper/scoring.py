@@ -384,6 +384,8 @@ class _ChunkPart:
     """One chunk's entries as a pass needs them, under one placement (read-only arrays)."""
 
     pid: int
+    order_key: tuple
+    """Where its entries stand among a cell's (its layer's `order_key`, then its chunk key)."""
     chunk: Chunk
     version: tuple
     cells: NDArray[np.int64]
@@ -458,8 +460,8 @@ def _chunk_part(p: PlacedLayer, chunk: Chunk, version: tuple, reference_s: float
         mask = rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
     coherence = rules.shaped_coherence(rules.coherence(s_norm, cohw),
                                        config.promotion).astype(np.float32)
-    part = _ChunkPart(_pid(p.layer, chunk), chunk, version, cells, pack_cells(cells), s_norm,
-                      cohw, weight, mask, p.decays, coherence)
+    part = _ChunkPart(_pid(p.layer, chunk), (p.layer.order_key, chunk.key), chunk, version,
+                      cells, pack_cells(cells), s_norm, cohw, weight, mask, p.decays, coherence)
     for array in (cells, part.keys, s_norm, cohw, weight, mask, coherence):
         array.flags.writeable = False
     return part
@@ -576,7 +578,8 @@ class ScoringCache:
             pose = p.map_T_layer.tobytes()
             for chunk in chunks:
                 late = p.decays and float(chunk.last_seen_s[:chunk.size].max()) > now_s
-                version = (chunk.stamp, chunk.size, pose, p.decays, now_s if late else None)
+                version = (chunk.stamp, chunk.size, pose, p.decays, now_s if late else None,
+                           p.layer.order_key)
                 pid = _pid(p.layer, chunk)
                 part = self._parts.get(pid)
                 if part is None or part.version != version:
@@ -739,14 +742,14 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
                         previous: dict[int, _MapChunk], config: MappingConfig,
                         stats: PairCosines) -> dict[int, _MapChunk]:
     """The composed state of the map chunks `keys` (ascending), all in one batch: the sums of
-    entries that share a cell run in the canonical order (layers and chunks as they were made,
-    slots in order) one position at a time, so a map chunk composes to the same bits whatever
-    else is in the batch; cosines of pairs are reused from `previous` where both terms are the
-    same vectors."""
+    entries that share a cell run in the canonical order (layers by `order_key`, their chunks
+    by key, slots in order) one position at a time, so a map chunk composes to the same bits
+    whatever else is in the batch, in whichever process; cosines of pairs are reused from
+    `previous` where both terms are the same vectors."""
     pieces: list[tuple[int, _ChunkPart, NDArray[np.int64]]] = []
     n = config.fusion.chunk_cells
     for key in keys:
-        for pid in sorted(members.get(key, ())):
+        for pid in sorted(members.get(key, ()), key=lambda pid: parts[pid].order_key):
             part = parts[pid]
             entries = part.by_map_chunk(n)[key]
             entries = entries[part.alive(thresholds[part.decays])[entries]]

@@ -54,7 +54,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crossmaps.shared.config import SubmapConfig
-from crossmaps.shared.geometry import matrix_to_quaternion, quaternion_to_matrix, validate_pose
+from crossmaps.shared.geometry import (
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+    slerp,
+    validate_pose,
+)
 
 L = TypeVar("L")
 
@@ -397,21 +402,6 @@ def interpolate_pose(stamps_s: NDArray[np.float64], poses: Sequence[NDArray[np.f
     f = (t_s - stamps_s[i]) / (stamps_s[i + 1] - stamps_s[i])
     qa, qb = matrix_to_quaternion(a[:3, :3]), matrix_to_quaternion(b[:3, :3])
     out = np.eye(4)
-    out[:3, :3] = quaternion_to_matrix(slerp(qa, qb, f))
+    out[:3, :3] = quaternion_to_matrix(slerp(qa, qb, float(f)))
     out[:3, 3] = (1.0 - f) * a[:3, 3] + f * b[:3, 3]
     return out
-
-
-def slerp(qa: NDArray[np.float64], qb: NDArray[np.float64], f: float) -> NDArray[np.float64]:
-    """Spherical interpolation of unit quaternions (x, y, z, w) along the shorter arc."""
-    qa = np.asarray(qa, np.float64) / np.linalg.norm(qa)
-    qb = np.asarray(qb, np.float64) / np.linalg.norm(qb)
-    dot = float(qa @ qb)
-    if dot < 0.0:
-        qb, dot = -qb, -dot
-    if dot > 1.0 - 1e-12:
-        q = qa + f * (qb - qa)
-        return q / np.linalg.norm(q)
-    theta = math.acos(dot)
-    q = (math.sin((1.0 - f) * theta) * qa + math.sin(f * theta) * qb) / math.sin(theta)
-    return q / np.linalg.norm(q)

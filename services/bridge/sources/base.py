@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crossmaps.shared import wire
-from crossmaps.shared.geometry import Intrinsics, matrix_to_quaternion, quaternion_to_matrix
+from crossmaps.shared.geometry import Intrinsics, matrix_to_quaternion, quaternion_to_matrix, slerp
 
 logger = logging.getLogger(__name__)
 
@@ -44,7 +44,8 @@ class SourceFrame:
     placement), made at `correction_stamp_s` (the frame's stamp when None) and valid for the
     evidence stamped from `applies_from_s` on (None: all of the rover's evidence).
     `trajectory`, when set, is a corrected trajectory to publish with this frame: the map <- odom
-    at increasing stamps (a re-optimised path), made at `correction_stamp_s`.
+    at increasing stamps (a re-optimised path), made at `trajectory_stamp_s` (the frame's stamp
+    when None).
     """
 
     seq: int
@@ -63,6 +64,7 @@ class SourceFrame:
     applies_from_s: float | None = None
     correction_stamp_s: float | None = None
     trajectory: tuple[tuple[float, NDArray[np.float64]], ...] | None = None
+    trajectory_stamp_s: float | None = None
 
     def to_wire(self, rover_id: str, jpeg_quality: int = 90, stream_id: int = 0) -> wire.Frame:
         """The frame as a wire message (JPEG colour, 16-bit PNG depth)."""
@@ -97,7 +99,7 @@ class SourceFrame:
         newest = self.trajectory[-wire.MAX_TRAJECTORY_POSES:]
         return wire.TrajectoryCorrection.build(
             rover_id=rover_id,
-            stamp_s=self.stamp_s if self.correction_stamp_s is None else self.correction_stamp_s,
+            stamp_s=self.stamp_s if self.trajectory_stamp_s is None else self.trajectory_stamp_s,
             stamps_s=[stamp for stamp, _ in newest], map_T_odom=[pose for _, pose in newest])
 
 
@@ -188,19 +190,6 @@ def check_gap_s(value: float, name: str) -> None:
     """Config validation shared by sources: a gap or slop is a finite, non-negative time."""
     if not (math.isfinite(value) and value >= 0.0):
         raise SourceError(f"{name} must be a finite number of seconds >= 0")
-
-
-def slerp(q0: NDArray[np.float64], q1: NDArray[np.float64], f: float) -> NDArray[np.float64]:
-    """Spherical interpolation of unit quaternions (x, y, z, w) along the shorter arc."""
-    dot = float(np.dot(q0, q1))
-    if dot < 0.0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:  # nearly parallel: the linear blend is exact to float precision
-        q = q0 + f * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = math.acos(min(1.0, dot))
-    sin_theta = math.sin(theta)
-    return (math.sin((1.0 - f) * theta) * q0 + math.sin(f * theta) * q1) / sin_theta
 
 
 class PoseTrack:

@@ -19,8 +19,13 @@ waits up to `pose_wait_s` for a pose sample at or after its stamp, and for the C
 static transforms (a new subscriber fetches those from the publishers' caches, and its first live
 samples may come first); then it is interpolated (slerp)
 between the samples either side within `max_pose_gap_s`, or takes the nearest within it, or is
-counted in `no_pose`. The map <- odom transform SLAM publishes on /tf rides on the next frame as
-`SourceFrame.map_T_odom` whenever it has moved by more than the configured change.
+counted in `no_pose`. The map <- odom transform SLAM publishes on /tf rides on the first frame
+at or after its stamp as `SourceFrame.map_T_odom`, a correction valid from that stamp on,
+whenever it has moved by more than the configured change; an optional `path_topic`
+(`nav_msgs/msg/Path` of corrected keyframes: RTAB-Map's mapPath, any optimiser's) rides likewise
+as a trajectory correction, each keyframe's map <- base times the inverse of the odometry at its
+stamp, looked up in a trail of the rover's odometry (`odometry_trail_s` of it, a sample every
+`odometry_trail_step_s`).
 
 Colour and depth pair one-to-one by header stamp within `pair_slop_s`; everything that cannot be
 used (no partner, no pose, no CameraInfo, bad CDR, another message definition, a sample without
@@ -69,13 +74,16 @@ try:
         COMPRESSED_IMAGE,
         IMAGE,
         ODOMETRY,
+        PATH,
         TF_MESSAGE,
+        CorrectionFeed,
         StampPairer,
         TfTree,
         camera_info_intrinsics,
         compressed_to_rgb,
         image_to_depth_m,
         image_to_rgb,
+        path_trajectory,
         stamp_of,
     )
 except ImportError as exc:  # the rover installs the bridge extra for ROS 2
@@ -90,7 +98,8 @@ _STAT_KEYS = (
     "rgb_frames", "depth_frames", "frames", "no_depth", "unpaired_depth", "no_pose",
     "no_camera_info", "bad_image", "bad_cdr", "size_mismatch", "type_hash_mismatch",
     "no_attachment", "bad_attachment", "lost_samples", "duplicates", "dropped_queue_full",
-    "bad_transform", "corrections", "unexpected_type", "other_keys",
+    "bad_transform", "corrections", "trajectories", "path_poses_without_odometry",
+    "unexpected_type", "other_keys",
 )
 
 
@@ -159,6 +168,14 @@ class Ros2SourceConfig:
     """Stamped samples kept per transform link."""
     correction_min_change_m: float = 0.005
     correction_min_change_rad: float = 0.002
+    path_topic: str | None = None
+    """A nav_msgs/msg/Path of corrected keyframes (the map frame <- `path_frame`): trajectory
+    corrections."""
+    path_frame: str | None = None
+    """The frame the path's poses place. Default: the base frame."""
+    odometry_trail_s: float = 3600.0
+    """How much of the rover's odometry is kept to convert a path's keyframes."""
+    odometry_trail_step_s: float = 0.1
     connect_timeout_s: float | None = None
     """How long to wait for the router when opening; None waits (any start order works)."""
     shared_memory: bool = True
@@ -206,6 +223,27 @@ class Ros2SourceConfig:
             raise SourceError("float_depth_units_per_m must be positive")
         if not (self.correction_min_change_m >= 0 and self.correction_min_change_rad >= 0):
             raise SourceError("correction_min_change_m and _rad must be >= 0")
+        if not (self.odometry_trail_s > 0 and self.odometry_trail_step_s > 0):
+            raise SourceError("odometry_trail_s and odometry_trail_step_s must be > 0")
+
+
+class OdometryTrail:
+    """A long, thinned record of odom <- base (one sample per `step_s`, the newest `span_s`):
+    what a path's old keyframes are converted with, long after /tf's buffer let them go."""
+
+    def __init__(self, span_s: float, step_s: float) -> None:
+        self.step_s = step_s
+        self._max = max(2, math.ceil(span_s / step_s))
+        self._tree = TfTree(max_samples_per_link=self._max)
+        self._last = -math.inf
+
+    def add(self, parent: str, child: str, stamp_s: float, pose: NDArray[np.float64]) -> None:
+        if stamp_s >= self._last + self.step_s or stamp_s < self._last:
+            self._tree.add_stamped(parent, child, stamp_s, pose)
+            self._last = stamp_s
+
+    def lookup(self, odom: str, frame: str, stamp_s: float) -> NDArray[np.float64] | None:
+        return self._tree.lookup(odom, frame, stamp_s, 2.0 * self.step_s)
 
 
 @dataclass(frozen=True)
@@ -241,11 +279,6 @@ def open_ros_session(endpoints: Sequence[str], shared_memory: bool = True,
                           f"{exc}") from exc
 
 
-def _rotation_angle_rad(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
-    cosine = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
-    return math.acos(max(-1.0, min(1.0, float(cosine))))
-
-
 @register_source("ros2")
 class Ros2Source(FrameSource):
     """Frames of a live ROS 2 rover, over its Zenoh router."""
@@ -272,8 +305,9 @@ class Ros2Source(FrameSource):
         self._intrinsics: Intrinsics | None = None
         self._odom_header_frame: str | None = None
         self._odom_child_frame: str | None = None
-        self._correction: tuple[float, NDArray[np.float64]] | None = None
-        self._emitted_correction: NDArray[np.float64] | None = None
+        self._feed = CorrectionFeed(config.correction_min_change_m,
+                                    config.correction_min_change_rad)
+        self._trail = OdometryTrail(config.odometry_trail_s, config.odometry_trail_step_s)
         self._pairer = StampPairer(config.pair_slop_s, config.max_pending_frames)
         self._waiting: collections.deque[tuple[float, Any, Any | None, float]] = (
             collections.deque())
@@ -314,6 +348,8 @@ class Ros2Source(FrameSource):
                   ("tf_static", resolve(config.tf_static_topic), TF_MESSAGE)]
         if config.pose_source == "odom":
             wanted.append(("odom", resolve(config.odom_topic), ODOMETRY))
+        if config.path_topic is not None:
+            wanted.append(("path", resolve(config.path_topic), PATH))
         if config.fx is not None:
             wanted = [w for w in wanted if w[0] != "camera_info"]
         names = [topic for _, topic, _ in wanted]
@@ -472,6 +508,8 @@ class Ros2Source(FrameSource):
             except (GeometryError, IndexError) as exc:
                 self._count("bad_image")
                 self._warn_once("camera_info", "unusable CameraInfo: %s", exc)
+        elif stream.role == "path":
+            self._add_path(msg)
         elif stream.role == "odom":
             parent, child = msg.header.frame_id.lstrip("/"), msg.child_frame_id.lstrip("/")
             self._odom_header_frame = self._odom_header_frame or parent
@@ -502,10 +540,13 @@ class Ros2Source(FrameSource):
                      translation: tuple[float, ...], quat: tuple[float, ...],
                      pose_sample: bool) -> None:
         try:
-            self._tf.add_stamped(parent, child, stamp_s, pose_matrix(translation, quat))
+            pose = pose_matrix(translation, quat)
         except GeometryError:
             self._count("bad_transform")
             return
+        self._tf.add_stamped(parent, child, stamp_s, pose)
+        if parent == self._odom_frame() and child == self._base_frame():
+            self._trail.add(parent, child, stamp_s, pose)
         if pose_sample:
             self._latest_pose_stamp_s = max(self._latest_pose_stamp_s, stamp_s)
 
@@ -516,8 +557,24 @@ class Ros2Source(FrameSource):
         except GeometryError:
             self._count("bad_transform")
             return
-        if self._correction is None or stamp_s >= self._correction[0]:
-            self._correction = (stamp_s, matrix)
+        self._feed.add_correction(stamp_s, matrix)
+
+    def _add_path(self, msg: Any) -> None:
+        """A path of corrected keyframes: map <- odom at their stamps, from the odometry trail
+        (base <- path frame from the static transforms, where the path places another)."""
+        odom, base = self._odom_frame(), self._base_frame()
+        frame = self.config.path_frame or base
+
+        def odom_T_frame(stamp_s: float) -> NDArray[np.float64] | None:
+            odom_T_base = self._trail.lookup(odom, base, stamp_s)
+            if odom_T_base is None or frame == base:
+                return odom_T_base
+            base_T_frame = self._tf.lookup(base, frame, stamp_s, 0.0)
+            return None if base_T_frame is None else odom_T_base @ base_T_frame
+
+        trajectory, skipped = path_trajectory(msg, odom_T_frame)
+        self._count("path_poses_without_odometry", skipped)
+        self._feed.add_trajectory(stamp_of(msg.header), trajectory)
 
     def _odom_frame(self) -> str:
         return self.config.odom_frame or self._odom_header_frame or "odom"
@@ -544,16 +601,6 @@ class Ros2Source(FrameSource):
             return Intrinsics(fx=config.fx, fy=config.fy, cx=config.cx, cy=config.cy,
                               width=width, height=height, distortion=config.distortion)
         return self._intrinsics
-
-    def _pending_correction(self) -> NDArray[np.float64] | None:
-        if self._correction is None:
-            return None
-        matrix, last = self._correction[1], self._emitted_correction
-        if last is not None and (
-                np.linalg.norm(matrix[:3, 3] - last[:3, 3]) <= self.config.correction_min_change_m
-                and _rotation_angle_rad(last, matrix) <= self.config.correction_min_change_rad):
-            return None
-        return matrix
 
     def _has_camera(self, stamp_s: float, rgb_msg: Any) -> bool:
         """Whether the frame's intrinsics and camera pose are known (the cached CameraInfo and
@@ -589,19 +636,17 @@ class Ros2Source(FrameSource):
                 width, height):
             self._count("size_mismatch")
             return None
-        correction = self._pending_correction()
+        corrections = self._feed.take(stamp_s)
         with self._lock:
             seq = self._stats["frames"]
             self._stats["frames"] += 1
-            if correction is not None:
-                self._stats["corrections"] += 1
-        if correction is not None:
-            self._emitted_correction = correction
+            self._stats["corrections"] += "map_T_odom" in corrections
+            self._stats["trajectories"] += "trajectory" in corrections
         return SourceFrame(
             seq=seq, stamp_s=stamp_s, rgb=rgb, depth_m=depth_m, intrinsics=intrinsics,
             odom_T_camera=pose,
             depth_units_per_m=native_units or self.config.float_depth_units_per_m,
-            map_T_odom=correction)
+            **corrections)
 
     def _take(self, timeout_s: float) -> tuple[list[tuple[_Stream, bytes]],
                                                list[tuple[_Stream, bytes]]]:
@@ -691,8 +736,9 @@ class Ros2Source(FrameSource):
         no_camera_info, bad_image, size_mismatch (frames not made); bad_cdr, type_hash_mismatch
         (another message definition), no_attachment, bad_attachment, duplicates, other_keys
         (samples dropped); lost_samples (gaps in the publishers' sequence numbers),
-        dropped_queue_full, bad_transform, corrections (map <- odom sent), unexpected_type
-        (publishers of our topics with another type)."""
+        dropped_queue_full, bad_transform, corrections (map <- odom sent), trajectories (paths
+        sent), path_poses_without_odometry, unexpected_type (publishers of our topics with
+        another type)."""
         with self._lock:
             out = {key: 0 for key in _STAT_KEYS}
             out.update(self._stats)

@@ -17,6 +17,14 @@ interpolated between the samples either side within `max_pose_gap_s`; nothing is
 Colour and depth pair one-to-one by header stamp, nearest within `pair_slop_s`. Frames without a
 partner, a pose or camera info are counted in `stats()` and skipped, never guessed. Stamps are the
 header stamps (sensor time), not the bag's receive times.
+
+Corrections: SLAM's map -> odom on /tf (`map_frame` <- the odom frame) rides on the first frame
+at or after its stamp as a correction valid from that stamp on (the newest one when several came
+in between, and only when it moved by more than `correction_min_change_m` / `_rad`); a
+`path_topic` (`nav_msgs/msg/Path`: RTAB-Map's mapPath, any optimiser's keyframes in the map
+frame) rides likewise as a trajectory correction: each keyframe's map <- base times the inverse
+of the rover's odometry at its stamp (`path_trajectory`) is the map <- odom there. Keyframes
+whose odometry the bag does not have are counted (`path_poses_without_odometry`).
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ import bisect
 import collections
 import itertools
 import logging
+import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,6 +74,7 @@ COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 ODOMETRY = "nav_msgs/msg/Odometry"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+PATH = "nav_msgs/msg/Path"
 
 _RGB_DEFAULTS = ("/camera/color/image_raw", "/camera/color/image_raw/compressed",
                  "/camera/rgb/image_raw", "/camera/image_raw")
@@ -73,6 +83,7 @@ _DEPTH_DEFAULTS = ("/camera/aligned_depth_to_color/image_raw",
 _ODOM_DEFAULTS = ("/odom", "/odometry/filtered")
 _MAX_TF_CHAIN = 64
 _MAX_PENDING = 256
+_MAX_PENDING_CORRECTIONS = 4096
 
 
 @dataclass(frozen=True)
@@ -108,8 +119,19 @@ class RosbagSourceConfig:
     """Wire depth scale for 32FC1 depth (16UC1 keeps its millimetres)."""
     typestore: str = "ros2_jazzy"
     """rosbags typestore for bags without embedded message definitions ("ros2_humble", ...)."""
+    map_frame: str = "map"
+    """map <- odom on /tf becomes corrections valid from their stamps."""
+    correction_min_change_m: float = 0.005
+    correction_min_change_rad: float = 0.002
+    path_topic: str | None = None
+    """A nav_msgs/msg/Path of corrected keyframes (the map frame <- `path_frame`): trajectory
+    corrections."""
+    path_frame: str | None = None
+    """The frame the path's poses place. Default: the base frame."""
 
     def __post_init__(self) -> None:
+        if not (self.correction_min_change_m >= 0 and self.correction_min_change_rad >= 0):
+            raise SourceError("correction_min_change_m and _rad must be >= 0")
         check_gap_s(self.pair_slop_s, "pair_slop_s")
         check_gap_s(self.max_pose_gap_s, "max_pose_gap_s")
         if self.pose_source not in ("auto", "odom", "tf"):
@@ -265,6 +287,98 @@ class TfTree:
         return None
 
 
+def path_trajectory(msg: Any, odom_T_path_frame: Callable[[float], NDArray[np.float64] | None]
+                    ) -> tuple[tuple[tuple[float, NDArray[np.float64]], ...], int]:
+    """A nav_msgs/Path of keyframes (map <- frame at each pose's stamp) as map <- odom at
+    strictly increasing stamps: map <- frame times the inverse of odom <- frame there. Returns
+    the trajectory and how many poses were left out (no odometry at the stamp, a stamp not
+    after the previous one, a pose that is not rigid)."""
+    out: list[tuple[float, NDArray[np.float64]]] = []
+    skipped = 0
+    for stamped in msg.poses:
+        stamp = stamp_of(stamped.header)
+        if out and not stamp > out[-1][0]:
+            skipped += 1
+            continue
+        p, q = stamped.pose.position, stamped.pose.orientation
+        try:
+            map_T_frame = pose_matrix((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+        except GeometryError:
+            skipped += 1
+            continue
+        odom_T_frame = odom_T_path_frame(stamp)
+        if odom_T_frame is None:
+            skipped += 1
+            continue
+        out.append((stamp, map_T_frame @ np.linalg.inv(odom_T_frame)))
+    return tuple(out), skipped
+
+
+class CorrectionFeed:
+    """SLAM's corrections waiting for frames: map <- odom samples and trajectories, each handed
+    to the first frame at or after its stamp (the newest of several; a correction only when it
+    moved by more than the minimum change since the last one handed out). A bag fills it once
+    and `rewind`s it for each pass; a live source adds as samples arrive."""
+
+    def __init__(self, min_change_m: float, min_change_rad: float) -> None:
+        self.min_change_m = min_change_m
+        self.min_change_rad = min_change_rad
+        self._corrections: list[tuple[float, NDArray[np.float64]]] = []
+        self._trajectories: list[tuple[float, tuple[tuple[float, NDArray[np.float64]], ...]]] = []
+        self._kept: tuple[list, list] | None = None
+        self._emitted: NDArray[np.float64] | None = None
+
+    def add_correction(self, stamp_s: float, map_T_odom: NDArray[np.float64]) -> None:
+        bisect.insort(self._corrections, (stamp_s, map_T_odom), key=lambda entry: entry[0])
+        if self._kept is None and len(self._corrections) > _MAX_PENDING_CORRECTIONS:
+            del self._corrections[0]  # live: a frame would take a newer one anyway
+
+    def add_trajectory(self, stamp_s: float,
+                       trajectory: tuple[tuple[float, NDArray[np.float64]], ...]) -> None:
+        if trajectory:
+            bisect.insort(self._trajectories, (stamp_s, trajectory), key=lambda entry: entry[0])
+            if self._kept is None and len(self._trajectories) > _MAX_PENDING_CORRECTIONS:
+                del self._trajectories[0]
+
+    def keep(self) -> None:
+        """Remember what is queued now, for `rewind` (a bag read once, iterated many times)."""
+        self._kept = (list(self._corrections), list(self._trajectories))
+
+    def rewind(self) -> None:
+        if self._kept is not None:
+            self._corrections, self._trajectories = list(self._kept[0]), list(self._kept[1])
+        self._emitted = None
+
+    def moved(self, pose: NDArray[np.float64]) -> bool:
+        """Whether `pose` differs from the last correction handed out by the minimum change."""
+        last = self._emitted
+        return last is None or not (
+            np.linalg.norm(pose[:3, 3] - last[:3, 3]) <= self.min_change_m
+            and rotation_angle_rad(last, pose) <= self.min_change_rad)
+
+    def take(self, stamp_s: float) -> dict[str, Any]:
+        """SourceFrame fields for a frame at `stamp_s` (empty when nothing is due)."""
+        out: dict[str, Any] = {}
+        due = bisect.bisect_right(self._corrections, stamp_s, key=lambda entry: entry[0])
+        if due:
+            stamp, pose = self._corrections[due - 1]
+            del self._corrections[:due]
+            if self.moved(pose):
+                self._emitted = pose
+                out.update(map_T_odom=pose, applies_from_s=stamp, correction_stamp_s=stamp)
+        due = bisect.bisect_right(self._trajectories, stamp_s, key=lambda entry: entry[0])
+        if due:  # a newer path supersedes the older ones
+            stamp, trajectory = self._trajectories[due - 1]
+            del self._trajectories[:due]
+            out.update(trajectory=trajectory, trajectory_stamp_s=stamp)
+        return out
+
+
+def rotation_angle_rad(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
+    cosine = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
+    return math.acos(max(-1.0, min(1.0, float(cosine))))
+
+
 class StampPairer:
     """One-to-one pairing of colour and depth items by stamp, nearest within a slop.
 
@@ -345,17 +459,21 @@ class RosbagSource(FrameSource):
             self._reader.open()
         except (AnyReaderError, FileNotFoundError, OSError) as exc:
             raise SourceError(f"cannot open bag {self.path}: {exc}") from exc
+        self._stats: collections.Counter[str] = collections.Counter()
         try:
             self._resolve_topics()
             self._tf = TfTree()
             self._camera_infos: list[tuple[float, Intrinsics]] = []
             self._odom_header_frame: str | None = None
             self._odom_child_frame: str | None = None
+            self._map_T_odom: list[tuple[float, str, tuple[float, ...], tuple[float, ...]]] = []
+            self._feed = CorrectionFeed(config.correction_min_change_m,
+                                        config.correction_min_change_rad)
             self._read_poses_and_camera_info()
         except BaseException:
             self._reader.close()
             raise
-        self._stats: collections.Counter[str] = collections.Counter()
+        self._read_stats = dict(self._stats)
         self._pairer = StampPairer(config.pair_slop_s)
         logger.info("rosbag source %s: colour %s, depth %s, camera info %s, pose from %s",
                     self.path, self.rgb_topic, self.depth_topic, self.camera_info_topic,
@@ -394,6 +512,9 @@ class RosbagSource(FrameSource):
         if self.odom_topic is None and topics.get(config.tf_topic) != TF_MESSAGE:
             raise SourceError(f"bag {self.path}: no pose source (no Odometry topic, "
                               f"no {config.tf_topic})")
+        self.path_topic = config.path_topic
+        if self.path_topic is not None and topics.get(self.path_topic) != PATH:
+            raise SourceError(f"path topic {self.path_topic!r} is not in the bag as {PATH}")
         self._topics = topics
 
     def _pick(self, what: str, option: str | None, topics: dict[str, str | None],
@@ -421,14 +542,18 @@ class RosbagSource(FrameSource):
         config = self.config
         use_tf = self.odom_topic is None
         topics = [self.camera_info_topic, self.odom_topic, config.tf_static_topic,
-                  config.tf_topic if use_tf else None]
-        for connection, _, raw in self._reader.messages(connections=self._connections(*topics)):
+                  config.tf_topic if config.tf_topic in self._topics else None]
+        paths: list[Any] = []
+        for connection, _, raw in self._reader.messages(
+                connections=self._connections(*topics, self.path_topic)):
             try:
                 msg: Any = self._reader.deserialize(raw, connection.msgtype)
             except AnyReaderError as exc:
                 logger.warning("undecodable message on %s: %s", connection.topic, exc)
                 continue
-            if connection.topic == self.camera_info_topic:
+            if connection.topic == self.path_topic:
+                paths.append(msg)
+            elif connection.topic == self.camera_info_topic:
                 self._add_camera_info(msg)
             elif connection.topic == self.odom_topic:
                 parent, child = _frame_id(msg.header.frame_id), _frame_id(msg.child_frame_id)
@@ -449,10 +574,30 @@ class RosbagSource(FrameSource):
             else:
                 for transform in msg.transforms:
                     t, q = transform.transform.translation, transform.transform.rotation
-                    self._add_stamped(_frame_id(transform.header.frame_id),
-                                      _frame_id(transform.child_frame_id),
-                                      stamp_of(transform.header), (t.x, t.y, t.z),
-                                      (q.x, q.y, q.z, q.w))
+                    parent = _frame_id(transform.header.frame_id)
+                    child = _frame_id(transform.child_frame_id)
+                    stamp = stamp_of(transform.header)
+                    if parent == config.map_frame:
+                        self._map_T_odom.append((stamp, child, (t.x, t.y, t.z),
+                                                 (q.x, q.y, q.z, q.w)))
+                    elif use_tf:
+                        self._add_stamped(parent, child, stamp, (t.x, t.y, t.z),
+                                          (q.x, q.y, q.z, q.w))
+        odom, base = self._odom_and_base_frames()
+        for stamp, child, translation, quat in self._map_T_odom:
+            if child == odom:
+                try:
+                    self._feed.add_correction(stamp, pose_matrix(translation, quat))
+                except GeometryError:
+                    self._stats["bad_correction"] += 1
+        path_frame = config.path_frame or base
+        gap, interpolate = config.max_pose_gap_s, config.interpolate_pose
+        for msg in paths:
+            trajectory, skipped = path_trajectory(
+                msg, lambda t: self._tf.lookup(odom, path_frame, t, gap, interpolate))
+            self._stats["path_poses_without_odometry"] += skipped
+            self._feed.add_trajectory(stamp_of(msg.header), trajectory)
+        self._feed.keep()
         self._camera_infos.sort(key=lambda entry: entry[0])
         self._camera_info_stamps = [stamp for stamp, _ in self._camera_infos]
         if self.camera_info_topic is not None and not self._camera_infos:
@@ -528,17 +673,21 @@ class RosbagSource(FrameSource):
                 width, height):
             self._stats["size_mismatch"] += 1
             return None
+        corrections = self._feed.take(stamp_s)
+        self._stats["corrections"] += "map_T_odom" in corrections
+        self._stats["trajectories"] += "trajectory" in corrections
         frame = SourceFrame(
             seq=self._stats["frames"], stamp_s=stamp_s, rgb=rgb, depth_m=depth_m,
             intrinsics=intrinsics, odom_T_camera=pose,
             depth_units_per_m=native_units or self.config.float_depth_units_per_m,
-        )
+            **corrections)
         self._stats["frames"] += 1
         return frame
 
     def __iter__(self) -> Iterator[SourceFrame]:
-        self._stats = collections.Counter(frames=0)
+        self._stats = collections.Counter(frames=0, **self._read_stats)
         self._pairer = StampPairer(self.config.pair_slop_s)
+        self._feed.rewind()
         connections = self._connections(self.rgb_topic, self.depth_topic)
         for connection, _, raw in self._reader.messages(connections=connections):
             try:
@@ -563,9 +712,12 @@ class RosbagSource(FrameSource):
 
     def stats(self) -> dict[str, int]:
         """rgb_frames, frames (yielded), and no_depth, no_pose, no_camera_info, bad_image,
-        bad_message, size_mismatch, unpaired_depth."""
+        bad_message, size_mismatch, unpaired_depth; corrections and trajectories (sent with
+        frames), bad_correction, path_poses_without_odometry."""
         out = {key: 0 for key in ("rgb_frames", "frames", "no_depth", "no_pose",
-                                  "no_camera_info", "bad_image", "bad_message", "size_mismatch")}
+                                  "no_camera_info", "bad_image", "bad_message", "size_mismatch",
+                                  "corrections", "trajectories", "bad_correction",
+                                  "path_poses_without_odometry")}
         out.update(self._stats)
         out["unpaired_depth"] = self._pairer.unpaired_depth
         return out
