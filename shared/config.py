@@ -193,10 +193,12 @@ class SubmapConfig:
     """Submaps: how a rover's evidence is cut along its trajectory so that corrections can bend
     it (see `services/mapper/submaps.py`)."""
 
-    span_s: float = 5.0
-    """A new submap starts after this much sensor time in the current one (settled with
-    `crossmaps eval` on loop-closure, see README)."""
-    span_m: float = 4.0
+    span_s: float = 2.0
+    """A new submap starts after this much sensor time in the current one. Within a submap the
+    evidence is placed by one transform: the error is the drift over half a span. 1 to 10 s
+    scored alike within noise on `crossmaps eval` (loop-closure with a trajectory, three seeds,
+    and a drifting square); 2 s keeps that error under a cell at 1 degree per metre."""
+    span_m: float = 2.0
     """... or after this much travel of the camera (odom frame), whichever comes first."""
     settle_s: float = 300.0
     """A closed piece that no correction changed for this long (sensor time) is merged into

@@ -476,3 +476,29 @@ def test_bench_render_reports_figures() -> None:
     result = bench_render("small-clean", frames=3)
     assert result["frames"] == 3 and result["width"] == 160 and result["height"] == 120
     assert float(result["frames_per_s"]) > 0
+
+
+def test_loop_closures_can_publish_the_corrected_trajectory() -> None:
+    world = SimWorld("loop-closure-path")
+    spec = world.scenario.loop_closure
+    assert spec.publish == "trajectory" and spec.every_s is not None
+    frames = list(world)
+    closures = [f for f in frames if f.trajectory is not None]
+    assert all(f.correction is None for f in frames)
+    duration = world.frame_count / world.scenario.camera.fps
+    assert len(closures) == math.ceil(duration / spec.every_s) - 1
+    previous = 0.0
+    for f in closures:
+        stamps = [stamp for stamp, _ in f.trajectory]
+        # The keyframes since the last closure, every keyframe_every_s, the closure's frame last.
+        assert stamps[0] == pytest.approx(previous) and stamps[-1] == f.stamp_s
+        assert np.all(np.diff(stamps) > 0)
+        assert np.all(np.diff(stamps)[:-1] == pytest.approx(spec.keyframe_every_s))
+        for stamp, pose in f.trajectory:
+            seq = round(stamp * world.scenario.camera.fps)
+            np.testing.assert_allclose(pose, world.map_T_odom_true(seq))
+        previous = f.stamp_s
+    with pytest.raises(ScenarioError, match="publish"):
+        _scenario(loop_closure={"every_s": 5.0, "publish": "poses"})
+    with pytest.raises(ScenarioError, match="keyframe_every_s"):
+        _scenario(loop_closure={"every_s": 5.0, "keyframe_every_s": 0.0})

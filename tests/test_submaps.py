@@ -280,12 +280,15 @@ def test_a_trajectory_correction_bends_a_drifted_square_back_onto_its_truth(orac
     assert np.mean(list(before.values())) > 0.5, before
     assert max(after.values()) < 0.25, after
     assert all(after[k] < before[k] for k in after), (before, after)
-    # Each submap is placed where the truth puts the odom frame at its reference time.
+    # Each submap a trajectory spanned is placed where the truth puts the odom frame at its
+    # reference time (those after the last closure keep the last transform known).
     subs = track.submaps
-    for i, sm in enumerate(subs[:-1]):
-        reference = track._reference_s(subs, i)
-        truth = world.map_T_odom_true(min(world.frame_count - 1, round(reference * 4.0)))
-        assert np.linalg.norm(sm.map_T_odom[:2, 3] - truth[:2, 3]) < 0.05
+    covered = [i for i, sm in enumerate(subs[:-1]) if math.isfinite(sm.placed_s)
+               and track._reference_s(subs, i) <= sm.placed_s]
+    assert len(covered) > 5
+    for i in covered:
+        truth = world.map_T_odom_true(round(track._reference_s(subs, i) * 4.0))
+        assert np.linalg.norm(subs[i].map_T_odom[:2, 3] - truth[:2, 3]) < 0.02
 
 
 def test_an_unplaced_rover_answers_nothing_until_a_correction_places_it(oracle):

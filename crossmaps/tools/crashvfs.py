@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
+import math
 import random
 import sqlite3
 import tempfile
@@ -235,7 +236,15 @@ def _chunk(round_no: int, key: tuple[int, int], cells: int, dtype: str) -> Chunk
     for name, kind in SCALAR_FIELDS.items():
         values = np.arange(cells) if name == "local" else rng.integers(0, 200, cells)
         arrays[name] = np.asarray(values, kind).astype(np.dtype(kind).newbyteorder("<")).tobytes()
-    return ChunkRecord("rover0", "stm", key, arrays, cells)
+    return ChunkRecord("rover0", 0, "stm", key, arrays, cells)
+
+
+def _rover(round_no: int) -> RoverRecord:
+    """rover0's record after `round_no` commits: one piece, one submap, at the identity."""
+    eye = np.eye(4).astype("<f8").tobytes()
+    return RoverRecord("rover0", np.eye(4), -math.inf, round_no, float(round_no), np.eye(4), 0.0,
+                       None, float(round_no), pieces=[("rover0", 0, 0, eye, -math.inf)],
+                       submaps=[("rover0", 0, 0, -math.inf, eye, -math.inf, None, None)])
 
 
 def _digest(blob: bytes) -> str:
@@ -287,7 +296,7 @@ def run_power_losses(trials: int = 30, seed: int = 0, synchronous: str = "FULL",
                 for round_no in range(1, rounds + 1):
                     chunks = [_chunk(round_no, k, cells_per_chunk, dtype)
                               for k in rng.sample(keys, 8)]
-                    rover = RoverRecord("rover0", np.eye(4), round_no, float(round_no))
+                    rover = _rover(round_no)
                     state = {**state, **{c.key: _digest(c.arrays["direction"]) for c in chunks}}
                     history[round_no] = state
                     try:

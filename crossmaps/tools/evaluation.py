@@ -29,8 +29,9 @@ answers all three with its one map):
   probability that the cell's best class is a true class (confidence of the best class's score);
 - `landmark_error_m`: per query, the median distance from the memory's evidence of its class
   (the cells whose best class it is) to the nearest cell of that class's footprint at the end
-  (`landmark_error_m`); per memory, the mean of those medians over the scorable queries: how
-  far a wrong placement (drift, corrections) put the evidence from the object;
+  (`landmark_error_m`); per memory, the median over the evidence of every scorable query's
+  class together: how far a wrong placement (drift, corrections) put the evidence from the
+  objects (label noise adds evidence anywhere, so it is not 0 on a perfect odometer);
 - `adaptation_frames`: frames fused since a move event until the memory's top-1 for the moved
   class first lies within 0.5 m of its new footprint (null: never, or no event);
   `adaptation_views` counts only the frames among those in which the moved class was in view
@@ -312,11 +313,11 @@ def precision_recall(found: BestClasses, truth: CellTruth,
     return precision, centre, hits / len(footprint)
 
 
-def landmark_error_m(cells: NDArray[np.int64], true_cells: Iterable[tuple[int, int]],
-                     resolution_m: float) -> float | None:
-    """Median distance (metres, centre to centre) from each of `cells` to the nearest of
-    `true_cells`: 0 for evidence on the object, about the drift for evidence a wrong placement
-    put beside it. None without evidence or without a true cell."""
+def evidence_distances_m(cells: NDArray[np.int64], true_cells: Iterable[tuple[int, int]],
+                         resolution_m: float) -> NDArray[np.float64] | None:
+    """Distance (metres, centre to centre) from each of `cells` to the nearest of `true_cells`:
+    0 for evidence on the object, about the drift for evidence a wrong placement put beside
+    it. None without evidence or without a true cell."""
     truth = np.asarray(list(true_cells), np.int64).reshape(-1, 2)
     if cells.shape[0] == 0 or truth.shape[0] == 0:
         return None
@@ -326,7 +327,14 @@ def landmark_error_m(cells: NDArray[np.int64], true_cells: Iterable[tuple[int, i
         part = cell_centre(cells[lo:lo + 1024], resolution_m)
         gaps = np.linalg.norm(part[:, None, :] - truth_m[None, :, :], axis=2)
         nearest[lo:lo + 1024] = gaps.min(axis=1)
-    return float(np.median(nearest))
+    return nearest
+
+
+def landmark_error_m(cells: NDArray[np.int64], true_cells: Iterable[tuple[int, int]],
+                     resolution_m: float) -> float | None:
+    """The median of `evidence_distances_m`: how far the evidence of a class lies from it."""
+    distances = evidence_distances_m(cells, true_cells, resolution_m)
+    return None if distances is None else float(np.median(distances))
 
 
 def cells_in(cells: NDArray[np.int64], wanted: Iterable[tuple[int, int]]) -> NDArray[np.bool_]:
@@ -611,10 +619,11 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
         truth = cell_truth(found.cells, res, objects, names, spec.world.size_m)
         precision, precision_centre, recall = precision_recall(found, truth, footprint)
         correct = truth.allowed[np.arange(found.best.size), found.best]
-        hits, aps, errors = [], [], []
+        hits, aps, gaps = [], [], []
         for q, vector, detail in zip(spec.queries, query_vectors, per_query, strict=True):
             evidence = found.cells[found.best == index[q.class_name]]
-            error = landmark_error_m(evidence, positives[q.class_name], res)
+            distances = evidence_distances_m(evidence, positives[q.class_name], res)
+            error = None if distances is None else float(np.median(distances))
             result = semantic_map.query(vector, memory, top_k=1)
             target = result.targets[0] if result.targets else None
             distance = target_distance_m(target, objects, q.class_name)
@@ -630,8 +639,8 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
             if detail["present_at_end"]:
                 hits.append(distance is not None and distance <= TOP1_RADIUS_M)
                 aps.append(ap)
-                if error is not None:
-                    errors.append(error)
+                if distances is not None:
+                    gaps.append(distances)
         out[memory] = {
             "top1_success": float(np.mean(hits)) if hits else None,
             "heatmap_ap": float(np.mean(aps)) if aps else None,
@@ -641,7 +650,7 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
             "calibration_ece": expected_calibration_error(found.confidence, correct),
             "adaptation_frames": _combine_adaptation([t.result(memory, 0) for t in trackers]),
             "adaptation_views": _combine_adaptation([t.result(memory, 1) for t in trackers]),
-            "landmark_error_m": float(np.mean(errors)) if errors else None,
+            "landmark_error_m": float(np.median(np.concatenate(gaps))) if gaps else None,
             "cells": int(found.cells.shape[0]),
             "queries_scored": len(hits),
         }
@@ -715,7 +724,8 @@ def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-EVALUATION_SCENARIOS = ("small-clean", "office-noisy", "dynamic", "loop-closure")
+EVALUATION_SCENARIOS = ("small-clean", "office-noisy", "dynamic", "loop-closure",
+                        "loop-closure-path")
 """The scenarios of the README's table (fleet-bench is a load, not an evaluation)."""
 
 

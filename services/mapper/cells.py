@@ -300,6 +300,9 @@ class CellLayer:
         self.chunks: dict[tuple[int, int], Chunk] = {}
         self.dirty: set[tuple[int, int]] = set()
         """Chunks changed since the last `take_dirty()` (what persistence must commit)."""
+        self.version = 0
+        """Bumped whenever chunks are marked dirty (a block written, chunks added): a cheap
+        sign that a summary of the layer may be stale."""
 
     def __len__(self) -> int:
         return sum(c.size for c in self.chunks.values())
@@ -412,6 +415,7 @@ class CellLayer:
 
     def mark_dirty(self, keys: list[tuple[int, int]]) -> None:
         self.dirty.update(keys)
+        self.version += 1
 
     def take_dirty(self) -> set[tuple[int, int]]:
         dirty, self.dirty = self.dirty, set()

@@ -364,7 +364,7 @@ class FleetMap:
         return found
 
     def _summary(self, layer: CellLayer) -> _LayerSummary:
-        key = tuple((chunk.stamp, chunk.size) for chunk in layer)
+        key = (layer.version, len(layer.chunks))
         summary = self._summaries.get(layer.serial)
         if summary is None or summary.key != key:
             keys = np.array(list(layer.chunks), np.int64).reshape(-1, 2)

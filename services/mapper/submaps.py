@@ -221,10 +221,14 @@ class Track(Generic[L]):
             self._boundary(applies_from_s)
         previous = self.current
         for piece in self.pieces:
+            placed = 0
             for sm in piece.submaps:
                 covered = applies_from_s is None or sm.start_s >= applies_from_s
                 if sm.map_T_odom is None or (covered and sm.placed_s <= stamp_s):
                     self._place(piece, sm, pose, stamp_s)
+                    placed += 1
+            if placed == len(piece.submaps):  # all of its evidence is where this one says
+                piece.origin = pose
         if applies_from_s is None and previous is not None and self._has_settled():
             # Settled evidence lost its submaps: a correction of all of a rover's evidence
             # moves it rigidly, by the change of the rover's placement.
