@@ -284,6 +284,9 @@ def test_health_ready_and_map(live: LiveServer, http: httpx.Client) -> None:
     stats = http.get("/api/v1/map").json()
     assert sorted(r["rover_id"] for r in stats["rovers"]) == ["rover0", "rover1"]
     assert all(r["frames_fused"] > 50 for r in stats["rovers"])
+    # The simulated rovers are placed (by their first frame's correction), in one submap each
+    # or more.
+    assert all(r["placed"] is True and r["submaps"] >= 1 for r in stats["rovers"])
     assert stats["cells"]["ltm"] > 0 and stats["cells"]["stm"] > 0
     extent = stats["extent"]
     assert extent["x_min_m"] < extent["x_max_m"] and extent["y_min_m"] < extent["y_max_m"]

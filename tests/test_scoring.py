@@ -390,3 +390,94 @@ def test_the_dot_cache_keeps_the_latest_questions_within_its_budget():
     hits = cache.dots.hits
     scoring.score_layers_many(placed, a[None, :], 25.0, config, cache=cache)
     assert cache.dots.hits == hits, "the oldest one left"
+
+
+def _dense_state(placed, now, config):
+    """Per map cell, in float64 and by plain loops over every slot: the composed |S|, W and
+    coherence weight (decayed to `now`, entries below the weight threshold left out) and
+    the mask: what the composition must give."""
+    fusion = config.fusion
+    any_decays = any(p.decays for p in placed)
+    cells: dict[tuple[int, int], dict] = {}
+    for p in placed:
+        for chunk in p.layer:
+            n = chunk.size
+            lam = (np.exp(-math.log(2) * np.maximum(now - chunk.last_seen_s[:n], 0.0)
+                          / fusion.stm_half_life_s) if p.decays else np.ones(n))
+            mapped = scoring.place_cells(chunk.cells(), 0.1, p.map_T_layer)
+            shift = scoring.bin_shift(p.map_T_layer, fusion.viewpoint_bins)
+            for k in range(n):
+                weight = chunk.weight[k] * lam[k]
+                if not (weight >= (fusion.stm_min_weight if any_decays else 0.0)
+                        and chunk.s_norm[k] > 0):
+                    continue
+                cell = cells.setdefault(tuple(mapped[k]), {"s": 0.0, "w": 0.0, "c": 0.0, "m": 0})
+                cell["s"] = cell["s"] + chunk.direction[k].astype(np.float64) * chunk.s_norm[k] \
+                    * lam[k]
+                cell["w"] += weight
+                cell["c"] += chunk.coherence_weight[k] * lam[k]
+                cell["m"] |= int(scoring.rules.rotate_mask(chunk.viewpoints[k:k + 1], shift,
+                                                           fusion.viewpoint_bins)[0])
+    return cells
+
+
+@pytest.mark.parametrize("decays", [True, False])
+def test_the_kept_state_composes_as_the_dense_sums_and_as_a_fresh_pass_after_each_change(decays):
+    """Issue 19 item 2: the state is updated for what changed only. Through a run of changes
+    (vectors written, a layer moved, a layer added and one gone, time going by past entries'
+    weight threshold and past a reference time), the cached pass scores exactly as a fresh one
+    and composes coherence and confidence as the dense float64 sums do; and it recomposes
+    only the map chunks where something changed."""
+    rng = np.random.default_rng(23)
+    config = MappingConfig().replace(fusion={"embedding_dtype": "float32",
+                                             "stm_min_weight": 0.5, "stm_half_life_s": 2.0})
+    placed = _fleet_of_layers(rng, "float32", decays=decays)
+    q = rng.normal(size=16)
+    cache = scoring.ScoringCache()
+
+    def check(layers, now):
+        cached = scoring.score_layers_many(layers, q[None, :], now, config, cache=cache)[0]
+        fresh = scoring.score_layers(layers, q, now, config)
+        for field in ("cells", "cosine", "coherence", "confidence", "rank"):
+            assert np.array_equal(getattr(cached, field), getattr(fresh, field)), field
+        dense = _dense_state(layers, now, config)
+        assert {tuple(c) for c in cached.cells.tolist()} == set(dense)
+        expected_coh = np.array([min(1.0, np.linalg.norm(dense[tuple(c)]["s"])
+                                     / dense[tuple(c)]["c"]) for c in cached.cells.tolist()])
+        weights = np.array([dense[tuple(c)]["w"] for c in cached.cells.tolist()])
+        masks = np.array([dense[tuple(c)]["m"] for c in cached.cells.tolist()], np.uint8)
+        np.testing.assert_allclose(cached.coherence, expected_coh, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(cached.confidence,
+                                   scoring.rules.cell_confidence(weights, masks, config.fusion),
+                                   rtol=1e-5, atol=1e-6)
+
+    check(placed, 21.0)
+    first = cache.map_chunks_composed
+    check(placed, 21.0)
+    assert cache.reused == 1 and cache.map_chunks_composed == first
+    # Five cells of one layer rewritten: the map chunks their entries land in, and no other.
+    layer = placed[1].layer
+    chunk = next(iter(layer))
+    block = layer.block(chunk.cells()[:5], 0.0)
+    v = rng.normal(size=(len(block), 16))
+    block.write({"direction": (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32)})
+    before = cache.map_chunks_composed
+    check(placed, 21.0)
+    touched = np.unique(scoring.pack_cells(np.floor_divide(
+        scoring.place_cells(chunk.cells(), 0.1, placed[1].map_T_layer), 8)))
+    assert 0 < cache.map_chunks_composed - before <= touched.size
+    # Time moves on: entries fall below the weight threshold (decaying layers only).
+    before = cache.map_chunks_composed
+    check(placed, 22.5)
+    assert (cache.map_chunks_composed > before) == decays
+    for now in (23.0, 27.5, 200.0):  # and past the reference time (64 half-lives: 128 s)
+        check(placed, now)
+    moved = [placed[0], scoring.PlacedLayer(layer, se2_matrix(1.0, 0.3, 0.4), decays),
+             *placed[2:]]
+    check(moved, 23.0)
+    extra = scoring.PlacedLayer(_random_layer(rng, 200, 16, "float32", 12, 22.0),
+                                se2_matrix(0.3, 0.1, 1.0), decays)
+    check([*moved, extra], 23.0)
+    check([moved[0], extra], 23.0)
+    check(placed[:1], 23.0)  # one unturned layer: the single-layer state
+    check(placed, 23.0)  # and back

@@ -108,6 +108,7 @@ def bench_fusion(dim: int = 768, frames: int = 10, reference_frames: int | None 
         "frames": len(data),
         "source": source,
         "threads": threads,
+        "machine_probe_ms": machine_probe_ms(),
     }
 
 
