@@ -345,10 +345,12 @@ class FleetMap:
         lo, hi = cells.min(axis=0), cells.max(axis=0)
         box = _placed_box((lo[0], lo[1], hi[0] + 1, hi[1] + 1), own, fusion.resolution_m)
         found = []
+        seen = 0
         for rover in self.rovers.values():
             for layer, pose in rover.layers("stm"):
                 if pose is None or layer is piece.layers["stm"] or not layer.chunks:
                     continue
+                seen += 1
                 summary = self._summary(layer)
                 x0, y0, x1, y1 = summary.chunk_box
                 theirs = _placed_box((x0 * n, y0 * n, (x1 + 1) * n, (y1 + 1) * n), pose,
@@ -361,6 +363,10 @@ class FleetMap:
                 if alive < fusion.stm_min_weight:
                     continue
                 found.append((layer, pose))
+        if len(self._summaries) > 4 * seen + 64:  # layers split or settled since: forget them
+            current = {layer.serial for rover in self.rovers.values()
+                       for layer, _ in rover.layers("stm")}
+            self._summaries = {k: v for k, v in self._summaries.items() if k in current}
         return found
 
     def _summary(self, layer: CellLayer) -> _LayerSummary:
