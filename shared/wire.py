@@ -95,7 +95,9 @@ from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: `RoverStats` says whether a rover is placed and how many submaps it has; trajectory
+corrections. A peer of version 1 is refused as ``schema_version``."""
 DEFAULT_PREFIX = "crossmaps"
 MSGPACK_ENCODING = "application/msgpack"
 """Zenoh encoding of every payload; `encoding_of` adds the message type and version as schema."""
@@ -1080,11 +1082,18 @@ class MapStatsRequest(Message):
 
 @_record
 class RoverStats(_Record):
-    """What the map holds from one rover; last_stamp_s None before its first fused frame."""
+    """What the map holds from one rover; last_stamp_s None before its first fused frame.
+
+    `placed` is False while the rover has no map <- odom (no configuration, no correction):
+    its evidence is kept but answers no query. `submaps` counts its submaps not yet settled."""
 
     rover_id: RoverId
     frames_fused: Count
     last_stamp_s: Annotated[Stamp | None, Field(description="null before its first fused frame")]
+    placed: Annotated[Flag, Field(description=(
+        "false while the rover has no map <- odom (no configuration, no correction yet): its "
+        "evidence is kept but answers no query"))] = True
+    submaps: Annotated[Count, Field(description="its submaps not yet settled")] = 1
 
 
 @_record
@@ -1226,6 +1235,70 @@ class ServiceHealth(Message):
 
 
 # --------------------------------------------------------------------------------------------
+# Trajectory corrections: a rover's re-optimised path (one self-contained block)
+
+MAX_TRAJECTORY_POSES = 4096
+"""Most stamped poses one trajectory correction carries (an optimiser's keyframes; a longer
+path goes as its newest poses)."""
+_POSE_BYTES = 16 * 8
+
+
+@_record
+class TrajectoryCorrection(Message):
+    """A rover's corrected trajectory: the map <- odom that places its evidence at each of
+    strictly increasing sensor stamps (what a pose-graph optimiser knows after a loop closure:
+    its keyframes' corrected poses, each times the inverse of the rover's odometry there).
+
+    The mapper re-anchors every submap of the rover whose reference time lies within the
+    stamps, interpolating on SE(3) between the nearest two; `stamp_s` is when the correction
+    was made (the newest information wins where corrections overlap). `stamps_s` are
+    little-endian float64s, `map_T_odom` 16 little-endian float64s per stamp (row-major 4x4
+    rigid transforms).
+    """
+
+    TYPE: ClassVar[str] = "trajectory_correction"
+    MAX_BYTES: ClassVar[int] = MAX_TRAJECTORY_POSES * (8 + _POSE_BYTES) + 4096
+
+    rover_id: RoverId
+    stamp_s: Stamp
+    stamps_s: Annotated[bytes, MaxBytes(MAX_TRAJECTORY_POSES * 8)]
+    map_T_odom: Annotated[bytes, MaxBytes(MAX_TRAJECTORY_POSES * _POSE_BYTES)]
+
+    def _validate(self) -> None:
+        if len(self.stamps_s) % 8 or len(self.map_T_odom) % _POSE_BYTES:
+            raise WireError("shape", "stamps_s must hold float64s and map_T_odom 4x4 float64s")
+        count = len(self.stamps_s) // 8
+        if count == 0 or count != len(self.map_T_odom) // _POSE_BYTES:
+            raise WireError("shape", "a trajectory needs one pose per stamp, at least one")
+        stamps = self.stamps_array()
+        if (not np.all(np.isfinite(stamps)) or np.any(stamps < 0)
+                or np.any(stamps > MAX_STAMP_S)):
+            raise WireError("range", f"stamps must be finite and within [0, {MAX_STAMP_S:g}]")
+        if np.any(np.diff(stamps) <= 0):
+            raise WireError("range", "stamps must increase strictly")
+        for i, pose in enumerate(self.poses_array()):
+            try:
+                validate_pose(pose)
+            except GeometryError as exc:
+                raise WireError("range", f"map_T_odom[{i}]: {exc}") from None
+
+    @classmethod
+    def build(cls, *, rover_id: str, stamp_s: float, stamps_s: Sequence[float],
+              map_T_odom: Sequence[NDArray[np.floating]]) -> TrajectoryCorrection:
+        return cls(rover_id=rover_id, stamp_s=stamp_s,
+                   stamps_s=np.asarray(stamps_s, "<f8").tobytes(),
+                   map_T_odom=np.asarray(map_T_odom, "<f8").reshape(-1, 4, 4).tobytes())
+
+    def stamps_array(self) -> NDArray[np.float64]:
+        return np.frombuffer(self.stamps_s, "<f8").astype(np.float64)
+
+    def poses_array(self) -> NDArray[np.float64]:
+        """(n, 4, 4) map <- odom per stamp."""
+        return np.frombuffer(self.map_T_odom, "<f8").astype(np.float64).reshape(-1, 4, 4)
+
+
+
+# --------------------------------------------------------------------------------------------
 # Codec
 
 M = TypeVar("M", bound=Message)
@@ -1240,7 +1313,7 @@ def _refuse_ext(code: int, data: bytes) -> Any:
 
 
 def encoding_of(message_type: type[Message]) -> str:
-    """The Zenoh encoding string of a message type, e.g. "application/msgpack;crossmaps.frame.v1"
+    """The Zenoh encoding string of a message type, e.g. "application/msgpack;crossmaps.frame.v2"
     (wrap it in `zenoh.Encoding(...)` when putting)."""
     return f"{MSGPACK_ENCODING};crossmaps.{message_type.TYPE}.v{SCHEMA_VERSION}"
 
@@ -1333,7 +1406,7 @@ class DropCounter:
 # --------------------------------------------------------------------------------------------
 # Key expressions
 
-_ROVER_KINDS = ("frame", "tiles", "correction", "alive")
+_ROVER_KINDS = ("frame", "tiles", "correction", "alive", "trajectory")
 
 
 class Keys:
@@ -1362,6 +1435,10 @@ class Keys:
 
     def correction(self, rover_id: str) -> str:
         return self._rover(rover_id, "correction")
+
+    def trajectory(self, rover_id: str) -> str:
+        """A rover's trajectory corrections (`TrajectoryCorrection`)."""
+        return self._rover(rover_id, "trajectory")
 
     def rover_alive(self, rover_id: str) -> str:
         """Liveliness token of a rover's bridge."""

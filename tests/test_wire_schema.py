@@ -81,7 +81,8 @@ def golden_messages() -> list[wire.Message]:
         wire.ScoreReply(memory="stm", targets=(), heatmap=None, cells_scored=0, map_stamp_s=None),
         wire.MapStatsRequest(),
         wire.MapStats(extent_m=(-1.0, -1.0, 4.0, 3.0), cells={"stm": 120, "ltm": 7},
-                      rovers=(wire.RoverStats("r1", 10, 5.0), wire.RoverStats("r2", 0, None)),
+                      rovers=(wire.RoverStats("r1", 10, 5.0),
+                              wire.RoverStats("r2", 0, None, placed=False, submaps=3)),
                       last_update_s=1.7e9, model_id="minilm", dim=384),
         wire.MapStats(extent_m=None, cells={}, rovers=(), last_update_s=None, model_id=None,
                       dim=None),
@@ -98,40 +99,43 @@ def golden_messages() -> list[wire.Message]:
                                                           width=2, height=1,
                                                           values=one_f32 + nan_f32)),
         wire.Landmarks(cells=0, confidence=None),
+        wire.TrajectoryCorrection.build(rover_id="r1", stamp_s=3.0, stamps_s=[1.0, 2.5],
+                                        map_T_odom=[np.eye(4), np.asarray(pose).reshape(4, 4)]),
     ]
 
 
 GOLDEN_SHA256 = [
-    # What the hand-written decoder of commit 8b3abf1 (before pydantic) encoded, byte for byte:
-    # peers built from it and peers built from this code read each other's payloads.
-    "b88d3d6755c4278aa3d957b3c6d30268c66e9fac2f4fdbfa7563086911ae42db",  # frame
-    "a6ac86905dc2d8f9f512f866c5ba094020f9e2557bc966a32916dfc379ff5b08",  # frame
-    "ec6d3af103b2c5b4c868316458c7ba096a1ad32e9f285647e09baa4b87194acc",  # tile_embeddings
-    "6cc7b3003ffa01a687f9241fe0fc92065a809c06be28666a7b5e20985c1b894e",  # map_correction
-    "8c97258585ded9611a376d325e3dac0f4e2578f58a973ff2ae823b65268334b4",  # map_correction
-    "e9d6fc7ca6203e8548876ca3bf4f9a4dcd8eb3f99eefd5fbaff56f339d078c9b",  # map_update
-    "3986b51d61307885d983c663e2c2d591298da9adfd89400a92abc9d2fac7c386",  # map_update
-    "b523eea26dc3be06fa6dd4b4f61bb749f0bc9cf3e53fdaedff8f57732943ae61",  # text_embedding_request
-    "ba9c53db1b912c2fb7940eb78da25958a6cac6cd6f623025aa83e1abcdb38b3f",  # text_embedding_reply
-    "08912a025984f9646ba48134532548229aff3f08271f7736b65bf303f1749b07",  # text_embedding_reply
-    "204a72ff4afff2be7087b64d795641eedf163b2baa6e972742db01f626e71b39",  # score_request
-    "539299fb4844d6c61dcc2c2241ec8d63f0dd0cc9e094ce8b3c35b19ce27840fa",  # score_request
-    "3a311c6186f43446b763bfbc687b3f3aebc9e2540e61e445770aca5fb5c9f777",  # text_query_request
-    "c247b6d228230f4f084610b51b781cd4a3fa79ddd701f958c3fe1112c77233b2",  # text_query_request
-    "7680f1d43e14687fa807696fd1b1efe3704bedc5e837939cc268d0d073a850cd",  # score_reply
-    "8ebfaf4f3224d4f83c3c76966adbb1f226ee37c618b42e5ad047a343c9b797f5",  # score_reply
-    "85ab15b0708f5a35b70c0713550240d720b544db1f56a8c167ad1791c2c8c1e3",  # map_stats_request
-    "1a4b0e2db76be88463158a5f88248a2370e8ff72e58c7bf7ef20a78fe81dd844",  # map_stats
-    "e253d719c1376b7b3f209f0056552ed70c784958932767ac35ed3f94ddfb29da",  # map_stats
-    "9fe25c0a6ed6cada52bf6527435029bcbb6edac330eaf127205ea5f34591ca9d",  # health_request
-    "e5f0e13f95ea6ad2cf401a948edfaee8cff2f72d155275f9e15749974d7d47fa",  # service_health
-    # Declared after the move (old-style on their branch, encoded there byte for byte alike):
-    "b8052316a32c7c23b5efcf16cabea3ef8c5c6756b4e91397a1ac8a08cc777d00",  # rover_poses_request
-    "c7409929f188d83edda52d72f65f01920b1a1f4ffc5b941c262be5c710b04fa4",  # rover_poses
-    "d604d80192eea901dae7e4a16254b184419c231acb56202d168e9c78501cf1b2",  # rover_poses
-    "0b3307a363ec76c98b0a9f2e1e8bc3e96cd8dacaf5d9a46855646f7fd5653cb5",  # landmarks_request
-    "be1fd9506fd48e3db6f80b9475bcf1228626fa61c25b6fc2d92c15050374393e",  # landmarks
-    "10a274af84107a9dd37c9cc3605b79815724c65cb04db09f7c9120f6a859efdf",  # landmarks
+    # Wire version 2, byte for byte: a change here is a change older peers would not read, and
+    # needs a SCHEMA_VERSION of its own. (Version 1's digests, which the hand-written encoder of
+    # 8b3abf1 and the pydantic declarations produced alike, are in this file at 6d52ab2.)
+    "db2127ed0583d09b2ef2245aad37e6cf56b42fb20c250b5ff9a4d270fc8aea1c",  # frame
+    "d9814024ee2cdbe14dba1be076ed5b16ea5e330fb5bc9670b095d75722c36d9f",  # frame
+    "6820b76afa3deda6edac4dc0c609b5b66fa93995b778be5c9ad4a52d860eba16",  # tile_embeddings
+    "697ad53682fbbff1fccda660c5cf4d0f2c224efcd5b234c223936ddcc6c9ac76",  # map_correction
+    "221979d1ab63f7a76c49a230f70497147b4bb1315accd0cfe85e2e5444dd4ef1",  # map_correction
+    "d235099baaf55526b22e6ffd7785ff72842ba77fe15b981ea6d2e2612dc139a6",  # map_update
+    "6fbdf58cad2aaf8438777974c4311eecb3a96f27dbf4e44a259deda6859699ae",  # map_update
+    "841f7a611215aedce344875aea609dd11429c01a38e1ab21a2f72a82f5d5d4a2",  # text_embedding_request
+    "ec325de395d956535fe42d6a1751e1faaa7374ede30dd863e7a8635c33ea05ab",  # text_embedding_reply
+    "08c4ad8f4953de6827a74c10bd1ef4fc355179b56b6a0e545427dc05d36e176e",  # text_embedding_reply
+    "98bef71378c9c2d3ff4501f22354700f56e5aed1381b77b6a39a101fe24a6100",  # score_request
+    "68ae911885066e90382e5eb150f79bf325c6c0b55299241dc1f90e1a8c430843",  # score_request
+    "3e25bec9b785648e1d9a595e7bee1fbdb879cb67b43c337988c7618c2e151560",  # text_query_request
+    "7cad3c423ec8d30ea139a78cad0ba11532a59fe4430b3ee88db67434dbe09886",  # text_query_request
+    "9b859a2bb72d9d54ab06f13e3d4c18fcba78b6699e7a4bb77fcddd34555b66e8",  # score_reply
+    "bd469562470c788a501a1036c3b2976f44e23383d75af550aff5b2e61ae5e2df",  # score_reply
+    "b7342c91e0aa11d881157e0c0f63e0f7a95cdd62af6becb72d8cfb04f597b9c0",  # map_stats_request
+    "3ed68d61da64ebfd46cce2f463667055c76f2fd1469d9caf81cb2f268fb0bf98",  # map_stats
+    "e0a9cc0f14977b706d973068a14b03d88b0932d29f8bbc48f48fbd1c401e1453",  # map_stats
+    "11fad9c5817ed25acacc421128fcc7b107bea2e7816cab16209e1e6642310188",  # health_request
+    "30c5de29847670200a66eb66c1dd2f363128ce4a24307ec36772760d0273b265",  # service_health
+    "bafaf084b9b6b04a6652880eea82c0c75033f36512c7956d0bce50de41341924",  # rover_poses_request
+    "d019933fc9333b63d37fde10c0ccb8af661b842040807496ef67437eeb2978ae",  # rover_poses
+    "805b3b83f4887b890f8be0f5f973218f16a036cf63a110c25a50d41bd96e18ae",  # rover_poses
+    "dbd3ac23b2fa06bdebdff1bb9de937bfca56390cd23ed6b1541011f89a93f88d",  # landmarks_request
+    "a1f2cdf6d89d5910f2c46b82257fa077af6ee4a7de17ec5c528101aab1bd18d5",  # landmarks
+    "e68dd8103e200b7c23ad4518cad7fd199d8b7c74a8a9d9b14a38632b0efa3309",  # landmarks
+    "8dd9031215d6fbbff1a730f76b75408ee58869115ba3532e47e074de06379aa7",  # trajectory_correction
 ]
 
 

@@ -155,16 +155,19 @@ def landmarks(fleet: FleetMap) -> LandmarkCells:
     res = fusion.resolution_m
     cells, weights, masks = [], [], []
     for rover in fleet.rovers.values():
-        shift = round(yaw_of(rover.map_T_odom) / (2.0 * math.pi / fusion.viewpoint_bins))
-        for chunk in rover.ltm:
-            if chunk.size == 0:
-                continue
-            centres = cell_centre(chunk.cells(), res)
-            moved = centres @ rover.map_T_odom[:2, :2].T + rover.map_T_odom[:2, 3]
-            cells.append(cell_of(moved, res))
-            weights.append(np.asarray(chunk.weight[:chunk.size], np.float64))
-            masks.append(rules.rotate_mask(chunk.viewpoints[:chunk.size], shift,
-                                           fusion.viewpoint_bins))
+        for layer, map_T_odom in rover.layers("ltm"):
+            if map_T_odom is None:
+                continue  # an unplaced rover's evidence answers nothing
+            shift = round(yaw_of(map_T_odom) / (2.0 * math.pi / fusion.viewpoint_bins))
+            for chunk in layer:
+                if chunk.size == 0:
+                    continue
+                centres = cell_centre(chunk.cells(), res)
+                moved = centres @ map_T_odom[:2, :2].T + map_T_odom[:2, 3]
+                cells.append(cell_of(moved, res))
+                weights.append(np.asarray(chunk.weight[:chunk.size], np.float64))
+                masks.append(rules.rotate_mask(chunk.viewpoints[:chunk.size], shift,
+                                               fusion.viewpoint_bins))
     if not cells:
         return LandmarkCells(np.zeros((0, 2), np.int64), np.zeros(0, np.float32), res)
     every = np.concatenate(cells)

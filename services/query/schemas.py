@@ -132,8 +132,8 @@ class QueryResponse(BaseModel):
 class MapResponse(BaseModel):
     """What the map holds."""
 
-    extent: Region | None = Field(description="Bounding box of every stored cell; null when "
-                                              "the map is empty.")
+    extent: Region | None = Field(description="Bounding box of every placed cell; null when "
+                                              "the map has none.")
     cells: dict[wire.CounterName, wire.Count] = Field(
         description="Stored cells per memory (summed over rovers).")
     rovers: list[wire.RoverStats]
