@@ -577,7 +577,8 @@ def test_bad_prefixes(prefix: str) -> None:
 
 
 def test_encoding_string() -> None:
-    assert wire.encoding_of(wire.Frame) == f"application/msgpack;crossmaps.frame.v{wire.SCHEMA_VERSION}"
+    version = wire.SCHEMA_VERSION
+    assert wire.encoding_of(wire.Frame) == f"application/msgpack;crossmaps.frame.v{version}"
 
 
 def test_drop_counter_is_thread_safe() -> None:
