@@ -1106,7 +1106,8 @@ class MapStats(Message):
     TYPE: ClassVar[str] = "map_stats"
     MAX_BYTES: ClassVar[int] = 512 * 1024
     MAX_ARRAY_LEN: ClassVar[int] = MAX_ROVERS
-    MAX_ELEMENTS: ClassVar[int] = 4 * MAX_ROVERS + 128
+    # Each rover is an array header and its fields; the count follows RoverStats as it grows.
+    MAX_ELEMENTS: ClassVar[int] = (1 + len(dataclasses.fields(RoverStats))) * MAX_ROVERS + 128
 
     extent_m: Extent | None
     cells: Annotated[dict[CounterName, Count], MaxLen(MAX_MEMORY_COUNTS)]
@@ -1182,7 +1183,7 @@ class RoverPoses(Message):
     TYPE: ClassVar[str] = "rover_poses"
     MAX_BYTES: ClassVar[int] = MAX_ROVERS * (MAX_TRACK_POINTS * 8 + 512)
     MAX_ARRAY_LEN: ClassVar[int] = MAX_ROVERS
-    MAX_ELEMENTS: ClassVar[int] = 8 * MAX_ROVERS + 64
+    MAX_ELEMENTS: ClassVar[int] = (1 + len(dataclasses.fields(RoverTrack))) * MAX_ROVERS + 64
 
     rovers: Annotated[tuple[RoverTrack, ...], Items(0, MAX_ROVERS)]
 

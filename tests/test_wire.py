@@ -165,6 +165,21 @@ def test_round_trip(message: wire.Message) -> None:
     assert raw["v"] == wire.SCHEMA_VERSION and raw["type"] == message.TYPE
 
 
+def test_lists_at_their_limits_round_trip() -> None:
+    """A message holding as many records as its limits allow decodes: the element budget
+    follows the records' fields (adding a field to RoverStats once broke the largest MapStats)."""
+    rovers = tuple(wire.RoverStats(f"r{i}", i, 1.0, placed=False, submaps=3)
+                   for i in range(wire.MAX_ROVERS))
+    stats = wire.MapStats(extent_m=(0.0, 0.0, 1.0, 1.0), cells={"stm": 1, "ltm": 2},
+                          rovers=rovers, last_update_s=1.0, model_id="m", dim=8)
+    assert wire.decode(wire.encode(stats), wire.MapStats) == stats
+    tracks = tuple(wire.RoverTrack.build(rover_id=f"r{i}", stamp_s=1.0, x_m=0.0, y_m=0.0,
+                                         yaw_rad=0.0, points_m=np.zeros((1, 2)))
+                   for i in range(wire.MAX_ROVERS))
+    poses = wire.RoverPoses(rovers=tracks)
+    assert wire.decode(wire.encode(poses), wire.RoverPoses) == poses
+
+
 def test_arrays_round_trip() -> None:
     rng = np.random.default_rng(0)
     vectors = rng.normal(size=(10, 8)).astype(np.float32)
