@@ -1,11 +1,12 @@
 """Queries: cosine, H = s * coh, targets, heatmaps, and exact composition of layers."""
 
 import math
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterator
 from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 from crossmaps.services.mapper import scoring
 from crossmaps.services.mapper.cells import CellLayer
@@ -191,14 +192,24 @@ def test_overlaps_compose_as_the_dense_sum(dtype, decays):
     assert np.allclose(batch[-1].cosine, expected, atol=tolerance), "the batched products too"
 
 
+@pytest.fixture
+def torch_on_one_thread() -> Iterator[None]:
+    """This thread's torch on one thread, as a pass pool's are (`scoring.pass_pool`): a matrix
+    product's last bits depend on how many threads it runs on."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 @pytest.mark.parametrize("dtype", ["float16", "float32"])
-def test_a_batch_scores_as_its_queries_do_alone(dtype):
+def test_a_batch_scores_as_its_queries_do_alone(dtype, torch_on_one_thread):
     rng = np.random.default_rng(3)
     placed = _fleet_of_layers(rng, dtype, decays=True)
     config = MappingConfig().replace(fusion={"embedding_dtype": dtype})
     queries = rng.normal(size=(scoring.GEMM_MIN_QUERIES + 2, 16))
     batch = scoring.score_layers_many(placed, queries, 25.0, config)
-    with ThreadPoolExecutor(2) as pool:
+    with scoring.pass_pool(2, "test-pass") as pool:
         parallel = scoring.score_layers_many(placed, queries, 25.0, config, pool)
     # Batched products are rounded to the storage dtype as a single query's are: at most one
     # float16 step apart.

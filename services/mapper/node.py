@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import torch
 import zenoh
 import zenoh.ext as zext
 
@@ -29,7 +30,7 @@ from crossmaps.services.mapper.config import MapperConfig
 from crossmaps.services.mapper.fleet import FleetMap, QueryResult, project
 from crossmaps.services.mapper.join import JoinBuffer
 from crossmaps.services.mapper.overview import Trajectories, landmarks
-from crossmaps.services.mapper.scoring import CellScores
+from crossmaps.services.mapper.scoring import CellScores, pass_pool
 from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.store import (
     BackgroundCommitter,
@@ -426,8 +427,7 @@ class MapperNode:
         A pass uses `query_threads` threads of its own (not the stats pool: a stats query
         waits for the map lock that a pass holds)."""
         company = 1
-        with ThreadPoolExecutor(self.config.query_threads,
-                                thread_name_prefix="mapper-score") as pool:
+        with pass_pool(self.config.query_threads, "mapper-score") as pool:
             while not self._stop.is_set():
                 try:
                     first = self._score_queue.get(timeout=0.1)
@@ -660,8 +660,11 @@ def _extent(fleet: FleetMap) -> tuple[float, float, float, float] | None:
 
 def tune_interpreter() -> None:
     """Settings for a process whose one job is the mapper: a shorter switch interval (see
-    SCORE_SWITCH_INTERVAL_S). It is process-wide, so the entry point calls it, not the node."""
+    SCORE_SWITCH_INTERVAL_S), and torch on one thread everywhere, as in the pass pool
+    (`pass_pool`), so that a pass scores the same on any of the mapper's threads. Both are
+    process-wide, so the entry point calls this, not the node."""
     sys.setswitchinterval(min(sys.getswitchinterval(), SCORE_SWITCH_INTERVAL_S))
+    torch.set_num_threads(1)
 
 
 METRICS = (

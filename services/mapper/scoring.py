@@ -16,7 +16,7 @@ import itertools
 import math
 from collections import OrderedDict
 from collections.abc import Callable
-from concurrent.futures import Executor, Future, wait
+from concurrent.futures import Executor, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
 from typing import TypeVar
 
@@ -34,6 +34,18 @@ _LN2 = math.log(2.0)
 
 DOT_PARTS = 2
 """With an executor, the dot products of a pass run as this many parts (one per core here)."""
+
+
+def pass_pool(threads: int, name: str) -> ThreadPoolExecutor:
+    """The executor a pass runs its parts on: each thread keeps torch (and OpenMP under it) to
+    itself. The pool's threads are the parallelism; a matrix product fanning out to OpenMP's
+    threads as well would oversubscribe the cores, and its last bits would depend on the team
+    it got (OpenMP's thread count is per calling thread), so a question asked alone and in a
+    batch would not score the same."""
+    return ThreadPoolExecutor(threads, thread_name_prefix=name,
+                              initializer=torch.set_num_threads, initargs=(1,))
+
+
 GEMM_MIN_QUERIES = 4
 """From this many queries on, a pass over a chunk converts its vectors to float32 once and does
 one matrix product for all the queries; below it, one matrix-vector product per query in the
