@@ -1302,6 +1302,165 @@ class TrajectoryCorrection(Message):
 # --------------------------------------------------------------------------------------------
 # Codec
 
+# --------------------------------------------------------------------------------------------
+# Views (standing questions): the query service asks the mapper to keep answering them.
+
+MAX_VIEWS = 1024
+"""Most views a mapper keeps at once."""
+MAX_VIEW_TEXTS = 8
+"""Most texts one view asks about."""
+MIN_VIEW_INTERVAL_S = 0.01
+MAX_VIEW_INTERVAL_S = 3600.0
+MIN_LEASE_S = 1.0
+MAX_LEASE_S = 7 * 86400.0
+ViewId = Annotated[str, KeyChunk("range")]
+"""A view's id: one key chunk (it names the view's answer key)."""
+Intent = Literal["inspect", "explore"]
+"""inspect: where each text is; explore: where the map is thin (frontiers, weak cells)."""
+INTENTS: tuple[str, ...] = get_args(Intent)
+ViewOp = Literal["create", "get", "list", "delete"]
+ExploreReason = Literal["frontier", "low_confidence", "single_view"]
+"""Why an exploration target is one: it borders unobserved space; its cells are weakly
+confident; its cells were seen from one viewpoint bin only."""
+EXPLORE_REASONS: tuple[str, ...] = get_args(ExploreReason)
+
+
+@_record
+class ViewSpec(_Record):
+    """A standing question: `texts` (none for an explorer's view) asked of `memory`, its
+    `top_k` targets within `region_m` (None: the whole map), answered again when the map
+    changes inside the region, at most every `min_interval_s`, for as long as its lease of
+    `lease_s` (renewed by any use) runs."""
+
+    texts: Annotated[tuple[Text, ...], Items(0, MAX_VIEW_TEXTS)]
+    memory: Memory
+    top_k: TopK
+    region_m: Box | None
+    intent: Intent
+    min_interval_s: Annotated[float, FloatIn(MIN_VIEW_INTERVAL_S, MAX_VIEW_INTERVAL_S)]
+    lease_s: Annotated[float, FloatIn(MIN_LEASE_S, MAX_LEASE_S)]
+
+    def _validate(self) -> None:
+        if self.intent == "inspect" and not self.texts:
+            raise WireError("fields", "an inspect view needs at least one text")
+
+
+_VIEW_SPEC_BYTES = MAX_VIEW_TEXTS * MAX_STR_BYTES + 512
+
+
+@_record
+class ViewRequest(Message):
+    """Create, get, list or delete views. `create` carries the spec and, towards the mapper,
+    the texts' embeddings (`dim` little-endian float32 each, in the order of `texts`; a
+    client of the query service leaves them empty with `dim` 0); `view_id` names the view
+    (for `create`, None lets the receiver choose one). `get` and `list` renew the leases of
+    what they name."""
+
+    TYPE: ClassVar[str] = "view_request"
+    MAX_BYTES: ClassVar[int] = MAX_VIEW_TEXTS * MAX_EMBEDDING_DIM * 4 + _VIEW_SPEC_BYTES
+
+    op: ViewOp
+    view_id: ViewId | None = None
+    spec: ViewSpec | None = None
+    text_embeddings: Annotated[bytes, MaxBytes(MAX_VIEW_TEXTS * MAX_EMBEDDING_DIM * 4)] = b""
+    dim: Annotated[int, IntIn(0, MAX_EMBEDDING_DIM)] = 0
+
+    def _validate(self) -> None:
+        if (self.op == "create") != (self.spec is not None):
+            raise WireError("fields", "create, and only create, carries a spec")
+        if self.op in ("get", "delete") and self.view_id is None:
+            raise WireError("fields", f"{self.op} needs a view_id")
+        if self.op == "list" and self.view_id is not None:
+            raise WireError("fields", "list takes no view_id")
+        if self.op != "create" and (self.text_embeddings or self.dim):
+            raise WireError("fields", "only create carries embeddings")
+        if self.text_embeddings or self.dim:
+            texts = len(self.spec.texts) if self.spec is not None else 0
+            if self.dim == 0 or len(self.text_embeddings) != texts * self.dim * 4:
+                raise WireError("shape", f"text_embeddings hold {len(self.text_embeddings)} "
+                                         f"bytes; {texts} texts of dim {self.dim} float32 "
+                                         f"need {texts * self.dim * 4}")
+            if not np.all(np.isfinite(np.frombuffer(self.text_embeddings, "<f4"))):
+                raise WireError("range", "text_embeddings must be finite")
+
+    def embeddings_array(self) -> NDArray[np.float32]:
+        """(texts, dim) float32 (no rows without embeddings)."""
+        if self.dim == 0:
+            return np.zeros((0, 0), np.float32)
+        return np.frombuffer(self.text_embeddings, "<f4").astype(np.float32).reshape(-1, self.dim)
+
+
+@_record
+class ViewInfo(_Record):
+    """A view as its owner keeps it: its spec, how long its lease has left and the sequence
+    number of its newest answer (0 before the first)."""
+
+    view_id: ViewId
+    spec: ViewSpec
+    expires_in_s: Annotated[float, FloatIn(0.0, MAX_LEASE_S)]
+    seq: Count
+
+
+@_record
+class ViewReply(Message):
+    """The views a `ViewRequest` named (`list`: all of them; `delete`: the one deleted, or
+    none when it did not exist)."""
+
+    TYPE: ClassVar[str] = "view_reply"
+    MAX_BYTES: ClassVar[int] = MAX_VIEWS * (_VIEW_SPEC_BYTES + 256)
+    MAX_ARRAY_LEN: ClassVar[int] = MAX_VIEWS
+    MAX_ELEMENTS: ClassVar[int] = MAX_VIEWS * (len(dataclasses.fields(ViewInfo))
+                                               + len(dataclasses.fields(ViewSpec))
+                                               + MAX_VIEW_TEXTS + 12) + 64
+
+    views: Annotated[tuple[ViewInfo, ...], Items(0, MAX_VIEWS)]
+
+
+@_record
+class TextAnswer(_Record):
+    """One text's targets in a view's answer, best first."""
+
+    text: Text
+    targets: Annotated[tuple[Target, ...], Items(0, MAX_TOP_K)]
+
+
+@_record
+class ExploreTarget(_Record):
+    """Where an explorer should go, and why: the centre of a cluster of `cells` map cells of
+    one `reason`, ranked by `priority` (higher first)."""
+
+    x_m: Coord
+    y_m: Coord
+    reason: ExploreReason
+    priority: Annotated[float, FloatIn(0.0, 1e9)]
+    cells: Count
+
+
+@_record
+class ViewAnswer(Message):
+    """A view's answer, published on `Keys.view_answer(view_id)` when it changed. `seq`
+    counts the view's answers from 1; `stamp_s` is the map's sensor time (None while it is
+    empty); `changed_wall_s` the wall time of the first change of the map this answer
+    reflects (the fusion of a frame, a correction, the view's creation), so that a receiver
+    can tell how long the push took."""
+
+    TYPE: ClassVar[str] = "view_answer"
+    MAX_BYTES: ClassVar[int] = MAX_VIEW_TEXTS * (MAX_STR_BYTES + MAX_TOP_K * 96) + 64 * 1024
+    MAX_ARRAY_LEN: ClassVar[int] = MAX_TOP_K
+    MAX_ELEMENTS: ClassVar[int] = (MAX_VIEW_TEXTS * (4 + (1 + len(dataclasses.fields(Target)))
+                                                     * MAX_TOP_K)
+                                   + (1 + len(dataclasses.fields(ExploreTarget))) * MAX_TOP_K
+                                   + 64)
+
+    view_id: ViewId
+    seq: Annotated[int, IntIn(1, 2**63 - 1)]
+    stamp_s: Stamp | None
+    answers: Annotated[tuple[TextAnswer, ...], Items(0, MAX_VIEW_TEXTS)]
+    explore: Annotated[tuple[ExploreTarget, ...], Items(0, MAX_TOP_K)]
+    changed_wall_s: Stamp
+    answered_wall_s: Stamp
+
+
 M = TypeVar("M", bound=Message)
 
 
@@ -1479,6 +1638,31 @@ class Keys:
     def query(self) -> str:
         """Queryable of the query service: TextQueryRequest -> ScoreReply."""
         return f"{self.prefix}/query"
+
+    def views(self) -> str:
+        """Queryable of the query service: ViewRequest (texts) -> ViewReply."""
+        return f"{self.prefix}/views"
+
+    def map_views(self) -> str:
+        """Queryable of the mapper: ViewRequest (texts with their embeddings) -> ViewReply."""
+        return f"{self.prefix}/map/views"
+
+    def view_answer(self, view_id: str) -> str:
+        """A view's answers (`ViewAnswer`), from an advanced publisher with a cache of one:
+        a late subscriber gets the last. `ANY` for every view's."""
+        if view_id != ANY:
+            _validate_instance_id(view_id, "view_id")
+        return f"{self.prefix}/view/{view_id}/answer"
+
+    def view_id_from_key(self, key: str) -> str:
+        """The view id in a concrete `view_answer` key, or WireError("key")."""
+        head, tail = f"{self.prefix}/view/", "/answer"
+        if not isinstance(key, str) or not key.startswith(head) or not key.endswith(tail):
+            raise WireError("key", f"not a view answer key: {key!r:.120}")
+        view_id = key[len(head):-len(tail)]
+        if not _CHUNK_RE.fullmatch(view_id):
+            raise WireError("key", f"bad view id in key: {key!r:.120}")
+        return view_id
 
     def health(self, service: str, instance_id: str) -> str:
         """Queryable: HealthRequest -> ServiceHealth (`ANY` for either part to ask them all)."""

@@ -111,7 +111,28 @@ def samples() -> list[wire.Message]:
         wire.TrajectoryCorrection.build(
             rover_id="r1", stamp_s=3.0, stamps_s=[1.0, 2.0, 2.5],
             map_T_odom=[np.eye(4), np.asarray(_pose()).reshape(4, 4), np.eye(4)]),
+        wire.ViewRequest(op="create", view_id=None, spec=_view_spec(),
+                         text_embeddings=rng.normal(size=(2, 16)).astype("<f4").tobytes(),
+                         dim=16),
+        wire.ViewRequest(op="create", spec=_view_spec(texts=(), intent="explore")),
+        wire.ViewRequest(op="get", view_id="v-1"),
+        wire.ViewRequest(op="list"),
+        wire.ViewReply(views=(wire.ViewInfo(view_id="v-1", spec=_view_spec(),
+                                            expires_in_s=12.5, seq=0),)),
+        wire.ViewReply(views=()),
+        wire.ViewAnswer(view_id="v-1", seq=3, stamp_s=9.5, answers=(
+            wire.TextAnswer(text="a chair", targets=(wire.Target(1.0, 2.0, 0.31, 0.8, "ltm"),)),
+            wire.TextAnswer(text="une chaise \u2713", targets=())), explore=(),
+            changed_wall_s=1.7e9, answered_wall_s=1.7e9 + 0.1),
+        wire.ViewAnswer(view_id="v-1", seq=1, stamp_s=None, answers=(), explore=(
+            wire.ExploreTarget(x_m=-1.0, y_m=0.5, reason="single_view", priority=2.5,
+                               cells=5),), changed_wall_s=1.0, answered_wall_s=1.0),
     ]
+
+
+def _view_spec(texts=("a chair", "une chaise \u2713"), intent="inspect") -> wire.ViewSpec:
+    return wire.ViewSpec(texts=texts, memory="fused", top_k=3, region_m=(-1.0, -2.0, 3.0, 4.0),
+                         intent=intent, min_interval_s=1.0, lease_s=600.0)
 
 
 SAMPLES = samples()
@@ -151,7 +172,7 @@ def _decodes_or_refuses(payload: bytes, expected: type[wire.Message]) -> None:
 
 def test_every_message_type_has_a_sample() -> None:
     assert {type(m) for m in SAMPLES} == set(wire.MESSAGE_TYPES.values())
-    assert len(wire.MESSAGE_TYPES) == 18
+    assert len(wire.MESSAGE_TYPES) == 21
 
 
 @pytest.mark.parametrize("message", SAMPLES, ids=lambda m: type(m).__name__)
@@ -392,7 +413,7 @@ def test_shapes_and_lying_lengths() -> None:
 
 
 def test_a_trajectory_must_be_a_path_of_rigid_poses() -> None:
-    good = SAMPLES[-1]
+    good = next(m for m in SAMPLES if isinstance(m, wire.TrajectoryCorrection))
     assert isinstance(good, wire.TrajectoryCorrection)
     np.testing.assert_array_equal(good.stamps_array(), [1.0, 2.0, 2.5])
     np.testing.assert_array_equal(good.poses_array()[1], np.asarray(_pose()).reshape(4, 4))

@@ -42,6 +42,8 @@ def golden_messages() -> list[wire.Message]:
     pose = (0.0, -1.0, 0.0, 0.5, 1.0, 0.0, 0.0, -1.25, 0.0, 0.0, 1.0, 0.3, 0.0, 0.0, 0.0, 1.0)
     layout = TileLayout(8, 6, (TileScale("coarse", 1, 1, 0.6), TileScale("fine", 2, 1, 1.0)))
     one_f32, nan_f32 = bytes([0, 0, 128, 63]), bytes([0, 0, 192, 127])
+    spec = wire.ViewSpec(texts=("a chair",), memory="fused", top_k=3, region_m=(0, 0, 2, 1),
+                         intent="inspect", min_interval_s=1, lease_s=600)
     return [
         wire.Frame(rover_id="rover-1", seq=7, stamp_s=1305031102.175304,
                    intrinsics=Intrinsics(30.0, 31.0, 3.5, 2.5, 8, 6, (0.1, -0.2, 0.0, 0.0, 0.01)),
@@ -101,6 +103,15 @@ def golden_messages() -> list[wire.Message]:
         wire.Landmarks(cells=0, confidence=None),
         wire.TrajectoryCorrection.build(rover_id="r1", stamp_s=3.0, stamps_s=[1.0, 2.5],
                                         map_T_odom=[np.eye(4), np.asarray(pose).reshape(4, 4)]),
+        wire.ViewRequest(op="create", view_id="v-1", spec=spec, text_embeddings=one_f32 * 2,
+                         dim=2),
+        wire.ViewReply(views=(wire.ViewInfo(view_id="v-1", spec=spec, expires_in_s=60,
+                                            seq=3),)),
+        wire.ViewAnswer(view_id="v-1", seq=3, stamp_s=12.5, answers=(wire.TextAnswer(
+            text="a chair", targets=(wire.Target(1.0, 2.0, 0.31, 0.8, "ltm"),)),),
+            explore=(wire.ExploreTarget(x_m=-1.0, y_m=0.5, reason="frontier", priority=16,
+                                        cells=16),), changed_wall_s=1.7e9,
+            answered_wall_s=1.7e9 + 0.25),
     ]
 
 
@@ -136,6 +147,9 @@ GOLDEN_SHA256 = [
     "a1f2cdf6d89d5910f2c46b82257fa077af6ee4a7de17ec5c528101aab1bd18d5",  # landmarks
     "e68dd8103e200b7c23ad4518cad7fd199d8b7c74a8a9d9b14a38632b0efa3309",  # landmarks
     "8dd9031215d6fbbff1a730f76b75408ee58869115ba3532e47e074de06379aa7",  # trajectory_correction
+    "47abc61c3e4244b64ed563f4d63266d644f976b7d5a5c70b6093bff177c8bba3",  # view_request
+    "9f254721746736d627b996ec7ad231aaf15b7f251e609bc0515b3db040af990e",  # view_reply
+    "be2b149da7ad2e37e7d6ab46348d26621a314042f629e45840f40551d832b555",  # view_answer
 ]
 
 

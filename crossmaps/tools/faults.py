@@ -379,6 +379,9 @@ def sample_messages() -> list[wire.Message]:
                                       rng.integers(0, 3, (12, 16)))
     pose = tuple(float(v) for v in np.eye(4).reshape(-1))
     layout = TileLayout(16, 12, (TileScale("coarse", 1, 1, 0.6), TileScale("fine", 2, 2, 1.0)))
+    view_spec = wire.ViewSpec(texts=("a chair", "a desk"), memory="ltm", top_k=3,
+                               region_m=(0.0, 0.0, 2.0, 1.0), intent="inspect",
+                               min_interval_s=0.5, lease_s=60.0)
     messages = [
         wire.Frame(rover_id="r1", seq=1, stamp_s=1.0, intrinsics=Intrinsics.from_fov(16, 12, 70),
                    depth_units_per_m=1000.0, odom_T_camera=pose, rgb_jpeg=images.rgb_jpeg,
@@ -414,6 +417,14 @@ def sample_messages() -> list[wire.Message]:
         wire.LandmarksRequest(),
         wire.Landmarks(cells=12, confidence=wire.Heatmap.build((0.0, 0.0), 0.1,
                                                                rng.uniform(size=(3, 4)))),
+        wire.ViewRequest(op="create", view_id="v1", spec=view_spec,
+                         text_embeddings=rng.normal(size=(2, 8)).astype("<f4").tobytes(), dim=8),
+        wire.ViewReply(views=(wire.ViewInfo(view_id="v1", spec=view_spec, expires_in_s=30.0,
+                                            seq=2),)),
+        wire.ViewAnswer(view_id="v1", seq=2, stamp_s=1.0, answers=(
+            wire.TextAnswer(text="a chair", targets=(wire.Target(1.0, 2.0, 0.5, 0.5, "ltm"),)),),
+            explore=(wire.ExploreTarget(x_m=1.0, y_m=1.0, reason="frontier", priority=4.0,
+                                        cells=4),), changed_wall_s=1.0, answered_wall_s=1.1),
     ]
     missing = set(wire.MESSAGE_TYPES.values()) - {type(m) for m in messages}
     if missing:  # a new message type needs a seed here

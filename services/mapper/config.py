@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crossmaps.services.mapper.views import ViewsConfig
 from crossmaps.shared.config import ConfigError, MappingConfig
 from crossmaps.shared.geometry import pose_matrix, se2_matrix, validate_pose
 from crossmaps.shared.wire import DEFAULT_PREFIX, validate_rover_id
@@ -30,6 +31,16 @@ class MapperConfig:
     """Configured placement of rovers' odom frames in the map (16 floats row-major), until a
     correction message arrives."""
     query_threads: int = 2
+    views: ViewsConfig = field(default_factory=ViewsConfig)
+    views_path: str | None = None
+    """Where the views are saved (JSON); None: beside the map file (`<store>.views.json`),
+    or nowhere when the map is in memory only."""
+
+    def views_file(self) -> Path | None:
+        """The file the views are kept in, if any."""
+        if self.views_path:
+            return Path(self.views_path)
+        return Path(self.store_path + ".views.json") if self.store_path else None
 
     def __post_init__(self) -> None:
         if self.join_timeout_s <= 0 or self.commit_interval_s <= 0:
@@ -46,6 +57,8 @@ def load_mapper_config(path: str | Path | None, **overrides: object) -> MapperCo
     as `xy_yaw = [x, y, yaw_deg]` or `translation_m` + `q_xyzw`), then keyword overrides."""
     data: dict = tomllib.loads(Path(path).read_text()) if path else {}
     mapping = MappingConfig.from_dict(data.pop("mapping", {}))
+    if "views" in data:
+        data["views"] = ViewsConfig(**data["views"])
     poses: dict[str, tuple[float, ...]] = {}
     for rover_id, entry in data.pop("rovers", {}).items():
         if "xy_yaw" in entry:

@@ -38,6 +38,12 @@ from crossmaps.services.mapper.store import (
     read_map_meta,
     snapshot_dirty,
 )
+from crossmaps.services.mapper.views import (
+    ViewError,
+    ViewRegistry,
+    answer_explore,
+    answer_views,
+)
 from crossmaps.shared import wire
 from crossmaps.shared.geometry import cell_centre
 from crossmaps.shared.health import HealthResponder, with_prefix
@@ -79,6 +85,11 @@ CORRECTION_HISTORY = 64
 (the bridge's CORRECTION_CACHE_SAMPLES), so that several sent while the link was down all
 arrive (the advanced subscriber delivers each sample of a publisher once)."""
 TRAJECTORY_HISTORY = 16
+VIEWS_SAVE_S = 10.0
+"""Leases renewed since the last save are saved after at most this long (a view's creation
+or deletion is saved at once)."""
+VIEWS_IDLE_S = 0.5
+"""How often the views thread looks for leases that ran out while nothing is marked."""
 """The same for trajectory corrections (the bridge's TRAJECTORY_CACHE_SAMPLES)."""
 
 
@@ -145,8 +156,22 @@ class MapperNode:
         """Corrections that arrived before the map existed, in order."""
         self.trajectories = Trajectories()
         """Each rover's camera track in its odom frame (what `crossmaps/map/poses` serves)."""
+        self.views = ViewRegistry(config.views)
+        """The standing questions (`views.py`); under `_views_lock`, never held while taking
+        the map lock (the map lock may be held while taking it)."""
+        self._views_lock = threading.Lock()
+        self._views_wake = threading.Event()
+        self._views_unsaved = False
+        self._views_saved_mono = time.monotonic()
+        self._view_publishers: dict[str, zext.AdvancedPublisher] = {}
+        self.views_answered = 0
+        self.views_published = 0
+        self.views_passes = 0
+        self._viewer = threading.Thread(target=self._run_views, name="mapper-views",
+                                        daemon=True)
         if config.store_path:
             self._open_existing_store()
+        self._load_views()
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -192,12 +217,17 @@ class MapperNode:
             s.declare_queryable(keys.map_score(), self._on_score_query),
             s.declare_queryable(keys.map_poses(), self._on_poses_query),
             s.declare_queryable(keys.map_landmarks(), self._on_landmarks_query),
+            s.declare_queryable(keys.map_views(), self._on_views_query),
         ]
         self._updates = declare_update_publisher(s, keys)
         self._token = s.liveliness().declare_token(keys.mapper_alive())
         self._health = HealthResponder(s, keys, "mapper", "mapper", self.counters)
+        with self._views_lock:
+            for view_id in self.views.views:
+                self._declare_view_publisher(view_id)
         self._thread.start()
         self._scorer.start()
+        self._viewer.start()
         logger.info("mapper ready (store: %s)", self.config.store_path or "memory only")
         return self
 
@@ -215,7 +245,11 @@ class MapperNode:
             for rover in (self.fleet.rovers.values() if self.fleet is not None else ()):
                 for name, count in rover.track.counts.items():
                     submaps[name] = submaps.get(name, 0) + count
+        with self._views_lock:
+            views = len(self.views.views)
         return {"frames_fused": self.frames_fused, "corrections": self.corrections_applied,
+                "views": views, "views_answered": self.views_answered,
+                "views_published": self.views_published, "views_passes": self.views_passes,
                 **writer, **restored, **with_prefix("submaps", submaps),
                 "queue": self._work.qsize(), "join_pending": self.join.pending(),
                 "cells_stm": cells["stm"], "cells_ltm": cells["ltm"],
@@ -229,12 +263,18 @@ class MapperNode:
 
     def close(self) -> None:
         self._stop.set()
-        for thread in (self._thread, self._scorer):
+        self._views_wake.set()
+        for thread in (self._thread, self._scorer, self._viewer):
             if thread.is_alive():
                 thread.join(timeout=10)
         for entity in self._declared:
             entity.undeclare()
         self._declared.clear()
+        with self._views_lock:
+            for publisher in self._view_publishers.values():
+                publisher.undeclare()
+            self._view_publishers.clear()
+            self._save_views()
         refuse_queued(self._score_queue, "the mapper is closing")
         if hasattr(self, "_health"):
             self._health.close()
@@ -357,7 +397,10 @@ class MapperNode:
             self.frames_fused += 1
             self.trajectories.record(frame.rover_id, frame.stamp_s, frame.odom_T_camera_matrix())
             counts = self.fleet.cell_counts()
+            changed = self._changed_box(frame.rover_id, projected.cells)
         now = time.time()
+        if changed is not None:
+            self._mark_views(changed, now)
         update = wire.MapUpdate(
             rover_id=frame.rover_id, seq=frame.seq, stamp_s=frame.stamp_s, cells_updated=0,
             cells_stm=counts["stm"], cells_ltm=counts["ltm"], fused_wall_s=now,
@@ -393,6 +436,7 @@ class MapperNode:
                 self.drops.add("correction_invalid")
                 return
             self.corrections_applied += 1
+        self._mark_views(None, time.time())  # a correction may move anything
 
     def _commit(self) -> None:
         """Snapshot what changed and hand it to the writer (if it is idle; else next time)."""
@@ -400,6 +444,165 @@ class MapperNode:
             return
         self.writer.submit(*snapshot_dirty(self.fleet), self.trajectories.take_unsaved())
         self._last_commit = time.monotonic()
+
+    # -- views ----------------------------------------------------------------------------
+
+    def _changed_box(self, rover_id: str, cells: np.ndarray) -> tuple[float, ...] | None:
+        """The map-frame box (metres) over the cells a frame of a placed rover touched; None
+        when nothing of it answers a query (an unplaced rover). The caller holds the lock."""
+        rover = self.fleet.rovers.get(rover_id) if self.fleet is not None else None
+        if rover is None or rover.map_T_odom is None or len(cells) == 0:
+            return None
+        res = self.config.mapping.fusion.resolution_m
+        lo, hi = cells.min(axis=0) * res, (cells.max(axis=0) + 1) * res
+        corners = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])
+        pose = rover.map_T_odom
+        placed = corners @ pose[:2, :2].T + pose[:2, 3]
+        a, b = placed.min(axis=0), placed.max(axis=0)
+        return (float(a[0]), float(a[1]), float(b[0]), float(b[1]))
+
+    def _mark_views(self, changed_m: tuple[float, ...] | None, now_wall_s: float) -> None:
+        with self._views_lock:
+            marked = self.views.mark_changed(changed_m, now_wall_s)
+        if marked:
+            self._views_wake.set()
+
+    def _load_views(self) -> None:
+        path = self.config.views_file()
+        if path is None or not path.exists():
+            return
+        try:
+            count = self.views.load(path, time.time())
+        except ViewError as exc:
+            # The map is what matters: its views are refused, the file left for a person.
+            logger.error("%s; starting without views", exc)
+            self.drops.add("views_file")
+            return
+        logger.info("restored %d views from %s", count, path)
+
+    def _save_views(self) -> None:
+        """Save the views (the caller holds `_views_lock`)."""
+        path = self.config.views_file()
+        self._views_unsaved = False
+        self._views_saved_mono = time.monotonic()
+        if path is None:
+            return
+        try:
+            self.views.save(path)
+        except OSError as exc:
+            logger.error("cannot save the views to %s: %s", path, exc)
+            self.drops.add("views_save")
+
+    def _declare_view_publisher(self, view_id: str) -> None:
+        """A view's answers, cached (the last one) for late subscribers (the caller holds
+        `_views_lock`)."""
+        if view_id in self._view_publishers:
+            return
+        self._view_publishers[view_id] = zext.declare_advanced_publisher(
+            self.session, self.keys.view_answer(view_id),
+            encoding=zenoh.Encoding(wire.encoding_of(wire.ViewAnswer)),
+            cache=zext.CacheConfig(1), publisher_detection=True)
+
+    def _forget_views(self, view_ids: list[str]) -> None:
+        """Undeclare the publishers of views that are gone (the caller holds `_views_lock`)."""
+        for view_id in view_ids:
+            publisher = self._view_publishers.pop(view_id, None)
+            if publisher is not None:
+                publisher.undeclare()
+
+    def _on_views_query(self, query: zenoh.Query) -> None:
+        self._pool.submit(self._answer, query, wire.ViewRequest, self.handle_views)
+
+    def handle_views(self, request: wire.ViewRequest) -> wire.ViewReply:
+        """Create, get, list or delete views (`wire.ViewRequest`); a refused one raises a
+        WireError with its reason."""
+        now = time.time()
+        dim = self.fleet.dim if self.fleet is not None else None
+        with self._views_lock:
+            if request.op == "create":
+                assert request.spec is not None
+                if request.spec.texts and request.dim == 0:
+                    raise wire.WireError("fields", "a view of texts needs their embeddings")
+                try:
+                    view = self.views.create(request.spec, request.embeddings_array(), dim, now,
+                                             request.view_id)
+                except ViewError as exc:
+                    raise wire.WireError(exc.reason, str(exc)) from None
+                self._declare_view_publisher(view.view_id)
+                self._save_views()
+                infos = [view.info(now)]
+            elif request.op == "get":
+                view = self.views.get(request.view_id, now)
+                infos = [] if view is None else [view.info(now)]
+                self._views_unsaved |= view is not None
+            elif request.op == "list":
+                renewed = [self.views.get(v, now) for v in list(self.views.views)]
+                infos = [view.info(now) for view in renewed if view is not None]
+                self._views_unsaved |= bool(infos)
+            else:
+                view = self.views.delete(request.view_id)
+                infos = [] if view is None else [view.info(now)]
+                if view is not None:
+                    self._forget_views([view.view_id])
+                    self._save_views()
+        if request.op == "create":
+            self._views_wake.set()
+        return wire.ViewReply(views=tuple(infos))
+
+    def _run_views(self) -> None:
+        """Answer the marked views when due, all of them in one pass per memory, and publish
+        the answers that changed; expire leases; save renewed leases now and then."""
+        while not self._stop.is_set():
+            with self._views_lock:
+                wait_s = self.views.next_due_s(time.monotonic())
+            self._views_wake.wait(VIEWS_IDLE_S if wait_s is None else min(wait_s, VIEWS_IDLE_S))
+            self._views_wake.clear()
+            if self._stop.is_set():
+                return
+            try:
+                self._answer_due_views()
+            except Exception:  # a view must never stop the mapper
+                logger.exception("answering views failed")
+                self.drops.add("views_error")
+
+    def _answer_due_views(self) -> None:
+        now_wall = time.time()
+        with self._views_lock:
+            gone = self.views.expire(now_wall)
+            if gone:
+                logger.info("%d views expired", len(gone))
+                self._forget_views(gone)
+            if gone or (self._views_unsaved
+                        and time.monotonic() - self._views_saved_mono >= VIEWS_SAVE_S):
+                self._save_views()
+            due = self.views.due(time.monotonic())
+        if not due:
+            return
+        with self.lock:
+            fleet = self.fleet
+            if fleet is not None:
+                answers = answer_views(fleet, due)
+                explore = answer_explore(fleet, due, self.config.views)
+                stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
+            else:
+                answers = {v.view_id: [wire.TextAnswer(text=t, targets=()) for t in v.spec.texts]
+                           for v in due}
+                explore, stamp = {}, None
+        self.views_passes += 1
+        now_mono, now_wall = time.monotonic(), time.time()
+        separation = self.config.mapping.query.target_separation_m
+        with self._views_lock:
+            for view in due:
+                if self.views.views.get(view.view_id) is not view:
+                    continue  # deleted or replaced meanwhile
+                self.views_answered += 1
+                answer = self.views.record(view, stamp, answers[view.view_id],
+                                           explore.get(view.view_id, []), now_mono, now_wall,
+                                           separation)
+                publisher = self._view_publishers.get(view.view_id)
+                if answer is not None and publisher is not None:
+                    publisher.put(wire.encode(answer))
+                    self.views_published += 1
 
     # -- queries --------------------------------------------------------------------------
 
@@ -689,6 +892,14 @@ METRICS = (
            prefix=True, label="reason"),
     Series("missed.", "crossmaps_mapper_missed_total",
            "Events lost beyond recovery, by kind.", prefix=True, label="kind"),
+    Series("views", "crossmaps_mapper_views", "Views (standing questions) kept.",
+           kind="gauge"),
+    Series("views_answered", "crossmaps_mapper_views_answered_total",
+           "Views answered again after the map changed in their region."),
+    Series("views_published", "crossmaps_mapper_views_published_total",
+           "View answers published because they changed."),
+    Series("views_passes", "crossmaps_mapper_views_passes_total",
+           "Passes that answered every due view at once."),
     Series("submaps.", "crossmaps_mapper_submap_events_total",
            "What corrections did to the rovers' submaps, by event (map_T_odom, trajectory, "
            "submaps_reanchored, splits, kept_whole, settled, frame_older_than_pieces).",

@@ -1,0 +1,516 @@
+"""Views: standing questions the mapper answers again when the map changes, next to the data.
+
+A view (`wire.ViewSpec`) is a question an agent keeps asking: texts about one memory, their
+`top_k` targets within a region, or, for an explorer (intent ``explore``), where the map is
+thin. The mapper keeps every view in a `ViewRegistry`: each lives until it is deleted or its
+lease (wall time, renewed by any use) runs out, and the registry is saved to a file beside the
+map so views survive a restart. When a frame changes the map inside a view's region, the view
+is marked; a marked view is answered again at most once per `min_interval_s`, every due view
+in one scoring pass per memory (`answer_views`), and its answer is published only when it
+changed (`targets_changed`): a target appeared or disappeared, moved by more than the target
+separation, or its confidence crossed a multiple of `confidence_step`.
+
+The explorer's answer (`explore_cells`, `explore_targets`) is the paper's "sensor quality" per
+map cell: confidence, viewpoint coverage (bins seen), data density (observations) and age
+(sensor seconds since last seen), and ranked targets with their reason: frontiers (observed
+cells beside unobserved ones), clusters of low-confidence cells and of cells seen from a single
+viewpoint bin.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import logging
+import math
+import os
+import secrets
+from collections.abc import Iterable, Sequence
+from concurrent.futures import Executor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from crossmaps.services.mapper import rules, scoring
+from crossmaps.services.mapper.cells import pack_cells
+from crossmaps.services.mapper.fleet import FleetMap
+from crossmaps.shared import wire
+from crossmaps.shared.config import ConfigError, MappingConfig
+from crossmaps.shared.geometry import cell_centre
+
+logger = logging.getLogger(__name__)
+
+VIEWS_FILE_VERSION = 1
+
+
+class ViewError(ValueError):
+    """A view that cannot be made (`reason` is a wire reason: shape, range, fields)."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class ViewsConfig:
+    """When an answer counts as changed, and what an explorer's view looks for; units in
+    the names."""
+
+    confidence_step: float = 0.1
+    """A target's confidence crossing a multiple of this changes the answer."""
+    max_views: int = wire.MAX_VIEWS
+    low_confidence: float = 0.3
+    """Explorer: cells below this confidence are weak."""
+    cluster_m: float = 0.5
+    """Explorer: candidate cells are grouped into blocks of this side, and touching blocks
+    into one cluster (a target)."""
+    min_cluster_cells: int = 3
+    """Explorer: smaller clusters are noise, not targets."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.confidence_step <= 1.0:
+            raise ConfigError("confidence_step must lie in (0, 1]")
+        if not 1 <= self.max_views <= wire.MAX_VIEWS:
+            raise ConfigError(f"max_views must lie in [1, {wire.MAX_VIEWS}]")
+        if not 0.0 < self.low_confidence < 1.0 or self.cluster_m <= 0.0 \
+                or self.min_cluster_cells < 1:
+            raise ConfigError("low_confidence in (0, 1), cluster_m > 0, min_cluster_cells >= 1")
+
+
+# -- the answer-changed rules -------------------------------------------------------------
+
+def _step(confidence: float, step: float) -> int:
+    return math.floor(confidence / step + 1e-9)
+
+
+def targets_changed(old: Sequence[wire.Target] | Sequence[wire.ExploreTarget],
+                    new: Sequence[wire.Target] | Sequence[wire.ExploreTarget],
+                    separation_m: float, confidence_step: float) -> bool:
+    """Whether a list of targets changed: one appeared or disappeared (the counts differ, or
+    a new target has no old one of its kind within `separation_m`: it moved by more than
+    that), or a matched target's confidence crossed a multiple of `confidence_step`.
+
+    Each new target, best first, is matched to the nearest unmatched old one of its kind
+    (an explorer's targets also match on their reason)."""
+    if len(old) != len(new):
+        return True
+    left = list(old)
+    for target in new:
+        kind = getattr(target, "reason", None)
+        best, best_d = None, math.inf
+        for i, candidate in enumerate(left):
+            if getattr(candidate, "reason", None) != kind:
+                continue
+            d = math.hypot(candidate.x_m - target.x_m, candidate.y_m - target.y_m)
+            if d < best_d:
+                best, best_d = i, d
+        if best is None or best_d > separation_m:
+            return True
+        matched = left.pop(best)
+        if hasattr(target, "confidence") and (
+                _step(matched.confidence, confidence_step)
+                != _step(target.confidence, confidence_step)):
+            return True
+    return False
+
+
+def answer_changed(old: wire.ViewAnswer | None, answers: Sequence[wire.TextAnswer],
+                   explore: Sequence[wire.ExploreTarget], separation_m: float,
+                   confidence_step: float) -> bool:
+    """Whether a view's new answer differs from the last one published (see
+    `targets_changed`); the first answer always does."""
+    if old is None:
+        return True
+    if [a.text for a in old.answers] != [a.text for a in answers]:
+        return True
+    return any(targets_changed(a.targets, b.targets, separation_m, confidence_step)
+               for a, b in zip(old.answers, answers, strict=True)) \
+        or targets_changed(old.explore, explore, separation_m, confidence_step)
+
+
+def boxes_touch(region_m: tuple[float, ...] | None,
+                changed_m: tuple[float, ...] | None) -> bool:
+    """Whether a change over `changed_m` (None: anywhere) may change a view over `region_m`
+    (None: the whole map); closed boxes [x0, y0, x1, y1]."""
+    if region_m is None or changed_m is None:
+        return True
+    return not (changed_m[2] < region_m[0] or changed_m[0] > region_m[2]
+                or changed_m[3] < region_m[1] or changed_m[1] > region_m[3])
+
+
+# -- the registry ---------------------------------------------------------------------------
+
+@dataclass
+class View:
+    """A view as the mapper keeps it."""
+
+    view_id: str
+    spec: wire.ViewSpec
+    embeddings: NDArray[np.float32]
+    """(len(texts), dim) float32."""
+    expires_wall_s: float
+    seq: int = 0
+    last: wire.ViewAnswer | None = None
+    """The last answer published."""
+    changed_wall_s: float | None = None
+    """Wall time of the first change of the map not yet answered (None: nothing to do)."""
+    answered_mono_s: float = -math.inf
+    """Monotonic time of the last answer (published or not)."""
+
+    def info(self, now_wall_s: float) -> wire.ViewInfo:
+        return wire.ViewInfo(view_id=self.view_id, spec=self.spec,
+                             expires_in_s=min(wire.MAX_LEASE_S,
+                                              max(0.0, self.expires_wall_s - now_wall_s)),
+                             seq=self.seq)
+
+
+@dataclass
+class ViewRegistry:
+    """Every view of a mapper, their leases and what the map's changes owe them. Times are
+    passed in (wall time for leases, which survive a restart; monotonic for intervals), so
+    the registry is plain state that tests drive."""
+
+    config: ViewsConfig = field(default_factory=ViewsConfig)
+    views: dict[str, View] = field(default_factory=dict)
+
+    def create(self, spec: wire.ViewSpec, embeddings: NDArray[np.floating], dim: int | None,
+               now_wall_s: float, view_id: str | None = None) -> View:
+        """A new view (or, for an id that exists, its replacement), to be answered at once.
+        `dim` is the map's embedding width (None before the map has a model)."""
+        vectors = np.asarray(embeddings, np.float32).reshape(len(spec.texts), -1) \
+            if len(spec.texts) else np.zeros((0, dim or 0), np.float32)
+        if len(spec.texts) and dim is not None and vectors.shape[1] != dim:
+            raise ViewError("shape", f"embeddings of width {vectors.shape[1]}, the map's "
+                                     f"is {dim}")
+        if view_id is None:
+            view_id = secrets.token_hex(8)
+        if view_id not in self.views and len(self.views) >= self.config.max_views:
+            raise ViewError("range", f"at most {self.config.max_views} views")
+        old = self.views.get(view_id)
+        view = View(view_id, spec, vectors, now_wall_s + spec.lease_s,
+                    seq=old.seq if old is not None else 0, changed_wall_s=now_wall_s)
+        self.views[view_id] = view
+        return view
+
+    def get(self, view_id: str, now_wall_s: float) -> View | None:
+        """A view, its lease renewed (None when unknown or expired)."""
+        view = self.views.get(view_id)
+        if view is None or view.expires_wall_s <= now_wall_s:
+            return None
+        view.expires_wall_s = now_wall_s + view.spec.lease_s
+        return view
+
+    def delete(self, view_id: str) -> View | None:
+        return self.views.pop(view_id, None)
+
+    def expire(self, now_wall_s: float) -> list[str]:
+        """Drop the views whose lease ran out; their ids."""
+        gone = [v for v, view in self.views.items() if view.expires_wall_s <= now_wall_s]
+        for view_id in gone:
+            del self.views[view_id]
+        return gone
+
+    def mark_changed(self, changed_m: tuple[float, ...] | None, now_wall_s: float) -> int:
+        """The map changed over `changed_m` (None: anywhere, e.g. a correction): mark the
+        views it may concern; returns how many were newly marked."""
+        marked = 0
+        for view in self.views.values():
+            if view.changed_wall_s is None and boxes_touch(view.spec.region_m, changed_m):
+                view.changed_wall_s = now_wall_s
+                marked += 1
+        return marked
+
+    def due(self, now_mono_s: float) -> list[View]:
+        """Marked views whose interval since their last answer has passed."""
+        return [v for v in self.views.values() if v.changed_wall_s is not None
+                and now_mono_s - v.answered_mono_s >= v.spec.min_interval_s]
+
+    def next_due_s(self, now_mono_s: float) -> float | None:
+        """Seconds until the next marked view is due (None: none is marked)."""
+        waits = [v.answered_mono_s + v.spec.min_interval_s - now_mono_s
+                 for v in self.views.values() if v.changed_wall_s is not None]
+        return max(0.0, min(waits)) if waits else None
+
+    def record(self, view: View, stamp_s: float | None, answers: Sequence[wire.TextAnswer],
+               explore: Sequence[wire.ExploreTarget], now_mono_s: float, now_wall_s: float,
+               separation_m: float) -> wire.ViewAnswer | None:
+        """Note that `view` was answered; the answer to publish when it changed, else None."""
+        changed_wall_s = view.changed_wall_s if view.changed_wall_s is not None else now_wall_s
+        view.changed_wall_s = None
+        view.answered_mono_s = now_mono_s
+        if not answer_changed(view.last, answers, explore, separation_m,
+                              self.config.confidence_step):
+            return None
+        view.seq += 1
+        view.last = wire.ViewAnswer(
+            view_id=view.view_id, seq=view.seq, stamp_s=stamp_s, answers=tuple(answers),
+            explore=tuple(explore), changed_wall_s=changed_wall_s, answered_wall_s=now_wall_s)
+        return view.last
+
+    # -- persistence ----------------------------------------------------------------------
+
+    def save(self, path: Path) -> None:
+        """Write every view to `path` atomically (a temporary file, fsync, rename): a crash
+        leaves the old file or the new one. JSON, embeddings as base64 little-endian float32."""
+        body = {"version": VIEWS_FILE_VERSION, "views": [{
+            "view_id": v.view_id, "spec": v.spec.dump(), "expires_wall_s": v.expires_wall_s,
+            "seq": v.seq, "dim": int(v.embeddings.shape[1]) if v.embeddings.ndim == 2 else 0,
+            "embeddings": base64.b64encode(v.embeddings.astype("<f4").tobytes()).decode()}
+            for v in self.views.values()]}
+        temporary = path.with_name(path.name + ".tmp")
+        with open(temporary, "w", encoding="utf-8") as file:
+            json.dump(body, file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+
+    def load(self, path: Path, now_wall_s: float) -> int:
+        """Views saved by `save` (those whose lease has not run out), each to be answered
+        again at once; a file that is not ours is refused with a ViewError, untouched."""
+        try:
+            body = json.loads(path.read_text(encoding="utf-8"))
+            if body.get("version") != VIEWS_FILE_VERSION:
+                raise ViewError("fields", f"views file {path} has version "
+                                          f"{body.get('version')!r}, not {VIEWS_FILE_VERSION}")
+            for entry in body["views"]:
+                spec = wire.ViewSpec.load(entry["spec"])
+                vectors = np.frombuffer(base64.b64decode(entry["embeddings"]), "<f4")
+                dim = int(entry["dim"])
+                view = View(wire.validate_rover_id(entry["view_id"]), spec,
+                            vectors.astype(np.float32).reshape(len(spec.texts), dim)
+                            if spec.texts else np.zeros((0, dim), np.float32),
+                            float(entry["expires_wall_s"]), seq=int(entry["seq"]),
+                            changed_wall_s=now_wall_s)
+                if view.expires_wall_s > now_wall_s:
+                    self.views[view.view_id] = view
+        except ViewError:
+            raise
+        except (OSError, ValueError, KeyError, TypeError, wire.WireError) as exc:
+            raise ViewError("fields", f"views file {path} is not readable: {exc}") from exc
+        return len(self.views)
+
+
+# -- answering ------------------------------------------------------------------------------
+
+def answer_views(fleet: FleetMap, views: Sequence[View], executor: Executor | None = None,
+                 now_s: float | None = None) -> dict[str, list[wire.TextAnswer]]:
+    """Every text of every inspect view answered, with one scoring pass per memory for all
+    of them (the views' texts stacked into one batch, as concurrent queries are): per view
+    id, its texts' targets. The caller holds the map lock for the passes."""
+    out: dict[str, list[wire.TextAnswer]] = {}
+    by_memory: dict[str, list[View]] = {}
+    for view in views:
+        if view.spec.texts:
+            by_memory.setdefault(view.spec.memory, []).append(view)
+        else:
+            out[view.view_id] = []
+    for memory, group in by_memory.items():
+        embeddings = np.concatenate([v.embeddings for v in group])
+        candidates = max((fleet.target_candidates(v.spec.top_k) for v in group
+                          if v.spec.region_m is None), default=0)
+        scores = iter(fleet.scores_many(embeddings, memory, now_s, executor=executor,
+                                        candidates=candidates))
+        for view in group:
+            answers = []
+            for text in view.spec.texts:
+                result = fleet.targets(next(scores), memory, view.spec.top_k, view.spec.region_m)
+                answers.append(wire.TextAnswer(text=text, targets=tuple(
+                    wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score, confidence=t.confidence,
+                                memory=t.memory) for t in result.targets)))
+            out[view.view_id] = answers
+    return out
+
+
+@dataclass(frozen=True)
+class ExploreCells:
+    """The explorer's per map cell quality: what a view of intent ``explore`` looks at."""
+
+    cells: NDArray[np.int64]
+    """(N, 2) map cells observed."""
+    confidence: NDArray[np.float32]
+    """Cell confidence (`rules.cell_confidence` of the composed decayed weight and bins)."""
+    coverage: NDArray[np.uint8]
+    """Viewpoint bins seen (0..bins)."""
+    density: NDArray[np.uint32]
+    """Observations (points fused)."""
+    age_s: NDArray[np.float32]
+    """Sensor seconds since the cell was last seen."""
+    resolution_m: float
+
+    def __len__(self) -> int:
+        return int(self.cells.shape[0])
+
+
+def explore_cells(fleet: FleetMap, memory: str, now_s: float | None = None) -> ExploreCells:
+    """Compose every placed layer of `memory` (``fused``: both) per map cell: decayed weights
+    and observations add, viewpoint bins are OR'ed (turned with their layer), last-seen is
+    the newest; then confidence from weight and bins as the map defines it."""
+    config = fleet.config
+    res = config.fusion.resolution_m
+    now = fleet.last_update_s if now_s is None else now_s
+    now = 0.0 if not math.isfinite(now) else now
+    cells, weight, masks, counts, seen = [], [], [], [], []
+    for part in ("stm", "ltm") if memory == "fused" else (memory,):
+        for placed in fleet.placed_layers(part):
+            shift = scoring.bin_shift(placed.map_T_layer, config.fusion.viewpoint_bins)
+            for chunk in placed.layer:
+                if chunk.size == 0:
+                    continue
+                a = chunk.arrays()
+                w = a["weight"].astype(np.float64)
+                if placed.decays:
+                    w = w * np.exp2(-np.maximum(now - a["last_seen_s"], 0.0)
+                                    / config.fusion.stm_half_life_s)
+                cells.append(scoring.place_cells(chunk.cells(), res, placed.map_T_layer))
+                weight.append(w)
+                masks.append(rules.rotate_mask(a["viewpoints"], shift,
+                                               config.fusion.viewpoint_bins))
+                counts.append(a["count"].astype(np.uint64))
+                seen.append(a["last_seen_s"])
+    if not cells:
+        empty = np.zeros(0)
+        return ExploreCells(np.zeros((0, 2), np.int64), empty.astype(np.float32),
+                            empty.astype(np.uint8), empty.astype(np.uint32),
+                            empty.astype(np.float32), res)
+    all_cells = np.concatenate(cells)
+    keys, first, inverse = np.unique(pack_cells(all_cells), return_index=True,
+                                     return_inverse=True)
+    n = keys.size
+    w_sum = np.zeros(n)
+    np.add.at(w_sum, inverse, np.concatenate(weight))
+    mask = np.zeros(n, np.uint8)
+    np.bitwise_or.at(mask, inverse, np.concatenate(masks))
+    count = np.zeros(n, np.uint64)
+    np.add.at(count, inverse, np.concatenate(counts))
+    last = np.full(n, -np.inf)
+    np.maximum.at(last, inverse, np.concatenate(seen))
+    return ExploreCells(
+        cells=all_cells[first],
+        confidence=rules.cell_confidence(w_sum, mask, config.fusion).astype(np.float32),
+        coverage=rules.bins_seen(mask).astype(np.uint8),
+        density=np.minimum(count, np.iinfo(np.uint32).max).astype(np.uint32),
+        age_s=np.maximum(now - last, 0.0).astype(np.float32), resolution_m=res)
+
+
+def _clusters(cells: NDArray[np.int64], block: int) -> list[NDArray[np.int64]]:
+    """Indices of `cells` grouped by blocks of `block` x `block` cells, blocks that touch
+    (8-neighbours) joined: each group one place."""
+    if cells.shape[0] == 0:
+        return []
+    blocks = np.floor_divide(cells, block)
+    keys, inverse = np.unique(pack_cells(blocks), return_inverse=True)
+    block_xy = blocks[np.unique(inverse, return_index=True)[1]]
+    index = {(int(x), int(y)): i for i, (x, y) in enumerate(block_xy.tolist())}
+    label = np.full(keys.size, -1, np.int64)
+    groups = 0
+    for start in range(keys.size):
+        if label[start] >= 0:
+            continue
+        label[start] = groups
+        stack = [start]
+        while stack:
+            x, y = block_xy[stack.pop()]
+            for dx in (-1, 0, 1):
+                for dy in (-1, 0, 1):
+                    other = index.get((int(x + dx), int(y + dy)))
+                    if other is not None and label[other] < 0:
+                        label[other] = groups
+                        stack.append(other)
+        groups += 1
+    cell_label = label[inverse]
+    order = np.argsort(cell_label, kind="stable")
+    bounds = np.searchsorted(cell_label[order], np.arange(groups + 1))
+    return [order[bounds[g]:bounds[g + 1]] for g in range(groups)]
+
+
+def _frontier(cells: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """Observed cells with an unobserved 4-neighbour."""
+    keys = pack_cells(cells)
+    known = np.sort(keys)
+    edge = np.zeros(cells.shape[0], bool)
+    for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        neighbour = pack_cells(cells + np.array([dx, dy]))
+        at = np.searchsorted(known, neighbour)
+        present = (at < known.size) & (known[np.minimum(at, known.size - 1)] == neighbour)
+        edge |= ~present
+    return edge
+
+
+def explore_targets(quality: ExploreCells, top_k: int, config: ViewsConfig,
+                    region_m: tuple[float, ...] | None = None) -> list[wire.ExploreTarget]:
+    """Where the map is thin, best first, each with its reason:
+
+    - ``frontier``: observed cells beside unobserved ones (the map's edge and its holes),
+      priority the cluster's cells;
+    - ``low_confidence``: cells below `low_confidence`, priority the sum of their shortfall
+      (`low_confidence` - confidence) per cell / `low_confidence`;
+    - ``single_view``: confident enough cells seen from one viewpoint bin only, priority half
+      their count (one more side is all they need).
+
+    Candidate cells cluster by blocks of `cluster_m`; a cluster of fewer than
+    `min_cluster_cells` is none; a target is the cluster's cell nearest its centroid. Within
+    a region, only its cells count (the frontier is still judged against the whole map)."""
+    if len(quality) == 0:
+        return []
+    cells, res = quality.cells, quality.resolution_m
+    inside = np.ones(len(quality), bool)
+    if region_m is not None:
+        centre = cell_centre(cells, res)
+        inside = ((centre[:, 0] >= region_m[0]) & (centre[:, 0] <= region_m[2])
+                  & (centre[:, 1] >= region_m[1]) & (centre[:, 1] <= region_m[3]))
+    weak = quality.confidence < config.low_confidence
+    candidates = {
+        "frontier": _frontier(cells) & inside,
+        "low_confidence": weak & inside,
+        "single_view": (quality.coverage <= 1) & ~weak & inside,
+    }
+    block = max(1, round(config.cluster_m / res))
+    found: list[wire.ExploreTarget] = []
+    for reason, mask in candidates.items():
+        chosen = np.flatnonzero(mask)
+        for members in _clusters(cells[chosen], block):
+            if members.size < config.min_cluster_cells:
+                continue
+            index = chosen[members]
+            if reason == "frontier":
+                priority = float(index.size)
+            elif reason == "low_confidence":
+                priority = float(np.sum(config.low_confidence - quality.confidence[index])
+                                 / config.low_confidence)
+            else:
+                priority = 0.5 * index.size
+            # Nearest the centroid in exact integer arithmetic (n c - sum), ties to the
+            # lowest (x, y): the same cells always give the same target.
+            members_xy = cells[index]
+            offset = members_xy * index.size - members_xy.sum(axis=0)
+            d2 = np.sum(offset * offset, axis=1)
+            pick = np.lexsort((members_xy[:, 1], members_xy[:, 0], d2))[0]
+            at = cell_centre(members_xy[pick:pick + 1], res)[0]
+            found.append(wire.ExploreTarget(x_m=float(at[0]), y_m=float(at[1]), reason=reason,
+                                            priority=priority, cells=int(index.size)))
+    found.sort(key=lambda t: (-t.priority, t.reason, t.x_m, t.y_m))
+    return found[:top_k]
+
+
+def answer_explore(fleet: FleetMap, views: Iterable[View], config: ViewsConfig,
+                   now_s: float | None = None) -> dict[str, list[wire.ExploreTarget]]:
+    """The exploration targets of every explore view (one composition per memory)."""
+    quality: dict[str, ExploreCells] = {}
+    out = {}
+    for view in views:
+        if view.spec.intent != "explore":
+            continue
+        memory = view.spec.memory
+        if memory not in quality:
+            quality[memory] = explore_cells(fleet, memory, now_s)
+        out[view.view_id] = explore_targets(quality[memory], view.spec.top_k, config,
+                                            view.spec.region_m)
+    return out
+
+
+def separation_m(config: MappingConfig) -> float:
+    """How far a target may move before the answer counts as changed: the target
+    separation (targets closer than that are one place)."""
+    return config.query.target_separation_m

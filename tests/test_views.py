@@ -1,0 +1,291 @@
+"""Views' core (`services/mapper/views.py`): the answer-changed rules against hand-computed
+cases, leases and intervals, the views file, batched answers against lone queries, and the
+explorer's cell quality and targets."""
+
+import math
+
+import numpy as np
+import pytest
+
+from crossmaps.services.mapper import rules
+from crossmaps.services.mapper.fleet import FleetMap
+from crossmaps.services.mapper.views import (
+    ExploreCells,
+    ViewError,
+    ViewRegistry,
+    ViewsConfig,
+    answer_changed,
+    answer_views,
+    boxes_touch,
+    explore_cells,
+    explore_targets,
+    targets_changed,
+)
+from crossmaps.shared import wire
+from tests.helpers import random_frame, small_config
+
+SEP = 0.5
+STEP = 0.1
+
+
+def _t(x: float, y: float, confidence: float = 0.55) -> wire.Target:
+    return wire.Target(x_m=x, y_m=y, score=0.3, confidence=confidence, memory="ltm")
+
+
+def _spec(texts=("a chair",), *, region=None, interval=1.0, lease=10.0, intent="inspect",
+          top_k=3, memory="fused") -> wire.ViewSpec:
+    return wire.ViewSpec(texts=tuple(texts), memory=memory, top_k=top_k, region_m=region,
+                         intent=intent, min_interval_s=interval, lease_s=lease)
+
+
+# -- answer changed ---------------------------------------------------------------------------
+
+def test_unchanged_targets_are_no_change() -> None:
+    old = [_t(1.0, 1.0), _t(3.0, 0.0)]
+    assert not targets_changed(old, list(old), SEP, STEP)
+    # Reordered (ranks swapped) is the same set of places.
+    assert not targets_changed(old, old[::-1], SEP, STEP)
+
+
+def test_a_target_that_appears_or_disappears_is_a_change() -> None:
+    old = [_t(1.0, 1.0)]
+    assert targets_changed(old, [*old, _t(3.0, 0.0)], SEP, STEP)
+    assert targets_changed(old, [], SEP, STEP)
+    assert targets_changed([], old, SEP, STEP)
+
+
+def test_a_move_counts_past_the_separation_only() -> None:
+    old = [_t(1.0, 1.0)]
+    # 0.3 right and 0.4 up: 0.5 m, exactly the separation, is no move; 0.3, 0.4001 is.
+    assert not targets_changed(old, [_t(1.3, 1.4)], SEP, STEP)
+    assert targets_changed(old, [_t(1.3, 1.4001)], SEP, STEP)
+
+
+def test_a_confidence_counts_when_it_crosses_a_step() -> None:
+    old = [_t(1.0, 1.0, 0.51)]
+    assert not targets_changed(old, [_t(1.0, 1.0, 0.59)], SEP, STEP)  # both in [0.5, 0.6)
+    assert targets_changed(old, [_t(1.0, 1.0, 0.61)], SEP, STEP)
+    assert targets_changed(old, [_t(1.0, 1.0, 0.49)], SEP, STEP)
+    assert not targets_changed([_t(0, 0, 0.3)], [_t(0, 0, 0.3 + 1e-12)], SEP, STEP)
+
+
+def test_explore_targets_match_on_their_reason() -> None:
+    a = wire.ExploreTarget(x_m=1.0, y_m=1.0, reason="frontier", priority=3.0, cells=3)
+    b = wire.ExploreTarget(x_m=1.0, y_m=1.0, reason="single_view", priority=3.0, cells=3)
+    assert not targets_changed([a], [a], SEP, STEP)
+    assert targets_changed([a], [b], SEP, STEP)
+
+
+def test_the_first_answer_and_a_changed_text_are_changes() -> None:
+    answer = wire.ViewAnswer(view_id="v", seq=1, stamp_s=1.0, answers=(
+        wire.TextAnswer(text="a chair", targets=(_t(1, 1),)),), explore=(),
+        changed_wall_s=1.0, answered_wall_s=1.0)
+    same = [wire.TextAnswer(text="a chair", targets=(_t(1.1, 1.0),))]
+    assert answer_changed(None, same, [], SEP, STEP)
+    assert not answer_changed(answer, same, [], SEP, STEP)
+    assert answer_changed(answer, [wire.TextAnswer(text="a desk", targets=(_t(1, 1),))], [],
+                          SEP, STEP)
+
+
+def test_boxes_touch() -> None:
+    region = (0.0, 0.0, 2.0, 2.0)
+    assert boxes_touch(None, (5.0, 5.0, 6.0, 6.0))
+    assert boxes_touch(region, None)
+    assert boxes_touch(region, (2.0, 2.0, 3.0, 3.0))  # a shared corner
+    assert not boxes_touch(region, (2.01, 0.0, 3.0, 1.0))
+    assert not boxes_touch(region, (-1.0, -1.0, 1.0, -0.01))
+
+
+# -- registry -----------------------------------------------------------------------------------
+
+def test_a_lease_is_renewed_by_use_and_runs_out() -> None:
+    views = ViewRegistry()
+    view = views.create(_spec(lease=10.0), np.ones((1, 4)), 4, now_wall_s=100.0)
+    assert view.expires_wall_s == 110.0
+    assert views.get(view.view_id, 105.0) is view
+    assert view.expires_wall_s == 115.0
+    assert views.expire(114.9) == []
+    assert views.expire(115.0) == [view.view_id]
+    assert views.get(view.view_id, 115.0) is None
+
+
+def test_a_marked_view_is_due_once_per_interval() -> None:
+    views = ViewRegistry()
+    view = views.create(_spec(interval=1.0), np.ones((1, 4)), 4, 0.0, "v1")
+    assert views.due(0.0) == [view]  # new: answered at once
+    first = views.record(view, 1.0, [wire.TextAnswer("a chair", (_t(1, 1),))], [], 0.0, 0.0,
+                         SEP)
+    assert first is not None and first.seq == 1
+    assert views.due(0.5) == []  # nothing marked
+    assert views.mark_changed((0.0, 0.0, 1.0, 1.0), 0.2) == 1
+    assert views.mark_changed((0.0, 0.0, 1.0, 1.0), 0.3) == 0  # marked already: kept 0.2
+    assert views.due(0.5) == []  # marked, but within its interval
+    assert views.next_due_s(0.5) == pytest.approx(0.5)
+    assert views.due(1.0) == [view]
+    # The same answer again: no event, and the mark is cleared.
+    assert views.record(view, 2.0, [wire.TextAnswer("a chair", (_t(1.1, 1),))], [], 1.0,
+                        1.0, SEP) is None
+    assert view.seq == 1 and views.due(5.0) == []
+    views.mark_changed(None, 3.0)
+    moved = views.record(view, 3.0, [wire.TextAnswer("a chair", (_t(2, 1),))], [], 5.0, 3.5,
+                         SEP)
+    assert moved is not None and (moved.seq, moved.changed_wall_s) == (2, 3.0)
+
+
+def test_a_change_outside_a_region_marks_nothing() -> None:
+    views = ViewRegistry()
+    view = views.create(_spec(region=(0.0, 0.0, 1.0, 1.0)), np.ones((1, 4)), 4, 0.0)
+    views.record(view, None, [wire.TextAnswer("a chair", ())], [], 0.0, 0.0, SEP)
+    assert views.mark_changed((3.0, 3.0, 4.0, 4.0), 1.0) == 0
+    assert views.mark_changed((0.5, 0.5, 4.0, 4.0), 1.0) == 1
+
+
+def test_bad_views_are_refused() -> None:
+    views = ViewRegistry(ViewsConfig(max_views=1))
+    with pytest.raises(ViewError, match="width 3, the map's is 4"):
+        views.create(_spec(), np.ones((1, 3)), 4, 0.0)
+    views.create(_spec(), np.ones((1, 4)), 4, 0.0, "a")
+    views.create(_spec(), np.ones((1, 4)), 4, 0.0, "a")  # a replacement is no new view
+    with pytest.raises(ViewError, match="at most 1 views"):
+        views.create(_spec(), np.ones((1, 4)), 4, 0.0, "b")
+    with pytest.raises(wire.WireError, match="needs at least one text"):
+        _spec(texts=())
+
+
+def test_views_survive_in_their_file(tmp_path) -> None:
+    path = tmp_path / "map.sqlite.views.json"
+    views = ViewRegistry()
+    rng = np.random.default_rng(0)
+    kept = views.create(_spec(texts=("a chair", "a desk"), region=(0.0, 0.0, 1.0, 2.0)),
+                        rng.normal(size=(2, 4)), 4, 0.0, "kept")
+    views.create(_spec(lease=5.0), rng.normal(size=(1, 4)), 4, 0.0, "short")
+    views.create(_spec(texts=(), intent="explore"), np.zeros((0, 4)), 4, 0.0, "explorer")
+    kept.seq = 7
+    views.save(path)
+    again = ViewRegistry()
+    assert again.load(path, now_wall_s=6.0) == 2  # "short" ran out meanwhile
+    restored = again.views["kept"]
+    assert restored.spec == kept.spec and restored.seq == 7
+    assert np.array_equal(restored.embeddings, kept.embeddings.astype(np.float32))
+    assert restored.changed_wall_s == 6.0  # answered again at once
+    assert again.views["explorer"].embeddings.shape == (0, 4)
+    path.write_text('{"version": 99, "views": []}')
+    with pytest.raises(ViewError, match="version 99"):
+        ViewRegistry().load(path, 0.0)
+    path.write_text("not json")
+    with pytest.raises(ViewError, match="not readable"):
+        ViewRegistry().load(path, 0.0)
+
+
+# -- answers ------------------------------------------------------------------------------------
+
+def _fleet(seed: int = 3, frames: int = 6, dim: int = 8) -> FleetMap:
+    rng = np.random.default_rng(seed)
+    config = small_config()
+    fleet = FleetMap(config, dim)
+    for i in range(frames):
+        depth, intrinsics, pose, embeddings, layout = random_frame(rng, config, dim)
+        fleet.integrate(f"r{i % 2}", float(i), depth, intrinsics, pose, embeddings, layout)
+    return fleet
+
+
+def test_views_answered_in_one_batch_answer_as_lone_queries() -> None:
+    fleet = _fleet()
+    rng = np.random.default_rng(9)
+    views = ViewRegistry()
+    made = [views.create(_spec(texts=[f"t{i}", f"u{i}"], memory=memory, top_k=k, region=region),
+                         rng.normal(size=(2, 8)), 8, 0.0)
+            for i, (memory, k, region) in enumerate([
+                ("stm", 3, None), ("fused", 5, None), ("fused", 2, (-1.0, -1.0, 1.0, 1.0)),
+                ("ltm", 4, None), ("stm", 1, (0.0, -2.0, 3.0, 2.0))])]
+    batched = answer_views(fleet, made)
+    for view in made:
+        for text, vector, answer in zip(view.spec.texts, view.embeddings,
+                                        batched[view.view_id], strict=True):
+            alone = fleet.query(vector, view.spec.memory, view.spec.top_k, view.spec.region_m)
+            assert answer.text == text
+            assert [(t.x_m, t.y_m, t.score, t.confidence) for t in answer.targets] == \
+                [(t.x_m, t.y_m, t.score, t.confidence) for t in alone.targets]
+    assert any(answer.targets for answers in batched.values() for answer in answers)
+
+
+def _quality(cells, confidence, coverage, res=0.1) -> ExploreCells:
+    n = len(cells)
+    return ExploreCells(np.asarray(cells, np.int64), np.asarray(confidence, np.float32),
+                        np.asarray(coverage, np.uint8), np.ones(n, np.uint32),
+                        np.zeros(n, np.float32), res)
+
+
+def test_a_frontier_is_the_observed_edge() -> None:
+    # A 5 x 5 block of confident, many-view cells: its 16 border cells border unobserved
+    # space, its 9 inner ones do not. One cluster (blocks of 5 cells).
+    cells = [(x, y) for x in range(5) for y in range(5)]
+    quality = _quality(cells, [0.9] * 25, [4] * 25)
+    targets = explore_targets(quality, 5, ViewsConfig(cluster_m=0.5))
+    assert [(t.reason, t.cells, t.priority) for t in targets] == [("frontier", 16, 16.0)]
+    # The border's centroid is cell (2, 2); the border cells nearest it, 2 cells away, are
+    # (0, 2), (2, 0), (2, 4), (4, 2): the lowest (x, y) wins, (0, 2), centre (0.05, 0.25).
+    assert (targets[0].x_m, targets[0].y_m) == pytest.approx((0.05, 0.25))
+
+
+def test_weak_and_single_view_cells_are_targets_with_their_reasons() -> None:
+    # A 7 x 7 block: its inner 3 x 3 at (2..4, 2..4) has confidence 0.1 (weak); the cells
+    # x = 5 inside (y 1..5) are seen from one bin; everything else is confident, many-view.
+    cells, conf, cover = [], [], []
+    for x in range(7):
+        for y in range(7):
+            cells.append((x, y))
+            weak = 2 <= x <= 4 and 2 <= y <= 4
+            conf.append(0.1 if weak else 0.9)
+            cover.append(1 if (x == 5 and 1 <= y <= 5) else 4)
+    config = ViewsConfig(cluster_m=0.3, low_confidence=0.3)
+    targets = explore_targets(_quality(cells, conf, cover), 10, config)
+    by_reason = {t.reason: t for t in targets}
+    # Weak: 9 cells, shortfall (0.3 - 0.1) / 0.3 each: priority 6.
+    assert by_reason["low_confidence"].cells == 9
+    assert by_reason["low_confidence"].priority == pytest.approx(6.0, rel=1e-6)
+    assert (by_reason["low_confidence"].x_m, by_reason["low_confidence"].y_m) == \
+        pytest.approx((0.35, 0.35))
+    # Single view: 5 cells, priority 2.5, centred at (5, 3).
+    assert (by_reason["single_view"].cells, by_reason["single_view"].priority) == (5, 2.5)
+    assert (by_reason["single_view"].x_m, by_reason["single_view"].y_m) == \
+        pytest.approx((0.55, 0.35))
+    # Frontier: the 24 border cells; ranked first.
+    assert (targets[0].reason, targets[0].cells) == ("frontier", 24)
+    # A region keeps only its cells (the weak block's lower-left corner alone: 4 cells).
+    inside = explore_targets(_quality(cells, conf, cover), 10, config,
+                             region_m=(0.2, 0.2, 0.4, 0.4))
+    assert [(t.reason, t.cells) for t in inside] == [("low_confidence", 4)]
+
+
+def test_small_clusters_are_noise() -> None:
+    quality = _quality([(0, 0), (10, 10)], [0.1, 0.1], [1, 1])
+    assert explore_targets(quality, 5, ViewsConfig(min_cluster_cells=3)) == []
+
+
+def test_explore_cells_compose_the_layers_as_the_rules_say() -> None:
+    fleet = _fleet(frames=4)
+    quality = explore_cells(fleet, "stm")
+    # Reference: per map cell, the decayed weights summed and masks OR'ed over layers.
+    config, now = fleet.config, fleet.last_update_s
+    weight: dict[tuple[int, int], float] = {}
+    mask: dict[tuple[int, int], int] = {}
+    for placed in fleet.placed_layers("stm"):
+        assert np.array_equal(placed.map_T_layer, np.eye(4))
+        for chunk in placed.layer:
+            a = chunk.arrays()
+            for cell, w, m, seen in zip(chunk.cells().tolist(), a["weight"], a["viewpoints"],
+                                        a["last_seen_s"], strict=True):
+                key = tuple(cell)
+                decayed = float(w) * 2.0 ** (-(now - seen) / config.fusion.stm_half_life_s)
+                weight[key] = weight.get(key, 0.0) + decayed
+                mask[key] = mask.get(key, 0) | int(m)
+    assert len(quality) == len(weight)
+    for cell, c, cover in zip(quality.cells.tolist(), quality.confidence, quality.coverage,
+                              strict=True):
+        key = tuple(cell)
+        want = rules.cell_confidence(np.array([weight[key]]), np.array([mask[key]], np.uint8),
+                                     config.fusion)[0]
+        assert c == pytest.approx(want, rel=1e-5)
+        assert cover == bin(mask[key]).count("1")
+    assert np.all(quality.age_s >= 0) and math.isfinite(float(quality.age_s.max()))
