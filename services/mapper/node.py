@@ -501,7 +501,8 @@ class MapperNode:
         self._view_publishers[view_id] = zext.declare_advanced_publisher(
             self.session, self.keys.view_answer(view_id),
             encoding=zenoh.Encoding(wire.encoding_of(wire.ViewAnswer)),
-            cache=zext.CacheConfig(1), publisher_detection=True)
+            cache=zext.CacheConfig(1), sample_miss_detection=zext.MissDetectionConfig(),
+            publisher_detection=True)  # sequence numbers: no timestamping needed
 
     def _forget_views(self, view_ids: list[str]) -> None:
         """Undeclare the publishers of views that are gone (the caller holds `_views_lock`)."""

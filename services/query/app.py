@@ -150,6 +150,8 @@ def create_app(settings: QuerySettings) -> FastAPI:
         openapi_tags=[
             {"name": "query", "description": "Questions in words, answered by the map."},
             {"name": "map", "description": "What the map holds."},
+            {"name": "views", "description": "Standing questions, answered again and pushed "
+                                             "when the answer changes."},
             {"name": "ops", "description": "Health, readiness and metrics."},
             {"name": "page", "description": "The browser page."},
         ])

@@ -48,6 +48,9 @@ class QuerySettings:
     zenoh_query_threads: int = 8
     max_body_bytes: int = 64 * 1024
     """Larger request bodies are refused (413) before they are read."""
+    events_keepalive_s: float = 15.0
+    """A view's event stream sends a comment after this long without an event, so proxies
+    keep it open (and a client that went away is noticed)."""
     instance_id: str = field(default_factory=default_instance_id)
     """This instance's id on `crossmaps/health/query/<id>`."""
 
@@ -56,8 +59,8 @@ class QuerySettings:
             raise ConfigError(f"http_port must lie in [0, 65535], got {self.http_port}")
         if not self.http_host:
             raise ConfigError("http_host must not be empty")
-        if not self.upstream_timeout_s > 0:
-            raise ConfigError("upstream_timeout_s must be > 0")
+        if not self.upstream_timeout_s > 0 or not self.events_keepalive_s > 0:
+            raise ConfigError("upstream_timeout_s and events_keepalive_s must be > 0")
         if (self.text_cache_entries < 0 or self.upstream_concurrency < 1
                 or self.zenoh_query_threads < 1 or self.max_body_bytes < 1024):
             raise ConfigError("text_cache_entries >= 0, upstream_concurrency >= 1, "

@@ -15,6 +15,7 @@ the mapper and an encoder hold their liveliness tokens.
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from collections import OrderedDict
@@ -27,6 +28,7 @@ from numpy.typing import NDArray
 
 from crossmaps.services.query.config import QuerySettings
 from crossmaps.services.query.metrics import QueryMetrics
+from crossmaps.services.query.views import ViewFeeds
 from crossmaps.shared import wire
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import label_totals
@@ -59,6 +61,13 @@ class UpstreamTimeoutError(UpstreamError):
 
     status = 504
     kind = "timeout"
+
+
+class ViewRefusedError(UpstreamError):
+    """The mapper refused a view (too many, a width that is not the map's): 422."""
+
+    status = 422
+    kind = "refused"
 
 
 class TextEmbeddingCache:
@@ -121,6 +130,8 @@ class QueryService:
         self.keys = wire.Keys(settings.key_prefix)
         self.cache = TextEmbeddingCache(settings.text_cache_entries)
         self.drops = wire.DropCounter()
+        self.feeds = ViewFeeds(self.keys, self.drops.record)
+        """The followed views' answers, fanned out to their event-stream clients."""
         self._lock = threading.Lock()
         self._session: zenoh.Session | None = None
         self._closing = False
@@ -145,6 +156,11 @@ class QueryService:
                 "event.", ("memory",), self._map_cells)
         observe("crossmaps_map_update_age_seconds", "Seconds since the last map/update event "
                 "(absent before the first).", (), self._map_age)
+        observe("crossmaps_query_view_clients", "Event-stream clients following views.", (),
+                lambda: {(): float(self.feeds.clients())})
+        observe("crossmaps_query_view_events_total", "View answers sent to event-stream "
+                "clients (once per client).", (), lambda: {(): float(self.feeds.events)},
+                kind="counter")
         observe("crossmaps_query_dropped_total", "Zenoh payloads refused, by reason.",
                 ("reason",), lambda: {(k,): float(v) for k, v in self.drops.snapshot().items()},
                 kind="counter")
@@ -181,8 +197,9 @@ class QueryService:
             self._health = HealthResponder(session, self.keys, "query",
                                            self.settings.instance_id, self.counters)
             if self.settings.zenoh_queryable:
-                self._declared.append(session.declare_queryable(self.keys.query(),
-                                                                self._on_query))
+                self._declared += [
+                    session.declare_queryable(self.keys.query(), self._on_query),
+                    session.declare_queryable(self.keys.views(), self._on_views_query)]
         self._opened.set()
         logger.info("query service connected to Zenoh (%s)", ", ".join(self.settings.zenoh.connect))
 
@@ -194,6 +211,7 @@ class QueryService:
             health, self._health = self._health, None
         if health is not None:
             health.close()
+        self.feeds.close()
         for entity in declared:
             try:
                 entity.undeclare()
@@ -211,6 +229,7 @@ class QueryService:
         cache = {result: int(count)
                  for (result,), count in label_totals(self.metrics.cache).items()}
         return {**with_prefix("queries", by_status), **with_prefix("cache", cache),
+                "view_clients": self.feeds.clients(), "view_events": self.feeds.events,
                 "cache.entries": len(self.cache), **with_prefix("drop", self.drops.snapshot())}
 
     # -- presence -------------------------------------------------------------------------
@@ -350,6 +369,61 @@ class QueryService:
     def landmarks(self) -> wire.Landmarks:
         return self._ask("mapper", self.keys.map_landmarks(), wire.LandmarksRequest(),
                          wire.Landmarks)
+
+    # -- views ----------------------------------------------------------------------------
+
+    def session(self) -> zenoh.Session:
+        session = self._session
+        if session is None:
+            raise UpstreamUnavailableError("zenoh", "the Zenoh session is not open yet")
+        return session
+
+    def views(self, request: wire.ViewRequest) -> wire.ViewReply:
+        """A `ViewRequest` of a client (texts, no embeddings) done on the mapper: `create`
+        embeds the texts first (through the cache) and names the view when the client did
+        not. A refusal of the mapper (a bad spec) raises ViewRefusedError."""
+        if request.op == "create":
+            assert request.spec is not None
+            try:
+                vectors = [self.embed(text) for text in request.spec.texts]
+                embeddings = b"".join(v.astype("<f4").tobytes() for v in vectors)
+                request = wire.ViewRequest(
+                    op="create", view_id=request.view_id or secrets.token_hex(8),
+                    spec=request.spec, text_embeddings=embeddings,
+                    dim=int(vectors[0].shape[0]) if vectors else 0)
+            except wire.WireError as exc:
+                raise UpstreamError("encoder", f"unusable embedding: {exc}") from exc
+        try:
+            return self._ask("mapper", self.keys.map_views(), request, wire.ViewReply)
+        except UpstreamError as exc:
+            reason = exc.detail.partition(":")[0]
+            if type(exc) is UpstreamError and reason in wire.REASONS and reason != "internal":
+                raise ViewRefusedError("mapper", exc.detail) from None
+            raise
+
+    def _on_views_query(self, query: zenoh.Query) -> None:
+        self._pool.submit(self._answer_views_query, query)
+
+    def _answer_views_query(self, query: zenoh.Query) -> None:
+        with query:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                request = wire.decode(payload, wire.ViewRequest)
+                if request.text_embeddings:
+                    raise wire.WireError("fields", "send texts; the service embeds them")
+            except wire.WireError as exc:
+                self.drops.record(exc)
+                query.reply_err(f"{exc.reason}: {exc}")
+                return
+            try:
+                reply = self.views(request)
+                query.reply(query.key_expr, wire.encode(reply),
+                            encoding=zenoh.Encoding(wire.encoding_of(wire.ViewReply)))
+            except UpstreamError as exc:
+                query.reply_err(f"{exc.kind}: {exc}")
+            except Exception as exc:  # never leave a query unanswered
+                logger.exception("views query failed")
+                query.reply_err(f"internal: {type(exc).__name__}")
 
     def update_ages(self) -> dict[str, float]:
         """Per rover, wall seconds since this service received its last map update."""

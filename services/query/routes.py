@@ -7,15 +7,17 @@ a worker thread too.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import asyncio
+import time
+from collections.abc import AsyncIterator, Callable
 from importlib import resources
 from typing import Annotated, Any, TypeVar
 
 import anyio
 import cv2
 import numpy as np
-from fastapi import APIRouter, Depends, Query, Request
-from fastapi.responses import HTMLResponse, JSONResponse, Response
+from fastapi import APIRouter, Depends, Path, Query, Request
+from fastapi.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
 from numpy.typing import NDArray
 
 from crossmaps.services.query.node import QueryService
@@ -30,7 +32,11 @@ from crossmaps.services.query.schemas import (
     QueryText,
     ReadyResponse,
     RoversResponse,
+    ViewCreateRequest,
+    ViewResponse,
+    ViewsResponse,
 )
+from crossmaps.services.query.views import event_text
 from crossmaps.shared import wire
 
 T = TypeVar("T")
@@ -221,6 +227,114 @@ async def get_landmarks(service: ServiceDep, limiter: LimiterDep) -> LandmarksRe
     """The cells promoted to the LTM (confident, coherent, seen from several sides), in the map
     frame, with their confidence."""
     return LandmarksResponse.from_wire(await in_thread(limiter, service.landmarks))
+
+
+VIEW_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **UPSTREAM_ERRORS,
+    404: {"model": ErrorResponse, "description": "No such view (deleted, or its lease ran "
+                                                 "out)."}}
+
+
+def _no_view(view_id: str) -> JSONResponse:
+    return JSONResponse(ErrorResponse(error="not_found", detail=f"no view {view_id!r:.80}")
+                        .model_dump(), status_code=404)
+
+
+def _view_request(op: str, view_id: str) -> wire.ViewRequest:
+    return wire.ViewRequest(op=op, view_id=view_id)  # type: ignore[arg-type]
+
+
+ViewIdPath = Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$",
+                                 description="The view's id (as POST answered it).")]
+
+
+@api.post("/views", response_model=ViewResponse, status_code=201, tags=["views"],
+          summary="Ask a standing question",
+          responses={**UPSTREAM_ERRORS, 422: {"description": "A bad spec, with the reason."}})
+async def post_view(body: ViewCreateRequest, service: ServiceDep,
+                    limiter: LimiterDep) -> JSONResponse:
+    """A view: the mapper answers its texts again whenever the map changes inside its region
+    (at most every `min_interval_s`) and pushes the answer when it changed; follow it at
+    `/api/v1/views/{id}/events`. It lives until deleted or until its lease runs out (any use
+    renews it), across restarts of the query service and of the mapper."""
+    reply = await in_thread(limiter, service.views, body.to_wire())
+    return JSONResponse(ViewResponse.from_wire(reply.views[0]).model_dump(), status_code=201)
+
+
+@api.get("/views", response_model=ViewsResponse, tags=["views"], summary="Every view",
+         responses=UPSTREAM_ERRORS)
+async def get_views(service: ServiceDep, limiter: LimiterDep) -> ViewsResponse:
+    """Every view the mapper keeps (their leases renewed)."""
+    reply = await in_thread(limiter, service.views, wire.ViewRequest(op="list"))
+    return ViewsResponse(views=[ViewResponse.from_wire(v) for v in reply.views])
+
+
+@api.get("/views/{view_id}", response_model=ViewResponse, tags=["views"], summary="A view",
+         responses=VIEW_RESPONSES)
+async def get_view(view_id: ViewIdPath, service: ServiceDep, limiter: LimiterDep) -> Response:
+    """A view's spec, its lease (renewed) and its newest answer's number."""
+    reply = await in_thread(limiter, service.views, _view_request("get", view_id))
+    if not reply.views:
+        return _no_view(view_id)
+    return JSONResponse(ViewResponse.from_wire(reply.views[0]).model_dump())
+
+
+@api.delete("/views/{view_id}", status_code=204, tags=["views"], summary="Drop a view",
+            response_class=Response, responses=VIEW_RESPONSES)
+async def delete_view(view_id: ViewIdPath, service: ServiceDep, limiter: LimiterDep
+                      ) -> Response:
+    reply = await in_thread(limiter, service.views, _view_request("delete", view_id))
+    return Response(status_code=204) if reply.views else _no_view(view_id)
+
+
+@api.get("/views/{view_id}/events", tags=["views"], summary="Follow a view's answers",
+         response_class=StreamingResponse, responses={
+             **VIEW_RESPONSES,
+             200: {"content": {"text/event-stream": {"schema": {"type": "string"}}},
+                   "description": "Server-sent events: each `event: answer`, `id: <seq>`, "
+                                  "`data: {\"view\", \"seq\", \"stamp_s\", \"answers\": "
+                                  "[{\"text\", \"targets\": [{\"x_m\", \"y_m\", \"score\", "
+                                  "\"confidence\"}]}]}` (an explorer's view adds `explore`: "
+                                  "its targets with their reasons). The current answer comes "
+                                  "first, at once; `Last-Event-ID` resumes after that answer; "
+                                  "a comment keeps the stream alive when nothing changes."}})
+async def view_events(view_id: ViewIdPath, request: Request, service: ServiceDep,
+                      limiter: LimiterDep) -> Response:
+    """A view's answers as they change, as server-sent events. An answer is a state, not a
+    log: a resumed or slow client gets the newest answer, not every one it missed."""
+    reply = await in_thread(limiter, service.views, _view_request("get", view_id))
+    if not reply.views:
+        return _no_view(view_id)
+    info = reply.views[0]
+    header = request.headers.get("last-event-id", "")
+    resume = int(header) if header.isdigit() and len(header) < 19 else 0
+    session = service.session()
+    listener = service.feeds.follow(session, view_id, asyncio.get_running_loop())
+    keepalive_s = service.settings.events_keepalive_s
+    renew_s = info.spec.lease_s / 3
+
+    async def stream() -> AsyncIterator[str]:
+        sent, renewed = resume, time.monotonic()
+        try:
+            yield "retry: 1000\n\n"
+            while True:
+                try:
+                    answer = await asyncio.wait_for(listener.queue.get(),
+                                                    min(keepalive_s, renew_s))
+                except TimeoutError:
+                    yield ": keep-alive\n\n"
+                else:
+                    if answer.seq > sent:
+                        sent = answer.seq
+                        yield event_text(answer, info.spec.intent)
+                if time.monotonic() - renewed >= renew_s:  # a followed view stays alive
+                    renewed = time.monotonic()
+                    await in_thread(limiter, service.views, _view_request("get", view_id))
+        finally:
+            service.feeds.leave(view_id, listener)
+
+    return StreamingResponse(stream(), media_type="text/event-stream", headers={
+        "Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 
 @ops.get("/healthz", response_model=HealthResponse, tags=["ops"], summary="Liveness")

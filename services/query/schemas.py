@@ -214,3 +214,72 @@ class ErrorResponse(BaseModel):
 
     error: str = Field(description="A short machine-readable code.", examples=["unavailable"])
     detail: str
+
+
+ViewText = Annotated[wire.Text, Field(pattern=TEXT_PATTERN, examples=["a chair"])]
+
+
+class ViewCreateRequest(BaseModel):
+    """A standing question: the mapper answers it again when the map changes inside its
+    region, at most every `min_interval_s`, and pushes the answer when it changed."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={
+        "examples": [{"texts": ["a chair"], "memory": "fused", "top_k": 3, "intent": "inspect",
+                      "min_interval_s": 1.0}]})
+
+    texts: list[ViewText] = Field([], max_length=wire.MAX_VIEW_TEXTS,
+                                  description="What to look for (an explorer's view may ask "
+                                              "for none).")
+    memory: Memory = "fused"
+    top_k: TopK = 5
+    region: Region | None = Field(None, description="Answer within this box; null: the map.")
+    intent: Literal["inspect", "explore"] = Field(
+        "inspect", description="inspect: where each text is; explore: where the map is thin "
+                               "(frontiers, low-confidence and single-view cells).")
+    min_interval_s: float = Field(1.0, ge=wire.MIN_VIEW_INTERVAL_S,
+                                  le=wire.MAX_VIEW_INTERVAL_S,
+                                  description="Most one answer per this many seconds.")
+    lease_s: float = Field(600.0, ge=wire.MIN_LEASE_S, le=wire.MAX_LEASE_S,
+                           description="The view is dropped after this long unused (any use "
+                                       "renews it).")
+
+    @model_validator(mode="after")
+    def _texts(self) -> Self:
+        if self.intent == "inspect" and not self.texts:
+            raise ValueError("an inspect view needs at least one text")
+        return self
+
+    def to_wire(self) -> wire.ViewRequest:
+        return wire.ViewRequest(op="create", spec=wire.ViewSpec(
+            texts=tuple(self.texts), memory=self.memory, top_k=self.top_k,
+            region_m=None if self.region is None else self.region.as_box(), intent=self.intent,
+            min_interval_s=self.min_interval_s, lease_s=self.lease_s))
+
+
+class ViewResponse(BaseModel):
+    """A view: its spec, its lease and its newest answer's number."""
+
+    id: str
+    texts: list[str]
+    memory: Memory
+    top_k: int
+    region: Region | None
+    intent: Literal["inspect", "explore"]
+    min_interval_s: float
+    lease_s: float
+    expires_in_s: float = Field(description="Seconds left on its lease.")
+    seq: int = Field(description="Number of its newest answer (0 before the first).")
+
+    @classmethod
+    def from_wire(cls, info: wire.ViewInfo) -> ViewResponse:
+        spec = info.spec
+        return cls(id=info.view_id, texts=list(spec.texts), memory=spec.memory,
+                   top_k=spec.top_k,
+                   region=None if spec.region_m is None else Region.from_box(spec.region_m),
+                   intent=spec.intent, min_interval_s=spec.min_interval_s,
+                   lease_s=spec.lease_s, expires_in_s=round(info.expires_in_s, 3),
+                   seq=info.seq)
+
+
+class ViewsResponse(BaseModel):
+    views: list[ViewResponse]
