@@ -140,79 +140,41 @@ def _canvas_offset(driver: Any) -> tuple[float, float]:
     return float(rect[0]), float(rect[1])
 
 
-def _add_views_per_issue_17(app: Any) -> Callable[[], None] | None:
-    """Where the query service has no views yet, the routes issue 17 specifies, enough for the
-    page: POST /api/v1/views -> {"id"}, GET /api/v1/views/{id}/events (server-sent events,
-    `event: answer`, `id: <seq>`, `data: {...}`), DELETE. Returns what pushes an event; None
-    where the service has views of its own."""
-    import asyncio
-    import json
-
-    from fastapi.responses import JSONResponse, Response, StreamingResponse
-
-    if any(getattr(route, "path", "") == "/api/v1/views" for route in app.routes):
-        return None
-    events: dict[str, Any] = {}
-
-    @app.post("/api/v1/views")
-    async def create_view() -> JSONResponse:
-        events["loop"], events["queue"] = asyncio.get_running_loop(), asyncio.Queue()
-        return JSONResponse({"id": "view-1"}, status_code=201)
-
-    @app.get("/api/v1/views/{view_id}/events")
-    async def view_events(view_id: str) -> StreamingResponse:
-        async def stream():
-            seq = 0
-            while True:
-                answers = await events["queue"].get()
-                seq += 1
-                data = {"view": view_id, "seq": seq, "stamp_s": 0.0, "answers": answers}
-                yield f"event: answer\nid: {seq}\ndata: {json.dumps(data)}\n\n"
-        return StreamingResponse(stream(), media_type="text/event-stream")
-
-    @app.delete("/api/v1/views/{view_id}")
-    async def delete_view(view_id: str) -> Response:
-        return Response(status_code=204)
-
-    def push() -> None:
-        events["loop"].call_soon_threadsafe(events["queue"].put_nowait,
-                                            [{"text": "a chair", "targets": []}])
-    return push
-
-
 def test_the_page_follows_a_views_events(stack, browser) -> None:
-    """With views (issue 17) the page follows the view's events: an event brings a new answer
-    at once, long before the slow poll it keeps beside them would."""
-    from tests.test_query_service import LiveServer, _settings
-
-    _, endpoint, _ = stack
-    with LiveServer(_settings(endpoint)) as server:
-        assert server.service.wait_open(20)
-        push = _add_views_per_issue_17(server.app)
-        try:
-            _follow_a_view(browser, server.url, push)
-        finally:
-            browser.get("about:blank")  # closes the event stream before the server stops
-
-
-def _follow_a_view(driver: Any, url: str, push: Callable[[], None] | None) -> None:
+    """The page follows the service's view of its question (issue 17): the view it made is
+    the service's, and an event (a rover changed the map) brings a new answer at once, long
+    before the slow poll it keeps beside the events would."""
     from selenium.webdriver.common.by import By
 
-    driver.get(f"{url}/?refresh_ms=3000")  # the poll beside the events: every 30 s
-    _until("the page's script", lambda: driver.execute_script("return !!window.crossmaps"))
-    driver.find_element(By.ID, "text").send_keys("a chair")
-    driver.find_element(By.ID, "ask-button").click()
-    _until("the view followed", lambda: _page_state(driver)["live"] == "events", timeout_s=30.0)
-    assert "pushed by a view" in driver.find_element(By.ID, "question").text
-    if push is None:
-        return  # the service's own views: their tests push the events
-    answered = driver.execute_script("return window.crossmaps.answeredAt()")
-    time.sleep(1.0)
-    assert driver.execute_script("return window.crossmaps.answeredAt()") == answered
-    push()
-    _until("the answer fetched again after the event", lambda: driver.execute_script(
-        "return window.crossmaps.answeredAt()") > answered, timeout_s=5.0)
-    assert _page_state(driver)["answer"]["text"] == "a chair"
+    processes, endpoint, url = stack
+    try:
+        browser.get(f"{url}/?refresh_ms=3000")  # the poll beside the events: every 30 s
+        _until("the page's script", lambda: browser.execute_script("return !!window.crossmaps"))
+        browser.find_element(By.ID, "text").send_keys("a chair")
+        browser.find_element(By.ID, "ask-button").click()
+        _until("the view followed", lambda: _page_state(browser)["live"] == "events",
+               timeout_s=30.0)
+        assert "pushed by a view" in browser.find_element(By.ID, "question").text
+        with httpx.Client(base_url=url, timeout=30.0) as http:
+            views = [v for v in http.get("/api/v1/views").json()["views"]
+                     if v["texts"] == ["a chair"]]
+        assert len(views) == 1 and views[0]["intent"] == "inspect"
+        assert views[0]["min_interval_s"] == 1.0
+        _until("the first answer", lambda: browser.execute_script(
+            "return window.crossmaps.answeredAt()"))
+        time.sleep(1.0)
+        answered = browser.execute_script("return window.crossmaps.answeredAt()")
+        processes.spawn("bridge-views", "bridge", "--connect", endpoint, "--source",
+                        f"sim:{SCENARIO}", "--source-option", "rover_index=0",
+                        "--source-option", "rover_count=2", "--speed", SPEED,
+                        "--rover-id", "rover0")  # the rover0 of the test below
+        _until("the answer fetched again after the event", lambda: browser.execute_script(
+            "return window.crossmaps.answeredAt()") > answered, timeout_s=15.0)
+        assert _page_state(browser)["answer"]["text"] == "a chair"
+    finally:
+        if "bridge-views" in processes.running:
+            processes.stop("bridge-views")
+        browser.get("about:blank")  # closes the event stream
 
 
 def test_live_page_in_a_real_browser(stack, browser, screenshots) -> None:
@@ -269,13 +231,15 @@ def test_live_page_in_a_real_browser(stack, browser, screenshots) -> None:
         drawn = state["drawn"]["targets"]
         assert [(d["rank"], d["x_m"], d["y_m"]) for d in drawn] == \
             [(i + 1, t["x_m"], t["y_m"]) for i, t in enumerate(api["targets"])]
-        rows = driver.find_elements(By.CSS_SELECTOR, "#targets tr")
-        assert [r.find_elements(By.TAG_NAME, "td")[1].text for r in rows] == \
+        # Read at once: the view's events may redraw the table between two WebDriver calls.
+        assert driver.execute_script(
+            "return [...document.querySelectorAll('#targets tr')]"
+            ".map(r => r.querySelectorAll('td')[1].textContent)") == \
             [f"{t['x_m']:.2f}" for t in api["targets"]]
         # The legend spans the heatmap's scores; grid, scale bar and landmarks are drawn.
         values = [v for row in api["heatmap"]["values"] for v in row if v is not None]
-        ticks = driver.find_elements(By.CSS_SELECTOR, "#legend-ticks span")
-        labels = [t.text for t in ticks]
+        labels = driver.execute_script(
+            "return [...document.querySelectorAll('#legend-ticks span')].map(t => t.innerText)")
         assert len(labels) == 5
         assert (labels[0], labels[-1]) == (f"{min(values):.3f}", f"{max(values):.3f}")
         assert state["drawn"]["grid_step_m"] and state["drawn"]["scale_bar_m"]
