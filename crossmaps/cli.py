@@ -71,6 +71,13 @@ def _bench_query_http(args: argparse.Namespace) -> dict:
                             unique_texts=args.unique_texts)
 
 
+def _bench_views(args: argparse.Namespace) -> dict:
+    from crossmaps.bench.views import bench_views
+
+    return bench_views(views=args.views, rovers=args.rovers, seconds=args.seconds,
+                       min_interval_s=args.min_interval_s)
+
+
 def _bench_soak(args: argparse.Namespace) -> dict:
     from crossmaps.bench.soak import bench_soak
 
@@ -228,6 +235,15 @@ def _register_benches() -> None:
                             "starts)")
         p.add_argument("--speed", type=float, default=1.0, help="replay speed over sensor time")
 
+    def views_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--views", type=int, default=100)
+        p.add_argument("--rovers", type=int, default=4)
+        p.add_argument("--seconds", type=float, default=15.0,
+                       help="length of each phase (without views, then with them)")
+        p.add_argument("--min-interval-s", type=float, default=0.1,
+                       help="each view's min_interval_s")
+
+    BENCHES["views"] = (views_args, _bench_views)
     BENCHES["faults"] = (faults_args, _bench_faults)
     BENCHES["wire"] = (wire_args, _bench_wire)
     BENCHES["lossy-link"] = (lossy_link_args, _bench_lossy_link)
@@ -271,6 +287,7 @@ BENCH_QUICK: dict[str, dict[str, object]] = {
     "encoder": {"batch": 16, "frames": 1},
     "ros2-ingest": {"frames": 10},
     "query-http": {"cells": 5000, "clients": 2, "seconds": 2.0, "rovers": 1},
+    "views": {"views": 5, "rovers": 1, "seconds": 3.0},
     "faults": {"fuzz_payloads": 500, "power_losses": 2, "router_restarts": 1},
     "lossy-link": {"speed": 4.0, "lossy_s": 2.0, "blackout_s": 2.0, "capacity_probe_s": 1.0},
     "soak": {"minutes": 0.1, "rovers": 1, "scenario": "small-clean", "speed": 4.0},
@@ -389,6 +406,13 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_ros2_out(args: argparse.Namespace) -> int:
+    from crossmaps.shared.transport import flags_from_args
+    from crossmaps.tools.ros2_out import run
+
+    return run(args, flags_from_args(args), _stop_on_signals())
+
+
 def _list_ros2_topics(source: str, options: dict, timeout_s: float) -> int:
     from crossmaps.services.bridge.sources.ros2 import list_topics
 
@@ -496,6 +520,25 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
     add_zenoh_arguments(query)
     add_query_arguments(query)
     query.set_defaults(func=_cmd_query)
+
+    ros2_out = sub.add_parser("ros2-out", help="a view of the map as ROS 2 topics over "
+                              "rmw_zenoh (OccupancyGrid heatmap and confidence, PoseArray "
+                              "targets, PoseStamped goal) for RViz and Nav2")
+    add_zenoh_arguments(ros2_out)
+    ros2_out.add_argument("--ros-connect", action="append", default=None, metavar="ENDPOINT",
+                          help="the ROS side's Zenoh router (an rmw_zenohd, tcp/HOST:7447); "
+                               "default: CrossMaps' own (--connect)")
+    ros2_out.add_argument("--text", action="append", required=True,
+                          help="what the view looks for (repeat it; the first is drawn)")
+    ros2_out.add_argument("--memory", choices=("stm", "ltm", "fused"), default="fused")
+    ros2_out.add_argument("--top-k", type=int, default=5)
+    ros2_out.add_argument("--min-interval-s", type=float, default=1.0)
+    ros2_out.add_argument("--name", default=None,
+                          help="the topics' namespace under /crossmaps (default: the text)")
+    ros2_out.add_argument("--release", default="jazzy",
+                          help="the ROS 2 release whose type hashes to use (default jazzy)")
+    ros2_out.add_argument("--domain-id", type=int, default=0)
+    ros2_out.set_defaults(func=_cmd_ros2_out)
 
     evaluation = sub.add_parser(
         "eval", add_help=False, help="measure the mapping on simulated scenarios against "
