@@ -109,6 +109,37 @@ def test_fused_memory_takes_the_better_rank():
     assert fused.cosine[row] == pytest.approx(1.0)  # STM's view of (0, 0) ranks higher
 
 
+def test_a_batch_fuses_the_memories_as_each_query_alone():
+    """`fuse_memories_many` (cells matched once per batch) against `fuse_memories` per query,
+    bit for bit: overlapping and lone cells, ties (STM wins) and NaN ranks."""
+    rng = np.random.default_rng(4)
+    stm_cells = np.unique(rng.integers(-20, 20, (300, 2)), axis=0)
+    ltm_cells = np.unique(rng.integers(-10, 30, (200, 2)), axis=0)
+
+    def scores(cells, rank):
+        n = len(cells)
+        return scoring.CellScores(cells=cells, cosine=rng.random(n, np.float32),
+                                  coherence=rng.random(n, np.float32),
+                                  confidence=rng.random(n, np.float32),
+                                  heat=rng.random(n, np.float32), rank=rank, resolution_m=0.1)
+
+    stm, ltm = [], []
+    for q in range(6):
+        a = rng.integers(0, 4, len(stm_cells)).astype(np.float32)  # many ties
+        b = rng.integers(0, 4, len(ltm_cells)).astype(np.float32)
+        if q % 2:
+            a[rng.random(a.size) < 0.1] = np.nan
+            b[rng.random(b.size) < 0.1] = np.nan
+        stm.append(scores(stm_cells, a))
+        ltm.append(scores(ltm_cells, b))
+    many = scoring.fuse_memories_many(stm, ltm)
+    for got, s, m in zip(many, stm, ltm, strict=True):
+        want = scoring.fuse_memories(s, m)
+        assert np.array_equal(got.cells, want.cells)
+        for field in ("cosine", "coherence", "confidence", "heat", "rank"):
+            assert np.array_equal(getattr(got, field), getattr(want, field), equal_nan=True)
+
+
 def test_query_width_must_match():
     layer = _layer([[0, 0]], [[1.0, 0, 0]], [1.0], [1.0])
     with pytest.raises(ValueError, match="width"):

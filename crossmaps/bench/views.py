@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import os
 import queue
 import statistics
@@ -31,6 +32,24 @@ from crossmaps.tools.procs import free_port
 
 DEFAULT_SCENARIO = "office-noisy"
 """75 s of frames per rover at real time: both phases and the start-up fit in it."""
+FIRST_EVENT_PROBES = 5
+"""Views made one at a time, each timed from its POST to its first event at a new client."""
+
+
+def _first_event_ms(client: httpx.Client, url: str, text: str) -> float:
+    """Milliseconds from a view's POST to its first server-sent event (the view then goes)."""
+    began = time.perf_counter()
+    response = client.post("/api/v1/views", json={"texts": [text], "memory": "fused"})
+    response.raise_for_status()
+    view_id = response.json()["id"]
+    with httpx.Client(timeout=httpx.Timeout(10.0, read=10.0)) as sse, \
+            sse.stream("GET", f"{url}/api/v1/views/{view_id}/events") as events:
+        for line in events.iter_lines():
+            if line.startswith("data:"):
+                break
+    elapsed = (time.perf_counter() - began) * 1e3
+    client.delete(f"/api/v1/views/{view_id}")
+    return elapsed
 
 
 def _cpu_s(pid: int) -> float:
@@ -91,6 +110,7 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
     from crossmaps.shared.sim.scenario import load_scenario
     from crossmaps.shared.transport import ZenohFlags, open_session
 
+    logging.getLogger("httpx").setLevel(logging.WARNING)
     loaded = load_scenario(scenario)
     texts = [q.text for q in loaded.queries] or ["a chair"]
     probe_ms = machine_probe_ms()
@@ -127,8 +147,9 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
                         "--speed", "1.0", "--rover-id", f"rover{i}"])
                 _wait_frames(client, procs, rovers)
                 without = _measure(client, mapper_pid, seconds)
-                made_at = time.time()
-                ids, first_ms = [], []
+                first_ms = [_first_event_ms(client, url, texts[i % len(texts)])
+                            for i in range(FIRST_EVENT_PROBES)]
+                ids = []
                 width, height = loaded.world.size_m
                 for i in range(views):
                     region = None if i % 4 else {"x_min_m": 0.0, "y_min_m": 0.0,
@@ -142,7 +163,6 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
                     deadline = time.monotonic() + 30.0
                     while len(sse.first) < views and time.monotonic() < deadline:
                         time.sleep(0.05)
-                    first_ms = [(t - made_at) * 1e3 for t in sse.first.values()]
                     while not sse.received.empty():
                         sse.received.get()  # the first events: the answers at creation
                     began = time.time()
@@ -171,7 +191,7 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
         "push_ms_max": round(max(pushes), 1),
         "pushes": len(pushes),
         "events_per_s": round(len(events) / with_views["wall_s"], 1),
-        "first_event_ms_max": round(max(first_ms), 1) if first_ms else None,
+        "first_event_ms_max": round(max(first_ms), 1),
         "mapper_cpu_share_without_views": round(share["without"], 3),
         "mapper_cpu_share_with_views": round(share["with"], 3),
         "mapper_cpu_ms_per_frame_without_views": round(per_frame["without"] * 1e3, 2),

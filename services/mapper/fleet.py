@@ -470,7 +470,7 @@ class FleetMap:
             stm = self.scores_many(text_embeddings, "stm", now, executor)
             ltm = self.scores_many(text_embeddings, "ltm", now, executor)
             return scoring.with_candidates(
-                [scoring.fuse_memories(s, m) for s, m in zip(stm, ltm, strict=True)], candidates)
+                scoring.fuse_memories_many(stm, ltm), candidates)
         return scoring.score_layers_many(self.placed_layers(memory), text_embeddings, now,
                                          self.config, executor, self._score_caches[memory],
                                          candidates)

@@ -41,8 +41,10 @@ from crossmaps.services.mapper.store import (
 from crossmaps.services.mapper.views import (
     ViewError,
     ViewRegistry,
-    answer_explore,
-    answer_views,
+    explore_quality,
+    explore_targets,
+    score_views,
+    view_targets,
 )
 from crossmaps.shared import wire
 from crossmaps.shared.geometry import cell_centre
@@ -90,6 +92,8 @@ VIEWS_SAVE_S = 10.0
 or deletion is saved at once)."""
 VIEWS_IDLE_S = 0.5
 """How often the views thread looks for leases that ran out while nothing is marked."""
+VIEWS_LOCK_SHARE = 0.2
+"""Most of the map lock's time that answering views may take (see `_run_views`)."""
 """The same for trajectory corrections (the bridge's TRAJECTORY_CACHE_SAMPLES)."""
 
 
@@ -167,6 +171,8 @@ class MapperNode:
         self.views_answered = 0
         self.views_published = 0
         self.views_passes = 0
+        self._views_held_s = 0.0
+        """How long the last views pass held the map lock."""
         self._viewer = threading.Thread(target=self._run_views, name="mapper-views",
                                         daemon=True)
         if config.store_path:
@@ -552,7 +558,12 @@ class MapperNode:
 
     def _run_views(self) -> None:
         """Answer the marked views when due, all of them in one pass per memory, and publish
-        the answers that changed; expire leases; save renewed leases now and then."""
+        the answers that changed; expire leases; save renewed leases now and then.
+
+        The passes hold the map lock for at most VIEWS_LOCK_SHARE of the time: after a pass
+        that held it for t, the next waits at least t (1 / share - 1), so that fusion and
+        queries always get the rest, however many views there are (their intervals then
+        stretch)."""
         while not self._stop.is_set():
             with self._views_lock:
                 wait_s = self.views.next_due_s(time.monotonic())
@@ -560,6 +571,10 @@ class MapperNode:
             self._views_wake.clear()
             if self._stop.is_set():
                 return
+            rest_s = self._views_held_s * (1.0 / VIEWS_LOCK_SHARE - 1.0)
+            if rest_s > 0 and self._stop.wait(rest_s):
+                return
+            self._views_held_s = 0.0
             try:
                 self._answer_due_views()
             except Exception:  # a view must never stop the mapper
@@ -579,16 +594,23 @@ class MapperNode:
             due = self.views.due(time.monotonic())
         if not due:
             return
-        with self.lock:
+        began = time.monotonic()
+        with self.lock:  # the passes only: targets need only their scores
             fleet = self.fleet
             if fleet is not None:
-                answers = answer_views(fleet, due)
-                explore = answer_explore(fleet, due, self.config.views)
+                scores = score_views(fleet, due)
+                quality = explore_quality(fleet, due)
                 stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
-            else:
-                answers = {v.view_id: [wire.TextAnswer(text=t, targets=()) for t in v.spec.texts]
-                           for v in due}
-                explore, stamp = {}, None
+        self._views_held_s = time.monotonic() - began
+        if fleet is not None:
+            answers = {v.view_id: view_targets(fleet, v, scores[v.view_id]) for v in due}
+            explore = {v.view_id: explore_targets(quality[v.spec.memory], v.spec.top_k,
+                                                  self.config.views, v.spec.region_m)
+                       for v in due if v.spec.intent == "explore"}
+        else:
+            answers = {v.view_id: [wire.TextAnswer(text=t, targets=()) for t in v.spec.texts]
+                       for v in due}
+            explore, stamp = {}, None
         self.views_passes += 1
         now_mono, now_wall = time.monotonic(), time.time()
         separation = self.config.mapping.query.target_separation_m

@@ -909,6 +909,42 @@ def fuse_memories(stm: CellScores, ltm: CellScores) -> CellScores:
                       **{f: v[chosen] for f, v in values.items()})
 
 
+def fuse_memories_many(stm: list[CellScores], ltm: list[CellScores]) -> list[CellScores]:
+    """`fuse_memories` of each pair, the cells matched once for the whole batch where every
+    query's STM scores share one cells array and so do the LTM's (the queries of one pass):
+    only the choice of the better rank is done per query (a batch of 100 questions, as views
+    ask, then sorts its cells once instead of 100 times)."""
+    if not stm:
+        return []
+    shared = (all(x.cells is stm[0].cells for x in stm)
+              and all(x.cells is ltm[0].cells for x in ltm))
+    if not shared or len(stm[0]) == 0 or len(ltm[0]) == 0:
+        return [fuse_memories(s, m) for s, m in zip(stm, ltm, strict=True)]
+    cells = np.concatenate([stm[0].cells, ltm[0].cells])
+    keys = pack_cells(cells)
+    order = np.argsort(keys, kind="stable")  # a cell's STM entry before its LTM entry
+    sorted_keys = keys[order]
+    starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
+    second = starts + 1
+    paired = np.zeros(starts.size, bool)
+    inside = second < keys.size
+    paired[inside] = sorted_keys[second[inside]] == sorted_keys[starts[inside]]
+    first_entry = order[starts]
+    other_entry = np.where(paired, order[np.minimum(second, keys.size - 1)], first_entry)
+    fields = ("cosine", "coherence", "confidence", "heat", "rank")
+    out = []
+    for s, m in zip(stm, ltm, strict=True):
+        rank = np.concatenate([s.rank, m.rank])
+        a, b = rank[first_entry], rank[other_entry]
+        # The better rank wins, STM on ties; a rank that is a number beats NaN (as the sort
+        # of `fuse_memories` puts NaN last).
+        better = paired & ((b > a) | (np.isnan(a) & ~np.isnan(b)))
+        chosen = np.where(better, other_entry, first_entry)
+        out.append(CellScores(cells=cells[chosen], resolution_m=s.resolution_m, **{
+            f: np.concatenate([getattr(s, f), getattr(m, f)])[chosen] for f in fields}))
+    return out
+
+
 def restrict(scores: CellScores, region_m: tuple[float, float, float, float]) -> CellScores:
     """Only the cells whose centres lie in (x_min, y_min, x_max, y_max)."""
     x0, y0, x1, y1 = region_m

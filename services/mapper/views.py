@@ -294,12 +294,12 @@ class ViewRegistry:
 
 # -- answering ------------------------------------------------------------------------------
 
-def answer_views(fleet: FleetMap, views: Sequence[View], executor: Executor | None = None,
-                 now_s: float | None = None) -> dict[str, list[wire.TextAnswer]]:
-    """Every text of every inspect view answered, with one scoring pass per memory for all
-    of them (the views' texts stacked into one batch, as concurrent queries are): per view
-    id, its texts' targets. The caller holds the map lock for the passes."""
-    out: dict[str, list[wire.TextAnswer]] = {}
+def score_views(fleet: FleetMap, views: Sequence[View], executor: Executor | None = None,
+                now_s: float | None = None) -> dict[str, list[scoring.CellScores]]:
+    """Every text of every view scored with one pass per memory for all of them (the views'
+    texts stacked into one batch, as concurrent queries are): per view id, its texts' cell
+    scores. The caller holds the map lock; `view_targets` needs none."""
+    out: dict[str, list[scoring.CellScores]] = {}
     by_memory: dict[str, list[View]] = {}
     for view in views:
         if view.spec.texts:
@@ -313,14 +313,28 @@ def answer_views(fleet: FleetMap, views: Sequence[View], executor: Executor | No
         scores = iter(fleet.scores_many(embeddings, memory, now_s, executor=executor,
                                         candidates=candidates))
         for view in group:
-            answers = []
-            for text in view.spec.texts:
-                result = fleet.targets(next(scores), memory, view.spec.top_k, view.spec.region_m)
-                answers.append(wire.TextAnswer(text=text, targets=tuple(
-                    wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score, confidence=t.confidence,
-                                memory=t.memory) for t in result.targets)))
-            out[view.view_id] = answers
+            out[view.view_id] = [next(scores) for _ in view.spec.texts]
     return out
+
+
+def view_targets(fleet: FleetMap, view: View,
+                 scores: Sequence[scoring.CellScores]) -> list[wire.TextAnswer]:
+    """A view's texts' targets from their cell scores (`score_views`)."""
+    answers = []
+    for text, cell_scores in zip(view.spec.texts, scores, strict=True):
+        result = fleet.targets(cell_scores, view.spec.memory, view.spec.top_k,
+                               view.spec.region_m)
+        answers.append(wire.TextAnswer(text=text, targets=tuple(
+            wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score, confidence=t.confidence,
+                        memory=t.memory) for t in result.targets)))
+    return answers
+
+
+def answer_views(fleet: FleetMap, views: Sequence[View], executor: Executor | None = None,
+                 now_s: float | None = None) -> dict[str, list[wire.TextAnswer]]:
+    """`score_views` then `view_targets` for each view: per view id, its texts' targets."""
+    scores = score_views(fleet, views, executor, now_s)
+    return {view.view_id: view_targets(fleet, view, scores[view.view_id]) for view in views}
 
 
 @dataclass(frozen=True)
@@ -494,20 +508,12 @@ def explore_targets(quality: ExploreCells, top_k: int, config: ViewsConfig,
     return found[:top_k]
 
 
-def answer_explore(fleet: FleetMap, views: Iterable[View], config: ViewsConfig,
-                   now_s: float | None = None) -> dict[str, list[wire.ExploreTarget]]:
-    """The exploration targets of every explore view (one composition per memory)."""
-    quality: dict[str, ExploreCells] = {}
-    out = {}
-    for view in views:
-        if view.spec.intent != "explore":
-            continue
-        memory = view.spec.memory
-        if memory not in quality:
-            quality[memory] = explore_cells(fleet, memory, now_s)
-        out[view.view_id] = explore_targets(quality[memory], view.spec.top_k, config,
-                                            view.spec.region_m)
-    return out
+def explore_quality(fleet: FleetMap, views: Iterable[View],
+                    now_s: float | None = None) -> dict[str, ExploreCells]:
+    """The cell quality each explore view needs, per memory (once each); under the map
+    lock. `explore_targets` of each needs none."""
+    return {memory: explore_cells(fleet, memory, now_s)
+            for memory in {v.spec.memory for v in views if v.spec.intent == "explore"}}
 
 
 def separation_m(config: MappingConfig) -> float:
