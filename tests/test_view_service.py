@@ -246,3 +246,22 @@ def test_a_view_over_zenoh_gives_a_late_subscriber_the_last_answer(stack, server
         assert junk.err is not None and junk.err.payload.to_string().startswith("msgpack")
         delete = wire.ViewRequest(op="delete", view_id=view.view_id)
         assert list(session.get(keys.views(), payload=wire.encode(delete), timeout=10.0))
+
+
+def test_an_explorers_view_names_its_targets_reasons(stack, server) -> None:
+    """After the first test's rover, the map has edges and weak places: the explorer's view
+    (no text) answers at once with ranked targets, each with its reason."""
+    with httpx.Client(base_url=server.url, timeout=30.0) as http:
+        made = http.post("/api/v1/views", json={"intent": "explore", "top_k": 6,
+                                                "memory": "stm"})
+        assert made.status_code == 201, made.text
+        view_id = made.json()["id"]
+        with Events(f"{server.url}/api/v1/views/{view_id}/events") as events:
+            first = events.next(10.0)
+        assert first["answers"] == []
+        explore = first["explore"]
+        assert 1 <= len(explore) <= 6
+        assert {t["reason"] for t in explore} <= {"frontier", "low_confidence", "single_view"}
+        priorities = [t["priority"] for t in explore]
+        assert priorities == sorted(priorities, reverse=True)
+        assert http.delete(f"/api/v1/views/{view_id}").status_code == 204

@@ -289,3 +289,57 @@ def test_explore_cells_compose_the_layers_as_the_rules_say() -> None:
         assert c == pytest.approx(want, rel=1e-5)
         assert cover == bin(mask[key]).count("1")
     assert np.all(quality.age_s >= 0) and math.isfinite(float(quality.age_s.max()))
+
+
+def test_in_the_simulator_the_explorer_points_where_the_map_is_thin() -> None:
+    """small-clean, one rover: after its first 40 frames (one leg along y = 1.5 m, looking
+    ahead) the best frontier targets lie in the room beside floor the map has not seen (truth:
+    the room's cells not in the map), and weak or single-view places are targets too; after
+    the whole lap (each row driven both ways) the room is covered: fewer unobserved floor
+    cells, and less frontier and single-view priority left."""
+    from crossmaps.shared.config import MappingConfig, TilingConfig
+    from crossmaps.shared.sim.world import SimWorld
+    from crossmaps.shared.tiles import TileLayout
+    from crossmaps.tools.evaluation import encode_stream
+
+    stream = encode_stream("small-clean", 1)
+    world = SimWorld("small-clean", 0, 1)
+    config = MappingConfig()
+    res = config.fusion.resolution_m
+    width, height = world.scenario.world.size_m
+    room = {(x, y) for x in range(round(width / res)) for y in range(round(height / res))}
+    fleet = FleetMap(config, stream.steps[0][0].tiles.shape[1],
+                     default_map_T_odom=world.initial_map_T_odom)
+    layout = TileLayout.from_config(TilingConfig(), world.scenario.camera.width,
+                                    world.scenario.camera.height)
+    views = ViewsConfig()
+
+    def fuse(steps) -> tuple[list[wire.ExploreTarget], ExploreCells, set]:
+        for (frame,) in steps:
+            fleet.integrate("r0", frame.stamp_s, frame.depth_m, frame.intrinsics,
+                            frame.odom_T_camera, frame.tiles, layout)
+        quality = explore_cells(fleet, "stm")
+        unseen = room - set(map(tuple, quality.cells.tolist()))
+        return explore_targets(quality, 20, views), quality, unseen
+
+    early, early_quality, early_unseen = fuse(stream.steps[:40])
+    unseen = np.array(sorted(early_unseen), float)
+    # The best five: a wall's far side borders unseen space too (the map keeps no heights to
+    # tell a wall from floor), but its frontier is a thin line, ranked below the open floor's.
+    frontier = [t for t in early if t.reason == "frontier"][:5]
+    assert len(frontier) == 5, early
+    for target in frontier:
+        assert 0.0 < target.x_m < width and 0.0 < target.y_m < height, target
+        nearest = np.min(np.hypot((unseen[:, 0] + 0.5) * res - target.x_m,
+                                  (unseen[:, 1] + 0.5) * res - target.y_m))
+        assert nearest <= 1.5 * res, (target, nearest)
+    assert {t.reason for t in early} >= {"frontier", "single_view"}
+
+    late, late_quality, late_unseen = fuse(stream.steps[40:])
+
+    def priority(targets, reason):
+        return sum(t.priority for t in targets if t.reason == reason)
+
+    assert len(late_unseen) < 0.7 * len(early_unseen), (len(late_unseen), len(early_unseen))
+    assert priority(late, "frontier") < priority(early, "frontier")
+    assert np.mean(late_quality.coverage) > np.mean(early_quality.coverage)

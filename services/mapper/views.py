@@ -68,6 +68,9 @@ class ViewsConfig:
     into one cluster (a target)."""
     min_cluster_cells: int = 3
     """Explorer: smaller clusters are noise, not targets."""
+    max_cluster_m: float = 2.0
+    """Explorer: clusters join only within tiles of this side, so that a long frontier or a
+    large weak area gives several targets, none farther than this from its cells."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.confidence_step <= 1.0:
@@ -75,8 +78,9 @@ class ViewsConfig:
         if not 1 <= self.max_views <= wire.MAX_VIEWS:
             raise ConfigError(f"max_views must lie in [1, {wire.MAX_VIEWS}]")
         if not 0.0 < self.low_confidence < 1.0 or self.cluster_m <= 0.0 \
-                or self.min_cluster_cells < 1:
-            raise ConfigError("low_confidence in (0, 1), cluster_m > 0, min_cluster_cells >= 1")
+                or self.min_cluster_cells < 1 or self.max_cluster_m < self.cluster_m:
+            raise ConfigError("low_confidence in (0, 1), cluster_m > 0, min_cluster_cells >= 1, "
+                              "max_cluster_m >= cluster_m")
 
 
 # -- the answer-changed rules -------------------------------------------------------------
@@ -408,9 +412,10 @@ def explore_cells(fleet: FleetMap, memory: str, now_s: float | None = None) -> E
         age_s=np.maximum(now - last, 0.0).astype(np.float32), resolution_m=res)
 
 
-def _clusters(cells: NDArray[np.int64], block: int) -> list[NDArray[np.int64]]:
+def _clusters(cells: NDArray[np.int64], block: int, tile: int) -> list[NDArray[np.int64]]:
     """Indices of `cells` grouped by blocks of `block` x `block` cells, blocks that touch
-    (8-neighbours) joined: each group one place."""
+    (8-neighbours) within one tile of `tile` x `tile` blocks joined: each group one place
+    (a long frontier is several places, one per tile it crosses)."""
     if cells.shape[0] == 0:
         return []
     blocks = np.floor_divide(cells, block)
@@ -429,7 +434,8 @@ def _clusters(cells: NDArray[np.int64], block: int) -> list[NDArray[np.int64]]:
             for dx in (-1, 0, 1):
                 for dy in (-1, 0, 1):
                     other = index.get((int(x + dx), int(y + dy)))
-                    if other is not None and label[other] < 0:
+                    if other is not None and label[other] < 0 and \
+                            (x + dx) // tile == x // tile and (y + dy) // tile == y // tile:
                         label[other] = groups
                         stack.append(other)
         groups += 1
@@ -463,7 +469,8 @@ def explore_targets(quality: ExploreCells, top_k: int, config: ViewsConfig,
     - ``single_view``: confident enough cells seen from one viewpoint bin only, priority half
       their count (one more side is all they need).
 
-    Candidate cells cluster by blocks of `cluster_m`; a cluster of fewer than
+    Candidate cells cluster by blocks of `cluster_m` (touching blocks joined within tiles of
+    `max_cluster_m`); a cluster of fewer than
     `min_cluster_cells` is none; a target is the cluster's cell nearest its centroid. Within
     a region, only its cells count (the frontier is still judged against the whole map)."""
     if len(quality) == 0:
@@ -481,10 +488,11 @@ def explore_targets(quality: ExploreCells, top_k: int, config: ViewsConfig,
         "single_view": (quality.coverage <= 1) & ~weak & inside,
     }
     block = max(1, round(config.cluster_m / res))
+    tile = max(1, round(config.max_cluster_m / (block * res)))
     found: list[wire.ExploreTarget] = []
     for reason, mask in candidates.items():
         chosen = np.flatnonzero(mask)
-        for members in _clusters(cells[chosen], block):
+        for members in _clusters(cells[chosen], block, tile):
             if members.size < config.min_cluster_cells:
                 continue
             index = chosen[members]
