@@ -107,6 +107,7 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
 
     from crossmaps.bench.probe import machine_probe_ms
     from crossmaps.shared import wire
+    from crossmaps.shared.client import MapClient
     from crossmaps.shared.sim.scenario import load_scenario
     from crossmaps.shared.transport import ZenohFlags, open_session
 
@@ -165,11 +166,12 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
                         time.sleep(0.05)
                     while not sse.received.empty():
                         sse.received.get()  # the first events: the answers at creation
-                    began = time.time()
                     with_views = _measure(client, mapper_pid, seconds)
                     events = []
                     while not sse.received.empty():
                         events.append(sse.received.get())
+                    counters = next((h.counters for h in MapClient(session).health("mapper")),
+                                    {})
                 subscriber.undeclare()
                 for view_id in ids:
                     client.delete(f"/api/v1/views/{view_id}")
@@ -177,19 +179,22 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
                 raise RuntimeError(f"processes failed during the run: {procs.failed()}")
         finally:
             procs.stop()
+    # Every answer of the phase but the views' first (their creation, drained before it).
     pushes = [(at - stamps[(v, seq)]) * 1e3 for v, seq, at in events
-              if (v, seq) in stamps and stamps[(v, seq)] >= began]
-    if not pushes:
-        raise RuntimeError("no view answer changed while the rovers streamed")
+              if (v, seq) in stamps and seq > 1]
     share = {name: phase["cpu_s"] / phase["wall_s"] for name, phase in
              (("without", without), ("with", with_views))}
     per_frame = {name: phase["cpu_s"] / max(1, phase["frames"]) for name, phase in
                  (("without", without), ("with", with_views))}
     return {
-        "push_ms_p50": round(statistics.median(pushes), 1),
-        "push_ms_p99": round(_percentile(pushes, 0.99), 1),
-        "push_ms_max": round(max(pushes), 1),
+        "push_ms_p50": round(statistics.median(pushes), 1) if pushes else None,
+        "push_ms_p99": round(_percentile(pushes, 0.99), 1) if pushes else None,
+        "push_ms_max": round(max(pushes), 1) if pushes else None,
         "pushes": len(pushes),
+        "events": len(events),
+        "mapper_views_passes": counters.get("views_passes"),
+        "mapper_views_answered": counters.get("views_answered"),
+        "mapper_views_published": counters.get("views_published"),
         "events_per_s": round(len(events) / with_views["wall_s"], 1),
         "first_event_ms_max": round(max(first_ms), 1),
         "mapper_cpu_share_without_views": round(share["without"], 3),

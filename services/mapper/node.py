@@ -594,8 +594,8 @@ class MapperNode:
             due = self.views.due(time.monotonic())
         if not due:
             return
-        began = time.monotonic()
         with self.lock:  # the passes only: targets need only their scores
+            began = time.monotonic()  # the lock's time, not the wait for it
             fleet = self.fleet
             if fleet is not None:
                 scores = score_views(fleet, due)
