@@ -761,6 +761,9 @@ SCHEMATHESIS_EXAMPLES = 15
 def _ordered_region(context: schemathesis.HookContext, body: object) -> object:
     """JSON Schema cannot say x_min_m < x_max_m (an unordered region is a 422): order the
     generated bounds, so that positive cases are valid. It changes no out-of-range value."""
+    if isinstance(body, dict) and "text" not in body \
+            and body.get("intent", "inspect") == "inspect" and not body.get("texts"):
+        body["texts"] = ["a chair"]  # nor that an inspect view needs a text (a 422 too)
     region = body.get("region") if isinstance(body, dict) else None
     if not isinstance(region, dict):
         return body
@@ -784,10 +787,13 @@ def test_api_against_its_openapi_document(live: LiveServer, mode: schemathesis.G
     schema = schemathesis.openapi.from_url(f"{live.url}/openapi.json")
     schema.hook("map_body")(_ordered_region)
     operations = [result.ok() for result in schema.get_all_operations()]
-    assert len(operations) == 11
+    assert len(operations) == 16
+    # A view's event stream never ends: tests/test_view_service.py follows it.
+    operations = [op for op in operations if op.label != "GET /api/v1/views/{view_id}/events"]
+    assert len(operations) == 15
     if mode is schemathesis.GenerationMode.NEGATIVE:  # nothing to get wrong without inputs
         operations = [op for op in operations if len(op.query) + len(op.body) > 0]
-        assert len(operations) == 3
+        assert len(operations) == 4
     failures: list[str] = []
     for operation in operations:
         @given(case=operation.as_strategy(generation_mode=mode))
