@@ -90,16 +90,18 @@ HEATMAP_HEADERS = {
     "X-Heatmap-Max": {"description": "score drawn as the last colour", **_HEADER},
 }
 
+BODY_ERRORS: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorResponse, "description": "A body that is not JSON text."},
+    411: {"model": ErrorResponse, "description": "A body without Content-Length."},
+    413: {"model": ErrorResponse, "description": "Request body too large."}}
+
 api = APIRouter(prefix="/api/v1")
 ops = APIRouter()
 
 
 @api.post(
     "/query", response_model=QueryResponse, tags=["query"], summary="Ask where something is",
-    responses={**UPSTREAM_ERRORS,
-               400: {"model": ErrorResponse, "description": "A body that is not JSON text."},
-               411: {"model": ErrorResponse, "description": "A body without Content-Length."},
-               413: {"model": ErrorResponse, "description": "Request body too large."}})
+    responses={**UPSTREAM_ERRORS, **BODY_ERRORS})
 async def post_query(body: QueryRequest, service: ServiceDep, limiter: LimiterDep) -> Response:
     """Embed the text (through an encoder, cached) and score it against one memory of the map
     (on the mapper): the best `top_k` distinct places, and the heatmap grid."""
@@ -250,7 +252,8 @@ ViewIdPath = Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$",
 
 @api.post("/views", response_model=ViewResponse, status_code=201, tags=["views"],
           summary="Ask a standing question",
-          responses={**UPSTREAM_ERRORS, 422: {"description": "A bad spec, with the reason."}})
+          responses={**UPSTREAM_ERRORS, **BODY_ERRORS,
+                     422: {"description": "A bad spec, with the reason."}})
 async def post_view(body: ViewCreateRequest, service: ServiceDep,
                     limiter: LimiterDep) -> JSONResponse:
     """A view: the mapper answers its texts again whenever the map changes inside its region
