@@ -15,11 +15,12 @@ from crossmaps.services.mapper.views import (
     ViewRegistry,
     ViewsConfig,
     answer_changed,
-    answer_views,
     boxes_touch,
     explore_cells,
     explore_targets,
+    score_views,
     targets_changed,
+    view_targets,
 )
 from crossmaps.shared import wire
 from tests.helpers import random_frame, small_config
@@ -198,7 +199,8 @@ def test_views_answered_in_one_batch_answer_as_lone_queries() -> None:
             for i, (memory, k, region) in enumerate([
                 ("stm", 3, None), ("fused", 5, None), ("fused", 2, (-1.0, -1.0, 1.0, 1.0)),
                 ("ltm", 4, None), ("stm", 1, (0.0, -2.0, 3.0, 2.0))])]
-    batched = answer_views(fleet, made)
+    scores = score_views(fleet, made)
+    batched = {v.view_id: view_targets(fleet, v, scores[v.view_id]) for v in made}
     for view in made:
         for text, vector, answer in zip(view.spec.texts, view.embeddings,
                                         batched[view.view_id], strict=True):

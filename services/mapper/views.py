@@ -6,7 +6,7 @@ thin. The mapper keeps every view in a `ViewRegistry`: each lives until it is de
 lease (wall time, renewed by any use) runs out, and the registry is saved to a file beside the
 map so views survive a restart. When a frame changes the map inside a view's region, the view
 is marked; a marked view is answered again at most once per `min_interval_s`, every due view
-in one scoring pass per memory (`answer_views`), and its answer is published only when it
+in one scoring pass per memory (`score_views`), and its answer is published only when it
 changed (`targets_changed`): a target appeared or disappeared, moved by more than the target
 separation, or its confidence crossed a multiple of `confidence_step`.
 
@@ -332,13 +332,6 @@ def view_targets(fleet: FleetMap, view: View,
             wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score, confidence=t.confidence,
                         memory=t.memory) for t in result.targets)))
     return answers
-
-
-def answer_views(fleet: FleetMap, views: Sequence[View], executor: Executor | None = None,
-                 now_s: float | None = None) -> dict[str, list[wire.TextAnswer]]:
-    """`score_views` then `view_targets` for each view: per view id, its texts' targets."""
-    scores = score_views(fleet, views, executor, now_s)
-    return {view.view_id: view_targets(fleet, view, scores[view.view_id]) for view in views}
 
 
 @dataclass(frozen=True)
