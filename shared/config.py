@@ -113,6 +113,13 @@ class FusionConfig:
     2.0 (not 5.0) settled by `crossmaps eval`: calibration error 0.46 -> 0.12 on office-noisy."""
     embedding_dtype: str = "float16"
     """Storage type of the cell embedding direction (float16 halves memory; float32 is exact)."""
+    pass_gap_s: float = 10.0
+    """A cell seen again after this much sensor time unseen starts a new pass (a lap, a
+    return): separate passes count beside viewpoint bins for promotion."""
+    pass_agreement_cos: float = 0.7
+    """A new pass counts (passes + 1) when its first evidence at the cell has at least this
+    cosine with the cell's embedding; else the count restarts at 1 (the place holds
+    something else now). Above the cosines between distinct classes' texts (0.2-0.6)."""
 
     def __post_init__(self) -> None:
         _check(self.resolution_m > 0.0 and math.isfinite(self.resolution_m), "resolution_m > 0")
@@ -129,6 +136,8 @@ class FusionConfig:
         _check(self.viewpoint_boost >= 0.0, "viewpoint_boost >= 0")
         _check(self.confidence_saturation_w > 0.0, "confidence_saturation_w > 0")
         _check(self.embedding_dtype in ("float16", "float32"), "embedding_dtype float16|float32")
+        _check(self.pass_gap_s > 0.0, "pass_gap_s > 0")
+        _check(-1.0 <= self.pass_agreement_cos <= 1.0, "pass_agreement_cos in [-1, 1]")
 
 
 @dataclass(frozen=True)
@@ -143,6 +152,12 @@ class PromotionConfig:
     """k: distinct viewpoint bins needed; one viewpoint never promotes."""
     min_observed_span_s: float = 0.0
     """Sensor time between a cell's first and last observation needed for promotion."""
+    min_passes: int = 2
+    """A cell seen from fewer than k bins still qualifies when bins + passes - 1 >= k (each
+    separate agreeing pass counts as a view) and its confidence reaches
+    `min_confidence_by_passes`: what a perimeter path sees of an object from one side."""
+    min_confidence_by_passes: float = 0.4
+    """tau_c for a cell that qualifies by its passes (fewer than k bins)."""
     gain: float = 1.0
     """LTM evidence = confidence * shaped coherence * gain."""
     contradiction_cos: float = 0.25
@@ -159,6 +174,8 @@ class PromotionConfig:
         _check(0.0 <= self.min_confidence <= 1.0, "min_confidence in [0, 1]")
         _check(0.0 <= self.min_coherence <= 1.0, "min_coherence in [0, 1]")
         _check(self.min_viewpoint_bins >= 2, "min_viewpoint_bins >= 2 (one view never promotes)")
+        _check(self.min_passes >= 2, "min_passes >= 2 (one pass never promotes by passes)")
+        _check(0.0 <= self.min_confidence_by_passes <= 1.0, "min_confidence_by_passes in [0, 1]")
         _check(self.min_observed_span_s >= 0.0, "min_observed_span_s >= 0")
         _check(self.gain > 0.0 and self.replacement_gain > 0.0, "gains > 0")
         _check(-1.0 <= self.contradiction_cos <= 1.0, "contradiction_cos in [-1, 1]")

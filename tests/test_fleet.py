@@ -122,3 +122,45 @@ def test_other_rovers_viewpoints_count_toward_promotion(oracle):
                                                         fusion.chunk_cells)
     alone._promote(alone.rovers["b"].track.live, result, 0.0)
     assert len(alone.rovers["b"].ltm) == 0
+
+
+def _see(fleet, rover, stamp, direction, cells=((0, 0),)):
+    """Rover `rover` sees `cells` with embedding `direction` from two bearings (bins 0 and 2),
+    20 points of confidence 1 each, and promotes what qualifies."""
+    e = np.array([direction], np.float32)
+    layer = fleet.rover(rover).stm
+    for camera in ([1.0, 0.05], [0.05, 1.0]):
+        points = [list(c) for c in cells for _ in range(10)]
+        frame = ProjectedFrame(stamp, np.array(points), np.zeros(len(points), np.int64),
+                               np.full(len(points), 1.0), e, np.array(camera))
+        result = fuse_frame(layer, frame, fleet.config.fusion)
+    fleet._promote(fleet.rovers[rover].track.live, result, stamp)
+
+
+def _ltm_landmark(fleet, rover):
+    data = fleet.rovers[rover].ltm.gather()
+    return data["direction"][0], float(data["s_norm"][0])
+
+
+def test_a_contradicting_promotion_retires_another_layers_landmark():
+    # Rover a holds a landmark e0 at cell (0, 0); 10 minutes later (a's STM long decayed) rover
+    # b sees the same place confidently from two bins holding e1 (cos 0 < contradiction_cos):
+    # a's landmark is emptied, so the composed LTM answers e1 there, not the sum of both.
+    fleet = FleetMap(MappingConfig().replace(fusion={"embedding_dtype": "float32"}), 4)
+    _see(fleet, "a", 0.0, [1.0, 0, 0, 0])
+    assert _ltm_landmark(fleet, "a")[1] > 0
+    _see(fleet, "b", 600.0, [0, 1.0, 0, 0])
+    assert fleet.retired_landmarks == 1
+    assert _ltm_landmark(fleet, "a")[1] == 0.0
+    np.testing.assert_allclose(_ltm_landmark(fleet, "b")[0], [0, 1, 0, 0], atol=1e-6)
+    scores = fleet.scores(np.array([1.0, 0, 0, 0]), "ltm")
+    assert scores.cells.tolist() == [[0, 0]] and scores.cosine.tolist() == [0.0]
+
+
+def test_an_agreeing_promotion_keeps_another_layers_landmark():
+    # The same with e1 at cos 0.8 with e0 (>= contradiction_cos): both landmarks stay and add.
+    fleet = FleetMap(MappingConfig().replace(fusion={"embedding_dtype": "float32"}), 4)
+    _see(fleet, "a", 0.0, [1.0, 0, 0, 0])
+    _see(fleet, "b", 600.0, [0.8, 0.6, 0, 0])
+    assert fleet.retired_landmarks == 0
+    assert _ltm_landmark(fleet, "a")[1] > 0 and _ltm_landmark(fleet, "b")[1] > 0

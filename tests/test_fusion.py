@@ -119,6 +119,7 @@ def _compare(fleet_layer, reference_cells, rtol):
         assert data["coherence_weight"][row] == pytest.approx(ref.coherence_weight, rel=rtol)
         assert data["count"][row] == ref.count
         assert data["viewpoints"][row] == ref.viewpoints
+        assert data["passes"][row] == ref.passes
         assert data["first_seen_s"][row] == ref.first_seen_s
         assert data["last_seen_s"][row] == ref.last_seen_s
         assert data["mean_seen_s"][row] == pytest.approx(ref.mean_seen_s, rel=rtol, abs=1e-6)
@@ -133,9 +134,9 @@ def test_vectorised_fusion_matches_reference(decay_embedding, dtype, rtol, max_t
     monkeypatch.setattr(cells_module, "MAX_TABLE_CELLS", max_table_cells)
     config = small_config().replace(
         fusion={"decay_embedding": decay_embedding, "embedding_dtype": dtype,
-                "stm_weight_cap": 3.0, "stm_half_life_s": 5.0},
+                "stm_weight_cap": 3.0, "stm_half_life_s": 5.0, "pass_gap_s": 2.9},
         promotion={"min_confidence": 0.2, "min_coherence": 0.1, "ltm_weight_cap": 4.0,
-                   "contradiction_cos": 0.6})
+                   "contradiction_cos": 0.6, "min_confidence_by_passes": 0.15})
     rng = np.random.default_rng(7)
     dim = 12
     fleet, reference = FleetMap(config, dim), ReferenceMap(config, dim)
@@ -149,6 +150,9 @@ def test_vectorised_fusion_matches_reference(decay_embedding, dtype, rtol, max_t
         reference.integrate(depth, intrinsics, pose, embeddings, layout, stamp)
     rover = fleet.rovers["r"]
     assert len(rover.ltm) > 0, "the test must exercise promotion"
+    assert max(cell.passes for cell in reference.stm.values()) >= 2, "the test must count passes"
+    assert any(bin(reference.stm[key].viewpoints).count("1") < 2 for key in reference.ltm), \
+        "the test must promote by passes"
     _compare(rover.stm, reference.stm, rtol)
     _compare(rover.ltm, reference.ltm, rtol * 5)
 
@@ -267,8 +271,9 @@ def _promotion_setup(stm_direction, ltm_direction):
 
 def test_promotion_evidence_hand_computed():
     config, result, ltm = _promotion_setup([1.0, 0.0], None)
-    qualified = promote(result, ltm, 0.0, config)
-    assert qualified.tolist() == [True]
+    promoted = promote(result, ltm, 0.0, config)
+    assert promoted.qualifies.tolist() == [True]
+    np.testing.assert_allclose(promoted.direction, [[1.0, 0.0]], atol=1e-6)
     # conf = min(1, (1 - e^(-8/5)) * (1 + 0.7 * 2/8)) = 0.798103 * 1.175 = 0.937771
     # shaped coherence of 1 is 1; evidence = 0.937771 * 1 * gain 1
     cell = _cell(ltm, 0, 0)
@@ -292,3 +297,50 @@ def test_ltm_landmark_accumulates_when_consistent():
     s = np.array([0.8, 0.6]) + evidence * np.array([1.0, 0.0])
     np.testing.assert_allclose(cell["direction"] * cell["s_norm"], s, rtol=1e-5)
     assert cell["weight"] == pytest.approx(1.0 + evidence, rel=1e-6)
+
+
+def test_passes_counted_by_hand():
+    # pass_gap_s 10, pass_agreement_cos 0.7. Cell (0, 0) with e = (1, 0) at t = 0: 1 pass.
+    # t = 5 (gap 5 < 10): the same pass. t = 20 (gap 15), e = (0.8, 0.6): cos 0.8 >= 0.7, pass 2.
+    # t = 40 (gap 20), e = (0, 1): cos with the cell's direction < 0.7, the count restarts at 1.
+    fusion = FusionConfig(resolution_m=0.1, embedding_dtype="float32")
+    layer = CellLayer(2, 0.1, 8, "float32")
+    expected = [(0.0, [1, 0], 1), (5.0, [1, 0], 1), (20.0, [0.8, 0.6], 2), (40.0, [0, 1], 1)]
+    for stamp, e, passes in expected:
+        result = fuse_frame(layer, _frame(stamp, [[0, 0]], [0], [1.0], [e], [1.0, 0.05]), fusion)
+        assert _cell(layer, 0, 0)["passes"] == passes, stamp
+        assert result.state["passes"].tolist() == [passes]
+    # At t = 40 the cell's direction is that of (1 + 1 + 0.8, 0.6) (decay keeps directions):
+    # cos with (0, 1) = 0.6 / |(2.8, 0.6)| = 0.2095 < 0.7.
+
+
+def test_one_side_promotes_by_passes_and_never_in_one_pass():
+    # A cell seen from one bin only: W = 8, confidence min(1, (1 - e^-4) * (1 + 0.7/8)) = 1,
+    # but bins 1 < k = 2, so one pass never promotes ...
+    config = MappingConfig().replace(fusion={"embedding_dtype": "float32"})
+    stm = CellLayer(2, 0.1, 8, "float32")
+    ltm = CellLayer(2, 0.1, 8, "float32")
+    frame = _frame(0.0, [[0, 0]] * 8, [0] * 8, [1.0] * 8, [[1.0, 0.0]], [1.0, 0.05])
+    result = fuse_frame(stm, frame, config.fusion)
+    assert not promote(result, ltm, 0.0, config).qualifies.any()
+    # ... a second pass 12 s later (gap >= 10 s, the same class) does: passes 2, bins 1,
+    # 1 + 2 - 1 >= 2, confidence >= min_confidence_by_passes (0.4).
+    again = _frame(12.0, [[0, 0]] * 8, [0] * 8, [1.0] * 8, [[1.0, 0.0]], [1.0, 0.05])
+    result = fuse_frame(stm, again, config.fusion)
+    assert result.state["passes"].tolist() == [2]
+    assert promote(result, ltm, 12.0, config).qualifies.tolist() == [True]
+    # Without the passes rule (min_passes out of reach) it would not have.
+    strict = config.replace(promotion={"min_passes": 255})
+    assert not promote(result, CellLayer(2, 0.1, 8, "float32"), 12.0, strict).qualifies.any()
+
+
+def test_passes_rule_by_hand():
+    prom = MappingConfig().promotion  # k = 2, min_passes = 2
+    bins = np.array([1, 1, 0, 2, 1])
+    passes = np.array([1, 2, 2, 1, 3])
+    assert rules.qualifies_by_passes(bins, passes, prom).tolist() == [False, True, False,
+                                                                      False, True]
+    k3 = MappingConfig().replace(promotion={"min_viewpoint_bins": 3}).promotion
+    # bins + passes - 1 >= 3: (1, 2) -> 2 no; (2, 2) -> 3 yes; (1, 3) -> 3 yes
+    assert rules.qualifies_by_passes(np.array([1, 2, 1]), np.array([2, 2, 3]),
+                                     k3).tolist() == [False, True, True]

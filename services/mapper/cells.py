@@ -14,7 +14,9 @@ Per cell (one slot of a chunk):
 - `coherence_weight`: the sum of the confidences that built S, decayed exactly as S is, so that
   coherence = |S| / coherence_weight is the norm of the (confidence-weighted) mean of the unit
   embeddings fused, in [0, 1] by the triangle inequality whatever decay and caps do;
-- `count`: observations fused; `viewpoints`: bitmask of azimuth bins; `first_seen_s`,
+- `count`: observations fused; `viewpoints`: bitmask of azimuth bins; `passes`: separate
+  passes (visits after `pass_gap_s` unseen) whose evidence agreed with the cell's, counted
+  beside the bins for promotion (see `fusion.py`); `first_seen_s`,
   `last_seen_s`: sensor time; `mean_seen_s`: the mean sensor time of the evidence, weighted as
   W is (where along its rover's trajectory the cell's evidence comes from: submaps split by it).
 Values are stored "as of last_seen_s": decay to another time is applied when read.
@@ -36,6 +38,7 @@ SCALAR_FIELDS: dict[str, type] = {
     "coherence_weight": np.float32,
     "count": np.uint32,
     "viewpoints": np.uint8,
+    "passes": np.uint8,
     "first_seen_s": np.float64,
     "last_seen_s": np.float64,
     "mean_seen_s": np.float64,
@@ -85,6 +88,7 @@ class Chunk:
     coherence_weight = _ScalarField()
     count = _ScalarField()
     viewpoints = _ScalarField()
+    passes = _ScalarField()
     first_seen_s = _ScalarField()
     last_seen_s = _ScalarField()
     mean_seen_s = _ScalarField()

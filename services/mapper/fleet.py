@@ -132,7 +132,7 @@ def merge_layer(into: CellLayer, layer: CellLayer, into_T_layer: NDArray[np.floa
     """Add a layer's evidence to `into`, each cell placed by `into_T_layer` with the rounding
     queries use (`scoring.place_cells`), so that the merged layer scores as the two composed:
     accumulators add (STM ones decayed to the later of their stamps first, as a query decays
-    each), masks turn with the transform and OR, counts add."""
+    each), masks turn with the transform and OR, counts add, passes take the larger."""
     data = layer.gather()
     if data["cells"].shape[0] == 0:
         return
@@ -176,6 +176,8 @@ def merge_layer(into: CellLayer, layer: CellLayer, into_T_layer: NDArray[np.floa
     np.add.at(count, target, data["count"].astype(np.int64))
     views = old["viewpoints"].copy()
     np.bitwise_or.at(views, target, mask)
+    passes = old["passes"].copy()
+    np.maximum.at(passes, target, data["passes"])  # the same passes, seen twice: never more
     first_seen = np.where(has_old, old["first_seen_s"], np.inf)
     np.minimum.at(first_seen, target, data["first_seen_s"])
     s_norm = np.sqrt(np.einsum("ij,ij->i", s_vec, s_vec))
@@ -185,7 +187,7 @@ def merge_layer(into: CellLayer, layer: CellLayer, into_T_layer: NDArray[np.floa
         "direction": direction.astype(np.float32), "s_norm": s_norm, "weight": weight,
         "coherence_weight": summed("coherence_weight", True),
         "count": np.minimum(count, np.iinfo(np.uint32).max).astype(np.uint32),
-        "viewpoints": views, "first_seen_s": first_seen, "last_seen_s": last,
+        "viewpoints": views, "passes": passes, "first_seen_s": first_seen, "last_seen_s": last,
         "mean_seen_s": np.divide(timed, weight, out=last.copy(), where=weight > 0),
     })
 
@@ -268,6 +270,8 @@ class FleetMap:
         """Per memory, what the last pass left for the next (see `scoring.ScoringCache`)."""
         self.layer_ops = CellLayerOps(dim, config.fusion)
         self._summaries: dict[int, _LayerSummary] = {}
+        self.retired_landmarks = 0
+        """Landmarks emptied in other layers by contradicting promotions (`_retire`)."""
 
     def rover(self, rover_id: str) -> RoverState:
         state = self.rovers.get(rover_id)
@@ -322,17 +326,75 @@ class FleetMap:
         return result.points
 
     def _promote(self, piece: Piece[Layers], fused: FusionResult, stamp_s: float) -> None:
-        """Promote the qualifying cells a frame touched into the piece's LTM."""
+        """Promote the qualifying cells a frame touched into the piece's LTM, and retire the
+        landmarks that other layers hold there and the promoted evidence contradicts."""
         ltm = piece.layers["ltm"]
         others = self._support_layers(piece, fused.cells, stamp_s)
         if not others:
-            promote(fused, ltm, stamp_s, self.config)
-            return
-        # Other submaps' views of the same places (this rover's other pieces, other rovers)
-        # count toward this promotion: borrow their decayed weight and viewpoint bins (turned
-        # into this piece's odom frame).
-        extra_mask, support = self._others_support(piece, others, fused.cells, stamp_s)
-        promote(fused, ltm, stamp_s, self.config, extra_viewpoints=extra_mask, support=support)
+            promoted = promote(fused, ltm, stamp_s, self.config)
+        else:
+            # Other submaps' views of the same places (this rover's other pieces, other rovers)
+            # count toward this promotion: borrow their decayed weight and viewpoint bins
+            # (turned into this piece's odom frame).
+            extra_mask, extra_passes, support = self._others_support(piece, others, fused,
+                                                                      stamp_s)
+            promoted = promote(fused, ltm, stamp_s, self.config, extra_viewpoints=extra_mask,
+                               support=support, extra_passes=extra_passes)
+        if promoted.direction.shape[0]:
+            self.retired_landmarks += self._retire(piece, fused.cells[promoted.qualifies],
+                                                   promoted.direction)
+
+    def _retire(self, piece: Piece[Layers], cells: NDArray[np.int64],
+                direction: NDArray[np.float32]) -> int:
+        """Retire, in every placed LTM layer but the piece's own, the landmarks at `cells`
+        (the piece's odom frame) whose direction contradicts the STM evidence just promoted
+        there (cos < contradiction_cos): the place was seen again, confidently and from enough
+        viewpoints, holding something else (the floor once an object went, another object).
+        `promote` applies the same rule inside the piece's own LTM (a replacement); across
+        layers the old landmark is emptied, so that the composed LTM answers what is there now
+        and not the sum of then and now. Returns the landmarks retired."""
+        own = piece.map_T_odom
+        if own is None:
+            return 0
+        fusion, prom = self.config.fusion, self.config.promotion
+        res, n = fusion.resolution_m, fusion.chunk_cells
+        centres_map = _apply(own, cell_centre(cells, res))
+        lo, hi = centres_map.min(axis=0), centres_map.max(axis=0)
+        retired = 0
+        for rover in self.rovers.values():
+            for layer, pose in rover.layers("ltm"):
+                if pose is None or layer is piece.layers["ltm"] or not layer.chunks:
+                    continue
+                x0, y0, x1, y1 = self._summary(layer).chunk_box
+                box = _placed_box((x0 * n, y0 * n, (x1 + 1) * n, (y1 + 1) * n), pose, res)
+                if box[0] > hi[0] or box[2] < lo[0] or box[1] > hi[1] or box[3] < lo[1]:
+                    continue
+                theirs = cell_of(_apply(np.linalg.inv(pose), centres_map), res)
+                refs = layer.locate(theirs, create=False)
+                changed = []
+                for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots,
+                                               strict=True):
+                    chunk = layer.chunks.get(key)
+                    present = slots >= 0
+                    if chunk is None or not np.any(present):
+                        continue
+                    sl = slots[present]
+                    cos = np.vecdot(chunk.direction[sl].astype(np.float32),
+                                    direction[members[present]])
+                    gone = sl[(chunk.s_norm[sl] > 0) & (cos < prom.contradiction_cos)]
+                    if gone.size == 0:
+                        continue
+                    chunk.direction[gone] = 0
+                    for name in ("s_norm", "weight", "coherence_weight"):
+                        getattr(chunk, name)[gone] = 0.0
+                    chunk.count[gone] = 0
+                    chunk.viewpoints[gone] = 0
+                    chunk.touch(gone)
+                    changed.append(key)
+                    retired += int(gone.size)
+                if changed:
+                    layer.mark_dirty(changed)
+        return retired
 
     def _support_layers(self, piece: Piece[Layers], cells: NDArray[np.int64], stamp_s: float
                         ) -> list[tuple[CellLayer, NDArray[np.float64]]]:
@@ -365,7 +427,7 @@ class FleetMap:
                 found.append((layer, pose))
         if len(self._summaries) > 4 * seen + 64:  # layers split or settled since: forget them
             current = {layer.serial for rover in self.rovers.values()
-                       for layer, _ in rover.layers("stm")}
+                       for memory in LAYER_MEMORIES for layer, _ in rover.layers(memory)}
             self._summaries = {k: v for k, v in self._summaries.items() if k in current}
         return found
 
@@ -385,13 +447,21 @@ class FleetMap:
 
     def _others_support(self, piece: Piece[Layers],
                         others: list[tuple[CellLayer, NDArray[np.float64]]],
-                        cells: NDArray[np.int64], stamp_s: float
-                        ) -> tuple[NDArray[np.uint8], Callable[[NDArray[np.int64]], Support]]:
+                        fused: FusionResult, stamp_s: float
+                        ) -> tuple[NDArray[np.uint8], NDArray[np.int64],
+                                   Callable[[NDArray[np.int64]], Support]]:
         """The other layers' viewpoint bins at every cell of a frame (turned into the piece's
-        odom frame), and what gives their decayed S, W and coherence weight at some of them."""
+        odom frame), their passes that count beside the piece's, and what gives their decayed
+        S, W and coherence weight at some of them. Another layer's passes at a cell count when
+        they ended pass_gap_s or more before the piece's evidence there began (or began as long
+        after it ended) and its embedding agrees with the piece's (cos >= pass_agreement_cos):
+        earlier laps, cut off by a correction, or another rover."""
         fusion = self.config.fusion
         res = fusion.resolution_m
+        cells = fused.cells
+        own_state = fused.state
         mask = np.zeros(cells.shape[0], np.uint8)
+        passes = np.zeros(cells.shape[0], np.int64)
         own = piece.map_T_odom
         assert own is not None
         centres_map = _apply(own, cell_centre(cells, res))
@@ -409,6 +479,15 @@ class FleetMap:
                     continue
                 idx, sl = members[present], slots[present]
                 mask[idx] |= rules.rotate_mask(chunk.viewpoints[sl], shift, fusion.viewpoint_bins)
+                apart = ((chunk.last_seen_s[sl] + fusion.pass_gap_s
+                          <= own_state["first_seen_s"][idx])
+                         | (own_state["last_seen_s"][idx] + fusion.pass_gap_s
+                            <= chunk.first_seen_s[sl]))
+                if np.any(apart):
+                    cos = np.vecdot(chunk.direction[sl].astype(np.float32),
+                                    own_state["direction"][idx])
+                    counted = apart & (cos >= fusion.pass_agreement_cos)
+                    np.add.at(passes, idx[counted], chunk.passes[sl][counted].astype(np.int64))
                 found.append((chunk, idx, sl))
 
         def support(candidates: NDArray[np.int64]) -> Support:
@@ -431,7 +510,7 @@ class FleetMap:
                           * (chunk.s_norm[sl] * lam_s)[:, None])
             return Support(weight, cohw, s_vector)
 
-        return mask, support
+        return mask, passes, support
 
     def placed_layers(self, memory: str) -> list[scoring.PlacedLayer]:
         """Every placed layer of one memory (pieces and settled layers of every rover), each

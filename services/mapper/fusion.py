@@ -15,6 +15,9 @@ very same rules point by point):
 6. The bin of the bearing from the cell centre to the camera is set in the viewpoint mask;
    last_seen <- max(last_seen, t); the mean time of the evidence moves to t by the frame's share
    of W before the cap: mean_seen <- (lambda W mean_seen + sum c'_p t) / (lambda W + sum c'_p).
+7. Passes: a new cell has 1; a cell unseen for `pass_gap_s` or more (t - last_seen) starts a new
+   pass: passes + 1 when the frame's sum c'_p e_p has cos >= `pass_agreement_cos` with the
+   cell's embedding before the frame, else 1 (something else stands there now).
 
 The work grows with the frame's distinct (cell, tile pair) groups, not with points x D: all points
 of a group share one embedding, so the group's confidences are summed before touching vectors.
@@ -204,6 +207,7 @@ def fuse_frame(layer: CellLayer, frame: ProjectedFrame, fusion: FusionConfig) ->
         groups.weight *= np.where(occupied, gate, 1.0)
     added_weight = groups.row_sums()
     s_vec = groups.weighted_sums(pair_emb)
+    passes = _passes(state, s_vec.numpy(), t, fusion)
     kept = torch.from_numpy((state["s_norm"] * lam_s).astype(np.float32))
     s_vec = s_vec.addcmul_(direction, kept[:, None]).numpy()
     kept_weight = state["weight"] * lam
@@ -226,12 +230,28 @@ def fuse_frame(layer: CellLayer, frame: ProjectedFrame, fusion: FusionConfig) ->
         "coherence_weight": coh_weight,
         "count": state["count"] + points_per_cell,
         "viewpoints": state["viewpoints"] | view_bit,
+        "passes": passes,
         "last_seen_s": np.maximum(state["last_seen_s"], t),
         "mean_seen_s": mean_seen,
     }
     block.write(update)
     update["first_seen_s"] = state["first_seen_s"]
     return FusionResult(cells, len(frame), update)
+
+
+def _passes(state: dict[str, NDArray[np.generic]], added: NDArray[np.float32], stamp_s: float,
+            fusion: FusionConfig) -> NDArray[np.uint8]:
+    """Rule 7: the passes of each touched cell after this frame. A new cell starts at 1; a cell
+    unseen for pass_gap_s or more starts a new pass, which counts (+1, up to 255) when this
+    frame's evidence there (`added`, the sum of c'_p e_p) has cos >= pass_agreement_cos with
+    the cell's embedding before the frame, and restarts the count at 1 when it does not."""
+    old = state["passes"].astype(np.int64)
+    norm = np.sqrt(np.vecdot(added, added))
+    cos = np.vecdot(added, state["direction"]) * _inverse(norm)
+    new_pass = (state["s_norm"] > 0) & (stamp_s - state["last_seen_s"] >= fusion.pass_gap_s)
+    agrees = cos >= fusion.pass_agreement_cos
+    passes = np.where(new_pass, np.where(agrees, old + 1, 1), np.maximum(old, 1))
+    return np.minimum(passes, 255).astype(np.uint8)
 
 
 class _CellPairGroups:
@@ -285,14 +305,29 @@ class Support:
     """(n, D) decayed S."""
 
 
+@dataclass(frozen=True)
+class Promotion:
+    """Which of a frame's cells qualified, and the composed STM direction each carried."""
+
+    qualifies: NDArray[np.bool_]
+    """(C,) over the frame's touched cells."""
+    direction: NDArray[np.float32]
+    """(Q, D) unit STM direction of each qualifying cell, in `flatnonzero(qualifies)` order:
+    what contradicts (and retires) landmarks that other layers hold at the same place."""
+
+
 def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: MappingConfig,
             extra_viewpoints: NDArray[np.uint8] | None = None,
-            support: Callable[[NDArray[np.int64]], Support] | None = None
-            ) -> NDArray[np.bool_]:
+            support: Callable[[NDArray[np.int64]], Support] | None = None,
+            extra_passes: NDArray[np.int64] | None = None) -> Promotion:
     """Promote the qualifying STM cells a frame touched into the LTM; returns which qualified.
 
     A cell qualifies when its confidence >= tau_c, shaped coherence >= tau_h, it was seen from at
-    least k viewpoint bins, and over at least min_observed_span_s. Its LTM evidence is
+    least k viewpoint bins, and over at least min_observed_span_s. A cell seen from fewer bins
+    qualifies by its passes instead when passes >= min_passes and bins + passes - 1 >= k (each
+    separate agreeing pass counts as a view: a perimeter path sees one side of an object, lap
+    after lap), with confidence >= min_confidence_by_passes: a transient gone before the next
+    pass never qualifies so. Its LTM evidence is
     conf * shaped coherence * gain, carrying the STM mean vector S / coherence weight (whose norm
     is the STM coherence), so LTM coherence stays the weighted mean of what was promoted. A
     qualifying cell whose direction contradicts the landmark (cos < contradiction_cos) replaces it
@@ -300,24 +335,32 @@ def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: Mapping
 
     Where other layers hold the same places (other submaps of the rover, other rovers), the
     tests run on the composed STM: `extra_viewpoints` are their bins (turned into this layer's
-    frame), and `support(candidates)` their decayed S, W and coherence weight at the cells
+    frame), `extra_passes` their passes that count beside this layer's (`fleet.py`), and
+    `support(candidates)` their decayed S, W and coherence weight at the cells
     that pass the cheap tests; those add exactly to this layer's, so other views support a
     promotion only as far as they agree with it (coherence of the sum), and the landmark
     receives the composed mean vector.
     """
     cells = fused.cells
     qualifies = np.zeros(cells.shape[0], bool)
+    none = Promotion(qualifies, np.zeros((0, ltm.dim), np.float32))
     if cells.shape[0] == 0:
-        return qualifies
+        return none
     fusion, prom = config.fusion, config.promotion
     s = fused.state
     views = s["viewpoints"] if extra_viewpoints is None else s["viewpoints"] | extra_viewpoints
+    passes = s["passes"].astype(np.int64)
+    if extra_passes is not None:
+        passes = passes + extra_passes
+    bins = rules.bins_seen(views)
+    by_bins = bins >= prom.min_viewpoint_bins
+    by_passes = ~by_bins & rules.qualifies_by_passes(bins, passes, prom)
     # The cheap tests first: they leave a handful of a frame's cells (often none) for the rest.
-    candidate = np.flatnonzero((rules.bins_seen(views) >= prom.min_viewpoint_bins)
+    candidate = np.flatnonzero((by_bins | by_passes)
                                & (s["last_seen_s"] - s["first_seen_s"] >= prom.min_observed_span_s)
                                & (s["s_norm"] > 0))
     if candidate.size == 0:
-        return qualifies
+        return none
     stm_weight = s["weight"][candidate] * rules.decay_factor(
         stamp_s - s["last_seen_s"][candidate], fusion.stm_half_life_s)
     s_norm, coh_weight = s["s_norm"][candidate], s["coherence_weight"][candidate]
@@ -333,14 +376,15 @@ def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: Mapping
     conf = rules.cell_confidence(stm_weight, views[candidate], fusion)
     coh = rules.coherence(s_norm, coh_weight)
     coh01 = rules.shaped_coherence(coh, prom)
-    passed = (conf >= prom.min_confidence) & (coh01 >= prom.min_coherence)
+    tau_c = np.where(by_bins[candidate], prom.min_confidence, prom.min_confidence_by_passes)
+    passed = (conf >= tau_c) & (coh01 >= prom.min_coherence)
     if not passed.any():
-        return qualifies
+        return none
     chosen = candidate[passed]
     qualifies[chosen] = True
     _accumulate_landmarks(ltm, cells[chosen], direction[passed], coh[passed],
                           (conf * coh01)[passed] * prom.gain, views[chosen], stamp_s, prom)
-    return qualifies
+    return Promotion(qualifies, np.ascontiguousarray(direction[passed], np.float32))
 
 
 def _accumulate_landmarks(ltm: CellLayer, cells: NDArray[np.int64],

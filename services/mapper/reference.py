@@ -26,6 +26,7 @@ class ReferenceCell:
     coherence_weight: float = 0.0
     count: int = 0
     viewpoints: int = 0
+    passes: int = 0
     first_seen_s: float = 0.0
     last_seen_s: float = 0.0
     mean_seen_s: float = 0.0
@@ -54,6 +55,7 @@ class ReferenceMap:
         fine_offset = coarse.count
         boost = w * coarse.boost + (1 - w) * fine.boost
         before: dict[tuple[int, int], NDArray[np.float64] | None] = {}
+        added: dict[tuple[int, int], NDArray[np.float64]] = {}
         camera_xy = (float(odom_T_camera[0, 3]), float(odom_T_camera[1, 3]))
         height, width = depth_m.shape
         offset = sampling.stride_px // 2
@@ -100,6 +102,7 @@ class ReferenceMap:
                             g *= fusion.gate_negative_factor
                         c *= g
                 cell.s = cell.s + c * e
+                added[key] = added.get(key, np.zeros(self.dim)) + c * e
                 cell.mean_seen_s = ((cell.weight * cell.mean_seen_s + c * stamp_s)
                                     / (cell.weight + c))
                 cell.weight += c
@@ -112,6 +115,13 @@ class ReferenceMap:
                 f = fusion.stm_weight_cap / cell.weight
                 cell.s, cell.weight, cell.coherence_weight = (
                     cell.s * f, cell.weight * f, cell.coherence_weight * f)
+            direction = before[key]
+            if direction is not None and stamp_s - cell.last_seen_s >= fusion.pass_gap_s:
+                a = added[key]
+                norm = float(np.linalg.norm(a))
+                cos = float(a @ direction) / norm if norm > 0 else 0.0
+                cell.passes = cell.passes + 1 if cos >= fusion.pass_agreement_cos else 1
+            cell.passes = min(max(cell.passes, 1), 255)
             cx = (key[0] + 0.5) * fusion.resolution_m
             cy = (key[1] + 0.5) * fusion.resolution_m
             bearing = math.atan2(camera_xy[1] - cy, camera_xy[0] - cx) % (2 * math.pi)
@@ -134,8 +144,14 @@ class ReferenceMap:
             coh = min(1.0, norm / cell.coherence_weight) if cell.coherence_weight > 0 else 0.0
             coh01 = min(1.0, max(0.0, (coh - prom.coherence_floor) / (1 - prom.coherence_floor)))
             coh01 **= prom.coherence_power
-            if not (conf >= prom.min_confidence and coh01 >= prom.min_coherence
-                    and bins >= prom.min_viewpoint_bins
+            if bins >= prom.min_viewpoint_bins:
+                tau_c = prom.min_confidence
+            elif (cell.passes >= prom.min_passes
+                  and bins + cell.passes - 1 >= prom.min_viewpoint_bins):
+                tau_c = prom.min_confidence_by_passes
+            else:
+                continue
+            if not (conf >= tau_c and coh01 >= prom.min_coherence
                     and cell.last_seen_s - cell.first_seen_s >= prom.min_observed_span_s):
                 continue
             evidence = conf * coh01 * prom.gain

@@ -70,6 +70,15 @@ def rotate_mask(mask: NDArray[np.uint8], shift: int, bins: int) -> NDArray[np.ui
     return (((m << shift) | (m >> (bins - shift))) & full).astype(np.uint8)
 
 
+def qualifies_by_passes(bins: NDArray[np.integer], passes: NDArray[np.integer],
+                        promotion: PromotionConfig) -> NDArray[np.bool_]:
+    """Enough separate passes to stand in for missing viewpoint bins:
+    passes >= min_passes and bins + passes - 1 >= min_viewpoint_bins."""
+    p = np.asarray(passes, np.int64)
+    b = np.asarray(bins, np.int64)
+    return (p >= promotion.min_passes) & (b + p - 1 >= promotion.min_viewpoint_bins)
+
+
 def cell_confidence(weight: NDArray[np.floating], mask: NDArray[np.uint8],
                     fusion: FusionConfig) -> NDArray[np.float64]:
     """Cell confidence in [0, 1]: saturating in W, boosted by the viewpoints seen.
