@@ -52,7 +52,6 @@ compares fusion rules, not geometry.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import math
@@ -80,7 +79,6 @@ from crossmaps.shared.progress import QUIET_ENV
 from crossmaps.shared.progress import progress as progress_bar
 from crossmaps.shared.sim.scenario import (
     ROOM_CLASSES,
-    MoveEvent,
     PlacedObject,
     Scenario,
     load_scenario,
@@ -478,26 +476,6 @@ class _MoveTracker:
         return None if got is None else got[which]
 
 
-def placed_before(spec: Scenario, event: MoveEvent) -> PlacedObject:
-    """The event's object as it stood just before the event (after every earlier one)."""
-    earlier = tuple(e for e in spec.events if e.at_s < event.at_s)
-    return dataclasses.replace(spec, events=earlier).placed_objects(event.at_s)[event.object_index]
-
-
-def stale_cells(ltm: BestClasses, spec: Scenario, event: MoveEvent, objects: Sequence[PlacedObject],
-                resolution_m: float) -> int:
-    """LTM cells under where a moved or removed object stood before the event whose best class
-    is still its class (cells under a present instance of that class at the end excepted)."""
-    names = spec.class_names
-    k = names.index(event.class_name)
-    old = object_cells(placed_before(spec, event), resolution_m)
-    for obj in objects:
-        if obj.present and obj.class_name == event.class_name:
-            old -= object_cells(obj, resolution_m)
-    under = cells_in(ltm.cells, old)
-    return int(np.sum(ltm.best[under] == k))
-
-
 def _combine_adaptation(values: list[int | None]) -> int | None:
     """Over several events: the slowest, None if any never adapted or there was none."""
     if not values or any(v is None for v in values):
@@ -542,13 +520,10 @@ def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
     query_text = {q.class_name: q.text for q in spec.queries}
     trackers = []
     for event in spec.events:
-        if event.removes:
-            continue  # adaptation follows moves; a removal is judged by ltm_stale_after_move
         text = query_text.get(event.class_name, class_phrase(event.class_name))
         trackers.append(_MoveTracker(
             event.at_s, spec.placed_objects(event.at_s)[event.object_index],
-            spec.class_names.index(event.class_name),
-            embedders[0].embed_text([text])[0]))
+            spec.class_names.index(event.class_name), embedders[0].embed_text([text])[0]))
 
     bar = progress_bar(total=total, desc=f"{spec.name} {fusion}", unit="step",
                        enabled=True if progress else None)
@@ -667,10 +642,7 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
         placed = spec.placed_objects(spec_obj.transient.from_s)[i]
         under = cells_in(ltm.cells, object_cells(placed, res))
         transient += int(np.sum(ltm.best[under] == index[placed.class_name]))
-    stale = [stale_cells(ltm, spec, event, objects, res) for event in spec.events]
     out.update({
-        "ltm_stale_after_move": (sum(1 for n in stale if n > 0) / len(stale)) if stale else None,
-        "ltm_stale_cells": stale,
         "ltm_precision": out["ltm"]["precision"],
         "ltm_recall": out["ltm"]["recall"],
         "landmark_error_m": out["ltm"]["landmark_error_m"],
@@ -694,7 +666,6 @@ def headline(result: Mapping[str, Any]) -> dict[str, Any]:
         "ltm_ap": result["ltm"]["heatmap_ap"], "ltm_precision": result["ltm_precision"],
         "ltm_recall": result["ltm_recall"],
         "transient_promotions": result["transient_promotions"],
-        "ltm_stale_after_move": result["ltm_stale_after_move"],
         "adaptation_frames": result["adaptation_frames"],
         "adaptation_views": result["adaptation_views"],
         "ltm_ece": result["ltm"]["calibration_ece"], "seconds": result["seconds"],

@@ -59,9 +59,6 @@ at_s = 40.0
 move = "chair"                  # the first object of that class
 to_m = [8.0, 6.0]
 to_yaw_deg = 90.0               # optional
-[[events]]
-at_s = 60.0
-remove = "plant"                # or: the first object of that class is taken away for good
 [[queries]]
 text = "a seat"                 # what is asked
 class = "chair"                 # the class that counts as the right answer
@@ -279,18 +276,13 @@ class ObjectSpec:
 
 @dataclass(frozen=True)
 class MoveEvent:
-    """At at_s the object `object_index` (the first of `class_name`) jumps to to_m, or is taken
-    away for good (`to_m` None: a removal)."""
+    """At at_s the object `object_index` (the first of `class_name`) jumps to to_m."""
 
     at_s: float
     class_name: str
     object_index: int
-    to_m: tuple[float, float] | None
+    to_m: tuple[float, float]
     to_yaw_deg: float | None = None
-
-    @property
-    def removes(self) -> bool:
-        return self.to_m is None
 
 
 @dataclass(frozen=True)
@@ -379,12 +371,8 @@ class Scenario:
         """Every configured object as it stands at sensor time t_s (absent ones included)."""
         centres = [obj.centre_m for obj in self.objects]
         yaws = [math.radians(obj.yaw_deg) for obj in self.objects]
-        removed = [False] * len(self.objects)
         for event in sorted(self.events, key=lambda e: e.at_s):
             if event.at_s <= t_s:
-                if event.to_m is None:
-                    removed[event.object_index] = True
-                    continue
                 centres[event.object_index] = event.to_m
                 if event.to_yaw_deg is not None:
                     yaws[event.object_index] = math.radians(event.to_yaw_deg)
@@ -392,8 +380,7 @@ class Scenario:
             PlacedObject(
                 index=i, class_name=obj.class_name, centre_m=centres[i], size_m=obj.size_m,
                 shape=obj.shape, yaw_rad=yaws[i], base_z_m=obj.base_z_m,
-                present=not removed[i] and (obj.transient is None
-                                            or obj.transient.contains(t_s)),
+                present=obj.transient is None or obj.transient.contains(t_s),
             )
             for i, obj in enumerate(self.objects)
         )
@@ -599,15 +586,6 @@ def _check_inside_room(placed: PlacedObject, world: WorldSpec, where: str) -> No
 def _parse_event(table: _Table, objects: tuple[ObjectSpec, ...], world: WorldSpec) -> MoveEvent:
     where = table._where
     at_s = table.number("at_s", required=True)
-    _check(table.has("move") != table.has("remove"), f"{where}: exactly one of move, remove")
-    if table.has("remove"):
-        target = table.text("remove", required=True).strip()
-        table.finish()
-        _check(at_s >= 0, f"{where}.at_s must be >= 0")
-        index = next((i for i, obj in enumerate(objects) if obj.class_name == target), None)
-        if index is None:
-            raise ScenarioError(f"{where}: no object of class '{target}' to remove")
-        return MoveEvent(at_s=at_s, class_name=target, object_index=index, to_m=None)
     target = table.text("move", required=True).strip()
     to_m = table.vector("to_m", 2, required=True)
     to_yaw = table.number("to_yaw_deg") if table.has("to_yaw_deg") else None
@@ -630,8 +608,6 @@ def _check_path_clear(scenario: Scenario) -> None:
     for i, obj in enumerate(scenario.objects):
         poses.append(_placed(obj, i, obj.centre_m, math.radians(obj.yaw_deg)))
     for event in scenario.events:
-        if event.to_m is None:
-            continue  # a removal puts nothing anywhere
         obj = scenario.objects[event.object_index]
         yaw = obj.yaw_deg if event.to_yaw_deg is None else event.to_yaw_deg
         poses.append(_placed(obj, event.object_index, event.to_m, math.radians(yaw)))
