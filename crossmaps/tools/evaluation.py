@@ -77,6 +77,7 @@ from crossmaps.shared.config import MappingConfig, TileScale, TilingConfig
 from crossmaps.shared.geometry import Intrinsics, cell_centre
 from crossmaps.shared.progress import QUIET_ENV
 from crossmaps.shared.progress import progress as progress_bar
+from crossmaps.shared.sim.generate import SPLITS
 from crossmaps.shared.sim.scenario import (
     ROOM_CLASSES,
     PlacedObject,
@@ -421,10 +422,13 @@ def _encoded_steps(worlds: Sequence[SimWorld],
         yield tuple(step)
 
 
-def encode_stream(scenario: str | Scenario, rovers: int = 1, max_frames: int | None = None,
+def encode_stream(scenario: str | Scenario, rovers: int | None = None,
+                  max_frames: int | None = None,
                   tiling: TilingConfig | None = None) -> EncodedStream:
-    """Render and encode a whole run once (for sweeps: `run_eval(..., stream=...)`)."""
+    """Render and encode a whole run once (for sweeps: `run_eval(..., stream=...)`); `rovers`
+    defaults to the scenario's `rover.count`."""
     spec = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    rovers = spec.rover.count if rovers is None else rovers
     tiling = tiling or TilingConfig()
     worlds = [SimWorld(spec, i, rovers) for i in range(rovers)]
     embedders = _embedders(spec, rovers)
@@ -484,19 +488,22 @@ def _combine_adaptation(values: list[int | None]) -> int | None:
 
 
 def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
-             config: MappingConfig | None = None, rovers: int = 1, progress: bool = False,
-             max_frames: int | None = None, stream: EncodedStream | None = None) -> dict[str, Any]:
+             config: MappingConfig | None = None, rovers: int | None = None,
+             progress: bool = False, max_frames: int | None = None,
+             stream: EncodedStream | None = None) -> dict[str, Any]:
     """Evaluate one fusion on one scenario; a JSON-able dict of figures (see the module doc).
 
     `max_frames` truncates the run (the end of the run is then the last frame fused); `stream`
     re-fuses a run encoded by `encode_stream` (it must match scenario, rovers and tiling).
+    `rovers` defaults to the scenario's `rover.count`.
     """
     config = config or MappingConfig()
     if fusion not in FUSIONS:
         raise EvaluationError(f"unknown fusion {fusion!r}; expected one of {', '.join(FUSIONS)}")
+    spec = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    rovers = spec.rover.count if rovers is None else rovers
     if rovers < 1:
         raise EvaluationError("rovers must be >= 1")
-    spec = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     worlds = [SimWorld(spec, i, rovers) for i in range(rovers)]
     embedders = _embedders(spec, rovers)  # loads the text model once per process (not timed)
     started = time.perf_counter()
@@ -517,7 +524,7 @@ def run_eval(scenario: str | Scenario, fusion: str = "crossmaps",
     rover_ids = [f"rover{i}" for i in range(rovers)]
     for rover_id, world in zip(rover_ids, worlds, strict=True):
         semantic_map.set_map_T_odom(rover_id, world.initial_map_T_odom)
-    query_text = {q.class_name: q.text for q in spec.queries}
+    query_text = {q.class_name: q.text for q in spec.queries if not q.absent}
     trackers = []
     for event in spec.events:
         text = query_text.get(event.class_name, class_phrase(event.class_name))
@@ -586,12 +593,13 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
             for cell in object_cells(obj, res):
                 footprint.setdefault(cell, set()).add(index[obj.class_name])
     query_vectors = embedder.embed_text([q.text for q in spec.queries])
-    positives = {q.class_name: world.class_footprint(q.class_name, end_s, res)
-                 for q in spec.queries}
+    positives = {q.class_name: frozenset() if q.absent
+                 else world.class_footprint(q.class_name, end_s, res) for q in spec.queries}
 
     out: dict[str, Any] = {}
     per_query: list[dict[str, Any]] = [
-        {"text": q.text, "class": q.class_name, "present_at_end": bool(positives[q.class_name])}
+        {"text": q.text, "class": q.class_name, "absent": q.absent,
+         "present_at_end": bool(positives[q.class_name])}
         for q in spec.queries]
     best_by_memory: dict[str, BestClasses] = {}
     for memory in MEMORIES:
@@ -601,7 +609,8 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
         correct = truth.allowed[np.arange(found.best.size), found.best]
         hits, aps, gaps = [], [], []
         for q, vector, detail in zip(spec.queries, query_vectors, per_query, strict=True):
-            evidence = found.cells[found.best == index[q.class_name]]
+            evidence = (found.cells[:0] if q.absent
+                        else found.cells[found.best == index[q.class_name]])
             distances = evidence_distances_m(evidence, positives[q.class_name], res)
             error = None if distances is None else float(np.median(distances))
             result = semantic_map.query(vector, memory, top_k=1)
@@ -612,6 +621,8 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
             detail[memory] = {
                 "top1_xy_m": None if target is None else [round(target.x_m, 3),
                                                           round(target.y_m, 3)],
+                "top1_score": None if target is None else round(target.score, 5),
+                "top1_confidence": None if target is None else round(target.confidence, 5),
                 "distance_m": None if distance is None else round(distance, 3),
                 "ap": round(ap, 4),
                 "landmark_error_m": None if error is None else round(error, 3),
@@ -642,7 +653,10 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
         placed = spec.placed_objects(spec_obj.transient.from_s)[i]
         under = cells_in(ltm.cells, object_cells(placed, res))
         transient += int(np.sum(ltm.best[under] == index[placed.class_name]))
+    stale = stale_after_move(spec, ltm, res, end_s)
     out.update({
+        "ltm_stale_after_move": None if not stale else sum(stale) / len(stale),
+        "moved_or_removed": len(stale), "stale_after_move": sum(stale),
         "ltm_precision": out["ltm"]["precision"],
         "ltm_recall": out["ltm"]["recall"],
         "landmark_error_m": out["ltm"]["landmark_error_m"],
@@ -651,6 +665,28 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
         "adaptation_views": out["stm"]["adaptation_views"],
         "queries": per_query,
     })
+    return out
+
+
+def stale_after_move(spec: Scenario, found: BestClasses, resolution_m: float,
+                     end_s: float) -> list[bool]:
+    """Per move or removal that happened by end_s (in event order, moves first): whether the
+    memory's cells still answer the object's class at its old place, i.e. some cell under its
+    footprint before the event, and not under an instance of that class standing there at the
+    end, has that class as its best class."""
+    names = spec.class_names
+    at_end = spec.placed_objects(end_s)
+    out = []
+    for event in [*spec.events, *spec.removals]:
+        if event.at_s > end_s:
+            continue
+        before = spec.placed_objects(math.nextafter(event.at_s, -math.inf))[event.object_index]
+        old = object_cells(before, resolution_m)
+        for obj in at_end:
+            if obj.present and obj.class_name == event.class_name:
+                old -= object_cells(obj, resolution_m)
+        under = cells_in(found.cells, old)
+        out.append(bool(np.any(found.best[under] == names.index(event.class_name))))
     return out
 
 
@@ -765,7 +801,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenario", default="office-noisy",
                         help=f"shipped name ({', '.join(shipped_scenarios())}) or a TOML path")
     parser.add_argument("--fusion", choices=FUSIONS, default="crossmaps")
-    parser.add_argument("--rovers", type=int, default=1)
+    parser.add_argument("--rovers", type=int, default=None,
+                        help="rovers of the fleet (default: the scenario's rover.count)")
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--progress", action="store_true",
                         help="a progress bar even where stderr is not a terminal")
@@ -774,10 +811,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--table", action="store_true",
                         help="run all fusions on all shipped scenarios; print the Markdown table")
     parser.add_argument("--update-readme", metavar="README", default=None,
-                        help="rewrite the table between the README's eval-table markers")
+                        help="rewrite the table between the README's eval-table markers "
+                        "(with --suite: its suite-table markers)")
+    parser.add_argument("--suite", choices=sorted(SPLITS), default=None,
+                        help="every fusion on every generated world of a fixed split")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="--suite: worlds evaluated in parallel processes")
+    parser.add_argument("--quick", action="store_true",
+                        help="--suite: its first six worlds (one of every path style)")
+    parser.add_argument("--fit-calibration", metavar="JSON", default=None,
+                        help="--suite train: fit the target probabilities on it, write JSON")
     args = parser.parse_args(argv)
     if args.quiet:
         os.environ[QUIET_ENV] = "1"
+    if args.suite:
+        return _suite_main(args)
+    if args.fit_calibration:
+        parser.error("--fit-calibration needs --suite train")
     if args.update_readme:
         print(update_readme_table(args.update_readme))
     elif args.table:
@@ -787,6 +837,44 @@ def main(argv: list[str] | None = None) -> int:
                           max_frames=args.max_frames)
         print(json.dumps(result, sort_keys=True))
     return 0
+
+
+def _suite_main(args: argparse.Namespace) -> int:
+    """`crossmaps eval --suite`: JSON rows and summary, a table, or the README's suite table."""
+    from crossmaps.shared.calibration import write_calibration
+    from crossmaps.tools.suite import SUITE_TABLE_MARKERS, fit_suite_calibration, run_suite
+    from crossmaps.tools.suite import summary_table as suite_table
+
+    if args.fit_calibration and args.suite != "train":
+        raise EvaluationError("the calibration is fitted on train only")
+    result = run_suite(args.suite, jobs=args.jobs, quick=args.quick)
+    if args.fit_calibration:
+        calibration = fit_suite_calibration(result)
+        write_calibration(calibration, args.fit_calibration)
+        print(json.dumps(calibration.to_dict(), sort_keys=True))
+        return 0
+    if args.update_readme:
+        table = suite_table(result)
+        replace_between_markers(args.update_readme, SUITE_TABLE_MARKERS, table)
+        print(table)
+    elif args.table:
+        print(suite_table(result))
+    else:
+        print(json.dumps(result, sort_keys=True))
+    return 0
+
+
+def replace_between_markers(readme_path: str | Path, markers: tuple[str, str],
+                            text: str) -> None:
+    """Replace what lies between a README's two marker lines with `text`."""
+    path = Path(readme_path)
+    content = path.read_text("utf-8")
+    start, end = markers
+    pattern = re.compile(re.escape(start) + r".*?" + re.escape(end), re.DOTALL)
+    if not pattern.search(content):
+        raise EvaluationError(f"{path} has no {start} ... {end} markers")
+    path.write_text(pattern.sub(lambda _: f"{start}\n{text}\n{end}", content, count=1),
+                    "utf-8")
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ from crossmaps.shared.sim.render import RenderedView, Renderer
 from crossmaps.shared.sim.scenario import (
     PlacedObject,
     QuerySpec,
+    RemoveEvent,
     Scenario,
     ScenarioError,
     load_scenario,
@@ -18,6 +19,7 @@ from crossmaps.shared.sim.world import SimFrame, SimWorld, odom_offset
 __all__ = [
     "PlacedObject",
     "QuerySpec",
+    "RemoveEvent",
     "RenderedView",
     "Renderer",
     "Scenario",

@@ -23,6 +23,7 @@ waypoints_m = [[1.0, 1.0], [9.0, 1.0], [9.0, 7.0], [1.0, 7.0]]   # closed into a
 speed_mps = 0.5
 turn_rate_deg_s = 90.0          # the rover turns in place at each waypoint
 laps = 2.0
+count = 1                       # rovers of the fleet; rover i starts i / count of a loop ahead
 [noise]
 depth_sigma_per_m = 0.01        # Gaussian depth noise, sigma = depth_sigma_per_m * depth
 depth_dropout = 0.02            # fraction of pixels with no depth reading
@@ -59,9 +60,17 @@ at_s = 40.0
 move = "chair"                  # the first object of that class
 to_m = [8.0, 6.0]
 to_yaw_deg = 90.0               # optional
+[[events]]
+at_s = 50.0
+remove = "plant"                # the first object of that class is taken away for good
 [[queries]]
 text = "a seat"                 # what is asked
 class = "chair"                 # the class that counts as the right answer
+[[queries]]
+text = "a unicorn"
+class = "unicorn"
+absent = true                   # a question for a class that is not in the room: the right
+                                # answer is "nothing like it was seen"
 ```
 
 The classes "floor", "wall" and "ceiling" are the room's own and are reserved; object classes
@@ -86,6 +95,7 @@ ROOM_CLASSES: tuple[str, ...] = ("floor", "wall", "ceiling")
 FLOOR_ID, WALL_ID, CEILING_ID = 0, 1, 2
 SHAPES: tuple[str, ...] = ("box", "cylinder")
 _PATH_SAMPLE_STEP_M = 0.05
+MAX_SIM_ROVERS = 16
 
 
 class ScenarioError(ValueError):
@@ -193,6 +203,8 @@ class RoverSpec:
     speed_mps: float = 0.5
     turn_rate_deg_s: float = 90.0
     laps: float = 1.0
+    count: int = 1
+    """Rovers of the fleet that drive this loop (each from its own phase)."""
 
 
 @dataclass(frozen=True)
@@ -286,11 +298,22 @@ class MoveEvent:
 
 
 @dataclass(frozen=True)
+class RemoveEvent:
+    """At at_s the object `object_index` (the first of `class_name`) leaves the room for good."""
+
+    at_s: float
+    class_name: str
+    object_index: int
+
+
+@dataclass(frozen=True)
 class QuerySpec:
-    """A natural-language query and the object class that answers it."""
+    """A natural-language query and the object class that answers it; an `absent` query asks
+    for a class that is not in the scenario (its right answer is "not found")."""
 
     text: str
     class_name: str
+    absent: bool = False
 
 
 @dataclass(frozen=True)
@@ -349,6 +372,7 @@ class Scenario:
     loop_closure: LoopClosureSpec = LoopClosureSpec()
     objects: tuple[ObjectSpec, ...] = ()
     events: tuple[MoveEvent, ...] = ()
+    removals: tuple[RemoveEvent, ...] = ()
     queries: tuple[QuerySpec, ...] = ()
     class_colours: Mapping[str, tuple[int, int, int]] = field(default_factory=dict)
 
@@ -376,11 +400,13 @@ class Scenario:
                 centres[event.object_index] = event.to_m
                 if event.to_yaw_deg is not None:
                     yaws[event.object_index] = math.radians(event.to_yaw_deg)
+        removed = {event.object_index for event in self.removals if event.at_s <= t_s}
         return tuple(
             PlacedObject(
                 index=i, class_name=obj.class_name, centre_m=centres[i], size_m=obj.size_m,
                 shape=obj.shape, yaw_rad=yaws[i], base_z_m=obj.base_z_m,
-                present=obj.transient is None or obj.transient.contains(t_s),
+                present=((obj.transient is None or obj.transient.contains(t_s))
+                         and i not in removed),
             )
             for i, obj in enumerate(self.objects)
         )
@@ -461,11 +487,13 @@ def _parse_rover(table: _Table, world: WorldSpec) -> RoverSpec:
     rover = RoverSpec(
         waypoints_m=tuple(points), speed_mps=table.number("speed_mps", 0.5),
         turn_rate_deg_s=table.number("turn_rate_deg_s", 90.0), laps=table.number("laps", 1.0),
+        count=table.integer("count", 1),
     )
     table.finish()
     _check(rover.speed_mps > 0, "rover.speed_mps must be positive")
     _check(rover.turn_rate_deg_s > 0, "rover.turn_rate_deg_s must be positive")
     _check(rover.laps > 0, "rover.laps must be positive")
+    _check(1 <= rover.count <= MAX_SIM_ROVERS, f"rover.count must lie in [1, {MAX_SIM_ROVERS}]")
     return rover
 
 
@@ -583,9 +611,19 @@ def _check_inside_room(placed: PlacedObject, world: WorldSpec, where: str) -> No
            f"{list(world.size_m)}")
 
 
-def _parse_event(table: _Table, objects: tuple[ObjectSpec, ...], world: WorldSpec) -> MoveEvent:
+def _parse_event(table: _Table, objects: tuple[ObjectSpec, ...],
+                 world: WorldSpec) -> MoveEvent | RemoveEvent:
     where = table._where
     at_s = table.number("at_s", required=True)
+    if table.has("remove"):
+        _check(not table.has("move"), f"{where}: an event either moves or removes an object")
+        target = table.text("remove").strip()
+        table.finish()
+        _check(at_s >= 0, f"{where}.at_s must be >= 0")
+        index = next((i for i, obj in enumerate(objects) if obj.class_name == target), None)
+        if index is None:
+            raise ScenarioError(f"{where}: no object of class '{target}' to remove")
+        return RemoveEvent(at_s=at_s, class_name=target, object_index=index)
     target = table.text("move", required=True).strip()
     to_m = table.vector("to_m", 2, required=True)
     to_yaw = table.number("to_yaw_deg") if table.has("to_yaw_deg") else None
@@ -645,21 +683,32 @@ def parse_scenario(data: Mapping[str, Any]) -> Scenario:
     colours = _parse_colours(top.table("class_colours"),
                              colour_data if isinstance(colour_data, Mapping) else {})
     objects = tuple(_parse_object(t, world) for t in top.tables("objects"))
-    events = tuple(_parse_event(t, objects, world) for t in top.tables("events"))
+    parsed = [_parse_event(t, objects, world) for t in top.tables("events")]
+    events = tuple(e for e in parsed if isinstance(e, MoveEvent))
+    removals = tuple(e for e in parsed if isinstance(e, RemoveEvent))
+    _check(len({e.object_index for e in removals}) == len(removals),
+           "an object can be removed only once")
     known = {obj.class_name for obj in objects}
     queries = []
     for table in top.tables("queries"):
+        absent = table.raw("absent", False)
+        _check(isinstance(absent, bool), f"{table._where}.absent must be true or false")
         query = QuerySpec(text=table.text("text", required=True),
-                          class_name=table.text("class", required=True).strip())
+                          class_name=table.text("class", required=True).strip(), absent=absent)
         table.finish()
-        _check(query.class_name in known,
-               f"query '{query.text}': no object of class '{query.class_name}' in the scenario")
+        if absent:
+            _check(query.class_name not in known and query.class_name not in ROOM_CLASSES,
+                   f"absent query '{query.text}': class '{query.class_name}' is in the scenario")
+        else:
+            _check(query.class_name in known,
+                   f"query '{query.text}': no object of class '{query.class_name}' in the "
+                   "scenario")
         queries.append(query)
     top.finish()
     scenario = Scenario(
         name=name, seed=seed, world=world, camera=camera, rover=rover, noise=noise,
         lighting=lighting, drift=drift, loop_closure=loop_closure, objects=objects, events=events,
-        queries=tuple(queries), class_colours=colours,
+        removals=removals, queries=tuple(queries), class_colours=colours,
     )
     _check_path_clear(scenario)
     return scenario

@@ -132,6 +132,12 @@ class _Loop:
         return x, y, yaw
 
 
+def loop_duration_s(waypoints_m: tuple[tuple[float, float], ...], speed_mps: float,
+                    turn_rate_deg_s: float) -> float:
+    """Seconds of one lap of a closed waypoint loop: its drives and its turns in place."""
+    return _Loop(waypoints_m, speed_mps, turn_rate_deg_s).duration_s
+
+
 class SimWorld:
     """Simulated frames of one rover of a fleet driving a scenario; iterate for every frame."""
 
