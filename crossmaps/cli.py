@@ -421,6 +421,33 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return evaluation_main(args.extra)
 
 
+def _cmd_scenarios_generate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from crossmaps.shared.sim.generate import GENERATOR_VERSION, scenario_toml, world_data
+    from crossmaps.shared.sim.scenario import ScenarioError, parse_scenario
+
+    if args.seed < 0 or args.count < 1:
+        print("crossmaps scenarios generate: --seed must be >= 0 and --count >= 1",
+              file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for index in range(args.count):
+        try:
+            data = world_data(args.seed, index)
+            parse_scenario(data)
+        except ScenarioError as exc:
+            print(f"crossmaps scenarios generate: {exc}", file=sys.stderr)
+            return 1
+        path = out / f"{data['name']}.toml"
+        path.write_text(scenario_toml(data, f"generated: crossmaps scenarios generate --seed "
+                                            f"{args.seed} (world {index}, generator "
+                                            f"v{GENERATOR_VERSION})"), "utf-8")
+        print(path)
+    return 0
+
+
 def _cmd_map_export(args: argparse.Namespace) -> int:
     from crossmaps.tools.export import run_export
 
@@ -501,6 +528,16 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
         "eval", add_help=False, help="measure the mapping on simulated scenarios against "
         "baselines (`crossmaps eval --help` for its options)")
     evaluation.set_defaults(func=_cmd_eval)
+
+    scenarios = sub.add_parser("scenarios", help="simulated worlds: generate random ones")
+    scenario_commands = scenarios.add_subparsers(dest="scenarios_command", required=True)
+    generate = scenario_commands.add_parser(
+        "generate", help="random rooms, objects, paths, noise and events as scenario TOML files "
+        "(deterministic from the seed; the eval suites' splits are seeds 1 and 2)")
+    generate.add_argument("--seed", type=int, required=True)
+    generate.add_argument("--count", type=int, default=1)
+    generate.add_argument("--out", required=True, help="directory for the TOML files")
+    generate.set_defaults(func=_cmd_scenarios_generate)
 
     map_parser = sub.add_parser("map", help="work with a map file offline")
     map_commands = map_parser.add_subparsers(dest="map_command", required=True)
