@@ -27,7 +27,7 @@ import numpy as np
 
 CALIBRATION_FILE = "calibration.json"
 DEFAULT_THRESHOLD = 0.5
-_L2 = 1e-3
+_L2 = 1e-5
 """Ridge on the weights (not the bias): keeps the fit finite where train separates perfectly."""
 
 

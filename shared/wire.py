@@ -95,7 +95,7 @@ from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """2: `RoverStats` says whether a rover is placed and how many submaps it has; trajectory
 corrections. A peer of version 1 is refused as ``schema_version``."""
 DEFAULT_PREFIX = "crossmaps"
@@ -1009,13 +1009,15 @@ class TextQueryRequest(Message):
 
 @_record
 class Target(_Record):
-    """A navigation target: a cell centre in map metres, its score and its confidence."""
+    """A navigation target: a cell centre in map metres, its score, its confidence and the
+    calibrated probability that it is the thing asked for (shared/calibration.py)."""
 
     x_m: Coord
     y_m: Coord
     score: Annotated[float, FloatIn(-1e6, 1e6)]
     confidence: Annotated[float, FloatIn(0.0, 1.0)]
     memory: Memory
+    probability: Annotated[float, FloatIn(0.0, 1.0)]
 
 
 @_record
@@ -1058,18 +1060,21 @@ class Heatmap(_Record):
 
 @_record
 class ScoreReply(Message):
-    """Targets (best first) and optionally a heatmap; map_stamp_s None when the map is empty."""
+    """Targets (best first) and optionally a heatmap; map_stamp_s None when the map is empty.
+    `found` says whether the best target's probability reaches the calibration's threshold:
+    false when nothing like the query was seen (the targets are then the best of the rest)."""
 
     TYPE: ClassVar[str] = "score_reply"
     MAX_BYTES: ClassVar[int] = MAX_HEATMAP_CELLS * 4 + 64 * 1024
     MAX_ARRAY_LEN: ClassVar[int] = MAX_TOP_K
-    MAX_ELEMENTS: ClassVar[int] = 8 * MAX_TOP_K + 64
+    MAX_ELEMENTS: ClassVar[int] = (2 + len(dataclasses.fields(Target))) * MAX_TOP_K + 64
 
     memory: Memory
     targets: Annotated[tuple[Target, ...], Items(0, MAX_TOP_K)]
     heatmap: Heatmap | None
     cells_scored: Count
     map_stamp_s: Stamp | None
+    found: Flag
 
 
 @_record

@@ -98,10 +98,12 @@ def test_target_distance_uses_present_instances_of_the_right_class() -> None:
     objects = [placed("chair", (0.0, 0.0), (0.4, 0.4)),
                placed("chair", (3.0, 0.0), (0.4, 0.4), present=False),
                placed("table", (3.0, 3.0), (0.4, 0.4))]
-    target = Target(x_m=3.0, y_m=0.0, score=1.0, confidence=1.0, memory="ltm")
+    target = Target(x_m=3.0, y_m=0.0, score=1.0, confidence=1.0, memory="ltm",
+                    probability=1.0)
     # The chair at (3, 0) is gone: the nearest present chair is 2.8 m from its footprint.
     assert target_distance_m(target, objects, "chair") == pytest.approx(2.8)
-    near = Target(x_m=0.6, y_m=0.0, score=1.0, confidence=1.0, memory="ltm")
+    near = Target(x_m=0.6, y_m=0.0, score=1.0, confidence=1.0, memory="ltm",
+                  probability=1.0)
     assert target_distance_m(near, objects, "chair") == pytest.approx(0.4)  # within 0.5 m
     assert target_distance_m(None, objects, "chair") is None
     assert target_distance_m(near, objects, "sofa") is None

@@ -73,12 +73,13 @@ def golden_messages() -> list[wire.Message]:
         wire.TextQueryRequest("une chaise \u2713", memory="stm", top_k=1,
                               region_m=(-1.0, -2.0, 3.0, 4.0), include_heatmap=True),
         wire.ScoreReply(memory="fused",
-                        targets=(wire.Target(1.0, 2.0, 0.31, 0.8, "ltm"),
-                                 wire.Target(-1, 0.5, -0.2, 0, "stm")),
+                        targets=(wire.Target(1.0, 2.0, 0.31, 0.8, "ltm", 0.75),
+                                 wire.Target(-1, 0.5, -0.2, 0, "stm", 0)),
                         heatmap=wire.Heatmap(origin_m=(-0.5, -0.5), resolution_m=0.1, width=2,
                                              height=1, values=one_f32 + nan_f32),
-                        cells_scored=12, map_stamp_s=99.0),
-        wire.ScoreReply(memory="stm", targets=(), heatmap=None, cells_scored=0, map_stamp_s=None),
+                        cells_scored=12, map_stamp_s=99.0, found=True),
+        wire.ScoreReply(memory="stm", targets=(), heatmap=None, cells_scored=0, map_stamp_s=None,
+                        found=False),
         wire.MapStatsRequest(),
         wire.MapStats(extent_m=(-1.0, -1.0, 4.0, 3.0), cells={"stm": 120, "ltm": 7},
                       rovers=(wire.RoverStats("r1", 10, 5.0),
@@ -105,37 +106,38 @@ def golden_messages() -> list[wire.Message]:
 
 
 GOLDEN_SHA256 = [
-    # Wire version 2, byte for byte: a change here is a change older peers would not read, and
-    # needs a SCHEMA_VERSION of its own. (Version 1's digests, which the hand-written encoder of
-    # 8b3abf1 and the pydantic declarations produced alike, are in this file at 6d52ab2.)
-    "db2127ed0583d09b2ef2245aad37e6cf56b42fb20c250b5ff9a4d270fc8aea1c",  # frame
-    "d9814024ee2cdbe14dba1be076ed5b16ea5e330fb5bc9670b095d75722c36d9f",  # frame
-    "6820b76afa3deda6edac4dc0c609b5b66fa93995b778be5c9ad4a52d860eba16",  # tile_embeddings
-    "697ad53682fbbff1fccda660c5cf4d0f2c224efcd5b234c223936ddcc6c9ac76",  # map_correction
-    "221979d1ab63f7a76c49a230f70497147b4bb1315accd0cfe85e2e5444dd4ef1",  # map_correction
-    "d235099baaf55526b22e6ffd7785ff72842ba77fe15b981ea6d2e2612dc139a6",  # map_update
-    "6fbdf58cad2aaf8438777974c4311eecb3a96f27dbf4e44a259deda6859699ae",  # map_update
-    "841f7a611215aedce344875aea609dd11429c01a38e1ab21a2f72a82f5d5d4a2",  # text_embedding_request
-    "ec325de395d956535fe42d6a1751e1faaa7374ede30dd863e7a8635c33ea05ab",  # text_embedding_reply
-    "08c4ad8f4953de6827a74c10bd1ef4fc355179b56b6a0e545427dc05d36e176e",  # text_embedding_reply
-    "98bef71378c9c2d3ff4501f22354700f56e5aed1381b77b6a39a101fe24a6100",  # score_request
-    "68ae911885066e90382e5eb150f79bf325c6c0b55299241dc1f90e1a8c430843",  # score_request
-    "3e25bec9b785648e1d9a595e7bee1fbdb879cb67b43c337988c7618c2e151560",  # text_query_request
-    "7cad3c423ec8d30ea139a78cad0ba11532a59fe4430b3ee88db67434dbe09886",  # text_query_request
-    "9b859a2bb72d9d54ab06f13e3d4c18fcba78b6699e7a4bb77fcddd34555b66e8",  # score_reply
-    "bd469562470c788a501a1036c3b2976f44e23383d75af550aff5b2e61ae5e2df",  # score_reply
-    "b7342c91e0aa11d881157e0c0f63e0f7a95cdd62af6becb72d8cfb04f597b9c0",  # map_stats_request
-    "3ed68d61da64ebfd46cce2f463667055c76f2fd1469d9caf81cb2f268fb0bf98",  # map_stats
-    "e0a9cc0f14977b706d973068a14b03d88b0932d29f8bbc48f48fbd1c401e1453",  # map_stats
-    "11fad9c5817ed25acacc421128fcc7b107bea2e7816cab16209e1e6642310188",  # health_request
-    "30c5de29847670200a66eb66c1dd2f363128ce4a24307ec36772760d0273b265",  # service_health
-    "bafaf084b9b6b04a6652880eea82c0c75033f36512c7956d0bce50de41341924",  # rover_poses_request
-    "d019933fc9333b63d37fde10c0ccb8af661b842040807496ef67437eeb2978ae",  # rover_poses
-    "805b3b83f4887b890f8be0f5f973218f16a036cf63a110c25a50d41bd96e18ae",  # rover_poses
-    "dbd3ac23b2fa06bdebdff1bb9de937bfca56390cd23ed6b1541011f89a93f88d",  # landmarks_request
-    "a1f2cdf6d89d5910f2c46b82257fa077af6ee4a7de17ec5c528101aab1bd18d5",  # landmarks
-    "e68dd8103e200b7c23ad4518cad7fd199d8b7c74a8a9d9b14a38632b0efa3309",  # landmarks
-    "8dd9031215d6fbbff1a730f76b75408ee58869115ba3532e47e074de06379aa7",  # trajectory_correction
+    # Wire version 3, byte for byte: a change here is a change older peers would not read, and
+    # needs a SCHEMA_VERSION of its own. Version 3 added Target.probability and
+    # ScoreReply.found (version 2's digests are in this file at 5f033fd; version 1's at
+    # 6d52ab2).
+    "475e59f3def61fc93405b2ce435060582e2e7eece1e65689dbabc2479e514dad",  # frame
+    "559eea34027f65d85f04f150b2c4a6caf5890007922667f319ba29f4d71e5392",  # frame
+    "f5ed6a10af88416cbd44451250cf5391d26e6cbd6af39387f98a022fac0ab267",  # tile_embeddings
+    "8f594055cf7cc9d50322ab546914fb193420c9fe31df352fed8006ab59ddb6a2",  # map_correction
+    "556bedf24d6d249515c8f95e94f2087d008d6060cfd4f513e36a81aadd89db35",  # map_correction
+    "ce5e75bfe5a84b01d640b37239e88af014fb5b1cd4f3e0c5b737fdb82aa5ed18",  # map_update
+    "b573930ab9619609a0544cc6cad5c133edb0a634372b423cea6aa45c6a3c797b",  # map_update
+    "990d243efd06078cb09183685dc0c8c7eac33eba6216544ddacf62203b57ba6f",  # text_embedding_request
+    "c8945e2f659a331cd4cca533a0465f3ecb90503fa08406e9d9e4fbd83097845c",  # text_embedding_reply
+    "ce87b3eb83e9aee8ea3964a8cd5ae6c73d0432a2b9cdf1fae6e6418e71c296bd",  # text_embedding_reply
+    "f3e9d3be479c29d8a9f3dfa35e4452f9d943dc4aab30fa217c0dfe3c050fd2c0",  # score_request
+    "c33bafad32fc94345028d046db684a73c908ae0f7cce6aa5ad91ae11913be985",  # score_request
+    "8c8393b930fbec854537eab90a2cd9c1a39fb6eb2ff0481453d0bd53a6fa2b6d",  # text_query_request
+    "d1b4091ff27cd71ee8528e9f70273be6dd4553fd8ba7e9cef4f259a42e700b44",  # text_query_request
+    "a6fb1c0cca3c8344652c7ca415951b8b95fb8052516f3ccd1892ec49dfbc44a6",  # score_reply
+    "d02d651bd4992f4c9a12544f548f480f47cc3526bcd963c8c5c7b278b880b1e2",  # score_reply
+    "23b94bb1fc3f5cb5a91dc9880f08054e62551b8d854e48af71be0235f53293a6",  # map_stats_request
+    "d221d6154a317e591e7dad52959f0df1ef8ab7c6e008d965b765b5a22931a529",  # map_stats
+    "23176eb24d8ae8b1eace0ba7d0776079b7ac944cb8942135afcabdc2cf2d99c1",  # map_stats
+    "074174ca17f7def0588e18fcbb92a0bfd7b2ab0051e05a3b5ac203cbb40cd337",  # health_request
+    "3ad7c9b94ec6dbb0331caca0bee00a94ec30be3669e878b8d8257b37ad00f4ef",  # service_health
+    "776ec9dc8a93cb1d09c5d7fbf1eefd20f57831634bfe86b8eda2f460956b8b53",  # rover_poses_request
+    "9b436653cbf53b067b8cd37b48e9f7ef6cd89474e88af4d70ffd12975762df34",  # rover_poses
+    "d32fa47fa2045ac09bae6711917c1a0e0036a3fab2a771952f1a7c3501b7f9e9",  # rover_poses
+    "eb00bcb5ccedcf07632f2e973fda4d3c30ada239037142da907edd515229f50a",  # landmarks_request
+    "cbe3edded8459bef297c9245a92139688ea39f92b90e0620dd1b50b7cadc4198",  # landmarks
+    "de1562f9b6ff6be0f78541638e8426c0209474e9d167f33a11f2cdf153c83786",  # landmarks
+    "8b545ce7677696ef276d96b4f88cf0048dcd9207bf8cb9fe42ec7070649e4ea6",  # trajectory_correction
 ]
 
 
@@ -193,12 +195,12 @@ def test_wrong_arguments_are_the_caller_s_bug() -> None:
     with pytest.raises(TypeError):
         wire.Target(1.0, 2.0, 0.5, 0.5)
     with pytest.raises(TypeError):
-        wire.Target(1.0, 2.0, 0.5, 0.5, "ltm", "extra")
+        wire.Target(1.0, 2.0, 0.5, 0.5, "ltm", 0.5, "extra")
     with pytest.raises(TypeError):
         wire.MapStatsRequest(extra=1)
     with pytest.raises(wire.WireError) as info:  # a nested record given as a map is data
         wire.ScoreReply(memory="ltm", targets=({"x_m": 1.0},), heatmap=None, cells_scored=0,
-                        map_stamp_s=None)
+                        map_stamp_s=None, found=False)
     assert info.value.reason == "fields"
 
 

@@ -44,10 +44,10 @@ def large_messages() -> dict[str, wire.Message]:
                        odom_T_camera=np.eye(4), rgb_jpeg=images.rgb_jpeg,
                        depth_png=images.depth_png)
     reply = wire.ScoreReply(
-        memory="ltm", targets=tuple(wire.Target(float(i), 1.0, 0.5, 0.5, "ltm")
+        memory="ltm", targets=tuple(wire.Target(float(i), 1.0, 0.5, 0.5, "ltm", 0.5)
                                     for i in range(wire.MAX_TOP_K)),
         heatmap=wire.Heatmap.build((0.0, 0.0), 0.1, rng.normal(size=(200, 200))),
-        cells_scored=40_000, map_stamp_s=1.0)
+        cells_scored=40_000, map_stamp_s=1.0, found=True)
     stats = wire.MapStats(extent_m=(0.0, 0.0, 1.0, 1.0), cells={"stm": 1, "ltm": 2},
                           rovers=tuple(wire.RoverStats(f"r{i}", i, 1.0) for i in range(1000)),
                           last_update_s=1.0, model_id="m", dim=8)

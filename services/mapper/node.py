@@ -39,6 +39,7 @@ from crossmaps.services.mapper.store import (
     snapshot_dirty,
 )
 from crossmaps.shared import wire
+from crossmaps.shared.calibration import load_calibration
 from crossmaps.shared.geometry import cell_centre
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import Series, metrics_server, service_registry
@@ -551,7 +552,7 @@ class MapperNode:
             fleet = self.fleet
             if fleet is None:
                 return iter([wire.ScoreReply(memory=r.memory, targets=(), heatmap=None,
-                                             cells_scored=0, map_stamp_s=None)
+                                             cells_scored=0, map_stamp_s=None, found=False)
                          for r in requests])
             if requests[0].dim != fleet.dim:
                 raise wire.WireError("shape", f"query width {requests[0].dim} != map's "
@@ -580,10 +581,12 @@ class MapperNode:
             raster = rasterise(result.scores)
             heat = wire.Heatmap.build(raster.origin_m, raster.resolution_m, raster.values)
         targets = tuple(wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score,
-                                    confidence=t.confidence, memory=t.memory)
+                                    confidence=t.confidence, memory=t.memory,
+                                    probability=t.probability)
                         for t in result.targets)
+        found = bool(targets) and load_calibration().found(targets[0].probability)
         return wire.ScoreReply(memory=request.memory, targets=targets, heatmap=heat,
-                               cells_scored=len(result.scores), map_stamp_s=stamp)
+                               cells_scored=len(result.scores), map_stamp_s=stamp, found=found)
 
     def _answer_stats(self, query: zenoh.Query) -> None:
         self._answer(query, wire.MapStatsRequest, lambda _: self.stats())

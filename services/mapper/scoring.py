@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from crossmaps.services.mapper import rules
 from crossmaps.services.mapper.cells import CellLayer, Chunk, pack_cells
+from crossmaps.shared.calibration import TargetCalibration, load_calibration
 from crossmaps.shared.config import FusionConfig, MappingConfig
 from crossmaps.shared.geometry import cell_centre, cell_of, yaw_of
 
@@ -81,11 +82,15 @@ class CellScores:
 
 @dataclass(frozen=True)
 class Target:
+    """A place to go: a cell centre, its score H and confidence, and the calibrated probability
+    that it is the thing asked for (`crossmaps.shared.calibration`)."""
+
     x_m: float
     y_m: float
     score: float
     confidence: float
     memory: str
+    probability: float
 
 
 @dataclass(frozen=True)
@@ -921,9 +926,10 @@ def restrict(scores: CellScores, region_m: tuple[float, float, float, float]) ->
                           "cosine", "coherence", "confidence", "heat", "rank")})
 
 
-def top_targets(scores: CellScores, k: int, separation_m: float, memory: str) -> list[Target]:
+def top_targets(scores: CellScores, k: int, separation_m: float, memory: str,
+                calibration: TargetCalibration | None = None) -> list[Target]:
     """The k best distinct places: greedy by rank, skipping cells within `separation_m` of a
-    better target."""
+    better target; each with its probability by `calibration` (the shipped one by default)."""
     if len(scores) == 0 or k <= 0:
         return []
     candidates = min(len(scores), candidate_count(k))
@@ -948,9 +954,14 @@ def top_targets(scores: CellScores, k: int, separation_m: float, memory: str) ->
         chosen.append(i)
         if len(chosen) == k:
             break
-    return [Target(x_m=float(centres[i, 0]), y_m=float(centres[i, 1]),
-                   score=float(scores.heat[best[i]]), confidence=float(scores.confidence[best[i]]),
-                   memory=memory) for i in chosen]
+    calibration = calibration or load_calibration()
+    out = []
+    for i in chosen:
+        score, confidence = float(scores.heat[best[i]]), float(scores.confidence[best[i]])
+        out.append(Target(x_m=float(centres[i, 0]), y_m=float(centres[i, 1]), score=score,
+                          confidence=confidence, memory=memory,
+                          probability=calibration.probability(score, confidence)))
+    return out
 
 
 def heatmap(scores: CellScores) -> Heatmap:

@@ -113,8 +113,12 @@ class QueryResponse(BaseModel):
 
     memory: Memory
     targets: list[wire.Target] = Field(
-        description="Places to go, best first: a cell centre, its score (cosine x coherence) "
-                    "and its confidence.")
+        description="Places to go, best first: a cell centre, its score (cosine x coherence), "
+                    "its confidence and the calibrated probability that it is the thing asked "
+                    "for.")
+    found: bool = Field(
+        description="Whether the best target's probability reaches the calibrated threshold: "
+                    "false when nothing like the question was seen.")
     heatmap: HeatmapModel | None = Field(
         description="null when not asked for, or when no cell was scored.")
     cells_scored: wire.Count
@@ -126,7 +130,7 @@ class QueryResponse(BaseModel):
         return cls(
             memory=reply.memory, targets=list(reply.targets),
             heatmap=None if reply.heatmap is None else HeatmapModel.from_wire(reply.heatmap),
-            cells_scored=reply.cells_scored, map_stamp_s=reply.map_stamp_s)
+            cells_scored=reply.cells_scored, map_stamp_s=reply.map_stamp_s, found=reply.found)
 
 
 class MapResponse(BaseModel):

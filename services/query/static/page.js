@@ -177,7 +177,7 @@ function listTargets() {
   const targets = state.answer ? state.answer.result.targets : [];
   if (!targets.length) {
     const row = body.insertRow(); row.className = "empty";
-    const cell = row.insertCell(); cell.colSpan = 5;
+    const cell = row.insertCell(); cell.colSpan = 6;
     cell.textContent = state.answer ? "No target: nothing scored in this memory."
                                     : "Ask a question to list its targets.";
     return;
@@ -185,7 +185,8 @@ function listTargets() {
   targets.forEach((t, i) => {
     const row = body.insertRow();
     row.dataset.xM = t.x_m; row.dataset.yM = t.y_m;
-    [i + 1, t.x_m.toFixed(2), t.y_m.toFixed(2), t.score.toFixed(3), t.confidence.toFixed(2)]
+    [i + 1, t.x_m.toFixed(2), t.y_m.toFixed(2), t.score.toFixed(3), t.confidence.toFixed(2),
+     t.probability.toFixed(2)]
       .forEach(v => { row.insertCell().textContent = v; });
   });
 }
