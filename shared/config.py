@@ -160,8 +160,12 @@ class PromotionConfig:
     """tau_c for a cell that qualifies by its passes (fewer than k bins)."""
     gain: float = 1.0
     """LTM evidence = confidence * shaped coherence * gain."""
-    contradiction_cos: float = 0.25
-    """A qualifying STM cell with cos(stm, ltm) below this replaces the landmark."""
+    contradiction_cos: float = 0.7
+    """A qualifying STM cell with cos(stm, ltm) below this replaces the landmark (in its own
+    layer) or retires it (in every other layer holding the place). 0.7, not the authors' 0.25:
+    the texts of distinct classes lie at cosines of 0.2-0.6 (floor and a plant: 0.36), so at
+    0.25 nothing, a removal least of all, ever contradicted a landmark; same-class evidence
+    stays above 0.8 under label noise. Neutral on the train split (LTM top-1 0.903 both)."""
     replacement_gain: float = 2.5
     """Evidence multiplier of a replacing observation."""
     ltm_weight_cap: float = 200.0

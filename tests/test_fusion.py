@@ -282,15 +282,32 @@ def test_promotion_evidence_hand_computed():
 
 
 def test_ltm_landmark_replaced_on_contradiction():
-    config, result, ltm = _promotion_setup([1.0, 0.0], [0.0, 1.0])  # cos 0 < 0.25
+    config, result, ltm = _promotion_setup([1.0, 0.0], [0.0, 1.0])  # cos 0 < 0.7
     promote(result, ltm, 0.0, config)
     cell = _cell(ltm, 0, 0)
     np.testing.assert_allclose(cell["direction"], [1.0, 0.0], atol=1e-6)
     assert cell["weight"] == pytest.approx((1 - math.exp(-1.6)) * 1.175 * 2.5, rel=1e-6)
 
 
+def test_floor_where_an_object_stood_replaces_its_landmark():
+    # The texts of floor and of a plant lie at cos 0.36: above the authors' 0.25, so a removal
+    # never contradicted the plant's landmark; below 0.7, so now the floor replaces it with
+    # evidence (1 - e^(-1.6)) * 1.175 * replacement gain 2.5.
+    plant = [0.36, math.sqrt(1 - 0.36 ** 2)]
+    config, result, ltm = _promotion_setup([1.0, 0.0], plant)
+    promote(result, ltm, 0.0, config)
+    cell = _cell(ltm, 0, 0)
+    np.testing.assert_allclose(cell["direction"], [1.0, 0.0], atol=1e-6)
+    assert cell["weight"] == pytest.approx((1 - math.exp(-1.6)) * 1.175 * 2.5, rel=1e-6)
+    old_rule = config.replace(promotion={"contradiction_cos": 0.25})
+    config, result, ltm = _promotion_setup([1.0, 0.0], plant)
+    promote(result, ltm, 0.0, old_rule)
+    assert _cell(ltm, 0, 0)["weight"] == pytest.approx(1.0 + (1 - math.exp(-1.6)) * 1.175,
+                                                       rel=1e-6)
+
+
 def test_ltm_landmark_accumulates_when_consistent():
-    config, result, ltm = _promotion_setup([1.0, 0.0], [0.8, 0.6])  # cos 0.8 >= 0.25
+    config, result, ltm = _promotion_setup([1.0, 0.0], [0.8, 0.6])  # cos 0.8 >= 0.7
     promote(result, ltm, 0.0, config)
     cell = _cell(ltm, 0, 0)
     evidence = (1 - math.exp(-1.6)) * 1.175
