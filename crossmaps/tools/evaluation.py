@@ -702,6 +702,8 @@ def headline(result: Mapping[str, Any]) -> dict[str, Any]:
         "ltm_ap": result["ltm"]["heatmap_ap"], "ltm_precision": result["ltm_precision"],
         "ltm_recall": result["ltm_recall"],
         "transient_promotions": result["transient_promotions"],
+        "moved_or_removed": result["moved_or_removed"],
+        "stale_after_move": result["stale_after_move"],
         "adaptation_frames": result["adaptation_frames"],
         "adaptation_views": result["adaptation_views"],
         "ltm_ece": result["ltm"]["calibration_ece"], "seconds": result["seconds"],
@@ -776,7 +778,7 @@ def update_readme_table(readme_path: str | Path, scenarios: list[str] | None = N
 
 
 def sweep(variants: Mapping[str, Mapping[str, Mapping[str, Any]]],
-          scenarios: Sequence[str] = ("office-noisy", "dynamic"),
+          scenarios: Sequence[str | Scenario] = ("office-noisy", "dynamic"),
           base: MappingConfig | None = None, progress: bool = False) -> list[dict[str, Any]]:
     """CrossMaps under named config variants (`{"gate 0.3": {"fusion": {"gate_cos_min": 0.3}}}`,
     applied with `MappingConfig.replace` on `base`), one headline row per variant and scenario.
