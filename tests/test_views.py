@@ -30,7 +30,8 @@ STEP = 0.1
 
 
 def _t(x: float, y: float, confidence: float = 0.55) -> wire.Target:
-    return wire.Target(x_m=x, y_m=y, score=0.3, confidence=confidence, memory="ltm")
+    return wire.Target(x_m=x, y_m=y, score=0.3, confidence=confidence, memory="ltm",
+                       probability=0.5)
 
 
 def _spec(texts=("a chair",), *, region=None, interval=1.0, lease=10.0, intent="inspect",

@@ -400,9 +400,9 @@ def sample_messages() -> list[wire.Message]:
         wire.TextEmbeddingReply.build("m", rng.normal(size=(2, 8))),
         wire.ScoreRequest.build(rng.normal(size=8), top_k=3, region_m=(0.0, 0.0, 1.0, 1.0),
                                 include_heatmap=True),
-        wire.ScoreReply(memory="fused", targets=(wire.Target(1.0, 2.0, 0.5, 0.5, "ltm"),),
+        wire.ScoreReply(memory="fused", targets=(wire.Target(1.0, 2.0, 0.5, 0.5, "ltm", 0.9),),
                         heatmap=wire.Heatmap.build((0.0, 0.0), 0.1, rng.normal(size=(3, 4))),
-                        cells_scored=12, map_stamp_s=1.0),
+                        cells_scored=12, map_stamp_s=1.0, found=True),
         wire.MapStatsRequest(),
         wire.MapStats(extent_m=(0.0, 0.0, 1.0, 1.0), cells={"stm": 1, "ltm": 2},
                       rovers=(wire.RoverStats("r1", 1, 1.0),), last_update_s=1.0,
@@ -422,7 +422,8 @@ def sample_messages() -> list[wire.Message]:
         wire.ViewReply(views=(wire.ViewInfo(view_id="v1", spec=view_spec, expires_in_s=30.0,
                                             seq=2),)),
         wire.ViewAnswer(view_id="v1", seq=2, stamp_s=1.0, answers=(
-            wire.TextAnswer(text="a chair", targets=(wire.Target(1.0, 2.0, 0.5, 0.5, "ltm"),)),),
+            wire.TextAnswer(text="a chair",
+                            targets=(wire.Target(1.0, 2.0, 0.5, 0.5, "ltm", 0.9),)),),
             explore=(wire.ExploreTarget(x_m=1.0, y_m=1.0, reason="frontier", priority=4.0,
                                         cells=4),), changed_wall_s=1.0, answered_wall_s=1.1),
     ]

@@ -330,7 +330,8 @@ def view_targets(fleet: FleetMap, view: View,
                                view.spec.region_m)
         answers.append(wire.TextAnswer(text=text, targets=tuple(
             wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score, confidence=t.confidence,
-                        memory=t.memory) for t in result.targets)))
+                        memory=t.memory, probability=t.probability)
+            for t in result.targets)))
     return answers
 
 
