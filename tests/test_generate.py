@@ -290,3 +290,72 @@ def test_summary_figures_by_hand() -> None:
     assert ci95_half_width([1.0]) is None
     table = summary_table({"suite": "test", "summary": summary})
     assert "| test (3 worlds) | crossmaps | 0.75 |" in table
+
+
+# ---------------------------------------------------------------------------------------------
+# The suite end to end, on two shortened worlds.
+
+
+def _short(index: int) -> Any:
+    import dataclasses
+
+    world = generate_world(11, index)
+    return dataclasses.replace(world, rover=dataclasses.replace(world.rover,
+                                                                laps=world.rover.laps / 3))
+
+
+def _without_seconds(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    out = copy.deepcopy(rows)
+    for row in out:
+        for figures in row["fusions"].values():
+            figures.pop("seconds")
+    return out
+
+
+def test_suite_rows_do_not_depend_on_jobs() -> None:
+    from crossmaps.tools.suite import run_suite
+
+    worlds = [_short(0), _short(2)]
+    pooled = run_suite("train", jobs=2, worlds=worlds)
+    alone = run_suite("train", jobs=1, worlds=worlds)
+    assert [r["world"] for r in pooled["worlds"]] == [w.name for w in worlds]
+    assert _without_seconds(pooled["worlds"]) == _without_seconds(alone["worlds"])
+    calibration = load_calibration()
+    assert pooled["summary"] == summarise(pooled["worlds"], calibration.threshold) | {
+        "found_threshold": calibration.threshold}
+    for row in pooled["worlds"]:
+        assert set(row["fusions"]) == {"crossmaps", "mean", "latest"}
+        queries = row["fusions"]["crossmaps"]["queries"]
+        assert sum(q["absent"] for q in queries) >= 2
+        assert all(0.0 <= q["probability"] <= 1.0 for q in queries if q["score"] is not None)
+        assert not any(q["correct"] for q in queries if q["absent"])
+
+
+def test_balanced_threshold_minimises_the_worse_error_by_hand() -> None:
+    from crossmaps.tools.suite import balanced_threshold
+
+    # Absent at 0.2 and 0.6; present at 0.5, 0.7, 0.9 and one without a target.
+    probabilities = [0.2, 0.6, 0.5, 0.7, 0.9, None]
+    absent = [True, True, False, False, False, False]
+    # t in (0.2, 0.5]: FP 1/2, miss 1/4; t in (0.6, 0.7]: FP 0, miss 2/4; the worse is 1/2
+    # both ways; t in (0.5, 0.6] has FP 1/2 and miss 2/4; t <= 0.2: FP 1. The lowest worse
+    # error, 1/2, first reached at t = 0.21.
+    assert balanced_threshold(probabilities, absent) == pytest.approx(0.21)
+    with pytest.raises(ValueError):
+        balanced_threshold([0.5], [True])
+
+
+def test_apply_calibration_recomputes_probabilities_and_summary() -> None:
+    from crossmaps.tools.suite import apply_calibration
+
+    q = {"absent": True, "probability": 0.9, "correct": False, "score": 0.5,
+         "confidence": 1.0, "class": "x"}
+    result = {"worlds": [_row(0, 1.0, 0, 0, None, [q])], "summary": {}}
+    calibration = TargetCalibration(bias=-1.0, score_weight=2.0, confidence_weight=-1.0,
+                                    threshold=0.3)
+    out = apply_calibration(result, calibration)
+    # z = -1 + 2 * 0.5 - 1 = -1: p = 1 / (1 + e) = 0.269 < 0.3, so not a false positive.
+    got = out["worlds"][0]["fusions"]["crossmaps"]["queries"][0]["probability"]
+    assert got == pytest.approx(1.0 / (1.0 + math.e))
+    assert out["summary"]["absent_false_positive_rate"] == 0.0
+    assert result["worlds"][0]["fusions"]["crossmaps"]["queries"][0]["probability"] == 0.9

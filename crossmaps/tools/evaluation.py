@@ -37,8 +37,15 @@ answers all three with its one map):
   `adaptation_views` counts only the frames among those in which the moved class was in view
   (no map can know of a move before it sees the object again). Over several events, the slowest.
 
+An `absent` query (a class not in the scenario) is never scorable: its details (the top-1's
+`top1_score` and `top1_confidence`, recorded for every query) feed the target calibration
+(`crossmaps.tools.suite`).
+
 Top level: `ltm_precision`, `ltm_recall` (the LTM's), `transient_promotions` (LTM cells under a
 transient object's footprint whose best class is that transient's class, at the end),
+`ltm_stale_after_move` (the fraction of moved or removed objects whose old place still answers
+their class in the LTM at the end, `stale_after_move`; None without such events), with its
+`stale_after_move` and `moved_or_removed` counts,
 `adaptation_frames` and `adaptation_views` (the STM's), `frames`, `seconds` (wall time of the
 run, the one-time text model load excluded; a run on a shared `stream` adds the stream's own
 render and encode time, so it reads as a standalone run), `timing_s` (where the time went),
@@ -815,8 +822,9 @@ def main(argv: list[str] | None = None) -> int:
                         "(with --suite: its suite-table markers)")
     parser.add_argument("--suite", choices=sorted(SPLITS), default=None,
                         help="every fusion on every generated world of a fixed split")
-    parser.add_argument("--jobs", type=int, default=1,
-                        help="--suite: worlds evaluated in parallel processes")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                        help="--suite: worlds evaluated in parallel processes (default: one "
+                        "per core)")
     parser.add_argument("--quick", action="store_true",
                         help="--suite: its first six worlds (one of every path style)")
     parser.add_argument("--fit-calibration", metavar="JSON", default=None,
@@ -842,7 +850,12 @@ def main(argv: list[str] | None = None) -> int:
 def _suite_main(args: argparse.Namespace) -> int:
     """`crossmaps eval --suite`: JSON rows and summary, a table, or the README's suite table."""
     from crossmaps.shared.calibration import write_calibration
-    from crossmaps.tools.suite import SUITE_TABLE_MARKERS, fit_suite_calibration, run_suite
+    from crossmaps.tools.suite import (
+        SUITE_TABLE_MARKERS,
+        apply_calibration,
+        fit_suite_calibration,
+        run_suite,
+    )
     from crossmaps.tools.suite import summary_table as suite_table
 
     if args.fit_calibration and args.suite != "train":
@@ -851,7 +864,9 @@ def _suite_main(args: argparse.Namespace) -> int:
     if args.fit_calibration:
         calibration = fit_suite_calibration(result)
         write_calibration(calibration, args.fit_calibration)
-        print(json.dumps(calibration.to_dict(), sort_keys=True))
+        fitted = apply_calibration(result, calibration)
+        print(json.dumps({"calibration": calibration.to_dict(), "summary": fitted["summary"]},
+                         sort_keys=True))
         return 0
     if args.update_readme:
         table = suite_table(result)

@@ -218,6 +218,9 @@ def _report(endpoint: str, scenario: str | None) -> None:
         for spec in load_scenario(scenario).queries:
             _, vectors = client.embed_text([spec.text])
             reply = client.score(vectors[0], memory="ltm", top_k=1)
-            where = (f"({reply.targets[0].x_m:.2f}, {reply.targets[0].y_m:.2f}) m"
-                     if reply.targets else "not found")
-            print(f"  {spec.text!r:32} -> {where}   [truth: {spec.class_name}]")
+            best = reply.targets[0] if reply.targets else None
+            where = ("nothing scored" if best is None else
+                     f"({best.x_m:.2f}, {best.y_m:.2f}) m, p {best.probability:.2f}"
+                     + ("" if reply.found else ", not found"))
+            truth = "absent" if spec.absent else spec.class_name
+            print(f"  {spec.text!r:32} -> {where}   [truth: {truth}]")

@@ -27,6 +27,8 @@ bar over worlds on stderr; rows come back in split order, so the output does not
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 import os
 import statistics
@@ -268,11 +270,49 @@ def fit_suite_calibration(result: Mapping[str, Any]) -> TargetCalibration:
     out (they answer not found whatever the model)."""
     if result["suite"] != "train":
         raise ValueError("the calibration is fitted on train only")
-    queries = [q for row in result["worlds"] for q in row["fusions"]["crossmaps"]["queries"]
-               if q["score"] is not None]
+    every = [q for row in result["worlds"] for q in row["fusions"]["crossmaps"]["queries"]]
+    queries = [q for q in every if q["score"] is not None]
     absent = sum(q["absent"] for q in queries)
-    return fit_calibration(
+    model = fit_calibration(
         [q["score"] for q in queries], [q["confidence"] for q in queries],
-        [q["correct"] for q in queries],
+        [q["correct"] for q in queries])
+    probabilities = [None if q["score"] is None else model.probability(q["score"],
+                                                                        q["confidence"])
+                     for q in every]
+    threshold = balanced_threshold(probabilities, [q["absent"] for q in every])
+    return dataclasses.replace(
+        model, threshold=threshold,
         fitted_on=f"train{' --quick' if result['quick'] else ''}: {len(result['worlds'])} "
                   f"worlds, {len(queries) - absent} present and {absent} absent queries")
+
+
+def apply_calibration(result: Mapping[str, Any],
+                      calibration: TargetCalibration) -> dict[str, Any]:
+    """A suite result with every query's probability, and the summary, under another
+    calibration (the rows keep each top-1's score and confidence)."""
+    out = copy.deepcopy(dict(result))
+    for row in out["worlds"]:
+        for figures in row["fusions"].values():
+            for q in figures["queries"]:
+                q["probability"] = (None if q["score"] is None else
+                                    calibration.probability(q["score"], q["confidence"]))
+    out["calibration"] = calibration.to_dict()
+    out["summary"] = summarise(out["worlds"], calibration.threshold)
+    return out
+
+
+THRESHOLD_GRID = tuple(round(0.05 + 0.01 * i, 2) for i in range(91))
+"""Thresholds `balanced_threshold` tries: 0.05 to 0.95."""
+
+
+def balanced_threshold(probabilities: Sequence[float | None], absent: Sequence[bool]) -> float:
+    """The threshold of THRESHOLD_GRID with the smallest worse of the two error rates, the
+    absent false-positive rate (absent queries at or above it) and the present miss rate
+    (present ones below it, or without a target); ties go to the lower threshold."""
+    p = np.array([-1.0 if v is None else v for v in probabilities])
+    gone = np.asarray(absent, bool)
+    if not gone.any() or gone.all():
+        raise ValueError("need both absent and present queries to choose a threshold")
+    worst = [max(float(np.mean(p[gone] >= t)), float(np.mean(p[~gone] < t)))
+             for t in THRESHOLD_GRID]
+    return THRESHOLD_GRID[int(np.argmin(worst))]
