@@ -851,10 +851,10 @@ def _suite_main(args: argparse.Namespace) -> int:
     """`crossmaps eval --suite`: JSON rows and summary, a table, or the README's suite table."""
     from crossmaps.shared.calibration import write_calibration
     from crossmaps.tools.suite import (
-        SUITE_TABLE_MARKERS,
         apply_calibration,
         fit_suite_calibration,
         run_suite,
+        suite_markers,
     )
     from crossmaps.tools.suite import summary_table as suite_table
 
@@ -870,7 +870,7 @@ def _suite_main(args: argparse.Namespace) -> int:
         return 0
     if args.update_readme:
         table = suite_table(result)
-        replace_between_markers(args.update_readme, SUITE_TABLE_MARKERS, table)
+        replace_between_markers(args.update_readme, suite_markers(args.suite), table)
         print(table)
     elif args.table:
         print(suite_table(result))

@@ -55,7 +55,11 @@ from crossmaps.tools.evaluation import (
 QUICK_WORLDS = len(PATH_STYLES)
 """`--quick`: the first six worlds of a split, one of every path style."""
 CI95_Z = 1.96
-SUITE_TABLE_MARKERS = ("<!-- suite-table -->", "<!-- /suite-table -->")
+
+
+def suite_markers(split: str) -> tuple[str, str]:
+    """The README's markers around a split's summary table."""
+    return (f"<!-- suite-table-{split} -->", f"<!-- /suite-table-{split} -->")
 
 
 def world_style(name: str) -> str:
@@ -258,7 +262,8 @@ def summary_table(result: Mapping[str, Any]) -> str:
     fusions = result["summary"]["fusions"]
     lines = ["| split | fusion | " + " | ".join(t for _, t in _TABLE_FIGURES) + " |",
              "|" + "|".join(" --- " for _ in range(len(_TABLE_FIGURES) + 2)) + "|"]
-    for fusion, figures in fusions.items():
+    for fusion in sorted(fusions, key=lambda f: FUSIONS.index(f) if f in FUSIONS else 99):
+        figures = fusions[fusion]
         lines.append(f"| {result['suite']} ({figures['worlds']} worlds) | {fusion} | "
                      + " | ".join(_fmt(figures[k]) for k, _ in _TABLE_FIGURES) + " |")
     return "\n".join(lines)
