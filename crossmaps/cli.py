@@ -416,6 +416,10 @@ def _cmd_certs(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    if any(a == "--suite" or a.startswith("--suite=") for a in args.extra):
+        from crossmaps.tools.suite import main as suite_main
+
+        return suite_main(args.extra)
     from crossmaps.tools.evaluation import main as evaluation_main
 
     return evaluation_main(args.extra)

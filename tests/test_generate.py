@@ -359,3 +359,10 @@ def test_apply_calibration_recomputes_probabilities_and_summary() -> None:
     assert got == pytest.approx(1.0 / (1.0 + math.e))
     assert out["summary"]["absent_false_positive_rate"] == 0.0
     assert result["worlds"][0]["fusions"]["crossmaps"]["queries"][0]["probability"] == 0.9
+
+
+def test_cli_suite_refuses_to_fit_on_test() -> None:
+    out = subprocess.run([sys.executable, "-m", "crossmaps.cli", "eval", "--suite", "test",
+                          "--fit-calibration", "x.json"], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 2 and "fitted on train only" in out.stderr

@@ -84,7 +84,6 @@ from crossmaps.shared.config import MappingConfig, TileScale, TilingConfig
 from crossmaps.shared.geometry import Intrinsics, cell_centre
 from crossmaps.shared.progress import QUIET_ENV
 from crossmaps.shared.progress import progress as progress_bar
-from crossmaps.shared.sim.generate import SPLITS
 from crossmaps.shared.sim.scenario import (
     ROOM_CLASSES,
     PlacedObject,
@@ -803,7 +802,8 @@ def sweep(variants: Mapping[str, Mapping[str, Mapping[str, Any]]],
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`crossmaps eval`: one run as JSON, the whole table, or the README's table rewritten."""
+    """`crossmaps eval`: one run as JSON, the whole table, or the README's table rewritten
+    (`crossmaps eval --suite` is `crossmaps.tools.suite.main`)."""
     parser = argparse.ArgumentParser(prog="crossmaps eval", description=__doc__.split("\n")[0])
     parser.add_argument("--scenario", default="office-noisy",
                         help=f"shipped name ({', '.join(shipped_scenarios())}) or a TOML path")
@@ -818,24 +818,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--table", action="store_true",
                         help="run all fusions on all shipped scenarios; print the Markdown table")
     parser.add_argument("--update-readme", metavar="README", default=None,
-                        help="rewrite the table between the README's eval-table markers "
-                        "(with --suite: its suite-table markers)")
-    parser.add_argument("--suite", choices=sorted(SPLITS), default=None,
-                        help="every fusion on every generated world of a fixed split")
-    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
-                        help="--suite: worlds evaluated in parallel processes (default: one "
-                        "per core)")
-    parser.add_argument("--quick", action="store_true",
-                        help="--suite: its first six worlds (one of every path style)")
-    parser.add_argument("--fit-calibration", metavar="JSON", default=None,
-                        help="--suite train: fit the target probabilities on it, write JSON")
+                        help="rewrite the table between the README's eval-table markers")
     args = parser.parse_args(argv)
     if args.quiet:
         os.environ[QUIET_ENV] = "1"
-    if args.suite:
-        return _suite_main(args)
-    if args.fit_calibration:
-        parser.error("--fit-calibration needs --suite train")
     if args.update_readme:
         print(update_readme_table(args.update_readme))
     elif args.table:
@@ -843,38 +829,6 @@ def main(argv: list[str] | None = None) -> int:
     else:
         result = run_eval(args.scenario, args.fusion, rovers=args.rovers, progress=args.progress,
                           max_frames=args.max_frames)
-        print(json.dumps(result, sort_keys=True))
-    return 0
-
-
-def _suite_main(args: argparse.Namespace) -> int:
-    """`crossmaps eval --suite`: JSON rows and summary, a table, or the README's suite table."""
-    from crossmaps.shared.calibration import write_calibration
-    from crossmaps.tools.suite import (
-        apply_calibration,
-        fit_suite_calibration,
-        run_suite,
-        suite_markers,
-    )
-    from crossmaps.tools.suite import summary_table as suite_table
-
-    if args.fit_calibration and args.suite != "train":
-        raise EvaluationError("the calibration is fitted on train only")
-    result = run_suite(args.suite, jobs=args.jobs, quick=args.quick)
-    if args.fit_calibration:
-        calibration = fit_suite_calibration(result)
-        write_calibration(calibration, args.fit_calibration)
-        fitted = apply_calibration(result, calibration)
-        print(json.dumps({"calibration": calibration.to_dict(), "summary": fitted["summary"]},
-                         sort_keys=True))
-        return 0
-    if args.update_readme:
-        table = suite_table(result)
-        replace_between_markers(args.update_readme, suite_markers(args.suite), table)
-        print(table)
-    elif args.table:
-        print(suite_table(result))
-    else:
         print(json.dumps(result, sort_keys=True))
     return 0
 

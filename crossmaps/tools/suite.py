@@ -27,8 +27,10 @@ bar over worlds on stderr; rows come back in split order, so the output does not
 
 from __future__ import annotations
 
+import argparse
 import copy
 import dataclasses
+import json
 import math
 import os
 import statistics
@@ -39,7 +41,12 @@ from typing import Any
 
 import numpy as np
 
-from crossmaps.shared.calibration import TargetCalibration, fit_calibration, load_calibration
+from crossmaps.shared.calibration import (
+    TargetCalibration,
+    fit_calibration,
+    load_calibration,
+    write_calibration,
+)
 from crossmaps.shared.config import MappingConfig
 from crossmaps.shared.progress import QUIET_ENV
 from crossmaps.shared.progress import progress as progress_bar
@@ -49,6 +56,7 @@ from crossmaps.tools.evaluation import (
     FUSIONS,
     encode_stream,
     expected_calibration_error,
+    replace_between_markers,
     run_eval,
 )
 
@@ -321,3 +329,46 @@ def balanced_threshold(probabilities: Sequence[float | None], absent: Sequence[b
     worst = [max(float(np.mean(p[gone] >= t)), float(np.mean(p[~gone] < t)))
              for t in THRESHOLD_GRID]
     return THRESHOLD_GRID[int(np.argmin(worst))]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`crossmaps eval --suite train|test`: JSON rows and summary, a table, the README's table
+    of the split rewritten, or (train) the calibration refitted."""
+    parser = argparse.ArgumentParser(prog="crossmaps eval --suite",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--suite", choices=sorted(SPLITS), required=True,
+                        help="every fusion on every generated world of a fixed split")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                        help="worlds evaluated in parallel processes (default: one per core)")
+    parser.add_argument("--quick", action="store_true",
+                        help="the split's first six worlds (one of every path style)")
+    parser.add_argument("--json", action="store_true", help="print JSON (the default output)")
+    parser.add_argument("--table", action="store_true", help="print the summary as Markdown")
+    parser.add_argument("--update-readme", metavar="README", default=None,
+                        help="rewrite the table between the README's suite-table-SPLIT markers")
+    parser.add_argument("--fit-calibration", metavar="JSON", default=None,
+                        help="train only: fit the target probabilities on it, write them")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    if args.quiet:
+        os.environ[QUIET_ENV] = "1"
+    if args.jobs < 1:
+        parser.error("--jobs must be >= 1")
+    if args.fit_calibration and args.suite != "train":
+        parser.error("the calibration is fitted on train only")
+    result = run_suite(args.suite, jobs=args.jobs, quick=args.quick)
+    if args.fit_calibration:
+        calibration = fit_suite_calibration(result)
+        write_calibration(calibration, args.fit_calibration)
+        fitted = apply_calibration(result, calibration)
+        print(json.dumps({"calibration": calibration.to_dict(), "summary": fitted["summary"]},
+                         sort_keys=True))
+    elif args.update_readme:
+        table = summary_table(result)
+        replace_between_markers(args.update_readme, suite_markers(args.suite), table)
+        print(table)
+    elif args.table:
+        print(summary_table(result))
+    else:
+        print(json.dumps(result, sort_keys=True))
+    return 0
