@@ -37,8 +37,15 @@ answers all three with its one map):
   `adaptation_views` counts only the frames among those in which the moved class was in view
   (no map can know of a move before it sees the object again). Over several events, the slowest.
 
+An `absent` query (a class not in the scenario) is never scorable: its details (the top-1's
+`top1_score` and `top1_confidence`, recorded for every query) feed the target calibration
+(`crossmaps.tools.suite`).
+
 Top level: `ltm_precision`, `ltm_recall` (the LTM's), `transient_promotions` (LTM cells under a
 transient object's footprint whose best class is that transient's class, at the end),
+`ltm_stale_after_move` (the fraction of moved or removed objects whose old place still answers
+their class in the LTM at the end, `stale_after_move`; None without such events), with its
+`stale_after_move` and `moved_or_removed` counts,
 `adaptation_frames` and `adaptation_views` (the STM's), `frames`, `seconds` (wall time of the
 run, the one-time text model load excluded; a run on a shared `stream` adds the stream's own
 render and encode time, so it reads as a standalone run), `timing_s` (where the time went),
@@ -77,7 +84,6 @@ from crossmaps.shared.config import MappingConfig, TileScale, TilingConfig
 from crossmaps.shared.geometry import Intrinsics, cell_centre
 from crossmaps.shared.progress import QUIET_ENV
 from crossmaps.shared.progress import progress as progress_bar
-from crossmaps.shared.sim.generate import SPLITS
 from crossmaps.shared.sim.scenario import (
     ROOM_CLASSES,
     PlacedObject,
@@ -798,7 +804,8 @@ def sweep(variants: Mapping[str, Mapping[str, Mapping[str, Any]]],
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`crossmaps eval`: one run as JSON, the whole table, or the README's table rewritten."""
+    """`crossmaps eval`: one run as JSON, the whole table, or the README's table rewritten
+    (`crossmaps eval --suite` is `crossmaps.tools.suite.main`)."""
     parser = argparse.ArgumentParser(prog="crossmaps eval", description=__doc__.split("\n")[0])
     parser.add_argument("--scenario", default="office-noisy",
                         help=f"shipped name ({', '.join(shipped_scenarios())}) or a TOML path")
@@ -813,23 +820,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--table", action="store_true",
                         help="run all fusions on all shipped scenarios; print the Markdown table")
     parser.add_argument("--update-readme", metavar="README", default=None,
-                        help="rewrite the table between the README's eval-table markers "
-                        "(with --suite: its suite-table markers)")
-    parser.add_argument("--suite", choices=sorted(SPLITS), default=None,
-                        help="every fusion on every generated world of a fixed split")
-    parser.add_argument("--jobs", type=int, default=1,
-                        help="--suite: worlds evaluated in parallel processes")
-    parser.add_argument("--quick", action="store_true",
-                        help="--suite: its first six worlds (one of every path style)")
-    parser.add_argument("--fit-calibration", metavar="JSON", default=None,
-                        help="--suite train: fit the target probabilities on it, write JSON")
+                        help="rewrite the table between the README's eval-table markers")
     args = parser.parse_args(argv)
     if args.quiet:
         os.environ[QUIET_ENV] = "1"
-    if args.suite:
-        return _suite_main(args)
-    if args.fit_calibration:
-        parser.error("--fit-calibration needs --suite train")
     if args.update_readme:
         print(update_readme_table(args.update_readme))
     elif args.table:
@@ -837,31 +831,6 @@ def main(argv: list[str] | None = None) -> int:
     else:
         result = run_eval(args.scenario, args.fusion, rovers=args.rovers, progress=args.progress,
                           max_frames=args.max_frames)
-        print(json.dumps(result, sort_keys=True))
-    return 0
-
-
-def _suite_main(args: argparse.Namespace) -> int:
-    """`crossmaps eval --suite`: JSON rows and summary, a table, or the README's suite table."""
-    from crossmaps.shared.calibration import write_calibration
-    from crossmaps.tools.suite import SUITE_TABLE_MARKERS, fit_suite_calibration, run_suite
-    from crossmaps.tools.suite import summary_table as suite_table
-
-    if args.fit_calibration and args.suite != "train":
-        raise EvaluationError("the calibration is fitted on train only")
-    result = run_suite(args.suite, jobs=args.jobs, quick=args.quick)
-    if args.fit_calibration:
-        calibration = fit_suite_calibration(result)
-        write_calibration(calibration, args.fit_calibration)
-        print(json.dumps(calibration.to_dict(), sort_keys=True))
-        return 0
-    if args.update_readme:
-        table = suite_table(result)
-        replace_between_markers(args.update_readme, SUITE_TABLE_MARKERS, table)
-        print(table)
-    elif args.table:
-        print(suite_table(result))
-    else:
         print(json.dumps(result, sort_keys=True))
     return 0
 

@@ -27,6 +27,10 @@ bar over worlds on stderr; rows come back in split order, so the output does not
 
 from __future__ import annotations
 
+import argparse
+import copy
+import dataclasses
+import json
 import math
 import os
 import statistics
@@ -36,8 +40,14 @@ from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
+import torch
 
-from crossmaps.shared.calibration import TargetCalibration, fit_calibration, load_calibration
+from crossmaps.shared.calibration import (
+    TargetCalibration,
+    fit_calibration,
+    load_calibration,
+    write_calibration,
+)
 from crossmaps.shared.config import MappingConfig
 from crossmaps.shared.progress import QUIET_ENV
 from crossmaps.shared.progress import progress as progress_bar
@@ -47,13 +57,18 @@ from crossmaps.tools.evaluation import (
     FUSIONS,
     encode_stream,
     expected_calibration_error,
+    replace_between_markers,
     run_eval,
 )
 
 QUICK_WORLDS = len(PATH_STYLES)
 """`--quick`: the first six worlds of a split, one of every path style."""
 CI95_Z = 1.96
-SUITE_TABLE_MARKERS = ("<!-- suite-table -->", "<!-- /suite-table -->")
+
+
+def suite_markers(split: str) -> tuple[str, str]:
+    """The README's markers around a split's summary table."""
+    return (f"<!-- suite-table-{split} -->", f"<!-- /suite-table-{split} -->")
 
 
 def world_style(name: str) -> str:
@@ -179,12 +194,7 @@ def summarise(rows: Sequence[Mapping[str, Any]], threshold: float) -> dict[str, 
 
 def _init_worker() -> None:
     os.environ[QUIET_ENV] = "1"
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:  # the oracle's text model needs torch; evaluate_world will say so
-        pass
+    torch.set_num_threads(1)
 
 
 def _evaluate(args: tuple[Scenario, MappingConfig, TargetCalibration]) -> dict[str, Any]:
@@ -210,11 +220,16 @@ def run_suite(split: str, jobs: int = 1, quick: bool = False,
         if jobs == 1:
             quiet = os.environ.get(QUIET_ENV)
             os.environ[QUIET_ENV] = "1"  # the per-run bars under the suite's own
+            # One torch thread, as in a worker: a matrix product's last bits depend on its
+            # thread count, and the rows must not depend on jobs.
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
             try:
                 for i, item in enumerate(work):
                     rows[i] = _evaluate(item)
                     bar.update()
             finally:
+                torch.set_num_threads(threads)
                 if quiet is None:
                     os.environ.pop(QUIET_ENV, None)
                 else:
@@ -256,7 +271,8 @@ def summary_table(result: Mapping[str, Any]) -> str:
     fusions = result["summary"]["fusions"]
     lines = ["| split | fusion | " + " | ".join(t for _, t in _TABLE_FIGURES) + " |",
              "|" + "|".join(" --- " for _ in range(len(_TABLE_FIGURES) + 2)) + "|"]
-    for fusion, figures in fusions.items():
+    for fusion in sorted(fusions, key=lambda f: FUSIONS.index(f) if f in FUSIONS else 99):
+        figures = fusions[fusion]
         lines.append(f"| {result['suite']} ({figures['worlds']} worlds) | {fusion} | "
                      + " | ".join(_fmt(figures[k]) for k, _ in _TABLE_FIGURES) + " |")
     return "\n".join(lines)
@@ -268,11 +284,92 @@ def fit_suite_calibration(result: Mapping[str, Any]) -> TargetCalibration:
     out (they answer not found whatever the model)."""
     if result["suite"] != "train":
         raise ValueError("the calibration is fitted on train only")
-    queries = [q for row in result["worlds"] for q in row["fusions"]["crossmaps"]["queries"]
-               if q["score"] is not None]
+    every = [q for row in result["worlds"] for q in row["fusions"]["crossmaps"]["queries"]]
+    queries = [q for q in every if q["score"] is not None]
     absent = sum(q["absent"] for q in queries)
-    return fit_calibration(
+    model = fit_calibration(
         [q["score"] for q in queries], [q["confidence"] for q in queries],
-        [q["correct"] for q in queries],
+        [q["correct"] for q in queries])
+    probabilities = [None if q["score"] is None else model.probability(q["score"],
+                                                                        q["confidence"])
+                     for q in every]
+    threshold = balanced_threshold(probabilities, [q["absent"] for q in every])
+    return dataclasses.replace(
+        model, threshold=threshold,
         fitted_on=f"train{' --quick' if result['quick'] else ''}: {len(result['worlds'])} "
                   f"worlds, {len(queries) - absent} present and {absent} absent queries")
+
+
+def apply_calibration(result: Mapping[str, Any],
+                      calibration: TargetCalibration) -> dict[str, Any]:
+    """A suite result with every query's probability, and the summary, under another
+    calibration (the rows keep each top-1's score and confidence)."""
+    out = copy.deepcopy(dict(result))
+    for row in out["worlds"]:
+        for figures in row["fusions"].values():
+            for q in figures["queries"]:
+                q["probability"] = (None if q["score"] is None else
+                                    calibration.probability(q["score"], q["confidence"]))
+    out["calibration"] = calibration.to_dict()
+    out["summary"] = summarise(out["worlds"], calibration.threshold)
+    return out
+
+
+THRESHOLD_GRID = tuple(round(0.05 + 0.01 * i, 2) for i in range(91))
+"""Thresholds `balanced_threshold` tries: 0.05 to 0.95."""
+
+
+def balanced_threshold(probabilities: Sequence[float | None], absent: Sequence[bool]) -> float:
+    """The threshold of THRESHOLD_GRID with the smallest worse of the two error rates, the
+    absent false-positive rate (absent queries at or above it) and the present miss rate
+    (present ones below it, or without a target); ties go to the lower threshold."""
+    p = np.array([-1.0 if v is None else v for v in probabilities])
+    gone = np.asarray(absent, bool)
+    if not gone.any() or gone.all():
+        raise ValueError("need both absent and present queries to choose a threshold")
+    worst = [max(float(np.mean(p[gone] >= t)), float(np.mean(p[~gone] < t)))
+             for t in THRESHOLD_GRID]
+    return THRESHOLD_GRID[int(np.argmin(worst))]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`crossmaps eval --suite train|test`: JSON rows and summary, a table, the README's table
+    of the split rewritten, or (train) the calibration refitted."""
+    parser = argparse.ArgumentParser(prog="crossmaps eval --suite",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--suite", choices=sorted(SPLITS), required=True,
+                        help="every fusion on every generated world of a fixed split")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                        help="worlds evaluated in parallel processes (default: one per core)")
+    parser.add_argument("--quick", action="store_true",
+                        help="the split's first six worlds (one of every path style)")
+    parser.add_argument("--json", action="store_true", help="print JSON (the default output)")
+    parser.add_argument("--table", action="store_true", help="print the summary as Markdown")
+    parser.add_argument("--update-readme", metavar="README", default=None,
+                        help="rewrite the table between the README's suite-table-SPLIT markers")
+    parser.add_argument("--fit-calibration", metavar="JSON", default=None,
+                        help="train only: fit the target probabilities on it, write them")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    if args.quiet:
+        os.environ[QUIET_ENV] = "1"
+    if args.jobs < 1:
+        parser.error("--jobs must be >= 1")
+    if args.fit_calibration and args.suite != "train":
+        parser.error("the calibration is fitted on train only")
+    result = run_suite(args.suite, jobs=args.jobs, quick=args.quick)
+    if args.fit_calibration:
+        calibration = fit_suite_calibration(result)
+        write_calibration(calibration, args.fit_calibration)
+        fitted = apply_calibration(result, calibration)
+        print(json.dumps({"calibration": calibration.to_dict(), "summary": fitted["summary"]},
+                         sort_keys=True))
+    elif args.update_readme:
+        table = summary_table(result)
+        replace_between_markers(args.update_readme, suite_markers(args.suite), table)
+        print(table)
+    elif args.table:
+        print(summary_table(result))
+    else:
+        print(json.dumps(result, sort_keys=True))
+    return 0
