@@ -50,6 +50,14 @@ def _bench_query(args: argparse.Namespace) -> dict:
                        submaps=args.submaps)
 
 
+def _bench_bigmap(args: argparse.Namespace) -> dict:
+    from crossmaps.bench.bigmap import bench_bigmap
+
+    return bench_bigmap(cells=args.cells, dim=args.dim, queries=args.queries,
+                        uniform_queries=args.uniform_queries,
+                        embedding_dtype=args.embedding_dtype, threads=args.threads)
+
+
 def _bench_pipeline(args: argparse.Namespace) -> dict:
     from crossmaps.bench.pipeline import bench_pipeline
 
@@ -154,6 +162,14 @@ def _register_benches() -> None:
                        help="also the same cells spread over this many overlapping submaps, "
                             "beside the single layer in the same run")
 
+    def bigmap_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--cells", type=int, default=10_000_000)
+        p.add_argument("--dim", type=int, default=768)
+        p.add_argument("--queries", type=int, default=20)
+        p.add_argument("--uniform-queries", type=int, default=3,
+                       help="questions in random directions, which no bound prunes")
+        p.add_argument("--embedding-dtype", default="float16", help="float16 | float32")
+
     def persistence_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--cells", type=int, default=100_000)
         p.add_argument("--kills", type=int, default=5, help="SIGKILL trials of a real mapper")
@@ -236,6 +252,7 @@ def _register_benches() -> None:
     BENCHES["ros2-ingest"] = (ros2_args, _bench_ros2_ingest)
     BENCHES["fusion"] = (fusion_args, _bench_fusion)
     BENCHES["query"] = (query_args, _bench_query)
+    BENCHES["bigmap"] = (bigmap_args, _bench_bigmap)
     BENCHES["persistence"] = (persistence_args, _bench_persistence)
     BENCHES["encoder"] = (encoder_args, _bench_encoder)
     BENCHES["render"] = (render_args, _bench_render)
@@ -266,6 +283,7 @@ BENCH_SKIPPED = 77
 BENCH_QUICK: dict[str, dict[str, object]] = {
     "fusion": {"frames": 3, "reference_frames": 2, "rounds": 1},
     "query": {"cells": 5000, "queries": 4},
+    "bigmap": {"cells": 20_000, "dim": 64, "queries": 3, "uniform_queries": 1},
     "persistence": {"cells": 5000, "kills": 1, "frames": 10},
     "pipeline": {"rovers": 1, "seconds": 3.0},
     "encoder": {"batch": 16, "frames": 1},

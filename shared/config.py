@@ -128,7 +128,8 @@ class FusionConfig:
         _check(1 <= self.viewpoint_bins <= 8, "viewpoint_bins in [1, 8] (one byte of mask)")
         _check(self.viewpoint_boost >= 0.0, "viewpoint_boost >= 0")
         _check(self.confidence_saturation_w > 0.0, "confidence_saturation_w > 0")
-        _check(self.embedding_dtype in ("float16", "float32"), "embedding_dtype float16|float32")
+        _check(self.embedding_dtype in ("float16", "float32", "int8"),
+               "embedding_dtype float16|float32|int8")
 
 
 @dataclass(frozen=True)
@@ -179,6 +180,12 @@ class QueryConfig:
     query's cosine over the map: what the map's background (floor, walls) scores. Embedding
     spaces put unrelated concepts at cosines well above 0, so without it a confident wall cell
     outranks a less certain view of the object asked for. None ranks by max(0, s) (authors)."""
+    target_contrast_cells: int | None = 100_000
+    """The quantile is taken over at most this many cells: every ceil(N / this)-th cell of the
+    pass (in its cell order, which the map decides). A map of up to this many cells uses every
+    cell; on a bigger map the sample's quantile differs from the whole map's by a fraction of
+    its spread, and a pass that scores only some cells (`pruning`) needs only the sample's
+    cosines, not every cell's. None: every cell, whatever the map's size."""
 
     def __post_init__(self) -> None:
         _check(self.top_k >= 1, "top_k >= 1")
@@ -186,6 +193,8 @@ class QueryConfig:
                or 0.0 <= self.target_contrast_quantile < 1.0,
                "target_contrast_quantile in [0, 1) or None")
         _check(self.target_separation_m >= 0.0, "target_separation_m >= 0")
+        _check(self.target_contrast_cells is None or self.target_contrast_cells >= 1,
+               "target_contrast_cells >= 1 or None")
 
 
 @dataclass(frozen=True)

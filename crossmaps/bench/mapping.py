@@ -131,7 +131,7 @@ def synthetic_layer(cells: int, dim: int, config: MappingConfig,
         chunk = layer.chunks[key]
         vec = rng.normal(size=(members.size, dim)).astype(np.float32)
         vec /= np.linalg.norm(vec, axis=1, keepdims=True)
-        chunk.direction[slots] = vec
+        chunk.set_vectors(slots, vec)
         chunk.s_norm[slots] = rng.uniform(0.5, 5.0, members.size)
         chunk.weight[slots] = rng.uniform(0.5, 10.0, members.size)
         chunk.coherence_weight[slots] = chunk.weight[slots] * rng.uniform(1.0, 3.0, members.size)

@@ -9,7 +9,10 @@ served from another host.
 Per cell (one slot of a chunk):
 - `direction` (D, float16 by default) and `s_norm` (float32): the semantic accumulator
   S = s_norm * direction, kept as unit direction plus norm so that float16 storage never
-  overflows however much evidence a cell collects;
+  overflows however much evidence a cell collects. With `int8` storage (`quantize`) the
+  direction is D int8 codes and a float32 `code_scale`: direction = code_scale * codes, the
+  codes the direction rounded at 127 / its largest component, the scale giving back its norm
+  (half the bytes of float16, for maps too big for them);
 - `weight` (W): the decayed confidence accumulator;
 - `coherence_weight`: the sum of the confidences that built S, decayed exactly as S is, so that
   coherence = |S| / coherence_weight is the norm of the (confidence-weighted) mean of the unit
@@ -67,6 +70,34 @@ def pack_cells(cells: NDArray[np.int64]) -> NDArray[np.int64]:
     return (cells[:, 0] << 32) | (cells[:, 1] & 0xFFFFFFFF)
 
 
+PRODUCT_DTYPES = {np.dtype(np.float16): np.dtype(np.float16),
+                  np.dtype(np.float32): np.dtype(np.float32),
+                  np.dtype(np.int8): np.dtype(np.float16)}
+"""The dtype a query pass computes a storage dtype's dot products in: int8 codes are exact
+in float16, so their products are float16 matrix-vector products like float16 storage's."""
+
+
+def quantize(vectors: NDArray[np.floating]) -> tuple[NDArray[np.int8], NDArray[np.float32]]:
+    """int8 codes and per-row scales of (n, D) vectors: codes = round(127 v / max|v|), scale =
+    |v| / |codes|, so that scale * codes has v's norm and direction to within half a code
+    step per component (zero rows stay zero)."""
+    v = np.asarray(vectors, np.float32)
+    top = np.abs(v).max(axis=1, initial=0.0)
+    step = np.divide(np.float32(127.0), top, out=np.zeros_like(top), where=top > 0)
+    codes = np.rint(v * step[:, None]).astype(np.int8)
+    code_norm = np.sqrt(np.einsum("ij,ij->i", codes, codes, dtype=np.float32))
+    norm = np.sqrt(np.einsum("ij,ij->i", v, v))
+    scale = np.divide(norm, code_norm, out=np.zeros_like(norm), where=code_norm > 0)
+    return codes, scale.astype(np.float32)
+
+
+def dequantize(codes: NDArray[np.int8], scale: NDArray[np.float32]) -> NDArray[np.float32]:
+    """The float32 vectors of int8 codes and their scales."""
+    out = codes.astype(np.float32)
+    out *= scale[:, None]
+    return out
+
+
 class _ScalarField:
     """A chunk's scalar field by name: a (strided, writable) view of its record array."""
 
@@ -101,6 +132,9 @@ class Chunk:
         self._slot_of_local = np.full(chunk_cells * chunk_cells, -1, np.int32)
         capacity = 16
         self.direction = np.zeros((capacity, dim), dtype)
+        self.code_scale: NDArray[np.float32] | None = (
+            np.zeros(capacity, np.float32) if np.dtype(dtype) == np.int8 else None)
+        """int8 storage: per slot, the scale of its codes (see `quantize`); else None."""
         self.scalars = np.zeros(capacity, SCALAR_RECORD)
         self.stamp = next(STAMPS)
         """New whenever a block stores into this chunk (`CellBlock.write`, vectors and records
@@ -129,6 +163,10 @@ class Chunk:
         direction = np.zeros((capacity, self.dim), self.direction.dtype)
         direction[: self.size] = self.direction[: self.size]
         self.direction = direction
+        if self.code_scale is not None:
+            code_scale = np.zeros(capacity, np.float32)
+            code_scale[: self.size] = self.code_scale[: self.size]
+            self.code_scale = code_scale
         scalars = np.zeros(capacity, SCALAR_RECORD)
         scalars[: self.size] = self.scalars[: self.size]
         self.scalars = scalars
@@ -158,6 +196,21 @@ class Chunk:
             slots[new] = new_slots
         return slots
 
+    def vectors(self, slots: NDArray[np.integer] | slice = slice(None)) -> NDArray[np.float32]:
+        """The stored directions of some slots as float32 (decoded where int8)."""
+        if self.code_scale is None:
+            return self.direction[slots].astype(np.float32)
+        return dequantize(self.direction[slots], self.code_scale[slots])
+
+    def set_vectors(self, slots: NDArray[np.integer], vectors: NDArray[np.floating]) -> None:
+        """Store directions into some slots in the chunk's dtype (quantized where int8) and
+        take a new stamp (see `touch`)."""
+        if self.code_scale is None:
+            self.direction[slots] = vectors
+        else:
+            self.direction[slots], self.code_scale[slots] = quantize(vectors)
+        self.touch(slots)
+
     def cells(self) -> NDArray[np.int64]:
         """Global (ix, iy) of the occupied cells (size x 2); cached until the chunk changes."""
         if self._cells is None or self._cells.shape[0] != self.size:
@@ -170,6 +223,8 @@ class Chunk:
     def arrays(self) -> dict[str, NDArray[np.generic]]:
         """The chunk's state as plain arrays (views, trimmed to the occupied slots)."""
         out = {"direction": self.direction[: self.size]}
+        if self.code_scale is not None:
+            out["code_scale"] = self.code_scale[: self.size]
         for name in SCALAR_FIELDS:
             out[name] = getattr(self, name)[: self.size]
         return out
@@ -182,6 +237,8 @@ class Chunk:
         n = int(direction.shape[0])
         chunk._grow(n)
         chunk.direction[:n] = direction
+        if chunk.code_scale is not None:
+            chunk.code_scale[:n] = np.asarray(arrays["code_scale"], np.float32)
         for name, kind in SCALAR_FIELDS.items():
             getattr(chunk, name)[:n] = np.asarray(arrays[name], kind)
         chunk.size = n
@@ -196,6 +253,7 @@ class Chunk:
     def nbytes(self) -> int:
         """Bytes held for occupied cells (what a cell costs, not the spare capacity)."""
         per_cell = self.dim * self.direction.dtype.itemsize
+        per_cell += 0 if self.code_scale is None else self.code_scale.itemsize
         per_cell += sum(np.dtype(k).itemsize for k in SCALAR_FIELDS.values())
         return self.size * per_cell + self._slot_of_local.nbytes
 
@@ -236,10 +294,14 @@ class CellBlock:
         stored = np.empty((n, layer.dim), layer.dtype)
         self._records = np.empty(n, SCALAR_RECORD)
         records = self._records.view(_RECORD_BYTES)
+        code_scale = np.empty(n, np.float32) if layer.dtype == np.int8 else None
         for chunk, start, end, run_slots in runs:
             np.take(chunk.direction, run_slots, axis=0, out=stored[start:end])
             np.take(chunk.scalars.view(_RECORD_BYTES), run_slots, out=records[start:end])
-        self.direction = _cast(stored, np.float32)
+            if code_scale is not None:
+                np.take(chunk.code_scale, run_slots, out=code_scale[start:end])
+        self.direction = (_cast(stored, np.float32) if code_scale is None
+                          else dequantize(stored, code_scale))
         """(C, D) float32 unit directions (a working copy)."""
 
     def __len__(self) -> int:
@@ -257,10 +319,17 @@ class CellBlock:
                 self.direction = values
             else:
                 self._records[name] = values
-        stored = _row_bytes(np.ascontiguousarray(_cast(self.direction, self.layer.dtype)))
+        code_scale = None
+        if self.layer.dtype == np.int8:
+            codes, code_scale = quantize(self.direction)
+            stored = _row_bytes(codes)
+        else:
+            stored = _row_bytes(np.ascontiguousarray(_cast(self.direction, self.layer.dtype)))
         records = self._records.view(_RECORD_BYTES)
         for chunk, start, end, run_slots in self._runs:
             _row_bytes(chunk.direction)[run_slots] = stored[start:end]
+            if code_scale is not None:
+                chunk.code_scale[run_slots] = code_scale[start:end]
             chunk.touch(run_slots)
             chunk.scalars.view(_RECORD_BYTES)[run_slots] = records[start:end]
         self.layer.mark_dirty([run[0].key for run in self._runs])
@@ -426,13 +495,16 @@ class CellLayer:
         chunks = [c for c in self.chunks.values() if c.size]
         if not chunks:
             out = {"cells": np.zeros((0, 2), np.int64),
-                   "direction": np.zeros((0, self.dim), self.dtype)}
+                   "direction": np.zeros((0, self.dim),
+                                         np.float32 if self.dtype == np.int8 else self.dtype)}
             for name, kind in SCALAR_FIELDS.items():
                 out[name] = np.zeros(0, kind)
             return out
         out = {"cells": np.concatenate([c.cells() for c in chunks])}
         for name in ("direction", *SCALAR_FIELDS):
             out[name] = np.concatenate([c.arrays()[name] for c in chunks])
+        if self.dtype == np.int8:  # directions as numbers, not codes
+            out["direction"] = np.concatenate([c.vectors(slice(0, c.size)) for c in chunks])
         return out
 
     def nbytes(self) -> int:

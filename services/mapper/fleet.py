@@ -427,7 +427,7 @@ class FleetMap:
                 lam_s = lam if fusion.decay_embedding else np.ones_like(lam)
                 np.add.at(weight, rows, chunk.weight[sl] * lam)
                 np.add.at(cohw, rows, chunk.coherence_weight[sl] * lam_s)
-                np.add.at(s_vector, rows, chunk.direction[sl].astype(np.float64)
+                np.add.at(s_vector, rows, chunk.vectors(sl).astype(np.float64)
                           * (chunk.s_norm[sl] * lam_s)[:, None])
             return Support(weight, cohw, s_vector)
 

@@ -25,7 +25,7 @@ import torch
 from numpy.typing import NDArray
 
 from crossmaps.services.mapper import rules
-from crossmaps.services.mapper.cells import CellLayer, Chunk, pack_cells
+from crossmaps.services.mapper.cells import PRODUCT_DTYPES, CellLayer, Chunk, pack_cells
 from crossmaps.shared.config import FusionConfig, MappingConfig
 from crossmaps.shared.geometry import cell_centre, cell_of, yaw_of
 
@@ -151,7 +151,8 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     dtype = layers[0][0].layer.dtype
     if any(p.layer.dtype != dtype for p, _ in layers):
         raise ValueError("the layers of one map must share one storage dtype")
-    products = np.empty((queries.shape[0], sum(chunk.size for chunk in chunks)), dtype)
+    products = np.empty((queries.shape[0], sum(chunk.size for chunk in chunks)),
+                        PRODUCT_DTYPES[np.dtype(dtype)])
     jobs = (cache.dots.recall(queries, chunks, products) if cache is not None
             else _all_dot_jobs(chunks))
     parts = _split_jobs(jobs, queries.shape[0], DOT_PARTS if executor is not None else 1)
@@ -184,11 +185,12 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     quantile = config.query.target_contrast_quantile
     backgrounds = np.zeros((cosine.shape[0], 1), np.float32)
     if quantile is not None and cosine.shape[1]:
-        k = min(cosine.shape[1] - 1, int(quantile * cosine.shape[1]))
+        sample = cosine[:, ::contrast_stride(cosine.shape[1], config)]
+        k = min(sample.shape[1] - 1, int(quantile * sample.shape[1]))
         rows = range(cosine.shape[0])
-        backgrounds[:, 0] = list(executor.map(lambda j: kth_smallest(cosine[j], k), rows)
+        backgrounds[:, 0] = list(executor.map(lambda j: kth_smallest(sample[j], k), rows)
                                  if executor is not None and len(rows) > 1
-                                 else (kth_smallest(cosine[j], k) for j in rows))
+                                 else (kth_smallest(sample[j], k) for j in rows))
     rank = cosine - backgrounds
     np.maximum(rank, 0.0, out=rank)
     rank *= state.rank_weight
@@ -199,6 +201,12 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
                        resolution_m=config.fusion.resolution_m,
                        candidates=None if best is None else best[j])
             for j in range(len(queries))]
+
+
+def contrast_stride(cells: int, config: MappingConfig) -> int:
+    """Every how many cells the background quantile samples (`target_contrast_cells`)."""
+    most = config.query.target_contrast_cells
+    return 1 if most is None or cells <= most else -(-cells // most)
 
 
 def candidate_count(k: int) -> int:
@@ -279,6 +287,8 @@ def _run_dot_jobs(jobs: list[_DotJob], queries: NDArray[np.float32],
     for job in jobs:
         n = job.chunk.size
         block = torch.from_numpy(job.chunk.direction[:n])
+        if block.dtype == torch.int8:  # codes are exact in float16 (see `cells.quantize`)
+            block = block.to(out.dtype)
         if job.rows is None:
             target, q, rows = out[:, job.start:job.start + n], rounded, rows_of_all
         else:
@@ -345,6 +355,26 @@ class _CellState:
     """coherence x confidence: what a cell's rank is scaled by."""
     everywhere_positive: bool
     """Whether every cell's |S| > 0 (else the cosine is 0 where it is not)."""
+    layout: CellLayout | None = None
+    """How the cells fall into groups, for a pass that scores only some (`pruning`)."""
+
+
+@dataclass(frozen=True)
+class CellLayout:
+    """How a pass's cells and entries fall into groups: one per chunk of a single layer (its
+    alive slots are its cells), one per map chunk where layers compose. A group's cells are a
+    contiguous range of the pass's cells, its entries a contiguous range of the entries the
+    pass gathers (slots of the pass's chunks in order for a single layer; merge order where
+    layers compose), so a pass over some groups computes their cells exactly as a full pass."""
+
+    cell_bounds: NDArray[np.int64]
+    """(G + 1,) group g's cells are [cell_bounds[g], cell_bounds[g + 1])."""
+    entry_bounds: NDArray[np.int64]
+    """(G + 1,) group g's entries are [entry_bounds[g], entry_bounds[g + 1])."""
+    entry_cell: NDArray[np.int64] | None = None
+    """Where layers compose: each entry's cell (an index into the pass's cells)."""
+    position: NDArray[np.int16] | None = None
+    """Where layers compose: each entry's place among its cell's entries."""
 
 
 def _occupied(placed: list[PlacedLayer]) -> list[tuple[PlacedLayer, list[Chunk]]]:
@@ -401,6 +431,9 @@ class _ChunkPart:
     decays: bool
     coherence: NDArray[np.float32]
     """Each entry's shaped coherence on its own (what a cell of one entry has)."""
+    dot_scale: NDArray[np.float64]
+    """What an entry's stored dot product is multiplied by: s_norm, times the code scale of
+    int8 storage (whose products are of the codes)."""
     _by_map_chunk: dict[int, NDArray[np.int64]] | None = None
     _sorted_weight: NDArray[np.float64] | None = None
     _uids: NDArray[np.int64] | None = None
@@ -460,9 +493,11 @@ def _chunk_part(p: PlacedLayer, chunk: Chunk, version: tuple, reference_s: float
         mask = rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
     coherence = rules.shaped_coherence(rules.coherence(s_norm, cohw),
                                        config.promotion).astype(np.float32)
+    dot_scale = s_norm if chunk.code_scale is None else s_norm * chunk.code_scale[:n]
     part = _ChunkPart(_pid(p.layer, chunk), (p.layer.order_key, chunk.key), chunk, version,
-                      cells, pack_cells(cells), s_norm, cohw, weight, mask, p.decays, coherence)
-    for array in (cells, part.keys, s_norm, cohw, weight, mask, coherence):
+                      cells, pack_cells(cells), s_norm, cohw, weight, mask, p.decays, coherence,
+                      dot_scale)
+    for array in (cells, part.keys, s_norm, cohw, weight, mask, coherence, dot_scale):
         array.flags.writeable = False
     return part
 
@@ -667,8 +702,11 @@ class ScoringCache:
                    for k in ("s_norm", "cohw", "weight", "mask")}}
         coherence = np.concatenate([m.coherence for m in chunks])
         merge = _position_merge(entry_cell, position, flat["cells"].shape[0])
+        layout = CellLayout(
+            np.cumsum([0] + [m.cells.shape[0] for m in chunks]),
+            np.cumsum([0] + [m.entry_cell.size for m in chunks]), entry_cell, position)
         return _finish(flat, np.concatenate([m.entry_scale for m in chunks]), None, columns,
-                       merge, coherence, g, config)
+                       merge, coherence, g, config, layout)
 
 
 def _threshold(decays: bool, any_decays: bool, now_s: float, reference_s: float,
@@ -693,7 +731,7 @@ def _single_layer_state(order: list[_ChunkPart], thresholds: dict[bool, float], 
             **{k: np.concatenate([getattr(part, k) for part in order])
                for k in ("s_norm", "cohw", "weight", "mask")}}
     coherence = np.concatenate([part.coherence for part in order])
-    scale = flat["s_norm"].astype(np.float32)
+    scale = np.concatenate([part.dot_scale for part in order]).astype(np.float32)
     assert alive is not None
     if np.all(alive):
         alive = None
@@ -701,13 +739,15 @@ def _single_layer_state(order: list[_ChunkPart], thresholds: dict[bool, float], 
         # np.compress: 10x faster than indexing on (n, 2) cells.
         flat = {k: np.compress(alive, v, axis=0) for k, v in flat.items()}
         coherence = np.compress(alive, coherence)
-    return _finish(flat, scale, alive, None, None, coherence, g, config)
+    layout = CellLayout(np.cumsum([0] + [int(np.count_nonzero(a)) for a in alive_parts]),
+                        np.cumsum([0] + [a.size for a in alive_parts]))
+    return _finish(flat, scale, alive, None, None, coherence, g, config, layout)
 
 
 def _finish(flat: dict[str, NDArray], scale: NDArray[np.float32],
             alive: NDArray[np.bool_] | None, columns: NDArray[np.int64] | None,
             merge: _Merge | None, coherence: NDArray[np.float32], g: float,
-            config: MappingConfig) -> _CellState:
+            config: MappingConfig, layout: CellLayout | None = None) -> _CellState:
     """The state from the cells' composed sums: the confidence of their W at the pass's time
     (g: the decay from the reference time to it)."""
     weight = flat["weight"] * g if g != 1.0 else flat["weight"]
@@ -715,7 +755,7 @@ def _finish(flat: dict[str, NDArray], scale: NDArray[np.float32],
     state = _CellState(flat, scale, alive, columns, merge, flat["s_norm"].astype(np.float32),
                        coherence, confidence.astype(np.float32),
                        (coherence * confidence).astype(np.float32),
-                       bool(np.all(flat["s_norm"] > 0)))
+                       bool(np.all(flat["s_norm"] > 0)), layout)
     for array in (*flat.values(), scale, state.norm, state.coherence, state.confidence,
                   state.rank_weight):
         array.flags.writeable = False
@@ -762,7 +802,7 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
     pid = np.repeat([part.pid for _, part, _ in pieces], sizes)
     slot = np.concatenate([e for _, _, e in pieces])
     take = {name: np.concatenate([getattr(part, name)[e] for _, part, e in pieces])
-            for name in ("keys", "s_norm", "cohw", "weight", "mask")}
+            for name in ("keys", "s_norm", "cohw", "weight", "mask", "dot_scale")}
     cells = np.concatenate([part.cells[e] for _, part, e in pieces])
     uids = np.concatenate([part.uids()[e] for _, part, e in pieces])
     # By map chunk, then cell; a cell's entries stay in canonical order (lexsort is stable).
@@ -814,7 +854,7 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
     pair_order = np.argsort(pair_chunk, kind="stable")
     pair_bounds = np.searchsorted(pair_chunk[pair_order], cell_chunk[chunk_bounds[:-1]])
     pair_bounds = [*pair_bounds.tolist(), pair_order.size]
-    scale = s.astype(np.float32)
+    scale = take["dot_scale"].astype(np.float32)
     result: dict[int, _MapChunk] = {}
     for i in range(chunk_bounds.size - 1):
         c0, c1 = int(chunk_bounds[i]), int(chunk_bounds[i + 1])
@@ -1099,12 +1139,17 @@ def _direction_cosines(a: NDArray[np.int64], b: NDArray[np.int64], chunk_table: 
     of = np.searchsorted(starts, distinct, side="right") - 1
     bounds = np.flatnonzero(np.diff(of, prepend=-1, append=-1))
     dim = chunk_table[0].dim
-    rows = torch.empty((distinct.size, dim), dtype=torch.from_numpy(
+    coded = chunk_table[0].code_scale is not None
+    rows = torch.empty((distinct.size, dim), dtype=torch.float32 if coded else torch.from_numpy(
         chunk_table[0].direction[:0]).dtype)
     slots = torch.from_numpy(distinct - starts[of])
     for lo, hi in itertools.pairwise(bounds):
-        torch.index_select(torch.from_numpy(chunk_table[int(of[lo])].direction), 0,
-                           slots[lo:hi], out=rows[lo:hi])
+        chunk = chunk_table[int(of[lo])]
+        if coded:  # int8: the decoded directions (`Chunk.vectors`)
+            rows[lo:hi] = torch.from_numpy(chunk.vectors(slots[lo:hi].numpy()))
+        else:
+            torch.index_select(torch.from_numpy(chunk.direction), 0, slots[lo:hi],
+                               out=rows[lo:hi])
     ia = torch.from_numpy(inverse[:a.size])
     ib = torch.from_numpy(inverse[a.size:])
     out = torch.empty(a.size)

@@ -298,8 +298,15 @@ class MapStore:
         count = 0
         for row in self._db.execute("SELECT * FROM chunks"):
             rover_id, piece_id, memory, cx, cy, cells, *blobs = row
-            arrays = {"direction": _array(blobs[0], dtype, cells * fleet.dim, "direction")
-                      .reshape(cells, fleet.dim)}
+            if dtype == np.int8:  # the codes, then their float32 scales (`cells.quantize`)
+                codes = blobs[0][:cells * fleet.dim]
+                arrays = {"direction": _array(codes, dtype, cells * fleet.dim, "direction")
+                          .reshape(cells, fleet.dim),
+                          "code_scale": _array(blobs[0][len(codes):], "<f4", cells,
+                                               "direction scale")}
+            else:
+                arrays = {"direction": _array(blobs[0], dtype, cells * fleet.dim, "direction")
+                          .reshape(cells, fleet.dim)}
             for name, blob in zip(SCALAR_FIELDS, blobs[1:], strict=True):
                 arrays[name] = _array(blob, np.dtype(SCALAR_FIELDS[name]).newbyteorder("<"),
                                       cells, name)
@@ -358,6 +365,8 @@ def snapshot_dirty(fleet: FleetMap) -> tuple[list[ChunkRecord], list[RoverRecord
                         continue
                     arrays = {name: np.ascontiguousarray(a).astype(a.dtype.newbyteorder("<"))
                               .tobytes() for name, a in chunk.arrays().items()}
+                    if "code_scale" in arrays:  # int8: the codes, then their scales
+                        arrays["direction"] += arrays.pop("code_scale")
                     chunks.append(ChunkRecord(rover.rover_id, piece_id, memory, key, arrays,
                                               chunk.size))
         pieces = submaps = None

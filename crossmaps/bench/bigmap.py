@@ -1,0 +1,221 @@
+"""Big maps on one host: a synthetic site shaped like a real map, its exact targets found
+without scoring every cell (`services/mapper/pruning.py`), and what that costs beside the
+exhaustive pass on the same map in the same run.
+
+The site (`room_site`) is a square of rooms 6 m a side at the map's resolution: each room has
+a floor of one of `FLOOR_KINDS` kinds, walls two cells thick, and two to four objects (discs of
+0.3 to 1 m radius) of `OBJECT_KINDS` kinds; a cell's direction is its kind's prototype (edges
+of an object blend it with the floor, as a tile straddling both does), plus noise of norm
+`noise`, normalised. Prototypes share a common direction (cosine 0.36 between kinds, as text
+and image embeddings of unrelated things are far from orthogonal). Two rovers cover it, the
+second offset by whole cells, with `overlap` of the site seen by both: there the layers
+compose. Questions are the object kinds' prototypes with noise (a text embedding near what it
+names) and, separately, random directions (what no bound can prune: `uniform_*`).
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from crossmaps.bench.probe import machine_probe_ms
+from crossmaps.services.mapper import pruning, scoring
+from crossmaps.services.mapper.cells import CellLayer
+from crossmaps.shared.config import MappingConfig
+from crossmaps.shared.geometry import se2_matrix
+
+FLOOR_KINDS = 6
+WALL_KINDS = 2
+OBJECT_KINDS = 18
+ROOM_M = 6.0
+
+
+def prototypes(dim: int, rng: np.random.Generator) -> NDArray[np.float32]:
+    """Unit directions of the floor, wall and object kinds (in that order), cosine ~0.36."""
+    kinds = FLOOR_KINDS + WALL_KINDS + OBJECT_KINDS
+    common = rng.normal(size=dim)
+    common /= np.linalg.norm(common)
+    own = rng.normal(size=(kinds, dim))
+    own /= np.linalg.norm(own, axis=1, keepdims=True)
+    protos = 0.6 * common + 0.8 * own
+    return (protos / np.linalg.norm(protos, axis=1, keepdims=True)).astype(np.float32)
+
+
+def _room_objects(room: int, seed: int, room_cells: int) -> NDArray[np.float64]:
+    """(m, 4) objects of one room: centre x, y (cells, room-local), radius (cells), kind."""
+    rng = np.random.default_rng((seed, room))
+    m = int(rng.integers(2, 5))
+    centre = rng.uniform(0.2 * room_cells, 0.8 * room_cells, size=(m, 2))
+    radius = rng.uniform(0.3, 1.0, m) * room_cells / ROOM_M
+    kind = rng.integers(0, OBJECT_KINDS, m) + FLOOR_KINDS + WALL_KINDS
+    return np.column_stack([centre, radius, kind])
+
+
+def site_directions(cells: NDArray[np.int64], protos: NDArray[np.float32], resolution_m: float,
+                    noise: float, seed: int, rng: np.random.Generator) -> NDArray[np.float32]:
+    """The unit direction of each (N, 2) site cell (see the module docstring)."""
+    room_cells = max(4, round(ROOM_M / resolution_m))
+    room_xy = cells // room_cells
+    local = cells - room_xy * room_cells
+    room = room_xy[:, 0] * 100_003 + room_xy[:, 1]
+    floor = (room_xy[:, 0] * 7 + room_xy[:, 1] * 3) % FLOOR_KINDS
+    kind = floor.copy()
+    wall = (local.min(axis=1) < 2) | (local.max(axis=1) >= room_cells - 2)
+    kind[wall] = FLOOR_KINDS + (room_xy[wall, 0] + room_xy[wall, 1]) % WALL_KINDS
+    vectors = protos[kind].copy()
+    for r in np.unique(room).tolist():
+        at = np.flatnonzero(room == r)
+        for cx, cy, radius, k in _room_objects(r, seed, room_cells):
+            d = np.hypot(local[at, 0] + 0.5 - cx, local[at, 1] + 0.5 - cy)
+            share = np.clip(radius + 0.5 - d, 0.0, 1.0)  # a cell wide blend at the edge
+            hit = at[share > 0]
+            s = share[share > 0, None].astype(np.float32)
+            vectors[hit] = (1.0 - s) * vectors[hit] + s * protos[int(k)]
+    vectors += rng.standard_normal(vectors.shape, dtype=np.float32) * np.float32(
+        noise / np.sqrt(protos.shape[1]))
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    return vectors
+
+
+def room_site(cells: int, dim: int, config: MappingConfig, rng: np.random.Generator,
+              overlap: float = 0.1, noise: float = 0.05,
+              seed: int = 0) -> tuple[list[scoring.PlacedLayer], NDArray[np.float32]]:
+    """About `cells` map cells of the site as two rovers' layers (placed) and the kinds'
+    prototypes. The second rover's layer sits `overlap` of the site's width into the first's."""
+    fusion = config.fusion
+    side = int(np.ceil(np.sqrt(cells)))
+    seen_by_both = round(overlap * side)
+    split = (side + seen_by_both) // 2
+    protos = prototypes(dim, rng)
+    placed = []
+    for x0, x1 in ((0, split), (split - seen_by_both, side)):
+        layer = CellLayer(dim, fusion.resolution_m, fusion.chunk_cells, fusion.embedding_dtype)
+        xs = np.arange(x0, x1, dtype=np.int64)
+        for y0 in range(0, side, 64):  # in strips: a 10 M-cell site's indices are 160 MB
+            ys = np.arange(y0, min(side, y0 + 64), dtype=np.int64)
+            grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+            site = grid.copy()
+            grid[:, 0] -= x0  # the rover's frame starts where it does
+            _fill_at(layer, grid, site, protos, noise, seed, rng)
+        pose = se2_matrix(x0 * fusion.resolution_m, 0.0, 0.0)
+        placed.append(scoring.PlacedLayer(layer, pose, decays=False))
+    return placed, protos
+
+
+def _fill_at(layer: CellLayer, frame_cells: NDArray[np.int64], site_cells: NDArray[np.int64],
+             protos: NDArray[np.float32], noise: float, seed: int,
+             rng: np.random.Generator) -> None:
+    """Store the site's cells `site_cells` at the layer's cells `frame_cells`."""
+    refs = layer.locate(frame_cells, create=True, stamp_s=0.0)
+    vectors = site_directions(site_cells, protos, layer.resolution_m, noise, seed, rng)
+    for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots, strict=True):
+        chunk = layer.chunks[key]
+        n = members.size
+        chunk.set_vectors(slots, vectors[members])
+        chunk.s_norm[slots] = rng.uniform(0.5, 5.0, n)
+        chunk.weight[slots] = rng.uniform(0.5, 10.0, n)
+        chunk.coherence_weight[slots] = chunk.weight[slots] * rng.uniform(1.0, 3.0, n)
+        chunk.viewpoints[slots] = rng.integers(0, 256, n)
+        chunk.count[slots] = 10
+        chunk.touch()
+
+
+def _questions(protos: NDArray[np.float32], count: int,
+               rng: np.random.Generator) -> NDArray[np.float32]:
+    """Questions about object kinds: a kind's prototype with noise (a text near what it names)."""
+    dim = protos.shape[1]
+    kinds = rng.integers(FLOOR_KINDS + WALL_KINDS, protos.shape[0], count)
+    return (protos[kinds] + 0.3 * rng.normal(size=(count, dim)) / np.sqrt(dim)).astype(np.float32)
+
+
+def _p(values: list[float], q: float) -> float:
+    return round(float(np.percentile(values, q)), 3)
+
+
+def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top_k: int = 5,
+                 uniform_queries: int = 3, embedding_dtype: str = "float16",
+                 threads: int = 1) -> dict:
+    """Exact targets on a big room site (`room_site`), pruned and exhaustive in the same run.
+
+    `targets_ms_*` is `pruning.pruned_targets`, `full_scan_ms` the exhaustive pass
+    (`score_layers_many` then `top_targets`) for the same questions on the same map, both after
+    the map's query-independent state is made (it is kept while the map is unchanged, as a
+    server keeps it between questions); `targets_equal_exhaustive` whether every question got
+    the same targets from both. `uniform_*`: questions in random directions, which the bounds
+    cannot prune (every group may hold the best cell). `bytes_per_cell`: the layers' bytes and
+    the chunk bounds' per stored cell; `rss_mb`: the process's peak resident memory."""
+    torch.set_num_threads(threads)
+    config = MappingConfig().replace(fusion={"embedding_dtype": embedding_dtype})
+    rng = np.random.default_rng(1)
+    start = time.perf_counter()
+    placed, protos = room_site(cells, dim, config, rng)
+    build_s = time.perf_counter() - start
+    stored = sum(len(p.layer) for p in placed)
+    cache, index = scoring.ScoringCache(), pruning.BoundIndex()
+    start = time.perf_counter()
+    cache.prepare(placed, 0.0, config)
+    state_s = time.perf_counter() - start
+    start = time.perf_counter()
+    index.rows([chunk for p in placed for chunk in p.layer if chunk.size])
+    bounds_s = time.perf_counter() - start
+    separation = config.query.target_separation_m
+
+    def both(q: NDArray[np.float32]) -> tuple[float, float, bool, pruning.PruneStats]:
+        stats = pruning.PruneStats()
+        t0 = time.perf_counter()
+        pruned = pruning.pruned_targets(placed, q, 0.0, config, cache, index, top_k,
+                                        separation, "ltm", stats)
+        t1 = time.perf_counter()
+        scores = scoring.score_layers_many(placed, q[None, :], 0.0, config, None, cache)[0]
+        full = scoring.top_targets(scores, top_k, separation, "ltm")
+        t2 = time.perf_counter()
+        del scores
+        return (t1 - t0) * 1e3, (t2 - t1) * 1e3, pruned == full, stats
+
+    pruned_ms, full_ms, equal, scored = [], [], True, []
+    for q in _questions(protos, queries, rng):
+        a, b, same, stats = both(q)
+        pruned_ms.append(a)
+        full_ms.append(b)
+        equal &= same
+        scored.append(stats.cells_scored / stats.cells)
+    uniform_ms, uniform_full_ms, uniform_scored = [], [], []
+    for _ in range(uniform_queries):
+        a, b, same, stats = both(rng.normal(size=dim).astype(np.float32))
+        uniform_ms.append(a)
+        uniform_full_ms.append(b)
+        equal &= same
+        uniform_scored.append(stats.cells_scored / stats.cells)
+    layer_bytes = sum(p.layer.nbytes() for p in placed)
+    out = {
+        "cells": stored,
+        "map_cells": int(cache.state(scoring._occupied(placed), 0.0,
+                                     config).cells["cells"].shape[0]),
+        "dim": dim,
+        "embedding_dtype": embedding_dtype,
+        "bytes_per_cell": round((layer_bytes + index.nbytes) / stored, 1),
+        "bound_bytes_per_cell": round(index.nbytes / stored, 1),
+        "rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "targets_ms_p50": _p(pruned_ms, 50),
+        "targets_ms_p99": _p(pruned_ms, 99),
+        "full_scan_ms": _p(full_ms, 50),
+        "targets_over_full_scan": round(float(np.median(pruned_ms) / np.median(full_ms)), 4),
+        "targets_equal_exhaustive": bool(equal),
+        "cells_scored_fraction_p50": round(float(np.median(scored)), 4),
+        "uniform_targets_ms_p50": _p(uniform_ms, 50) if uniform_ms else None,
+        "uniform_full_scan_ms": _p(uniform_full_ms, 50) if uniform_ms else None,
+        "uniform_cells_scored_fraction": (round(float(np.median(uniform_scored)), 4)
+                                          if uniform_ms else None),
+        "build_s": round(build_s, 1),
+        "state_s": round(state_s, 2),
+        "bounds_s": round(bounds_s, 2),
+        "queries": queries,
+        "top_k": top_k,
+        "threads": threads,
+    }
+    out["machine_probe_ms"] = machine_probe_ms()
+    return out

@@ -1,0 +1,199 @@
+"""Exact targets without a full scan: the chunk bounds by hand, and the pruned pass's targets
+against the exhaustive pass's on random maps, room-shaped maps and maps built from a
+scenario's frames."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from crossmaps.bench.bigmap import room_site
+from crossmaps.bench.mapping import submap_pieces, synthetic_layer
+from crossmaps.services.encoder.embedder import FrameForEncoding
+from crossmaps.services.encoder.oracle import LabelOracleEmbedder
+from crossmaps.services.mapper import pruning, scoring
+from crossmaps.services.mapper.fleet import FleetMap
+from crossmaps.shared.config import MappingConfig
+from crossmaps.shared.sim.scenario import load_scenario
+from crossmaps.shared.sim.world import SimWorld
+from crossmaps.shared.tiles import TileLayout
+
+
+def test_chunk_bound_by_hand():
+    # One cluster of e_x and e_y in 3-d: centre (0.5, 0.5, 0); the deviations +-(0.5, -0.5, 0)
+    # span one basis vector u = (1, -1, 0) / sqrt(2), coordinates +-sqrt(2) / 2, no residual.
+    d = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], np.float32)
+    bound = pruning.chunk_bound(d, rank=2, clusters=1)
+    np.testing.assert_allclose(bound.centre[0], [0.5, 0.5, 0.0], atol=1e-7)
+    np.testing.assert_allclose(np.abs(bound.basis[0, 0]), [1 / math.sqrt(2)] * 2 + [0],
+                               atol=1e-7)
+    np.testing.assert_allclose(bound.basis[0, 1], 0.0)  # rank 1 is all there is
+    np.testing.assert_allclose(sorted([bound.lo[0, 0], bound.hi[0, 0]]),
+                               [-math.sqrt(2) / 2, math.sqrt(2) / 2], atol=1e-6)
+    assert bound.residual[0] == pytest.approx(0.0, abs=1e-7)
+    # q = (0.6, 0, 0.8): q.c = 0.3, |p| = 0.6 / sqrt(2), box term 0.6 / sqrt(2) * sqrt(2) / 2
+    # = 0.3, so q.d in [0, 0.6] (exactly the two products, 0.6 and 0), plus the margin.
+    q = np.array([0.6, 0.0, 0.8], np.float32)
+    low, high = pruning.product_bounds([bound], q)
+    assert low[0] == pytest.approx(0.0 - pruning.PRODUCT_MARGIN, abs=1e-6)
+    assert high[0] == pytest.approx(0.6 + pruning.PRODUCT_MARGIN, abs=1e-6)
+    # Two clusters: e_x is the first pivot (farthest from the mean, the first of a tie), e_y
+    # lies sqrt(2) from it, so each is a cluster of one: the bounds are the products.
+    two = pruning.chunk_bound(d, rank=2, clusters=2)
+    np.testing.assert_allclose(two.centre, d)
+    np.testing.assert_allclose(two.residual, 0.0)
+    low, high = pruning.product_bounds([two], q)
+    assert low[0] == pytest.approx(-pruning.PRODUCT_MARGIN, abs=1e-6)
+    assert high[0] == pytest.approx(0.6 + pruning.PRODUCT_MARGIN, abs=1e-6)
+    # Three clusters asked of two directions: the third stays absent.
+    assert np.isneginf(pruning.chunk_bound(d, rank=2, clusters=3).residual[2])
+
+
+def test_chunk_bound_holds_every_product_with_a_residual():
+    rng = np.random.default_rng(3)
+    for rank, clusters in ((0, 1), (2, 1), (2, 8), (4, 3)):
+        d = rng.normal(size=(200, 64)).astype(np.float32)
+        d[:100] += 3.0 * rng.normal(size=64).astype(np.float32)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        bound = pruning.chunk_bound(d, rank=rank, clusters=clusters)
+        for _ in range(20):
+            q = rng.normal(size=64).astype(np.float32)
+            q /= np.linalg.norm(q)
+            low, high = pruning.product_bounds([bound], q)
+            products = d.astype(np.float64) @ q
+            assert low[0] <= products.min() and products.max() <= high[0]
+
+
+def _exhaustive(placed, q, now_s, config, k, memory="stm"):
+    scores = scoring.score_layers(placed, q, now_s, config)
+    return scoring.top_targets(scores, k, config.query.target_separation_m, memory)
+
+
+def _pruned(placed, q, now_s, config, k, memory="stm", cache=None, index=None):
+    stats = pruning.PruneStats()
+    targets = pruning.pruned_targets(
+        placed, q, now_s, config, cache or scoring.ScoringCache(), index or pruning.BoundIndex(),
+        k, config.query.target_separation_m, memory, stats)
+    return targets, stats
+
+
+CONFIGS = {
+    "float16": MappingConfig(),
+    "float32-no-background": MappingConfig().replace(
+        fusion={"embedding_dtype": "float32"}, query={"target_contrast_quantile": None}),
+    "quantile-0.9": MappingConfig().replace(query={"target_contrast_quantile": 0.9}),
+    "sampled-background": MappingConfig().replace(query={"target_contrast_cells": 2000}),
+    "int8-sampled": MappingConfig().replace(fusion={"embedding_dtype": "int8"},
+                                            query={"target_contrast_cells": 1500}),
+    "float32-sampled": MappingConfig().replace(fusion={"embedding_dtype": "float32"},
+                                               query={"target_contrast_cells": 999}),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_random_single_layer_maps_give_the_exhaustive_targets(name):
+    config = CONFIGS[name]
+    rng = np.random.default_rng(11)
+    for cells in (1, 7, 3000):
+        placed = [scoring.PlacedLayer(synthetic_layer(cells, 32, config, rng), np.eye(4), True)]
+        cache, index = scoring.ScoringCache(), pruning.BoundIndex()
+        for k in (1, 3, 5):
+            q = rng.normal(size=32)
+            targets, _ = _pruned(placed, q, 0.0, config, k, cache=cache, index=index)
+            assert targets == _exhaustive(placed, q, 0.0, config, k)
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_room_sites_with_overlapping_rovers_give_the_exhaustive_targets(name):
+    config = CONFIGS[name]
+    rng = np.random.default_rng(5)
+    placed, protos = room_site(20_000, 48, config, rng, overlap=0.2)
+    cache, index = scoring.ScoringCache(), pruning.BoundIndex()
+    for kind in range(0, protos.shape[0], 3):
+        q = protos[kind] + 0.3 * rng.normal(size=48) / math.sqrt(48)
+        for k in (1, 5):
+            targets, stats = _pruned(placed, q, 0.0, config, k, cache=cache, index=index)
+            assert targets == _exhaustive(placed, q, 0.0, config, k)
+            assert len(targets) >= 1
+    assert stats.groups and stats.chunks_multiplied
+
+
+def test_bounds_prune_a_room_site():
+    config = CONFIGS["sampled-background"]
+    rng = np.random.default_rng(6)
+    placed, protos = room_site(40_000, 48, config, rng, overlap=0.2)
+    cache, index = scoring.ScoringCache(), pruning.BoundIndex()
+    scored = []
+    for kind in range(protos.shape[0] - 10, protos.shape[0]):  # object kinds
+        _, stats = _pruned(placed, protos[kind], 0.0, config, 1, cache=cache, index=index)
+        assert stats.cells_sampled == 2000
+        scored.append(stats.cells_scored / stats.cells)
+    # A question about one kind of object scores the chunks that may hold it, not the site.
+    assert np.median(scored) < 0.5
+
+
+def test_rotated_overlapping_submaps_give_the_exhaustive_targets():
+    config = MappingConfig()
+    rng = np.random.default_rng(8)
+    placed = [scoring.PlacedLayer(layer, pose, True)
+              for layer, pose in submap_pieces(6000, 6, 24, config, rng)]
+    for _ in range(6):
+        q = rng.normal(size=24)
+        targets, _ = _pruned(placed, q, 0.0, config, 4)
+        assert targets == _exhaustive(placed, q, 0.0, config, 4)
+
+
+def test_a_map_that_changed_gets_new_bounds_and_the_same_targets_as_exhaustive():
+    config = MappingConfig()
+    rng = np.random.default_rng(9)
+    placed, protos = room_site(8000, 32, config, rng)
+    cache, index = scoring.ScoringCache(), pruning.BoundIndex()
+    q = protos[-1]
+    assert _pruned(placed, q, 0.0, config, 3, cache=cache, index=index)[0] == \
+        _exhaustive(placed, q, 0.0, config, 3)
+    built = index.built
+    chunk = next(iter(placed[0].layer))
+    chunk.direction[: chunk.size] = protos[-1]  # the asked-for kind everywhere in one chunk
+    chunk.touch()
+    targets, _ = _pruned(placed, q, 0.0, config, 3, cache=cache, index=index)
+    assert index.built == built + 1
+    assert targets == _exhaustive(placed, q, 0.0, config, 3)
+
+
+@pytest.fixture(scope="module")
+def scenario_fleet():
+    """A fleet map built from the first frames of a shipped scenario (oracle embeddings)."""
+    oracle = LabelOracleEmbedder()
+    world = SimWorld(load_scenario("small-clean"))
+    config = MappingConfig()
+    fleet = FleetMap(config, oracle.dim)
+    layout = TileLayout.from_config(config.tiling, world.intrinsics.width,
+                                    world.intrinsics.height)
+    for i, frame in enumerate(world):
+        if i >= 40:
+            break
+        tiles = oracle.embed_tiles([FrameForEncoding(frame.rgb, frame.class_image,
+                                                     frame.class_names, frame.stamp_s)], layout)
+        fleet.integrate("r", frame.stamp_s, frame.depth_m, frame.intrinsics,
+                        frame.odom_T_camera, tiles[0], layout)
+    return fleet, oracle, world
+
+
+def test_scenario_maps_give_the_exhaustive_targets(scenario_fleet):
+    fleet, oracle, world = scenario_fleet
+    now = fleet.last_update_s
+    found = 0
+    for memory in ("stm", "ltm"):
+        placed = fleet.placed_layers(memory)
+        if not placed:
+            continue
+        for config in (fleet.config, fleet.config.replace(query={"target_contrast_cells": 500})):
+            cache, index = scoring.ScoringCache(), pruning.BoundIndex()
+            for name in world.class_names:
+                q = oracle.embed_text([f"a {name}"])[0]
+                targets, _ = _pruned(placed, q, now, config, 5, memory, cache, index)
+                assert targets == _exhaustive(placed, q, now, config, 5, memory)
+                found += len(targets)
+    assert found > 0
