@@ -58,6 +58,12 @@ def _bench_bigmap(args: argparse.Namespace) -> dict:
                         embedding_dtype=args.embedding_dtype, threads=args.threads)
 
 
+def _bench_int8(args: argparse.Namespace) -> dict:
+    from crossmaps.bench.bigmap import bench_int8
+
+    return bench_int8(frames=args.frames, scenarios=tuple(args.scenario) or None)
+
+
 def _bench_pipeline(args: argparse.Namespace) -> dict:
     from crossmaps.bench.pipeline import bench_pipeline
 
@@ -170,6 +176,12 @@ def _register_benches() -> None:
                        help="questions in random directions, which no bound prunes")
         p.add_argument("--embedding-dtype", default="float16", help="float16 | float32")
 
+    def int8_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--frames", type=int, default=120,
+                       help="frames of each scenario fused (default 120)")
+        p.add_argument("--scenario", action="append", default=[],
+                       help="a shipped scenario (repeatable; default all)")
+
     def persistence_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--cells", type=int, default=100_000)
         p.add_argument("--kills", type=int, default=5, help="SIGKILL trials of a real mapper")
@@ -253,6 +265,7 @@ def _register_benches() -> None:
     BENCHES["fusion"] = (fusion_args, _bench_fusion)
     BENCHES["query"] = (query_args, _bench_query)
     BENCHES["bigmap"] = (bigmap_args, _bench_bigmap)
+    BENCHES["int8"] = (int8_args, _bench_int8)
     BENCHES["persistence"] = (persistence_args, _bench_persistence)
     BENCHES["encoder"] = (encoder_args, _bench_encoder)
     BENCHES["render"] = (render_args, _bench_render)
@@ -284,6 +297,7 @@ BENCH_QUICK: dict[str, dict[str, object]] = {
     "fusion": {"frames": 3, "reference_frames": 2, "rounds": 1},
     "query": {"cells": 5000, "queries": 4},
     "bigmap": {"cells": 20_000, "dim": 64, "queries": 3, "uniform_queries": 1},
+    "int8": {"frames": 8, "scenario": ["small-clean"]},
     "persistence": {"cells": 5000, "kills": 1, "frames": 10},
     "pipeline": {"rovers": 1, "seconds": 3.0},
     "encoder": {"batch": 16, "frames": 1},

@@ -23,30 +23,32 @@ from crossmaps.shared.tiles import TileLayout
 
 def test_chunk_bound_by_hand():
     # One cluster of e_x and e_y in 3-d: centre (0.5, 0.5, 0); the deviations +-(0.5, -0.5, 0)
-    # span one basis vector u = (1, -1, 0) / sqrt(2), coordinates +-sqrt(2) / 2, no residual.
+    # span one basis vector u = (1, -1, 0) / sqrt(2), coordinates +-sqrt(2) / 2, no residual
+    # but float16's rounding of u (1 / sqrt(2) = 0.70703125 + 3.6e-5 there).
     d = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], np.float32)
     bound = pruning.chunk_bound(d, rank=2, clusters=1)
-    np.testing.assert_allclose(bound.centre[0], [0.5, 0.5, 0.0], atol=1e-7)
-    np.testing.assert_allclose(np.abs(bound.basis[0, 0]), [1 / math.sqrt(2)] * 2 + [0],
-                               atol=1e-7)
-    np.testing.assert_allclose(bound.basis[0, 1], 0.0)  # rank 1 is all there is
+    assert bound.centre.dtype == bound.basis.dtype == np.float16
+    np.testing.assert_array_equal(bound.centre[0], [0.5, 0.5, 0.0])
+    np.testing.assert_array_equal(np.abs(bound.basis[0, 0]), [0.70703125] * 2 + [0])
+    np.testing.assert_array_equal(bound.basis[0, 1], 0.0)  # rank 1 is all there is
     np.testing.assert_allclose(sorted([bound.lo[0, 0], bound.hi[0, 0]]),
-                               [-math.sqrt(2) / 2, math.sqrt(2) / 2], atol=1e-6)
-    assert bound.residual[0] == pytest.approx(0.0, abs=1e-7)
+                               [-0.70703125, 0.70703125], atol=1e-6)
+    assert 0.0 < bound.residual[0] < 5e-4  # |e| = 0.71 times float16's 4.9e-4 at most
     # q = (0.6, 0, 0.8): q.c = 0.3, |p| = 0.6 / sqrt(2), box term 0.6 / sqrt(2) * sqrt(2) / 2
     # = 0.3, so q.d in [0, 0.6] (exactly the two products, 0.6 and 0), plus the margin.
     q = np.array([0.6, 0.0, 0.8], np.float32)
     low, high = pruning.product_bounds([bound], q)
-    assert low[0] == pytest.approx(0.0 - pruning.PRODUCT_MARGIN, abs=1e-6)
-    assert high[0] == pytest.approx(0.6 + pruning.PRODUCT_MARGIN, abs=1e-6)
+    assert low[0] == pytest.approx(0.0 - pruning.PRODUCT_MARGIN, abs=3e-4)
+    assert high[0] == pytest.approx(0.6 + pruning.PRODUCT_MARGIN, abs=3e-4)
+    assert low[0] <= -pruning.PRODUCT_MARGIN and high[0] >= 0.6 + pruning.PRODUCT_MARGIN
     # Two clusters: e_x is the first pivot (farthest from the mean, the first of a tie), e_y
     # lies sqrt(2) from it, so each is a cluster of one: the bounds are the products.
     two = pruning.chunk_bound(d, rank=2, clusters=2)
-    np.testing.assert_allclose(two.centre, d)
-    np.testing.assert_allclose(two.residual, 0.0)
+    np.testing.assert_array_equal(two.centre, d)
+    np.testing.assert_array_equal(two.residual, 0.0)
     low, high = pruning.product_bounds([two], q)
     assert low[0] == pytest.approx(-pruning.PRODUCT_MARGIN, abs=1e-6)
-    assert high[0] == pytest.approx(0.6 + pruning.PRODUCT_MARGIN, abs=1e-6)
+    assert high[0] == pytest.approx(0.6 + pruning.PRODUCT_MARGIN, abs=3e-4)
     # Three clusters asked of two directions: the third stays absent.
     assert np.isneginf(pruning.chunk_bound(d, rank=2, clusters=3).residual[2])
 

@@ -15,6 +15,7 @@ names) and, separately, random directions (what no bound can prune: `uniform_*`)
 
 from __future__ import annotations
 
+import math
 import resource
 import time
 
@@ -191,14 +192,16 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
         equal &= same
         uniform_scored.append(stats.cells_scored / stats.cells)
     layer_bytes = sum(p.layer.nbytes() for p in placed)
+    map_cells = int(cache.state(scoring._occupied(placed), 0.0, config).cells["cells"].shape[0])
+    bound_bytes = index.nbytes
+    restart = _restart(placed, config, dim, top_k)
     out = {
         "cells": stored,
-        "map_cells": int(cache.state(scoring._occupied(placed), 0.0,
-                                     config).cells["cells"].shape[0]),
+        "map_cells": map_cells,
         "dim": dim,
         "embedding_dtype": embedding_dtype,
-        "bytes_per_cell": round((layer_bytes + index.nbytes) / stored, 1),
-        "bound_bytes_per_cell": round(index.nbytes / stored, 1),
+        "bytes_per_cell": round((layer_bytes + bound_bytes) / stored, 1),
+        "bound_bytes_per_cell": round(bound_bytes / stored, 1),
         "rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "targets_ms_p50": _p(pruned_ms, 50),
         "targets_ms_p99": _p(pruned_ms, 99),
@@ -210,6 +213,7 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
         "uniform_full_scan_ms": _p(uniform_full_ms, 50) if uniform_ms else None,
         "uniform_cells_scored_fraction": (round(float(np.median(uniform_scored)), 4)
                                           if uniform_ms else None),
+        **restart,
         "build_s": round(build_s, 1),
         "state_s": round(state_s, 2),
         "bounds_s": round(bounds_s, 2),
@@ -219,3 +223,125 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
     }
     out["machine_probe_ms"] = machine_probe_ms()
     return out
+
+
+def bench_int8(frames: int | None = 120, scenarios: tuple[str, ...] | None = None) -> dict:
+    """int8 storage against float16 on the shipped scenarios: both fuse the same encoded frames
+    (oracle encoder, the scenario's first `frames`), then every class of the scenario is asked
+    of both memories. `top1_agreement`: the share of (scenario, memory, class) whose top-1
+    target is the same cell; `top1_within_separation`: within target_separation_m;
+    `heatmap_max_error`: the largest |H_int8 - H_float16| over the cells both hold;
+    `bytes_per_cell` of each storage."""
+    from crossmaps.services.encoder.oracle import class_phrase
+    from crossmaps.services.mapper.fleet import FleetMap
+    from crossmaps.shared.sim.scenario import load_scenario, shipped_scenarios
+    from crossmaps.shared.sim.world import SimWorld
+    from crossmaps.shared.tiles import TileLayout
+    from crossmaps.tools.evaluation import _embedders, apply_corrections, encode_stream
+
+    names = scenarios or shipped_scenarios()
+    same = near = asked = 0
+    worst = 0.0
+    per_scenario = {}
+    nbytes = {"float16": [0, 0], "int8": [0, 0]}
+    for name in names:
+        spec = load_scenario(name)
+        stream = encode_stream(spec, max_frames=frames)
+        embedder = _embedders(spec, 1)[0]
+        fleets = {}
+        for dtype in ("float16", "int8"):
+            config = MappingConfig().replace(fusion={"embedding_dtype": dtype})
+            layout = TileLayout.from_config(config.tiling, spec.camera.width, spec.camera.height)
+            fleet = FleetMap(config, embedder.dim)
+            fleet.set_map_T_odom("rover0", SimWorld(spec, 0, 1).initial_map_T_odom)
+            for step in stream.steps:
+                for frame in step:
+                    apply_corrections(fleet, "rover0", frame)
+                    fleet.integrate("rover0", frame.stamp_s, frame.depth_m, frame.intrinsics,
+                                    frame.odom_T_camera, frame.tiles, layout)
+            fleets[dtype] = fleet
+            counts = fleet.cell_counts()
+            nbytes[dtype][0] += fleet.nbytes()
+            nbytes[dtype][1] += counts["stm"] + counts["ltm"]
+        texts = {q.class_name: q.text for q in spec.queries}
+        separation = MappingConfig().query.target_separation_m
+        agreed = total = 0
+        for cls in spec.class_names:
+            q = embedder.embed_text([texts.get(cls, class_phrase(cls))])[0]
+            for memory in ("stm", "ltm"):
+                a, b = (fleets[d].query(q, memory, top_k=1) for d in ("float16", "int8"))
+                if not a.targets and not b.targets:
+                    continue
+                total += 1
+                if a.targets and b.targets:
+                    ta, tb = a.targets[0], b.targets[0]
+                    distance = math.hypot(ta.x_m - tb.x_m, ta.y_m - tb.y_m)
+                    agreed += distance < 1e-9
+                    near += distance < separation
+                keys_a = {tuple(c): h for c, h in zip(a.scores.cells.tolist(),
+                                                      a.scores.heat.tolist(), strict=True)}
+                for c, h in zip(b.scores.cells.tolist(), b.scores.heat.tolist(), strict=True):
+                    if tuple(c) in keys_a:
+                        worst = max(worst, abs(h - keys_a[tuple(c)]))
+        same += agreed
+        asked += total
+        per_scenario[name] = {"asked": total, "top1_same_cell": agreed}
+    return {
+        "scenarios": per_scenario,
+        "frames": frames,
+        "asked": asked,
+        "top1_agreement": round(same / max(asked, 1), 4),
+        "top1_within_separation": round(near / max(asked, 1), 4),
+        "heatmap_max_error": round(worst, 5),
+        "bytes_per_cell_float16": round(nbytes["float16"][0] / max(nbytes["float16"][1], 1), 1),
+        "bytes_per_cell_int8": round(nbytes["int8"][0] / max(nbytes["int8"][1], 1), 1),
+    }
+
+
+def _restart(placed: list[scoring.PlacedLayer], config: MappingConfig, dim: int,
+             top_k: int) -> dict:
+    """Commit the site to a map file (a row per chunk), drop it, and time a restart: opening
+    the file (its integrity check reads all of it) and loading every chunk (`restart_s`),
+    then what the first question after it needs (the pass state, the chunk bounds and the
+    pruned pass: `first_targets_after_restart_s`). The layers in `placed` are emptied."""
+    import gc
+    import tempfile
+    from pathlib import Path
+
+    from crossmaps.services.mapper.fleet import FleetMap
+    from crossmaps.services.mapper.store import MapStore, snapshot_dirty
+
+    fleet = FleetMap(config, dim)
+    for i, p in enumerate(placed):
+        rover = f"rover{i}"
+        fleet.rover(rover).ltm = p.layer
+        fleet.set_map_T_odom(rover, p.map_T_layer)
+        p.layer.mark_dirty(list(p.layer.chunks))
+    q = placed[0].layer.chunks[next(iter(placed[0].layer.chunks))].vectors(slice(0, 1))[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bigmap.sqlite"
+        start = time.perf_counter()
+        with MapStore(path, config, dim, "bench:bigmap") as store:
+            chunks, rovers = snapshot_dirty(fleet)
+            store.commit(chunks, rovers)
+            del chunks
+        commit_s = time.perf_counter() - start
+        file_mb = path.stat().st_size / 2**20
+        for p in placed:
+            p.layer.chunks.clear()
+        del fleet
+        gc.collect()
+        start = time.perf_counter()
+        restored = FleetMap(config, dim)
+        with MapStore(path, config, dim, "bench:bigmap") as store:
+            store.load_into(restored)
+        restart_s = time.perf_counter() - start
+        start = time.perf_counter()
+        pruning.pruned_targets(restored.placed_layers("ltm"), q, 0.0, config,
+                               scoring.ScoringCache(), pruning.BoundIndex(), top_k,
+                               config.query.target_separation_m, "ltm")
+        first_s = time.perf_counter() - start
+        cells = sum(restored.cell_counts().values())
+    return {"restart_s": round(restart_s, 2), "restored_cells": cells,
+            "commit_s": round(commit_s, 1), "file_mb": round(file_mb, 1),
+            "first_targets_after_restart_s": round(first_s, 2)}

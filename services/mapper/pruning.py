@@ -5,13 +5,16 @@ A question's targets are the best-ranked cells (`scoring.top_targets` looks amon
 quantile of the cosine over the map. Neither needs every cell's cosine if a cheap bound says
 which groups of cells cannot matter:
 
-- Per chunk of stored vectors, a `ChunkBound`: the mean c of its unit directions, an
-  orthonormal basis B (r x D) of the r directions its deviations e = d - c spread most along
-  (pivoted Gram-Schmidt), the box [lo, hi] of the deviations' coordinates in B and the largest
-  residual R = max |e - B^T B e|. For any query q, with p = B q and |q_perp|^2 = |q|^2 - |p|^2,
-      q.d = q.c + p.(B e) + q_perp.(e - B^T B e)  lies in
-      q.c + sum_j min/max(p_j lo_j, p_j hi_j) -/+ |q_perp| R,
-  which costs r + 1 products of length D per chunk and query, not one per cell.
+- Per chunk of stored vectors, a `ChunkBound`: its directions in up to BOUND_CLUSTERS
+  clusters (farthest-point pivots, each direction with its nearest), and per cluster its mean
+  c, an orthonormal basis B (r x D) of the r directions its deviations e = d - c spread most
+  along (pivoted Gram-Schmidt), the box [lo, hi] of the deviations' coordinates B e and the
+  largest residual R = max |e - B^T B e|, c and B kept in float16 and the box and residual
+  taken against the rounded ones. For any query q, with p = B q,
+      q.d = q.c + p.(B e) + q.(e - B^T B e)  lies in  q.c + sum_j min/max(p_j lo_j, p_j hi_j)
+      -/+ |q| R,
+  and the chunk's interval is the union of its clusters': (r + 1) products of length D per
+  cluster and query, not one per cell.
 - A map cell's cosine is sum_i s_i (q.d_i) / |sum_i s_i d_i| over the entries that land in it
   (one for a single layer). With every q.d_i in [L, U] and rho = sum_i s_i / |sum_i s_i d_i|
   (>= 1, by the triangle inequality), the cosine lies in [min(L, L rho), max(U, U rho)]; a
@@ -19,17 +22,22 @@ which groups of cells cannot matter:
   extremes of its chunks' bounds and its largest rho, and its rank is at most
   max(0, hi - b) * max(coherence * confidence).
 
-The quantile b is exact too: groups whose whole interval lies below (above) where the quantile
-can be are only counted; the others are scored and the quantile is found among them. Then the
-groups are scored best rank bound first until the candidate_count(k)-th best rank found beats
-every remaining bound (or no group can rank above 0). Scoring a group runs the exhaustive
-pass's own arithmetic on its cells (the same matrix-vector product per chunk, the same
-elementwise steps, the same merge order), so the targets are identical to the exhaustive
-pass's (tests/test_pruning.py checks it against `scoring.top_targets`).
+The quantile b: on a map of at most `target_contrast_cells` cells it is over every cell, and
+found exactly from the bounds (groups whose whole interval lies below or above where it can be
+are only counted; the others are scored). Floor cells sit at it in nearly every chunk, so that
+prunes little; a bigger map takes it over an evenly strided sample of cells (the full pass
+too), and only the sample's cells are scored for it. Then the groups are scored best rank
+bound first until every cell ranked above the next bound is known and, in rank order, they
+give k targets or fill the candidate_count(k) candidates the full pass looks among (or no
+group can rank above 0). Scoring a group runs the full pass's own arithmetic on its cells
+(the same matrix-vector product per chunk, the same elementwise steps, the same merge order;
+a sample's rows are gathered, which float16 products allow bit for bit), so the targets are
+identical to the full pass's (tests/test_pruning.py checks it against `scoring.top_targets`).
 
-What it costs where it cannot prune: a map whose groups all look alike (uniform noise) has
-intervals that overlap everywhere, so every group is scored, plus the bounds (about r + 1
-products per chunk, 1-2 % of a full pass at 1,024 cells a chunk) and a per-group Python step.
+What it costs where it cannot prune: on a map whose cells point every way (uniform noise) every
+chunk's interval reaches the best cell's rank, so every group is scored, plus the bounds
+(8 x 3 products per chunk: 2-3 % of a full pass at 1,024 cells a chunk), the background's
+sample and a Python step per batch of groups (`bench bigmap` reports it as `uniform_*`).
 """
 
 from __future__ import annotations
@@ -65,9 +73,10 @@ BOUND_RANK = 2
 """Basis vectors per cluster: a blend of two kinds lies along one direction from its mean."""
 CLUSTER_RADIUS = 0.05
 """Clustering stops once every direction lies this close to a pivot (a chord length)."""
-PRODUCT_MARGIN = 1e-3
-"""Added to every bound of q.d: the stored products are rounded to float16 (half an ulp is
-2.4e-4 below 1) and the bounds are float32 sums of a few hundred terms."""
+PRODUCT_MARGIN = 2e-3
+"""Added to every bound of q.d: the stored products, q.c and the p_j are float16 matrix-vector
+products (float32 sums, rounded once: half an ulp is 2.4e-4 below 1), four such roundings at
+most (1e-3), with room for the float32 arithmetic of the bounds."""
 RELATIVE_MARGIN = 1e-5
 """Relative widening of a cell's bounds for the float32 steps from products to cosine."""
 BATCH_GROUPS = 8
@@ -114,8 +123,8 @@ def chunk_bound(directions: NDArray[np.floating], rank: int = BOUND_RANK,
         owner[closer] = len(pivots)
         nearest = torch.minimum(nearest, distance)
         pivots.append(far)
-    centre = np.zeros((clusters, dim), np.float32)
-    basis = np.zeros((clusters, rank, dim), np.float32)
+    centre = np.zeros((clusters, dim), np.float16)
+    basis = np.zeros((clusters, rank, dim), np.float16)
     lo = np.zeros((clusters, rank), np.float32)
     hi = np.zeros((clusters, rank), np.float32)
     residual = np.full(clusters, -np.inf)
@@ -138,9 +147,13 @@ def chunk_bound(directions: NDArray[np.floating], rank: int = BOUND_RANK,
             v = v / torch.linalg.vector_norm(v)
             rows.append(v)
             resid -= torch.outer(torch.mv(resid, v), v)
+        # Kept in float16 (half the bytes): coordinates and residuals are taken against the
+        # rounded centre and basis, so the bound holds for what is kept.
+        mu = mu.half().float()
         centre[c] = mu.numpy()
+        dev = members - mu
         if rows:
-            b = torch.stack(rows)
+            b = torch.stack(rows).half().float()
             coords = dev @ b.T
             outside = dev - coords @ b
             basis[c, :len(rows)] = b.numpy()
@@ -167,7 +180,7 @@ def _product_bounds(centres: NDArray[np.float32], basis: NDArray[np.float32],
                     query: NDArray[np.float32]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The bounds of stacked chunk bounds: centres (K, m, D), basis (K, m, r, D), lo and hi
     (K, m, r), residual (K, m), -inf for a cluster that is not there."""
-    q = torch.from_numpy(np.ascontiguousarray(query, np.float32))
+    q = torch.from_numpy(np.ascontiguousarray(query, np.float32)).half()
     k, m, rank, dim = basis.shape
     centre_dot = torch.mv(torch.from_numpy(centres).view(k * m, dim), q).double().numpy()
     centre_dot = centre_dot.reshape(k, m)
@@ -175,10 +188,10 @@ def _product_bounds(centres: NDArray[np.float32], basis: NDArray[np.float32],
     p = p.reshape(k, m, rank)
     low = np.minimum(p * lo, p * hi).sum(axis=2)
     high = np.maximum(p * lo, p * hi).sum(axis=2)
-    q_norm2 = float(np.dot(query.astype(np.float64), query.astype(np.float64)))
-    perp = np.sqrt(np.maximum(q_norm2 - (p * p).sum(axis=2), 0.0) + 1e-12)
+    # The residual is not orthogonal to a rounded basis: |q . e| <= |q| |e|.
+    q_norm = float(np.linalg.norm(query.astype(np.float64)))
     present = np.isfinite(residual)
-    slack = perp * np.where(present, residual, 0.0) + PRODUCT_MARGIN
+    slack = q_norm * np.where(present, residual, 0.0) + PRODUCT_MARGIN
     upper = np.where(present, centre_dot + high + slack, -np.inf).max(axis=1)
     lower = np.where(present, centre_dot + low - slack, np.inf).min(axis=1)
     return lower, upper
@@ -204,8 +217,8 @@ class BoundIndex:
         self._free: list[int] = []
         self._dim = dim
         m, r = self.clusters, self.rank
-        self._centres = np.zeros((0, m, dim), np.float32)
-        self._basis = np.zeros((0, m, r, dim), np.float32)
+        self._centres = np.zeros((0, m, dim), np.float16)
+        self._basis = np.zeros((0, m, r, dim), np.float16)
         self._lo = np.zeros((0, m, r), np.float32)
         self._hi = np.zeros((0, m, r), np.float32)
         self._residual = np.zeros((0, m), np.float64)
