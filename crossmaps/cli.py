@@ -174,7 +174,8 @@ def _register_benches() -> None:
         p.add_argument("--queries", type=int, default=20)
         p.add_argument("--uniform-queries", type=int, default=3,
                        help="questions in random directions, which no bound prunes")
-        p.add_argument("--embedding-dtype", default="float16", help="float16 | float32")
+        p.add_argument("--embedding-dtype", default="int8",
+                       help="int8 (default: what a big map is stored in) | float16 | float32")
 
     def int8_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--frames", type=int, default=120,

@@ -15,6 +15,7 @@ names) and, separately, random directions (what no bound can prune: `uniform_*`)
 
 from __future__ import annotations
 
+import gc
 import math
 import resource
 import time
@@ -76,8 +77,10 @@ def site_directions(cells: NDArray[np.int64], protos: NDArray[np.float32], resol
             hit = at[share > 0]
             s = share[share > 0, None].astype(np.float32)
             vectors[hit] = (1.0 - s) * vectors[hit] + s * protos[int(k)]
-    vectors += rng.standard_normal(vectors.shape, dtype=np.float32) * np.float32(
-        noise / np.sqrt(protos.shape[1]))
+    # Noise drawn from a pool of 4,096 directions: 10 M cells' own would take minutes to draw.
+    pool = rng.standard_normal((4096, protos.shape[1]), dtype=np.float32)
+    pool *= np.float32(noise / np.sqrt(protos.shape[1]))
+    vectors += pool[rng.integers(0, pool.shape[0], vectors.shape[0])]
     vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
     return vectors
 
@@ -138,7 +141,7 @@ def _p(values: list[float], q: float) -> float:
 
 
 def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top_k: int = 5,
-                 uniform_queries: int = 3, embedding_dtype: str = "float16",
+                 uniform_queries: int = 3, embedding_dtype: str = "int8",
                  threads: int = 1) -> dict:
     """Exact targets on a big room site (`room_site`), pruned and exhaustive in the same run.
 
@@ -165,7 +168,8 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
     bounds_s = time.perf_counter() - start
     separation = config.query.target_separation_m
 
-    def both(q: NDArray[np.float32]) -> tuple[float, float, bool, pruning.PruneStats]:
+    def both(q: NDArray[np.float32], cache: scoring.ScoringCache,
+             index: pruning.BoundIndex) -> tuple[float, float, bool, pruning.PruneStats]:
         stats = pruning.PruneStats()
         t0 = time.perf_counter()
         pruned = pruning.pruned_targets(placed, q, 0.0, config, cache, index, top_k,
@@ -179,14 +183,14 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
 
     pruned_ms, full_ms, equal, scored = [], [], True, []
     for q in _questions(protos, queries, rng):
-        a, b, same, stats = both(q)
+        a, b, same, stats = both(q, cache, index)
         pruned_ms.append(a)
         full_ms.append(b)
         equal &= same
         scored.append(stats.cells_scored / stats.cells)
     uniform_ms, uniform_full_ms, uniform_scored = [], [], []
     for _ in range(uniform_queries):
-        a, b, same, stats = both(rng.normal(size=dim).astype(np.float32))
+        a, b, same, stats = both(rng.normal(size=dim).astype(np.float32), cache, index)
         uniform_ms.append(a)
         uniform_full_ms.append(b)
         equal &= same
@@ -194,6 +198,8 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
     layer_bytes = sum(p.layer.nbytes() for p in placed)
     map_cells = int(cache.state(scoring._occupied(placed), 0.0, config).cells["cells"].shape[0])
     bound_bytes = index.nbytes
+    del cache, index  # the restart measures a map loaded alone
+    gc.collect()
     restart = _restart(placed, config, dim, top_k)
     out = {
         "cells": stored,
@@ -230,17 +236,21 @@ def bench_int8(frames: int | None = 120, scenarios: tuple[str, ...] | None = Non
     (oracle encoder, the scenario's first `frames`), then every class of the scenario is asked
     of both memories. `top1_agreement`: the share of (scenario, memory, class) whose top-1
     target is the same cell; `top1_within_separation`: within target_separation_m;
-    `heatmap_max_error`: the largest |H_int8 - H_float16| over the cells both hold;
+    `top1_as_good`: the share whose int8 top-1 ranks, in the float16 map, within 1 % of the
+    float16 top-1 (an equally good place: an oracle map holds many cells of one score, and
+    rounding breaks their ties otherwise); `heatmap_max_error`: the largest
+    |H_int8 - H_float16| over the cells both hold;
     `bytes_per_cell` of each storage."""
     from crossmaps.services.encoder.oracle import class_phrase
     from crossmaps.services.mapper.fleet import FleetMap
+    from crossmaps.shared.geometry import cell_of
     from crossmaps.shared.sim.scenario import load_scenario, shipped_scenarios
     from crossmaps.shared.sim.world import SimWorld
     from crossmaps.shared.tiles import TileLayout
     from crossmaps.tools.evaluation import _embedders, apply_corrections, encode_stream
 
     names = scenarios or shipped_scenarios()
-    same = near = asked = 0
+    same = near = good = asked = 0
     worst = 0.0
     per_scenario = {}
     nbytes = {"float16": [0, 0], "int8": [0, 0]}
@@ -278,6 +288,10 @@ def bench_int8(frames: int | None = 120, scenarios: tuple[str, ...] | None = Non
                     distance = math.hypot(ta.x_m - tb.x_m, ta.y_m - tb.y_m)
                     agreed += distance < 1e-9
                     near += distance < separation
+                    pick = np.flatnonzero((a.scores.cells == cell_of(
+                        np.array([[tb.x_m, tb.y_m]]), a.scores.resolution_m)).all(axis=1))
+                    best = float(a.scores.rank.max())
+                    good += bool(pick.size) and float(a.scores.rank[pick[0]]) >= 0.99 * best
                 keys_a = {tuple(c): h for c, h in zip(a.scores.cells.tolist(),
                                                       a.scores.heat.tolist(), strict=True)}
                 for c, h in zip(b.scores.cells.tolist(), b.scores.heat.tolist(), strict=True):
@@ -292,6 +306,7 @@ def bench_int8(frames: int | None = 120, scenarios: tuple[str, ...] | None = Non
         "asked": asked,
         "top1_agreement": round(same / max(asked, 1), 4),
         "top1_within_separation": round(near / max(asked, 1), 4),
+        "top1_as_good": round(good / max(asked, 1), 4),
         "heatmap_max_error": round(worst, 5),
         "bytes_per_cell_float16": round(nbytes["float16"][0] / max(nbytes["float16"][1], 1), 1),
         "bytes_per_cell_int8": round(nbytes["int8"][0] / max(nbytes["int8"][1], 1), 1),
@@ -304,7 +319,6 @@ def _restart(placed: list[scoring.PlacedLayer], config: MappingConfig, dim: int,
     the file (its integrity check reads all of it) and loading every chunk (`restart_s`),
     then what the first question after it needs (the pass state, the chunk bounds and the
     pruned pass: `first_targets_after_restart_s`). The layers in `placed` are emptied."""
-    import gc
     import tempfile
     from pathlib import Path
 

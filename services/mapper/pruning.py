@@ -225,8 +225,9 @@ class BoundIndex:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self._centres, self._basis, self._lo, self._hi,
-                                      self._residual))
+        """Bytes of the chunks' bounds (the rows in use, not the spare capacity)."""
+        arrays = (self._centres, self._basis, self._lo, self._hi, self._residual)
+        return len(self._row_of) * sum(a[0].nbytes for a in arrays if a.shape[0])
 
     def rows(self, chunks: list[Chunk]) -> NDArray[np.int64]:
         """The stacked row of each chunk's bound, computing those that changed."""
