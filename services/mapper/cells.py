@@ -91,6 +91,12 @@ def quantize(vectors: NDArray[np.floating]) -> tuple[NDArray[np.int8], NDArray[n
     return codes, scale.astype(np.float32)
 
 
+def codes_float16(codes: torch.Tensor) -> torch.Tensor:
+    """int8 codes as float16 (exact), through float32: torch's direct int8 -> float16 cast is
+    3x slower on this CPU (2.0 ms against 0.67 ms for a 1024 x 768 chunk)."""
+    return torch.empty(codes.shape, dtype=torch.float32).copy_(codes).half()
+
+
 def dequantize(codes: NDArray[np.int8], scale: NDArray[np.float32]) -> NDArray[np.float32]:
     """The float32 vectors of int8 codes and their scales."""
     out = codes.astype(np.float32)

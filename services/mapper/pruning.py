@@ -49,7 +49,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from crossmaps.services.mapper.cells import PRODUCT_DTYPES, Chunk
+from crossmaps.services.mapper.cells import PRODUCT_DTYPES, Chunk, codes_float16
 from crossmaps.services.mapper.scoring import (
     CellLayout,
     PlacedLayer,
@@ -397,7 +397,7 @@ class _Pass:
             n, start = chunk.size, int(self.starts[c])
             block = torch.from_numpy(chunk.direction[:n])
             if block.dtype == torch.int8:  # as the full pass multiplies codes
-                block = block.to(self.row.dtype)
+                block = codes_float16(block)
             torch.mv(block, self.row, out=out[start:start + n])
             self.done[c] = True
             self.stats.chunks_multiplied += 1
@@ -448,7 +448,10 @@ class _Pass:
             np.take(self.chunks[int(sorted_chunks[lo])].direction, slots[lo:hi], axis=0,
                     out=rows[lo:hi])
         out = torch.empty(columns.size, dtype=self.row.dtype)
-        torch.mv(torch.from_numpy(rows).to(self.row.dtype), self.row, out=out)
+        matrix = torch.from_numpy(rows)
+        if matrix.dtype == torch.int8:
+            matrix = codes_float16(matrix)
+        torch.mv(matrix, self.row, out=out)
         values = torch.empty_like(out)
         values[torch.from_numpy(order)] = out
         return values

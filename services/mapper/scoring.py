@@ -25,7 +25,13 @@ import torch
 from numpy.typing import NDArray
 
 from crossmaps.services.mapper import rules
-from crossmaps.services.mapper.cells import PRODUCT_DTYPES, CellLayer, Chunk, pack_cells
+from crossmaps.services.mapper.cells import (
+    PRODUCT_DTYPES,
+    CellLayer,
+    Chunk,
+    codes_float16,
+    pack_cells,
+)
 from crossmaps.shared.config import FusionConfig, MappingConfig
 from crossmaps.shared.geometry import cell_centre, cell_of, yaw_of
 
@@ -288,7 +294,7 @@ def _run_dot_jobs(jobs: list[_DotJob], queries: NDArray[np.float32],
         n = job.chunk.size
         block = torch.from_numpy(job.chunk.direction[:n])
         if block.dtype == torch.int8:  # codes are exact in float16 (see `cells.quantize`)
-            block = block.to(out.dtype)
+            block = codes_float16(block)
         if job.rows is None:
             target, q, rows = out[:, job.start:job.start + n], rounded, rows_of_all
         else:
