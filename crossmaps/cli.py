@@ -114,8 +114,7 @@ def _bench_encoder(args: argparse.Namespace) -> dict:
     os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")  # fewer page faults on tile tensors
     from crossmaps.bench.encoder import bench_encoder
 
-    pretrained = None if args.pretrained.lower() == "none" else args.pretrained
-    return bench_encoder(model=args.model, pretrained=pretrained, batch=args.batch,
+    return bench_encoder(model=args.model, pretrained=args.pretrained, batch=args.batch,
                          frames=args.frames, device=args.device, threads=args.threads)
 
 

@@ -119,6 +119,34 @@ def test_seeded_random_weights_are_reproducible(random_model: OpenClipEmbedder) 
     assert float(other.embed_text(query)[0] @ random_model.embed_text(query)[0]) < 0.999
 
 
+@pytest.mark.parametrize("word", ["none", "None", " random ", "null", ""])
+def test_random_weight_words_read_as_none(word: str) -> None:
+    from crossmaps.services.encoder.clip import parse_pretrained
+
+    assert parse_pretrained(word) is None and parse_pretrained(None) is None
+    assert parse_pretrained("openai") == "openai"
+    assert parse_pretrained("/w/none.pt") == "/w/none.pt"
+    assert OpenClipConfig(model=MODEL, pretrained=word).pretrained is None
+
+
+def test_the_service_and_the_bench_read_pretrained_alike(random_model: OpenClipEmbedder) -> None:
+    # The encoder service builds its backend from its parsed --embedder-option words; the
+    # bench from its --pretrained: both are random weights of seed 0, the same model.
+    from crossmaps.bench.encoder import bench_encoder
+    from crossmaps.cli import _parse_option
+    from crossmaps.services.encoder.embedder import make_embedder
+
+    options = dict(map(_parse_option, [f"model={MODEL}", "pretrained=none"]))
+    with make_embedder("open_clip", **options) as service:
+        assert service.model_id == random_model.model_id
+        np.testing.assert_array_equal(service.embed_text(["a door"]),
+                                      random_model.embed_text(["a door"]))
+    tiling = TilingConfig(coarse=LAYOUT.scales[0], fine=LAYOUT.scales[1])
+    bench = bench_encoder(model=MODEL, pretrained="none", batch=4, frames=1, width=64, height=32,
+                          tiling=tiling)
+    assert bench["model_id"] == random_model.model_id
+
+
 def test_registry_builds_the_backend(checkpoint: Path) -> None:
     from crossmaps.services.encoder.embedder import available_embedders, make_embedder
 
@@ -145,6 +173,7 @@ def test_missing_tag_weights_say_how_to_provide_them(tmp_path: Path) -> None:
     {"model": MODEL, "pretrained": None, "tile_fit": "stretch"},
     {"model": MODEL, "pretrained": None, "prompt_templates": ("no placeholder",)},
     {"model": MODEL, "pretrained": None, "colour": "blue"},
+    {"model": MODEL, "pretrained": 3},
     {"model": MODEL, "pretrained": None, "device": "cuda:7"}
     if not torch.cuda.is_available() else {"model": MODEL, "pretrained": None, "device": "tpu"},
 ])

@@ -1,8 +1,9 @@
 """Encoder throughput: tiling alone, and tiles end to end through an open_clip model.
 
-`bench_encoder` is what `crossmaps bench encoder` runs. With `pretrained=None` (or "none") the
-model has random weights: the figures are the same as with real weights, since the arithmetic
-is the same, and nothing needs downloading. ViT-L-14 on a CPU takes minutes per 160-tile frame;
+`bench_encoder` is what `crossmaps bench encoder` runs. With `pretrained=None` (or "none": the
+backend's `parse_pretrained` reads the option, as it does for the service) the model has random
+weights: the figures are the same as with real weights, since the arithmetic is the same, and
+nothing needs downloading. ViT-L-14 on a CPU takes minutes per 160-tile frame;
 use `model="ViT-B-32"` there.
 """
 
@@ -49,8 +50,6 @@ def bench_encoder(model: str = "ViT-L-14", pretrained: str | None = "openai", ba
 
     if frames < 1 or batch < 1:
         raise ValueError("frames and batch must be >= 1")
-    if isinstance(pretrained, str) and pretrained.lower() in ("", "none", "random"):
-        pretrained = None
     if threads is not None:
         torch.set_num_threads(threads)
     options: dict[str, Any] = {"model": model, "pretrained": pretrained, "device": device,

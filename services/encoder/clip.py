@@ -6,7 +6,10 @@ Weights come from one of three places, and never from the network behind the cal
   it (logged) only when `allow_download` is true and the cache does not hold it yet;
 - a local checkpoint (`pretrained="/path/ckpt.pt"`, or `checkpoint_path=` together with the tag
   the weights were trained as, so that the tag's QuickGELU and normalisation settings apply);
-- nowhere (`pretrained=None`): random weights from a fixed seed, for tests and benchmarks.
+- nowhere (`pretrained=None`, or one of the words `RANDOM_WEIGHTS_WORDS` as a command line
+  gives them: "none", "random", "null" or nothing): random weights from a fixed seed, for tests,
+  benchmarks and checking the plumbing without a download. `parse_pretrained` is the one
+  reading of the option, for the service, the benches and the tools alike.
 
 On CUDA the model runs with bf16 weights (fp16 where bf16 is unsupported), open_clip's LayerNorms
 staying in fp32; elsewhere in fp32. Embeddings are renormalised in fp32 either way.
@@ -46,6 +49,16 @@ logger = logging.getLogger(__name__)
 _PRECISIONS = ("fp32", "bf16", "fp16")
 _TILERS_KEPT = 8
 _TEXT_BATCH_PROMPTS = 256
+RANDOM_WEIGHTS_WORDS = ("", "none", "null", "random")
+"""What `pretrained` may say for random weights (any case, surrounding blanks ignored)."""
+
+
+def parse_pretrained(value: str | None) -> str | None:
+    """The `pretrained` option as the backend reads it: None (random weights) for None or one
+    of `RANDOM_WEIGHTS_WORDS`, else the tag or checkpoint path unchanged."""
+    if value is None or value.strip().lower() in RANDOM_WEIGHTS_WORDS:
+        return None
+    return value
 
 
 @dataclass(frozen=True)
@@ -55,7 +68,8 @@ class OpenClipConfig:
     model: str = "ViT-L-14"
     """A built-in open_clip architecture name (`open_clip.list_models()`)."""
     pretrained: str | None = "openai"
-    """A pretrained tag of that model, a checkpoint file, or None for random weights."""
+    """A pretrained tag of that model, a checkpoint file, or None for random weights (the words
+    of `RANDOM_WEIGHTS_WORDS` read as None: `parse_pretrained`)."""
     checkpoint_path: str | None = None
     """A local checkpoint (state dict) to load; `pretrained` may then name the tag it holds."""
     cache_dir: str | None = None
@@ -77,6 +91,10 @@ class OpenClipConfig:
     """Seed of the random weights when `pretrained` and `checkpoint_path` are both None."""
 
     def __post_init__(self) -> None:
+        if self.pretrained is not None and not isinstance(self.pretrained, str):
+            raise EmbedderError(f"pretrained must be a tag, a checkpoint path or none, got "
+                                f"{self.pretrained!r}")
+        object.__setattr__(self, "pretrained", parse_pretrained(self.pretrained))
         if self.precision is not None and self.precision not in _PRECISIONS:
             raise EmbedderError(f"precision must be one of {_PRECISIONS}, got {self.precision!r}")
         if self.max_batch_tiles < 1:
