@@ -325,7 +325,7 @@ def _cmd_mapper(args: argparse.Namespace) -> int:
 
 def _cmd_encoder(args: argparse.Namespace) -> int:
     from crossmaps.services.encoder.batching import BatcherConfig
-    from crossmaps.services.encoder.embedder import make_embedder
+    from crossmaps.services.encoder.embedder import EmbedderError, make_embedder
     from crossmaps.services.encoder.node import EncoderConfig, EncoderNode
     from crossmaps.shared.metrics import metrics_server
     from crossmaps.shared.transport import flags_from_args, open_session
@@ -337,7 +337,12 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     config = EncoderConfig(**extra, batch=BatcherConfig(max_batch_tiles=args.max_batch_tiles,
                                                         max_wait_ms=args.max_wait_ms))
     stop = _stop_on_signals()
-    with make_embedder(args.encoder, **options) as embedder, \
+    try:
+        embedder = make_embedder(args.encoder, **options)
+    except EmbedderError as exc:
+        logger.error("cannot build the %s encoder: %s", args.encoder, exc)
+        return 2
+    with embedder, \
             open_session(flags_from_args(args)) as session, \
             EncoderNode(session, embedder, config) as node, \
             metrics_server(args.metrics, node.metrics_registry):

@@ -12,6 +12,7 @@ identity), as a deployment's mapper config would place a rover that no SLAM corr
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import os
 import signal
@@ -24,6 +25,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from crossmaps.tools.procs import free_port
+
+ERROR_LINES = 20
+"""Lines of a service's stderr kept to say why it failed."""
 
 logger = logging.getLogger(__name__)
 
@@ -57,16 +61,48 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
 
 @dataclass
 class Stack:
-    """The processes of a running stack."""
+    """The processes of a running stack. Each one's stderr is copied to ours line by line, and
+    its last `ERROR_LINES` lines kept, so that a service that fails can be reported with its
+    reason (`last_lines`)."""
 
     router_endpoint: str
     processes: dict[str, subprocess.Popen] = field(default_factory=dict)
+    _stderr: dict[str, collections.deque[str]] = field(default_factory=dict)
+    _copiers: list[threading.Thread] = field(default_factory=list)
 
     def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
         command = [sys.executable, "-m", "crossmaps.cli", *argv]
         logger.info("starting %s: %s", name, " ".join(argv))
-        self.processes[name] = subprocess.Popen(command)
-        return self.processes[name]
+        proc = subprocess.Popen(command, stderr=subprocess.PIPE)
+        self.processes[name] = proc
+        kept = self._stderr[name] = collections.deque(maxlen=ERROR_LINES)
+        copier = threading.Thread(target=_copy_lines, args=(proc, kept), daemon=True,
+                                  name=f"stderr-{name}")
+        copier.start()
+        self._copiers.append(copier)
+        return proc
+
+    def last_lines(self, name: str) -> str:
+        """The last lines `name` wrote to stderr (what it said before it failed)."""
+        proc = self.processes[name]
+        if proc.poll() is not None and proc.stderr is not None:
+            # The copier reads to the end of the pipe once the process is gone: wait for it.
+            for copier in self._copiers:
+                if copier.name == f"stderr-{name}":
+                    copier.join(timeout=2.0)
+        return "\n".join(self._stderr.get(name, ()))
+
+    def failed(self, names: tuple[str, ...] | None = None) -> str | None:
+        """The first of `names` (all by default) that is no longer running, or None."""
+        for name in names or tuple(self.processes):
+            if self.processes[name].poll() is not None:
+                return name
+        return None
+
+    def failure_report(self, name: str) -> str:
+        """What to tell the user about a service that exited: its status and last lines."""
+        return (f"{name} exited with status {self.processes[name].returncode}; its last "
+                f"lines:\n{self.last_lines(name)}")
 
     def stop(self, timeout_s: float = 10.0) -> None:
         for proc in self.processes.values():
@@ -83,6 +119,21 @@ class Stack:
                 continue
             if proc.returncode != 0:
                 logger.warning("%s stopped with exit status %s", name, proc.returncode)
+        for copier in self._copiers:
+            copier.join(timeout=1.0)
+
+
+def _copy_lines(proc: subprocess.Popen, kept: collections.deque[str]) -> None:
+    """Copy a child's stderr to ours as it comes, keeping its last lines."""
+    assert proc.stderr is not None
+    with proc.stderr:
+        for line in iter(proc.stderr.readline, b""):
+            try:
+                sys.stderr.buffer.write(line)
+                sys.stderr.flush()
+            except (AttributeError, ValueError, OSError):
+                pass  # our stderr is gone or not a byte stream (a test's capture): keep reading
+            kept.append(line.decode(errors="replace").rstrip("\n"))
 
 
 def up(args: argparse.Namespace) -> int:
@@ -119,7 +170,11 @@ def up(args: argparse.Namespace) -> int:
         stack.spawn("encoder", encoder_argv)
         if args.http:
             stack.spawn("query", ["query", *zenoh_argv, "--http", args.http])
-        _wait_for_services(endpoint, stop)
+        try:
+            _wait_for_services(endpoint, stop, stack)
+        except ServiceFailedError as exc:
+            logger.error("%s; stopping the stack", exc)
+            return 1
         from crossmaps.tools.watch import StackWatcher
 
         watcher = StackWatcher(endpoint, _frame_total(scenario, args.rovers), args.rerun,
@@ -139,10 +194,10 @@ def up(args: argparse.Namespace) -> int:
         while not stop.is_set() and any(b.poll() is None for b in bridges):
             stop.wait(0.5)
             watcher.step()
-            for name, proc in stack.processes.items():
-                if not name.startswith("bridge") and proc.poll() is not None:
-                    logger.error("%s exited with %s; stopping the stack", name, proc.returncode)
-                    return 1
+            failed = stack.failed(tuple(n for n in stack.processes if not n.startswith("bridge")))
+            if failed is not None:
+                logger.error("%s; stopping the stack", stack.failure_report(failed))
+                return 1
         if not stop.is_set():
             time.sleep(1.0)  # let the last frames through the encoder and the mapper
             watcher.bar.close()
@@ -185,19 +240,34 @@ def _scenario_label_noise(scenario: str) -> float:
     return float(load_scenario(scenario).noise.label_noise)
 
 
-def _wait_for_services(endpoint: str, stop: threading.Event) -> None:
+class ServiceFailedError(RuntimeError):
+    """A service of the stack exited while it was starting (the message says why)."""
+
+
+START_TIMEOUT_S = 120.0
+"""How long the mapper and the encoder may take to come up (a model may load for a while)."""
+
+
+def _wait_for_services(endpoint: str, stop: threading.Event, stack: Stack,
+                       timeout_s: float = START_TIMEOUT_S) -> None:
+    """Wait until the mapper and an encoder are alive; a service that exits meanwhile ends
+    the wait at once, with its reason (ServiceFailedError)."""
     from crossmaps.shared.client import MapClient
     from crossmaps.shared.transport import ZenohFlags, open_session
 
     with open_session(ZenohFlags(connect=(endpoint,))) as session:
         client = MapClient(session)
-        deadline = time.monotonic() + 120.0
+        deadline = time.monotonic() + timeout_s
         while not stop.is_set() and time.monotonic() < deadline:
+            failed = stack.failed()
+            if failed is not None:
+                raise ServiceFailedError(stack.failure_report(failed))
             if all(client.alive().values()):
                 return
             stop.wait(0.3)
     if not stop.is_set():
-        raise RuntimeError("the mapper and the encoder did not come up within 120 s")
+        raise ServiceFailedError(f"the mapper and the encoder did not come up within "
+                                 f"{timeout_s:.0f} s")
 
 
 def _report(endpoint: str, scenario: str | None) -> None:
