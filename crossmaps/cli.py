@@ -347,6 +347,12 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
             EncoderNode(session, embedder, config) as node, \
             metrics_server(args.metrics, node.metrics_registry):
         stop.wait()
+    if node.batch_abandoned:
+        # A thread inside the model cannot be interrupted, and finalising the interpreter
+        # around it takes seconds: everything is closed, so leave at once.
+        logging.shutdown()
+        sys.stdout.flush()
+        os._exit(0)
     return 0
 
 

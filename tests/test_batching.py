@@ -281,3 +281,26 @@ def test_config_is_validated() -> None:
         BatcherConfig(max_batch_tiles=0)
     with pytest.raises(ValueError):
         BatcherConfig(max_wait_ms=-1.0)
+
+
+def test_close_cancelling_drops_the_waiting_and_leaves_the_running_batch() -> None:
+    # A stopping encoder: frames waiting are cancelled at once, the batch inside the model is
+    # not waited for beyond the timeout, and its future still resolves when it ends.
+    config = BatcherConfig(max_batch_tiles=100, max_wait_ms=0.0, replace_pending=False)
+    gate = threading.Event()
+    embedder = RecordingEmbedder(gate)
+    batcher = MicroBatcher(embedder, config)
+    running = batcher.submit(frame(1), BIG)
+    assert embedder.entered.wait(WAIT_S)
+    assert batcher.stats().running_frames == 1
+    waiting = [batcher.submit(frame(i), BIG) for i in (2, 3)]
+    assert batcher.close(timeout_s=0.0, cancel_pending=True) == 2
+    assert all(f.cancelled() for f in waiting) and batcher.running()
+    assert batcher.stats().pending_frames == 0
+    with pytest.raises(BatcherError):
+        batcher.submit(frame(4), BIG)
+    gate.set()
+    check_result(running, 1, BIG)
+    batcher.close()
+    assert not batcher.running() and batcher.stats().running_frames == 0
+    assert [ids for _, ids in embedder.batches] == [[1]]

@@ -70,8 +70,10 @@ class Stack:
     _stderr: dict[str, collections.deque[str]] = field(default_factory=dict)
     _copiers: list[threading.Thread] = field(default_factory=list)
 
-    def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
-        command = [sys.executable, "-m", "crossmaps.cli", *argv]
+    def spawn(self, name: str, argv: list[str], module: str = "crossmaps.cli"
+              ) -> subprocess.Popen:
+        """Start `python -m module argv` (the crossmaps command by default) as `name`."""
+        command = [sys.executable, "-m", module, *argv]
         logger.info("starting %s: %s", name, " ".join(argv))
         proc = subprocess.Popen(command, stderr=subprocess.PIPE)
         self.processes[name] = proc

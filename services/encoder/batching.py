@@ -84,6 +84,8 @@ class BatcherStats:
     queue_wait_p50_ms: float
     queue_wait_p99_ms: float
     pending_frames: int
+    running_frames: int
+    """Frames of the batch inside the embedder now."""
 
 
 @dataclass
@@ -111,6 +113,7 @@ class MicroBatcher:
         self._frames_in = self._frames_done = self._replaced = self._cancelled = 0
         self._rejected = self._errors = self._batches = self._tiles = 0
         self._busy_s = 0.0
+        self._running = 0
         self._worker = threading.Thread(target=self._run, name=name, daemon=True)
         self._worker.start()
 
@@ -160,16 +163,33 @@ class MicroBatcher:
                             if self._batches else 0.0),
                 queue_wait_p50_ms=float(np.percentile(waits, 50)) if waits.size else 0.0,
                 queue_wait_p99_ms=float(np.percentile(waits, 99)) if waits.size else 0.0,
-                pending_frames=len(self._pending))
+                pending_frames=len(self._pending), running_frames=self._running)
 
-    def close(self, timeout_s: float = 30.0) -> None:
-        """Stop accepting frames, finish those pending, stop the worker."""
+    def close(self, timeout_s: float = 30.0, cancel_pending: bool = False) -> int:
+        """Stop accepting frames and stop the worker: finish those pending (`cancel_pending`
+        False), or cancel them and wait only for the batch inside the embedder. Waits at most
+        `timeout_s`; a batch still running then is left to the (daemon) worker, whose futures
+        resolve when it ends. Returns the frames cancelled."""
+        cancelled: list[_Pending] = []
         with self._cond:
             self._closed = True
+            if cancel_pending:
+                cancelled = list(self._pending)
+                self._pending.clear()
+                self._by_key.clear()
+                self._cancelled += len(cancelled)
             self._cond.notify_all()
+        for item in cancelled:
+            item.future.cancel()
         self._worker.join(timeout_s)
         if self._worker.is_alive():
-            logger.warning("batcher worker still busy after %.1f s", timeout_s)
+            logger.info("batcher worker still inside the embedder after %.1f s; leaving it",
+                        timeout_s)
+        return len(cancelled)
+
+    def running(self) -> bool:
+        """Whether the worker thread is still running (after `close`: a batch left inside)."""
+        return self._worker.is_alive()
 
     def __enter__(self) -> MicroBatcher:
         return self
@@ -232,6 +252,8 @@ class MicroBatcher:
             return
         layout = batch[0].layout
         started = time.monotonic()
+        with self._cond:
+            self._running = len(batch)
         try:
             vectors = self.embedder.embed_tiles([p.frame for p in batch], layout)
             if len(vectors) != len(batch):
@@ -242,11 +264,13 @@ class MicroBatcher:
             with self._cond:
                 self._errors += len(batch)
                 self._busy_s += time.monotonic() - started
+                self._running = 0
             for item in batch:
                 item.future.set_exception(exc)
             return
         with self._cond:
             self._busy_s += time.monotonic() - started
+            self._running = 0
             self._batches += 1
             self._frames_done += len(batch)
             self._tiles += len(batch) * layout.tile_count

@@ -56,6 +56,10 @@ class EncoderConfig:
     tiling: TilingConfig = field(default_factory=TilingConfig)
     batch: BatcherConfig = field(default_factory=BatcherConfig)
     text_dtype: str = "float32"
+    stop_timeout_s: float = 0.5
+    """How long a stopping encoder waits for the batch inside the model (a CPU CLIP takes
+    seconds a frame): frames still waiting are dropped at once, and a batch still running
+    after this is abandoned with the process, so that SIGINT/SIGTERM stop it within a second."""
 
     def __post_init__(self) -> None:
         wire.Keys(self.key_prefix).encoder_alive(self.encoder_id)  # validates the id
@@ -82,6 +86,10 @@ METRICS = (
            "Median wait of a frame for its batch, lately.", kind="gauge", scale=1e-6),
     Series("queue_wait_p99_us", "crossmaps_encoder_queue_wait_p99_seconds",
            "99th percentile of a frame's wait for its batch, lately.", kind="gauge", scale=1e-6),
+    Series("pending_frames", "crossmaps_encoder_pending_frames",
+           "Frames waiting for a batch now.", kind="gauge"),
+    Series("running_frames", "crossmaps_encoder_running_frames",
+           "Frames of the batch inside the model now.", kind="gauge"),
     Series("text_batches", "crossmaps_encoder_text_batches_total", "Calls of the text model."),
     Series("texts_embedded", "crossmaps_encoder_texts_embedded_total", "Texts embedded."),
     Series("drop.", "crossmaps_encoder_dropped_total", "Payloads and frames dropped, by reason.",
@@ -106,6 +114,8 @@ class EncoderNode:
         self.frames_skipped_other_shard = 0
         self.text_batches = 0
         self.texts_embedded = 0
+        self.batch_abandoned = False
+        """Whether `close` left a batch inside the model (see `EncoderConfig.stop_timeout_s`)."""
         self._text_queries: queue.Queue[zenoh.Query] = queue.Queue()
         self._stop = threading.Event()
         self._text_worker = threading.Thread(target=self._run_text, name="encoder-text",
@@ -136,6 +146,7 @@ class EncoderNode:
                 "batch_fill_percent": int(100 * stats.batch_fill),
                 "queue_wait_p50_us": int(1000 * stats.queue_wait_p50_ms),
                 "queue_wait_p99_us": int(1000 * stats.queue_wait_p99_ms),
+                "pending_frames": stats.pending_frames, "running_frames": stats.running_frames,
                 "text_batches": self.text_batches, "texts_embedded": self.texts_embedded,
                 **with_prefix("drop", self.drops.snapshot())}
 
@@ -144,15 +155,20 @@ class EncoderNode:
         return service_registry("encoder", self.config.encoder_id, self.counters, METRICS)
 
     def close(self) -> None:
+        """Stop within about `stop_timeout_s`: no new frames or questions, frames waiting for
+        a batch dropped (logged), the batch in the model waited for only that long."""
+        self._stop.set()
         self._health.close()
         for entity in self._declared:
             entity.undeclare()
         self._declared.clear()
-        self._stop.set()
+        cancelled = self.batcher.close(self.config.stop_timeout_s, cancel_pending=True)
+        self.batch_abandoned = self.batcher.running()
+        if cancelled:
+            logger.info("encoder stopping: %d frames waiting for a batch dropped", cancelled)
         if self._text_worker.is_alive():
-            self._text_worker.join(timeout=10)
+            self._text_worker.join(timeout=self.config.stop_timeout_s)
         refuse_queued(self._text_queries, "the encoder is closing")
-        self.batcher.close()
         self._token.undeclare()
 
     def __enter__(self) -> EncoderNode:
@@ -213,6 +229,8 @@ class EncoderNode:
 
     def _publish(self, future: Future, frame: wire.Frame, layout: TileLayout,
                  started: float) -> None:
+        if self._stop.is_set():
+            return  # stopping: the session is closing (the cancelled frames are logged)
         try:
             embeddings = future.result()
         except CancelledError:

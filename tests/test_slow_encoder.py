@@ -1,0 +1,59 @@
+"""The real open_clip path with a slow encoder (`tests/slow_encoder.py`: each batch sleeps inside
+the embedder, as a CPU CLIP does): it stops at once when told to, even mid-batch."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from crossmaps.shared.client import MapClient
+from crossmaps.shared.transport import ZenohFlags, open_session
+from crossmaps.tools.procs import free_port
+from crossmaps.tools.stack import Stack
+
+pytestmark = pytest.mark.integration
+TUM_DIR = Path(__file__).parent / "data" / "tum-fr1-xyz-4"
+"""Real TUM fr1/xyz frames with colour (the benches' 30-frame copy has depth only)."""
+CAMERA_ENCODER = ["--encoder", "open_clip", "--embedder-option", "model=ViT-S-32",
+                  "--embedder-option", "pretrained=none", "--embedder-option", "device=cpu",
+                  "--tile-grids", "2x1,4x2"]
+"""A test-sized random-weight CLIP on a coarse tiling (the real code path, no download)."""
+
+
+def slow_encoder(stack: Stack, delay_s: float) -> subprocess.Popen:
+    return stack.spawn("encoder", [str(delay_s), "encoder", "--connect", stack.router_endpoint,
+                                   *CAMERA_ENCODER], module="tests.slow_encoder")
+
+
+def _wait_counter(client: MapClient, service: str, counter: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(h.counters.get(counter, 0) > 0 for h in client.health(service)):
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"{service} never reported {counter} > 0")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_encoder_stops_mid_batch(sig: signal.Signals) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    stack = Stack(endpoint)
+    try:
+        stack.spawn("router", ["router", "--listen", endpoint])
+        encoder = slow_encoder(stack, delay_s=300.0)
+        with open_session(ZenohFlags(connect=(endpoint,))) as session:
+            client = MapClient(session)
+            stack.spawn("bridge", ["bridge", "--connect", endpoint, "--source", f"tum:{TUM_DIR}",
+                                   "--rover-id", "rover0", "--speed", "max", "--max-frames", "3"])
+            _wait_counter(client, "encoder", "running_frames", timeout_s=90.0)
+            started = time.monotonic()
+            encoder.send_signal(sig)
+            # Its batch has 300 s to go: the encoder must not wait for it (nor be killed).
+            assert encoder.wait(timeout=30) == 0, stack.last_lines("encoder")
+            print(f"encoder stopped {time.monotonic() - started:.2f} s after {sig.name}")
+    finally:
+        stack.stop()
