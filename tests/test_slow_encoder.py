@@ -13,7 +13,7 @@ import pytest
 from crossmaps.shared.client import MapClient
 from crossmaps.shared.transport import ZenohFlags, open_session
 from crossmaps.tools.procs import free_port
-from crossmaps.tools.stack import Stack
+from crossmaps.tools.stack import Stack, _mapper_settings
 
 pytestmark = pytest.mark.integration
 TUM_DIR = Path(__file__).parent / "data" / "tum-fr1-xyz-4"
@@ -55,5 +55,35 @@ def test_encoder_stops_mid_batch(sig: signal.Signals) -> None:
             # Its batch has 300 s to go: the encoder must not wait for it (nor be killed).
             assert encoder.wait(timeout=30) == 0, stack.last_lines("encoder")
             print(f"encoder stopped {time.monotonic() - started:.2f} s after {sig.name}")
+    finally:
+        stack.stop()
+
+
+def test_a_max_speed_replay_through_a_slow_encoder_loses_no_frame(tmp_path: Path) -> None:
+    # Each frame spends 6 s in the encoder, as in a CPU CLIP: longer than the bridge's looks at
+    # the pipeline (1 s, 3 idle ones to give up) and than the mapper's default join (5 s), so
+    # only the encoder's report of the frame in its model keeps the window open, and only the
+    # join that `up` sets beside a model encoder keeps the frame waiting for its tiles.
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    stack = Stack(endpoint)
+    try:
+        stack.spawn("router", ["router", "--listen", endpoint])
+        config = tmp_path / "mapper.toml"  # as `crossmaps up` sets it beside a CLIP
+        config.write_text(_mapper_settings("open_clip", recorded=False))
+        stack.spawn("mapper", ["mapper", "--connect", endpoint, "--mapper-config", str(config)])
+        slow_encoder(stack, delay_s=6.0)
+        with open_session(ZenohFlags(connect=(endpoint,))) as session:
+            client = MapClient(session, timeout_s=10.0)
+            client.wait_until_alive(120.0)
+            bridge = stack.spawn("bridge", ["bridge", "--connect", endpoint, "--source",
+                                            f"tum:{TUM_DIR}", "--rover-id", "tum",
+                                            "--speed", "max"])
+            assert bridge.wait(timeout=180) == 0, stack.last_lines("bridge")
+            fused = {r.rover_id: r.frames_fused for r in client.stats().rovers}
+            assert fused == {"tum": 4}
+            assert "4 frames sent = 4 fused + 0 given up" in stack.last_lines("bridge")
+            (encoder,) = client.health("encoder")
+            assert encoder.counters["frames_encoded"] == 4
+            assert not any(v for k, v in encoder.counters.items() if k.startswith("drop."))
     finally:
         stack.stop()

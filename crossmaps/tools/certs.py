@@ -209,7 +209,9 @@ def router_access_control(rover_ids: Sequence[str], prefix: str = KEY_EXPR_PREFI
     - subscribe to and receive `<prefix>/map/update` (the acknowledgements of its frames) and
       recover missed ones from the mapper's cache.
     - hear of the services' subscriber and queryable declarations under `<prefix>/rover/**`
-      (a client puts only where it knows of a subscriber; declarations carry no data).
+      (a client puts only where it knows of a subscriber; declarations carry no data);
+    - watch the pipeline its replay waits on: the encoders' and the mapper's liveliness tokens
+      and their health counters (what they have in hand: `bridge.PipelineWatch`).
     Nothing else: not another rover's keys, not the map's queryables, not the tiles of others.
     """
     for rover_id in rover_ids:
@@ -233,6 +235,15 @@ def router_access_control(rover_ids: Sequence[str], prefix: str = KEY_EXPR_PREFI
          "messages": ["declare_subscriber", "declare_queryable", "declare_liveliness_subscriber"],
          "key_exprs": [f"{prefix}/rover/**", f"{prefix}/rover/**/@adv/**"]},
     ]
+    pipeline = [f"{prefix}/encoder/*/alive", f"{prefix}/mapper/alive",
+                f"{prefix}/health/encoder/*", f"{prefix}/health/mapper/*"]
+    rules += [
+        {"id": "rovers-watch-pipeline", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_liveliness_subscriber", "liveliness_query", "query"],
+         "key_exprs": pipeline},
+        {"id": "rovers-hear-pipeline", "permission": "allow", "flows": ["egress"],
+         "messages": ["liveliness_token", "reply"], "key_exprs": pipeline},
+    ]
     subjects: list[dict] = [{"id": "services", "cert_common_names": list(SERVICE_NAMES)}]
     policies: list[dict] = [{"id": "services", "rules": ["services-all"],
                              "subjects": ["services"]}]
@@ -250,7 +261,8 @@ def router_access_control(rover_ids: Sequence[str], prefix: str = KEY_EXPR_PREFI
         policies.append({"id": rover_id,
                          "rules": [f"{rover_id}-write-own", f"{rover_id}-answer-own",
                                    "rovers-read-map-updates", "rovers-receive-map-updates",
-                                   "rovers-see-subscribers"],
+                                   "rovers-see-subscribers", "rovers-watch-pipeline",
+                                   "rovers-hear-pipeline"],
                          "subjects": [rover_id]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}

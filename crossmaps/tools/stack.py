@@ -155,9 +155,10 @@ def up(args: argparse.Namespace) -> int:
         stack.spawn("router", ["router", "--listen", endpoint]
                     + (["--no-shm"] if args.no_shm else []))
         mapper_argv = ["mapper", *zenoh_argv] + (["--store", args.store] if args.store else [])
-        if args.source is not None:
+        settings = _mapper_settings(args.encoder, args.source is not None)
+        if settings:
             config = Path(placement.name) / "mapper.toml"
-            config.write_text("[rovers.rover0]\nxy_yaw = [0.0, 0.0, 0.0]\n")
+            config.write_text(settings)
             mapper_argv += ["--mapper-config", str(config)]
         stack.spawn("mapper", mapper_argv)
         encoder_argv = ["encoder", *zenoh_argv, "--encoder", args.encoder]
@@ -217,6 +218,20 @@ def up(args: argparse.Namespace) -> int:
             watcher.close()
         stack.stop()
         placement.cleanup()
+
+
+SLOW_ENCODER_JOIN_S = 60.0
+"""The mapper's join timeout beside an encoder that may take seconds a frame (a CLIP on a CPU
+takes 5-8 s; the mapper's default of 5 s would orphan every frame)."""
+
+
+def _mapper_settings(encoder: str, recorded: bool) -> str:
+    """The mapper's TOML for this stack: a longer join beside a model encoder, and a recorded
+    source's rover0 placed at the identity."""
+    lines = [] if encoder == "oracle" else [f"join_timeout_s = {SLOW_ENCODER_JOIN_S}"]
+    if recorded:
+        lines += ["[rovers.rover0]", "xy_yaw = [0.0, 0.0, 0.0]"]
+    return "\n".join(lines) + "\n" if lines else ""
 
 
 def _frame_total(scenario: str | None, rovers: int) -> int | None:

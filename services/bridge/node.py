@@ -2,8 +2,12 @@
 
 Publishing never blocks on a slow consumer: frames go out with congestion control DROP, so under
 load the network drops the older sample and the newest wins. At `--speed max` the bridge keeps at
-most `max_in_flight` frames ahead of the map's update events for this rover (waiting at most
-`in_flight_timeout_s` for them), so a replay runs as fast as the pipeline takes it.
+most `max_in_flight` frames ahead of the map's update events for this rover, so a replay runs as
+fast as the pipeline takes it and loses nothing, however slow the encoder: it waits as long as
+the pipeline works (`PipelineWatch`: the encoders' and the mapper's liveliness, their queues),
+and gives a frame up only when a service is gone or the whole pipeline has gone idle without
+fusing it (a service dropped it, and counted it), counting it by reason. At the end the bridge
+says what became of its frames: sent = fused + given up (by reason) + unacknowledged.
 
 Corrections (map <- odom, corrected trajectories) must never be lost and never hold the frames
 up: the frame loop hands them to a sender thread through a bounded queue (`CorrectionSender`),
@@ -29,6 +33,7 @@ import zenoh.ext as zext
 
 from crossmaps.services.bridge.sources import FrameSource
 from crossmaps.shared import wire
+from crossmaps.shared.client import MapClient
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import Series, service_registry
 from crossmaps.shared.progress import progress
@@ -155,6 +160,68 @@ def declare_update_subscriber(
     return subscriber, subscriber.sample_miss_listener(on_miss)
 
 
+GIVE_UP_REASONS = ("encoder_gone", "mapper_gone", "pipeline_idle")
+"""Why a `--speed max` bridge stops waiting for a frame's acknowledgement."""
+ACK_TRACKED = 8192
+"""Frames whose acknowledgement the bridge still matches; older ones stay unacknowledged."""
+
+
+class PipelineWatch:
+    """What a `--speed max` bridge knows of the pipeline its frames go through: whether an
+    encoder and the mapper hold liveliness tokens (subscribed with history, so kept current at
+    no cost), and, asked, whether any of them has work in hand (their health: an encoder's
+    frames waiting for a batch or inside the model, the mapper's work queue and the frames and
+    tiles its join holds). A service that does not answer counts as busy: unknown is not idle."""
+
+    def __init__(self, session: zenoh.Session, keys: wire.Keys,
+                 health_timeout_s: float = 1.0) -> None:
+        self._client = MapClient(session, keys.prefix)
+        self._health_timeout_s = health_timeout_s
+        self._lock = threading.Lock()
+        self._encoders: set[str] = set()
+        self._mapper = False
+        liveliness = session.liveliness()
+        self._subscribers = [
+            liveliness.declare_subscriber(keys.encoder_alive(wire.ANY), self._on_encoder,
+                                          history=True),
+            liveliness.declare_subscriber(keys.mapper_alive(), self._on_mapper, history=True)]
+
+    def _on_encoder(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._encoders.discard(str(sample.key_expr))
+            else:
+                self._encoders.add(str(sample.key_expr))
+
+    def _on_mapper(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._mapper = sample.kind != zenoh.SampleKind.DELETE
+
+    def missing(self) -> str | None:
+        """"encoder_gone" when no encoder is alive, "mapper_gone" without a mapper, else None."""
+        with self._lock:
+            if not self._encoders:
+                return "encoder_gone"
+            return None if self._mapper else "mapper_gone"
+
+    def busy(self) -> bool:
+        """Whether an encoder or the mapper has a frame in hand (or does not say)."""
+        with self._lock:
+            encoders = len(self._encoders)
+        answers = {"encoder": self._client.health("encoder", self._health_timeout_s),
+                   "mapper": self._client.health("mapper", self._health_timeout_s)}
+        if len(answers["encoder"]) < encoders or not answers["mapper"]:
+            return True
+        work = (("encoder", ("pending_frames", "running_frames")),
+                ("mapper", ("queue", "join_pending")))
+        return any(h.counters.get(name, 0) > 0 for service, names in work
+                   for h in answers[service] for name in names)
+
+    def close(self) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+
+
 @dataclass(frozen=True)
 class BridgeConfig:
     rover_id: str
@@ -163,10 +230,16 @@ class BridgeConfig:
     key_prefix: str = wire.DEFAULT_PREFIX
     jpeg_quality: int = 90
     max_in_flight: int = 1
-    """At --speed max: frames sent ahead of the map's acknowledgement. One keeps a replay
-    lossless (the encoder's newest-wins never has an older frame of ours to drop)."""
-    in_flight_timeout_s: float = 10.0
-    """At --speed max: how long to wait for an acknowledgement before sending anyway."""
+    """At --speed max: frames sent ahead of the map's acknowledgement."""
+    progress_check_s: float = 1.0
+    """At --speed max, while the window is full: how often the pipeline is looked at."""
+    service_gone_s: float = 5.0
+    """At --speed max: with no encoder or no mapper alive this long, the frames in flight are
+    given up (counted as encoder_gone or mapper_gone)."""
+    idle_checks: int = 3
+    """At --speed max: this many looks in a row at a pipeline with nothing in hand and no
+    acknowledgement of any rover, and the frames in flight are given up (pipeline_idle: a
+    service dropped them, and counted them)."""
     progress_interval_s: float = 5.0
     max_frames: int | None = None
     """Stop after this many frames (None: the whole source)."""
@@ -183,6 +256,9 @@ class BridgeConfig:
 
 @dataclass
 class BridgeStats:
+    """What the bridge did. `frames_sent` = `frames_acknowledged` (the mapper fused them) +
+    the `given_up_*` (by reason) + `frames_unacknowledged` (`account`)."""
+
     frames_sent: int = 0
     corrections_sent: int = 0
     """Corrections (map <- odom and trajectories) put on the network."""
@@ -191,10 +267,32 @@ class BridgeStats:
     """Corrections lost to an overflowing queue or a failed put (never silently)."""
     correction_put_ms_max: float = 0.0
     frames_acknowledged: int = 0
-    in_flight_timeouts: int = 0
+    """Frames of this bridge the mapper reported fused."""
+    given_up_encoder_gone: int = 0
+    given_up_mapper_gone: int = 0
+    given_up_pipeline_idle: int = 0
+    """At --speed max: frames no longer waited for, by reason (`GIVE_UP_REASONS`)."""
     updates_missed: int = 0
     """Map-update events lost beyond recovery (the update subscriber's miss listener)."""
     put_ms_max: float = 0.0
+
+    @property
+    def frames_given_up(self) -> int:
+        return sum(getattr(self, f"given_up_{reason}") for reason in GIVE_UP_REASONS)
+
+    @property
+    def frames_unacknowledged(self) -> int:
+        """Sent, neither acknowledged nor given up: in flight, or dropped by a service (its
+        counters say why) at live speed."""
+        return self.frames_sent - self.frames_acknowledged - self.frames_given_up
+
+    def account(self) -> str:
+        """What became of the frames sent, adding up."""
+        given_up = ", ".join(f"{reason} {getattr(self, f'given_up_{reason}')}"
+                             for reason in GIVE_UP_REASONS)
+        return (f"{self.frames_sent} frames sent = {self.frames_acknowledged} fused + "
+                f"{self.frames_given_up} given up ({given_up}) + "
+                f"{self.frames_unacknowledged} unacknowledged")
 
 
 METRICS = (
@@ -203,8 +301,12 @@ METRICS = (
            "Map <- odom corrections published."),
     Series("frames_acknowledged", "crossmaps_bridge_frames_acknowledged_total",
            "Frames the mapper reported fused (at --speed max)."),
-    Series("in_flight_timeouts", "crossmaps_bridge_in_flight_timeouts_total",
-           "Times the bridge stopped waiting for an acknowledgement (at --speed max)."),
+    Series("given_up_encoder_gone", "crossmaps_bridge_given_up_encoder_gone_total",
+           "Frames no longer waited for: no encoder alive (at --speed max)."),
+    Series("given_up_mapper_gone", "crossmaps_bridge_given_up_mapper_gone_total",
+           "Frames no longer waited for: no mapper alive (at --speed max)."),
+    Series("given_up_pipeline_idle", "crossmaps_bridge_given_up_pipeline_idle_total",
+           "Frames no longer waited for: the pipeline idle without them (at --speed max)."),
     Series("updates_missed", "crossmaps_bridge_updates_missed_total",
            "Map-update events lost beyond recovery (at --speed max)."),
     Series("put_ms_max", "crossmaps_bridge_put_seconds_max", "The longest put of a frame.",
@@ -233,7 +335,10 @@ class Bridge:
         self.stream_id = secrets.randbits(63)
         """This process's frames are (rover_id, stream_id, seq): see wire.Frame.stream_id."""
         self._acked = threading.Condition()
-        self._last_acked_seq = -1
+        self._unacknowledged: dict[int, str | None] = {}
+        """seq -> None while in flight, or the reason it was given up; insertion order."""
+        self._updates_seen = 0
+        """Map updates of any rover: the pipeline at work."""
 
     def metrics_registry(self, source: FrameSource) -> CollectorRegistry:
         """The bridge's Prometheus metrics while it streams `source`: its counts and the
@@ -247,12 +352,37 @@ class Bridge:
             update = wire.decode(sample.payload.to_bytes(), wire.MapUpdate)
         except wire.WireError:
             return
-        if update.rover_id != self.config.rover_id:
-            return
         with self._acked:
+            self._updates_seen += 1
+            if update.rover_id != self.config.rover_id or update.seq not in self._unacknowledged:
+                return  # another rover's, or an event of an earlier stream of ours
+            reason = self._unacknowledged.pop(update.seq)
             self.stats.frames_acknowledged += 1
-            self._last_acked_seq = max(self._last_acked_seq, update.seq)
+            if reason is not None:  # given up, and fused after all
+                setattr(self.stats, f"given_up_{reason}",
+                        getattr(self.stats, f"given_up_{reason}") - 1)
             self._acked.notify_all()
+
+    def _sent(self, seq: int) -> None:
+        with self._acked:
+            self._unacknowledged[seq] = None
+            self.stats.frames_sent += 1
+            while len(self._unacknowledged) > ACK_TRACKED:
+                del self._unacknowledged[next(iter(self._unacknowledged))]
+
+    def _in_flight(self) -> int:
+        return (self.stats.frames_sent - self.stats.frames_acknowledged
+                - self.stats.frames_given_up)
+
+    def _give_up(self, reason: str) -> None:
+        """Stop waiting for every frame in flight (lock held), counting them under `reason`."""
+        given = [seq for seq, why in self._unacknowledged.items() if why is None]
+        for seq in given:
+            self._unacknowledged[seq] = reason
+        setattr(self.stats, f"given_up_{reason}",
+                getattr(self.stats, f"given_up_{reason}") + self._in_flight())
+        logger.warning("%s: gave up %d frames in flight (%s)", self.config.rover_id,
+                       len(given), reason)
 
     def _on_update_miss(self, miss: zext.Miss) -> None:
         with self._acked:
@@ -274,9 +404,12 @@ class Bridge:
             congestion_control=(zenoh.CongestionControl.BLOCK if replay
                                 else zenoh.CongestionControl.DROP))
         corrections = CorrectionSender(self.session, keys, cfg.rover_id)
-        updates = (declare_update_subscriber(self.session, keys, self._on_update,
-                                             self._on_update_miss)
-                   if replay else None)
+        # Acknowledgements are heard at any speed (the account at the end); only a replay
+        # waits for them, watching the pipeline meanwhile.
+        updates = declare_update_subscriber(self.session, keys, self._on_update,
+                                            self._on_update_miss)
+        watch = PipelineWatch(self.session, keys) if replay else None
+
         def counters() -> dict[str, int]:
             self._count_corrections(corrections)
             return {**vars(self.stats), "put_ms_max": int(self.stats.put_ms_max),
@@ -296,8 +429,8 @@ class Bridge:
                     break
                 if first_stamp is None:
                     first_stamp = frame.stamp_s
-                if math.isinf(cfg.speed):
-                    self._wait_for_window(frame.seq, stop)
+                if watch is not None:
+                    self._wait_for_window(stop, watch, cfg.max_in_flight)
                 else:
                     due = start_wall + (frame.stamp_s - first_stamp) / cfg.speed
                     stop.wait(max(0.0, due - time.monotonic()))
@@ -308,10 +441,10 @@ class Bridge:
                 payload = wire.encode(frame.to_wire(cfg.rover_id, cfg.jpeg_quality,
                                                     self.stream_id))
                 put_start = time.perf_counter()
+                self._sent(frame.seq)  # before the put: its acknowledgement may come at once
                 frames.put(payload)
                 self.stats.put_ms_max = max(self.stats.put_ms_max,
                                             (time.perf_counter() - put_start) * 1e3)
-                self.stats.frames_sent += 1
                 bar.update()
                 if on_frame is not None:
                     on_frame(frame.seq)
@@ -320,18 +453,21 @@ class Bridge:
                     logger.info("%s: %d frames sent (%s)", cfg.rover_id, self.stats.frames_sent,
                                 source.stats())
                     last_progress = now
+            if watch is not None:
+                self._wait_for_window(stop, watch, 1)  # the last frames' acknowledgements
         finally:
             bar.close()
-            if updates is not None:
-                for entity in reversed(updates):
-                    entity.undeclare()
+            if watch is not None:
+                watch.close()
+            for entity in reversed(updates):
+                entity.undeclare()
             health.close()
             frames.undeclare()
             corrections.close(cfg.correction_drain_s)
             self._count_corrections(corrections)
             token.undeclare()
-        logger.info("%s: done, %d frames sent, put_ms_max %.3f, source %s", cfg.rover_id,
-                    self.stats.frames_sent, self.stats.put_ms_max, source.stats())
+        logger.info("%s: done, %s; put_ms_max %.3f, source %s", cfg.rover_id,
+                    self.stats.account(), self.stats.put_ms_max, source.stats())
         return self.stats
 
     def _count_corrections(self, sender: CorrectionSender) -> None:
@@ -351,19 +487,40 @@ class Bridge:
                 return
             stop.wait(0.05)
 
-    def _wait_for_window(self, seq: int, stop: threading.Event) -> None:
-        deadline = time.monotonic() + self.config.in_flight_timeout_s
-        with self._acked:
-            while (self.stats.frames_sent - self.stats.frames_acknowledged
-                   >= self.config.max_in_flight) and not stop.is_set():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    self.stats.in_flight_timeouts += 1
-                    # The pipeline lost a frame (or the link was down): forget what is in
-                    # flight rather than stall on it.
-                    self.stats.frames_acknowledged = self.stats.frames_sent
+    def _wait_for_window(self, stop: threading.Event, watch: PipelineWatch, room: int) -> None:
+        """Block until fewer than `room` frames are in flight, for as long as the pipeline
+        works on them: a frame is given up only when a service has been gone for
+        `service_gone_s` or the pipeline was idle without it at `idle_checks` looks in a row."""
+        cfg = self.config
+        idle = 0
+        gone_since: float | None = None
+        while not stop.is_set():
+            with self._acked:
+                if self._in_flight() < room:
                     return
-                self._acked.wait(remaining)
+                seen = self._updates_seen
+                self._acked.wait(cfg.progress_check_s)
+                if self._in_flight() < room:
+                    return
+                progressed = self._updates_seen != seen
+            missing = watch.missing()
+            if missing is not None:
+                now = time.monotonic()
+                gone_since = now if gone_since is None else gone_since
+                if now - gone_since >= cfg.service_gone_s:
+                    with self._acked:
+                        self._give_up(missing)
+                    return
+                continue
+            gone_since = None
+            if progressed or watch.busy():
+                idle = 0
+                continue
+            idle += 1
+            if idle >= cfg.idle_checks:
+                with self._acked:
+                    self._give_up("pipeline_idle")
+                return
 
 
 def _length(source: FrameSource, max_frames: int | None) -> int | None:
