@@ -151,29 +151,31 @@ def test_batches_never_mix_layouts() -> None:
     assert embedder.batches[2] == (SMALL, [2, 4, 6, 8])
 
 
-@pytest.mark.parametrize("replace", [True, False])
-def test_newer_frame_replaces_the_pending_one_of_its_key(replace: bool) -> None:
-    config = BatcherConfig(max_batch_tiles=100, max_wait_ms=0.0, replace_pending=replace)
+@pytest.mark.parametrize("bound", [1, 2, 0])
+def test_each_key_queues_a_few_frames_and_drops_its_oldest_past_them(bound: int) -> None:
+    # A burst of three frames of rover-a while the model is busy: with a queue of one, the
+    # newest wins; of two, the two newest are encoded; unbounded, all three. rover-b's frame
+    # is never dropped for rover-a's.
+    config = BatcherConfig(max_batch_tiles=100, max_wait_ms=0.0, per_key_frames=bound)
     batcher, embedder, gate, first = held_batcher(config)
     with batcher:
-        old = batcher.submit(frame(1), SMALL, key="rover-a")
+        burst = [batcher.submit(frame(i), SMALL, key="rover-a") for i in (1, 3, 4)]
         other = batcher.submit(frame(2), SMALL, key="rover-b")
-        new = batcher.submit(frame(3), SMALL, key="rover-a")
         gate.set()
         check_result(first, 0, BIG)
-        check_result(new, 3, SMALL)
         check_result(other, 2, SMALL)
-        if replace:
-            assert old.cancelled()
+        kept = {1: 1, 2: 2, 0: 3}[bound]
+        for future in burst[:3 - kept]:
+            assert future.cancelled()
             with pytest.raises(CancelledError):
-                old.result(WAIT_S)
-        else:
-            check_result(old, 1, SMALL)
+                future.result(WAIT_S)
+        for future, i in zip(burst[3 - kept:], (1, 3, 4)[3 - kept:], strict=True):
+            check_result(future, i, SMALL)
     stats = batcher.stats()
-    assert stats.frames_replaced == (1 if replace else 0)
-    assert stats.frames_done == (3 if replace else 4)
+    assert stats.frames_replaced == 3 - kept
+    assert stats.frames_done == 2 + kept
     done_ids = sorted(i for _, ids in embedder.batches for i in ids)
-    assert done_ids == ([0, 2, 3] if replace else [0, 1, 2, 3])
+    assert done_ids == sorted([0, 2, *(1, 3, 4)[3 - kept:]])
 
 
 def test_a_frame_in_flight_is_not_replaced() -> None:
@@ -223,7 +225,7 @@ def test_full_queue_rejects_but_replacement_is_allowed() -> None:
         b = batcher.submit(frame(2), SMALL, key="b")
         with pytest.raises(BatcherError, match="pending"):
             batcher.submit(frame(3), SMALL, key="c")
-        a2 = batcher.submit(frame(4), SMALL, key="a")  # replaces, the queue does not grow
+        a2 = batcher.submit(frame(4), SMALL, key="a")  # a full queue: a's oldest makes way
         gate.set()
         check_result(first, 0, BIG)
         check_result(b, 2, SMALL)
@@ -286,7 +288,7 @@ def test_config_is_validated() -> None:
 def test_close_cancelling_drops_the_waiting_and_leaves_the_running_batch() -> None:
     # A stopping encoder: frames waiting are cancelled at once, the batch inside the model is
     # not waited for beyond the timeout, and its future still resolves when it ends.
-    config = BatcherConfig(max_batch_tiles=100, max_wait_ms=0.0, replace_pending=False)
+    config = BatcherConfig(max_batch_tiles=100, max_wait_ms=0.0, per_key_frames=0)
     gate = threading.Event()
     embedder = RecordingEmbedder(gate)
     batcher = MicroBatcher(embedder, config)

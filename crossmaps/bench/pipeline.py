@@ -4,23 +4,28 @@ N simulated rovers stream 320 x 240 frames in real time (frames pre-rendered, so
 does not compete for the CPU) through a router, one label-oracle encoder and the mapper. A probe
 session on the router records when each frame is published and when its map update arrives:
 latency is frame published -> map updated, both seen on the probe's clock. Every frame sent is
-either fused or counted by reason from the services' own counters.
+either fused or counted once, by reason, from the mapper's own counters once it has settled
+(`tools/accounting.py`: the encoders' drops are the causes, not extra losses), and
+`frames_unaccounted` says how far that is off. Where the time goes: each service's CPU seconds
+over the run (from /proc), the encoder's queue waits, and `machine_probe_ms`.
 """
 
 from __future__ import annotations
 
+import resource
 import statistics
 import threading
 import time
-from collections import Counter
 
 import numpy as np
 import zenoh
 
+from crossmaps.bench.probe import machine_probe_ms
 from crossmaps.shared import wire
 from crossmaps.shared.client import MapClient
 from crossmaps.shared.transport import ZenohFlags, open_session
-from crossmaps.tools.procs import free_port
+from crossmaps.tools.accounting import account_frames, settle
+from crossmaps.tools.procs import cpu_seconds, free_port
 from crossmaps.tools.stack import Stack
 
 SCENARIO = "fleet-bench"
@@ -28,6 +33,7 @@ SCENARIO = "fleet-bench"
 
 def bench_pipeline(rovers: int = 4, fps: float = 10.0, seconds: float = 30.0,
                    shared_memory: bool = True) -> dict:
+    probe_ms = machine_probe_ms()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     shm = [] if shared_memory else ["--no-shm"]
     stack = Stack(endpoint)
@@ -64,11 +70,19 @@ def bench_pipeline(rovers: int = 4, fps: float = 10.0, seconds: float = 30.0,
                 "--rover-id", f"rover{i}", "--speed", str(fps / 10.0),
                 "--source-option", f"rover_index={i}", "--source-option", f"rover_count={rovers}",
                 "--source-option", "preload=true",
+                "--source-option", f"frames={frames_per_rover}",
                 "--max-frames", str(frames_per_rover)]) for i in range(rovers)]
             for bridge in bridges:
                 bridge.wait(seconds * 4 + 180)
-            time.sleep(2.0)
-            health = {h.service + ":" + h.instance_id: h.counters for h in client.health()}
+            # The bridges are the only children reaped so far: theirs is all of RUSAGE_CHILDREN.
+            children = resource.getrusage(resource.RUSAGE_CHILDREN)
+            bridges_cpu_s = children.ru_utime + children.ru_stime
+            mapper = settle(lambda: next((h.counters for h in client.health("mapper")), {}))
+            replies = client.health("encoder") + client.health("mapper")
+            encoders = [h.counters for h in replies if h.service == "encoder"]
+            rss_mb = {h.service: round(h.rss_mb, 1) for h in replies}
+            cpu_s = {name: cpu_seconds(stack.processes[name].pid)
+                     for name in ("router", "mapper", "encoder")}
             for sub in subscribers:
                 sub.undeclare()
     finally:
@@ -81,37 +95,29 @@ def bench_pipeline(rovers: int = 4, fps: float = 10.0, seconds: float = 30.0,
     with lock:
         latencies = [(fused[k] - published[k]) * 1e3 for k in fused if k in published]
         frames_fused = len(fused)
-    dropped: Counter[str] = Counter()
-    for name, counters in health.items():
-        for key, value in counters.items():
-            if value and (key.startswith(("drop.", "join.orphan", "join.late",
-                                          "join.evicted", "join.duplicate"))):
-                dropped[f"{name.split(':')[0]}.{key}"] += value
-    never_arrived = max(0, sent - len(published))
-    if never_arrived:
-        dropped["transport.not_received"] = never_arrived
+        frames_seen = len(published)
+    account = account_frames(sent, frames_fused, mapper, encoders)
+    encoder = encoders[0] if encoders else {}
     return {
         "rovers": rovers,
         "fps": fps,
         "seconds": seconds,
         "frames_in": sent,
+        "frames_seen_by_probe": frames_seen,
         "frames_fused": frames_fused,
-        "frames_dropped": dict(dropped),
-        "frames_unaccounted": sent - frames_fused - _counted_frames(dropped),
+        "frames_dropped": account.dropped,
+        "drop_causes": account.causes,
+        "frames_unaccounted": account.unaccounted,
         "latency_ms_p50": round(statistics.median(latencies), 1) if latencies else None,
         "latency_ms_p99": round(float(np.percentile(latencies, 99)), 1) if latencies else None,
+        "cpu_s": {**{k: round(v, 2) if v is not None else None for k, v in cpu_s.items()},
+                  "bridges": round(bridges_cpu_s, 2)},
+        "encoder_queue_wait_ms_p50": encoder.get("queue_wait_p50_us", 0) / 1e3,
+        "encoder_queue_wait_ms_p99": encoder.get("queue_wait_p99_us", 0) / 1e3,
+        "rss_mb": rss_mb,
+        "machine_probe_ms": probe_ms,
         "transport": "zenoh tcp loopback" + (" + shared memory" if shared_memory else
                                              ", shared memory off"),
         "width": 320,
         "height": 240,
     }
-
-
-def _counted_frames(dropped: Counter[str]) -> int:
-    """Frames lost on the way (a duplicate is extra work, not a lost frame)."""
-    frame_losses = ("encoder.drop.superseded", "encoder.drop.overloaded",
-                    "encoder.drop.encode_error", "mapper.join.orphan_frame",
-                    "mapper.join.evicted_frame", "mapper.drop.queue_full",
-                    "mapper.drop.fusion_error", "mapper.drop.frame_invalid",
-                    "mapper.drop.model_mismatch", "transport.not_received")
-    return sum(v for k, v in dropped.items() if k in frame_losses)

@@ -28,7 +28,7 @@ from typing import Any
 
 import httpx
 
-from crossmaps.tools.procs import free_port
+from crossmaps.tools.procs import child_options, free_port
 
 DEFAULT_SCENARIO = "office-noisy"
 """75 s of frames per rover at real time: longer than a benchmark with its start-up."""
@@ -71,7 +71,7 @@ class _Processes:
         with (self.log_dir / f"{name}.log").open("wb") as log:
             self.running[name] = subprocess.Popen(
                 [sys.executable, "-m", module, *argv], stdout=log, stderr=subprocess.STDOUT,
-                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                env={**os.environ, "PYTHONUNBUFFERED": "1"}, **child_options())
 
     def failed(self) -> list[str]:
         return [name for name, p in self.running.items() if p.poll() not in (None, 0)]

@@ -18,7 +18,7 @@ import time
 from typing import Any
 
 from crossmaps.services.bridge.sources.ros2 import Ros2Source, Ros2SourceConfig
-from crossmaps.tools.procs import free_port
+from crossmaps.tools.procs import child_options, free_port
 
 logger = logging.getLogger(__name__)
 
@@ -37,7 +37,7 @@ def _one_pass(frames: int, width: int, height: int, rate_hz: float, release: str
     if shared_memory:
         argv.append("--shm")
     rover = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                             env={**os.environ, "PYTHONUNBUFFERED": "1"}, **child_options())
     try:
         config = Ros2SourceConfig(connect=(endpoint,), release=release, max_frames=frames,
                                   idle_timeout_s=1.0, duration_s=120.0, connect_timeout_s=60.0,

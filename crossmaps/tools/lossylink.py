@@ -61,7 +61,7 @@ from crossmaps.tools.faults import (
     mapper_frame_losses,
     wait_until,
 )
-from crossmaps.tools.procs import Services
+from crossmaps.tools.procs import Services, child_options
 
 logger = logging.getLogger(__name__)
 
@@ -502,7 +502,7 @@ class LossyLink:
                  "--rover-netns", self.rover_netns, "--base-netns", self.base_netns,
                  "--control", self.control.path, "--delay-s", repr(cfg.one_way_delay_s),
                  "--loss", repr(cfg.loss_fraction), "--seed", str(cfg.seed)],
-                stdout=log, stderr=subprocess.STDOUT)
+                stdout=log, stderr=subprocess.STDOUT, **child_options())
         deadline = time.monotonic() + _START_TIMEOUT_S
         while True:
             try:
@@ -550,7 +550,7 @@ class _NetnsServices(Services):
         with (self.log_dir / f"{name}.log").open("ab") as log:
             self.running[name] = subprocess.Popen(
                 [*prefix, sys.executable, "-m", "crossmaps.cli", *argv], stdout=log,
-                stderr=subprocess.STDOUT, env=env)
+                stderr=subprocess.STDOUT, env=env, **child_options())
         return self.running[name]
 
 

@@ -1,5 +1,11 @@
 """Child processes of the tools and benches: free ports, `python -m crossmaps.cli` services that
-log to files of their own, and waiting for a port to accept connections."""
+log to files of their own, and waiting for a port to accept connections.
+
+Every child is started with ``child_options()`: on Linux it asks the kernel
+(prctl PR_SET_PDEATHSIG, through ctypes: no dependency for one system call) to send it SIGTERM
+when the thread that started it dies, so a bench or tool stopped by SIGTERM, SIGKILL or a crash
+leaves no orphan behind; a stop by SIGINT or SIGTERM that runs the tool's clean-up stops its
+children first anyway."""
 
 from __future__ import annotations
 
@@ -20,6 +26,40 @@ class ServiceStartError(RuntimeError):
     """A child service did not reach a start-up milestone."""
 
 
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with(parent_pid: int) -> None:
+    """In the child, before exec: SIGTERM when the parent dies (and at once if it already
+    did, between the fork and here)."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        return  # not Linux: the tools' own clean-up is all there is
+    if os.getppid() != parent_pid:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def child_options() -> dict:
+    """Keyword arguments for subprocess.Popen so that the child dies with this process."""
+    if sys.platform != "linux":
+        return {}
+    parent = os.getpid()
+    return {"preexec_fn": lambda: _die_with(parent)}
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a running process so far (Linux /proc), or None."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -38,7 +78,7 @@ class Services:
         with (self.log_dir / f"{name}.log").open("ab") as log:
             self.running[name] = subprocess.Popen(
                 [sys.executable, "-m", "crossmaps.cli", *argv], stdout=log,
-                stderr=subprocess.STDOUT, env=env)
+                stderr=subprocess.STDOUT, env=env, **child_options())
         return self.running[name]
 
     def kill(self, name: str) -> None:

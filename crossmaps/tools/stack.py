@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from crossmaps.tools.procs import free_port
+from crossmaps.tools.procs import child_options, free_port
 
 ERROR_LINES = 20
 """Lines of a service's stderr kept to say why it failed."""
@@ -75,7 +75,7 @@ class Stack:
         """Start `python -m module argv` (the crossmaps command by default) as `name`."""
         command = [sys.executable, "-m", module, *argv]
         logger.info("starting %s: %s", name, " ".join(argv))
-        proc = subprocess.Popen(command, stderr=subprocess.PIPE)
+        proc = subprocess.Popen(command, stderr=subprocess.PIPE, **child_options())
         self.processes[name] = proc
         kept = self._stderr[name] = collections.deque(maxlen=ERROR_LINES)
         copier = threading.Thread(target=_copy_lines, args=(proc, kept), daemon=True,

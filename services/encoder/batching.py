@@ -6,10 +6,11 @@ thread gathers pending frames into a batch of at most `max_batch_tiles` tiles, w
 A batch holds frames of one tile layout (the embedder's contract); frames of another layout wait
 for the next batch, keeping their order.
 
-With `replace_pending`, a frame submitted under a key (a rover id) replaces that key's frame
-still waiting for a batch: the old future is cancelled and counted as replaced. The encoder
-service's newest-wins policy relies on it, so a slow GPU never works through a backlog of stale
-frames.
+Frames submitted under a key (a rover id) wait in a small bounded queue per key
+(`per_key_frames`): a burst (after a lossy stretch, or several rovers at once) is encoded, not
+dropped, and only when a key already has that many waiting does its oldest one make way, its
+future cancelled and counted as replaced. So a slow GPU works through at most a few frames of
+each rover's backlog, and never holds one rover's frames hostage to another's.
 """
 
 from __future__ import annotations
@@ -45,9 +46,11 @@ class BatcherConfig:
     max_wait_ms: float = 10.0
     """Longest time the oldest pending frame waits for others before its batch runs anyway."""
     max_pending_frames: int = 256
-    """Frames waiting beyond this make `submit` raise (backpressure instead of unbounded RAM)."""
-    replace_pending: bool = True
-    """A newer frame under the same key replaces the older one still waiting."""
+    """Frames waiting beyond this make `submit` raise (backpressure instead of unbounded RAM),
+    unless the frame's key has one waiting: that one makes way."""
+    per_key_frames: int = 4
+    """Frames of one key that may wait for a batch; a newer one past this replaces the oldest
+    (0: no bound per key, only `max_pending_frames`)."""
     wait_samples: int = 2048
     """Queue waits kept for the p50/p99 figures."""
 
@@ -58,6 +61,8 @@ class BatcherConfig:
             raise ValueError(f"max_wait_ms must be >= 0, got {self.max_wait_ms}")
         if self.max_pending_frames < 1:
             raise ValueError(f"max_pending_frames must be >= 1, got {self.max_pending_frames}")
+        if self.per_key_frames < 0:
+            raise ValueError(f"per_key_frames must be >= 0, got {self.per_key_frames}")
         if self.wait_samples < 1:
             raise ValueError(f"wait_samples must be >= 1, got {self.wait_samples}")
 
@@ -105,7 +110,8 @@ class MicroBatcher:
         self.embedder = embedder
         self.config = config or BatcherConfig()
         self._pending: deque[_Pending] = deque()
-        self._by_key: dict[Hashable, _Pending] = {}
+        self._by_key: dict[Hashable, deque[_Pending]] = {}
+        """Each key's frames waiting, oldest first."""
         self._cond = threading.Condition()
         self._closed = False
         self._started_s = time.monotonic()
@@ -122,27 +128,32 @@ class MicroBatcher:
         """Queue a frame; the future resolves to its (layout.tile_count, dim) embeddings.
 
         Add work with `future.add_done_callback` (it runs on the worker thread: keep it short).
-        With `replace_pending`, an older frame of the same `key` still waiting is cancelled.
+        With `per_key_frames` of the same `key` already waiting, the oldest is cancelled.
         """
         future: Future[NDArray[np.float32]] = Future()
         item = _Pending(frame, layout, key, future)
+        bound = self.config.per_key_frames
         with self._cond:
             if self._closed:
                 raise BatcherError("batcher is closed")
-            replaced = None
-            if key is not None and self.config.replace_pending:
-                replaced = self._by_key.get(key)
-            if replaced is None and len(self._pending) >= self.config.max_pending_frames:
+            waiting = self._by_key.setdefault(key, deque()) if key is not None else None
+            full = len(self._pending) >= self.config.max_pending_frames
+            # Past its own bound, or with the whole queue full, a key's oldest makes way.
+            replaced = waiting[0] if waiting and (full or (bound and len(waiting) >= bound)) \
+                else None
+            if replaced is None and full:
                 self._rejected += 1
+                if waiting is not None and not waiting:
+                    del self._by_key[key]
                 raise BatcherError(f"{len(self._pending)} frames pending: encoder overloaded")
             self._frames_in += 1
             if replaced is not None:
-                # by identity: equality would compare the frames' numpy arrays
-                del self._pending[next(i for i, p in enumerate(self._pending) if p is replaced)]
+                waiting.popleft()
+                _remove(self._pending, replaced)
                 self._replaced += 1
             self._pending.append(item)
-            if key is not None and self.config.replace_pending:
-                self._by_key[key] = item
+            if waiting is not None:
+                waiting.append(item)
             self._cond.notify()
         if replaced is not None:
             replaced.future.cancel()
@@ -236,8 +247,11 @@ class MicroBatcher:
             if not fits:
                 kept.append(item)
                 continue
-            if item.key is not None and self._by_key.get(item.key) is item:
-                del self._by_key[item.key]
+            if item.key is not None:
+                waiting = self._by_key[item.key]
+                _remove(waiting, item)
+                if not waiting:
+                    del self._by_key[item.key]
             if not item.future.set_running_or_notify_cancel():
                 self._cancelled += 1
                 continue
@@ -276,3 +290,8 @@ class MicroBatcher:
             self._tiles += len(batch) * layout.tile_count
         for item, result in zip(batch, vectors, strict=True):
             item.future.set_result(result)
+
+
+def _remove(items: deque[_Pending], item: _Pending) -> None:
+    """Remove `item` by identity (equality would compare the frames' numpy arrays)."""
+    del items[next(i for i, p in enumerate(items) if p is item)]

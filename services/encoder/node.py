@@ -4,8 +4,9 @@ Several encoder processes share one stream without coordination messages: each a
 with a liveliness token, watches the others', and encodes only the frames whose (rover, seq) hash
 falls to its rank among the live encoders, so in steady state each frame is encoded exactly once
 (the mapper counts a duplicate, and a frame nobody encoded as an orphan, while membership changes).
-Within its share, each rover's newest frame wins: an older frame still waiting for a batch is
-dropped (and counted) when a newer one arrives. Frames of all rovers are batched together, and
+Within its share, each rover's frames wait in a small bounded queue (`BatcherConfig.
+per_key_frames`): a burst is encoded, and only past the bound does the rover's oldest waiting
+frame make way (counted as `drop.superseded`). Frames of all rovers are batched together, and
 so are the texts of the questions that arrive while the text model is busy.
 """
 

@@ -14,6 +14,7 @@ The simulator is imported only when this source opens.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from collections.abc import Iterator
@@ -43,8 +44,13 @@ class SimSourceConfig:
     preload: bool = False
     """Render every frame before the first is yielded, so that rendering does not compete
     with the pipeline for CPU while it streams (benchmarks)."""
+    frames: int | None = None
+    """Only the lap's first this many frames (None: all): a bench preloads no more than it
+    streams (16 rovers rendering whole laps took minutes on a busy 2-core host)."""
 
     def __post_init__(self) -> None:
+        if self.frames is not None and self.frames < 1:
+            raise SourceError("sim source: frames must be >= 1")
         if not (math.isfinite(self.depth_units_per_m) and self.depth_units_per_m > 0):
             raise SourceError("sim source: depth_units_per_m must be positive")
 
@@ -68,15 +74,18 @@ class SimSource(FrameSource):
             raise SourceError(f"sim source {target!r}: {exc}") from exc
         self._frames = 0
         self._corrections = 0
-        self._preloaded = list(self.world) if config.preload else None
+        self._preloaded = list(self._lap()) if config.preload else None
+
+    def _lap(self) -> Iterator[Any]:
+        return itertools.islice(self.world, self.config.frames)
 
     def __len__(self) -> int:
         """Frames of the lap (a progress bar's total)."""
-        return len(self.world)
+        return min(len(self.world), self.config.frames or len(self.world))
 
     def __iter__(self) -> Iterator[SourceFrame]:
         self._frames = self._corrections = 0
-        for frame in self._preloaded if self._preloaded is not None else self.world:
+        for frame in self._preloaded if self._preloaded is not None else self._lap():
             correction, applies_from = frame.correction, frame.stamp_s
             if correction is None and frame.seq == 0 and self.config.initial_correction:
                 correction, applies_from = self.world.initial_map_T_odom, None

@@ -1,0 +1,60 @@
+"""No orphans: a bench stopped by SIGTERM or killed outright takes its services with it (each
+child asks the kernel for SIGTERM when its parent dies: `tools/procs.child_options`)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.integration
+
+
+def _children(pid: int) -> set[int]:
+    found = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.add(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    """Running (a zombie waiting for init to reap it is gone)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="PR_SET_PDEATHSIG is Linux's")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_a_stopped_bench_leaves_no_child(sig: signal.Signals) -> None:
+    bench = subprocess.Popen([sys.executable, "-m", "crossmaps.cli", "--quiet", "bench",
+                              "pipeline", "--quick", "--json"], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120.0
+        children: set[int] = set()
+        while len(children) < 4:  # router, mapper, encoder, bridge
+            assert time.monotonic() < deadline and bench.poll() is None, "no services started"
+            time.sleep(0.2)
+            children = _children(bench.pid)
+        os.kill(bench.pid, sig)
+        bench.wait(30)
+        deadline = time.monotonic() + 30.0
+        while any(_alive(pid) for pid in children) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not [pid for pid in children if _alive(pid)]
+    finally:
+        if bench.poll() is None:
+            bench.kill()
+            bench.wait()
