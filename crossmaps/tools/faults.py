@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from crossmaps.shared import wire
+from crossmaps.tools.accounting import MAPPER_FRAME_LOSSES
 from crossmaps.tools.procs import Services, free_port, services, wait_port
 
 logger = logging.getLogger(__name__)
@@ -140,12 +141,10 @@ def wait_until(predicate: Callable[[], object], timeout_s: float, period_s: floa
     raise FaultScenarioError(f"{what} not reached within {timeout_s} s")
 
 
-MAPPER_FRAME_LOSSES = ("join.orphan_frame", "join.evicted_frame", "drop.queue_full",
-                       "drop.frame_invalid", "drop.model_mismatch", "drop.store_mismatch",
-                       "drop.fusion_error")
-"""Mapper counters that each stand for one frame that reached it and was not fused. Late and
-duplicate parts belong to frames already counted, tile orphans to frames it never got, and an
-encoder's drop shows up here as the frame's orphan: counting those too would count twice."""
+# Mapper counters that each stand for one frame that reached it and was not fused: one list,
+# tools/accounting.py's. Late tiles and duplicate parts belong to frames already counted, tile
+# orphans to frames it never got, and an encoder's drop shows up as the frame's orphan:
+# counting those too would count twice.
 
 
 def mapper_frame_losses(counters: dict[str, int]) -> int:

@@ -202,8 +202,8 @@ def up(args: argparse.Namespace) -> int:
                 logger.error("%s; stopping the stack", stack.failure_report(failed))
                 return 1
         if not stop.is_set():
-            time.sleep(1.0)  # let the last frames through the encoder and the mapper
             watcher.bar.close()
+            print(watcher.account())  # waits for the last frames through the mapper
             _report(endpoint, scenario)
             watcher.record_answers(_scenario_texts(scenario))
             watcher.close()

@@ -1,4 +1,5 @@
-"""What `crossmaps up` shows while its rovers stream: a progress bar of the frames fused, and,
+"""What `crossmaps up` shows while its rovers stream: a progress bar of the frames fused, at the
+end where every frame went (sent = fused + dropped by reason), and,
 with `--rerun FILE|spawn`, a Rerun recording of the live map (rover tracks and poses, the LTM's
 landmarks, at every poll; the scenario's questions' heatmaps and targets when the rovers are done).
 """
@@ -38,6 +39,23 @@ class StackWatcher:
             self.recording = MapRecording(rerun, recording_name="crossmaps up")
         self._last_poll = 0.0
         self._stamp = 0.0
+        self.frames_seen = 0
+        """Frames the rovers published, as the router delivered them to us (counted, not
+        decoded): what `account` starts from."""
+        self._frames = self._session.declare_subscriber(
+            self.client.keys.frame(wire.ANY), self._on_frame)
+
+    def _on_frame(self, _sample: object) -> None:
+        self.frames_seen += 1
+
+    def account(self) -> str:
+        """Where the rovers' frames went, once the mapper has settled (`tools/accounting.py`)."""
+        from crossmaps.tools.accounting import account_frames, settle
+
+        mapper = settle(lambda: next((h.counters for h in self.client.health("mapper")), {}))
+        encoders = [h.counters for h in self.client.health("encoder")]
+        return account_frames(self.frames_seen, mapper.get("frames_fused", 0), mapper,
+                              encoders).line()
 
     def step(self) -> None:
         """Poll the map, at most every POLL_S."""
@@ -85,6 +103,7 @@ class StackWatcher:
                                                            for t in reply.targets]))
 
     def close(self) -> None:
+        self._frames.undeclare()
         self.bar.close()
         if self.recording is not None:
             self.recording.close()

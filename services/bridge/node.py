@@ -417,7 +417,7 @@ class Bridge:
                     "corrections_pending": corrections.pending(), **source.stats()}
 
         health = HealthResponder(self.session, keys, "bridge", cfg.rover_id, counters)
-        self._wait_for_subscribers(frames, stop)
+        self._wait_for_subscribers(frames, stop, watch)
         start_wall = time.monotonic()
         first_stamp: float | None = None
         last_progress = start_wall
@@ -476,11 +476,15 @@ class Bridge:
         self.stats.corrections_dropped = sender.dropped
         self.stats.correction_put_ms_max = sender.put_ms_max
 
-    def _wait_for_subscribers(self, frames: zenoh.Publisher, stop: threading.Event) -> None:
+    def _wait_for_subscribers(self, frames: zenoh.Publisher, stop: threading.Event,
+                              watch: PipelineWatch | None) -> None:
         """Give the network up to `subscriber_wait_s` to route our frames somewhere: a put
-        before any subscriber is known goes nowhere, and a replay would lose its first frames."""
+        before any subscriber is known goes nowhere, and a replay would lose its first frames.
+        A replay waits for an encoder and the mapper too (their tokens follow their
+        subscriptions): one subscriber alone, the mapper, orphaned the first frame."""
         deadline = time.monotonic() + self.config.subscriber_wait_s
-        while not frames.matching_status.matching and not stop.is_set():
+        while not stop.is_set() and not (frames.matching_status.matching and (
+                watch is None or watch.missing() is None)):
             if time.monotonic() >= deadline:
                 logger.warning("%s: no subscriber to our frames yet; streaming anyway",
                                self.config.rover_id)

@@ -124,7 +124,6 @@ class EncoderNode:
 
     def start(self) -> EncoderNode:
         keys, s = self.keys, self.session
-        self._token = s.liveliness().declare_token(keys.encoder_alive(self.config.encoder_id))
         self._declared += [
             s.liveliness().declare_subscriber(keys.encoder_alive(wire.ANY), self._on_peer,
                                               history=True),
@@ -132,6 +131,8 @@ class EncoderNode:
             s.declare_queryable(keys.encoder_text(), self._on_text),
         ]
         self._tiles_encoding = zenoh.Encoding(wire.encoding_of(wire.TileEmbeddings))
+        # Alive once it subscribes: a replaying bridge that sees the token may send at once.
+        self._token = s.liveliness().declare_token(keys.encoder_alive(self.config.encoder_id))
         self._text_worker.start()
         self._health = HealthResponder(s, keys, "encoder", self.config.encoder_id, self.counters)
         logger.info("encoder %s ready (%s, dim %d)", self.config.encoder_id,
@@ -246,8 +247,12 @@ class EncoderNode:
             model_id=self.embedder.model_id, layout=layout, embeddings=embeddings,
             encoder_id=self.config.encoder_id, encode_ms=(time.perf_counter() - started) * 1e3,
             stream_id=frame.stream_id)
+        # BLOCK: tiles dropped on a congested link orphan a frame that crossed the rover's
+        # link (a replay's window then waits on it for nothing); waiting here holds the model
+        # back only as long as the mapper cannot take more anyway.
         self.session.put(self.keys.tiles(frame.rover_id), wire.encode(message),
-                         encoding=self._tiles_encoding)
+                         encoding=self._tiles_encoding,
+                         congestion_control=zenoh.CongestionControl.BLOCK)
         self.frames_encoded += 1
 
     # -- text ---------------------------------------------------------------------------
