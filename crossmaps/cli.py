@@ -580,6 +580,12 @@ def _run_bench(args: argparse.Namespace) -> int:
     except FileNotFoundError as exc:
         print(f"crossmaps bench {args.bench}: {exc}", file=sys.stderr)
         return 2
+    if "machine_probe_ms" not in result:
+        # Every timing figure is read beside the machine's speed (bench/probe.py); benches
+        # that time a part of their run probe just before it, the others right after.
+        from crossmaps.bench.probe import machine_probe_ms
+
+        result["machine_probe_ms"] = machine_probe_ms()
     _print_json({**result, "quick": True} if args.quick else result)
     return 0
 

@@ -14,6 +14,8 @@ def test_quick_sets_the_bench_small_and_marks_its_json(capsys) -> None:
     assert cli.main(["bench", "render", "--frames", "100", "--json", "--quick"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["quick"] is True and result["frames"] == cli.BENCH_QUICK["render"]["frames"]
+    # render times frames and has no probe of its own: the runner adds the machine's speed
+    assert isinstance(result["machine_probe_ms"], float) and result["machine_probe_ms"] > 0
 
 
 def test_every_bench_has_quick_settings_it_accepts() -> None:
