@@ -87,3 +87,27 @@ def test_a_max_speed_replay_through_a_slow_encoder_loses_no_frame(tmp_path: Path
             assert not any(v for k, v in encoder.counters.items() if k.startswith("drop."))
     finally:
         stack.stop()
+
+
+def test_a_replay_gives_frames_up_only_when_a_service_is_gone_and_counts_them() -> None:
+    # No encoder at all: the mapper holds each frame, nothing will ever encode it; after
+    # `service_gone_s` (5 s) the bridge gives it up, counted, and goes on to the next.
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    stack = Stack(endpoint)
+    try:
+        stack.spawn("router", ["router", "--listen", endpoint])
+        stack.spawn("mapper", ["mapper", "--connect", endpoint])
+        with open_session(ZenohFlags(connect=(endpoint,))) as session:
+            client = MapClient(session, timeout_s=10.0)
+            deadline = time.monotonic() + 90.0
+            while not client.alive()["mapper"]:
+                assert time.monotonic() < deadline, "no mapper"
+                time.sleep(0.3)
+            bridge = stack.spawn("bridge", ["bridge", "--connect", endpoint, "--source",
+                                            f"tum:{TUM_DIR}", "--rover-id", "tum",
+                                            "--speed", "max", "--max-frames", "2"])
+            assert bridge.wait(timeout=120) == 0, stack.last_lines("bridge")
+            assert ("2 frames sent = 0 fused + 2 given up (encoder_gone 2, mapper_gone 0, "
+                    "pipeline_idle 0) + 0 unacknowledged") in stack.last_lines("bridge")
+    finally:
+        stack.stop()

@@ -300,7 +300,7 @@ METRICS = (
     Series("corrections_sent", "crossmaps_bridge_corrections_sent_total",
            "Map <- odom corrections published."),
     Series("frames_acknowledged", "crossmaps_bridge_frames_acknowledged_total",
-           "Frames the mapper reported fused (at --speed max)."),
+           "Frames of this bridge the mapper reported fused."),
     Series("given_up_encoder_gone", "crossmaps_bridge_given_up_encoder_gone_total",
            "Frames no longer waited for: no encoder alive (at --speed max)."),
     Series("given_up_mapper_gone", "crossmaps_bridge_given_up_mapper_gone_total",
