@@ -72,8 +72,11 @@ def bench_pipeline(rovers: int = 4, fps: float = 10.0, seconds: float = 30.0,
                 "--source-option", "preload=true",
                 "--source-option", f"frames={frames_per_rover}",
                 "--max-frames", str(frames_per_rover)]) for i in range(rovers)]
+            # Each bridge renders its frames before it streams: 16 of them on 2 busy cores
+            # take minutes before the first frame, so the wait grows with the fleet.
+            deadline = time.monotonic() + (seconds * 4 + 180) * max(1.0, rovers / 4)
             for bridge in bridges:
-                bridge.wait(seconds * 4 + 180)
+                bridge.wait(max(1.0, deadline - time.monotonic()))
             # The bridges are the only children reaped so far: theirs is all of RUSAGE_CHILDREN.
             children = resource.getrusage(resource.RUSAGE_CHILDREN)
             bridges_cpu_s = children.ru_utime + children.ru_stime
