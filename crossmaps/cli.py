@@ -135,8 +135,7 @@ def _bench_encoder(args: argparse.Namespace) -> dict:
     os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")  # fewer page faults on tile tensors
     from crossmaps.bench.encoder import bench_encoder
 
-    pretrained = None if args.pretrained.lower() == "none" else args.pretrained
-    return bench_encoder(model=args.model, pretrained=pretrained, batch=args.batch,
+    return bench_encoder(model=args.model, pretrained=args.pretrained, batch=args.batch,
                          frames=args.frames, device=args.device, threads=args.threads)
 
 
@@ -376,7 +375,7 @@ def _cmd_mapper(args: argparse.Namespace) -> int:
 
 def _cmd_encoder(args: argparse.Namespace) -> int:
     from crossmaps.services.encoder.batching import BatcherConfig
-    from crossmaps.services.encoder.embedder import make_embedder
+    from crossmaps.services.encoder.embedder import EmbedderError, make_embedder
     from crossmaps.services.encoder.node import EncoderConfig, EncoderNode
     from crossmaps.shared.metrics import metrics_server
     from crossmaps.shared.transport import flags_from_args, open_session
@@ -388,11 +387,22 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     config = EncoderConfig(**extra, batch=BatcherConfig(max_batch_tiles=args.max_batch_tiles,
                                                         max_wait_ms=args.max_wait_ms))
     stop = _stop_on_signals()
-    with make_embedder(args.encoder, **options) as embedder, \
+    try:
+        embedder = make_embedder(args.encoder, **options)
+    except EmbedderError as exc:
+        logger.error("cannot build the %s encoder: %s", args.encoder, exc)
+        return 2
+    with embedder, \
             open_session(flags_from_args(args)) as session, \
             EncoderNode(session, embedder, config) as node, \
             metrics_server(args.metrics, node.metrics_registry):
         stop.wait()
+    if node.batch_abandoned:
+        # A thread inside the model cannot be interrupted, and finalising the interpreter
+        # around it takes seconds: everything is closed, so leave at once.
+        logging.shutdown()
+        sys.stdout.flush()
+        os._exit(0)
     return 0
 
 
@@ -687,6 +697,12 @@ def _run_bench(args: argparse.Namespace) -> int:
     except FileNotFoundError as exc:
         print(f"crossmaps bench {args.bench}: {exc}", file=sys.stderr)
         return 2
+    if "machine_probe_ms" not in result:
+        # Every timing figure is read beside the machine's speed (bench/probe.py); benches
+        # that time a part of their run probe just before it, the others right after.
+        from crossmaps.bench.probe import machine_probe_ms
+
+        result["machine_probe_ms"] = machine_probe_ms()
     _print_json({**result, "quick": True} if args.quick else result)
     return 0
 

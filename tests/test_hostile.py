@@ -15,6 +15,7 @@ import time
 import tracemalloc
 
 import pytest
+import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -97,7 +98,10 @@ def test_zenoh_drops_messages_over_our_max_message_size(router_endpoint):
         assert probe_size in sizes, "the subscriber never became reachable through the router"
         big = MAX_MESSAGE_SIZE_BYTES + 1024 * 1024  # 17 MiB
         for size in (1024 * 1024, big, 1024):
-            pub_session.put("crossmaps/test/size", b"\x00" * size)
+            # BLOCK: under load a dropping put can lose a 1 MiB message to congestion, which
+            # is not what this test is about.
+            pub_session.put("crossmaps/test/size", b"\x00" * size,
+                            congestion_control=zenoh.CongestionControl.BLOCK)
             deadline = time.monotonic() + (3.0 if size == big else 10.0)
             while time.monotonic() < deadline and size not in sizes:
                 time.sleep(0.05)

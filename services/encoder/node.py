@@ -4,8 +4,9 @@ Several encoder processes share one stream without coordination messages: each a
 with a liveliness token, watches the others', and encodes only the frames whose (rover, seq) hash
 falls to its rank among the live encoders, so in steady state each frame is encoded exactly once
 (the mapper counts a duplicate, and a frame nobody encoded as an orphan, while membership changes).
-Within its share, each rover's newest frame wins: an older frame still waiting for a batch is
-dropped (and counted) when a newer one arrives. Frames of all rovers are batched together, and
+Within its share, each rover's frames wait in a small bounded queue (`BatcherConfig.
+per_key_frames`): a burst is encoded, and only past the bound does the rover's oldest waiting
+frame make way (counted as `drop.superseded`). Frames of all rovers are batched together, and
 so are the texts of the questions that arrive while the text model is busy.
 """
 
@@ -56,6 +57,10 @@ class EncoderConfig:
     tiling: TilingConfig = field(default_factory=TilingConfig)
     batch: BatcherConfig = field(default_factory=BatcherConfig)
     text_dtype: str = "float32"
+    stop_timeout_s: float = 0.5
+    """How long a stopping encoder waits for the batch inside the model (a CPU CLIP takes
+    seconds a frame): frames still waiting are dropped at once, and a batch still running
+    after this is abandoned with the process, so that SIGINT/SIGTERM stop it within a second."""
 
     def __post_init__(self) -> None:
         wire.Keys(self.key_prefix).encoder_alive(self.encoder_id)  # validates the id
@@ -82,6 +87,10 @@ METRICS = (
            "Median wait of a frame for its batch, lately.", kind="gauge", scale=1e-6),
     Series("queue_wait_p99_us", "crossmaps_encoder_queue_wait_p99_seconds",
            "99th percentile of a frame's wait for its batch, lately.", kind="gauge", scale=1e-6),
+    Series("pending_frames", "crossmaps_encoder_pending_frames",
+           "Frames waiting for a batch now.", kind="gauge"),
+    Series("running_frames", "crossmaps_encoder_running_frames",
+           "Frames of the batch inside the model now.", kind="gauge"),
     Series("text_batches", "crossmaps_encoder_text_batches_total", "Calls of the text model."),
     Series("texts_embedded", "crossmaps_encoder_texts_embedded_total", "Texts embedded."),
     Series("drop.", "crossmaps_encoder_dropped_total", "Payloads and frames dropped, by reason.",
@@ -106,6 +115,8 @@ class EncoderNode:
         self.frames_skipped_other_shard = 0
         self.text_batches = 0
         self.texts_embedded = 0
+        self.batch_abandoned = False
+        """Whether `close` left a batch inside the model (see `EncoderConfig.stop_timeout_s`)."""
         self._text_queries: queue.Queue[zenoh.Query] = queue.Queue()
         self._stop = threading.Event()
         self._text_worker = threading.Thread(target=self._run_text, name="encoder-text",
@@ -113,7 +124,6 @@ class EncoderNode:
 
     def start(self) -> EncoderNode:
         keys, s = self.keys, self.session
-        self._token = s.liveliness().declare_token(keys.encoder_alive(self.config.encoder_id))
         self._declared += [
             s.liveliness().declare_subscriber(keys.encoder_alive(wire.ANY), self._on_peer,
                                               history=True),
@@ -121,6 +131,8 @@ class EncoderNode:
             s.declare_queryable(keys.encoder_text(), self._on_text),
         ]
         self._tiles_encoding = zenoh.Encoding(wire.encoding_of(wire.TileEmbeddings))
+        # Alive once it subscribes: a replaying bridge that sees the token may send at once.
+        self._token = s.liveliness().declare_token(keys.encoder_alive(self.config.encoder_id))
         self._text_worker.start()
         self._health = HealthResponder(s, keys, "encoder", self.config.encoder_id, self.counters)
         logger.info("encoder %s ready (%s, dim %d)", self.config.encoder_id,
@@ -136,6 +148,7 @@ class EncoderNode:
                 "batch_fill_percent": int(100 * stats.batch_fill),
                 "queue_wait_p50_us": int(1000 * stats.queue_wait_p50_ms),
                 "queue_wait_p99_us": int(1000 * stats.queue_wait_p99_ms),
+                "pending_frames": stats.pending_frames, "running_frames": stats.running_frames,
                 "text_batches": self.text_batches, "texts_embedded": self.texts_embedded,
                 **with_prefix("drop", self.drops.snapshot())}
 
@@ -144,15 +157,20 @@ class EncoderNode:
         return service_registry("encoder", self.config.encoder_id, self.counters, METRICS)
 
     def close(self) -> None:
+        """Stop within about `stop_timeout_s`: no new frames or questions, frames waiting for
+        a batch dropped (logged), the batch in the model waited for only that long."""
+        self._stop.set()
         self._health.close()
         for entity in self._declared:
             entity.undeclare()
         self._declared.clear()
-        self._stop.set()
+        cancelled = self.batcher.close(self.config.stop_timeout_s, cancel_pending=True)
+        self.batch_abandoned = self.batcher.running()
+        if cancelled:
+            logger.info("encoder stopping: %d frames waiting for a batch dropped", cancelled)
         if self._text_worker.is_alive():
-            self._text_worker.join(timeout=10)
+            self._text_worker.join(timeout=self.config.stop_timeout_s)
         refuse_queued(self._text_queries, "the encoder is closing")
-        self.batcher.close()
         self._token.undeclare()
 
     def __enter__(self) -> EncoderNode:
@@ -213,6 +231,8 @@ class EncoderNode:
 
     def _publish(self, future: Future, frame: wire.Frame, layout: TileLayout,
                  started: float) -> None:
+        if self._stop.is_set():
+            return  # stopping: the session is closing (the cancelled frames are logged)
         try:
             embeddings = future.result()
         except CancelledError:
@@ -227,8 +247,12 @@ class EncoderNode:
             model_id=self.embedder.model_id, layout=layout, embeddings=embeddings,
             encoder_id=self.config.encoder_id, encode_ms=(time.perf_counter() - started) * 1e3,
             stream_id=frame.stream_id)
+        # BLOCK: tiles dropped on a congested link orphan a frame that crossed the rover's
+        # link (a replay's window then waits on it for nothing); waiting here holds the model
+        # back only as long as the mapper cannot take more anyway.
         self.session.put(self.keys.tiles(frame.rover_id), wire.encode(message),
-                         encoding=self._tiles_encoding)
+                         encoding=self._tiles_encoding,
+                         congestion_control=zenoh.CongestionControl.BLOCK)
         self.frames_encoded += 1
 
     # -- text ---------------------------------------------------------------------------
