@@ -37,6 +37,7 @@ from crossmaps.services.query.routes import (
 )
 from crossmaps.services.query.schemas import QueryResponse
 from crossmaps.shared import wire
+from crossmaps.shared.calibration import load_calibration
 from crossmaps.shared.client import MapClient
 from crossmaps.shared.config import ConfigError
 from crossmaps.shared.sim.scenario import load_scenario
@@ -428,6 +429,7 @@ def test_top_ltm_target_is_the_right_object(http: httpx.Client) -> None:
         distance = min(_distance_to_footprint(o, best["x_m"], best["y_m"])
                        for o in objects if o.class_name == question.class_name)
         assert distance <= 0.5, (question.text, best, distance)
+        assert body["found"] and best["probability"] >= load_calibration().threshold
         others = [o for o in objects if o.class_name != question.class_name]
         assert min(_distance_to_footprint(o, best["x_m"], best["y_m"]) for o in others) > 0.3
         heat = body["heatmap"]
@@ -435,6 +437,19 @@ def test_top_ltm_target_is_the_right_object(http: httpx.Client) -> None:
         assert all(len(row) == heat["width"] for row in heat["values"])
         observed = sum(v is not None for row in heat["values"] for v in row)
         assert observed == body["cells_scored"]
+
+
+@pytest.mark.integration
+def test_found_says_whether_the_best_probability_reaches_the_threshold(
+        http: httpx.Client) -> None:
+    calibration = load_calibration()
+    for text in ("a unicorn", "a chair"):
+        body = http.post("/api/v1/query", json={"text": text, "memory": "ltm",
+                                                "top_k": 3}).json()
+        best = body["targets"][0]
+        assert best["probability"] == pytest.approx(
+            calibration.probability(best["score"], best["confidence"]), rel=1e-6)
+        assert body["found"] == (best["probability"] >= calibration.threshold)
 
 
 @pytest.mark.integration
