@@ -304,12 +304,25 @@ def _short(index: int) -> Any:
                                                                 laps=world.rover.laps / 3))
 
 
+def _rounded(value: Any) -> Any:
+    """Floats to 7 significant digits, through lists and dicts: a worker process and this one
+    can compute the oracle's text embeddings one float32 step apart (this process may have
+    made them before, on other torch threads), which moves an ECE in its 8th digit."""
+    if isinstance(value, float):
+        return float(f"{value:.7g}")
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_rounded(v) for v in value]
+    return value
+
+
 def _without_seconds(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     out = copy.deepcopy(rows)
     for row in out:
         for figures in row["fusions"].values():
             figures.pop("seconds")
-    return out
+    return _rounded(out)
 
 
 def test_suite_rows_do_not_depend_on_jobs() -> None:
