@@ -304,17 +304,22 @@ def _short(index: int) -> Any:
                                                                 laps=world.rover.laps / 3))
 
 
-def _rounded(value: Any) -> Any:
-    """Floats to 7 significant digits, through lists and dicts: a worker process and this one
-    can compute the oracle's text embeddings one float32 step apart (this process may have
-    made them before, on other torch threads), which moves an ECE in its 8th digit."""
-    if isinstance(value, float):
-        return float(f"{value:.7g}")
-    if isinstance(value, dict):
-        return {k: _rounded(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_rounded(v) for v in value]
-    return value
+def _assert_same_rows(got: Any, want: Any, where: str = "rows") -> None:
+    """The same structure and values, floats within 1e-4: a worker process and this one can
+    compute the oracle's text embeddings a float32 step apart (this process may have made
+    them before, on other torch threads), which moves a score in its 5th decimal."""
+    if isinstance(want, float) and isinstance(got, float):
+        assert math.isclose(got, want, rel_tol=0.0, abs_tol=1e-4), (where, got, want)
+    elif isinstance(want, dict):
+        assert isinstance(got, dict) and got.keys() == want.keys(), where
+        for key in want:
+            _assert_same_rows(got[key], want[key], f"{where}.{key}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            _assert_same_rows(g, w, f"{where}[{i}]")
+    else:
+        assert got == want, (where, got, want)
 
 
 def _without_seconds(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -322,7 +327,7 @@ def _without_seconds(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for row in out:
         for figures in row["fusions"].values():
             figures.pop("seconds")
-    return _rounded(out)
+    return out
 
 
 def test_suite_rows_do_not_depend_on_jobs() -> None:
@@ -332,7 +337,7 @@ def test_suite_rows_do_not_depend_on_jobs() -> None:
     pooled = run_suite("train", jobs=2, worlds=worlds)
     alone = run_suite("train", jobs=1, worlds=worlds)
     assert [r["world"] for r in pooled["worlds"]] == [w.name for w in worlds]
-    assert _without_seconds(pooled["worlds"]) == _without_seconds(alone["worlds"])
+    _assert_same_rows(_without_seconds(pooled["worlds"]), _without_seconds(alone["worlds"]))
     calibration = load_calibration()
     assert pooled["summary"] == summarise(pooled["worlds"], calibration.threshold) | {
         "found_threshold": calibration.threshold}

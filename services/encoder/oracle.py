@@ -26,6 +26,7 @@ import time
 from collections import OrderedDict
 
 import numpy as np
+import torch
 from numpy.typing import NDArray
 
 from crossmaps.services.encoder.embedder import (
@@ -92,11 +93,19 @@ class _TextModel:
 
     def encode_cached(self, texts: list[str]) -> NDArray[np.float32]:
         """Like `encode`, remembering every text forever (for the small, fixed set of class
-        phrases)."""
+        phrases). Each phrase is encoded alone on one torch thread, so its vector depends on
+        its text only: in a batch it would be padded to the batch's longest text, and the last
+        bits of both would depend on which phrases a process happened to ask for first and on
+        its thread count, so two processes fed the same frames would build different maps."""
         missing = sorted({t for t in texts if t not in self._class_cache})
         if missing:
-            for text, vector in zip(missing, self.encode(missing), strict=True):
-                self._class_cache[text] = vector
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                for text in missing:
+                    self._class_cache[text] = self.encode([text])[0]
+            finally:
+                torch.set_num_threads(threads)
         return np.stack([self._class_cache[t] for t in texts])
 
 
