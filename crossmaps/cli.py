@@ -368,7 +368,7 @@ def _cmd_mapper(args: argparse.Namespace) -> int:
     overrides = {"store_path": args.store} if args.store else {}
     config = load_mapper_config(args.mapper_config, **overrides)
     stop = _stop_on_signals()
-    with open_session(flags_from_args(args)) as session:
+    with open_session(flags_from_args(args), stop) as session:
         serve(session, config, stop, metrics_address=args.metrics)
     return 0
 
@@ -393,7 +393,7 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
         logger.error("cannot build the %s encoder: %s", args.encoder, exc)
         return 2
     with embedder, \
-            open_session(flags_from_args(args)) as session, \
+            open_session(flags_from_args(args), stop) as session, \
             EncoderNode(session, embedder, config) as node, \
             metrics_server(args.metrics, node.metrics_registry):
         stop.wait()
@@ -440,7 +440,7 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     config = BridgeConfig(rover_id=args.rover_id, speed=args.speed, max_frames=args.max_frames)
     with open_source(args.source, **options) as source, \
-            open_session(flags_from_args(args)) as session:
+            open_session(flags_from_args(args), stop) as session:
         bridge = Bridge(session, config)
         # A live source may block waiting for data: closing it from here ends its iteration.
         threading.Thread(target=lambda: (stop.wait(), source.close()), daemon=True).start()
@@ -722,7 +722,13 @@ def main(argv: list[str] | None = None) -> int:
     init_logging(args.log_level)
     if args.command == "bench":
         return _run_bench(args)
-    return int(args.func(args) or 0)
+    from crossmaps.shared.transport import SessionAbandonedError
+
+    try:
+        return int(args.func(args) or 0)
+    except SessionAbandonedError as exc:
+        logger.info("%s: %s", args.command, exc)
+        return 0
 
 
 if __name__ == "__main__":

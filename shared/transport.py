@@ -133,10 +133,49 @@ def refuse_queued(queries: queue.Queue[zenoh.Query], reason: str) -> None:
         logger.info("%d queued queries refused: %s", refused, reason)
 
 
-def open_session(flags: ZenohFlags) -> zenoh.Session:
-    """Open a Zenoh session (waits for the router when it is not up yet)."""
+class SessionAbandonedError(RuntimeError):
+    """`stop` was set while `open_session` still waited for its router."""
+
+
+def open_session(flags: ZenohFlags, stop: threading.Event | None = None) -> zenoh.Session:
+    """Open a Zenoh session (waits for the router when it is not up yet).
+
+    A client waits for its router without end, inside zenoh's native code where no Python
+    signal handler runs: a service told to stop then (its router gone first) would hang. With
+    `stop`, the wait happens on a helper thread and ends with SessionAbandonedError as soon as
+    `stop` is set; a session that opens after that is closed at once."""
     zenoh.init_log_from_env_or("error")
-    return zenoh.open(zenoh_config(flags))
+    if stop is None:
+        return zenoh.open(zenoh_config(flags))
+    config = zenoh_config(flags)
+    opened: list[zenoh.Session] = []
+    failure: list[BaseException] = []
+    lock = threading.Lock()
+    abandoned = False
+
+    def open_in_background() -> None:
+        try:
+            session = zenoh.open(config)
+        except Exception as exc:  # handed to the waiting thread
+            failure.append(exc)
+            return
+        with lock:
+            if not abandoned:
+                opened.append(session)
+                return
+        session.close()
+
+    opener = threading.Thread(target=open_in_background, daemon=True, name="zenoh-open")
+    opener.start()
+    while opener.is_alive() and not stop.is_set():
+        opener.join(0.1)
+    with lock:
+        if opened:
+            return opened[0]
+        if failure:
+            raise failure[0]
+        abandoned = True
+    raise SessionAbandonedError("stopped while waiting for the Zenoh router")
 
 
 def run_router(listen: list[str], config_file: str | None = None,

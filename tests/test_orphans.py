@@ -58,3 +58,27 @@ def test_a_stopped_bench_leaves_no_child(sig: signal.Signals) -> None:
         if bench.poll() is None:
             bench.kill()
             bench.wait()
+
+
+@pytest.mark.parametrize("service", [
+    ["mapper"],
+    ["encoder", "--encoder", "oracle"],
+    ["bridge", "--source", "sim:small-clean", "--rover-id", "r0"],
+])
+def test_a_service_waiting_for_its_router_stops_on_sigterm(service: list[str]) -> None:
+    """A client waits for its router inside zenoh's native code, where no signal handler runs:
+    a service whose router went first must still stop when told (`open_session`'s `stop`)."""
+    from crossmaps.tools.procs import free_port
+
+    proc = subprocess.Popen([sys.executable, "-m", "crossmaps.cli", service[0], "--connect",
+                             f"tcp/127.0.0.1:{free_port()}", *service[1:]],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(4.0)  # imports done, the session waiting for a router that never comes
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(15) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -222,7 +222,7 @@ def run(args: argparse.Namespace, flags: ZenohFlags, stop: threading.Event) -> i
     spec = wire.ViewSpec(texts=tuple(args.text), memory=args.memory, top_k=args.top_k,
                          region_m=None, intent="inspect", min_interval_s=args.min_interval_s,
                          lease_s=600.0)
-    with open_session(flags) as session, Ros2Out(
+    with open_session(flags, stop) as session, Ros2Out(
             session, args.ros_connect or list(flags.connect), spec, args.name or args.text[0],
             args.release, args.domain_id):
         stop.wait()

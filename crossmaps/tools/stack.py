@@ -144,6 +144,7 @@ def up(args: argparse.Namespace) -> int:
     stack = Stack(endpoint)
     stop = threading.Event()
     from crossmaps.shared.progress import QUIET_ENV, progress_enabled
+    from crossmaps.shared.transport import SessionAbandonedError
 
     show_progress = progress_enabled()
     os.environ[QUIET_ENV] = "1"  # one bar, up's own, not one per service
@@ -178,6 +179,11 @@ def up(args: argparse.Namespace) -> int:
         except ServiceFailedError as exc:
             logger.error("%s; stopping the stack", exc)
             return 1
+        except SessionAbandonedError:
+            pass
+        if stop.is_set():
+            logger.info("stopped while the services were starting")
+            return 0
         from crossmaps.tools.watch import StackWatcher
 
         watcher = StackWatcher(endpoint, _frame_total(scenario, args.rovers), args.rerun,
@@ -272,7 +278,7 @@ def _wait_for_services(endpoint: str, stop: threading.Event, stack: Stack,
     from crossmaps.shared.client import MapClient
     from crossmaps.shared.transport import ZenohFlags, open_session
 
-    with open_session(ZenohFlags(connect=(endpoint,))) as session:
+    with open_session(ZenohFlags(connect=(endpoint,)), stop) as session:
         client = MapClient(session)
         deadline = time.monotonic() + timeout_s
         while not stop.is_set() and time.monotonic() < deadline:
