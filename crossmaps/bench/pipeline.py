@@ -80,7 +80,9 @@ def bench_pipeline(rovers: int = 4, fps: float = 10.0, seconds: float = 30.0,
             # The bridges are the only children reaped so far: theirs is all of RUSAGE_CHILDREN.
             children = resource.getrusage(resource.RUSAGE_CHILDREN)
             bridges_cpu_s = children.ru_utime + children.ru_stime
-            mapper = settle(lambda: next((h.counters for h in client.health("mapper")), {}))
+            # The encoder may still hold each rover's queued frames: a big fleet settles late.
+            mapper = settle(lambda: next((h.counters for h in client.health("mapper")), {}),
+                            timeout_s=30.0 * max(1.0, rovers / 4))
             replies = client.health("encoder") + client.health("mapper")
             encoders = [h.counters for h in replies if h.service == "encoder"]
             rss_mb = {h.service: round(h.rss_mb, 1) for h in replies}
@@ -99,7 +101,9 @@ def bench_pipeline(rovers: int = 4, fps: float = 10.0, seconds: float = 30.0,
         latencies = [(fused[k] - published[k]) * 1e3 for k in fused if k in published]
         frames_fused = len(fused)
         frames_seen = len(published)
-    account = account_frames(sent, frames_fused, mapper, encoders)
+    # The account is one snapshot of the mapper's counters: frames fused after it (had it not
+    # settled) would otherwise be counted both as fused and as not yet received.
+    account = account_frames(sent, mapper.get("frames_fused", 0), mapper, encoders)
     encoder = encoders[0] if encoders else {}
     return {
         "rovers": rovers,
@@ -107,7 +111,9 @@ def bench_pipeline(rovers: int = 4, fps: float = 10.0, seconds: float = 30.0,
         "seconds": seconds,
         "frames_in": sent,
         "frames_seen_by_probe": frames_seen,
-        "frames_fused": frames_fused,
+        "frames_fused": account.fused,
+        "frames_fused_seen_by_probe": frames_fused,
+        "settled": not mapper.get("join_pending", 0) and not mapper.get("queue", 0),
         "frames_dropped": account.dropped,
         "drop_causes": account.causes,
         "frames_unaccounted": account.unaccounted,

@@ -47,6 +47,7 @@ from crossmaps.services.mapper.views import (
     score_views,
     view_targets,
 )
+from crossmaps.services.mapper.work import WorkQueue
 from crossmaps.shared import wire
 from crossmaps.shared.calibration import load_calibration
 from crossmaps.shared.geometry import cell_centre
@@ -143,7 +144,8 @@ class MapperNode:
         self.model_id: str | None = None
         self.writer: BackgroundCommitter | None = None
         self.lock = threading.RLock()
-        self._work: queue.Queue = queue.Queue(maxsize=config.queue_max_frames)
+        self._work: WorkQueue[object] = WorkQueue(
+            config.queue_max_frames, lambda item: not isinstance(item, _Correction))
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(config.query_threads, thread_name_prefix="mapper-query")
         self._declared: list = []
@@ -341,24 +343,14 @@ class MapperNode:
             self._enqueue(pair)
 
     def _enqueue(self, item: object) -> None:
-        try:
-            self._work.put_nowait(item)
-        except queue.Full:
-            try:
-                self._work.get_nowait()
-                self.drops.add("queue_full")
-            except queue.Empty:
-                pass
-            self._work.put_nowait(item)
+        if self._work.put(item) is not None:
+            self.drops.add("queue_full")
 
     # -- fusion thread --------------------------------------------------------------------
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            try:
-                item = self._work.get(timeout=0.05)
-            except queue.Empty:
-                item = None
+            item = self._work.get(timeout_s=0.05)
             try:
                 if isinstance(item, _Correction):
                     self._apply_correction(item.message)
@@ -908,7 +900,8 @@ METRICS = (
     Series("restored_stamp_ms.", "crossmaps_mapper_restored_stamp_seconds",
            "Per rover, the sensor stamp of the last frame restored from the map file.",
            kind="gauge", prefix=True, label="rover_id", scale=1e-3),
-    Series("queue", "crossmaps_mapper_queue_frames", "Joined frames waiting for fusion.",
+    Series("queue", "crossmaps_mapper_queue_frames",
+           "Joined frames and corrections waiting for the fusion thread.",
            kind="gauge"),
     Series("join_pending", "crossmaps_mapper_join_pending",
            "Frames and tile embeddings waiting for their other half.", kind="gauge"),
