@@ -439,8 +439,15 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
         return _list_ros2_topics(args.source, options, args.list_timeout_s)
     stop = _stop_on_signals()
     config = BridgeConfig(rover_id=args.rover_id, speed=args.speed, max_frames=args.max_frames)
+    go = threading.Event()
+    if args.hold:
+        signal.signal(signal.SIGUSR1, lambda *_: go.set())
     with open_source(args.source, **options) as source, \
             open_session(flags_from_args(args), stop) as session:
+        if args.hold:
+            logger.info("%s: source ready", args.rover_id)
+            while not (go.is_set() or stop.is_set()):
+                go.wait(0.2)
         bridge = Bridge(session, config)
         # A live source may block waiting for data: closing it from here ends its iteration.
         threading.Thread(target=lambda: (stop.wait(), source.close()), daemon=True).start()
@@ -581,6 +588,10 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
                         help="replay speed over sensor time, or 'max' (as fast as the "
                              "pipeline takes it)")
     bridge.add_argument("--max-frames", type=int, default=None, help="stop after N frames")
+    bridge.add_argument("--hold", action="store_true",
+                        help="once the source is open, log 'source ready' and stream only on "
+                             "SIGUSR1 (a bench starts a fleet together, after every rover's "
+                             "frames are rendered)")
     bridge.add_argument("--list", action="store_true",
                         help="with --source ros2: print the rover's ROS 2 topics and types")
     bridge.add_argument("--list-timeout-s", type=float, default=2.0)

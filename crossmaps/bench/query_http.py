@@ -28,7 +28,7 @@ from typing import Any
 
 import httpx
 
-from crossmaps.tools.procs import child_options, free_port
+from crossmaps.tools.procs import child_options, free_port, sim_bridge_argv
 
 DEFAULT_SCENARIO = "office-noisy"
 """75 s of frames per rover at real time: longer than a benchmark with its start-up."""
@@ -123,11 +123,8 @@ def bench_query_http(cells: int = 100_000, clients: int = 8, seconds: float = 10
             with httpx.Client(base_url=url, timeout=30.0) as client:
                 _wait_ready(client, procs, 120.0)
                 for i in range(rovers):
-                    procs.spawn(f"bridge{i}", [
-                        "bridge", "--connect", endpoint, "--source", f"sim:{scenario}",
-                        "--source-option", f"rover_index={i}",
-                        "--source-option", f"rover_count={rovers}",
-                        "--speed", "1.0", "--rover-id", f"rover{i}"])
+                    procs.spawn(f"bridge{i}", sim_bridge_argv(["--connect", endpoint],
+                                                              scenario, i, rovers, "1.0"))
                 _wait_streaming(client, procs, rovers, 60.0)
                 body: dict[str, Any] = {"memory": memory, "top_k": 5,
                                         "include_heatmap": include_heatmap}

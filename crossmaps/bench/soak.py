@@ -37,7 +37,7 @@ import numpy as np
 
 from crossmaps.shared.client import MapClient
 from crossmaps.shared.transport import ZenohFlags, open_session
-from crossmaps.tools.procs import Services, free_port, services, wait_port
+from crossmaps.tools.procs import Services, free_port, services, sim_bridge_argv, wait_port
 
 logger = logging.getLogger(__name__)
 
@@ -106,14 +106,6 @@ def _error_lines(log_dir: Path) -> dict[str, int]:
     return out
 
 
-def _bridge_argv(endpoint: str, rover: int, rovers: int, scenario: str, speed: str,
-                 shm: list[str]) -> list[str]:
-    return ["bridge", "--connect", endpoint, *shm, "--source", f"sim:{scenario}",
-            "--rover-id", f"rover{rover}", "--speed", speed,
-            "--source-option", f"rover_index={rover}", "--source-option", f"rover_count={rovers}",
-            "--source-option", "preload=true"]
-
-
 def bench_soak(minutes: float = 10.0, rovers: int = 4, speed: float = 1.0,
                scenario: str = SCENARIO, sample_period_s: float = 5.0,
                warmup_fraction: float = 0.2, window_samples: int = 3,
@@ -152,7 +144,8 @@ def bench_soak(minutes: float = 10.0, rovers: int = 4, speed: float = 1.0,
                     raise SoakError(f"services did not come up\n{procs.logs()}")
                 time.sleep(0.3)
             bridge = {i: f"bridge{i}" for i in range(rovers)}
-            argv = {i: _bridge_argv(endpoint, i, rovers, scenario, f"{speed:g}", shm)
+            argv = {i: sim_bridge_argv(["--connect", endpoint, *shm], scenario, i, rovers,
+                                       f"{speed:g}", "--source-option", "preload=true")
                     for i in range(rovers)}
             streaming = {i: procs.spawn(bridge[i], *argv[i]) for i in range(rovers)}
             _wait_first_fusion(client, procs)

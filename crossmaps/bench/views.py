@@ -28,7 +28,7 @@ from pathlib import Path
 import httpx
 
 from crossmaps.bench.query_http import _percentile, _Processes, _wait_ready
-from crossmaps.tools.procs import free_port
+from crossmaps.tools.procs import free_port, sim_bridge_argv
 
 DEFAULT_SCENARIO = "office-noisy"
 """75 s of frames per rover at real time: both phases and the start-up fit in it."""
@@ -141,11 +141,8 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
                 subscriber = session.declare_subscriber(wire.Keys().view_answer(wire.ANY),
                                                         on_answer)
                 for i in range(rovers):
-                    procs.spawn(f"bridge{i}", [
-                        "bridge", "--connect", endpoint, "--source", f"sim:{scenario}",
-                        "--source-option", f"rover_index={i}",
-                        "--source-option", f"rover_count={rovers}",
-                        "--speed", "1.0", "--rover-id", f"rover{i}"])
+                    procs.spawn(f"bridge{i}", sim_bridge_argv(["--connect", endpoint],
+                                                              scenario, i, rovers, "1.0"))
                 _wait_frames(client, procs, rovers)
                 without = _measure(client, mapper_pid, seconds)
                 first_ms = [_first_event_ms(client, url, texts[i % len(texts)])

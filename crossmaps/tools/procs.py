@@ -60,6 +60,15 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def sim_bridge_argv(zenoh_argv: list[str], scenario: str, rover: int, rovers: int,
+                    speed: str, *options: str) -> list[str]:
+    """`crossmaps bridge` arguments for simulated rover `rover` of `rovers` in `scenario`, named
+    rover<N>, with `zenoh_argv` (--connect ...) and further `options` (--source-option ...)."""
+    return ["bridge", *zenoh_argv, "--source", f"sim:{scenario}", "--rover-id", f"rover{rover}",
+            "--speed", speed, "--source-option", f"rover_index={rover}",
+            "--source-option", f"rover_count={rovers}", *options]
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from crossmaps.tools.procs import child_options, free_port
+from crossmaps.tools.procs import child_options, free_port, sim_bridge_argv
 
 ERROR_LINES = 20
 """Lines of a service's stderr kept to say why it failed."""
@@ -191,11 +191,8 @@ def up(args: argparse.Namespace) -> int:
         bridges = []
         if scenario is not None:
             for i in range(args.rovers):
-                bridges.append(stack.spawn(f"bridge{i}", [
-                    "bridge", *zenoh_argv, "--source", f"sim:{scenario}",
-                    "--rover-id", f"rover{i}", "--speed", args.speed,
-                    "--source-option", f"rover_index={i}",
-                    "--source-option", f"rover_count={args.rovers}"]))
+                bridges.append(stack.spawn(f"bridge{i}", sim_bridge_argv(
+                    zenoh_argv, scenario, i, args.rovers, args.speed)))
         else:
             bridges.append(stack.spawn("bridge0", ["bridge", *zenoh_argv, "--source",
                                                    args.source, "--rover-id", "rover0",
