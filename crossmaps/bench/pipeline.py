@@ -148,6 +148,9 @@ def bench_pipeline(rovers: int = 4, fps: float = 10.0, seconds: float = 30.0,
         "cpu_ms_per_frame_sent": {k: round(v * 1e3 / max(1, sent), 2)
                                   for k, v in {**cpu_s, "bridges": bridges_cpu_s}.items()},
         "bridges_render_cpu_s": round(bridges_render_cpu_s, 2),
+        "mapper_join": {k: v for k, v in sorted(mapper.items()) if k.startswith("join.")},
+        "encoder_frames": {k: v for k, v in sorted(encoder.items())
+                           if k.startswith(("frames", "drop.", "tiles"))},
         "encoder_queue_wait_ms_p50": encoder.get("queue_wait_p50_us", 0) / 1e3,
         "encoder_queue_wait_ms_p99": encoder.get("queue_wait_p99_us", 0) / 1e3,
         "rss_mb": rss_mb,

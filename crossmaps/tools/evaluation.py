@@ -92,6 +92,7 @@ from crossmaps.shared.sim.scenario import (
     shipped_scenarios,
 )
 from crossmaps.shared.sim.world import SimWorld
+from crossmaps.shared.threads import one_thread_numerics
 from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
@@ -824,6 +825,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.quiet:
         os.environ[QUIET_ENV] = "1"
+    one_thread_numerics()  # as the mapper's process does (fusion 35x faster on a busy host)
     if args.update_readme:
         print(update_readme_table(args.update_readme))
     elif args.table:

@@ -53,6 +53,7 @@ from crossmaps.shared.progress import QUIET_ENV
 from crossmaps.shared.progress import progress as progress_bar
 from crossmaps.shared.sim.generate import PATH_STYLES, SPLITS, split_worlds
 from crossmaps.shared.sim.scenario import Scenario
+from crossmaps.shared.threads import one_thread_numerics
 from crossmaps.tools.evaluation import (
     FUSIONS,
     encode_stream,
@@ -194,7 +195,7 @@ def summarise(rows: Sequence[Mapping[str, Any]], threshold: float) -> dict[str, 
 
 def _init_worker() -> None:
     os.environ[QUIET_ENV] = "1"
-    torch.set_num_threads(1)
+    one_thread_numerics()
 
 
 def _evaluate(args: tuple[Scenario, MappingConfig, TargetCalibration]) -> dict[str, Any]:

@@ -20,7 +20,12 @@ class MapperConfig:
     key_prefix: str = DEFAULT_PREFIX
     join_timeout_s: float = 5.0
     """How long a frame waits for its tile embeddings (and vice versa), in wall time."""
-    join_max_entries: int = 256
+    join_max_entries: int = 1024
+    """Frames and tile sets waiting for their other half; past this the oldest is evicted (and
+    counted). At least rovers x fps x join_timeout_s (16 x 10 x 5 = 800), so that a full
+    fleet's frames can wait their whole timeout while the encoder is behind: at 256 a 16-rover
+    fleet's frames were evicted before their tiles came, and none was fused. A waiting 320 x
+    240 frame holds ~140 kB (colour and depth), so 1,024 cost at most ~150 MB."""
     queue_max_frames: int = 64
     """Joined frames waiting for fusion; past this the oldest is dropped (and counted)."""
     store_path: str | None = None

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 import zenoh
 import zenoh.ext as zext
 
@@ -53,6 +52,7 @@ from crossmaps.shared.calibration import load_calibration
 from crossmaps.shared.geometry import cell_centre
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import Series, metrics_server, service_registry
+from crossmaps.shared.threads import one_thread_numerics
 from crossmaps.shared.transport import refuse_queued
 
 if TYPE_CHECKING:
@@ -881,11 +881,11 @@ def _extent(fleet: FleetMap) -> tuple[float, float, float, float] | None:
 
 def tune_interpreter() -> None:
     """Settings for a process whose one job is the mapper: a shorter switch interval (see
-    SCORE_SWITCH_INTERVAL_S), and torch on one thread everywhere, as in the pass pool
-    (`pass_pool`), so that a pass scores the same on any of the mapper's threads. Both are
-    process-wide, so the entry point calls this, not the node."""
+    SCORE_SWITCH_INTERVAL_S), and the numeric libraries on one thread everywhere, as in the
+    pass pool (`pass_pool`), so that a pass scores the same on any of the mapper's threads.
+    Both are process-wide, so the entry point calls this, not the node."""
     sys.setswitchinterval(min(sys.getswitchinterval(), SCORE_SWITCH_INTERVAL_S))
-    torch.set_num_threads(1)
+    one_thread_numerics()
 
 
 METRICS = (
