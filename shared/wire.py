@@ -95,9 +95,12 @@ from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """2: `RoverStats` says whether a rover is placed and how many submaps it has; trajectory
-corrections. A peer of version 1 is refused as ``schema_version``."""
+corrections. 3: targets carry a calibrated probability, replies say `found`. 4: score and
+text-query requests may ask for the heatmap on a grid of their own (`HeatmapGrid`: XYZ tiles,
+a region at a coarser resolution). A peer of another version is refused as
+``schema_version``."""
 DEFAULT_PREFIX = "crossmaps"
 MSGPACK_ENCODING = "application/msgpack"
 """Zenoh encoding of every payload; `encoding_of` adds the message type and version as schema."""
@@ -947,10 +950,34 @@ class TextEmbeddingReply(Message):
 
 
 @_record
+class HeatmapGrid(_Record):
+    """The raster a heatmap is asked on: `width` x `height` pixels of `cell_m` metres whose
+    lower-left corner is `origin_m`. A pixel holds the best heat of the map cells whose centres
+    fall in it (NaN where none does), so a coarse grid shows every peak of the cells it
+    covers: an XYZ tile or an overview of a big map, without one value per cell."""
+
+    origin_m: Annotated[tuple[Coord, ...], Exactly(2)]
+    cell_m: Resolution
+    width: HeatmapSide
+    height: HeatmapSide
+
+    def _validate(self) -> None:
+        if self.width * self.height > MAX_HEATMAP_CELLS:
+            raise WireError("range", f"a heatmap grid of more than {MAX_HEATMAP_CELLS} cells")
+
+    def box_m(self) -> tuple[float, float, float, float]:
+        """[x0, y0, x1, y1] that the grid covers."""
+        x0, y0 = self.origin_m
+        return (x0, y0, x0 + self.width * self.cell_m, y0 + self.height * self.cell_m)
+
+
+@_record
 class ScoreRequest(Message):
     """Score the map against one text embedding (`dim` little-endian float32).
 
     `region_m` = [x0, y0, x1, y1] in map metres restricts scoring; None scores everything.
+    `heatmap_grid` puts the heatmap on that grid (None: one value per map cell, over the
+    scored cells' bounding box).
     """
 
     TYPE: ClassVar[str] = "score_request"
@@ -962,6 +989,7 @@ class ScoreRequest(Message):
     top_k: TopK
     region_m: Box | None
     include_heatmap: Flag
+    heatmap_grid: HeatmapGrid | None = None
 
     def _validate(self) -> None:
         if len(self.text_embedding) != self.dim * 4:
@@ -972,8 +1000,8 @@ class ScoreRequest(Message):
 
     @classmethod
     def build(cls, embedding: NDArray[np.floating], *, memory: str = "fused", top_k: int = 5,
-              region_m: Sequence[float] | None = None,
-              include_heatmap: bool = False) -> ScoreRequest:
+              region_m: Sequence[float] | None = None, include_heatmap: bool = False,
+              heatmap_grid: HeatmapGrid | None = None) -> ScoreRequest:
         """From a 1-D float array."""
         vector = np.asarray(embedding)
         if vector.ndim != 1:
@@ -981,7 +1009,7 @@ class ScoreRequest(Message):
         return cls(text_embedding=vector.astype("<f4").tobytes(), dim=int(vector.shape[0]),
                    memory=memory, top_k=top_k,
                    region_m=None if region_m is None else tuple(region_m),
-                   include_heatmap=include_heatmap)
+                   include_heatmap=include_heatmap, heatmap_grid=heatmap_grid)
 
     def embedding_array(self) -> NDArray[np.float32]:
         """(dim,) float32."""
@@ -1005,6 +1033,7 @@ class TextQueryRequest(Message):
     top_k: TopK = 5
     region_m: Box | None = None
     include_heatmap: Flag = False
+    heatmap_grid: HeatmapGrid | None = None
 
 
 @_record

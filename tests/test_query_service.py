@@ -416,6 +416,49 @@ def test_heatmap_png_scale_and_legend_over_http(http: httpx.Client) -> None:
 
 
 @pytest.mark.integration
+def test_an_xyz_tile_shows_the_cells_under_it(http: httpx.Client) -> None:
+    """Tile (4, 8, 7) of the default square (409.6 m from (-204.8, -204.8)) covers [0, 25.6] m
+    in x and y at 0.1 m a pixel: one pixel per map cell, so it must show the query's own
+    heatmap, placed and coloured on the same scale."""
+    params = {"text": "a plant", "memory": "ltm"}
+    scale = {"vmin": 0.0, "vspan": 1.0}
+    tile = http.get("/api/v1/heatmap/4/8/7.png", params={**params, **scale})
+    assert tile.status_code == 200 and tile.headers["content-type"] == "image/png"
+    assert tile.headers["x-heatmap-origin-m"] == "0.0,0.0"
+    assert float(tile.headers["x-heatmap-resolution-m"]) == pytest.approx(0.1)
+    answer = http.post("/api/v1/query", json={**params, "top_k": 1, "include_heatmap": True})
+    heat = answer.json()["heatmap"]
+    column0, row0 = (round(v / 0.1) for v in heat["origin_m"])
+    expected = np.full((256, 256), np.nan, np.float32)
+    for row, values in enumerate(heat["values"]):
+        for column, value in enumerate(values):
+            inside = 0 <= row0 + row < 256 and 0 <= column0 + column < 256
+            if value is not None and inside:  # the map reaches below 0: not in this tile
+                expected[row0 + row, column0 + column] = value
+    png, _, _ = render_heatmap_png(wire.Heatmap.build((0.0, 0.0), 0.1, expected),
+                                   value_range=(0.0, 1.0))
+    want = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    got = cv2.imdecode(np.frombuffer(tile.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert got.shape == (256, 256, 4)
+    assert np.array_equal(got[..., 3], want[..., 3]) and (got[..., 3] > 0).sum() > 100
+    # the JSON heatmap is rounded: a score may fall one colour level apart
+    assert np.abs(got.astype(int) - want.astype(int)).max() <= 4
+
+
+@pytest.mark.integration
+def test_tiles_outside_the_map_or_the_tiling(http: httpx.Client) -> None:
+    params = {"text": "a plant"}
+    empty = http.get("/api/v1/heatmap/4/0/0.png", params=params)
+    assert empty.status_code == 200
+    image = cv2.imdecode(np.frombuffer(empty.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert image.shape == (256, 256, 4) and not image[..., 3].any()
+    assert http.get("/api/v1/heatmap/2/4/0.png", params=params).status_code == 404
+    assert http.get("/api/v1/heatmap/1/0/0.png",
+                    params={**params, "vmin": 1, "vspan": 0}).status_code == 422
+    assert http.get("/api/v1/heatmap/23/0/0.png", params=params).status_code == 422
+
+
+@pytest.mark.integration
 def test_top_ltm_target_is_the_right_object(http: httpx.Client) -> None:
     scenario = load_scenario("small-clean")
     objects = SimWorld(scenario).objects_at(0.0)
@@ -802,13 +845,13 @@ def test_api_against_its_openapi_document(live: LiveServer, mode: schemathesis.G
     schema = schemathesis.openapi.from_url(f"{live.url}/openapi.json")
     schema.hook("map_body")(_ordered_region)
     operations = [result.ok() for result in schema.get_all_operations()]
-    assert len(operations) == 16
+    assert len(operations) == 17
     # A view's event stream never ends: tests/test_view_service.py follows it.
     operations = [op for op in operations if op.label != "GET /api/v1/views/{view_id}/events"]
-    assert len(operations) == 15
+    assert len(operations) == 16
     if mode is schemathesis.GenerationMode.NEGATIVE:  # nothing to get wrong without inputs
         operations = [op for op in operations if len(op.query) + len(op.body) > 0]
-        assert len(operations) == 4
+        assert len(operations) == 5
     failures: list[str] = []
     for operation in operations:
         @given(case=operation.as_strategy(generation_mode=mode))

@@ -128,6 +128,9 @@ def samples() -> list[wire.Message]:
         wire.ViewAnswer(view_id="v-1", seq=1, stamp_s=None, answers=(), explore=(
             wire.ExploreTarget(x_m=-1.0, y_m=0.5, reason="single_view", priority=2.5,
                                cells=5),), changed_wall_s=1.0, answered_wall_s=1.0),
+        wire.ScoreRequest.build(rng.normal(size=16), include_heatmap=True,
+                                heatmap_grid=wire.HeatmapGrid(origin_m=(-3.0, 2.0), cell_m=0.4,
+                                                              width=256, height=256)),
     ]
 
 

@@ -68,12 +68,16 @@ def golden_messages() -> list[wire.Message]:
         wire.TextEmbeddingReply(model_id="minilm", dim=1, dtype="float32", count=1,
                                 embeddings=one_f32),
         wire.ScoreRequest(text_embedding=one_f32 + bytes(4), dim=2, memory="ltm", top_k=3,
-                          region_m=(-1.0, -2.0, 3.0, 4.0), include_heatmap=True),
+                          region_m=(-1.0, -2.0, 3.0, 4.0), include_heatmap=True,
+                          heatmap_grid=wire.HeatmapGrid(origin_m=(-1, -2), cell_m=0.5, width=8,
+                                                        height=12)),
         wire.ScoreRequest(text_embedding=one_f32, dim=1, memory="fused", top_k=100,
                           region_m=None, include_heatmap=False),
         wire.TextQueryRequest("a chair"),
         wire.TextQueryRequest("une chaise \u2713", memory="stm", top_k=1,
-                              region_m=(-1.0, -2.0, 3.0, 4.0), include_heatmap=True),
+                              region_m=(-1.0, -2.0, 3.0, 4.0), include_heatmap=True,
+                              heatmap_grid=wire.HeatmapGrid(origin_m=(0.0, 0.0), cell_m=0.1,
+                                                            width=256, height=256)),
         wire.ScoreReply(memory="fused",
                         targets=(wire.Target(1.0, 2.0, 0.31, 0.8, "ltm", 0.75),
                                  wire.Target(-1, 0.5, -0.2, 0, "stm", 0)),
@@ -117,41 +121,40 @@ def golden_messages() -> list[wire.Message]:
 
 
 GOLDEN_SHA256 = [
-    # Wire version 3, byte for byte: a change here is a change older peers would not read, and
-    # needs a SCHEMA_VERSION of its own. Version 3 added Target.probability, ScoreReply.found
-    # and the views' messages (version 2's digests are in this file at 5f033fd; version 1's
-    # at 6d52ab2).
-    "475e59f3def61fc93405b2ce435060582e2e7eece1e65689dbabc2479e514dad",  # frame
-    "559eea34027f65d85f04f150b2c4a6caf5890007922667f319ba29f4d71e5392",  # frame
-    "f5ed6a10af88416cbd44451250cf5391d26e6cbd6af39387f98a022fac0ab267",  # tile_embeddings
-    "8f594055cf7cc9d50322ab546914fb193420c9fe31df352fed8006ab59ddb6a2",  # map_correction
-    "556bedf24d6d249515c8f95e94f2087d008d6060cfd4f513e36a81aadd89db35",  # map_correction
-    "ce5e75bfe5a84b01d640b37239e88af014fb5b1cd4f3e0c5b737fdb82aa5ed18",  # map_update
-    "b573930ab9619609a0544cc6cad5c133edb0a634372b423cea6aa45c6a3c797b",  # map_update
-    "990d243efd06078cb09183685dc0c8c7eac33eba6216544ddacf62203b57ba6f",  # text_embedding_request
-    "c8945e2f659a331cd4cca533a0465f3ecb90503fa08406e9d9e4fbd83097845c",  # text_embedding_reply
-    "ce87b3eb83e9aee8ea3964a8cd5ae6c73d0432a2b9cdf1fae6e6418e71c296bd",  # text_embedding_reply
-    "f3e9d3be479c29d8a9f3dfa35e4452f9d943dc4aab30fa217c0dfe3c050fd2c0",  # score_request
-    "c33bafad32fc94345028d046db684a73c908ae0f7cce6aa5ad91ae11913be985",  # score_request
-    "8c8393b930fbec854537eab90a2cd9c1a39fb6eb2ff0481453d0bd53a6fa2b6d",  # text_query_request
-    "d1b4091ff27cd71ee8528e9f70273be6dd4553fd8ba7e9cef4f259a42e700b44",  # text_query_request
-    "a6fb1c0cca3c8344652c7ca415951b8b95fb8052516f3ccd1892ec49dfbc44a6",  # score_reply
-    "d02d651bd4992f4c9a12544f548f480f47cc3526bcd963c8c5c7b278b880b1e2",  # score_reply
-    "23b94bb1fc3f5cb5a91dc9880f08054e62551b8d854e48af71be0235f53293a6",  # map_stats_request
-    "d221d6154a317e591e7dad52959f0df1ef8ab7c6e008d965b765b5a22931a529",  # map_stats
-    "23176eb24d8ae8b1eace0ba7d0776079b7ac944cb8942135afcabdc2cf2d99c1",  # map_stats
-    "074174ca17f7def0588e18fcbb92a0bfd7b2ab0051e05a3b5ac203cbb40cd337",  # health_request
-    "3ad7c9b94ec6dbb0331caca0bee00a94ec30be3669e878b8d8257b37ad00f4ef",  # service_health
-    "776ec9dc8a93cb1d09c5d7fbf1eefd20f57831634bfe86b8eda2f460956b8b53",  # rover_poses_request
-    "9b436653cbf53b067b8cd37b48e9f7ef6cd89474e88af4d70ffd12975762df34",  # rover_poses
-    "d32fa47fa2045ac09bae6711917c1a0e0036a3fab2a771952f1a7c3501b7f9e9",  # rover_poses
-    "eb00bcb5ccedcf07632f2e973fda4d3c30ada239037142da907edd515229f50a",  # landmarks_request
-    "cbe3edded8459bef297c9245a92139688ea39f92b90e0620dd1b50b7cadc4198",  # landmarks
-    "de1562f9b6ff6be0f78541638e8426c0209474e9d167f33a11f2cdf153c83786",  # landmarks
-    "8b545ce7677696ef276d96b4f88cf0048dcd9207bf8cb9fe42ec7070649e4ea6",  # trajectory_correction
-    "ccf3de9c79b91c6be526694ce81c610fc1236ab58da978ad921869261cb7322a",  # view_request
-    "b2d4615bfc3000257ae737fb5688c405ec396a808f48509357a050bda9a30aa4",  # view_reply
-    "79db2c038924e4b7429babc6e6f8a2a18683ba5885237b111a37db2c22df7a54",  # view_answer
+    # Wire version 4, byte for byte: a change here is a change older peers would not read, and
+    # needs a SCHEMA_VERSION of its own. Version 4 added the requests' heatmap_grid (version 3's
+    # digests are in this file at 415f1f4, version 2's at 5f033fd, version 1's at 6d52ab2).
+    "cd81db829717a134f4b63fcf230fef8968fdec2f668ef08e31c38f44973334dd",  # frame
+    "6e0b707892681ec857304cd50e8e6ff011af96c10cfab16d7b70bae3ee7970e4",  # frame
+    "06095cb6641029c222cafac6f75966b393a29edd8704ef1b5f3b398493ca780c",  # tile_embeddings
+    "0b9e80b1c450b3167c5807b7c16dffd6ec604b9b7b578a4ce293e6b2c62b21a5",  # map_correction
+    "1b7d5918617439848871b3f5aa1c67996901a4bacef6db7b50835bd428c4d6bf",  # map_correction
+    "27df8679f17b1ffe238c311b9b70c67444184f94dee194a3cbe8739ef06e1431",  # map_update
+    "7e557ed0cd65caf25e00a0594427c565118b1e2864145d155dfe437b14fe5e7b",  # map_update
+    "d325bbc742196b4b807e0b968344eb0d12b9b90e174d3663efdbb840a7901a25",  # text_embedding_request
+    "5731c2fa35f42d8ea5d6ef62f24c91ded7880803d114a4e21be73d00cdf05619",  # text_embedding_reply
+    "cb378c18059c3be3d4a75125f1153e0a0ba3ed08e12f7a51ad1a0c06e5f0cf85",  # text_embedding_reply
+    "59d2df764d8693e58f690a8146d7c923b4c34714ac6c3acf0891efc1ab368df1",  # score_request
+    "67b66714d3c49a13e7c87225ec2e4b5b6cd54f3ee832a03b7b5cc43ee0f9e17f",  # score_request
+    "f75a72becaf49a862f38b83ba0bf4bfe8a7b61cf959ae2572d1b302d60fa6976",  # text_query_request
+    "49dc4945905976667c45eb4298976baec2520e8ecc7579d55a6a0e160a317d04",  # text_query_request
+    "2c940eb96205201a82a2760af0e646d5c01b9db5e1cf48b7567e9fc0a1223706",  # score_reply
+    "fed42478baef9f9a926d9cf7b486dd8210c0cba4e571884da5d2308ad3c19e43",  # score_reply
+    "0d2251a07ac93cc4ecb4fae2174765548e8ed8ffab08185f5d28d402c0c6b479",  # map_stats_request
+    "77ce5faa84eb75ec31de7bafc4d9d6778256d450b8e027245f00c74e5e4a9e29",  # map_stats
+    "9fbffa5fab6e8919a23fdc2a68cff675315155ca7a3fe8f0c4d2cb1ad71f2391",  # map_stats
+    "d92d3053699e7f41393b4fdd382d151e92b63bb7a2884902d9ef307cfbae4cc4",  # health_request
+    "b5dc37d359c973e76d2c3007a03a85ec8cd224ef3fcca499e216848fdc210be1",  # service_health
+    "4dd61167461df58dff26cfcc1a06968bf25801699173c9de095ee0c856395e44",  # rover_poses_request
+    "9d77e7c695209677c4b91b69a7f05b2b467512be0397d6575f8611a10e4cc8ed",  # rover_poses
+    "84f8e624c6231e84f8001e98aa6b9d0446aef66ad1084c0f16162e7d79ac7cca",  # rover_poses
+    "56f0c3d7acb178105278f8eefa578bf79b7ac2d6add7248b21901007888b0cda",  # landmarks_request
+    "511ab3181ad30f38938f1f2e9c0837ba958fa6430a476f6f8649774e557a3a9b",  # landmarks
+    "208c37367cff8adad6cd28e05fdc715eafe51c019e76f6906c6761f3d1a09d70",  # landmarks
+    "f7b10e294afe1cb869bfc282b7e262dc95d2a227a9398e1711aa7cac2e33db14",  # trajectory_correction
+    "18e28ae645b0db2b028964451db259b25a04eaf0ed95b390d77466a2e8b7f2b3",  # view_request
+    "452da8ec2130f7c6d5a9727e700d4de75adfe79e65e0fe650438766563d414fc",  # view_reply
+    "3319fa3450f23de1e1a72f8f8d07367fc0523da88f1000b4d396c0bfd3bca593",  # view_answer
 ]
 
 

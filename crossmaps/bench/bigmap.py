@@ -1,6 +1,8 @@
 """Big maps on one host: a synthetic site shaped like a real map, its exact targets found
 without scoring every cell (`services/mapper/pruning.py`), and what that costs beside the
-exhaustive pass on the same map in the same run.
+exhaustive pass on the same map in the same run; and an XYZ heatmap tile over the site's centre
+as the services make it (`tile_ms_p50`: today a full pass, restricted to the tile, pooled to its
+pixels and drawn).
 
 The site (`room_site`) is a square of rooms 6 m a side at the map's resolution: each room has
 a floor of one of `FLOOR_KINDS` kinds, walls two cells thick, and two to four objects (discs of
@@ -27,6 +29,10 @@ from numpy.typing import NDArray
 from crossmaps.bench.probe import machine_probe_ms
 from crossmaps.services.mapper import pruning, scoring
 from crossmaps.services.mapper.cells import CellLayer
+from crossmaps.services.query.config import QuerySettings
+from crossmaps.services.query.routes import render_heatmap_png
+from crossmaps.services.query.tiles import TILE_PX, tile_grid
+from crossmaps.shared import wire
 from crossmaps.shared.config import MappingConfig
 from crossmaps.shared.geometry import se2_matrix
 
@@ -140,6 +146,36 @@ def _p(values: list[float], q: float) -> float:
     return round(float(np.percentile(values, q)), 3)
 
 
+TILE_QUESTIONS = 5
+
+
+def _tile_ms(placed: list[scoring.PlacedLayer], config: MappingConfig,
+             cache: scoring.ScoringCache, questions: list[NDArray[np.float32]],
+             map_cells: NDArray[np.int64]) -> list[float]:
+    """Milliseconds per XYZ tile as the services make it: the pass over the map, the cells in
+    the tile, pooled to its pixels and drawn as a PNG. The tile is the one over the site's
+    centre at the zoom of one pixel per cell of the default tiling square."""
+    tiling = QuerySettings()
+    resolution_m = config.fusion.resolution_m
+    zoom = max(0, round(math.log2(tiling.tile_world_side_m / (TILE_PX * resolution_m))))
+    centre = (map_cells.mean(axis=0) + 0.5) * resolution_m
+    tile_m = tiling.tile_world_side_m / (1 << zoom)
+    column = int((centre[0] - tiling.tile_world_origin_m[0]) // tile_m)
+    row = int((tiling.tile_world_origin_m[1] + tiling.tile_world_side_m - centre[1]) // tile_m)
+    grid = tile_grid(zoom, column, row, tiling.tile_world_origin_m, tiling.tile_world_side_m)
+    spent = []
+    for q in questions:
+        start = time.perf_counter()
+        scores = scoring.score_layers_many(placed, q[None, :], 0.0, config, None, cache)[0]
+        inside = scoring.restrict(scores, grid.box_m())
+        raster = scoring.pooled_heatmap(inside, grid.origin_m, grid.cell_m, grid.width,
+                                        grid.height)
+        render_heatmap_png(wire.Heatmap.build(raster.origin_m, raster.resolution_m,
+                                              raster.values))
+        spent.append((time.perf_counter() - start) * 1e3)
+    return spent
+
+
 def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top_k: int = 5,
                  uniform_queries: int = 3, embedding_dtype: str = "int8",
                  threads: int = 1) -> dict:
@@ -195,8 +231,11 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
         uniform_full_ms.append(b)
         equal &= same
         uniform_scored.append(stats.cells_scored / stats.cells)
+    map_cell_array = cache.state(scoring._occupied(placed), 0.0, config).cells["cells"]
+    tile_ms = _tile_ms(placed, config, cache, _questions(protos, TILE_QUESTIONS, rng),
+                       map_cell_array)
     layer_bytes = sum(p.layer.nbytes() for p in placed)
-    map_cells = int(cache.state(scoring._occupied(placed), 0.0, config).cells["cells"].shape[0])
+    map_cells = int(map_cell_array.shape[0])
     bound_bytes = index.nbytes
     del cache, index  # the restart measures a map loaded alone
     gc.collect()
@@ -215,6 +254,7 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
         "targets_over_full_scan": round(float(np.median(pruned_ms) / np.median(full_ms)), 4),
         "targets_equal_exhaustive": bool(equal),
         "cells_scored_fraction_p50": round(float(np.median(scored)), 4),
+        "tile_ms_p50": _p(tile_ms, 50),
         "uniform_targets_ms_p50": _p(uniform_ms, 50) if uniform_ms else None,
         "uniform_full_scan_ms": _p(uniform_full_ms, 50) if uniform_ms else None,
         "uniform_cells_scored_fraction": (round(float(np.median(uniform_scored)), 4)

@@ -398,7 +398,8 @@ def sample_messages() -> list[wire.Message]:
         wire.TextQueryRequest(text="a red chair", memory="ltm", top_k=2),
         wire.TextEmbeddingReply.build("m", rng.normal(size=(2, 8))),
         wire.ScoreRequest.build(rng.normal(size=8), top_k=3, region_m=(0.0, 0.0, 1.0, 1.0),
-                                include_heatmap=True),
+                                include_heatmap=True, heatmap_grid=wire.HeatmapGrid(
+                                    origin_m=(0.0, 0.0), cell_m=0.25, width=4, height=4)),
         wire.ScoreReply(memory="fused", targets=(wire.Target(1.0, 2.0, 0.5, 0.5, "ltm", 0.9),),
                         heatmap=wire.Heatmap.build((0.0, 0.0), 0.1, rng.normal(size=(3, 4))),
                         cells_scored=12, map_stamp_s=1.0, found=True),

@@ -29,7 +29,7 @@ from crossmaps.services.mapper.config import MapperConfig
 from crossmaps.services.mapper.fleet import FleetMap, QueryResult, project
 from crossmaps.services.mapper.join import JoinBuffer
 from crossmaps.services.mapper.overview import Trajectories, landmarks
-from crossmaps.services.mapper.scoring import CellScores, pass_pool
+from crossmaps.services.mapper.scoring import CellScores, pass_pool, pooled_heatmap
 from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.store import (
     BackgroundCommitter,
@@ -795,7 +795,12 @@ class MapperNode:
     def _reply(self, result: QueryResult, request: wire.ScoreRequest,
                stamp: float | None) -> wire.ScoreReply:
         heat = None
-        if request.include_heatmap and len(result.scores):
+        grid = request.heatmap_grid
+        if request.include_heatmap and grid is not None:
+            raster = pooled_heatmap(result.scores, grid.origin_m, grid.cell_m, grid.width,
+                                    grid.height)
+            heat = wire.Heatmap.build(raster.origin_m, raster.resolution_m, raster.values)
+        elif request.include_heatmap and len(result.scores):
             raster = rasterise(result.scores)
             heat = wire.Heatmap.build(raster.origin_m, raster.resolution_m, raster.values)
         targets = tuple(wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score,

@@ -1072,6 +1072,24 @@ def heatmap(scores: CellScores) -> Heatmap:
     return Heatmap((float(lo[0] * res), float(lo[1] * res)), res, values)
 
 
+def pooled_heatmap(scores: CellScores, origin_m: tuple[float, float], cell_m: float,
+                   width: int, height: int) -> Heatmap:
+    """H on a grid of its own (`wire.HeatmapGrid`): each pixel the best heat of the cells whose
+    centres fall in it, NaN where none does. The cost is one pass over the scored cells,
+    whatever the grid's resolution."""
+    values = np.full((height, width), np.nan, np.float32)
+    if len(scores):
+        centre = cell_centre(scores.cells, scores.resolution_m)
+        column = np.floor((centre[:, 0] - origin_m[0]) / cell_m).astype(np.int64)
+        row = np.floor((centre[:, 1] - origin_m[1]) / cell_m).astype(np.int64)
+        inside = (column >= 0) & (column < width) & (row >= 0) & (row < height)
+        heat = scores.heat[inside].astype(np.float32)
+        flat = row[inside] * width + column[inside]
+        # fmax ignores the NaN that marks an empty pixel; a NaN heat never wins either
+        np.fmax.at(values.reshape(-1), flat, heat)
+    return Heatmap((float(origin_m[0]), float(origin_m[1])), float(cell_m), values)
+
+
 def place_cells(cells: NDArray[np.int64], resolution_m: float,
                 map_T_layer: NDArray[np.float64]) -> NDArray[np.int64]:
     """The map cells of a layer's cells: the cell holding each cell centre once placed. Under

@@ -40,6 +40,8 @@ logger = logging.getLogger(__name__)
 
 OPEN_PATHS = frozenset({"/healthz"})
 QUERY_PATHS = frozenset({"/api/v1/query", "/api/v1/heatmap.png"})
+TILE_PATH = "/api/v1/heatmap/"
+"""Every XYZ tile's path starts so (`/api/v1/heatmap/{z}/{x}/{y}.png`)."""
 REALM = 'realm="crossmaps"'
 _BODY_METHODS = frozenset({"POST", "PUT", "PATCH"})
 HTTP_ERROR_CODES = {400: "bad_request", 404: "not_found", 405: "method_not_allowed"}
@@ -174,7 +176,7 @@ def create_app(settings: QuerySettings) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
-        if request.url.path in QUERY_PATHS:
+        if request.url.path in QUERY_PATHS or request.url.path.startswith(TILE_PATH):
             metrics.queries.labels(_memory_of(request, exc), "http", "422").inc()
         # FastAPI's shape (HTTPValidationError) without the echoed input, which may be large
         # or hold characters that cannot be encoded.

@@ -53,6 +53,11 @@ class QuerySettings:
     keep it open (and a client that went away is noticed)."""
     instance_id: str = field(default_factory=default_instance_id)
     """This instance's id on `crossmaps/health/query/<id>`."""
+    tile_world_origin_m: tuple[float, float] = (-204.8, -204.8)
+    """The lower-left corner of the square that XYZ tile z = 0 covers (map frame)."""
+    tile_world_side_m: float = 409.6
+    """The side of that square: 409.6 m is 4,096 cells of 0.1 m, so a 256-pixel tile at z = 4
+    shows one pixel per cell, and the square holds a 100,000 m2 site around the origin."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.http_port <= 65535:
@@ -65,6 +70,8 @@ class QuerySettings:
                 or self.zenoh_query_threads < 1 or self.max_body_bytes < 1024):
             raise ConfigError("text_cache_entries >= 0, upstream_concurrency >= 1, "
                               "zenoh_query_threads >= 1 and max_body_bytes >= 1024 required")
+        if not self.tile_world_side_m > 0:
+            raise ConfigError("tile_world_side_m must be > 0")
         Keys(self.key_prefix).health("query", self.instance_id)  # validates prefix and id
 
 

@@ -346,7 +346,8 @@ class QueryService:
             embedding = self.embed(request.text)
             score = wire.ScoreRequest.build(embedding, memory=request.memory, top_k=request.top_k,
                                             region_m=request.region_m,
-                                            include_heatmap=request.include_heatmap)
+                                            include_heatmap=request.include_heatmap,
+                                            heatmap_grid=request.heatmap_grid)
             reply = self._ask("mapper", self.keys.map_score(), score, wire.ScoreReply)
         except UpstreamError as exc:
             self.metrics.queries.labels(request.memory, interface, str(exc.status)).inc()

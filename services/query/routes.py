@@ -36,6 +36,7 @@ from crossmaps.services.query.schemas import (
     ViewResponse,
     ViewsResponse,
 )
+from crossmaps.services.query.tiles import MAX_ZOOM, TILE_PX, TileError, tile_grid
 from crossmaps.services.query.views import event_text
 from crossmaps.shared import wire
 
@@ -110,19 +111,27 @@ async def post_query(body: QueryRequest, service: ServiceDep, limiter: LimiterDe
     return Response(answer.model_dump_json(), media_type="application/json")
 
 
-def render_heatmap_png(heat: wire.Heatmap, scale: int = 1,
-                       legend: bool = False) -> tuple[bytes, float, float]:
-    """(RGBA PNG, min, max): viridis from the lowest to the highest observed score, alpha 0
-    where unobserved, rows flipped so that north (+y) is up, `scale` pixels per cell side; with
+def render_heatmap_png(heat: wire.Heatmap, scale: int = 1, legend: bool = False,
+                       value_range: tuple[float, float] | None = None
+                       ) -> tuple[bytes, float, float]:
+    """(RGBA PNG, min, max): viridis from the lowest to the highest observed score (or over
+    `value_range`, clipped, so that tiles side by side share one scale), alpha 0 where
+    unobserved, rows flipped so that north (+y) is up, `scale` pixels per cell side; with
     `legend`, a colour bar with its numbers in a strip under the map (the map keeps the top-left
-    corner: an image narrower than the strip is padded on the right, transparent)."""
+    corner: an image narrower than the strip is padded on the right, transparent). Min and
+    max are NaN when nothing is observed (a transparent image)."""
     values = heat.array()
     observed = ~np.isnan(values)
-    lo = float(np.min(values[observed]))
-    hi = float(np.max(values[observed]))
+    if value_range is not None:
+        lo, hi = value_range
+    elif observed.any():
+        lo, hi = float(np.min(values[observed])), float(np.max(values[observed]))
+    else:
+        lo = hi = float("nan")
     span = hi - lo
-    scaled: NDArray[np.float32] = np.where(observed, (values - lo) / span if span > 0 else 0.5,
-                                           0.0).astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        unit = np.clip((values - lo) / span, 0.0, 1.0) if span > 0 else np.full_like(values, 0.5)
+    scaled: NDArray[np.float32] = np.where(observed, unit, 0.0).astype(np.float32)
     levels = np.rint(scaled * 255.0).astype(np.uint8)
     bgra = cv2.cvtColor(cv2.applyColorMap(levels, cv2.COLORMAP_VIRIDIS), cv2.COLOR_BGR2BGRA)
     bgra[..., 3] = np.where(observed, 255, 0).astype(np.uint8)
@@ -200,6 +209,56 @@ async def get_heatmap_png(
         "X-Heatmap-Scale-Px": str(scale),
         "X-Heatmap-Legend-Px": str(LEGEND_PX if legend else 0),
         "X-Heatmap-Min": repr(lo), "X-Heatmap-Max": repr(hi)})
+
+
+@api.get(
+    "/heatmap/{z}/{x}/{y}.png", tags=["query"], summary="A heatmap tile (XYZ) as an image",
+    response_class=Response,
+    responses={**UPSTREAM_ERRORS,
+               200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
+                     "description": f"RGBA PNG of {TILE_PX} x {TILE_PX} pixels, north up, each "
+                                    "pixel the best score of the map cells under it; "
+                                    "transparent where nothing is observed. Tile (0, 0, 0) "
+                                    "is the square `tile_world_*` of the service's settings; "
+                                    "x grows east and y south, as web maps count.",
+                     "headers": HEATMAP_HEADERS},
+               404: {"model": ErrorResponse, "description": "No such tile: x or y outside "
+                                                            "the 2^z tiles of zoom z."}})
+async def get_heatmap_tile(
+        z: Annotated[int, Path(ge=0, le=MAX_ZOOM)], x: Annotated[int, Path(ge=0)],
+        y: Annotated[int, Path(ge=0)], text: Annotated[QueryText, Query()],
+        service: ServiceDep, limiter: LimiterDep,
+        memory: Annotated[Memory, Query()] = "fused",
+        vmin: Annotated[float | None, Query(
+            ge=-1e6, le=1e6, description="the score drawn darkest (default: the tile's "
+                                         "lowest)")] = None,
+        vspan: Annotated[float | None, Query(
+            gt=0, le=1e6, description="the scores from vmin to vmin + vspan span the colours "
+                                      "(default: up to the tile's highest)")] = None,
+) -> Response:
+    settings = service.settings
+    try:
+        grid = tile_grid(z, x, y, settings.tile_world_origin_m, settings.tile_world_side_m)
+    except TileError as exc:
+        return JSONResponse(ErrorResponse(error="not_found", detail=str(exc)).model_dump(),
+                            status_code=404)
+    request = wire.TextQueryRequest(text=text, memory=memory, top_k=1, region_m=grid.box_m(),
+                                    include_heatmap=True, heatmap_grid=grid)
+    reply = await in_thread(limiter, service.query, request)
+    heat = reply.heatmap or wire.Heatmap.build(
+        grid.origin_m, grid.cell_m, np.full((grid.height, grid.width), np.nan, np.float32))
+    value_range = None
+    if vmin is not None or vspan is not None:
+        observed = heat.array()[~np.isnan(heat.array())]
+        low = vmin if vmin is not None else float(observed.min()) if observed.size else 0.0
+        high = (low + vspan if vspan is not None
+                else float(observed.max()) if observed.size else low)
+        value_range = (low, high)
+    png, lo, hi = await in_thread(limiter, render_heatmap_png, heat, 1, False, value_range)
+    return Response(png, media_type="image/png", headers={
+        "X-Heatmap-Origin-M": f"{heat.origin_m[0]!r},{heat.origin_m[1]!r}",
+        "X-Heatmap-Resolution-M": repr(heat.resolution_m), "X-Heatmap-Scale-Px": "1",
+        "X-Heatmap-Legend-Px": "0", "X-Heatmap-Min": repr(lo), "X-Heatmap-Max": repr(hi)})
 
 
 @api.get("/map", response_model=MapResponse, tags=["map"], summary="What the map holds",
