@@ -14,6 +14,7 @@ from crossmaps.services.mapper import scoring, submaps
 from crossmaps.services.mapper.cells import CellLayer
 from crossmaps.services.mapper.fleet import FleetMap, merge_layer
 from crossmaps.services.mapper.fusion import ProjectedFrame, fuse_frame, promote
+from crossmaps.services.mapper.overview import Trajectories
 from crossmaps.shared.config import SubmapConfig
 from crossmaps.shared.geometry import matrix_to_quaternion, se2_matrix, slerp
 from crossmaps.shared.sim.scenario import scenario_from_toml
@@ -117,6 +118,74 @@ def test_newer_information_wins_and_evidence_outside_keeps_its_transform():
     # A newer one for everything moves everything.
     track.correct(c, applies_from_s=None, stamp_s=11.0)
     assert {sm.map_T_odom[0, 3] for sm in track.submaps} == {3.0}
+
+
+def _fused_track(frames: int = 12) -> submaps.Track:
+    """A rover's track over frames 0.5 s apart (0 to 5.5 s), a submap every second."""
+    config = small_config().replace(submaps={"span_s": 1.0, "span_m": 100.0})
+    fleet = FleetMap(config, DIM)
+    for stamp, depth, intrinsics, pose, emb, layout in _frames(frames, config=config):
+        fleet.integrate("r", stamp, depth, intrinsics, pose, emb, layout)
+    return fleet.rovers["r"].track
+
+
+def test_between_two_map_T_odom_corrections_submaps_are_interpolated():
+    # map <- odom A from 1 s and B from 5 s: a submap whose reference time (the middle of its
+    # span) lies between takes the pose interpolated between A at 1 s and B at 5 s: [2, 3) at
+    # 2.5 s is 3/8 of the way, x 1.5 m, yaw 15 degrees.
+    track = _fused_track()
+    a, b = np.eye(4), se2_matrix(4.0, 0.0, math.radians(40))
+    track.correct(a, applies_from_s=1.0, stamp_s=1.0)
+    track.correct(b, applies_from_s=5.0, stamp_s=5.0)
+    placed = {sm.start_s: sm.map_T_odom for sm in track.submaps}
+    for start, x, yaw in ((1.0, 0.5, 5), (2.0, 1.5, 15), (3.0, 2.5, 25), (4.0, 3.5, 35)):
+        np.testing.assert_allclose(placed[start], se2_matrix(x, 0.0, math.radians(yaw)),
+                                   atol=1e-12, err_msg=str(start))
+    np.testing.assert_array_equal(placed[5.0], b)  # from the later one's time on: its pose
+    np.testing.assert_array_equal(placed[-math.inf], np.eye(4))  # the configuration: no time
+    assert track.counts["interpolated"] == 4
+    assert len(track.pieces) >= 5, "submaps placed apart are stored apart"
+    # One from 3 s on, older (stamp 4.5) than B but newer than A, holds from 3 to 5 s: it
+    # splits the corridor. [4, 5) at 4.5 s lies 3/4 of the way from it (x 7) to B (x 4), and
+    # [2, 3) 3/4 of the way from A (x 0); B still holds from 5 s on.
+    track.correct(se2_matrix(7.0, 7.0, 0.0), applies_from_s=3.0, stamp_s=4.5)
+    placed = {sm.start_s: sm.map_T_odom for sm in track.submaps}
+    assert (placed[4.0][0, 3], placed[2.0][0, 3]) == pytest.approx((4.75, 5.25))
+    np.testing.assert_array_equal(placed[5.0], b)
+    # A newer one (stamp 7) from 3 s on supersedes B (from 5 s) and brackets [1, 3) with A:
+    # [2, 3) at 2.5 s lies 3/4 of the way from A at 1 s to C at 3 s; from 3 s on, C.
+    c = se2_matrix(2.0, 2.0, math.radians(20))
+    track.correct(c, applies_from_s=3.0, stamp_s=7.0)
+    placed = {sm.start_s: sm.map_T_odom for sm in track.submaps}
+    np.testing.assert_allclose(placed[2.0], se2_matrix(1.5, 1.5, math.radians(15)), atol=1e-12)
+    for start in (3.0, 4.0, 5.0):
+        np.testing.assert_array_equal(placed[start], c)
+    # Newer information that placed a submap (a trajectory, stamp 20) wins over the corridor:
+    # [3, 4) lies between C at 3 s and E at 4 s (stamp 9) but keeps the trajectory's pose.
+    t = se2_matrix(9.0, 9.0, 0.0)
+    track.correct_trajectory([3.0, 4.0], [t, t], stamp_s=20.0)
+    track.correct(se2_matrix(3.0, 3.0, 0.0), applies_from_s=4.0, stamp_s=9.0)
+    np.testing.assert_array_equal({sm.start_s: sm.map_T_odom for sm in track.submaps}[3.0], t)
+
+
+def test_a_pose_is_placed_by_the_transform_of_its_time():
+    track = _fused_track()
+    moved = se2_matrix(10.0, 0.0, math.pi / 2)
+    track.correct(moved, applies_from_s=3.0, stamp_s=5.0)
+    np.testing.assert_array_equal(track.map_T_odom_at(2.5), np.eye(4))
+    np.testing.assert_array_equal(track.map_T_odom_at(3.0), moved)
+    np.testing.assert_array_equal(track.map_T_odom_at(99.0), moved)
+    np.testing.assert_array_equal(track.map_T_odom_at(-5.0), np.eye(4))
+    # The track of poses: each point through its own time's placement, (x, y) -> (10 - y, x)
+    # from 3 s on.
+    tracks = Trajectories(min_step_m=0.01)
+    for stamp, x in ((1.0, 1.0), (4.0, 2.0)):
+        pose = np.eye(4)
+        pose[0, 3] = x
+        tracks.record("r", stamp, pose)
+    placed = tracks.placed("r", track.map_T_odom_at, max_points=10)
+    np.testing.assert_allclose(placed.points_m, [[1.0, 0.0], [10.0, 2.0]], atol=1e-12)
+    assert (placed.x_m, placed.y_m) == pytest.approx((10.0, 2.0))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -317,11 +386,12 @@ def test_settling_merges_pieces_into_the_map_frame_exactly():
             fleet.correct("r", se2_matrix(0.3 * k, 0.1, math.radians(7 * k)), stamp, stamp)
         fleet.integrate("r", stamp, depth, intrinsics, pose, emb, layout)
     track = fleet.rovers["r"].track
-    assert len(track.pieces) == 3
+    # Before 2 s, 2-3 s and 3-4 s (interpolated between the two corrections), from 4 s on.
+    assert len(track.pieces) == 4
     q = np.random.default_rng(2).normal(size=DIM)
     composed = {m: fleet.scores(q, m) for m in ("stm", "ltm")}
     track.config = SubmapConfig(span_s=1.0, span_m=100.0, settle_s=0.5)
-    assert track.settle(frames[-1][0] + 1.0) == 2 and len(track.pieces) == 1
+    assert track.settle(frames[-1][0] + 1.0) == 3 and len(track.pieces) == 1
     for memory in ("stm", "ltm"):
         merged = fleet.scores(q, memory)
         a, b = composed[memory], merged

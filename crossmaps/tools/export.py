@@ -181,8 +181,8 @@ def export_rrd(store_path: Path, texts: list[str], memory: str, out: Path,
             marks = landmarks(fleet)
             recording.landmarks(marks.centres_m(), marks.confidence, res)
             for rover_id in tracks.rovers():
-                placement = fleet.rovers[rover_id].map_T_odom if rover_id in fleet.rovers \
-                    else np.eye(4)
+                placement = (fleet.rovers[rover_id].track.map_T_odom_at
+                             if rover_id in fleet.rovers else np.eye(4))
                 track = tracks.placed(rover_id, placement, tracks.max_points)
                 recording.rover(rover_id, track.x_m, track.y_m, track.yaw_rad, track.points_m)
             bar.update()

@@ -825,15 +825,16 @@ class MapperNode:
                           lambda _: self.landmarks())
 
     def poses(self, request: wire.RoverPosesRequest) -> wire.RoverPoses:
-        """Every rover's newest camera pose and recent track, through its current map <- odom."""
+        """Every rover's newest camera pose and recent track, each pose through the map <- odom
+        of its own time (`submaps.Track.map_T_odom_at`), as the evidence it saw is placed."""
         with self.lock:
-            placements = {rover_id: r.map_T_odom.copy()
-                          for rover_id, r in (self.fleet.rovers.items() if self.fleet else ())
-                          if r.map_T_odom is not None}
+            placed = {rover_id: r.track
+                      for rover_id, r in (self.fleet.rovers.items() if self.fleet else ())
+                      if r.placed}
             # An unplaced rover has no place in the map yet: it is listed once placed.
-            tracks = [self.trajectories.placed(rover_id, placements[rover_id],
+            tracks = [self.trajectories.placed(rover_id, placed[rover_id].map_T_odom_at,
                                                request.max_points)
-                      for rover_id in self.trajectories.rovers() if rover_id in placements]
+                      for rover_id in self.trajectories.rovers() if rover_id in placed]
         return wire.RoverPoses(rovers=tuple(
             wire.RoverTrack.build(rover_id=t.rover_id, stamp_s=t.stamp_s, x_m=t.x_m, y_m=t.y_m,
                                   yaw_rad=t.yaw_rad, points_m=t.points_m) for t in tracks))
@@ -931,7 +932,8 @@ METRICS = (
            "Passes that answered every due view at once."),
     Series("submaps.", "crossmaps_mapper_submap_events_total",
            "What corrections did to the rovers' submaps, by event (map_T_odom, trajectory, "
-           "submaps_reanchored, splits, kept_whole, settled, frame_older_than_pieces).",
+           "submaps_reanchored, interpolated, splits, kept_whole, settled, "
+           "frame_older_than_pieces).",
            prefix=True, label="event"),
 )
 """The mapper's health counters as Prometheus metrics (`shared/metrics.py`)."""

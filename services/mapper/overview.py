@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -103,21 +104,27 @@ class Trajectories:
     def rovers(self) -> list[str]:
         return list(self._newest)
 
-    def placed(self, rover_id: str, map_T_odom: NDArray[np.floating],
+    def placed(self, rover_id: str,
+               map_T_odom: NDArray[np.floating] | Callable[[float], NDArray[np.floating]],
                max_points: int) -> PlacedTrack:
-        """The rover's track through `map_T_odom`: the last `max_points` - 1 thinned points
-        and the newest pose."""
+        """The rover's track in the map: the last `max_points` - 1 thinned points and the
+        newest pose, each through `map_T_odom`, one transform for all or, given a function of
+        the stamp, the placement of its own time (`submaps.Track.map_T_odom_at`: a pose
+        placed by today's transform would stray from the evidence fused at its time by the
+        drift corrected since)."""
         stamp, x, y, yaw = self._newest[rover_id]
         kept = list(self._kept.get(rover_id, ()))[-max(0, max_points - 1):] if max_points > 1 \
             else []
         if kept and kept[-1][0] == stamp and (kept[-1][1], kept[-1][2]) == (x, y):
             kept.pop()
-        odom = np.array([(p[1], p[2]) for p in kept] + [(x, y)], np.float64)
-        transform = np.asarray(map_T_odom, np.float64)
-        placed = odom @ transform[:2, :2].T + transform[:2, 3]
+        points = [*kept, (stamp, x, y, yaw)]
+        at = map_T_odom if callable(map_T_odom) else (lambda _, fixed=map_T_odom: fixed)
+        transforms = [np.asarray(at(p[0]), np.float64) for p in points]
+        placed = np.array([t[:2, :2] @ (p[1], p[2]) + t[:2, 3]
+                           for p, t in zip(points, transforms, strict=True)], np.float64)
         return PlacedTrack(rover_id=rover_id, stamp_s=stamp, x_m=float(placed[-1, 0]),
                            y_m=float(placed[-1, 1]),
-                           yaw_rad=math.remainder(yaw + yaw_of(transform), 2 * math.pi),
+                           yaw_rad=math.remainder(yaw + yaw_of(transforms[-1]), 2 * math.pi),
                            points_m=placed)
 
 

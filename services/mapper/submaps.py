@@ -95,6 +95,9 @@ class Submap:
     """odom <- camera at its first frame (None before one)."""
     first_frame_s: float | None = None
     """Stamp of its first frame (None before one)."""
+    interpolated: bool = False
+    """Placed between two map <- odom corrections (`Track.corridor`): the corridor may place it
+    anew whatever its stamp (in memory only; a restored submap is not)."""
 
 
 @dataclass
@@ -136,6 +139,12 @@ class Track(Generic[L]):
     """Camera travel since the newest submap's first frame."""
     last_xy: tuple[float, float] | None = None
     last_frame_s: float = -math.inf
+    corridor: list[tuple[float, float, NDArray[np.float64]]] = field(default_factory=list)
+    """The stamped map <- odom corrections in force, as (applies_from_s, stamp_s, pose) in order
+    of applies_from_s (one holds from its time on until a later one; a newer one from an earlier
+    time on supersedes it): between two of them a submap is placed by interpolation
+    (`_interpolate_corridor`). Kept in memory only: after a restart
+    the first correction brackets nothing before it (the evidence keeps its transform)."""
     counts: Counter = field(default_factory=Counter)
     """What corrections did: splits, pieces kept whole, submaps re-anchored, settled, ..."""
     removed: set[int] = field(default_factory=set)
@@ -176,6 +185,16 @@ class Track(Generic[L]):
                 return piece
         self.counts["frame_older_than_pieces"] += 1
         return self.pieces[0]
+
+    def map_T_odom_at(self, stamp_s: float) -> NDArray[np.float64] | None:
+        """The placement of what was seen at `stamp_s`: its submap's transform (the newest
+        submap's for later stamps). Stamps older than every submap kept (their pieces settled)
+        take the oldest kept submap's: settled evidence keeps no submaps."""
+        submaps = self.submaps
+        for sm in reversed(submaps):
+            if sm.start_s <= stamp_s:
+                return sm.map_T_odom
+        return submaps[0].map_T_odom
 
     # -- frames -------------------------------------------------------------------------
 
@@ -234,11 +253,49 @@ class Track(Generic[L]):
             # moves it rigidly, by the change of the rover's placement.
             self.settled_T = pose @ np.linalg.inv(previous) @ self.settled_T
             self.version += 1
+        if applies_from_s is not None:
+            self.counts["interpolated"] += self._interpolate_corridor(applies_from_s, stamp_s,
+                                                                      pose)
         if self.current is None or stamp_s >= self.current_s:
             self.current, self.current_s = pose, stamp_s
             self.version += 1
         self.counts["map_T_odom"] += 1
         self._regroup(stamp_s)
+
+    def _interpolate_corridor(self, applies_from_s: float, stamp_s: float,
+                              pose: NDArray[np.float64]) -> int:
+        """Record a stamped map <- odom and re-anchor the submaps between it and its stamped
+        neighbours: a submap whose reference time lies strictly between two corrections'
+        times takes the pose interpolated on SE(3) between theirs (as tf2 looks a transform up
+        between two stamped ones), known as late as the later of their stamps (newer
+        information that placed it, a trajectory, wins). Drift grows along the path between
+        two corrections; holding the earlier one until the later applies left a whole
+        interval with its drift. Returns the submaps re-anchored."""
+        if any(t <= applies_from_s and s > stamp_s for t, s, _ in self.corridor):
+            return 0  # newer information from an earlier time on holds at this one
+        # It holds from its time on where nothing newer does: older ones after it are gone.
+        self.corridor = [c for c in self.corridor
+                         if c[0] < applies_from_s or c[1] > stamp_s]
+        at = int(np.searchsorted([t for t, _, _ in self.corridor], applies_from_s))
+        self.corridor.insert(at, (applies_from_s, stamp_s, pose))
+        pairs = [(self.corridor[k], self.corridor[k + 1]) for k in (at - 1, at)
+                 if k >= 0 and k + 1 < len(self.corridor)]
+        if not pairs:
+            return 0
+        submaps = self.submaps
+        owners = [piece for piece in self.pieces for _ in piece.submaps]
+        moved = 0
+        for (t0, s0, p0), (t1, s1, p1) in pairs:
+            known_s = max(s0, s1)
+            stamps = np.array([t0, t1])
+            for i, (sm, piece) in enumerate(zip(submaps, owners, strict=True)):
+                reference = self._reference_s(submaps, i)
+                if (reference is None or not t0 < reference < t1 or sm.map_T_odom is None
+                        or (sm.placed_s > known_s and not sm.interpolated)):
+                    continue
+                moved += self._place(piece, sm, interpolate_pose(stamps, [p0, p1], reference),
+                                     known_s, interpolated=True)
+        return moved
 
     def correct_trajectory(self, stamps_s: Sequence[float],
                            map_T_odom: Sequence[NDArray[np.floating]], stamp_s: float) -> int:
@@ -281,8 +338,9 @@ class Track(Generic[L]):
         return end if start is None else 0.5 * (start + end)
 
     def _place(self, piece: Piece[L], sm: Submap, pose: NDArray[np.float64],
-               stamp_s: float) -> int:
-        sm.placed_s = max(sm.placed_s, stamp_s)
+               stamp_s: float, interpolated: bool = False) -> int:
+        sm.placed_s = stamp_s if sm.interpolated and interpolated else max(sm.placed_s, stamp_s)
+        sm.interpolated = interpolated
         if sm.map_T_odom is not None and np.array_equal(sm.map_T_odom, pose):
             return 0
         sm.map_T_odom = pose
@@ -299,7 +357,8 @@ class Track(Generic[L]):
                 if sm.start_s <= t_s and (following is None or t_s < following.start_s):
                     if sm.start_s == t_s:
                         return
-                    piece.submaps.insert(j + 1, Submap(t_s, sm.map_T_odom, sm.placed_s))
+                    piece.submaps.insert(j + 1, Submap(t_s, sm.map_T_odom, sm.placed_s,
+                                                             interpolated=sm.interpolated))
                     self.version += 1
                     return
 
