@@ -236,6 +236,13 @@ class SubmapConfig:
     correction_tolerance_m: float = 0.05
     """A correction that moves no cell of the live piece farther than this from where the
     piece started keeps the piece whole (no split, its accumulators go on); half a cell."""
+    interpolate_corrections: bool = False
+    """Place the submaps between two stamped map <- odom corrections by SE(3) interpolation
+    between them (as tf2 looks a transform up between two stamped ones) instead of holding the
+    earlier one until the later applies. It places the evidence better (loop-closure: camera
+    error between closures 0.07 m median against 0.18 m; STM heatmap AP up on four seeds) but
+    the LTM's heatmap AP fell on all four (0.38-0.41 to 0.19-0.31, below `mean`), so it is off
+    until promotion is understood there (README, "One map for a fleet")."""
 
     def __post_init__(self) -> None:
         _check(self.span_s > 0.0 and self.span_m > 0.0, "span_s and span_m > 0 (inf: never)")

@@ -120,9 +120,10 @@ def test_newer_information_wins_and_evidence_outside_keeps_its_transform():
     assert {sm.map_T_odom[0, 3] for sm in track.submaps} == {3.0}
 
 
-def _fused_track(frames: int = 12) -> submaps.Track:
+def _fused_track(frames: int = 12, interpolate: bool = False) -> submaps.Track:
     """A rover's track over frames 0.5 s apart (0 to 5.5 s), a submap every second."""
-    config = small_config().replace(submaps={"span_s": 1.0, "span_m": 100.0})
+    config = small_config().replace(submaps={"span_s": 1.0, "span_m": 100.0,
+                                             "interpolate_corrections": interpolate})
     fleet = FleetMap(config, DIM)
     for stamp, depth, intrinsics, pose, emb, layout in _frames(frames, config=config):
         fleet.integrate("r", stamp, depth, intrinsics, pose, emb, layout)
@@ -133,8 +134,12 @@ def test_between_two_map_T_odom_corrections_submaps_are_interpolated():
     # map <- odom A from 1 s and B from 5 s: a submap whose reference time (the middle of its
     # span) lies between takes the pose interpolated between A at 1 s and B at 5 s: [2, 3) at
     # 2.5 s is 3/8 of the way, x 1.5 m, yaw 15 degrees.
-    track = _fused_track()
+    held = _fused_track()  # the default: each holds from its time on
     a, b = np.eye(4), se2_matrix(4.0, 0.0, math.radians(40))
+    held.correct(a, applies_from_s=1.0, stamp_s=1.0)
+    held.correct(b, applies_from_s=5.0, stamp_s=5.0)
+    assert [sm.map_T_odom[0, 3] for sm in held.submaps] == [0.0] * 5 + [4.0]
+    track = _fused_track(interpolate=True)
     track.correct(a, applies_from_s=1.0, stamp_s=1.0)
     track.correct(b, applies_from_s=5.0, stamp_s=5.0)
     placed = {sm.start_s: sm.map_T_odom for sm in track.submaps}
@@ -386,12 +391,11 @@ def test_settling_merges_pieces_into_the_map_frame_exactly():
             fleet.correct("r", se2_matrix(0.3 * k, 0.1, math.radians(7 * k)), stamp, stamp)
         fleet.integrate("r", stamp, depth, intrinsics, pose, emb, layout)
     track = fleet.rovers["r"].track
-    # Before 2 s, 2-3 s and 3-4 s (interpolated between the two corrections), from 4 s on.
-    assert len(track.pieces) == 4
+    assert len(track.pieces) == 3
     q = np.random.default_rng(2).normal(size=DIM)
     composed = {m: fleet.scores(q, m) for m in ("stm", "ltm")}
     track.config = SubmapConfig(span_s=1.0, span_m=100.0, settle_s=0.5)
-    assert track.settle(frames[-1][0] + 1.0) == 3 and len(track.pieces) == 1
+    assert track.settle(frames[-1][0] + 1.0) == 2 and len(track.pieces) == 1
     for memory in ("stm", "ltm"):
         merged = fleet.scores(q, memory)
         a, b = composed[memory], merged

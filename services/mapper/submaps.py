@@ -16,7 +16,9 @@ first frame) and its own map <- odom transform. Corrections honour their time:
   start of the newest one) lies within its stamps, interpolated on SE(3) between the nearest two;
 - where several corrections cover a submap, the newest information (sensor stamp of the
   correction) wins; evidence outside every correction keeps the last transform known for its
-  time, and a rover that was never placed takes the first correction it gets everywhere.
+  time (with `interpolate_corrections`, a submap between two stamped map <- odom corrections
+  is placed by interpolation between them), and a rover that was never placed takes the first
+  correction it gets everywhere.
 
 Storage. Submaps that share one transform share one pair of layers: a **piece**. While no
 correction tells them apart, a rover has one piece, and fusion, promotion and queries are exactly
@@ -253,7 +255,7 @@ class Track(Generic[L]):
             # moves it rigidly, by the change of the rover's placement.
             self.settled_T = pose @ np.linalg.inv(previous) @ self.settled_T
             self.version += 1
-        if applies_from_s is not None:
+        if applies_from_s is not None and self.config.interpolate_corrections:
             self.counts["interpolated"] += self._interpolate_corridor(applies_from_s, stamp_s,
                                                                       pose)
         if self.current is None or stamp_s >= self.current_s:
