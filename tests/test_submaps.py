@@ -173,6 +173,17 @@ def test_between_two_map_T_odom_corrections_submaps_are_interpolated():
     np.testing.assert_array_equal({sm.start_s: sm.map_T_odom for sm in track.submaps}[3.0], t)
 
 
+def test_the_corridor_keeps_the_newest_corrections_only():
+    # SLAM's map -> odom at 20 Hz: the corridor keeps the newest CORRIDOR_ENTRIES, in order.
+    track = _fused_track(interpolate=True)
+    for k in range(3 * submaps.CORRIDOR_ENTRIES):
+        t = 0.05 * k
+        track.correct(se2_matrix(0.001 * k, 0.0, 0.0), applies_from_s=t, stamp_s=t)
+    times = [t for t, _, _ in track.corridor]
+    assert len(times) == submaps.CORRIDOR_ENTRIES and times == sorted(times)
+    assert times[-1] == pytest.approx(0.05 * (3 * submaps.CORRIDOR_ENTRIES - 1))
+
+
 def test_a_pose_is_placed_by_the_transform_of_its_time():
     track = _fused_track()
     moved = se2_matrix(10.0, 0.0, math.pi / 2)

@@ -65,6 +65,11 @@ from crossmaps.shared.geometry import (
 
 L = TypeVar("L")
 
+CORRIDOR_ENTRIES = 64
+"""The stamped map <- odom corrections a track keeps for interpolation (the newest): SLAM sends
+map -> odom many times a second, and only the neighbours of a new one matter to it; one older
+than all of them, arriving this late, brackets nothing before it."""
+
 
 class LayerOps(Protocol[L]):
     """What a `Track` needs to do with the layers of a piece."""
@@ -280,6 +285,12 @@ class Track(Generic[L]):
                          if c[0] < applies_from_s or c[1] > stamp_s]
         at = int(np.searchsorted([t for t, _, _ in self.corridor], applies_from_s))
         self.corridor.insert(at, (applies_from_s, stamp_s, pose))
+        if len(self.corridor) > CORRIDOR_ENTRIES:
+            dropped = len(self.corridor) - CORRIDOR_ENTRIES
+            self.corridor = self.corridor[dropped:]
+            at -= dropped
+            if at < 0:
+                return 0
         pairs = [(self.corridor[k], self.corridor[k + 1]) for k in (at - 1, at)
                  if k >= 0 and k + 1 < len(self.corridor)]
         if not pairs:
