@@ -192,16 +192,27 @@ def _fleet(seed: int = 3, frames: int = 6, dim: int = 8) -> FleetMap:
 
 
 def test_views_answered_in_one_batch_answer_as_lone_queries() -> None:
+    """Differential: a pass's answers are each text's `fleet.query` alone, also for views
+    that share a question (scored once) with another top_k, region or memory, or all three
+    alike (answered once), and for a question asked twice within one view."""
     fleet = _fleet()
     rng = np.random.default_rng(9)
     views = ViewRegistry()
+    vectors = rng.normal(size=(6, 8))
+    box = (-1.0, -1.0, 1.0, 1.0)
     made = [views.create(_spec(texts=[f"t{i}", f"u{i}"], memory=memory, top_k=k, region=region),
-                         rng.normal(size=(2, 8)), 8, 0.0)
-            for i, (memory, k, region) in enumerate([
-                ("stm", 3, None), ("fused", 5, None), ("fused", 2, (-1.0, -1.0, 1.0, 1.0)),
-                ("ltm", 4, None), ("stm", 1, (0.0, -2.0, 3.0, 2.0))])]
+                         vectors[rows], 8, 0.0)
+            for i, (memory, k, region, rows) in enumerate([
+                ("stm", 3, None, [0, 1]), ("fused", 5, None, [2, 3]),
+                ("fused", 2, box, [4, 2]), ("ltm", 4, None, [5, 0]),
+                ("stm", 1, (0.0, -2.0, 3.0, 2.0), [1, 1]), ("fused", 2, box, [4, 2]),
+                ("fused", 5, box, [2, 3]), ("ltm", 4, None, [2, 3])])]
     scores = score_views(fleet, made)
-    batched = {v.view_id: view_targets(fleet, v, scores[v.view_id]) for v in made}
+    assert scores[made[1].view_id][0] is scores[made[2].view_id][1]  # one question, once
+    memo: dict = {}
+    batched = {v.view_id: view_targets(fleet, v, scores[v.view_id], memo) for v in made}
+    # 16 texts; the sixth view repeats the third, and the fifth asks one question twice.
+    assert sum(key[0] == "targets" for key in memo) == 13
     for view in made:
         for text, vector, answer in zip(view.spec.texts, view.embeddings,
                                         batched[view.view_id], strict=True):

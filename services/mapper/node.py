@@ -40,6 +40,8 @@ from crossmaps.services.mapper.store import (
     snapshot_dirty,
 )
 from crossmaps.services.mapper.views import (
+    TargetsMemo,
+    View,
     ViewError,
     ViewRegistry,
     explore_quality,
@@ -89,14 +91,42 @@ CORRECTION_HISTORY = 64
 (the bridge's CORRECTION_CACHE_SAMPLES), so that several sent while the link was down all
 arrive (the advanced subscriber delivers each sample of a publisher once)."""
 TRAJECTORY_HISTORY = 16
+"""The same for trajectory corrections (the bridge's TRAJECTORY_CACHE_SAMPLES)."""
 VIEWS_SAVE_S = 10.0
 """Leases renewed since the last save are saved after at most this long (a view's creation
 or deletion is saved at once)."""
 VIEWS_IDLE_S = 0.5
 """How often the views thread looks for leases that ran out while nothing is marked."""
 VIEWS_LOCK_SHARE = 0.2
-"""Most of the map lock's time that answering views may take (see `_run_views`)."""
-"""The same for trajectory corrections (the bridge's TRAJECTORY_CACHE_SAMPLES)."""
+"""Most of the map lock's time that answering views may take while others wait for it (see
+`_run_views`)."""
+
+
+class WaitedLock:
+    """The map lock (re-entrant), counting the acquisitions that had to wait for another
+    thread: the views thread rests after a pass only when fusion or a query wanted the map
+    meanwhile (`_run_views`)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.RLock()
+        self.waits = 0
+        """Acquisitions that found the lock held by another thread."""
+
+    def acquire(self) -> None:
+        if not self._lock.acquire(blocking=False):
+            self.waits += 1  # under the GIL; a lost increment only skips one rest
+            self._lock.acquire()
+
+    def release(self) -> None:
+        self._lock.release()
+
+    def __enter__(self) -> WaitedLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._lock.release()
+
 
 
 def declare_update_publisher(session: zenoh.Session, keys: wire.Keys) -> zext.AdvancedPublisher:
@@ -142,7 +172,7 @@ class MapperNode:
         self.fleet: FleetMap | None = None
         self.model_id: str | None = None
         self.writer: BackgroundCommitter | None = None
-        self.lock = threading.RLock()
+        self.lock = WaitedLock()
         self._work: queue.Queue = queue.Queue(maxsize=config.queue_max_frames)
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(config.query_threads, thread_name_prefix="mapper-query")
@@ -173,8 +203,9 @@ class MapperNode:
         self.views_answered = 0
         self.views_published = 0
         self.views_passes = 0
-        self._views_held_s = 0.0
-        """How long the last views pass held the map lock."""
+        self._views_rest_until = -math.inf
+        """Monotonic time before which no views pass starts (but a new view's first answer):
+        the rest owed after a pass that others waited for (`_run_views`)."""
         self._viewer = threading.Thread(target=self._run_views, name="mapper-views",
                                         daemon=True)
         if config.store_path:
@@ -562,28 +593,35 @@ class MapperNode:
         """Answer the marked views when due, all of them in one pass per memory, and publish
         the answers that changed; expire leases; save renewed leases now and then.
 
-        The passes hold the map lock for at most VIEWS_LOCK_SHARE of the time: after a pass
-        that held it for t, the next waits at least t (1 / share - 1), so that fusion and
-        queries always get the rest, however many views there are (their intervals then
-        stretch)."""
+        A new view (never answered) gets its first answer at once, from the current map, in
+        a pass of its own ahead of the others. The passes hold the map lock for at most
+        VIEWS_LOCK_SHARE of the time while fusion or queries want it: after a pass that held
+        it for t while another thread waited for it, the next waits at least
+        t (1 / share - 1), so that they get the rest however many views there are (the
+        views' intervals then stretch); a pass nobody waited for owes nothing."""
         while not self._stop.is_set():
             with self._views_lock:
-                wait_s = self.views.next_due_s(time.monotonic())
-            self._views_wake.wait(VIEWS_IDLE_S if wait_s is None else min(wait_s, VIEWS_IDLE_S))
-            self._views_wake.clear()
+                now = time.monotonic()
+                fresh = bool(self.views.fresh())
+                wait_s = self.views.next_due_s(now)
+            if wait_s is not None:
+                wait_s = max(wait_s, self._views_rest_until - now)
+            if not fresh and (wait_s is None or wait_s > 0):
+                self._views_wake.wait(VIEWS_IDLE_S if wait_s is None
+                                      else min(wait_s, VIEWS_IDLE_S))
+                self._views_wake.clear()
             if self._stop.is_set():
                 return
-            rest_s = self._views_held_s * (1.0 / VIEWS_LOCK_SHARE - 1.0)
-            if rest_s > 0 and self._stop.wait(rest_s):
-                return
-            self._views_held_s = 0.0
             try:
                 self._answer_due_views()
             except Exception:  # a view must never stop the mapper
                 logger.exception("answering views failed")
                 self.drops.add("views_error")
+                self._stop.wait(VIEWS_IDLE_S)  # not a busy loop over a view that fails
 
     def _answer_due_views(self) -> None:
+        """Expire leases, save renewed ones now and then, and answer the new views, or else
+        (unless resting) the due ones."""
         now_wall = time.time()
         with self._views_lock:
             gone = self.views.expire(now_wall)
@@ -593,19 +631,29 @@ class MapperNode:
             if gone or (self._views_unsaved
                         and time.monotonic() - self._views_saved_mono >= VIEWS_SAVE_S):
                 self._save_views()
-            due = self.views.due(time.monotonic())
-        if not due:
-            return
+            now = time.monotonic()
+            fresh = self.views.fresh()
+            due = fresh or (self.views.due(now) if now >= self._views_rest_until else [])
+        if due:
+            self._answer_views(due, rest=not fresh)
+
+    def _answer_views(self, due: list[View], rest: bool) -> None:
+        """Answer `due` in one pass per memory and publish the answers that changed; with
+        `rest`, owe the rest of the map lock's share when others waited for it meanwhile."""
         with self.lock:  # the passes only: targets need only their scores
             began = time.monotonic()  # the lock's time, not the wait for it
+            waits = self.lock.waits
             fleet = self.fleet
             if fleet is not None:
                 scores = score_views(fleet, due)
                 quality = explore_quality(fleet, due)
                 stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
-        self._views_held_s = time.monotonic() - began
+            held_s, waited = time.monotonic() - began, self.lock.waits != waits
+        if rest and waited:
+            self._views_rest_until = time.monotonic() + held_s * (1.0 / VIEWS_LOCK_SHARE - 1.0)
         if fleet is not None:
-            answers = {v.view_id: view_targets(fleet, v, scores[v.view_id]) for v in due}
+            memo: TargetsMemo = {}
+            answers = {v.view_id: view_targets(fleet, v, scores[v.view_id], memo) for v in due}
             explore = {v.view_id: explore_targets(quality[v.spec.memory], v.spec.top_k,
                                                   self.config.views, v.spec.region_m)
                        for v in due if v.spec.intent == "explore"}

@@ -1008,12 +1008,21 @@ def fuse_memories_many(stm: list[CellScores], ltm: list[CellScores]) -> list[Cel
     return out
 
 
-def restrict(scores: CellScores, region_m: tuple[float, float, float, float]) -> CellScores:
-    """Only the cells whose centres lie in (x_min, y_min, x_max, y_max)."""
+def inside_region(cells: NDArray[np.int64], resolution_m: float,
+                  region_m: tuple[float, ...]) -> NDArray[np.bool_]:
+    """Whether each cell's centre lies in the closed box (x_min, y_min, x_max, y_max)."""
     x0, y0, x1, y1 = region_m
-    centre = cell_centre(scores.cells, scores.resolution_m)
-    inside = ((centre[:, 0] >= x0) & (centre[:, 0] <= x1)
-              & (centre[:, 1] >= y0) & (centre[:, 1] <= y1))
+    centre = cell_centre(cells, resolution_m)
+    return ((centre[:, 0] >= x0) & (centre[:, 0] <= x1)
+            & (centre[:, 1] >= y0) & (centre[:, 1] <= y1))
+
+
+def restrict(scores: CellScores, region_m: tuple[float, float, float, float],
+             inside: NDArray[np.bool_] | None = None) -> CellScores:
+    """Only the cells whose centres lie in (x_min, y_min, x_max, y_max); `inside`, where
+    known, is `inside_region` of the scores' cells (views of one region share it)."""
+    if inside is None:
+        inside = inside_region(scores.cells, scores.resolution_m, region_m)
     return CellScores(cells=np.compress(inside, scores.cells, axis=0),
                       resolution_m=scores.resolution_m,
                       **{f: getattr(scores, f)[inside] for f in (

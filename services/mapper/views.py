@@ -231,6 +231,12 @@ class ViewRegistry:
         return [v for v in self.views.values() if v.changed_wall_s is not None
                 and now_mono_s - v.answered_mono_s >= v.spec.min_interval_s]
 
+    def fresh(self) -> list[View]:
+        """Views never answered yet (just made or restored): their first answer is owed at
+        once, ahead of the others."""
+        return [v for v in self.views.values()
+                if v.changed_wall_s is not None and v.answered_mono_s == -math.inf]
+
     def next_due_s(self, now_mono_s: float) -> float | None:
         """Seconds until the next marked view is due (None: none is marked)."""
         waits = [v.answered_mono_s + v.spec.min_interval_s - now_mono_s
@@ -302,7 +308,10 @@ def score_views(fleet: FleetMap, views: Sequence[View], executor: Executor | Non
                 now_s: float | None = None) -> dict[str, list[scoring.CellScores]]:
     """Every text of every view scored with one pass per memory for all of them (the views'
     texts stacked into one batch, as concurrent queries are): per view id, its texts' cell
-    scores. The caller holds the map lock; `view_targets` needs none."""
+    scores. A question that several views ask (the same embedding of the same memory: each
+    rover's planner asking for "a chair") is scored once, and those views share its
+    `CellScores` object, so `view_targets` can answer them once too. The caller holds the map
+    lock; `view_targets` needs none."""
     out: dict[str, list[scoring.CellScores]] = {}
     by_memory: dict[str, list[View]] = {}
     for view in views:
@@ -312,27 +321,62 @@ def score_views(fleet: FleetMap, views: Sequence[View], executor: Executor | Non
             out[view.view_id] = []
     for memory, group in by_memory.items():
         embeddings = np.concatenate([v.embeddings for v in group])
+        # Rows compared as bytes: the same float32 vector is the same question, bit for bit.
+        unique: dict[bytes, int] = {}
+        slot, firsts = [], []
+        for i, row in enumerate(embeddings):
+            j = unique.setdefault(row.tobytes(), len(unique))
+            if j == len(firsts):
+                firsts.append(i)
+            slot.append(j)
         candidates = max((fleet.target_candidates(v.spec.top_k) for v in group
                           if v.spec.region_m is None), default=0)
-        scores = iter(fleet.scores_many(embeddings, memory, now_s, executor=executor,
-                                        candidates=candidates))
+        scores = fleet.scores_many(embeddings[firsts], memory, now_s, executor=executor,
+                                   candidates=candidates)
+        rows = iter(slot)
         for view in group:
-            out[view.view_id] = [next(scores) for _ in view.spec.texts]
+            out[view.view_id] = [scores[next(rows)] for _ in view.spec.texts]
     return out
 
 
-def view_targets(fleet: FleetMap, view: View,
-                 scores: Sequence[scoring.CellScores]) -> list[wire.TextAnswer]:
-    """A view's texts' targets from their cell scores (`score_views`)."""
+TargetsMemo = dict[tuple, object]
+"""What `view_targets` keeps within one pass: the targets of a (scores, region, top_k), and
+the cells of a (cells array, region) inside the region, keyed by the objects' ids (the pass's
+`score_views` result keeps them alive)."""
+
+
+def view_targets(fleet: FleetMap, view: View, scores: Sequence[scoring.CellScores],
+                 memo: TargetsMemo | None = None) -> list[wire.TextAnswer]:
+    """A view's texts' targets from their cell scores (`score_views`): what
+    `fleet.targets(scores, memory, top_k, region)` gives. With a `memo` shared by the views of
+    one pass, views asking one question about one region with one top_k are answered once,
+    and a region's cells are found once per cells array."""
+    memo = {} if memo is None else memo
     answers = []
     for text, cell_scores in zip(view.spec.texts, scores, strict=True):
-        result = fleet.targets(cell_scores, view.spec.memory, view.spec.top_k,
-                               view.spec.region_m)
-        answers.append(wire.TextAnswer(text=text, targets=tuple(
-            wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score, confidence=t.confidence,
-                        memory=t.memory, probability=t.probability)
-            for t in result.targets)))
+        key = ("targets", id(cell_scores), view.spec.region_m, view.spec.top_k)
+        targets = memo.get(key)
+        if targets is None:
+            region_scores = cell_scores
+            if view.spec.region_m is not None:
+                region_scores = _restricted(cell_scores, view.spec.region_m, memo)
+            result = fleet.targets(region_scores, view.spec.memory, view.spec.top_k)
+            targets = memo[key] = tuple(
+                wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score, confidence=t.confidence,
+                            memory=t.memory, probability=t.probability)
+                for t in result.targets)
+        answers.append(wire.TextAnswer(text=text, targets=targets))  # type: ignore[arg-type]
     return answers
+
+
+def _restricted(scores: scoring.CellScores, region_m: tuple[float, ...],
+                memo: TargetsMemo) -> scoring.CellScores:
+    """`scoring.restrict(scores, region_m)`, the region's mask found once per cells array."""
+    key = ("inside", id(scores.cells), region_m)
+    inside = memo.get(key)
+    if inside is None:
+        inside = memo[key] = scoring.inside_region(scores.cells, scores.resolution_m, region_m)
+    return scoring.restrict(scores, region_m, inside)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
