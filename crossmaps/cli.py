@@ -603,7 +603,7 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
                           help="the ROS side's Zenoh router (an rmw_zenohd, tcp/HOST:7447); "
                                "default: CrossMaps' own (--connect)")
     ros2_out.add_argument("--text", action="append", required=True,
-                          help="what the view looks for (repeat it; the first is drawn)")
+                          help="what the view looks for (repeat it: one set of topics per text)")
     ros2_out.add_argument("--memory", choices=("stm", "ltm", "fused"), default="fused")
     ros2_out.add_argument("--top-k", type=int, default=5)
     ros2_out.add_argument("--min-interval-s", type=float, default=1.0)

@@ -1219,6 +1219,31 @@ class Landmarks(Message):
 
 
 @_record
+class ConfidenceRequest(Message):
+    """Ask the mapper for one memory's composed confidence per map cell (`ConfidenceGrid`):
+    what `crossmaps ros2-out` draws beside a view of that memory."""
+
+    TYPE: ClassVar[str] = "confidence_request"
+    MAX_BYTES: ClassVar[int] = 1024
+
+    memory: Memory = "ltm"
+
+
+@_record
+class ConfidenceGrid(Message):
+    """One memory's cells in the map frame (``fused``: both memories' layers composed, as
+    the explorer's view composes them), as a grid of their composed confidence: NaN where the
+    memory holds nothing, None when it is empty; `cells` how many it holds."""
+
+    TYPE: ClassVar[str] = "confidence_grid"
+    MAX_BYTES: ClassVar[int] = MAX_HEATMAP_CELLS * 4 + 1024
+
+    memory: Memory
+    cells: Count
+    confidence: Heatmap | None
+
+
+@_record
 class HealthRequest(Message):
     """Ask a service for its `ServiceHealth`; it has no fields."""
 
@@ -1627,6 +1652,10 @@ class Keys:
     def map_landmarks(self) -> str:
         """Queryable: LandmarksRequest -> Landmarks."""
         return f"{self.prefix}/map/landmarks"
+
+    def map_confidence(self) -> str:
+        """Queryable: ConfidenceRequest -> ConfidenceGrid."""
+        return f"{self.prefix}/map/confidence"
 
     def encoder_text(self) -> str:
         """Queryable: TextEmbeddingRequest -> TextEmbeddingReply."""

@@ -15,7 +15,13 @@ import zenoh.ext as zext
 from crossmaps.services.bridge.ros2 import keys as ros_keys
 from crossmaps.shared import wire
 from crossmaps.shared.transport import ZenohFlags, open_session
-from crossmaps.tools.ros2_out import Ros2Out, occupancy_values, topic_name
+from crossmaps.tools.ros2_out import (
+    Ros2Out,
+    Ros2OutError,
+    occupancy_values,
+    text_namespaces,
+    topic_name,
+)
 from tests.test_query_service import LiveServer, _settings
 
 pytestmark = pytest.mark.integration
@@ -36,12 +42,32 @@ def _key(topic: str, msgtype: str) -> str:
     return ros_keys.rmw_zenoh_key(0, topic, msgtype, ros_keys.type_hash(RELEASE, msgtype))
 
 
+def test_text_namespaces() -> None:
+    assert text_namespaces("a_chair", ["a chair"]) == ["/crossmaps/a_chair"]
+    assert text_namespaces("both", ["a chair", "a table"]) == [
+        "/crossmaps/both/a_chair", "/crossmaps/both/a_table"]
+    with pytest.raises(Ros2OutError, match="clashing"):
+        text_namespaces("both", ["a chair", "a chair!"])
+
+
+TEXT_TOPICS = {"heatmap": "nav_msgs/msg/OccupancyGrid",
+               "targets": "geometry_msgs/msg/PoseArray", "goal": "geometry_msgs/msg/PoseStamped"}
+CONFIDENCE = "nav_msgs/msg/OccupancyGrid"
+
+
 def test_a_view_on_ros2_topics_matches_the_http_answer(two_rover_map) -> None:
+    """A view of two texts about the fused memory: per text its heatmap, targets and goal
+    (compared with the HTTP answer), and one confidence grid of the fused memory (compared
+    with the mapper's; its LTM grid is the landmarks' confidence)."""
     endpoint = two_rover_map.endpoint
     store = ros_keys.typestore_for(RELEASE)
     received: queue.Queue[tuple[str, bytes]] = queue.Queue()
-    spec = wire.ViewSpec(texts=("a chair",), memory="fused", top_k=3, region_m=None,
+    texts = ("a chair", "a table")
+    spec = wire.ViewSpec(texts=texts, memory="fused", top_k=3, region_m=None,
                          intent="inspect", min_interval_s=0.5, lease_s=60.0)
+    want = {_key("/crossmaps/view/confidence", CONFIDENCE)} | {
+        _key(f"/crossmaps/view/{topic_name(text)}/{kind}", msgtype)
+        for text in texts for kind, msgtype in TEXT_TOPICS.items()}
     with LiveServer(_settings(endpoint)) as live, \
             open_session(ZenohFlags(connect=(endpoint,))) as session:
         assert live.service.wait_open(20)
@@ -49,23 +75,24 @@ def test_a_view_on_ros2_topics_matches_the_http_answer(two_rover_map) -> None:
         while not all(live.service.readiness().values()):
             assert time.monotonic() < deadline
             time.sleep(0.2)
-        live.service.embed("a chair")
+        for text in texts:
+            live.service.embed(text)
         listener = session.declare_subscriber(
-            "0/crossmaps/a_chair/**", lambda s: received.put((str(s.key_expr),
-                                                              s.payload.to_bytes())))
+            "0/crossmaps/view/**", lambda s: received.put((str(s.key_expr),
+                                                           s.payload.to_bytes())))
         try:
-            with Ros2Out(session, [endpoint], spec, "a chair", RELEASE) as out:
+            with Ros2Out(session, [endpoint], spec, "view", RELEASE) as out:
                 deadline = time.monotonic() + 30
                 while out.published < 1:
                     assert time.monotonic() < deadline, "nothing was published"
                     time.sleep(0.1)
                 got: dict[str, bytes] = {}
-                while len(got) < 4:
+                while not want <= set(got):
                     key, payload = received.get(timeout=10)
                     got[key] = payload
                 # Late subscribers of the grids get them: transient local.
                 late: queue.Queue[bytes] = queue.Queue()
-                heat_key = _key("/crossmaps/a_chair/heatmap", "nav_msgs/msg/OccupancyGrid")
+                heat_key = _key("/crossmaps/view/a_chair/heatmap", "nav_msgs/msg/OccupancyGrid")
                 late_sub = zext.declare_advanced_subscriber(
                     session, heat_key, lambda s: late.put(s.payload.to_bytes()),
                     history=zext.HistoryConfig(detect_late_publishers=True))
@@ -74,44 +101,71 @@ def test_a_view_on_ros2_topics_matches_the_http_answer(two_rover_map) -> None:
                 tokens = [ros_keys.parse_liveliness_key(str(r.ok.key_expr))
                           for r in session.liveliness().get("@ros2_lv/0/**", timeout=5)
                           if r.ok is not None]
+            grids = {memory: _ask(session, wire.ConfidenceRequest(memory=memory))
+                     for memory in ("fused", "ltm")}
         finally:
             listener.undeclare()
         with httpx.Client(base_url=live.url, timeout=30) as http:
-            api = http.post("/api/v1/query", json={"text": "a chair", "memory": "fused",
-                                                   "top_k": 3}).json()
+            api = {text: http.post("/api/v1/query", json={"text": text, "memory": "fused",
+                                                          "top_k": 3}).json()
+                   for text in texts}
             landmarks = http.get("/api/v1/landmarks").json()
     # Every topic on its rmw_zenoh key, the release's type hash in it.
-    topics = {"heatmap": "nav_msgs/msg/OccupancyGrid",
-              "confidence": "nav_msgs/msg/OccupancyGrid",
-              "targets": "geometry_msgs/msg/PoseArray", "goal": "geometry_msgs/msg/PoseStamped"}
-    for name, msgtype in topics.items():
-        assert _key(f"/crossmaps/a_chair/{name}", msgtype) in got, sorted(got)
-        assert store.hash_rihs01(msgtype) in _key(f"/crossmaps/a_chair/{name}", msgtype)
-    decoded = {name: store.deserialize_cdr(got[_key(f"/crossmaps/a_chair/{name}", msgtype)],
-                                           msgtype) for name, msgtype in topics.items()}
-    assert {m.header.frame_id for m in decoded.values()} == {"map"}
-    targets = [(p.position.x, p.position.y) for p in decoded["targets"].poses]
-    assert api["targets"] and targets == [(t["x_m"], t["y_m"]) for t in api["targets"]]
-    assert (decoded["goal"].pose.position.x, decoded["goal"].pose.position.y) == targets[0]
-    heat = decoded["heatmap"]
-    values = np.array([[np.nan if v is None else v for v in row]
-                       for row in api["heatmap"]["values"]])
-    assert (heat.info.width, heat.info.height) == (api["heatmap"]["width"],
-                                                   api["heatmap"]["height"])
-    assert (heat.info.origin.position.x, heat.info.origin.position.y) == \
-        tuple(api["heatmap"]["origin_m"])
-    assert heat.info.resolution == pytest.approx(api["heatmap"]["resolution_m"])
-    # The API rounds to 6 decimals: a level may differ by one where it rounds across .5.
-    assert np.abs(heat.data.astype(int) - occupancy_values(values).astype(int)).max() <= 1
-    assert np.array_equal(heat.data == -1, np.isnan(values).reshape(-1))
-    confidence = decoded["confidence"]
-    assert confidence.info.width == landmarks["confidence"]["width"]
-    assert confidence.data.max() <= 100 and (confidence.data >= 0).sum() == landmarks["cells"]
+    for key in want:
+        assert key in got, sorted(got)
+    for msgtype in (*TEXT_TOPICS.values(), CONFIDENCE):
+        assert store.hash_rihs01(msgtype) in _key("/x", msgtype)
+    for text in texts:
+        name = topic_name(text)
+        decoded = {kind: store.deserialize_cdr(got[_key(f"/crossmaps/view/{name}/{kind}",
+                                                        msgtype)], msgtype)
+                   for kind, msgtype in TEXT_TOPICS.items()}
+        assert {m.header.frame_id for m in decoded.values()} == {"map"}
+        targets = [(p.position.x, p.position.y) for p in decoded["targets"].poses]
+        answer = api[text]
+        assert answer["targets"] and targets == [(t["x_m"], t["y_m"])
+                                                 for t in answer["targets"]]
+        assert (decoded["goal"].pose.position.x, decoded["goal"].pose.position.y) == \
+            targets[0]
+        heat = decoded["heatmap"]
+        values = np.array([[np.nan if v is None else v for v in row]
+                           for row in answer["heatmap"]["values"]])
+        assert (heat.info.width, heat.info.height) == (answer["heatmap"]["width"],
+                                                       answer["heatmap"]["height"])
+        assert (heat.info.origin.position.x, heat.info.origin.position.y) == \
+            tuple(answer["heatmap"]["origin_m"])
+        assert heat.info.resolution == pytest.approx(answer["heatmap"]["resolution_m"])
+        # The API rounds to 6 decimals: a level may differ by one where it rounds across .5.
+        assert np.abs(heat.data.astype(int) - occupancy_values(values).astype(int)).max() <= 1
+        assert np.array_equal(heat.data == -1, np.isnan(values).reshape(-1))
+    # The confidence grid is the view's memory's: the fused one, which covers more than the
+    # LTM; the mapper's LTM grid is the landmarks'.
+    confidence = store.deserialize_cdr(got[_key("/crossmaps/view/confidence", CONFIDENCE)],
+                                       CONFIDENCE)
+    fused = grids["fused"].confidence
+    assert (confidence.info.width, confidence.info.height) == (fused.width, fused.height)
+    assert np.array_equal(confidence.data, occupancy_values(fused.array(), 0.0, 1.0))
+    assert grids["fused"].cells > grids["ltm"].cells == landmarks["cells"]
+    ltm = grids["ltm"].confidence.array()
+    assert ltm.shape == (landmarks["confidence"]["height"], landmarks["confidence"]["width"])
+    from_api = np.array([[np.nan if v is None else v for v in row]
+                         for row in landmarks["confidence"]["values"]])
+    assert np.allclose(ltm, from_api, atol=2e-6, equal_nan=True)
     assert store.deserialize_cdr(late_heat, "nav_msgs/msg/OccupancyGrid").info.width == \
-        heat.info.width
+        store.deserialize_cdr(got[heat_key], "nav_msgs/msg/OccupancyGrid").info.width
     # Liveliness tokens as rmw_zenoh's: one publisher token per topic, grids transient local.
     ours = {t.topic: t for t in tokens if t is not None and t.kind == "MP"
-            and t.topic.startswith("/crossmaps/a_chair/")}
-    assert sorted(ours) == sorted(f"/crossmaps/a_chair/{n}" for n in topics)
-    assert ours["/crossmaps/a_chair/heatmap"].qos == ros_keys.TRANSIENT_LOCAL_QOS
-    assert ours["/crossmaps/a_chair/heatmap"].node == "crossmaps"
+            and t.topic.startswith("/crossmaps/view/")}
+    assert sorted(ours) == sorted(["/crossmaps/view/confidence"] + [
+        f"/crossmaps/view/{topic_name(text)}/{kind}" for text in texts for kind in TEXT_TOPICS])
+    assert ours["/crossmaps/view/a_chair/heatmap"].qos == ros_keys.TRANSIENT_LOCAL_QOS
+    assert ours["/crossmaps/view/confidence"].qos == ros_keys.TRANSIENT_LOCAL_QOS
+    assert ours["/crossmaps/view/a_chair/heatmap"].node == "crossmaps"
+
+
+def _ask(session, request: wire.ConfidenceRequest) -> wire.ConfidenceGrid:
+    for reply in session.get(wire.Keys().map_confidence(), payload=wire.encode(request),
+                             timeout=10):
+        assert reply.ok is not None, reply.err.payload.to_string()
+        return wire.decode(reply.ok.payload.to_bytes(), wire.ConfidenceGrid)
+    raise AssertionError("the mapper did not answer")

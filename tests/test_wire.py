@@ -108,6 +108,11 @@ def samples() -> list[wire.Message]:
         wire.LandmarksRequest(),
         wire.Landmarks(cells=3, confidence=wire.Heatmap.build((-0.5, -0.5), 0.1, heat)),
         wire.Landmarks(cells=0, confidence=None),
+        wire.ConfidenceRequest(),
+        wire.ConfidenceRequest(memory="fused"),
+        wire.ConfidenceGrid(memory="stm", cells=3,
+                            confidence=wire.Heatmap.build((-0.5, -0.5), 0.1, heat)),
+        wire.ConfidenceGrid(memory="ltm", cells=0, confidence=None),
         wire.TrajectoryCorrection.build(
             rover_id="r1", stamp_s=3.0, stamps_s=[1.0, 2.0, 2.5],
             map_T_odom=[np.eye(4), np.asarray(_pose()).reshape(4, 4), np.eye(4)]),
@@ -173,7 +178,7 @@ def _decodes_or_refuses(payload: bytes, expected: type[wire.Message]) -> None:
 
 def test_every_message_type_has_a_sample() -> None:
     assert {type(m) for m in SAMPLES} == set(wire.MESSAGE_TYPES.values())
-    assert len(wire.MESSAGE_TYPES) == 21
+    assert len(wire.MESSAGE_TYPES) == 23
 
 
 @pytest.mark.parametrize("message", SAMPLES, ids=lambda m: type(m).__name__)
@@ -584,6 +589,7 @@ def test_keys() -> None:
     assert keys.map_update() == "crossmaps/map/update"
     assert keys.map_stats() == "crossmaps/map/stats"
     assert keys.map_score() == "crossmaps/map/score"
+    assert keys.map_confidence() == "crossmaps/map/confidence"
     assert keys.encoder_text() == "crossmaps/encoder/text"
     assert keys.encoder_alive("gpu-0") == "crossmaps/encoder/gpu-0/alive"
     assert keys.mapper_alive() == "crossmaps/mapper/alive"

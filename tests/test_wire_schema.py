@@ -113,6 +113,10 @@ def golden_messages() -> list[wire.Message]:
             explore=(wire.ExploreTarget(x_m=-1.0, y_m=0.5, reason="frontier", priority=16,
                                         cells=16),), changed_wall_s=1.7e9,
             answered_wall_s=1.7e9 + 0.25),
+        wire.ConfidenceRequest(memory="fused"),
+        wire.ConfidenceGrid(memory="stm", cells=1, confidence=wire.Heatmap(
+            origin_m=(-0.5, -0.5), resolution_m=0.1, width=2, height=1,
+            values=one_f32 + nan_f32)),
     ]
 
 
@@ -152,6 +156,9 @@ GOLDEN_SHA256 = [
     "ccf3de9c79b91c6be526694ce81c610fc1236ab58da978ad921869261cb7322a",  # view_request
     "b2d4615bfc3000257ae737fb5688c405ec396a808f48509357a050bda9a30aa4",  # view_reply
     "79db2c038924e4b7429babc6e6f8a2a18683ba5885237b111a37db2c22df7a54",  # view_answer
+    # New types added within version 3 (older peers never send or ask for them):
+    "7e0d2f3b1a9352713614a1bde55f0693110c44017f66b662258a574620140484",  # confidence_request
+    "10b8af31524144a7f43facf1f02cfb87f35c296278793a9b300b9a48749ed9b7",  # confidence_grid
 ]
 
 

@@ -416,6 +416,9 @@ def sample_messages() -> list[wire.Message]:
         wire.LandmarksRequest(),
         wire.Landmarks(cells=12, confidence=wire.Heatmap.build((0.0, 0.0), 0.1,
                                                                rng.uniform(size=(3, 4)))),
+        wire.ConfidenceRequest(memory="stm"),
+        wire.ConfidenceGrid(memory="stm", cells=12, confidence=wire.Heatmap.build(
+            (0.0, 0.0), 0.1, rng.uniform(size=(3, 4)))),
         wire.ViewRequest(op="create", view_id="v1", spec=view_spec,
                          text_embeddings=rng.normal(size=(2, 8)).astype("<f4").tobytes(), dim=8),
         wire.ViewReply(views=(wire.ViewInfo(view_id="v1", spec=view_spec, expires_in_s=30.0,

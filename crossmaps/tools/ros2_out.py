@@ -7,12 +7,16 @@ under rmw_zenoh: rmw_zenoh's data keys, CDR through rosbags, attachments and liv
 `ros2 topic list`, RViz and Nav2 on an rmw_zenoh system see them (and a DDS system through
 zenoh-bridge-ros2dds). Per view, under `/crossmaps/<name>/`:
 
-- `heatmap`: nav_msgs/OccupancyGrid, the first text's heatmap scaled to 0..100 from its lowest
+- `confidence`: nav_msgs/OccupancyGrid, the composed confidence x 100 of the view's memory
+  (``fused``: both memories composed, as the explorer's view has it; transient local);
+
+and per text of the view, under `/crossmaps/<name>/` for a view of one text, under
+`/crossmaps/<name>/<text>/` for each text of a view of several (`topic_name` of the text):
+
+- `heatmap`: nav_msgs/OccupancyGrid, the text's heatmap scaled to 0..100 from its lowest
   to its highest observed score, -1 where unobserved (transient local: a late RViz gets it);
-- `confidence`: nav_msgs/OccupancyGrid, the long-term memory's composed confidence x 100
-  (transient local);
-- `targets`: geometry_msgs/PoseArray, the first text's targets best first;
-- `goal`: geometry_msgs/PoseStamped, the best target (what Nav2's NavigateToPose takes).
+- `targets`: geometry_msgs/PoseArray, the text's targets best first;
+- `goal`: geometry_msgs/PoseStamped, its best target (what Nav2's NavigateToPose takes).
 
 Everything is in frame `map`, stamped with the map's sensor time. The grids follow nav2's
 map_server layout: row 0 is the lowest y, origin the lower-left corner of cell (0, 0).
@@ -26,6 +30,7 @@ import logging
 import queue
 import re
 import threading
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -42,10 +47,16 @@ logger = logging.getLogger(__name__)
 
 FRAME_ID = "map"
 NODE_NAME = "crossmaps"
-TOPICS = {"heatmap": "nav_msgs/msg/OccupancyGrid", "confidence": "nav_msgs/msg/OccupancyGrid",
-          "targets": "geometry_msgs/msg/PoseArray", "goal": "geometry_msgs/msg/PoseStamped"}
+VIEW_TOPICS = {"confidence": "nav_msgs/msg/OccupancyGrid"}
+"""One per view."""
+TEXT_TOPICS = {"heatmap": "nav_msgs/msg/OccupancyGrid", "targets": "geometry_msgs/msg/PoseArray",
+               "goal": "geometry_msgs/msg/PoseStamped"}
+"""One set per text of the view."""
 TRANSIENT_LOCAL = frozenset({"heatmap", "confidence"})
 UPSTREAM_TIMEOUT_S = 10.0
+START_WAIT_S = 120.0
+"""How long `run` waits for the query service to make its view (`crossmaps up` starts it
+beside the services, which may still be coming up)."""
 
 
 class Ros2OutError(RuntimeError):
@@ -58,6 +69,17 @@ def topic_name(name: str) -> str:
     if not chunk:
         raise Ros2OutError(f"no ROS name in {name!r}")
     return chunk if not chunk[0].isdigit() else f"v{chunk}"
+
+
+def text_namespaces(name: str, texts: Sequence[str]) -> list[str]:
+    """Where each text's topics go: `/crossmaps/<name>` for a view of one text, else
+    `/crossmaps/<name>/<text>` (texts whose ROS names clash are refused)."""
+    if len(texts) == 1:
+        return [f"/crossmaps/{name}"]
+    chunks = [topic_name(text) for text in texts]
+    if len(set(chunks)) != len(chunks):
+        raise Ros2OutError(f"texts {list(texts)} give clashing ROS names {chunks}")
+    return [f"/crossmaps/{name}/{chunk}" for chunk in chunks]
 
 
 def occupancy_values(grid: NDArray[np.floating], lo: float | None = None,
@@ -107,13 +129,17 @@ class Ros2Out:
             raise Ros2OutError("ros2-out needs a view with a text")
         self.session, self.spec, self.keys = session, spec, keys or wire.Keys()
         self.name = topic_name(name)
+        self.namespaces = text_namespaces(self.name, spec.texts)
+        """Per text of the view, where its topics go."""
         self.rover = EmulatedRover(ros_connect, release=release, domain_id=domain_id,
                                    node_name=NODE_NAME)
         self.types = self.rover.typestore.types
         self.publishers: dict[str, EmulatedPublisher] = {
-            kind: self.rover.advertise(f"/crossmaps/{self.name}/{kind}", msgtype,
-                                       transient_local=kind in TRANSIENT_LOCAL)
-            for kind, msgtype in TOPICS.items()}
+            kind: self._advertise(f"/crossmaps/{self.name}", kind, msgtype)
+            for kind, msgtype in VIEW_TOPICS.items()}
+        self.text_publishers: list[dict[str, EmulatedPublisher]] = [
+            {kind: self._advertise(namespace, kind, msgtype)
+             for kind, msgtype in TEXT_TOPICS.items()} for namespace in self.namespaces]
         self.published = 0
         self.view_id: str | None = None
         self._answers: queue.Queue[wire.ViewAnswer | None] = queue.Queue(maxsize=1)
@@ -129,9 +155,14 @@ class Ros2Out:
         self._subscriber = zext.declare_advanced_subscriber(
             self.session, self.keys.view_answer(self.view_id), self._on_answer,
             history=zext.HistoryConfig(detect_late_publishers=True, max_samples=1))
-        logger.info("view %s on /crossmaps/%s/{%s}", self.view_id, self.name,
-                    ",".join(TOPICS))
+        logger.info("view %s on %s", self.view_id, ", ".join(
+            [f"/crossmaps/{self.name}/{{{','.join(VIEW_TOPICS)}}}"]
+            + [f"{namespace}/{{{','.join(TEXT_TOPICS)}}}" for namespace in self.namespaces]))
         return self
+
+    def _advertise(self, namespace: str, kind: str, msgtype: str) -> EmulatedPublisher:
+        return self.rover.advertise(f"{namespace}/{kind}", msgtype,
+                                    transient_local=kind in TRANSIENT_LOCAL)
 
     def __exit__(self, *exc: object) -> None:
         if self._subscriber is not None:
@@ -190,40 +221,57 @@ class Ros2Out:
                 logger.warning("answer %d not published: %s", answer.seq, exc)
 
     def publish(self, answer: wire.ViewAnswer) -> None:
-        """One answer's four messages: the targets and goal from the answer itself, the grids
-        from the query service (the heatmap of the first text) and the mapper (the LTM's
-        confidence)."""
+        """One answer's messages: per text its targets and goal from the answer itself and
+        its heatmap from the query service; the view memory's confidence from the mapper."""
         types, stamp = self.types, answer.stamp_s or 0.0
         header = types["std_msgs/msg/Header"](stamp=_time(types, stamp), frame_id=FRAME_ID)
-        spec, text = self.spec, self.spec.texts[0]
-        reply = self._ask(self.keys.query(), wire.TextQueryRequest(
-            text=text, memory=spec.memory, top_k=spec.top_k, region_m=spec.region_m,
-            include_heatmap=True), wire.ScoreReply)
-        if reply.heatmap is not None:
-            self.publishers["heatmap"].publish(occupancy_grid(
-                types, reply.heatmap, stamp, occupancy_values(reply.heatmap.array())))
-        landmarks = self._ask(self.keys.map_landmarks(), wire.LandmarksRequest(),
-                              wire.Landmarks)
-        if landmarks.confidence is not None:
+        spec = self.spec
+        grid = self._ask(self.keys.map_confidence(), wire.ConfidenceRequest(memory=spec.memory),
+                         wire.ConfidenceGrid)
+        if grid.confidence is not None:
             self.publishers["confidence"].publish(occupancy_grid(
-                types, landmarks.confidence, stamp,
-                occupancy_values(landmarks.confidence.array(), 0.0, 1.0)))
-        targets = answer.answers[0].targets if answer.answers else ()
-        self.publishers["targets"].publish(types["geometry_msgs/msg/PoseArray"](
-            header=header, poses=[_pose(types, t.x_m, t.y_m) for t in targets]))
-        if targets:
-            self.publishers["goal"].publish(types["geometry_msgs/msg/PoseStamped"](
-                header=header, pose=_pose(types, targets[0].x_m, targets[0].y_m)))
+                types, grid.confidence, stamp,
+                occupancy_values(grid.confidence.array(), 0.0, 1.0)))
+        by_text = {a.text: a.targets for a in answer.answers}
+        for text, publishers in zip(spec.texts, self.text_publishers, strict=True):
+            reply = self._ask(self.keys.query(), wire.TextQueryRequest(
+                text=text, memory=spec.memory, top_k=spec.top_k, region_m=spec.region_m,
+                include_heatmap=True), wire.ScoreReply)
+            if reply.heatmap is not None:
+                publishers["heatmap"].publish(occupancy_grid(
+                    types, reply.heatmap, stamp, occupancy_values(reply.heatmap.array())))
+            targets = by_text.get(text, ())
+            publishers["targets"].publish(types["geometry_msgs/msg/PoseArray"](
+                header=header, poses=[_pose(types, t.x_m, t.y_m) for t in targets]))
+            if targets:
+                publishers["goal"].publish(types["geometry_msgs/msg/PoseStamped"](
+                    header=header, pose=_pose(types, targets[0].x_m, targets[0].y_m)))
         self.published += 1
 
 
-def run(args: argparse.Namespace, flags: ZenohFlags, stop: threading.Event) -> int:
-    """`crossmaps ros2-out` until `stop` is set."""
+def run(args: argparse.Namespace, flags: ZenohFlags, stop: threading.Event,
+        start_wait_s: float = START_WAIT_S) -> int:
+    """`crossmaps ros2-out` until `stop` is set. The view is made as soon as the query
+    service answers (within `start_wait_s`: a stack may still be starting)."""
     spec = wire.ViewSpec(texts=tuple(args.text), memory=args.memory, top_k=args.top_k,
                          region_m=None, intent="inspect", min_interval_s=args.min_interval_s,
                          lease_s=600.0)
-    with open_session(flags, stop) as session, Ros2Out(
-            session, args.ros_connect or list(flags.connect), spec, args.name or args.text[0],
-            args.release, args.domain_id):
-        stop.wait()
+    with open_session(flags, stop) as session:
+        deadline = time.monotonic() + start_wait_s
+        while not stop.is_set():
+            out = Ros2Out(session, args.ros_connect or list(flags.connect), spec,
+                          args.name or args.text[0], args.release, args.domain_id)
+            try:
+                out.__enter__()
+            except Ros2OutError as exc:
+                out.rover.close()
+                if time.monotonic() >= deadline:
+                    raise
+                logger.info("waiting for the query service: %s", exc)
+                stop.wait(1.0)
+                continue
+            try:
+                stop.wait()
+            finally:
+                out.__exit__(None, None, None)
     return 0

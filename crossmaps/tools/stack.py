@@ -54,6 +54,9 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-shm", action="store_true", help="disable Zenoh shared memory")
     parser.add_argument("--exit-when-done", action="store_true",
                         help="stop everything once the rovers have finished")
+    parser.add_argument("--ros2-out", action="append", default=None, metavar="TEXT",
+                        help="also run `crossmaps ros2-out` for a view of these texts "
+                             "(repeat it), on the stack's router (needs --http)")
     parser.add_argument("--rerun", default=None, metavar="FILE|spawn",
                         help="record the live map for Rerun: into an .rrd file, or to a viewer "
                              "it spawns")
@@ -172,6 +175,9 @@ def up(args: argparse.Namespace) -> int:
                 label_noise = _scenario_label_noise(scenario)
                 encoder_argv += ["--embedder-option", f"label_noise={label_noise}"]
         stack.spawn("encoder", encoder_argv)
+        if args.ros2_out and not args.http:
+            logger.error("--ros2-out needs the query service (--http)")
+            return 2
         if args.http:
             stack.spawn("query", ["query", *zenoh_argv, "--http", args.http])
         try:
@@ -184,6 +190,9 @@ def up(args: argparse.Namespace) -> int:
         if stop.is_set():
             logger.info("stopped while the services were starting")
             return 0
+        if args.ros2_out:  # it makes its view once the query service answers
+            stack.spawn("ros2-out", ["ros2-out", *zenoh_argv,
+                                     *(a for text in args.ros2_out for a in ("--text", text))])
         from crossmaps.tools.watch import StackWatcher
 
         watcher = StackWatcher(endpoint, _frame_total(scenario, args.rovers), args.rerun,

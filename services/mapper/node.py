@@ -29,7 +29,7 @@ import zenoh.ext as zext
 from crossmaps.services.mapper.config import MapperConfig
 from crossmaps.services.mapper.fleet import FleetMap, QueryResult, project
 from crossmaps.services.mapper.join import JoinBuffer
-from crossmaps.services.mapper.overview import Trajectories, landmarks
+from crossmaps.services.mapper.overview import LandmarkCells, Trajectories, landmarks
 from crossmaps.services.mapper.scoring import CellScores, pass_pool
 from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.store import (
@@ -44,6 +44,7 @@ from crossmaps.services.mapper.views import (
     View,
     ViewError,
     ViewRegistry,
+    explore_cells,
     explore_quality,
     explore_targets,
     score_views,
@@ -256,6 +257,7 @@ class MapperNode:
             s.declare_queryable(keys.map_score(), self._on_score_query),
             s.declare_queryable(keys.map_poses(), self._on_poses_query),
             s.declare_queryable(keys.map_landmarks(), self._on_landmarks_query),
+            s.declare_queryable(keys.map_confidence(), self._on_confidence_query),
             s.declare_queryable(keys.map_views(), self._on_views_query),
         ]
         self._updates = declare_update_publisher(s, keys)
@@ -871,6 +873,24 @@ class MapperNode:
     def _on_landmarks_query(self, query: zenoh.Query) -> None:
         self._pool.submit(self._answer, query, wire.LandmarksRequest,
                           lambda _: self.landmarks())
+
+    def _on_confidence_query(self, query: zenoh.Query) -> None:
+        self._pool.submit(self._answer, query, wire.ConfidenceRequest, self.confidence)
+
+    def confidence(self, request: wire.ConfidenceRequest) -> wire.ConfidenceGrid:
+        """One memory's composed confidence per map cell, as a grid (`views.explore_cells`:
+        the LTM's is the landmarks' confidence; ``fused`` composes both memories)."""
+        with self.lock:
+            if self.fleet is None:
+                return wire.ConfidenceGrid(memory=request.memory, cells=0, confidence=None)
+            quality = explore_cells(self.fleet, request.memory)
+        if len(quality) == 0:
+            return wire.ConfidenceGrid(memory=request.memory, cells=0, confidence=None)
+        origin, grid = LandmarkCells(quality.cells, quality.confidence,
+                                     quality.resolution_m).raster()
+        return wire.ConfidenceGrid(memory=request.memory, cells=len(quality),
+                                   confidence=wire.Heatmap.build(origin, quality.resolution_m,
+                                                                 grid))
 
     def poses(self, request: wire.RoverPosesRequest) -> wire.RoverPoses:
         """Every rover's newest camera pose and recent track, through its current map <- odom."""
