@@ -27,3 +27,37 @@ def test_up_reports_a_service_that_fails_to_start(tmp_path: Path) -> None:
     assert "stopping the stack" in report
     assert "did not come up" not in done.stderr
     assert "did not stop; killing it" not in done.stderr
+
+
+def test_up_starts_ros2_out_beside_the_stack(tmp_path: Path) -> None:
+    """`up --ros2-out TEXT`: a ROS 2 subscriber on the stack's router gets the view's targets
+    (rmw_zenoh key, CDR), and ros2-out stops with the stack."""
+    from crossmaps.services.bridge.ros2 import keys as ros_keys
+    from crossmaps.shared.transport import ZenohFlags, open_session
+    from crossmaps.tools.procs import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    msgtype = "geometry_msgs/msg/PoseArray"
+    key = ros_keys.rmw_zenoh_key(0, "/crossmaps/a_chair/targets", msgtype,
+                                 ros_keys.type_hash("jazzy", msgtype))
+    got: list[bytes] = []
+    up = subprocess.Popen(
+        [sys.executable, "-m", "crossmaps.cli", "--log-level", "warning", "up", "--scenario",
+         "small-clean", "--rovers", "1", "--speed", "max", "--router", endpoint,
+         "--http", f"127.0.0.1:{free_port()}", "--exit-when-done", "--ros2-out", "a chair"],
+        stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        with open_session(ZenohFlags(connect=(endpoint,))) as session:
+            subscriber = session.declare_subscriber(key, lambda s: got.append(
+                s.payload.to_bytes()))
+            _, stderr = up.communicate(timeout=240)
+            subscriber.undeclare()
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+    assert up.returncode == 0, stderr[-3000:]
+    assert got, stderr[-3000:]
+    poses = ros_keys.typestore_for("jazzy").deserialize_cdr(got[-1], msgtype)
+    assert poses.header.frame_id == "map" and 1 <= len(poses.poses) <= 5
+    assert "ros2-out did not stop" not in stderr
