@@ -221,18 +221,21 @@ class Ros2Out:
                 logger.warning("answer %d not published: %s", answer.seq, exc)
 
     def publish(self, answer: wire.ViewAnswer) -> None:
-        """One answer's messages: per text its targets and goal from the answer itself and
-        its heatmap from the query service; the view memory's confidence from the mapper."""
+        """One answer's messages: per text its targets and goal from the answer itself, then
+        per text its heatmap from the query service, then the view memory's confidence from
+        the mapper."""
         types, stamp = self.types, answer.stamp_s or 0.0
         header = types["std_msgs/msg/Header"](stamp=_time(types, stamp), frame_id=FRAME_ID)
         spec = self.spec
-        grid = self._ask(self.keys.map_confidence(), wire.ConfidenceRequest(memory=spec.memory),
-                         wire.ConfidenceGrid)
-        if grid.confidence is not None:
-            self.publishers["confidence"].publish(occupancy_grid(
-                types, grid.confidence, stamp,
-                occupancy_values(grid.confidence.array(), 0.0, 1.0)))
         by_text = {a.text: a.targets for a in answer.answers}
+        for text, publishers in zip(spec.texts, self.text_publishers, strict=True):
+            targets = by_text.get(text, ())
+            publishers["targets"].publish(types["geometry_msgs/msg/PoseArray"](
+                header=header, poses=[_pose(types, t.x_m, t.y_m) for t in targets]))
+            if targets:
+                publishers["goal"].publish(types["geometry_msgs/msg/PoseStamped"](
+                    header=header, pose=_pose(types, targets[0].x_m, targets[0].y_m)))
+        # The grids after every target: a map too large for one grid still has its goals out.
         for text, publishers in zip(spec.texts, self.text_publishers, strict=True):
             reply = self._ask(self.keys.query(), wire.TextQueryRequest(
                 text=text, memory=spec.memory, top_k=spec.top_k, region_m=spec.region_m,
@@ -240,12 +243,12 @@ class Ros2Out:
             if reply.heatmap is not None:
                 publishers["heatmap"].publish(occupancy_grid(
                     types, reply.heatmap, stamp, occupancy_values(reply.heatmap.array())))
-            targets = by_text.get(text, ())
-            publishers["targets"].publish(types["geometry_msgs/msg/PoseArray"](
-                header=header, poses=[_pose(types, t.x_m, t.y_m) for t in targets]))
-            if targets:
-                publishers["goal"].publish(types["geometry_msgs/msg/PoseStamped"](
-                    header=header, pose=_pose(types, targets[0].x_m, targets[0].y_m)))
+        grid = self._ask(self.keys.map_confidence(), wire.ConfidenceRequest(memory=spec.memory),
+                         wire.ConfidenceGrid)
+        if grid.confidence is not None:
+            self.publishers["confidence"].publish(occupancy_grid(
+                types, grid.confidence, stamp,
+                occupancy_values(grid.confidence.array(), 0.0, 1.0)))
         self.published += 1
 
 

@@ -129,7 +129,6 @@ class WaitedLock:
         self._lock.release()
 
 
-
 def declare_update_publisher(session: zenoh.Session, keys: wire.Keys) -> zext.AdvancedPublisher:
     """Map-update events with a cache and heartbeat miss detection: a subscriber that lost some
     across a reconnection recovers them from the cache, or its miss listener counts them."""
