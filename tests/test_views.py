@@ -134,6 +134,47 @@ def test_a_marked_view_is_due_once_per_interval() -> None:
     assert moved is not None and (moved.seq, moved.changed_wall_s) == (2, 3.0)
 
 
+def test_new_and_restored_views_are_fresh_until_answered(tmp_path) -> None:
+    views = ViewRegistry()
+    old = views.create(_spec(), np.ones((1, 4)), 4, 0.0, "old")
+    views.record(old, 1.0, [wire.TextAnswer("a chair", ())], [], 0.0, 0.0, SEP)
+    views.mark_changed(None, 1.0)  # marked, but answered before: due, not fresh
+    new = views.create(_spec(), np.ones((1, 4)), 4, 1.0, "new")
+    assert views.fresh() == [new] and [v.view_id for v in views.due(5.0)] == ["old", "new"]
+    views.record(new, 1.0, [wire.TextAnswer("a chair", ())], [], 2.0, 2.0, SEP)
+    assert views.fresh() == []
+    views.save(tmp_path / "views.json")
+    restored = ViewRegistry()
+    restored.load(tmp_path / "views.json", 3.0)
+    assert {v.view_id for v in restored.fresh()} == {"old", "new"}  # answered again at once
+
+
+def test_the_map_lock_counts_the_acquisitions_that_waited() -> None:
+    import threading
+
+    from crossmaps.services.mapper.node import WaitedLock
+
+    lock = WaitedLock()
+    with lock, lock:  # re-entrant, and nobody else wanted it
+        pass
+    assert lock.waits == 0
+    held, release = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        with lock:
+            held.set()
+            release.wait(10)
+
+    holder = threading.Thread(target=hold)
+    holder.start()
+    held.wait(10)
+    threading.Timer(0.2, release.set).start()
+    with lock:  # waits for the holder
+        pass
+    holder.join(10)
+    assert lock.waits == 1
+
+
 def test_a_change_outside_a_region_marks_nothing() -> None:
     views = ViewRegistry()
     view = views.create(_spec(region=(0.0, 0.0, 1.0, 1.0)), np.ones((1, 4)), 4, 0.0)
