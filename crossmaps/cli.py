@@ -92,6 +92,13 @@ def _bench_views(args: argparse.Namespace) -> dict:
                        min_interval_s=args.min_interval_s)
 
 
+def _bench_views_pass(args: argparse.Namespace) -> dict:
+    from crossmaps.bench.views_pass import bench_views_pass
+
+    return bench_views_pass(views=args.views, rovers=args.rovers, frames=args.frames,
+                            passes=args.passes)
+
+
 def _bench_soak(args: argparse.Namespace) -> dict:
     from crossmaps.bench.soak import bench_soak
 
@@ -272,6 +279,15 @@ def _register_benches() -> None:
                        help="each view's min_interval_s")
 
     BENCHES["views"] = (views_args, _bench_views)
+
+    def views_pass_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--views", type=int, default=100)
+        p.add_argument("--rovers", type=int, default=4)
+        p.add_argument("--frames", type=int, default=120, help="frames fused per rover first")
+        p.add_argument("--passes", type=int, default=12,
+                       help="passes timed, one rover frame fused before each")
+
+    BENCHES["views-pass"] = (views_pass_args, _bench_views_pass)
     BENCHES["faults"] = (faults_args, _bench_faults)
     BENCHES["wire"] = (wire_args, _bench_wire)
     BENCHES["lossy-link"] = (lossy_link_args, _bench_lossy_link)
@@ -320,6 +336,7 @@ BENCH_QUICK: dict[str, dict[str, object]] = {
     "ros2-ingest": {"frames": 10},
     "query-http": {"cells": 5000, "clients": 2, "seconds": 2.0, "rovers": 1},
     "views": {"views": 5, "rovers": 1, "seconds": 3.0},
+    "views-pass": {"views": 10, "rovers": 2, "frames": 10, "passes": 2},
     "faults": {"fuzz_payloads": 500, "power_losses": 2, "router_restarts": 1},
     "lossy-link": {"speed": 4.0, "lossy_s": 2.0, "blackout_s": 2.0, "capacity_probe_s": 1.0},
     "soak": {"minutes": 0.1, "rovers": 1, "scenario": "small-clean", "speed": 4.0},
