@@ -117,13 +117,18 @@ def golden_messages() -> list[wire.Message]:
             explore=(wire.ExploreTarget(x_m=-1.0, y_m=0.5, reason="frontier", priority=16,
                                         cells=16),), changed_wall_s=1.7e9,
             answered_wall_s=1.7e9 + 0.25),
+        wire.ConfidenceRequest(memory="fused"),
+        wire.ConfidenceGrid(memory="stm", cells=1, confidence=wire.Heatmap(
+            origin_m=(-0.5, -0.5), resolution_m=0.1, width=2, height=1,
+            values=one_f32 + nan_f32)),
     ]
 
 
 GOLDEN_SHA256 = [
     # Wire version 4, byte for byte: a change here is a change older peers would not read, and
-    # needs a SCHEMA_VERSION of its own. Version 4 added the requests' heatmap_grid (version 3's
-    # digests are in this file at 415f1f4, version 2's at 5f033fd, version 1's at 6d52ab2).
+    # needs a SCHEMA_VERSION of its own. Version 4 added the requests' heatmap_grid and the
+    # confidence grids' messages (version 3's digests are in this file at 415f1f4, version
+    # 2's at 5f033fd, version 1's at 6d52ab2).
     "cd81db829717a134f4b63fcf230fef8968fdec2f668ef08e31c38f44973334dd",  # frame
     "6e0b707892681ec857304cd50e8e6ff011af96c10cfab16d7b70bae3ee7970e4",  # frame
     "06095cb6641029c222cafac6f75966b393a29edd8704ef1b5f3b398493ca780c",  # tile_embeddings
@@ -155,6 +160,8 @@ GOLDEN_SHA256 = [
     "18e28ae645b0db2b028964451db259b25a04eaf0ed95b390d77466a2e8b7f2b3",  # view_request
     "452da8ec2130f7c6d5a9727e700d4de75adfe79e65e0fe650438766563d414fc",  # view_reply
     "3319fa3450f23de1e1a72f8f8d07367fc0523da88f1000b4d396c0bfd3bca593",  # view_answer
+    "a509eaaa9474ff5344d9c0388a686058d0fe61d698781cdd71945afecd8e6459",  # confidence_request
+    "8d240857891396d0e44923e4e9234064d3d1b800f57ef1a633bd0b89421003fd",  # confidence_grid
 ]
 
 
