@@ -159,14 +159,33 @@ class PromotionConfig:
     `min_confidence_by_passes`: what a perimeter path sees of an object from one side."""
     min_confidence_by_passes: float = 0.4
     """tau_c for a cell that qualifies by its passes (fewer than k bins)."""
-    gain: float = 1.0
-    """LTM evidence = confidence * shaped coherence * gain."""
+    min_passes_by_bins: int = 2
+    """Support spread over time: a cell seen from k bins or more qualifies only once it also
+    counts this many separate agreeing passes (its own and other layers' that count beside
+    them, see `FusionConfig.pass_gap_s`). A burst (a transient seen by several rovers at once,
+    or from a turn in one stretch) is one pass. 1: bins alone suffice (before train). Chosen
+    on train: transient promotions 21 -> 7 for LTM top-1 0.918 -> 0.905."""
+    gain: float = 6.0
+    """LTM evidence = confidence * shaped coherence * gain (weight units per promotion). The
+    LTM's cell confidence is `rules.cell_confidence` of its W, so the gain sets how confident a
+    landmark is after few promotions: at 1 (the authors') a landmark promoted once or twice
+    sat at confidence 0.2-0.4 while 97% of LTM cells were right (ECE 0.30 on train); 6,
+    chosen on train, gives ECE 0.04 and changes no direction (S and W scale together)."""
     contradiction_cos: float = 0.7
     """A qualifying STM cell with cos(stm, ltm) below this replaces the landmark (in its own
     layer) or retires it (in every other layer holding the place). 0.7, not the authors' 0.25:
     the texts of distinct classes lie at cosines of 0.2-0.6 (floor and a plant: 0.36), so at
     0.25 nothing, a removal least of all, ever contradicted a landmark; same-class evidence
     stays above 0.8 under label noise. Neutral on the train split (LTM top-1 0.903 both)."""
+    retire_min_confidence: float | None = 0.15
+    """Retirement by recent evidence: a touched cell whose composed STM (decayed, so it says
+    what stands there now) reaches this confidence and min_coherence, from any number of
+    viewpoint bins and passes, retires every landmark at the place it contradicts (cos <
+    contradiction_cos) without being promoted itself: a removed or moved object's old place,
+    or a transient's once it has gone, seen again as floor or another class from one side,
+    leaves the LTM. None: only promoted cells contradict (the paper's rule). Chosen on train:
+    0.3 retired nothing more; 0.15 and 0.08 alike (stale 18 -> 16 of 34, transient
+    promotions 7 -> 2, LTM top-1 0.905 -> 0.900)."""
     replacement_gain: float = 2.5
     """Evidence multiplier of a replacing observation."""
     ltm_weight_cap: float = 200.0
@@ -182,7 +201,10 @@ class PromotionConfig:
         _check(self.min_passes >= 2, "min_passes >= 2 (one pass never promotes by passes)")
         _check(0.0 <= self.min_confidence_by_passes <= 1.0, "min_confidence_by_passes in [0, 1]")
         _check(self.min_observed_span_s >= 0.0, "min_observed_span_s >= 0")
+        _check(self.min_passes_by_bins >= 1, "min_passes_by_bins >= 1")
         _check(self.gain > 0.0 and self.replacement_gain > 0.0, "gains > 0")
+        _check(self.retire_min_confidence is None or 0.0 <= self.retire_min_confidence <= 1.0,
+               "retire_min_confidence in [0, 1] or None")
         _check(-1.0 <= self.contradiction_cos <= 1.0, "contradiction_cos in [-1, 1]")
         _check(self.ltm_weight_cap > 0.0, "ltm_weight_cap > 0")
         _check(0.0 <= self.coherence_floor < 1.0, "coherence_floor in [0, 1)")

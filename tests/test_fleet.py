@@ -104,8 +104,9 @@ def test_two_rovers_in_different_odom_frames_agree_on_one_object(oracle):
 
 
 def test_other_rovers_viewpoints_count_toward_promotion(oracle):
-    # Each rover alone sees a place from one side only; together they see it from two.
-    config = MappingConfig()
+    # Each rover alone sees a place from one side only; together they see it from two (in
+    # one burst: bins alone promote here, min_passes_by_bins 1).
+    config = MappingConfig().replace(promotion={"min_passes_by_bins": 1})
     fleet = FleetMap(config, 4)
     fusion = config.fusion
     e = np.array([[1.0, 0, 0, 0]], np.float32)
@@ -122,6 +123,12 @@ def test_other_rovers_viewpoints_count_toward_promotion(oracle):
                                                         fusion.chunk_cells)
     alone._promote(alone.rovers["b"].track.live, result, 0.0)
     assert len(alone.rovers["b"].ltm) == 0
+
+
+def _one_pass_config():
+    """float32 storage, and bins alone promote (min_passes_by_bins 1): `_see` is one pass."""
+    return MappingConfig().replace(fusion={"embedding_dtype": "float32"},
+                                   promotion={"min_passes_by_bins": 1})
 
 
 def _see(fleet, rover, stamp, direction, cells=((0, 0),)):
@@ -146,7 +153,7 @@ def test_a_contradicting_promotion_retires_another_layers_landmark():
     # Rover a holds a landmark e0 at cell (0, 0); 10 minutes later (a's STM long decayed) rover
     # b sees the same place confidently from two bins holding e1 (cos 0 < contradiction_cos):
     # a's landmark is emptied, so the composed LTM answers e1 there, not the sum of both.
-    fleet = FleetMap(MappingConfig().replace(fusion={"embedding_dtype": "float32"}), 4)
+    fleet = FleetMap(_one_pass_config(), 4)
     _see(fleet, "a", 0.0, [1.0, 0, 0, 0])
     assert _ltm_landmark(fleet, "a")[1] > 0
     _see(fleet, "b", 600.0, [0, 1.0, 0, 0])
@@ -159,7 +166,7 @@ def test_a_contradicting_promotion_retires_another_layers_landmark():
 
 def test_an_agreeing_promotion_keeps_another_layers_landmark():
     # The same with e1 at cos 0.8 with e0 (>= contradiction_cos): both landmarks stay and add.
-    fleet = FleetMap(MappingConfig().replace(fusion={"embedding_dtype": "float32"}), 4)
+    fleet = FleetMap(_one_pass_config(), 4)
     _see(fleet, "a", 0.0, [1.0, 0, 0, 0])
     _see(fleet, "b", 600.0, [0.8, 0.6, 0, 0])
     assert fleet.retired_landmarks == 0

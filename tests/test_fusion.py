@@ -16,6 +16,7 @@ from crossmaps.services.mapper.fusion import (
     fuse_frame,
     project_frame,
     promote,
+    recent_contradictions,
 )
 from crossmaps.services.mapper.reference import ReferenceMap
 from crossmaps.shared.config import FusionConfig, MappingConfig
@@ -131,12 +132,52 @@ def _compare(fleet_layer, reference_cells, rtol):
 @pytest.mark.parametrize("dtype,rtol", [("float32", 2e-5), ("float16", 2e-2)])
 def test_vectorised_fusion_matches_reference(decay_embedding, dtype, rtol, max_table_cells,
                                               monkeypatch):
+    # min_passes_by_bins 1: bins alone promote, so that this short random run promotes often
+    _fuse_against_reference(decay_embedding, dtype, rtol, max_table_cells, monkeypatch,
+                            {"min_passes_by_bins": 1})
+
+
+@pytest.mark.parametrize("dtype,rtol", [("float32", 2e-5), ("float16", 2e-2)])
+def test_retirement_and_evidence_age_match_reference(dtype, rtol):
+    # The rules chosen on train: one place seen from two poses as theme A on two passes
+    # (4 s apart > pass_gap_s: promoted by bins and passes), then, 22 s later, as theme B:
+    # B's disagreeing pass restarts the count at 1, so B is not promoted, but it is confident
+    # enough to retire the landmarks of A that it contradicts.
+    config = small_config().replace(
+        fusion={"stm_weight_cap": 3.0, "stm_half_life_s": 5.0, "pass_gap_s": 2.9,
+                "embedding_dtype": dtype},
+        promotion={"min_confidence": 0.2, "min_coherence": 0.1, "contradiction_cos": 0.6,
+                   "retire_min_confidence": 0.1})
+    rng = np.random.default_rng(3)
+    dim = 12
+    geometry = [random_frame(rng, config, dim)[:3] for _ in range(2)]
+    layout = random_frame(rng, config, dim)[4]
+    themes = rng.normal(size=(2, dim))
+    fleet, reference = FleetMap(config, dim), ReferenceMap(config, dim)
+    stamps = ([(0.0, 0), (1.5, 0), (3.0, 0), (7.0, 0), (8.5, 0), (10.0, 0)]
+              + [(32.0 + 0.5 * i, 1) for i in range(3)])
+    for i, (stamp, theme) in enumerate(stamps):
+        depth, intrinsics, pose = geometry[i % 2]
+        embeddings = (0.3 * rng.normal(size=(layout.tile_count, dim)) + themes[theme])
+        embeddings = embeddings.astype(np.float32)
+        fleet.integrate("r", stamp, depth, intrinsics, pose, embeddings, layout)
+        reference.integrate(depth, intrinsics, pose, embeddings, layout, stamp)
+    rover = fleet.rovers["r"]
+    assert len(rover.ltm) > 0, "the test must promote"
+    assert fleet.retired_landmarks > 0, "the test must retire landmarks by recent evidence"
+    assert any(c.weight == 0 for c in reference.ltm.values())
+    _compare(rover.stm, reference.stm, rtol)
+    _compare(rover.ltm, reference.ltm, rtol * 5)
+
+
+def _fuse_against_reference(decay_embedding, dtype, rtol, max_table_cells, monkeypatch,
+                            promotion):
     monkeypatch.setattr(cells_module, "MAX_TABLE_CELLS", max_table_cells)
     config = small_config().replace(
         fusion={"decay_embedding": decay_embedding, "embedding_dtype": dtype,
                 "stm_weight_cap": 3.0, "stm_half_life_s": 5.0, "pass_gap_s": 2.9},
         promotion={"min_confidence": 0.2, "min_coherence": 0.1, "ltm_weight_cap": 4.0,
-                   "contradiction_cos": 0.6, "min_confidence_by_passes": 0.15})
+                   "contradiction_cos": 0.6, "min_confidence_by_passes": 0.15, **promotion})
     rng = np.random.default_rng(7)
     dim = 12
     fleet, reference = FleetMap(config, dim), ReferenceMap(config, dim)
@@ -250,7 +291,8 @@ def test_one_viewpoint_never_promotes(seed, frames):
 def _promotion_setup(stm_direction, ltm_direction):
     config = MappingConfig().replace(fusion={"embedding_dtype": "float32",
                                              "confidence_saturation_w": 5.0},
-                                     promotion={"min_confidence": 0.45})
+                                     promotion={"min_confidence": 0.45, "gain": 1.0,
+                                                "min_passes_by_bins": 1})
     stm = CellLayer(2, 0.1, 8, "float32")
     ltm = CellLayer(2, 0.1, 8, "float32")
     fusion = config.fusion
@@ -279,6 +321,13 @@ def test_promotion_evidence_hand_computed():
     cell = _cell(ltm, 0, 0)
     assert cell["weight"] == pytest.approx((1 - math.exp(-1.6)) * 1.175, rel=1e-6)
     np.testing.assert_allclose(cell["direction"], [1.0, 0.0], atol=1e-6)
+    # The default gain (6, chosen on train) scales the evidence, W and S together: LTM
+    # confidence min(1, (1 - e^(-6 * 0.937772 / 2)) * 1.175) = 1, not (1 - e^-0.47) * 1.175.
+    config, result, ltm = _promotion_setup([1.0, 0.0], None)
+    promote(result, ltm, 0.0, config.replace(promotion={"gain": 6.0}))
+    cell = _cell(ltm, 0, 0)
+    assert cell["weight"] == pytest.approx(6 * (1 - math.exp(-1.6)) * 1.175, rel=1e-6)
+    assert cell["coherence_weight"] == pytest.approx(cell["weight"], rel=1e-6)
 
 
 def test_ltm_landmark_replaced_on_contradiction():
@@ -349,6 +398,45 @@ def test_one_side_promotes_by_passes_and_never_in_one_pass():
     # Without the passes rule (min_passes out of reach) it would not have.
     strict = config.replace(promotion={"min_passes": 255})
     assert not promote(result, CellLayer(2, 0.1, 8, "float32"), 12.0, strict).qualifies.any()
+
+
+def test_bins_need_two_passes_by_hand():
+    # Two bins in one burst (the same pass) no longer promote; two bins over two separate
+    # agreeing passes do (min_passes_by_bins 2).
+    prom = MappingConfig().promotion
+    bins = np.array([2, 2, 3, 1])
+    passes = np.array([1, 2, 1, 2])
+    assert rules.qualifies_by_bins(bins, passes, prom).tolist() == [False, True, False, False]
+    config = MappingConfig().replace(fusion={"embedding_dtype": "float32"})
+    stm, ltm = CellLayer(2, 0.1, 8, "float32"), CellLayer(2, 0.1, 8, "float32")
+    burst = [_frame(0.0, [[0, 0]] * 4, [0] * 4, [1.0] * 4, [[1.0, 0.0]], xy)
+             for xy in ([1.0, 0.05], [0.05, 1.0])]
+    for frame in burst:
+        result = fuse_frame(stm, frame, config.fusion)
+    # W = 8, bins 2: confidence 1 >= 0.6, coherence 1, but one pass
+    assert not promote(result, ltm, 0.0, config).qualifies.any()
+    again = _frame(12.0, [[0, 0]] * 4, [0] * 4, [1.0] * 4, [[1.0, 0.0]], [1.0, 0.05])
+    result = fuse_frame(stm, again, config.fusion)
+    assert result.state["passes"].tolist() == [2]
+    assert promote(result, ltm, 12.0, config).qualifies.tolist() == [True]
+
+
+def test_recent_evidence_retires_without_promoting():
+    # A landmark (0.36, 0.93) (a plant) where the STM now holds (1, 0) (floor) from one pass:
+    # not promoted (one pass), but its confidence reaches retire_min_confidence: retired.
+    plant = [0.36, math.sqrt(1 - 0.36 ** 2)]
+    config, result, ltm = _promotion_setup([1.0, 0.0], plant)
+    config = config.replace(promotion={"min_passes_by_bins": 2, "retire_min_confidence": 0.5})
+    promoted = promote(result, ltm, 0.0, config)
+    assert not promoted.qualifies.any()
+    recent = recent_contradictions(result, promoted, 0.0, config)
+    # confidence (1 - e^(-8/5)) * 1.175 = 0.9378 >= 0.5, shaped coherence 1 >= 0.35
+    assert recent.qualifies.tolist() == [True]
+    np.testing.assert_allclose(recent.direction, [[1.0, 0.0]], atol=1e-6)
+    assert not recent_contradictions(result, promoted, 0.0, config.replace(
+        promotion={"retire_min_confidence": 0.95})).qualifies.any()
+    assert not recent_contradictions(result, promoted, 0.0, config.replace(
+        promotion={"retire_min_confidence": None})).qualifies.any()
 
 
 def test_passes_rule_by_hand():

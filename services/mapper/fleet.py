@@ -37,6 +37,7 @@ from crossmaps.services.mapper.fusion import (
     fuse_frame,
     project_frame,
     promote,
+    recent_contradictions,
 )
 from crossmaps.services.mapper.submaps import Piece, Track
 from crossmaps.shared.config import FusionConfig, MappingConfig
@@ -343,16 +344,27 @@ class FleetMap:
         if promoted.direction.shape[0]:
             self.retired_landmarks += self._retire(piece, fused.cells[promoted.qualifies],
                                                    promoted.direction)
+        if self.config.promotion.retire_min_confidence is not None:
+            if not others:
+                recent = recent_contradictions(fused, promoted, stamp_s, self.config)
+            else:
+                recent = recent_contradictions(fused, promoted, stamp_s, self.config,
+                                               extra_viewpoints=extra_mask, support=support)
+            if recent.direction.shape[0]:
+                self.retired_landmarks += self._retire(piece, fused.cells[recent.qualifies],
+                                                       recent.direction, include_own=True)
 
     def _retire(self, piece: Piece[Layers], cells: NDArray[np.int64],
-                direction: NDArray[np.float32]) -> int:
+                direction: NDArray[np.float32], include_own: bool = False) -> int:
         """Retire, in every placed LTM layer but the piece's own, the landmarks at `cells`
         (the piece's odom frame) whose direction contradicts the STM evidence just promoted
         there (cos < contradiction_cos): the place was seen again, confidently and from enough
         viewpoints, holding something else (the floor once an object went, another object).
         `promote` applies the same rule inside the piece's own LTM (a replacement); across
         layers the old landmark is emptied, so that the composed LTM answers what is there now
-        and not the sum of then and now. Returns the landmarks retired."""
+        and not the sum of then and now. `include_own`: the piece's own LTM too (recent
+        evidence that was not promoted, `recent_contradictions`, replaces nothing there).
+        Returns the landmarks retired."""
         own = piece.map_T_odom
         if own is None:
             return 0
@@ -363,7 +375,8 @@ class FleetMap:
         retired = 0
         for rover in self.rovers.values():
             for layer, pose in rover.layers("ltm"):
-                if pose is None or layer is piece.layers["ltm"] or not layer.chunks:
+                if (pose is None or (layer is piece.layers["ltm"] and not include_own)
+                        or not layer.chunks):
                     continue
                 x0, y0, x1, y1 = self._summary(layer).chunk_box
                 box = _placed_box((x0 * n, y0 * n, (x1 + 1) * n, (y1 + 1) * n), pose, res)

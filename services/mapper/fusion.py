@@ -323,7 +323,8 @@ def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: Mapping
     """Promote the qualifying STM cells a frame touched into the LTM; returns which qualified.
 
     A cell qualifies when its confidence >= tau_c, shaped coherence >= tau_h, it was seen from at
-    least k viewpoint bins, and over at least min_observed_span_s. A cell seen from fewer bins
+    least k viewpoint bins over at least min_passes_by_bins separate passes (a burst is one
+    pass), and over at least min_observed_span_s. A cell seen from fewer bins
     qualifies by its passes instead when passes >= min_passes and bins + passes - 1 >= k (each
     separate agreeing pass counts as a view: a perimeter path sees one side of an object, lap
     after lap), with confidence >= min_confidence_by_passes: a transient gone before the next
@@ -353,8 +354,9 @@ def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: Mapping
     if extra_passes is not None:
         passes = passes + extra_passes
     bins = rules.bins_seen(views)
-    by_bins = bins >= prom.min_viewpoint_bins
-    by_passes = ~by_bins & rules.qualifies_by_passes(bins, passes, prom)
+    many_bins = bins >= prom.min_viewpoint_bins
+    by_bins = rules.qualifies_by_bins(bins, passes, prom)
+    by_passes = ~many_bins & rules.qualifies_by_passes(bins, passes, prom)
     # The cheap tests first: they leave a handful of a frame's cells (often none) for the rest.
     candidate = np.flatnonzero((by_bins | by_passes)
                                & (s["last_seen_s"] - s["first_seen_s"] >= prom.min_observed_span_s)
@@ -384,6 +386,51 @@ def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: Mapping
     qualifies[chosen] = True
     _accumulate_landmarks(ltm, cells[chosen], direction[passed], coh[passed],
                           (conf * coh01)[passed] * prom.gain, views[chosen], stamp_s, prom)
+    return Promotion(qualifies, np.ascontiguousarray(direction[passed], np.float32))
+
+
+def recent_contradictions(fused: FusionResult, promoted: Promotion, stamp_s: float,
+                          config: MappingConfig,
+                          extra_viewpoints: NDArray[np.uint8] | None = None,
+                          support: Callable[[NDArray[np.int64]], Support] | None = None
+                          ) -> Promotion:
+    """The touched cells, not promoted this frame, whose recent evidence may retire landmarks.
+
+    Retirement by recent evidence (`retire_min_confidence`): the composed STM of a cell decays
+    with sensor time, so once a moved or removed object's place has been seen again it says
+    what stands there now. A cell whose composed STM reaches confidence >=
+    retire_min_confidence and shaped coherence >= min_coherence qualifies, whatever its
+    viewpoint bins and passes: its direction retires the landmarks it contradicts (`fleet.py`),
+    and nothing is promoted. Returns the qualifying cells and their composed directions (as
+    `promote` does); none when the rule is off."""
+    cells = fused.cells
+    prom = config.promotion
+    qualifies = np.zeros(cells.shape[0], bool)
+    none = Promotion(qualifies, np.zeros((0, 0), np.float32))
+    if prom.retire_min_confidence is None or cells.shape[0] == 0:
+        return none
+    s = fused.state
+    candidate = np.flatnonzero(~promoted.qualifies & (s["s_norm"] > 0))
+    if candidate.size == 0:
+        return none
+    views = s["viewpoints"] if extra_viewpoints is None else s["viewpoints"] | extra_viewpoints
+    fusion = config.fusion
+    weight = s["weight"][candidate] * rules.decay_factor(
+        stamp_s - s["last_seen_s"][candidate], fusion.stm_half_life_s)
+    s_norm, coh_weight = s["s_norm"][candidate], s["coherence_weight"][candidate]
+    direction = s["direction"][candidate]
+    if support is not None:
+        extra = support(candidate)
+        s_vector = direction.astype(np.float64) * s_norm[:, None] + extra.s_vector
+        s_norm = np.sqrt(np.einsum("ij,ij->i", s_vector, s_vector))
+        direction = _scale_rows(s_vector.astype(np.float32),
+                                _inverse(s_norm).astype(np.float32))
+        weight = weight + extra.weight
+        coh_weight = coh_weight + extra.coherence_weight
+    conf = rules.cell_confidence(weight, views[candidate], fusion)
+    coh01 = rules.shaped_coherence(rules.coherence(s_norm, coh_weight), prom)
+    passed = (conf >= prom.retire_min_confidence) & (coh01 >= prom.min_coherence)
+    qualifies[candidate[passed]] = True
     return Promotion(qualifies, np.ascontiguousarray(direction[passed], np.float32))
 
 

@@ -145,14 +145,16 @@ class ReferenceMap:
             coh01 = min(1.0, max(0.0, (coh - prom.coherence_floor) / (1 - prom.coherence_floor)))
             coh01 **= prom.coherence_power
             if bins >= prom.min_viewpoint_bins:
-                tau_c = prom.min_confidence
+                tau_c = (prom.min_confidence if cell.passes >= prom.min_passes_by_bins
+                         else math.inf)
             elif (cell.passes >= prom.min_passes
                   and bins + cell.passes - 1 >= prom.min_viewpoint_bins):
                 tau_c = prom.min_confidence_by_passes
             else:
-                continue
+                tau_c = math.inf
             if not (conf >= tau_c and coh01 >= prom.min_coherence
                     and cell.last_seen_s - cell.first_seen_s >= prom.min_observed_span_s):
+                self._retire_by_recent_evidence(key, cell, conf, coh01)
                 continue
             evidence = conf * coh01 * prom.gain
             mean_vec = cell.s / cell.coherence_weight
@@ -181,6 +183,23 @@ class ReferenceMap:
                 landmark.s, landmark.weight, landmark.coherence_weight = (
                     landmark.s * f, landmark.weight * f, landmark.coherence_weight * f)
             landmark.last_seen_s = max(landmark.last_seen_s, stamp_s)
+
+    def _retire_by_recent_evidence(self, key: tuple[int, int], cell: ReferenceCell,
+                                   conf: float, coh01: float) -> None:
+        """A cell that was not promoted but whose decayed STM reaches retire_min_confidence
+        and min_coherence empties a landmark there that it contradicts."""
+        prom = self.config.promotion
+        landmark = self.ltm.get(key)
+        if (prom.retire_min_confidence is None or landmark is None
+                or conf < prom.retire_min_confidence or coh01 < prom.min_coherence):
+            return
+        norm, old_norm = float(np.linalg.norm(cell.s)), float(np.linalg.norm(landmark.s))
+        if old_norm == 0 or float(cell.s @ landmark.s) / (norm * old_norm) >= \
+                prom.contradiction_cos:
+            return
+        landmark.s = np.zeros(self.dim)
+        landmark.weight = landmark.coherence_weight = 0.0
+        landmark.count = landmark.viewpoints = 0
 
 
 def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:

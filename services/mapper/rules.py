@@ -70,6 +70,14 @@ def rotate_mask(mask: NDArray[np.uint8], shift: int, bins: int) -> NDArray[np.ui
     return (((m << shift) | (m >> (bins - shift))) & full).astype(np.uint8)
 
 
+def qualifies_by_bins(bins: NDArray[np.integer], passes: NDArray[np.integer],
+                      promotion: PromotionConfig) -> NDArray[np.bool_]:
+    """Seen from enough viewpoint bins over enough separate passes (support spread over time,
+    not a burst): bins >= min_viewpoint_bins and passes >= min_passes_by_bins."""
+    return ((np.asarray(bins, np.int64) >= promotion.min_viewpoint_bins)
+            & (np.asarray(passes, np.int64) >= promotion.min_passes_by_bins))
+
+
 def qualifies_by_passes(bins: NDArray[np.integer], passes: NDArray[np.integer],
                         promotion: PromotionConfig) -> NDArray[np.bool_]:
     """Enough separate passes to stand in for missing viewpoint bins:
