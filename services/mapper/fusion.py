@@ -363,18 +363,8 @@ def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: Mapping
                                & (s["s_norm"] > 0))
     if candidate.size == 0:
         return none
-    stm_weight = s["weight"][candidate] * rules.decay_factor(
-        stamp_s - s["last_seen_s"][candidate], fusion.stm_half_life_s)
-    s_norm, coh_weight = s["s_norm"][candidate], s["coherence_weight"][candidate]
-    direction = s["direction"][candidate]
-    if support is not None:
-        extra = support(candidate)
-        s_vector = direction.astype(np.float64) * s_norm[:, None] + extra.s_vector
-        s_norm = np.sqrt(np.einsum("ij,ij->i", s_vector, s_vector))
-        direction = _scale_rows(s_vector.astype(np.float32),
-                                _inverse(s_norm).astype(np.float32))
-        stm_weight = stm_weight + extra.weight
-        coh_weight = coh_weight + extra.coherence_weight
+    direction, s_norm, stm_weight, coh_weight = _composed_stm(s, candidate, stamp_s, fusion,
+                                                              support)
     conf = rules.cell_confidence(stm_weight, views[candidate], fusion)
     coh = rules.coherence(s_norm, coh_weight)
     coh01 = rules.shaped_coherence(coh, prom)
@@ -415,6 +405,22 @@ def recent_contradictions(fused: FusionResult, promoted: Promotion, stamp_s: flo
         return none
     views = s["viewpoints"] if extra_viewpoints is None else s["viewpoints"] | extra_viewpoints
     fusion = config.fusion
+    direction, s_norm, weight, coh_weight = _composed_stm(s, candidate, stamp_s, fusion,
+                                                          support)
+    conf = rules.cell_confidence(weight, views[candidate], fusion)
+    coh01 = rules.shaped_coherence(rules.coherence(s_norm, coh_weight), prom)
+    passed = (conf >= prom.retire_min_confidence) & (coh01 >= prom.min_coherence)
+    qualifies[candidate[passed]] = True
+    return Promotion(qualifies, np.ascontiguousarray(direction[passed], np.float32))
+
+
+def _composed_stm(s: dict[str, NDArray[np.generic]], candidate: NDArray[np.int64],
+                  stamp_s: float, fusion: FusionConfig,
+                  support: Callable[[NDArray[np.int64]], Support] | None
+                  ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.float64],
+                             NDArray[np.float64]]:
+    """(direction, |S|, W decayed to `stamp_s`, coherence weight) of the candidate cells' STM,
+    with the other layers' `support` added where given: what promotion and retirement judge."""
     weight = s["weight"][candidate] * rules.decay_factor(
         stamp_s - s["last_seen_s"][candidate], fusion.stm_half_life_s)
     s_norm, coh_weight = s["s_norm"][candidate], s["coherence_weight"][candidate]
@@ -427,11 +433,7 @@ def recent_contradictions(fused: FusionResult, promoted: Promotion, stamp_s: flo
                                 _inverse(s_norm).astype(np.float32))
         weight = weight + extra.weight
         coh_weight = coh_weight + extra.coherence_weight
-    conf = rules.cell_confidence(weight, views[candidate], fusion)
-    coh01 = rules.shaped_coherence(rules.coherence(s_norm, coh_weight), prom)
-    passed = (conf >= prom.retire_min_confidence) & (coh01 >= prom.min_coherence)
-    qualifies[candidate[passed]] = True
-    return Promotion(qualifies, np.ascontiguousarray(direction[passed], np.float32))
+    return direction, s_norm, weight, coh_weight
 
 
 def _accumulate_landmarks(ltm: CellLayer, cells: NDArray[np.int64],
