@@ -976,8 +976,9 @@ class ScoreRequest(Message):
     """Score the map against one text embedding (`dim` little-endian float32).
 
     `region_m` = [x0, y0, x1, y1] in map metres restricts scoring; None scores everything.
-    `heatmap_grid` puts the heatmap on that grid (None: one value per map cell, over the
-    scored cells' bounding box).
+    `heatmap_grid` asks for a picture instead of an answer: the heatmap on that grid, of the
+    cells in the grid's box, and no targets (an XYZ tile; None: targets, and with
+    `include_heatmap` one value per map cell over the scored cells' bounding box).
     """
 
     TYPE: ClassVar[str] = "score_request"

@@ -523,3 +523,29 @@ def test_the_kept_state_composes_as_the_dense_sums_and_as_a_fresh_pass_after_eac
     check([moved[0], extra], 23.0)
     check(placed[:1], 23.0)  # one unturned layer: the single-layer state
     check(placed, 23.0)  # and back
+
+
+@pytest.mark.parametrize("dtype", ["float16", "int8"])
+@pytest.mark.parametrize("decays", [False, True])
+def test_a_region_pass_scores_the_regions_cells_as_the_full_pass(dtype, decays,
+                                                                torch_on_one_thread):
+    """An XYZ tile reads only the chunks that meet it: inside its box every figure but the
+    rank (whose contrast is the map's) is the full pass's, under rotated, overlapping layers."""
+    rng = np.random.default_rng(11)
+    placed = _fleet_of_layers(rng, dtype, decays)
+    config = MappingConfig().replace(fusion={"embedding_dtype": dtype})
+    chunks = sum(len([c for c in p.layer if c.size]) for p in placed)
+    for box in [(-0.4, -0.3, 0.35, 0.5), (0.0, 0.0, 2.0, 2.0), (-5.0, -5.0, 5.0, 5.0)]:
+        q = rng.normal(size=16)
+        full = scoring.restrict(scoring.score_layers(placed, q, 25.0, config), box)
+        region = scoring.restrict(scoring.score_layers_many(placed, q[None, :], 25.0, config,
+                                                            region_m=box)[0], box)
+        assert len(full) > 0
+        order_full = np.lexsort(full.cells.T[::-1])
+        order_region = np.lexsort(region.cells.T[::-1])
+        np.testing.assert_array_equal(full.cells[order_full], region.cells[order_region])
+        for name in ("cosine", "coherence", "confidence", "heat"):
+            np.testing.assert_array_equal(getattr(region, name)[order_region],
+                                          getattr(full, name)[order_full], err_msg=name)
+    small = scoring.chunks_meeting(scoring._occupied(placed), (-0.4, -0.3, 0.35, 0.5))
+    assert sum(len(c) for _, c in small) < chunks  # the small box read fewer chunks

@@ -1,7 +1,7 @@
 """Big maps on one host: a synthetic site shaped like a real map, its exact targets found
 without scoring every cell (`services/mapper/pruning.py`), and what that costs beside the
 exhaustive pass on the same map in the same run; and an XYZ heatmap tile over the site's centre
-as the services make it (`tile_ms_p50`: today a full pass, restricted to the tile, pooled to its
+as the services make it (`tile_ms_p50`: a pass over the chunks that meet the tile, pooled to its
 pixels and drawn).
 
 The site (`room_site`) is a square of rooms 6 m a side at the map's resolution: each room has
@@ -150,11 +150,11 @@ TILE_QUESTIONS = 5
 
 
 def _tile_ms(placed: list[scoring.PlacedLayer], config: MappingConfig,
-             cache: scoring.ScoringCache, questions: list[NDArray[np.float32]],
-             map_cells: NDArray[np.int64]) -> list[float]:
-    """Milliseconds per XYZ tile as the services make it: the pass over the map, the cells in
-    the tile, pooled to its pixels and drawn as a PNG. The tile is the one over the site's
-    centre at the zoom of one pixel per cell of the default tiling square."""
+             questions: list[NDArray[np.float32]], map_cells: NDArray[np.int64]) -> list[float]:
+    """Milliseconds per XYZ tile as the mapper and the query service make it: the pass over
+    the chunks that meet the tile, its cells pooled to its pixels and drawn as a PNG. The
+    tile is the one over the site's centre at the zoom of one pixel per cell of the default
+    tiling square."""
     tiling = QuerySettings()
     resolution_m = config.fusion.resolution_m
     zoom = max(0, round(math.log2(tiling.tile_world_side_m / (TILE_PX * resolution_m))))
@@ -166,7 +166,8 @@ def _tile_ms(placed: list[scoring.PlacedLayer], config: MappingConfig,
     spent = []
     for q in questions:
         start = time.perf_counter()
-        scores = scoring.score_layers_many(placed, q[None, :], 0.0, config, None, cache)[0]
+        scores = scoring.score_layers_many(placed, q[None, :], 0.0, config,
+                                           region_m=grid.box_m())[0]
         inside = scoring.restrict(scores, grid.box_m())
         raster = scoring.pooled_heatmap(inside, grid.origin_m, grid.cell_m, grid.width,
                                         grid.height)
@@ -232,8 +233,7 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
         equal &= same
         uniform_scored.append(stats.cells_scored / stats.cells)
     map_cell_array = cache.state(scoring._occupied(placed), 0.0, config).cells["cells"]
-    tile_ms = _tile_ms(placed, config, cache, _questions(protos, TILE_QUESTIONS, rng),
-                       map_cell_array)
+    tile_ms = _tile_ms(placed, config, _questions(protos, TILE_QUESTIONS, rng), map_cell_array)
     layer_bytes = sum(p.layer.nbytes() for p in placed)
     map_cells = int(map_cell_array.shape[0])
     bound_bytes = index.nbytes

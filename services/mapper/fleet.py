@@ -550,11 +550,16 @@ class FleetMap:
 
     def scores_many(self, text_embeddings: NDArray[np.floating], memory: str,
                     now_s: float | None = None, executor: Executor | None = None,
-                    candidates: int = 0) -> list[scoring.CellScores]:
+                    candidates: int = 0,
+                    region_m: tuple[float, float, float, float] | None = None
+                    ) -> list[scoring.CellScores]:
         """Scores for k text embeddings (k x D) at once: one pass over the map serves them all
         (on `executor`'s threads as well, when given), and finds each one's `candidates`
         best-ranked cells (`target_candidates`) for all at once. One pass at a time: passes
-        share a cache per memory."""
+        share a cache per memory. With `region_m`, one memory's pass reads only the chunks
+        that meet the box, exact inside it (`scoring.score_layers_many`); the fused memory
+        picks each cell's memory by rank, whose contrast is taken over the whole map, so it
+        takes the full pass."""
         if memory not in MEMORIES:
             raise ValueError(f"unknown memory {memory!r}; expected one of {MEMORIES}")
         now = self._now(now_s)
@@ -565,7 +570,7 @@ class FleetMap:
                 scoring.fuse_memories_many(stm, ltm), candidates)
         return scoring.score_layers_many(self.placed_layers(memory), text_embeddings, now,
                                          self.config, executor, self._score_caches[memory],
-                                         candidates)
+                                         candidates, region_m)
 
     def target_candidates(self, top_k: int | None = None) -> int:
         """The best-ranked cells that `targets` looks among for `top_k` targets."""

@@ -31,6 +31,7 @@ from crossmaps.services.mapper.join import JoinBuffer
 from crossmaps.services.mapper.overview import LandmarkCells, Trajectories, landmarks
 from crossmaps.services.mapper.scoring import CellScores, pass_pool, pooled_heatmap
 from crossmaps.services.mapper.scoring import heatmap as rasterise
+from crossmaps.services.mapper.scoring import restrict as scoring_restrict
 from crossmaps.services.mapper.store import (
     BackgroundCommitter,
     MapStore,
@@ -814,7 +815,13 @@ class MapperNode:
                    executor: Executor | None = None) -> Iterator[wire.ScoreReply]:
         """Answer requests of one memory and width with one pass over the map (on the
         executor's threads as well, when there is one). The pass is done by the time this
-        returns; the replies (targets, rasters) come in request order, each when ready."""
+        returns; the replies (targets, rasters) come in request order, each when ready.
+        Requests for a heatmap on a grid of their own are pictures, each drawn alone."""
+        if any(r.heatmap_grid is not None for r in requests):
+            questions = [r for r in requests if r.heatmap_grid is None]
+            answers = self.score_many(questions, executor) if questions else iter(())
+            return iter([self._picture(r) if r.heatmap_grid is not None else next(answers)
+                         for r in requests])
         with self.lock:
             fleet = self.fleet
             if fleet is None:
@@ -841,15 +848,34 @@ class MapperNode:
         return (executor.map(answer, pairs) if executor is not None and len(pairs) > 1
                 else map(answer, pairs))
 
+    def _picture(self, request: wire.ScoreRequest) -> wire.ScoreReply:
+        """The heatmap on the request's grid, from the cells in the grid's box (a pass over
+        the chunks that meet it for one memory: an XYZ tile costs what its cells cost), and no
+        targets: a picture, not a question."""
+        grid = request.heatmap_grid
+        assert grid is not None
+        box = grid.box_m()
+        with self.lock:
+            fleet = self.fleet
+            if fleet is None:
+                return wire.ScoreReply(memory=request.memory, targets=(), heatmap=None,
+                                       cells_scored=0, map_stamp_s=None, found=False)
+            if request.dim != fleet.dim:
+                raise wire.WireError("shape", f"query width {request.dim} != map's {fleet.dim}")
+            scores = fleet.scores_many(request.embedding_array()[None, :], request.memory,
+                                       region_m=box)[0]
+            stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
+        inside = scoring_restrict(scores, box)
+        raster = pooled_heatmap(inside, grid.origin_m, grid.cell_m, grid.width, grid.height)
+        return wire.ScoreReply(
+            memory=request.memory, targets=(), cells_scored=len(inside), map_stamp_s=stamp,
+            heatmap=wire.Heatmap.build(raster.origin_m, raster.resolution_m, raster.values),
+            found=False)
+
     def _reply(self, result: QueryResult, request: wire.ScoreRequest,
                stamp: float | None) -> wire.ScoreReply:
         heat = None
-        grid = request.heatmap_grid
-        if request.include_heatmap and grid is not None:
-            raster = pooled_heatmap(result.scores, grid.origin_m, grid.cell_m, grid.width,
-                                    grid.height)
-            heat = wire.Heatmap.build(raster.origin_m, raster.resolution_m, raster.values)
-        elif request.include_heatmap and len(result.scores):
+        if request.include_heatmap and len(result.scores):
             raster = rasterise(result.scores)
             heat = wire.Heatmap.build(raster.origin_m, raster.resolution_m, raster.values)
         targets = tuple(wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score,

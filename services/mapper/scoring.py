@@ -149,7 +149,9 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
                       now_s: float, config: MappingConfig,
                       executor: Executor | None = None,
                       cache: ScoringCache | None = None,
-                      candidates: int = 0) -> list[CellScores]:
+                      candidates: int = 0,
+                      region_m: tuple[float, float, float, float] | None = None
+                      ) -> list[CellScores]:
     """Score every cell against k text embeddings (k x D) in one pass over the map.
 
     The per-cell bookkeeping (decay, coherence, confidence, overlaps) is done once per chunk
@@ -161,12 +163,22 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     chunks their cells land in (`ScoringCache`), and a question asked before is multiplied only
     with the chunks that changed since. With `candidates`, each query's that many best-ranked
     cells are found for all k at once (`best_ranked`).
+
+    With `region_m`, only the chunks whose placed footprint meets that box are read, and the
+    bookkeeping is done for them alone (no `cache`): every cell inside the box composes from
+    exactly those chunks, so its cosine, coherence, confidence and heat are the full pass's;
+    the cells around it are partial and the background of `rank` is the region's, so the
+    caller keeps the box's cells and draws their heat (an XYZ tile), at a cost that follows
+    the box, not the map.
     """
     queries = np.stack([unit_query(q) for q in np.atleast_2d(text_embeddings)])
     for p in placed:
         if p.layer.dim != queries.shape[1]:
             raise ValueError(f"query width {queries.shape[1]} != map's {p.layer.dim}")
     layers = _occupied(placed)
+    if region_m is not None:
+        layers = chunks_meeting(layers, region_m)
+        cache = None
     if not layers:
         return [_empty_scores(config.fusion.resolution_m) for _ in queries]
     chunks = [chunk for _, layer_chunks in layers for chunk in layer_chunks]
@@ -398,6 +410,28 @@ class CellLayout:
     """Where layers compose: each entry's cell (an index into the pass's cells)."""
     position: NDArray[np.int16] | None = None
     """Where layers compose: each entry's place among its cell's entries."""
+
+
+def chunks_meeting(layers: list[tuple[PlacedLayer, list[Chunk]]],
+                   region_m: tuple[float, float, float, float]
+                   ) -> list[tuple[PlacedLayer, list[Chunk]]]:
+    """Of each layer, the chunks whose placed footprint (grown by a cell: placing a cell's
+    centre moves it by up to half a diagonal) meets the box [x0, y0, x1, y1]."""
+    x0, y0, x1, y1 = region_m
+    kept = []
+    for p, chunks in layers:
+        side_m = p.layer.chunk_cells * p.layer.resolution_m
+        keys = np.array([chunk.key for chunk in chunks], np.float64).reshape(-1, 2)
+        corners = np.stack([keys + offset for offset in ((0, 0), (1, 0), (0, 1), (1, 1))],
+                           axis=1) * side_m
+        placed_corners = corners @ p.map_T_layer[:2, :2].T + p.map_T_layer[:2, 3]
+        low = placed_corners.min(axis=1) - p.layer.resolution_m
+        high = placed_corners.max(axis=1) + p.layer.resolution_m
+        meets = (low[:, 0] <= x1) & (high[:, 0] >= x0) & (low[:, 1] <= y1) & (high[:, 1] >= y0)
+        inside = [chunk for chunk, hit in zip(chunks, meets.tolist(), strict=True) if hit]
+        if inside:
+            kept.append((p, inside))
+    return kept
 
 
 def _occupied(placed: list[PlacedLayer]) -> list[tuple[PlacedLayer, list[Chunk]]]:

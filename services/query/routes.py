@@ -242,8 +242,8 @@ async def get_heatmap_tile(
     except TileError as exc:
         return JSONResponse(ErrorResponse(error="not_found", detail=str(exc)).model_dump(),
                             status_code=404)
-    request = wire.TextQueryRequest(text=text, memory=memory, top_k=1, region_m=grid.box_m(),
-                                    include_heatmap=True, heatmap_grid=grid)
+    request = wire.TextQueryRequest(text=text, memory=memory, top_k=1, include_heatmap=True,
+                                    heatmap_grid=grid)
     reply = await in_thread(limiter, service.query, request)
     heat = reply.heatmap or wire.Heatmap.build(
         grid.origin_m, grid.cell_m, np.full((grid.height, grid.width), np.nan, np.float32))
