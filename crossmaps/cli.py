@@ -401,8 +401,9 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     extra = {"encoder_id": args.encoder_id} if args.encoder_id else {}
     if args.tile_grids:
         extra["tiling"] = _tiling(args.tile_grids)
-    config = EncoderConfig(**extra, batch=BatcherConfig(max_batch_tiles=args.max_batch_tiles,
-                                                        max_wait_ms=args.max_wait_ms))
+    config = EncoderConfig(**extra, batch=BatcherConfig(
+        max_batch_tiles=args.max_batch_tiles, max_wait_ms=args.max_wait_ms,
+        max_queue_wait_ms=args.max_queue_wait_ms))
     stop = _stop_on_signals()
     try:
         embedder = make_embedder(args.encoder, **options)
@@ -591,6 +592,9 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
                          help="coarse and fine tile grids (default 8x4,16x8)")
     encoder.add_argument("--max-batch-tiles", type=int, default=640)
     encoder.add_argument("--max-wait-ms", type=float, default=10.0)
+    encoder.add_argument("--max-queue-wait-ms", type=float, default=None,
+                         help="give up frames that waited longer (below the mapper's join "
+                              "timeout; default: never)")
     add_metrics_argument(encoder, ENCODER_METRICS_PORT)
     encoder.set_defaults(func=_cmd_encoder)
 

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import threading
+import time
 from concurrent.futures import CancelledError, Future
 
 import numpy as np
 import pytest
 
-from crossmaps.services.encoder.batching import BatcherConfig, BatcherError, MicroBatcher
+from crossmaps.services.encoder.batching import (
+    BatcherConfig,
+    BatcherError,
+    MicroBatcher,
+    StaleFrameError,
+)
 from crossmaps.services.encoder.embedder import Embedder, FrameForEncoding
 from crossmaps.shared.config import TileScale
 from crossmaps.shared.tiles import TileLayout
@@ -306,3 +312,21 @@ def test_close_cancelling_drops_the_waiting_and_leaves_the_running_batch() -> No
     batcher.close()
     assert not batcher.running() and batcher.stats().running_frames == 0
     assert [ids for _, ids in embedder.batches] == [[1]]
+
+
+def test_frames_that_waited_past_the_bound_are_given_up_unencoded() -> None:
+    config = BatcherConfig(max_batch_tiles=100, max_wait_ms=0.0, max_queue_wait_ms=50.0)
+    batcher, embedder, gate, first = held_batcher(config)
+    with batcher:
+        old = [batcher.submit(frame(i), SMALL, key=f"rover-{i}") for i in (1, 2)]
+        time.sleep(0.2)  # both wait past 50 ms behind frame 0
+        gate.set()
+        check_result(first, 0, BIG)
+        for future in old:
+            with pytest.raises(StaleFrameError):
+                future.result(WAIT_S)
+        fresh = batcher.submit(frame(3), SMALL, key="rover-1")
+        check_result(fresh, 3, SMALL)
+    assert [ids for _, ids in embedder.batches] == [[0], [3]]
+    stats = batcher.stats()
+    assert (stats.frames_stale, stats.frames_done) == (2, 2)

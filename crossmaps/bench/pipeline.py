@@ -32,6 +32,9 @@ from crossmaps.tools.procs import cpu_seconds, free_port, sim_bridge_argv
 from crossmaps.tools.stack import Stack
 
 SCENARIO = "fleet-bench"
+ENCODER_MAX_QUEUE_WAIT_MS = 2500.0
+"""Half the mapper's join timeout (5 s): an overloaded encoder gives up the frames whose
+geometry the join will have let go, instead of making every frame late."""
 
 
 def _wait_sources_ready(stack: Stack, names: list[str], timeout_s: float) -> None:
@@ -75,7 +78,8 @@ def bench_pipeline(rovers: int = 4, fps: float = 10.0, seconds: float = 30.0,
         stack.spawn("router", ["router", "--listen", endpoint, *shm])
         stack.spawn("mapper", ["mapper", "--connect", endpoint, *shm])
         stack.spawn("encoder", ["encoder", "--connect", endpoint, *shm, "--encoder", "oracle",
-                                "--embedder-option", "label_noise=0.3"])
+                                "--embedder-option", "label_noise=0.3",
+                                "--max-queue-wait-ms", str(ENCODER_MAX_QUEUE_WAIT_MS)])
         with open_session(ZenohFlags(connect=(endpoint,), shared_memory=shared_memory)) as s:
             client = MapClient(s, timeout_s=10.0)
             client.wait_until_alive(120.0)

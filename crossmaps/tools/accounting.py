@@ -24,7 +24,8 @@ MAPPER_JOINED_LOSSES = ("drop.queue_full", "drop.fusion_error", "drop.model_mism
 MAPPER_FRAME_LOSSES = ("join.orphan_frame", "join.evicted_frame", "join.late_frame",
                        *MAPPER_JOINED_LOSSES)
 """Every mapper counter that stands for one frame that reached it and was not fused."""
-ENCODER_CAUSES = ("drop.superseded", "drop.overloaded", "drop.queue_full", "drop.encode_error")
+ENCODER_CAUSES = ("drop.superseded", "drop.stale", "drop.overloaded", "drop.queue_full",
+                  "drop.encode_error")
 """Encoder drops: each is why a mapper orphan (or, without a frame, nothing) happened."""
 
 

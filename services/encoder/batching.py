@@ -36,6 +36,10 @@ class BatcherError(RuntimeError):
     """The batcher is closed or its queue is full."""
 
 
+class StaleFrameError(RuntimeError):
+    """A frame waited longer than `max_queue_wait_ms` and was given up unencoded."""
+
+
 @dataclass(frozen=True)
 class BatcherConfig:
     """Batch size, latency bound and queue bound of the micro-batcher."""
@@ -51,6 +55,12 @@ class BatcherConfig:
     per_key_frames: int = 4
     """Frames of one key that may wait for a batch; a newer one past this replaces the oldest
     (0: no bound per key, only `max_pending_frames`)."""
+    max_queue_wait_ms: float | None = None
+    """A frame that waited longer than this when its batch is taken is not encoded (its future
+    fails with StaleFrameError, counted): on an overloaded host its frame has most likely left
+    the mapper's join already, and encoding it would only make the fresh frames late too. Set
+    it below the mapper's `join_timeout_s`; None (beside a CPU model whose frames take seconds
+    each) never gives a frame up."""
     wait_samples: int = 2048
     """Queue waits kept for the p50/p99 figures."""
 
@@ -65,6 +75,8 @@ class BatcherConfig:
             raise ValueError(f"per_key_frames must be >= 0, got {self.per_key_frames}")
         if self.wait_samples < 1:
             raise ValueError(f"wait_samples must be >= 1, got {self.wait_samples}")
+        if self.max_queue_wait_ms is not None and not self.max_queue_wait_ms > 0:
+            raise ValueError(f"max_queue_wait_ms must be > 0, got {self.max_queue_wait_ms}")
 
 
 @dataclass(frozen=True)
@@ -76,6 +88,8 @@ class BatcherStats:
     frames_replaced: int
     frames_cancelled: int
     frames_rejected: int
+    frames_stale: int
+    """Frames given up unencoded after `max_queue_wait_ms`."""
     errors: int
     """Frames whose batch raised (their futures carry the exception)."""
     batches: int
@@ -117,7 +131,7 @@ class MicroBatcher:
         self._started_s = time.monotonic()
         self._waits_ms: deque[float] = deque(maxlen=self.config.wait_samples)
         self._frames_in = self._frames_done = self._replaced = self._cancelled = 0
-        self._rejected = self._errors = self._batches = self._tiles = 0
+        self._rejected = self._errors = self._batches = self._tiles = self._stale = 0
         self._busy_s = 0.0
         self._running = 0
         self._worker = threading.Thread(target=self._run, name=name, daemon=True)
@@ -166,7 +180,8 @@ class MicroBatcher:
             return BatcherStats(
                 frames_in=self._frames_in, frames_done=self._frames_done,
                 frames_replaced=self._replaced, frames_cancelled=self._cancelled,
-                frames_rejected=self._rejected, errors=self._errors, batches=self._batches,
+                frames_rejected=self._rejected, frames_stale=self._stale, errors=self._errors,
+                batches=self._batches,
                 tiles_done=self._tiles,
                 tiles_per_s=self._tiles / self._busy_s if self._busy_s > 0 else 0.0,
                 busy_fraction=min(1.0, self._busy_s / lifetime_s),
@@ -238,6 +253,7 @@ class MicroBatcher:
         """Pop the oldest frame and the next frames of its layout that fit (lock held)."""
         layout = self._pending[0].layout
         batch: list[_Pending] = []
+        stale: list[_Pending] = []
         tiles = 0
         kept: deque[_Pending] = deque()
         while self._pending:
@@ -255,10 +271,19 @@ class MicroBatcher:
             if not item.future.set_running_or_notify_cancel():
                 self._cancelled += 1
                 continue
-            self._waits_ms.append((now_s - item.submitted_s) * 1000.0)
+            waited_ms = (now_s - item.submitted_s) * 1000.0
+            if self.config.max_queue_wait_ms is not None \
+                    and waited_ms > self.config.max_queue_wait_ms:
+                self._stale += 1
+                stale.append(item)
+                continue
+            self._waits_ms.append(waited_ms)
             batch.append(item)
             tiles += layout.tile_count
         self._pending = kept
+        for item in stale:  # outside the batch: their callers hear at once
+            item.future.set_exception(StaleFrameError(f"waited over "
+                                                      f"{self.config.max_queue_wait_ms} ms"))
         return batch
 
     def _encode(self, batch: list[_Pending]) -> None:

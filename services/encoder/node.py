@@ -6,8 +6,10 @@ falls to its rank among the live encoders, so in steady state each frame is enco
 (the mapper counts a duplicate, and a frame nobody encoded as an orphan, while membership changes).
 Within its share, each rover's frames wait in a small bounded queue (`BatcherConfig.
 per_key_frames`): a burst is encoded, and only past the bound does the rover's oldest waiting
-frame make way (counted as `drop.superseded`). Frames of all rovers are batched together, and
-so are the texts of the questions that arrive while the text model is busy.
+frame make way (counted as `drop.superseded`); with `max_queue_wait_ms`, a frame that waited
+longer is given up unencoded (`drop.stale`: on an overloaded host the mapper's join has let its
+frame go). Frames of all rovers are batched together, and so are the texts of the questions
+that arrive while the text model is busy.
 """
 
 from __future__ import annotations
@@ -27,7 +29,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 import zenoh
 
-from crossmaps.services.encoder.batching import BatcherConfig, BatcherError, MicroBatcher
+from crossmaps.services.encoder.batching import (
+    BatcherConfig,
+    BatcherError,
+    MicroBatcher,
+    StaleFrameError,
+)
 from crossmaps.services.encoder.embedder import Embedder, FrameForEncoding
 from crossmaps.shared import wire
 from crossmaps.shared.config import TilingConfig
@@ -237,6 +244,9 @@ class EncoderNode:
             embeddings = future.result()
         except CancelledError:
             self.drops.add("superseded")  # a newer frame of the same rover replaced it
+            return
+        except StaleFrameError:
+            self.drops.add("stale")  # it waited past max_queue_wait_ms: its frame is gone
             return
         except Exception as exc:
             logger.warning("encoding %s/%d failed: %s", frame.rover_id, frame.seq, exc)
