@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import shutil
 import time
 from collections.abc import Callable, Iterator
@@ -175,6 +176,101 @@ def test_the_page_follows_a_views_events(stack, browser) -> None:
         if "bridge-views" in processes.running:
             processes.stop("bridge-views")
         browser.get("about:blank")  # closes the event stream
+
+
+SQUARE = {"origin_m": [-204.8, -204.8], "side_m": 409.6, "tile_px": 256, "max_zoom": 22}
+TILE_URL = re.compile(r"api/v1/heatmap/(\d+)/(\d+)/(\d+)\.png\?text=a\+chair&memory=stm"
+                      r"(&vmin=[-+.e\d]+&vspan=[-+.e\d]+)?")
+
+
+def test_tile_zoom_and_visible_tiles(stack, browser) -> None:
+    """The page's tile arithmetic against hand-computed values, on the default square (409.6 m,
+    256-pixel tiles): at 10 px/m a tile pixel of z = 4 (0.1 m) is a screen pixel; at 15 px/m
+    log2(409.6 * 15 / 256) = 4.58 rounds to 5, as does 10 px/m at device ratio 2; zooms clamp
+    to [0, 22]. A 512 x 256 px view at 10 px/m centred on (1, 1) spans x -24.6..26.6 and
+    y -11.8..13.8 m: tiles x = floor((x + 204.8) / 25.6) = 7..9 and y = floor((204.8 - y) /
+    25.6) = 7..8, row by row; tile (7, 7) has its north-west corner at (-25.6, 25.6)."""
+    _, _, url = stack
+    browser.get(f"{url}/?refresh_ms=3000")
+    _until("the page's script", lambda: browser.execute_script("return !!window.crossmaps"))
+    got = browser.execute_async_script("""
+        const [square, done] = arguments;
+        import(new URL("static/mapview.js", location.href).href).then(m => {
+          const view = new m.View();
+          Object.assign(view, {width: 512, height: 256, cx: 1, cy: 1, pxPerM: 10});
+          done({zooms: [10, 15, 0.1, 1e9].map(p => m.tileZoom(square, p))
+                         .concat([m.tileZoom(square, 10, 2)]),
+                tiles: m.visibleTiles(square, 4, view)
+                         .map(t => [t.z, t.x, t.y, t.west_m, t.north_m, t.side_m])});
+        });""", SQUARE)
+    assert got["zooms"] == [4, 5, 0, 22, 5]
+    assert [t[:3] for t in got["tiles"]] == [[4, 7, 7], [4, 8, 7], [4, 9, 7], [4, 7, 8],
+                                             [4, 8, 8], [4, 9, 8]]
+    assert got["tiles"][0][3:] == pytest.approx([-25.6, 25.6, 25.6])
+    assert got["tiles"][-1][3:] == pytest.approx([25.6, 0.0, 25.6])
+    browser.get("about:blank")
+
+
+def test_a_big_map_draws_its_heatmap_from_tiles(stack, browser, screenshots) -> None:
+    """With the threshold forced to 0 cells (`?tile_cells=0`) the page asks for no JSON
+    heatmap and draws XYZ tiles: at the zoom whose pixel is the screen's, the visible ones, on
+    the scale of tile (0, 0, 0); and the canvas shows each tile's own pixels where they fall
+    (heat where the map is observed, the background where it is not)."""
+    from selenium.webdriver.common.by import By
+
+    _, _, url = stack
+    driver = browser
+    with httpx.Client(base_url=url, timeout=30.0) as http:
+        assert http.get("/api/v1/map").json()["cells"]["stm"] > 0  # the test above mapped
+        driver.get(f"{url}/?refresh_ms=3000&tile_cells=0")
+        _until("the page's script", lambda: driver.execute_script("return !!window.crossmaps"))
+        driver.find_element(By.CSS_SELECTOR, "input[name=memory][value=stm]").click()
+        driver.find_element(By.ID, "text").send_keys("a chair")
+        driver.find_element(By.ID, "ask-button").click()
+        state = _until("the tiles drawn", lambda: (
+            (s := _page_state(driver))["tiled"] and s["drawn"]["tiles"]
+            and all(t["exact"] for t in s["drawn"]["tiles"]) and s), timeout_s=60.0)
+        image = _screenshot(driver, screenshots, "page-tiles.png")
+        assert _page_state(driver)["drawn"]["tiles"] == state["drawn"]["tiles"]  # unmoved
+        assert state["answer"]["targets"] and state["tiles"]["failed"] == 0
+        # The scale is the whole square's (tile 0/0/0, fetched first, as it is).
+        requested = state["tiles"]["requested"]
+        assert all(TILE_URL.fullmatch(u) for u in requested), requested
+        assert TILE_URL.fullmatch(requested[0]).groups() == ("0", "0", "0", None)
+        whole = http.get(f"/{requested[0]}")
+        low, high = (float(whole.headers[f"x-heatmap-{k}"]) for k in ("min", "max"))
+        assert state["tiles"]["range"] == {"lo": low, "hi": high, "span": high - low}
+        # The zoom whose pixel is the screen's: log2(side * px/m / 256), rounded.
+        zoom = round(math.log2(409.6 * state["drawn"]["px_per_m"] / 256))
+        drawn = state["drawn"]["tiles"]
+        assert {t["z"] for t in drawn} == {zoom} and zoom > 0
+        assert all(t["url"] in requested for t in drawn)
+        left, top = _canvas_offset(driver)
+        heat = background = heat_match = background_match = 0
+        for tile in drawn:
+            png = http.get(f"/{tile['url']}").content
+            pixels = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+            step = tile["size_px"] / 256
+            for row in range(1, 255, 3):
+                for column in range(1, 255, 3):
+                    block = pixels[row - 1:row + 2, column - 1:column + 2].reshape(-1, 4)
+                    if not (block == block[0]).all():
+                        continue  # an edge: the screen may show its neighbour
+                    px = round(left + tile["x_px"] + (column + 0.5) * step)
+                    py = round(top + tile["y_px"] + (row + 0.5) * step)
+                    if not (0 <= px < image.shape[1] and 0 <= py < image.shape[0]):
+                        continue
+                    screen = image[py, px].astype(int)
+                    if block[0, 3] == 255:
+                        heat += 1
+                        heat_match += np.abs(screen - block[0, :3]).max() <= 24
+                    elif block[0, 3] == 0:
+                        background += 1
+                        background_match += np.abs(screen - (16, 14, 13)).max() <= 24
+        # Grid lines, landmarks, rings and labels cover a few of them.
+        assert heat > 50 and heat_match >= 0.8 * heat, (heat, heat_match)
+        assert background > 50 and background_match >= 0.8 * background
+    driver.get("about:blank")
 
 
 def test_live_page_in_a_real_browser(stack, browser, screenshots) -> None:

@@ -356,6 +356,9 @@ def test_health_ready_and_map(live: LiveServer, http: httpx.Client) -> None:
     extent = stats["extent"]
     assert extent["x_min_m"] < extent["x_max_m"] and extent["y_min_m"] < extent["y_max_m"]
     assert stats["last_update_s"] is not None and stats["dim"] == 384
+    # the default square of the XYZ tiles, for a client to place them
+    assert stats["tiles"] == {"origin_m": [-204.8, -204.8], "side_m": 409.6, "tile_px": 256,
+                              "max_zoom": 22}
 
 
 @pytest.mark.integration

@@ -32,6 +32,7 @@ from crossmaps.services.query.schemas import (
     QueryText,
     ReadyResponse,
     RoversResponse,
+    TileSquare,
     ViewCreateRequest,
     ViewResponse,
     ViewsResponse,
@@ -264,8 +265,12 @@ async def get_heatmap_tile(
 @api.get("/map", response_model=MapResponse, tags=["map"], summary="What the map holds",
          responses=UPSTREAM_ERRORS)
 async def get_map(service: ServiceDep, limiter: LimiterDep) -> MapResponse:
-    """Extent, cells per memory, the rovers seen (frames fused each) and the last update."""
-    return MapResponse.from_wire(await in_thread(limiter, service.stats))
+    """Extent, cells per memory, the rovers seen (frames fused each), the last update, and
+    the square that the heatmap's XYZ tiles split (so that a client places them)."""
+    settings = service.settings
+    tiles = TileSquare(origin_m=settings.tile_world_origin_m,
+                       side_m=settings.tile_world_side_m, tile_px=TILE_PX, max_zoom=MAX_ZOOM)
+    return MapResponse.from_wire(await in_thread(limiter, service.stats), tiles)
 
 
 @api.get("/rovers", response_model=RoversResponse, tags=["map"],

@@ -133,8 +133,20 @@ class QueryResponse(BaseModel):
             cells_scored=reply.cells_scored, map_stamp_s=reply.map_stamp_s, found=reply.found)
 
 
+class TileSquare(BaseModel):
+    """The square that XYZ heatmap tiles split (`/api/v1/heatmap/{z}/{x}/{y}.png`): tile
+    (0, 0, 0) is all of it, zoom z has 2^z x 2^z tiles of `tile_px` pixels, x east and y south
+    from its north-west corner."""
+
+    origin_m: tuple[wire.Coord, wire.Coord] = Field(
+        description="The square's lower-left (south-west) corner, map frame.")
+    side_m: float = Field(gt=0, description="The square's side.")
+    tile_px: int = Field(gt=0, description="Pixels on a tile's side.")
+    max_zoom: int = Field(ge=0, description="The deepest zoom served.")
+
+
 class MapResponse(BaseModel):
-    """What the map holds."""
+    """What the map holds, and the square its heatmap tiles split."""
 
     extent: Region | None = Field(description="Bounding box of every placed cell; null when "
                                               "the map has none.")
@@ -145,14 +157,16 @@ class MapResponse(BaseModel):
     model_id: wire.ModelId | None = Field(
         description="The embedding model the map was built with.")
     dim: wire.Dim | None
+    tiles: TileSquare
 
     @classmethod
-    def from_wire(cls, stats: wire.MapStats) -> MapResponse:
+    def from_wire(cls, stats: wire.MapStats, tiles: TileSquare) -> MapResponse:
         return cls(
             extent=None if stats.extent_m is None else Region.from_box(stats.extent_m),
             cells=dict(stats.cells),
             rovers=list(stats.rovers),
-            last_update_s=stats.last_update_s, model_id=stats.model_id, dim=stats.dim)
+            last_update_s=stats.last_update_s, model_id=stats.model_id, dim=stats.dim,
+            tiles=tiles)
 
 
 class RoverPoseModel(BaseModel):

@@ -73,6 +73,30 @@ export function heatmapImage(heat) {
   return {canvas, lo, hi};
 }
 
+/** The XYZ zoom whose pixel is closest to a device pixel (nearest in log scale): a tile pixel
+ * of zoom z is side_m / (tile_px 2^z) metres, a device pixel 1 / (pxPerM ratio) metres. */
+export function tileZoom(square, pxPerM, ratio = 1) {
+  const z = Math.round(Math.log2(square.side_m * pxPerM * ratio / square.tile_px));
+  return Math.max(0, Math.min(square.max_zoom, z));
+}
+
+/** The tiles of zoom z that meet the view, x east and y south from the square's north-west
+ * corner: [{z, x, y, west_m, north_m, side_m}]. */
+export function visibleTiles(square, z, view) {
+  const count = 2 ** z, side = square.side_m / count;
+  const west = square.origin_m[0], north = square.origin_m[1] + square.side_m;
+  const [mx0, my1] = view.toMap(0, 0), [mx1, my0] = view.toMap(view.width, view.height);
+  const x0 = Math.max(0, Math.floor((mx0 - west) / side));
+  const x1 = Math.min(count - 1, Math.floor((mx1 - west) / side));
+  const y0 = Math.max(0, Math.floor((north - my1) / side));
+  const y1 = Math.min(count - 1, Math.floor((north - my0) / side));
+  const tiles = [];
+  for (let y = y0; y <= y1; y++) for (let x = x0; x <= x1; x++) {
+    tiles.push({z, x, y, west_m: west + x * side, north_m: north - y * side, side_m: side});
+  }
+  return tiles;
+}
+
 function label(ctx, text, x, y, align, colour = "#e6e6e6") {
   ctx.font = "12px system-ui, sans-serif";
   ctx.textAlign = align; ctx.textBaseline = "middle";
@@ -91,10 +115,26 @@ function fmt(value, step) {
 
 /** Everything drawn, in draw order; returns what was drawn where (for hover and tests). */
 export function draw(ctx, view, layers) {
-  const {heat, landmarks, rovers, targets, stale, roversStale} = layers;
-  const drawn = {targets: [], rovers: [], grid_step_m: null, scale_bar_m: null, heatmap: null};
+  const {heat, tiles, landmarks, rovers, targets, stale, roversStale} = layers;
+  const drawn = {targets: [], rovers: [], grid_step_m: null, scale_bar_m: null, heatmap: null,
+                 tiles: null, px_per_m: view.pxPerM};
   ctx.fillStyle = "#0d0e10";
   ctx.fillRect(0, 0, view.width, view.height);
+  if (tiles) {
+    // Each tile's image, or the part of a coarser one (sx, sy, sw) while it loads.
+    ctx.save();
+    ctx.imageSmoothingEnabled = false;
+    ctx.globalAlpha = stale ? 0.35 : 1;
+    drawn.tiles = [];
+    for (const t of tiles) {
+      const [x, y] = view.toScreen(t.west_m, t.north_m);
+      const size = t.side_m * view.pxPerM;
+      if (t.image) ctx.drawImage(t.image, t.sx, t.sy, t.sw, t.sw, x, y, size, size);
+      drawn.tiles.push({z: t.z, x: t.x, y: t.y, x_px: x, y_px: y, size_px: size,
+                        exact: t.exact, url: t.url});
+    }
+    ctx.restore();
+  }
   if (heat) {
     const [x0, y1] = view.toScreen(heat.origin_m[0], heat.origin_m[1] + heat.height * heat.resolution_m);
     const size = heat.resolution_m * view.pxPerM;

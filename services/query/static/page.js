@@ -2,7 +2,7 @@
 // (heatmap and numbered targets), refreshed from the views' event stream where the service has
 // views, otherwise by polling. Same-origin requests only: a browser that was asked for the token
 // (HTTP Basic) sends it again with each of them.
-import {View, draw, heatmapImage, viridisCss} from "./mapview.js";
+import {View, draw, heatmapImage, tileZoom, viridisCss, visibleTiles} from "./mapview.js";
 
 const params = new URLSearchParams(location.search);
 const ROVERS_MS = Number(params.get("refresh_ms")) || 1000;
@@ -10,6 +10,10 @@ const LANDMARKS_MS = 5 * ROVERS_MS;
 const ANSWER_POLL_MS = 3 * ROVERS_MS;
 const ANSWER_WITH_EVENTS_MS = 10 * ROVERS_MS;
 const TOP_K = 5;
+/** From this many stored cells (STM + LTM, GET /api/v1/map) the heatmap comes as XYZ tiles
+ * instead of one JSON value per cell (`?tile_cells=0`: always tiles). */
+const TILE_MIN_CELLS = params.has("tile_cells") ? Number(params.get("tile_cells")) : 200000;
+const MAX_TILES = 256;  // tiles kept per answer: a few screens' worth (256 KiB each decoded)
 
 const $ = id => document.getElementById(id);
 const canvas = $("map");
@@ -22,6 +26,7 @@ const state = {
   stale: false,        // the answer could not be refreshed
   rovers: [], roversAt: 0, roversStale: false,
   landmarks: null, map: null,
+  tiles: null,         // the tiles of one question, memory and map: see tilesFor
   live: "none",        // "events" | "polling" | "none"
   autoFit: true, drawn: null, errors: [], requests: 0,
 };
@@ -105,18 +110,112 @@ function fitView() {
   if (box) view.fit(box); else view.fit([-5, -5, 5, 5]);
 }
 
+// ------------------------------------------------------------------------------ tiles
+
+function mapCells(map) { return (map.cells.stm ?? 0) + (map.cells.ltm ?? 0); }
+
+function tileUrl(tiles, z, x, y, scaled = true) {
+  const query = {text: tiles.text, memory: tiles.memory};
+  if (scaled) Object.assign(query, {vmin: tiles.range.lo, vspan: tiles.range.span});
+  return `api/v1/heatmap/${z}/${x}/${y}.png?${new URLSearchParams(query)}`;
+}
+
+async function fetchTile(url) {
+  state.requests += 1;
+  const response = await fetch(url);
+  if (!response.ok) throw new Error(await explain(response));
+  return {response, image: await createImageBitmap(await response.blob())};
+}
+
+/** The tiles of this answer: one cache per question, memory and map stamp (a new map is a
+ * new picture), the earlier one kept to draw from until the new tiles arrive. The colour
+ * scale of every tile is the range of tile (0, 0, 0), the whole square (X-Heatmap-Min/Max),
+ * so neighbouring tiles and zooms agree; that tile is the first fetched and is cached as it
+ * is, its own range being the scale. */
+function tilesFor(answer) {
+  const key = JSON.stringify([answer.text, answer.memory, answer.result.map_stamp_s]);
+  if (state.tiles && state.tiles.key === key) return;
+  const same = state.tiles && state.tiles.text === answer.text &&
+    state.tiles.memory === answer.memory && state.tiles.range;
+  const previous = same ? state.tiles.images : new Map();  // another question: none of its tiles
+  const tiles = {key, text: answer.text, memory: answer.memory, square: state.map.tiles,
+                 range: null, images: new Map(), previous, requested: [], failed: 0};
+  state.tiles = tiles;
+  const url = tileUrl(tiles, 0, 0, 0, false);
+  tiles.requested.push(url);
+  fetchTile(url).then(({response, image}) => {
+    const lo = Number(response.headers.get("X-Heatmap-Min"));
+    const hi = Number(response.headers.get("X-Heatmap-Max"));
+    const ok = Number.isFinite(lo) && Number.isFinite(hi);
+    tiles.range = {lo: ok ? lo : 0, hi: ok ? hi : 1, span: ok && hi > lo ? hi - lo : 1};
+    tiles.images.set("0/0/0", image);
+    if (state.tiles === tiles) { renderLegend(); render(); }
+  }).catch(e => tileFailed(tiles, e));
+}
+
+function tileFailed(tiles, error) {
+  tiles.failed += 1;
+  if (tiles.failed === 1 && state.tiles === tiles)
+    showAlert(`Heatmap tiles could not be loaded. ${error.message}`, "warning");
+}
+
+function loadTile(tiles, z, x, y) {
+  const key = `${z}/${x}/${y}`;
+  if (tiles.images.has(key)) return;
+  for (const [old, image] of tiles.images) {  // the oldest first; the scale's tile stays
+    if (tiles.images.size < MAX_TILES) break;
+    if (old === "0/0/0") continue;
+    if (image) image.close();
+    tiles.images.delete(old);
+  }
+  tiles.images.set(key, null);  // in flight (or failed: not asked again for this answer)
+  const url = tileUrl(tiles, z, x, y);
+  tiles.requested.push(url);
+  fetchTile(url).then(({image}) => {
+    tiles.images.set(key, image);
+    if (state.tiles === tiles) render();
+  }).catch(e => tileFailed(tiles, e));
+}
+
+/** What to draw for the visible tiles at the zoom of the screen's pixel: each tile's image,
+ * else the earlier map's, else the part of its nearest loaded ancestor. */
+function tileLayer() {
+  const tiles = state.tiles;
+  if (!tiles || !tiles.range) return null;
+  const square = tiles.square;
+  const z = tileZoom(square, view.pxPerM, window.devicePixelRatio || 1);
+  return visibleTiles(square, z, view).map(t => {
+    const key = `${t.z}/${t.x}/${t.y}`;
+    loadTile(tiles, t.z, t.x, t.y);
+    const url = tileUrl(tiles, t.z, t.x, t.y);
+    const image = tiles.images.get(key) || tiles.previous.get(key);
+    if (image) return {...t, image, sx: 0, sy: 0, sw: square.tile_px, exact: true, url};
+    for (let d = 1; d <= t.z; d++) {
+      const parent = tiles.images.get(`${t.z - d}/${t.x >> d}/${t.y >> d}`);
+      if (!parent) continue;
+      const sw = square.tile_px / 2 ** d;
+      return {...t, image: parent, sx: (t.x - ((t.x >> d) << d)) * sw,
+              sy: (t.y - ((t.y >> d) << d)) * sw, sw, exact: false, url};
+    }
+    return {...t, image: null, exact: false, url};
+  });
+}
+
 function render() {
   if (state.autoFit) fitView();
   const answer = state.answer;
   state.drawn = draw(ctx, view, {
-    heat: answer && answer.heat, landmarks: state.landmarks, rovers: state.rovers,
+    heat: answer && answer.heat, tiles: answer && answer.tiled ? tileLayer() : null,
+    landmarks: state.landmarks, rovers: state.rovers,
     targets: answer ? answer.result.targets : [], stale: state.stale,
     roversStale: state.roversStale,
   });
 }
 
 function renderLegend() {
-  const heat = state.answer && state.answer.heat;
+  const answer = state.answer;
+  const range = answer && answer.tiled && state.tiles ? state.tiles.range : null;
+  const heat = answer && (answer.heat ? answer.heat.image : range);
   const ticks = $("legend-ticks");
   ticks.replaceChildren();
   $("legend").classList.toggle("empty", !heat);
@@ -129,7 +228,7 @@ function renderLegend() {
     ticks.appendChild(span);
     return;
   }
-  const {lo, hi} = heat.image;
+  const {lo, hi} = heat;
   for (let i = 0; i <= 4; i++) {
     const span = document.createElement("span");
     span.style.left = `${i * 25}%`;
@@ -263,14 +362,17 @@ async function fetchAnswer(question, asked) {
   if (inFlight && !asked) return;  // a refresh waits for the answer in flight
   inFlight = true;
   try {
+    if (!state.map) state.map = await getJson("api/v1/map");  // big or small: tiles or JSON
+    const tiled = mapCells(state.map) >= TILE_MIN_CELLS;
     const result = await getJson("api/v1/query", {
       method: "POST", headers: {"Content-Type": "application/json"},
       body: JSON.stringify({text: question.text, memory: question.memory, top_k: TOP_K,
-                            include_heatmap: true})});
+                            include_heatmap: !tiled})});
     if (state.asking !== question) return;  // another question was asked meanwhile
     const heat = result.heatmap ? {...result.heatmap, image: heatmapImage(result.heatmap)} : null;
-    state.answer = {text: question.text, memory: question.memory, result, heat,
+    state.answer = {text: question.text, memory: question.memory, result, heat, tiled,
                     received_ms: Date.now()};
+    if (tiled) tilesFor(state.answer);
     state.stale = false;
     clearAlert();
     if (asked) state.autoFit = true;
@@ -338,6 +440,7 @@ async function ask(event) {
   const memory = document.querySelector("input[name=memory]:checked").value;
   const question = {text, memory};
   state.asking = question; state.answer = null; state.stale = false; state.failed = false;
+  state.tiles = null;
   clearAlert();  // an earlier question's error is not this one's
   stopLive();
   describeAnswer(); listTargets(); renderLegend(); render();
@@ -429,7 +532,10 @@ window.crossmaps = {
                                           cells_scored: state.answer.result.cells_scored},
                  drawn: state.drawn, live: state.live, stale: state.stale,
                  rovers: state.rovers, errors: state.errors,
-                 landmarks: state.landmarks ? state.landmarks.cells : null}),
+                 landmarks: state.landmarks ? state.landmarks.cells : null,
+                 tiled: !!(state.answer && state.answer.tiled),
+                 tiles: state.tiles && {range: state.tiles.range, requested: state.tiles.requested,
+                                        failed: state.tiles.failed}}),
   answeredAt: () => (state.answer ? state.answer.received_ms : null),
 };
 resize();
