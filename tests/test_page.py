@@ -178,7 +178,8 @@ def test_the_page_follows_a_views_events(stack, browser) -> None:
         browser.get("about:blank")  # closes the event stream
 
 
-SQUARE = {"origin_m": [-204.8, -204.8], "side_m": 409.6, "tile_px": 256, "max_zoom": 22}
+SQUARE = {"origin_m": [-204.8, -204.8], "side_m": 409.6, "tile_px": 256, "max_zoom": 22,
+          "cell_zoom": 22}  # a map of cells so fine that the zoom follows the screen
 TILE_URL = re.compile(r"api/v1/heatmap/(\d+)/(\d+)/(\d+)\.png\?text=a\+chair&memory=stm"
                       r"(&vmin=[-+.e\d]+&vspan=[-+.e\d]+)?")
 
@@ -187,9 +188,10 @@ def test_tile_zoom_and_visible_tiles(stack, browser) -> None:
     """The page's tile arithmetic against hand-computed values, on the default square (409.6 m,
     256-pixel tiles): at 10 px/m a tile pixel of z = 4 (0.1 m) is a screen pixel; at 15 px/m
     log2(409.6 * 15 / 256) = 4.58 rounds to 5, as does 10 px/m at device ratio 2; zooms clamp
-    to [0, 22]. A 512 x 256 px view at 10 px/m centred on (1, 1) spans x -24.6..26.6 and
-    y -11.8..13.8 m: tiles x = floor((x + 204.8) / 25.6) = 7..9 and y = floor((204.8 - y) /
-    25.6) = 7..8, row by row; tile (7, 7) has its north-west corner at (-25.6, 25.6)."""
+    to [0, cell_zoom] (4 for 0.1 m cells). A 512 x 256 px view at 10 px/m centred on (1, 1)
+    spans x -24.6..26.6 and y -11.8..13.8 m: tiles x = floor((x + 204.8) / 25.6) = 7..9 and
+    y = floor((204.8 - y) / 25.6) = 7..8, row by row; tile (7, 7) has its north-west corner
+    at (-25.6, 25.6)."""
     _, _, url = stack
     browser.get(f"{url}/?refresh_ms=3000")
     _until("the page's script", lambda: browser.execute_script("return !!window.crossmaps"))
@@ -199,11 +201,12 @@ def test_tile_zoom_and_visible_tiles(stack, browser) -> None:
           const view = new m.View();
           Object.assign(view, {width: 512, height: 256, cx: 1, cy: 1, pxPerM: 10});
           done({zooms: [10, 15, 0.1, 1e9].map(p => m.tileZoom(square, p))
-                         .concat([m.tileZoom(square, 10, 2)]),
+                         .concat([m.tileZoom(square, 10, 2),
+                                  m.tileZoom({...square, cell_zoom: 4}, 15)]),
                 tiles: m.visibleTiles(square, 4, view)
                          .map(t => [t.z, t.x, t.y, t.west_m, t.north_m, t.side_m])});
         });""", SQUARE)
-    assert got["zooms"] == [4, 5, 0, 22, 5]
+    assert got["zooms"] == [4, 5, 0, 22, 5, 4]
     assert [t[:3] for t in got["tiles"]] == [[4, 7, 7], [4, 8, 7], [4, 9, 7], [4, 7, 8],
                                              [4, 8, 8], [4, 9, 8]]
     assert got["tiles"][0][3:] == pytest.approx([-25.6, 25.6, 25.6])
@@ -221,7 +224,9 @@ def test_a_big_map_draws_its_heatmap_from_tiles(stack, browser, screenshots) -> 
     _, _, url = stack
     driver = browser
     with httpx.Client(base_url=url, timeout=30.0) as http:
+        _settle(http)  # the tiles fetched below are the ones drawn
         assert http.get("/api/v1/map").json()["cells"]["stm"] > 0  # the test above mapped
+        before = http.get("/api/v1/map").json()["last_update_s"]
         driver.get(f"{url}/?refresh_ms=3000&tile_cells=0")
         _until("the page's script", lambda: driver.execute_script("return !!window.crossmaps"))
         driver.find_element(By.CSS_SELECTOR, "input[name=memory][value=stm]").click()
@@ -240,8 +245,9 @@ def test_a_big_map_draws_its_heatmap_from_tiles(stack, browser, screenshots) -> 
         whole = http.get(f"/{requested[0]}")
         low, high = (float(whole.headers[f"x-heatmap-{k}"]) for k in ("min", "max"))
         assert state["tiles"]["range"] == {"lo": low, "hi": high, "span": high - low}
-        # The zoom whose pixel is the screen's: log2(side * px/m / 256), rounded.
-        zoom = round(math.log2(409.6 * state["drawn"]["px_per_m"] / 256))
+        # The zoom whose pixel is the screen's, log2(side * px/m / 256) rounded, and no finer
+        # than the map's 0.1 m cell (z = 4).
+        zoom = min(4, round(math.log2(409.6 * state["drawn"]["px_per_m"] / 256)))
         drawn = state["drawn"]["tiles"]
         assert {t["z"] for t in drawn} == {zoom} and zoom > 0
         assert all(t["url"] in requested for t in drawn)
@@ -251,22 +257,24 @@ def test_a_big_map_draws_its_heatmap_from_tiles(stack, browser, screenshots) -> 
             png = http.get(f"/{tile['url']}").content
             pixels = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
             step = tile["size_px"] / 256
-            for row in range(1, 255, 3):
-                for column in range(1, 255, 3):
+            for row in range(1, 255):
+                for column in range(1, 255):
                     block = pixels[row - 1:row + 2, column - 1:column + 2].reshape(-1, 4)
-                    if not (block == block[0]).all():
+                    centre = pixels[row, column]
+                    if step < 3 and not (block == centre).all():
                         continue  # an edge: the screen may show its neighbour
                     px = round(left + tile["x_px"] + (column + 0.5) * step)
                     py = round(top + tile["y_px"] + (row + 0.5) * step)
                     if not (0 <= px < image.shape[1] and 0 <= py < image.shape[0]):
                         continue
                     screen = image[py, px].astype(int)
-                    if block[0, 3] == 255:
+                    if centre[3] == 255:
                         heat += 1
-                        heat_match += np.abs(screen - block[0, :3]).max() <= 24
-                    elif block[0, 3] == 0:
+                        heat_match += np.abs(screen - centre[:3]).max() <= 24
+                    elif centre[3] == 0:
                         background += 1
                         background_match += np.abs(screen - (16, 14, 13)).max() <= 24
+        assert http.get("/api/v1/map").json()["last_update_s"] == before  # the map drawn
         # Grid lines, landmarks, rings and labels cover a few of them.
         assert heat > 50 and heat_match >= 0.8 * heat, (heat, heat_match)
         assert background > 50 and background_match >= 0.8 * background

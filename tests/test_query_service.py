@@ -36,6 +36,7 @@ from crossmaps.services.query.routes import (
     render_heatmap_png,
 )
 from crossmaps.services.query.schemas import QueryResponse
+from crossmaps.services.query.tiles import cell_zoom
 from crossmaps.shared import wire
 from crossmaps.shared.calibration import load_calibration
 from crossmaps.shared.client import MapClient
@@ -358,7 +359,7 @@ def test_health_ready_and_map(live: LiveServer, http: httpx.Client) -> None:
     assert stats["last_update_s"] is not None and stats["dim"] == 384
     # the default square of the XYZ tiles, for a client to place them
     assert stats["tiles"] == {"origin_m": [-204.8, -204.8], "side_m": 409.6, "tile_px": 256,
-                              "max_zoom": 22}
+                              "max_zoom": 22, "cell_zoom": 4}
 
 
 @pytest.mark.integration
@@ -873,3 +874,13 @@ def test_api_against_its_openapi_document(live: LiveServer, mode: schemathesis.G
         except Exception as exc:  # collect every operation's failure, not just the first
             failures.append(f"{operation.label}: {exc}")
     assert not failures, "\n\n".join(failures)
+
+
+def test_tile_cell_zoom() -> None:
+    """floor(log2(side / (256 cell))): 409.6 m of 0.1 m cells is 4,096 cells, 256 px at z = 4;
+    0.15 m cells give log2(10.67) = 3.4 -> 3; 0.05 m cells 5; clamped to [0, 22]."""
+    assert cell_zoom(409.6, 0.1) == 4
+    assert cell_zoom(409.6, 0.15) == 3
+    assert cell_zoom(409.6, 0.05) == 5
+    assert cell_zoom(409.6, 100.0) == 0
+    assert cell_zoom(409.6, 1e-12) == 22

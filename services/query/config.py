@@ -10,7 +10,7 @@ import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from crossmaps.shared.config import ConfigError
+from crossmaps.shared.config import ConfigError, FusionConfig
 from crossmaps.shared.config import parse_http_address as parse_http_address  # re-exported
 from crossmaps.shared.transport import ZenohFlags
 from crossmaps.shared.wire import DEFAULT_PREFIX, Keys
@@ -58,6 +58,10 @@ class QuerySettings:
     tile_world_side_m: float = 409.6
     """The side of that square: 409.6 m is 4,096 cells of 0.1 m, so a 256-pixel tile at z = 4
     shows one pixel per cell, and the square holds a 100,000 m2 site around the origin."""
+    tile_cell_m: float = FusionConfig().resolution_m
+    """The map's cell (the mapper's `resolution_m`): clients ask no tile whose pixel is finer
+    (a pixel holds the cells whose centres fall in it, so a finer one shows dots), and draw the
+    tile of one pixel per cell larger instead."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.http_port <= 65535:
@@ -72,6 +76,8 @@ class QuerySettings:
                               "zenoh_query_threads >= 1 and max_body_bytes >= 1024 required")
         if not self.tile_world_side_m > 0:
             raise ConfigError("tile_world_side_m must be > 0")
+        if not self.tile_cell_m > 0:
+            raise ConfigError("tile_cell_m must be > 0")
         Keys(self.key_prefix).health("query", self.instance_id)  # validates prefix and id
 
 

@@ -37,7 +37,7 @@ from crossmaps.services.query.schemas import (
     ViewResponse,
     ViewsResponse,
 )
-from crossmaps.services.query.tiles import MAX_ZOOM, TILE_PX, TileError, tile_grid
+from crossmaps.services.query.tiles import MAX_ZOOM, TILE_PX, TileError, cell_zoom, tile_grid
 from crossmaps.services.query.views import event_text
 from crossmaps.shared import wire
 
@@ -269,7 +269,8 @@ async def get_map(service: ServiceDep, limiter: LimiterDep) -> MapResponse:
     the square that the heatmap's XYZ tiles split (so that a client places them)."""
     settings = service.settings
     tiles = TileSquare(origin_m=settings.tile_world_origin_m,
-                       side_m=settings.tile_world_side_m, tile_px=TILE_PX, max_zoom=MAX_ZOOM)
+                       side_m=settings.tile_world_side_m, tile_px=TILE_PX, max_zoom=MAX_ZOOM,
+                       cell_zoom=cell_zoom(settings.tile_world_side_m, settings.tile_cell_m))
     return MapResponse.from_wire(await in_thread(limiter, service.stats), tiles)
 
 

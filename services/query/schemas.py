@@ -143,6 +143,9 @@ class TileSquare(BaseModel):
     side_m: float = Field(gt=0, description="The square's side.")
     tile_px: int = Field(gt=0, description="Pixels on a tile's side.")
     max_zoom: int = Field(ge=0, description="The deepest zoom served.")
+    cell_zoom: int = Field(ge=0, description="The deepest zoom whose pixel is no finer than "
+                                             "a map cell: deeper tiles show each cell as a "
+                                             "dot, so draw this one larger instead.")
 
 
 class MapResponse(BaseModel):

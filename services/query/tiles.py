@@ -6,11 +6,20 @@ every peak, and no answer carries one value per cell of a big map."""
 
 from __future__ import annotations
 
+import math
+
 from crossmaps.shared import wire
 
 TILE_PX = 256
 MAX_ZOOM = 22
 """At z = 22 a pixel of the default square is under a micrometre: deeper is never useful."""
+
+
+def cell_zoom(side_m: float, cell_m: float) -> int:
+    """The deepest zoom whose pixel (side_m / (TILE_PX 2^z)) is no finer than a map cell, so
+    that every pixel over observed ground holds a cell's centre: floor(log2(side_m / (TILE_PX
+    cell_m))), in [0, MAX_ZOOM]."""
+    return max(0, min(MAX_ZOOM, math.floor(math.log2(side_m / (TILE_PX * cell_m)) + 1e-9)))
 
 
 class TileError(ValueError):

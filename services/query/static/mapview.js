@@ -74,10 +74,12 @@ export function heatmapImage(heat) {
 }
 
 /** The XYZ zoom whose pixel is closest to a device pixel (nearest in log scale): a tile pixel
- * of zoom z is side_m / (tile_px 2^z) metres, a device pixel 1 / (pxPerM ratio) metres. */
+ * of zoom z is side_m / (tile_px 2^z) metres, a device pixel 1 / (pxPerM ratio) metres. No
+ * deeper than the zoom of one pixel per map cell (`cell_zoom`): closer, its tiles are drawn
+ * larger. */
 export function tileZoom(square, pxPerM, ratio = 1) {
   const z = Math.round(Math.log2(square.side_m * pxPerM * ratio / square.tile_px));
-  return Math.max(0, Math.min(square.max_zoom, z));
+  return Math.max(0, Math.min(square.cell_zoom, z));
 }
 
 /** The tiles of zoom z that meet the view, x east and y south from the square's north-west
