@@ -13,6 +13,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -352,10 +353,28 @@ BENCH_QUICK: dict[str, dict[str, object]] = {
 # services
 
 
-def _stop_on_signals() -> threading.Event:
+SHUTDOWN_GRACE_S = 20.0
+"""How long a service may take to stop once told to before it leaves at once: a clean stop
+takes about a second, and one stuck on a peer that has gone (a router, a model's thread) must
+not outlive the tool that started it (`tests/test_orphans.py`)."""
+MAPPER_SHUTDOWN_GRACE_S = 60.0
+"""The mapper's last commit of a big map may take a while: it has longer."""
+
+
+def _stop_on_signals(grace_s: float = SHUTDOWN_GRACE_S) -> threading.Event:
+    """An event set by SIGINT or SIGTERM; `grace_s` after it, the process exits regardless."""
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+
+    def leave_when_stuck() -> None:
+        stop.wait()
+        time.sleep(grace_s)
+        logger.warning("not stopped %.0f s after the signal: leaving now", grace_s)
+        logging.shutdown()
+        os._exit(1)
+
+    threading.Thread(target=leave_when_stuck, daemon=True, name="shutdown-grace").start()
     return stop
 
 
@@ -384,7 +403,7 @@ def _cmd_mapper(args: argparse.Namespace) -> int:
 
     overrides = {"store_path": args.store} if args.store else {}
     config = load_mapper_config(args.mapper_config, **overrides)
-    stop = _stop_on_signals()
+    stop = _stop_on_signals(MAPPER_SHUTDOWN_GRACE_S)
     with open_session(flags_from_args(args), stop) as session:
         serve(session, config, stop, metrics_address=args.metrics)
     return 0

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from crossmaps.cli import MAPPER_SHUTDOWN_GRACE_S
+
 pytestmark = pytest.mark.integration
 
 
@@ -25,6 +27,13 @@ def _children(pid: int) -> set[int]:
         if int(fields[1]) == pid:
             found.add(int(stat.parent.name))
     return found
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:200]
+    except OSError:
+        return "?"
 
 
 def _alive(pid: int) -> bool:
@@ -50,10 +59,12 @@ def test_a_stopped_bench_leaves_no_child(sig: signal.Signals) -> None:
             children = _children(bench.pid)
         os.kill(bench.pid, sig)
         bench.wait(30)
-        deadline = time.monotonic() + 30.0
+        # A clean stop takes a second or two; a stuck one ends by the services' grace
+        # (cli.SHUTDOWN_GRACE_S, the mapper's MAPPER_SHUTDOWN_GRACE_S).
+        deadline = time.monotonic() + MAPPER_SHUTDOWN_GRACE_S + 15.0
         while any(_alive(pid) for pid in children) and time.monotonic() < deadline:
             time.sleep(0.2)
-        assert not [pid for pid in children if _alive(pid)]
+        assert not {pid: _cmdline(pid) for pid in children if _alive(pid)}
     finally:
         if bench.poll() is None:
             bench.kill()
@@ -78,6 +89,31 @@ def test_a_service_waiting_for_its_router_stops_on_sigterm(service: list[str]) -
         assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(15) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+STUCK_SERVICE = """
+import threading, time
+from crossmaps.cli import _stop_on_signals
+stop = _stop_on_signals(grace_s=1.0)
+print("ready", flush=True)
+threading.Event().wait()  # a shutdown stuck on something that never comes
+"""
+
+
+def test_a_service_stuck_in_its_shutdown_leaves_after_its_grace() -> None:
+    proc = subprocess.Popen([sys.executable, "-c", STUCK_SERVICE], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+        started = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 1
+        assert time.monotonic() - started >= 1.0
+        assert "leaving now" in (proc.stderr.read() if proc.stderr else "")
     finally:
         if proc.poll() is None:
             proc.kill()
