@@ -6,8 +6,9 @@ import math
 import numpy as np
 import pytest
 
+from crossmaps.services.mapper import cells as cells_module
 from crossmaps.services.mapper import scoring
-from crossmaps.services.mapper.cells import CellLayer, dequantize, quantize
+from crossmaps.services.mapper.cells import CellLayer, dequantize, fusion_dither, quantize
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.services.mapper.store import MapStore, snapshot_dirty
 from tests.helpers import random_frame, small_config
@@ -28,6 +29,53 @@ def test_quantize_by_hand():
     # Half a code step per component at most: 0.8 / 127 / 2 before the renormalisation.
     assert np.abs(decoded[0] - [0.6, -0.8, 0.0]).max() < 0.8 / 127
     np.testing.assert_array_equal(decoded[1], 0.0)
+
+
+def test_dithered_quantize_by_hand():
+    # 127 / 0.8 = 158.75: (0.6, -0.8, 0.1) -> (95.25, -127, 15.875); + dither (0.8, 0.5, 0.1)
+    # -> floor(96.05, -126.5, 15.975) = (96, -127, 15).
+    codes, scale = quantize(np.array([[0.6, -0.8, 0.1]]), np.array([[0.8, 0.5, 0.1]], np.float32))
+    np.testing.assert_array_equal(codes, [[96, -127, 15]])
+    assert scale[0] == pytest.approx(math.sqrt(0.6**2 + 0.8**2 + 0.1**2)
+                                     / math.sqrt(96**2 + 127**2 + 15**2))
+
+
+def test_the_fusion_dither_is_a_function_of_the_cell_and_its_count():
+    cells = np.array([[0, 0], [5, -3], [0, 0]])
+    first = fusion_dither(cells, np.array([1, 1, 2]), 8)
+    np.testing.assert_array_equal(first, fusion_dither(cells, np.array([1, 1, 2]), 8))
+    assert first.shape == (3, 8) and first.dtype == np.float32
+    assert ((first >= 0) & (first < 1)).all()
+    assert not np.array_equal(first[0], first[1])  # another cell
+    assert not np.array_equal(first[0], first[2])  # the same cell, one more observation
+
+
+def _turning_fleet(dtype: str, frames: int = 120):
+    """One view fused `frames` times while its tiles' embedding turns from e1 to e2."""
+    dim = 384
+    config = small_config().replace(fusion={"embedding_dtype": dtype})
+    fleet = FleetMap(config, dim)
+    rng = np.random.default_rng(3)
+    depth, intrinsics, pose, _, layout = random_frame(rng, config, dim, nan_fraction=0.0)
+    e1, e2 = rng.normal(size=(2, dim))
+    for i in range(frames):
+        a = i / (frames - 1)
+        emb = (1 - a) * e1 + a * e2 + 0.02 * rng.normal(size=(layout.tile_count, dim))
+        fleet.integrate("a", 0.1 * i, depth, intrinsics, pose, emb.astype(np.float32), layout)
+    return fleet.scores(e2, "stm").cosine
+
+
+def test_int8_fusion_follows_a_slowly_turning_direction(monkeypatch):
+    """Each update turns a cell's direction by less than half a code step: rounded to
+    nearest, the codes never move (measured: cosine error 0.14 at worst, 0.03 on average);
+    dithered, they follow float32 storage."""
+    exact = _turning_fleet("float32")
+    error = np.abs(_turning_fleet("int8") - exact)
+    assert error.max() < 0.02 and error.mean() < 0.003
+    monkeypatch.setattr(cells_module, "fusion_dither",
+                        lambda cells, count, dim: np.full((len(cells), dim), 0.5, np.float32))
+    nearest = np.abs(_turning_fleet("int8") - exact)
+    assert nearest.max() > 0.05 and nearest.mean() > 0.01
 
 
 def test_a_chunk_keeps_codes_and_scales_and_costs_half_of_float16():

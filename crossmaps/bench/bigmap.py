@@ -271,35 +271,38 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
     return out
 
 
+STORAGE_DTYPES = ("float32", "float16", "int8")
+
+
 def bench_int8(frames: int | None = 120, scenarios: tuple[str, ...] | None = None) -> dict:
-    """int8 storage against float16 on the shipped scenarios: both fuse the same encoded frames
-    (oracle encoder, the scenario's first `frames`), then every class of the scenario is asked
-    of both memories. `top1_agreement`: the share of (scenario, memory, class) whose top-1
-    target is the same cell; `top1_within_separation`: within target_separation_m;
+    """int8 storage against float16 on the shipped scenarios: each storage fuses the same
+    encoded frames (oracle encoder, the scenario's first `frames`), then every class of the
+    scenario is asked of every memory. `top1_agreement`: the share of (scenario, memory, class)
+    whose top-1 target is the same cell; `top1_within_separation`: within target_separation_m;
     `top1_as_good`: the share whose int8 top-1 ranks, in the float16 map, within 1 % of the
     float16 top-1 (an equally good place: an oracle map holds many cells of one score, and
     rounding breaks their ties otherwise); `heatmap_max_error`: the largest
-    |H_int8 - H_float16| over the cells both hold;
-    `bytes_per_cell` of each storage."""
+    |H_int8 - H_float16| over the cells both hold; `bytes_per_cell` of each storage.
+    `float16_vs_float32` gives the same figures for float16 against float32 storage: how far
+    a finer storage's own rounding moves the answers (the ceiling of these metrics)."""
     from crossmaps.services.encoder.oracle import class_phrase
     from crossmaps.services.mapper.fleet import FleetMap
-    from crossmaps.shared.geometry import cell_of
     from crossmaps.shared.sim.scenario import load_scenario, shipped_scenarios
     from crossmaps.shared.sim.world import SimWorld
     from crossmaps.shared.tiles import TileLayout
     from crossmaps.tools.evaluation import _embedders, apply_corrections, encode_stream
 
-    names = scenarios or shipped_scenarios()
-    same = near = good = asked = 0
-    worst = 0.0
+    separation = MappingConfig().query.target_separation_m
+    pairs = {"int8": ("float16", "int8"), "float16_vs_float32": ("float32", "float16")}
+    tallies = {pair: _Agreement() for pair in pairs}
     per_scenario = {}
-    nbytes = {"float16": [0, 0], "int8": [0, 0]}
-    for name in names:
+    nbytes = {dtype: [0, 0] for dtype in STORAGE_DTYPES}
+    for name in scenarios or shipped_scenarios():
         spec = load_scenario(name)
         stream = encode_stream(spec, max_frames=frames)
         embedder = _embedders(spec, 1)[0]
         fleets = {}
-        for dtype in ("float16", "int8"):
+        for dtype in STORAGE_DTYPES:
             config = MappingConfig().replace(fusion={"embedding_dtype": dtype})
             layout = TileLayout.from_config(config.tiling, spec.camera.width, spec.camera.height)
             fleet = FleetMap(config, embedder.dim)
@@ -314,43 +317,63 @@ def bench_int8(frames: int | None = 120, scenarios: tuple[str, ...] | None = Non
             nbytes[dtype][0] += fleet.nbytes()
             nbytes[dtype][1] += counts["stm"] + counts["ltm"]
         texts = {q.class_name: q.text for q in spec.queries}
-        separation = MappingConfig().query.target_separation_m
-        agreed = total = 0
-        for cls in spec.class_names:
-            q = embedder.embed_text([texts.get(cls, class_phrase(cls))])[0]
-            for memory in ("stm", "ltm"):
-                a, b = (fleets[d].query(q, memory, top_k=1) for d in ("float16", "int8"))
-                if not a.targets and not b.targets:
-                    continue
-                total += 1
-                if a.targets and b.targets:
-                    ta, tb = a.targets[0], b.targets[0]
-                    distance = math.hypot(ta.x_m - tb.x_m, ta.y_m - tb.y_m)
-                    agreed += distance < 1e-9
-                    near += distance < separation
-                    pick = np.flatnonzero((a.scores.cells == cell_of(
-                        np.array([[tb.x_m, tb.y_m]]), a.scores.resolution_m)).all(axis=1))
-                    best = float(a.scores.rank.max())
-                    good += bool(pick.size) and float(a.scores.rank[pick[0]]) >= 0.99 * best
-                keys_a = {tuple(c): h for c, h in zip(a.scores.cells.tolist(),
-                                                      a.scores.heat.tolist(), strict=True)}
-                for c, h in zip(b.scores.cells.tolist(), b.scores.heat.tolist(), strict=True):
-                    if tuple(c) in keys_a:
-                        worst = max(worst, abs(h - keys_a[tuple(c)]))
-        same += agreed
-        asked += total
-        per_scenario[name] = {"asked": total, "top1_same_cell": agreed}
+        questions = [embedder.embed_text([texts.get(cls, class_phrase(cls))])[0]
+                     for cls in spec.class_names]
+        for pair, (finer, coarser) in pairs.items():
+            same_before = tallies[pair].same
+            asked_before = tallies[pair].asked
+            tallies[pair].compare(fleets[finer], fleets[coarser], questions, separation)
+            if pair == "int8":
+                per_scenario[name] = {"asked": tallies[pair].asked - asked_before,
+                                      "top1_same_cell": tallies[pair].same - same_before}
     return {
         "scenarios": per_scenario,
         "frames": frames,
-        "asked": asked,
-        "top1_agreement": round(same / max(asked, 1), 4),
-        "top1_within_separation": round(near / max(asked, 1), 4),
-        "top1_as_good": round(good / max(asked, 1), 4),
-        "heatmap_max_error": round(worst, 5),
-        "bytes_per_cell_float16": round(nbytes["float16"][0] / max(nbytes["float16"][1], 1), 1),
-        "bytes_per_cell_int8": round(nbytes["int8"][0] / max(nbytes["int8"][1], 1), 1),
+        **tallies["int8"].figures(),
+        "float16_vs_float32": tallies["float16_vs_float32"].figures(),
+        **{f"bytes_per_cell_{dtype}": round(nbytes[dtype][0] / max(nbytes[dtype][1], 1), 1)
+           for dtype in ("float16", "int8")},
     }
+
+
+class _Agreement:
+    """How often a coarser storage's answers agree with a finer one's (see `bench_int8`)."""
+
+    def __init__(self) -> None:
+        self.asked = self.same = self.near = self.good = 0
+        self.worst = 0.0
+
+    def compare(self, finer, coarser, questions: list[NDArray[np.float32]],
+                separation_m: float) -> None:
+        from crossmaps.shared.geometry import cell_of
+
+        for q in questions:
+            for memory in ("stm", "ltm"):
+                a, b = (fleet.query(q, memory, top_k=1) for fleet in (finer, coarser))
+                if not a.targets and not b.targets:
+                    continue
+                self.asked += 1
+                if a.targets and b.targets:
+                    ta, tb = a.targets[0], b.targets[0]
+                    distance = math.hypot(ta.x_m - tb.x_m, ta.y_m - tb.y_m)
+                    self.same += distance < 1e-9
+                    self.near += distance < separation_m
+                    pick = np.flatnonzero((a.scores.cells == cell_of(
+                        np.array([[tb.x_m, tb.y_m]]), a.scores.resolution_m)).all(axis=1))
+                    best = float(a.scores.rank.max())
+                    self.good += bool(pick.size) and float(a.scores.rank[pick[0]]) >= 0.99 * best
+                heat_a = {tuple(c): h for c, h in zip(a.scores.cells.tolist(),
+                                                      a.scores.heat.tolist(), strict=True)}
+                for c, h in zip(b.scores.cells.tolist(), b.scores.heat.tolist(), strict=True):
+                    if tuple(c) in heat_a:
+                        self.worst = max(self.worst, abs(h - heat_a[tuple(c)]))
+
+    def figures(self) -> dict:
+        asked = max(self.asked, 1)
+        return {"asked": self.asked, "top1_agreement": round(self.same / asked, 4),
+                "top1_within_separation": round(self.near / asked, 4),
+                "top1_as_good": round(self.good / asked, 4),
+                "heatmap_max_error": round(self.worst, 5)}
 
 
 def _restart(placed: list[scoring.PlacedLayer], config: MappingConfig, dim: int,

@@ -12,7 +12,10 @@ Per cell (one slot of a chunk):
   overflows however much evidence a cell collects. With `int8` storage (`quantize`) the
   direction is D int8 codes and a float32 `code_scale`: direction = code_scale * codes, the
   codes the direction rounded at 127 / its largest component, the scale giving back its norm
-  (half the bytes of float16, for maps too big for them);
+  (half the bytes of float16, for maps too big for them). Fusion rewrites a cell's codes at
+  every update, so it rounds them with a dither (`fusion_dither`): rounded to nearest, an
+  update smaller than half a step is lost every time and a slowly turning direction never
+  turns (0.053 largest heatmap error against float16 on the shipped scenarios, 0.006 dithered);
 - `weight` (W): the decayed confidence accumulator;
 - `coherence_weight`: the sum of the confidences that built S, decayed exactly as S is, so that
   coherence = |S| / coherence_weight is the norm of the (confidence-weighted) mean of the unit
@@ -27,6 +30,7 @@ Values are stored "as of last_seen_s": decay to another time is applied when rea
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -80,18 +84,50 @@ PRODUCT_DTYPES = {np.dtype(np.float16): np.dtype(np.float16),
 in float16, so their products are float16 matrix-vector products like float16 storage's."""
 
 
-def quantize(vectors: NDArray[np.floating]) -> tuple[NDArray[np.int8], NDArray[np.float32]]:
+def quantize(vectors: NDArray[np.floating], dither: NDArray[np.float32] | None = None,
+             ) -> tuple[NDArray[np.int8], NDArray[np.float32]]:
     """int8 codes and per-row scales of (n, D) vectors: codes = round(127 v / max|v|), scale =
     |v| / |codes|, so that scale * codes has v's norm and direction to within half a code
-    step per component (zero rows stay zero)."""
+    step per component (zero rows stay zero). With a `dither` (n, D) in [0, 1), codes =
+    floor(127 v / max|v| + dither) instead: within a step, and unbiased over dithers spread
+    evenly, so that repeated small updates add up (see `fusion_dither`)."""
     v = np.asarray(vectors, np.float32)
     top = np.abs(v).max(axis=1, initial=0.0)
     step = np.divide(np.float32(127.0), top, out=np.zeros_like(top), where=top > 0)
-    codes = np.rint(v * step[:, None]).astype(np.int8)
+    scaled = v * step[:, None]
+    if dither is None:
+        codes = np.rint(scaled).astype(np.int8)
+    else:
+        scaled += dither
+        codes = np.clip(np.floor(scaled, out=scaled), -127, 127).astype(np.int8)
     code_norm = np.sqrt(np.einsum("ij,ij->i", codes, codes, dtype=np.float32))
     norm = np.sqrt(np.einsum("ij,ij->i", v, v))
     scale = np.divide(norm, code_norm, out=np.zeros_like(norm), where=code_norm > 0)
     return codes, scale.astype(np.float32)
+
+
+DITHER_ROWS = 4096
+"""Rows of the fixed dither table (`fusion_dither`): 12.6 MB of float32 at D = 768."""
+
+
+@functools.cache
+def _dither_table(dim: int) -> NDArray[np.float32]:
+    return np.random.default_rng(0x1D17).random((DITHER_ROWS, dim), dtype=np.float32)
+
+
+def fusion_dither(cells: NDArray[np.int64], count: NDArray[np.integer],
+                  dim: int) -> NDArray[np.float32]:
+    """The dither with which fusion rounds the codes of `cells` (C x 2) holding `count`
+    observations: a row of a fixed uniform table picked by a hash of the cell and its count,
+    so that each update of a cell draws another row and the same frames give the same codes,
+    bit for bit (sensor data and arrival order only; no random state)."""
+    with np.errstate(over="ignore"):
+        x = (pack_cells(cells).astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+             + np.asarray(count, np.uint64) * np.uint64(0xBF58476D1CE4E5B9))
+        x ^= x >> np.uint64(31)
+        x *= np.uint64(0x94D049BB133111EB)
+        x ^= x >> np.uint64(29)
+    return _dither_table(dim)[x % np.uint64(DITHER_ROWS)]
 
 
 def codes_float16(codes: torch.Tensor) -> torch.Tensor:
@@ -331,7 +367,8 @@ class CellBlock:
                 self._records[name] = values
         code_scale = None
         if self.layer.dtype == np.int8:
-            codes, code_scale = quantize(self.direction)
+            codes, code_scale = quantize(self.direction, fusion_dither(
+                self.cells, self._records["count"], self.layer.dim))
             stored = _row_bytes(codes)
         else:
             stored = _row_bytes(np.ascontiguousarray(_cast(self.direction, self.layer.dtype)))
