@@ -107,8 +107,13 @@ def test_random_single_layer_maps_give_the_exhaustive_targets(name):
             assert targets == _exhaustive(placed, q, 0.0, config, k)
 
 
-@pytest.mark.parametrize("name", sorted(CONFIGS))
-def test_room_sites_with_overlapping_rovers_give_the_exhaustive_targets(name):
+@pytest.mark.parametrize(("name", "gather_rows"), [
+    *((name, pruning.GATHER_ROWS) for name in sorted(CONFIGS)),
+    # 97 rows a block: a sampled background's rows gathered across many blocks and chunks.
+    ("sampled-background", 97), ("int8-sampled", 97)])
+def test_room_sites_with_overlapping_rovers_give_the_exhaustive_targets(name, gather_rows,
+                                                                       monkeypatch):
+    monkeypatch.setattr(pruning, "GATHER_ROWS", gather_rows)
     config = CONFIGS[name]
     rng = np.random.default_rng(5)
     placed, protos = room_site(20_000, 48, config, rng, overlap=0.2)

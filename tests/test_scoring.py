@@ -549,3 +549,29 @@ def test_a_region_pass_scores_the_regions_cells_as_the_full_pass(dtype, decays,
                                           getattr(full, name)[order_full], err_msg=name)
     small = scoring.chunks_meeting(scoring._occupied(placed), (-0.4, -0.3, 0.35, 0.5))
     assert sum(len(c) for _, c in small) < chunks  # the small box read fewer chunks
+
+
+def test_a_map_keeps_a_region_pass_state_per_box_and_scores_as_a_fresh_pass(
+        torch_on_one_thread, monkeypatch):
+    """Tiles asked again (another question, a frame later) reuse their box's state: the
+    scores stay array_equal to a pass without a cache, and the map keeps REGION_CACHES boxes."""
+    from crossmaps.services.mapper import fleet as fleet_module
+    from crossmaps.services.mapper.fleet import FleetMap
+    from tests.helpers import random_frame, small_config
+
+    monkeypatch.setattr(fleet_module, "REGION_CACHES", 2)
+    config = small_config().replace(fusion={"embedding_dtype": "float16"})
+    fleet = FleetMap(config, 16)
+    rng = np.random.default_rng(9)
+    boxes = [(-1.0, -1.0, 0.5, 0.5), (0.0, -2.0, 3.0, 1.0), (-3.0, 0.0, 0.0, 3.0)]
+    for i in range(6):
+        fleet.integrate("a", float(i), *random_frame(rng, config, 16))
+        for box in boxes[: 1 + i % 3]:
+            for q in rng.normal(size=(2, 16)):
+                got = fleet.scores_many(q[None, :], "stm", region_m=box)[0]
+                fresh = scoring.score_layers_many(fleet.placed_layers("stm"), q[None, :],
+                                                  fleet.last_update_s, config, region_m=box)[0]
+                for name in ("cells", "cosine", "coherence", "confidence", "heat", "rank"):
+                    np.testing.assert_array_equal(getattr(got, name), getattr(fresh, name))
+        assert len(fleet._region_caches) <= 2
+    assert sum(c.reused for c in fleet._region_caches.values()) > 0

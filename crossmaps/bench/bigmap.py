@@ -1,8 +1,9 @@
 """Big maps on one host: a synthetic site shaped like a real map, its exact targets found
 without scoring every cell (`services/mapper/pruning.py`), and what that costs beside the
-exhaustive pass on the same map in the same run; and an XYZ heatmap tile over the site's centre
-as the services make it (`tile_ms_p50`: a pass over the chunks that meet the tile, pooled to its
-pixels and drawn).
+exhaustive pass on the same map in the same run; and XYZ heatmap tiles near the site's centre
+as the services make them (a pass over the chunks that meet the tile, pooled to its pixels and
+drawn: `tile_cold_ms_p50` the first time a tile is drawn, `tile_ms_p50` a new question on a
+tile drawn before, its box's state kept).
 
 The site (`room_site`) is a square of rooms 6 m a side at the map's resolution: each room has
 a floor of one of `FLOOR_KINDS` kinds, walls two cells thick, and two to four objects (discs of
@@ -150,11 +151,14 @@ TILE_QUESTIONS = 5
 
 
 def _tile_ms(placed: list[scoring.PlacedLayer], config: MappingConfig,
-             questions: list[NDArray[np.float32]], map_cells: NDArray[np.int64]) -> list[float]:
+             questions: list[NDArray[np.float32]],
+             map_cells: NDArray[np.int64]) -> tuple[list[float], list[float]]:
     """Milliseconds per XYZ tile as the mapper and the query service make it: the pass over
-    the chunks that meet the tile, its cells pooled to its pixels and drawn as a PNG. The
-    tile is the one over the site's centre at the zoom of one pixel per cell of the default
-    tiling square."""
+    the chunks that meet the tile (with the tile's own `ScoringCache`, as `FleetMap` keeps
+    one per box), its cells pooled to its pixels and drawn as a PNG. The tiles are a row of
+    them from the site's centre at the zoom of one pixel per cell of the default tiling
+    square, one per question: each drawn first for its question (cold: the box's state made),
+    then for the next question (warm: a new question on a tile already drawn)."""
     tiling = QuerySettings()
     resolution_m = config.fusion.resolution_m
     zoom = max(0, round(math.log2(tiling.tile_world_side_m / (TILE_PX * resolution_m))))
@@ -162,19 +166,26 @@ def _tile_ms(placed: list[scoring.PlacedLayer], config: MappingConfig,
     tile_m = tiling.tile_world_side_m / (1 << zoom)
     column = int((centre[0] - tiling.tile_world_origin_m[0]) // tile_m)
     row = int((tiling.tile_world_origin_m[1] + tiling.tile_world_side_m - centre[1]) // tile_m)
-    grid = tile_grid(zoom, column, row, tiling.tile_world_origin_m, tiling.tile_world_side_m)
-    spent = []
-    for q in questions:
+
+    def draw(grid, q: NDArray[np.float32], cache: scoring.ScoringCache) -> float:
         start = time.perf_counter()
-        scores = scoring.score_layers_many(placed, q[None, :], 0.0, config,
+        scores = scoring.score_layers_many(placed, q[None, :], 0.0, config, cache=cache,
                                            region_m=grid.box_m())[0]
         inside = scoring.restrict(scores, grid.box_m())
         raster = scoring.pooled_heatmap(inside, grid.origin_m, grid.cell_m, grid.width,
                                         grid.height)
         render_heatmap_png(wire.Heatmap.build(raster.origin_m, raster.resolution_m,
                                               raster.values))
-        spent.append((time.perf_counter() - start) * 1e3)
-    return spent
+        return (time.perf_counter() - start) * 1e3
+
+    cold, warm = [], []
+    for i, q in enumerate(questions):
+        grid = tile_grid(zoom, column + i - len(questions) // 2, row,
+                         tiling.tile_world_origin_m, tiling.tile_world_side_m)
+        cache = scoring.ScoringCache()
+        cold.append(draw(grid, q, cache))
+        warm.append(draw(grid, questions[(i + 1) % len(questions)], cache))
+    return cold, warm
 
 
 def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top_k: int = 5,
@@ -233,7 +244,8 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
         equal &= same
         uniform_scored.append(stats.cells_scored / stats.cells)
     map_cell_array = cache.state(scoring._occupied(placed), 0.0, config).cells["cells"]
-    tile_ms = _tile_ms(placed, config, _questions(protos, TILE_QUESTIONS, rng), map_cell_array)
+    tile_cold_ms, tile_ms = _tile_ms(placed, config, _questions(protos, TILE_QUESTIONS, rng),
+                                     map_cell_array)
     layer_bytes = sum(p.layer.nbytes() for p in placed)
     map_cells = int(map_cell_array.shape[0])
     bound_bytes = index.nbytes
@@ -255,6 +267,7 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
         "targets_equal_exhaustive": bool(equal),
         "cells_scored_fraction_p50": round(float(np.median(scored)), 4),
         "tile_ms_p50": _p(tile_ms, 50),
+        "tile_cold_ms_p50": _p(tile_cold_ms, 50),
         "uniform_targets_ms_p50": _p(uniform_ms, 50) if uniform_ms else None,
         "uniform_full_scan_ms": _p(uniform_full_ms, 50) if uniform_ms else None,
         "uniform_cells_scored_fraction": (round(float(np.median(uniform_scored)), 4)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
@@ -48,6 +49,9 @@ logger = logging.getLogger(__name__)
 
 MEMORIES = ("stm", "ltm", "fused")
 LAYER_MEMORIES = ("stm", "ltm")
+REGION_CACHES = 16
+"""Region passes whose state a map keeps (`FleetMap.scores_many`): a screen's tiles at one
+zoom, with room to pan; each holds its box's cells' state, about 60 bytes a cell."""
 
 IDENTITY = np.eye(4)
 IDENTITY.flags.writeable = False
@@ -269,6 +273,10 @@ class FleetMap:
         """Latest sensor stamp fused by any rover."""
         self._score_caches = {memory: scoring.ScoringCache() for memory in ("stm", "ltm")}
         """Per memory, what the last pass left for the next (see `scoring.ScoringCache`)."""
+        self._region_caches: OrderedDict[tuple, scoring.ScoringCache] = OrderedDict()
+        """Per memory and box of the latest region passes (XYZ tiles), what the last pass
+        over it left: a tile asked again, for another question or after a frame, costs what
+        changed in it (at most REGION_CACHES kept, least recently used dropped)."""
         self.layer_ops = CellLayerOps(dim, config.fusion)
         self._summaries: dict[int, _LayerSummary] = {}
         self.retired_landmarks = 0
@@ -568,9 +576,19 @@ class FleetMap:
             ltm = self.scores_many(text_embeddings, "ltm", now, executor)
             return scoring.with_candidates(
                 scoring.fuse_memories_many(stm, ltm), candidates)
+        cache = (self._score_caches[memory] if region_m is None
+                 else self._region_cache(memory, region_m))
         return scoring.score_layers_many(self.placed_layers(memory), text_embeddings, now,
-                                         self.config, executor, self._score_caches[memory],
-                                         candidates, region_m)
+                                         self.config, executor, cache, candidates, region_m)
+
+    def _region_cache(self, memory: str,
+                      region_m: tuple[float, float, float, float]) -> scoring.ScoringCache:
+        key = (memory, tuple(float(v) for v in region_m))
+        cache = self._region_caches.pop(key, None) or scoring.ScoringCache()
+        self._region_caches[key] = cache
+        while len(self._region_caches) > REGION_CACHES:
+            self._region_caches.popitem(last=False)
+        return cache
 
     def target_candidates(self, top_k: int | None = None) -> int:
         """The best-ranked cells that `targets` looks among for `top_k` targets."""

@@ -42,6 +42,7 @@ sample and a Python step per batch of groups (`bench bigmap` reports it as `unif
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -74,6 +75,8 @@ BOUND_RANK = 2
 """Basis vectors per cluster: a blend of two kinds lies along one direction from its mean."""
 CLUSTER_RADIUS = 0.05
 """Clustering stops once every direction lies this close to a pivot (a chord length)."""
+GATHER_ROWS = 4096
+"""Rows gathered and multiplied at a time for a sample of scattered cells (`_Scorer`)."""
 PRODUCT_MARGIN = 2e-3
 """Added to every bound of q.d: the stored products, q.c and the p_j are float16 matrix-vector
 products (float32 sums, rounded once: half an ulp is 2.4e-4 below 1), four such roundings at
@@ -442,17 +445,32 @@ class _Pass:
         product (a float16 product of a row is the same whatever rows it is computed with)."""
         order = np.argsort(chunk_of, kind="stable")
         sorted_chunks = chunk_of[order]
-        bounds = np.flatnonzero(np.diff(sorted_chunks, prepend=-1, append=-1))
-        rows = np.empty((columns.size, self.chunks[0].dim), self.chunks[0].direction.dtype)
+        bounds = np.flatnonzero(np.diff(sorted_chunks, prepend=-1, append=-1)).tolist()
         slots = columns[order] - self.starts[sorted_chunks]
-        for lo, hi in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
-            np.take(self.chunks[int(sorted_chunks[lo])].direction, slots[lo:hi], axis=0,
-                    out=rows[lo:hi])
         out = torch.empty(columns.size, dtype=self.row.dtype)
-        matrix = torch.from_numpy(rows)
-        if matrix.dtype == torch.int8:
-            matrix = codes_float16(matrix)
-        torch.mv(matrix, self.row, out=out)
+        # Block by block through reused buffers: a sample of 100,000 rows gathered and cast
+        # at once is 300 MB of float32, which cost twice the full pass it stands beside.
+        rows = np.empty((GATHER_ROWS, self.chunks[0].dim), self.chunks[0].direction.dtype)
+        coded = rows.dtype == np.int8
+        wide = torch.empty(rows.shape, dtype=torch.float32) if coded else None
+        half = torch.empty(rows.shape, dtype=self.row.dtype) if coded else None
+        runs = itertools.pairwise(bounds)
+        lo, hi = next(runs, (0, 0))
+        for block_start in range(0, columns.size, GATHER_ROWS):
+            block_end = min(block_start + GATHER_ROWS, columns.size)
+            at = block_start
+            while at < block_end:
+                if at >= hi:
+                    lo, hi = next(runs)
+                end = min(hi, block_end)
+                np.take(self.chunks[int(sorted_chunks[lo])].direction, slots[at:end], axis=0,
+                        out=rows[at - block_start:end - block_start])
+                at = end
+            n = block_end - block_start
+            matrix = torch.from_numpy(rows[:n])
+            if coded:  # as `codes_float16`, into the reused buffers
+                matrix = half[:n].copy_(wide[:n].copy_(matrix))
+            torch.mv(matrix, self.row, out=out[block_start:block_end])
         values = torch.empty_like(out)
         values[torch.from_numpy(order)] = out
         return values

@@ -165,11 +165,11 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     cells are found for all k at once (`best_ranked`).
 
     With `region_m`, only the chunks whose placed footprint meets that box are read, and the
-    bookkeeping is done for them alone (no `cache`): every cell inside the box composes from
-    exactly those chunks, so its cosine, coherence, confidence and heat are the full pass's;
-    the cells around it are partial and the background of `rank` is the region's, so the
-    caller keeps the box's cells and draws their heat (an XYZ tile), at a cost that follows
-    the box, not the map.
+    bookkeeping is done for them alone: every cell inside the box composes from exactly those
+    chunks, so its cosine, coherence, confidence and heat are the full pass's; the cells
+    around it are partial and the background of `rank` is the region's, so the caller keeps
+    the box's cells and draws their heat (an XYZ tile), at a cost that follows the box, not
+    the map. A `cache` then serves that region only (one per box: the caller keeps them).
     """
     queries = np.stack([unit_query(q) for q in np.atleast_2d(text_embeddings)])
     for p in placed:
@@ -178,7 +178,6 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     layers = _occupied(placed)
     if region_m is not None:
         layers = chunks_meeting(layers, region_m)
-        cache = None
     if not layers:
         return [_empty_scores(config.fusion.resolution_m) for _ in queries]
     chunks = [chunk for _, layer_chunks in layers for chunk in layer_chunks]
