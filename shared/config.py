@@ -229,9 +229,18 @@ class QueryConfig:
     cell; on a bigger map the sample's quantile differs from the whole map's by a fraction of
     its spread, and a pass that scores only some cells (`pruning`) needs only the sample's
     cosines, not every cell's. None: every cell, whatever the map's size."""
+    pruned_targets_min_cells: int | None = 250_000
+    """A question for targets alone (no heatmap, no region) of the STM or the LTM of a map of
+    at least this many stored cells takes the pruned pass (`services/mapper/pruning.py`): the
+    same targets, scoring only the groups of cells whose bounds say they may matter. Smaller
+    maps take the full pass: its state is cheaper than the bounds and the background sample
+    there (`bench bigmap`: at 1 M cells the pruned pass cost 0.4 of the full one). None:
+    always the full pass."""
 
     def __post_init__(self) -> None:
         _check(self.top_k >= 1, "top_k >= 1")
+        _check(self.pruned_targets_min_cells is None or self.pruned_targets_min_cells >= 1,
+               "pruned_targets_min_cells >= 1 or None")
         _check(self.target_contrast_quantile is None
                or 0.0 <= self.target_contrast_quantile < 1.0,
                "target_contrast_quantile in [0, 1) or None")

@@ -128,3 +128,44 @@ def test_questions_queued_when_the_mapper_closes_hear_so_at_once() -> None:
             assert "scored" in scored.result(), "the pass in progress still answers"
     assert all("unavailable: the mapper is closing" in o for o in outcomes), outcomes
     assert waited_s < 5.0, "refused at close, not left to time out"
+
+
+def _answers(prune_from_cells: int | None, requests: list) -> tuple[list, int]:
+    """The mapper's replies to `requests` on one random map, where questions for targets
+    alone take the pruned pass from `prune_from_cells` stored cells, and how many did."""
+    from crossmaps.services.mapper.fleet import FleetMap
+    from tests.helpers import random_frame, small_config
+
+    config = small_config().replace(query={"pruned_targets_min_cells": prune_from_cells})
+    node = MapperNode(None, MapperConfig())  # type: ignore[arg-type]  # no session needed
+    node.fleet = FleetMap(config, 16)
+    rng = np.random.default_rng(21)
+    for i in range(5):
+        node.fleet.integrate("a", float(i), *random_frame(rng, config, 16))
+    calls = []
+    pruned_targets = node.fleet.pruned_targets
+    node.fleet.pruned_targets = lambda *a, **k: calls.append(a) or pruned_targets(*a, **k)
+    return list(node.score_many(requests)), len(calls)
+
+
+@pytest.mark.parametrize("memory", ["stm", "fused"])
+def test_a_big_maps_questions_for_targets_alone_take_the_pruned_pass(memory) -> None:
+    """From `pruned_targets_min_cells`, targets alone come from the pruned pass, identical to
+    the full pass's; heatmaps and regions keep the full pass, and a
+    mixed batch answers in request order. The fused memory always takes the full pass."""
+    from crossmaps.shared import wire
+
+    rng = np.random.default_rng(3)
+    questions = [wire.ScoreRequest.build(rng.normal(size=16), memory=memory, top_k=k)
+                 for k in (1, 3, 5)]
+    drawn = wire.ScoreRequest.build(rng.normal(size=16), memory=memory, include_heatmap=True)
+    batch = [questions[0], drawn, questions[1]]
+    (full, none), (pruned, taken) = _answers(None, batch), _answers(1, batch)
+    assert (none, taken) == (0, 2 if memory == "stm" else 0)
+    for a, b in zip(full, pruned, strict=True):
+        assert a.targets == b.targets and a.targets
+    assert pruned[1].heatmap is not None and pruned[1].cells_scored == full[1].cells_scored
+    # More than PRUNED_BATCH_MAX such questions: one full pass for all.
+    many, taken = _answers(1, questions)
+    assert taken == 0
+    assert [r.targets for r in many] == [r.targets for r in _answers(None, questions)[0]]

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from crossmaps.services.mapper import rules, scoring
+from crossmaps.services.mapper import pruning, rules, scoring
 from crossmaps.services.mapper.cells import CellLayer, Chunk
 from crossmaps.services.mapper.fusion import (
     FusionResult,
@@ -273,6 +273,8 @@ class FleetMap:
         """Latest sensor stamp fused by any rover."""
         self._score_caches = {memory: scoring.ScoringCache() for memory in ("stm", "ltm")}
         """Per memory, what the last pass left for the next (see `scoring.ScoringCache`)."""
+        self._bound_indexes = {memory: pruning.BoundIndex() for memory in ("stm", "ltm")}
+        """Per memory, the chunk bounds of the pruned pass (`pruned_targets`)."""
         self._region_caches: OrderedDict[tuple, scoring.ScoringCache] = OrderedDict()
         """Per memory and box of the latest region passes (XYZ tiles), what the last pass
         over it left: a tile asked again, for another question or after a frame, costs what
@@ -589,6 +591,27 @@ class FleetMap:
         while len(self._region_caches) > REGION_CACHES:
             self._region_caches.popitem(last=False)
         return cache
+
+    def prunes(self, memory: str) -> bool:
+        """Whether a question for targets alone of `memory` takes the pruned pass
+        (`QueryConfig.pruned_targets_min_cells`)."""
+        least = self.config.query.pruned_targets_min_cells
+        return (memory in LAYER_MEMORIES and least is not None
+                and sum(len(p.layer) for p in self.placed_layers(memory)) >= least)
+
+    def pruned_targets(self, text_embedding: NDArray[np.floating], memory: str,
+                       top_k: int | None = None, now_s: float | None = None,
+                       stats: pruning.PruneStats | None = None) -> list[scoring.Target]:
+        """The targets of `query(text_embedding, memory, top_k)`, identical, scoring only the
+        groups of cells whose bounds say they may matter (`pruning.pruned_targets`); it shares
+        the full pass's state cache. STM or LTM only (the fused memory takes both passes)."""
+        if memory not in LAYER_MEMORIES:
+            raise ValueError(f"the pruned pass answers {LAYER_MEMORIES}, not {memory!r}")
+        k = self.config.query.top_k if top_k is None else top_k
+        return pruning.pruned_targets(
+            self.placed_layers(memory), text_embedding, self._now(now_s), self.config,
+            self._score_caches[memory], self._bound_indexes[memory], k,
+            self.config.query.target_separation_m, memory, stats)
 
     def target_candidates(self, top_k: int | None = None) -> int:
         """The best-ranked cells that `targets` looks among for `top_k` targets."""

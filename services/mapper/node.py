@@ -29,6 +29,7 @@ from crossmaps.services.mapper.config import MapperConfig
 from crossmaps.services.mapper.fleet import FleetMap, QueryResult, project
 from crossmaps.services.mapper.join import JoinBuffer
 from crossmaps.services.mapper.overview import LandmarkCells, Trajectories, landmarks
+from crossmaps.services.mapper.pruning import PruneStats
 from crossmaps.services.mapper.scoring import CellScores, pass_pool, pooled_heatmap
 from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.scoring import restrict as scoring_restrict
@@ -72,6 +73,10 @@ SCORE_BATCH = 16
 """Most score requests answered by one pass over the map."""
 SCORE_GATHER_S = 0.025
 """How long a batch may wait for the clients of the last one to come back (`_run_scorer`)."""
+PRUNED_BATCH_MAX = 2
+"""Questions for targets alone that a batch answers by the pruned pass, one after another; a
+batch with more takes one full pass for all (its products are one matrix product for the
+batch: at 1 M cells, one pruned pass cost 0.4 of a full pass for one question)."""
 SCORE_SWITCH_INTERVAL_S = 0.001
 """A pass is hundreds of short numpy and torch calls, each taking the GIL back; while the
 fusion thread runs Python code each take may wait out the interpreter's switch interval
@@ -831,13 +836,24 @@ class MapperNode:
             if requests[0].dim != fleet.dim:
                 raise wire.WireError("shape", f"query width {requests[0].dim} != map's "
                                               f"{fleet.dim}")
-            embeddings = np.stack([r.embedding_array() for r in requests])
-            # Targets in a region look among that region's cells: none found for the map.
-            candidates = max((fleet.target_candidates(r.top_k) for r in requests
-                              if r.region_m is None), default=0)
-            scores = fleet.scores_many(embeddings, requests[0].memory, executor=executor,
-                                       candidates=candidates)
-            stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
+            alone = [fleet.prunes(r.memory) and r.region_m is None and not r.include_heatmap
+                     for r in requests]
+            if sum(alone) > PRUNED_BATCH_MAX:  # one batched full pass serves them sooner
+                alone = [False] * len(requests)
+            pruned = [self._pruned(fleet, r) for r, a in zip(requests, alone, strict=True) if a]
+            if not any(alone):
+                embeddings = np.stack([r.embedding_array() for r in requests])
+                # Targets in a region look among that region's cells: none found for the map.
+                candidates = max((fleet.target_candidates(r.top_k) for r in requests
+                                  if r.region_m is None), default=0)
+                scores = fleet.scores_many(embeddings, requests[0].memory, executor=executor,
+                                           candidates=candidates)
+                stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
+        if any(alone):  # targets alone of a big map: the pruned pass; the others the full one
+            answered = iter(pruned)
+            rest = self.score_many([r for r, a in zip(requests, alone, strict=True) if not a],
+                                   executor) if not all(alone) else iter(())
+            return iter([next(answered) if a else next(rest) for a in alone])
 
         # Targets and rasters need only these per-query arrays: fusion may go on meanwhile.
         def answer(pair: tuple[CellScores, wire.ScoreRequest]) -> wire.ScoreReply:
@@ -847,6 +863,21 @@ class MapperNode:
         pairs = list(zip(scores, requests, strict=True))
         return (executor.map(answer, pairs) if executor is not None and len(pairs) > 1
                 else map(answer, pairs))
+
+    def _pruned(self, fleet: FleetMap, request: wire.ScoreRequest) -> wire.ScoreReply:
+        """Targets alone of a big map, by the pruned pass (`FleetMap.pruned_targets`): the
+        full pass's targets, without scoring every cell. The caller holds the lock."""
+        stats = PruneStats()
+        found = fleet.pruned_targets(request.embedding_array(), request.memory, request.top_k,
+                                     stats=stats)
+        targets = tuple(wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score,
+                                    confidence=t.confidence, memory=t.memory,
+                                    probability=t.probability) for t in found)
+        stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
+        return wire.ScoreReply(
+            memory=request.memory, targets=targets, heatmap=None, map_stamp_s=stamp,
+            cells_scored=stats.cells_scored,
+            found=bool(targets) and load_calibration().found(targets[0].probability))
 
     def _picture(self, request: wire.ScoreRequest) -> wire.ScoreReply:
         """The heatmap on the request's grid, from the cells in the grid's box (a pass over
