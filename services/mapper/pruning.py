@@ -136,26 +136,30 @@ def chunk_bound(directions: NDArray[np.floating], rank: int = BOUND_RANK,
         members = d[owner == c]
         if members.shape[0] == 0:
             continue
-        mu = members.mean(0)
-        dev = members - mu
-        resid = dev.clone()
-        rows: list[torch.Tensor] = []
-        for _ in range(min(rank, members.shape[0])):
-            norms = (resid * resid).sum(1)
-            pivot = int(torch.argmax(norms))
-            if float(norms[pivot]) < 1e-10:
-                break
-            v = resid[pivot] / torch.sqrt(norms[pivot])
-            for u in rows:  # once more against the basis: orthonormal to float32 precision
-                v = v - (v @ u) * u
-            v = v / torch.linalg.vector_norm(v)
-            rows.append(v)
-            resid -= torch.outer(torch.mv(resid, v), v)
-        # Kept in float16 (half the bytes): coordinates and residuals are taken against the
-        # rounded centre and basis, so the bound holds for what is kept.
-        mu = mu.half().float()
+        # Kept in float16 (half the bytes): the deviations, coordinates and residuals are
+        # taken against the rounded centre and basis, so the bound holds for what is kept.
+        mu = members.mean(0).half().float()
         centre[c] = mu.numpy()
         dev = members - mu
+        # Pivoted Gram-Schmidt without rewriting the deviations: a row's squared residual
+        # after each basis vector is its last one less its coordinate's square.
+        left = (dev * dev).sum(1)
+        rows: list[torch.Tensor] = []
+        coordinates: list[torch.Tensor] = []
+        for _ in range(min(rank, members.shape[0])):
+            pivot = int(torch.argmax(left))
+            v = dev[pivot].clone()
+            for u, along in zip(rows, coordinates, strict=True):
+                v -= along[pivot] * u
+            for u in rows:  # once more against the basis: orthonormal to float32 precision
+                v = v - (v @ u) * u
+            length = torch.linalg.vector_norm(v)
+            if float(length) ** 2 < 1e-10:  # what is left of the best row, computed again
+                break
+            v = v / length
+            rows.append(v)
+            coordinates.append(torch.mv(dev, v))
+            left = left - coordinates[-1] * coordinates[-1]
         if rows:
             b = torch.stack(rows).half().float()
             coords = dev @ b.T
