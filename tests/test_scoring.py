@@ -554,7 +554,8 @@ def test_a_region_pass_scores_the_regions_cells_as_the_full_pass(dtype, decays,
 def test_a_map_keeps_a_region_pass_state_per_box_and_scores_as_a_fresh_pass(
         torch_on_one_thread, monkeypatch):
     """Tiles asked again (another question, a frame later) reuse their box's state: the
-    scores stay array_equal to a pass without a cache, and the map keeps REGION_CACHES boxes."""
+    scores stay array_equal to a pass without a cache, and the map keeps REGION_CACHES boxes
+    (a box that every chunk meets, the whole map's tile 0/0/0, shares the full pass's)."""
     from crossmaps.services.mapper import fleet as fleet_module
     from crossmaps.services.mapper.fleet import FleetMap
     from tests.helpers import random_frame, small_config
@@ -563,10 +564,11 @@ def test_a_map_keeps_a_region_pass_state_per_box_and_scores_as_a_fresh_pass(
     config = small_config().replace(fusion={"embedding_dtype": "float16"})
     fleet = FleetMap(config, 16)
     rng = np.random.default_rng(9)
-    boxes = [(-1.0, -1.0, 0.5, 0.5), (0.0, -2.0, 3.0, 1.0), (-3.0, 0.0, 0.0, 3.0)]
+    whole = (-100.0, -100.0, 100.0, 100.0)  # every chunk meets it: the full pass's cache
+    boxes = [(-1.0, -1.0, 0.5, 0.5), whole, (0.0, -2.0, 3.0, 1.0), (-3.0, 0.0, 0.0, 3.0)]
     for i in range(6):
         fleet.integrate("a", float(i), *random_frame(rng, config, 16))
-        for box in boxes[: 1 + i % 3]:
+        for box in boxes[: 2 + i % 3]:
             for q in rng.normal(size=(2, 16)):
                 got = fleet.scores_many(q[None, :], "stm", region_m=box)[0]
                 fresh = scoring.score_layers_many(fleet.placed_layers("stm"), q[None, :],
@@ -574,4 +576,5 @@ def test_a_map_keeps_a_region_pass_state_per_box_and_scores_as_a_fresh_pass(
                 for name in ("cells", "cosine", "coherence", "confidence", "heat", "rank"):
                     np.testing.assert_array_equal(getattr(got, name), getattr(fresh, name))
         assert len(fleet._region_caches) <= 2
+        assert ("stm", whole) not in fleet._region_caches
     assert sum(c.reused for c in fleet._region_caches.values()) > 0

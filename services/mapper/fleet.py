@@ -578,10 +578,16 @@ class FleetMap:
             ltm = self.scores_many(text_embeddings, "ltm", now, executor)
             return scoring.with_candidates(
                 scoring.fuse_memories_many(stm, ltm), candidates)
+        placed = self.placed_layers(memory)
+        if region_m is not None:
+            occupied = scoring._occupied(placed)
+            if (sum(len(chunks) for _, chunks in scoring.chunks_meeting(occupied, region_m))
+                    == sum(len(chunks) for _, chunks in occupied)):
+                region_m = None  # every chunk meets the box: the full pass, and its cache
         cache = (self._score_caches[memory] if region_m is None
                  else self._region_cache(memory, region_m))
-        return scoring.score_layers_many(self.placed_layers(memory), text_embeddings, now,
-                                         self.config, executor, cache, candidates, region_m)
+        return scoring.score_layers_many(placed, text_embeddings, now, self.config, executor,
+                                         cache, candidates, region_m)
 
     def _region_cache(self, memory: str,
                       region_m: tuple[float, float, float, float]) -> scoring.ScoringCache:
