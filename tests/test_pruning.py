@@ -169,6 +169,50 @@ def test_a_map_that_changed_gets_new_bounds_and_the_same_targets_as_exhaustive()
     assert targets == _exhaustive(placed, q, 0.0, config, 3)
 
 
+def test_bounds_warmed_ahead_are_those_a_pass_would_make():
+    """`warm` makes at most its budget of the bounds not current and keeps every other; a
+    pass after it finds them made (nothing built again) and gives the exhaustive targets."""
+    config = MappingConfig()
+    rng = np.random.default_rng(4)
+    placed, protos = room_site(6000, 32, config, rng)
+    chunks = [chunk for p in placed for chunk in p.layer if chunk.size]
+    index = pruning.BoundIndex()
+    assert index.stale(chunks) == chunks
+    assert index.warm(chunks, 3) == 3 and len(index.stale(chunks)) == len(chunks) - 3
+    assert index.warm(chunks, 10**6) == len(chunks) - 3 and index.stale(chunks) == []
+    built = index.built
+    chunks[0].touch()  # written: its bound is out of date, the others' stay
+    assert index.stale(chunks) == [chunks[0]]
+    assert index.warm(chunks, 10**6) == 1
+    fresh = pruning.BoundIndex()
+    rows, fresh_rows = index.rows(chunks), fresh.rows(chunks)
+    assert index.built == built + 1
+    for got, want in zip(index.product_bounds(protos[-1]), fresh.product_bounds(protos[-1]),
+                         strict=True):
+        np.testing.assert_array_equal(got[rows], want[fresh_rows])
+    q = protos[-1]
+    targets, _ = _pruned(placed, q, 0.0, config, 3, index=index)
+    assert index.built == built + 1
+    assert targets == _exhaustive(placed, q, 0.0, config, 3)
+
+
+def test_a_big_map_prunes_once_its_bounds_are_warm(monkeypatch):
+    from crossmaps.services.mapper import fleet as fleet_module
+
+    monkeypatch.setattr(fleet_module, "PRUNED_STALE_CHUNKS", 2)
+    config = MappingConfig().replace(query={"pruned_targets_min_cells": 1000})
+    placed, _ = room_site(6000, 32, config, np.random.default_rng(4))
+    fleet = FleetMap(config, 32)
+    for i, p in enumerate(placed):
+        fleet.rover(f"r{i}").ltm = p.layer
+        fleet.set_map_T_odom(f"r{i}", p.map_T_layer)
+    chunks = sum(len([c for c in p.layer if c.size]) for p in placed)
+    assert not fleet.prunes("ltm")  # no bound made yet: the full pass answers
+    assert fleet.warm_bounds(chunks - 2) == chunks - 2
+    assert fleet.prunes("ltm") and not fleet.prunes("stm")  # an empty STM: too small
+    assert fleet.warm_bounds(100) == 2 and fleet.warm_bounds(100) == 0
+
+
 @pytest.fixture(scope="module")
 def scenario_fleet():
     """A fleet map built from the first frames of a shipped scenario (oracle embeddings)."""

@@ -169,3 +169,26 @@ def test_a_big_maps_questions_for_targets_alone_take_the_pruned_pass(memory) -> 
     many, taken = _answers(1, questions)
     assert taken == 0
     assert [r.targets for r in many] == [r.targets for r in _answers(None, questions)[0]]
+
+
+def test_an_idle_scorer_makes_the_pruned_pass_bounds(monkeypatch) -> None:
+    """Each idle tick makes BOUND_WARM_CHUNKS bounds until none is left, then looks again
+    only every tenth tick; a question then takes the pruned pass."""
+    from crossmaps.services.mapper.fleet import FleetMap
+    from tests.helpers import random_frame, small_config
+
+    monkeypatch.setattr(mapper_node, "BOUND_WARM_CHUNKS", 1)
+    config = small_config().replace(query={"pruned_targets_min_cells": 1})
+    node = MapperNode(None, MapperConfig())  # type: ignore[arg-type]  # no session needed
+    node.fleet = FleetMap(config, 16)
+    rng = np.random.default_rng(2)
+    for i in range(3):
+        node.fleet.integrate("a", float(i), *random_frame(rng, config, 16))
+    stm = node.fleet._bound_indexes["stm"]
+    chunks = [c for p in node.fleet.placed_layers("stm") for c in p.layer if c.size]
+    for made in range(1, len(chunks) + 1):
+        node._warm_bounds()
+        assert stm.built == made
+    node._warm_bounds()  # nothing left: the next ten ticks skip
+    assert node._idle_ticks_to_skip == 10 and stm.built == len(chunks)
+    assert node.fleet.prunes("stm")

@@ -49,6 +49,9 @@ logger = logging.getLogger(__name__)
 
 MEMORIES = ("stm", "ltm", "fused")
 LAYER_MEMORIES = ("stm", "ltm")
+PRUNED_STALE_CHUNKS = 64
+"""Most chunk bounds a question may find out of date and still take the pruned pass (it makes
+them, about 10 ms each): a frame changes a few chunks; a restart, all of them."""
 REGION_CACHES = 16
 """Region passes whose state a map keeps (`FleetMap.scores_many`): a screen's tiles at one
 zoom, with room to pan; each holds its box's cells' state, about 60 bytes a cell."""
@@ -599,11 +602,36 @@ class FleetMap:
         return cache
 
     def prunes(self, memory: str) -> bool:
-        """Whether a question for targets alone of `memory` takes the pruned pass
-        (`QueryConfig.pruned_targets_min_cells`)."""
+        """Whether a question for targets alone of `memory` takes the pruned pass: a map of
+        `QueryConfig.pruned_targets_min_cells` or more whose chunk bounds are current but for
+        at most PRUNED_STALE_CHUNKS (after a restart they are made by `warm_bounds`, not by
+        the first question: 64 s for 3 M cells)."""
         least = self.config.query.pruned_targets_min_cells
-        return (memory in LAYER_MEMORIES and least is not None
-                and sum(len(p.layer) for p in self.placed_layers(memory)) >= least)
+        if memory not in LAYER_MEMORIES or least is None:
+            return False
+        placed = self.placed_layers(memory)
+        if sum(len(p.layer) for p in placed) < least:
+            return False
+        chunks = [chunk for _, layer_chunks in scoring._occupied(placed)
+                  for chunk in layer_chunks]
+        return len(self._bound_indexes[memory].stale(chunks)) <= PRUNED_STALE_CHUNKS
+
+    def warm_bounds(self, budget_chunks: int) -> int:
+        """Make up to `budget_chunks` chunk bounds that the pruned pass will need (the LTM's
+        first), on a map big enough to prune; how many were made. A server calls it when
+        idle, so that questions find them ready."""
+        least = self.config.query.pruned_targets_min_cells
+        made = 0
+        for memory in ("ltm", "stm"):
+            placed = self.placed_layers(memory)
+            if least is None or sum(len(p.layer) for p in placed) < least:
+                continue
+            chunks = [chunk for _, layer_chunks in scoring._occupied(placed)
+                      for chunk in layer_chunks]
+            made += self._bound_indexes[memory].warm(chunks, budget_chunks - made)
+            if made >= budget_chunks:
+                break
+        return made
 
     def pruned_targets(self, text_embedding: NDArray[np.floating], memory: str,
                        top_k: int | None = None, now_s: float | None = None,

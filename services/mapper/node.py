@@ -77,6 +77,8 @@ PRUNED_BATCH_MAX = 2
 """Questions for targets alone that a batch answers by the pruned pass, one after another; a
 batch with more takes one full pass for all (its products are one matrix product for the
 batch: at 1 M cells, one pruned pass cost 0.4 of a full pass for one question)."""
+BOUND_WARM_CHUNKS = 4
+"""Chunk bounds made per idle tick of the scorer (0.1 s): about 40 ms of the map lock."""
 SCORE_SWITCH_INTERVAL_S = 0.001
 """A pass is hundreds of short numpy and torch calls, each taking the GIL back; while the
 fusion thread runs Python code each take may wait out the interpreter's switch interval
@@ -177,6 +179,8 @@ class MapperNode:
         self.join: JoinBuffer[wire.Frame, wire.TileEmbeddings] = JoinBuffer(
             config.join_max_entries, config.join_timeout_s)
         self.fleet: FleetMap | None = None
+        self._idle_ticks_to_skip = 0
+        """Idle ticks of the scorer that look for no chunk bounds to make (`_warm_bounds`)."""
         self.model_id: str | None = None
         self.writer: BackgroundCommitter | None = None
         self.lock = WaitedLock()
@@ -707,6 +711,7 @@ class MapperNode:
                     first = self._score_queue.get(timeout=0.1)
                 except queue.Empty:
                     company = 1
+                    self._warm_bounds()
                     continue
                 batch = [first]
                 deadline = time.monotonic() + SCORE_GATHER_S
@@ -723,6 +728,19 @@ class MapperNode:
                 for send in replies:  # targets and rasters need no lock: fusion goes on
                     send()
                 company = min(SCORE_BATCH, len(batch) + self._score_queue.qsize())
+
+    def _warm_bounds(self) -> None:
+        """While no question waits, make a few of the chunk bounds the pruned pass needs
+        (`FleetMap.warm_bounds`): a big map's, after a restart, are ready within minutes of
+        idle time instead of all made by its first question."""
+        if self.fleet is None or self.fleet.config.query.pruned_targets_min_cells is None:
+            return
+        if self._idle_ticks_to_skip > 0:  # nothing was left to make a moment ago
+            self._idle_ticks_to_skip -= 1
+            return
+        with self.lock:
+            made = 0 if self.fleet is None else self.fleet.warm_bounds(BOUND_WARM_CHUNKS)
+        self._idle_ticks_to_skip = 0 if made else 10
 
     def _prepare_pass(self) -> None:
         """While a batch gathers, the query-independent part of its pass over the memory the

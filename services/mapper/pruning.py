@@ -246,18 +246,39 @@ class BoundIndex:
             self._free.append(self._row_of.pop(serial)[1])
         out = np.empty(len(chunks), np.int64)
         for i, chunk in enumerate(chunks):
-            version = (chunk.stamp, chunk.size)
             known = self._row_of.get(chunk.serial)
-            if known is not None and known[0] == version:
-                out[i] = known[1]
-                continue
-            row = known[1] if known is not None else self._take_row()
-            self._store(row, chunk_bound(chunk.vectors(slice(0, chunk.size)), self.rank,
-                                         self.clusters))
-            self._row_of[chunk.serial] = (version, row)
-            self.built += 1
-            out[i] = row
+            out[i] = (known[1] if known is not None and known[0] == (chunk.stamp, chunk.size)
+                      else self._make(chunk))
         return out
+
+    def _make(self, chunk: Chunk) -> int:
+        """Compute a chunk's bound into its row (a new one for a chunk never seen)."""
+        known = self._row_of.get(chunk.serial)
+        row = known[1] if known is not None else self._take_row()
+        self._store(row, chunk_bound(chunk.vectors(slice(0, chunk.size)), self.rank,
+                                     self.clusters))
+        self._row_of[chunk.serial] = ((chunk.stamp, chunk.size), row)
+        self.built += 1
+        return row
+
+    def stale(self, chunks: list[Chunk]) -> list[Chunk]:
+        """The chunks whose bound is not current (made for another stamp or size, or never)."""
+        out = []
+        for chunk in chunks:
+            known = self._row_of.get(chunk.serial)
+            if known is None or known[0] != (chunk.stamp, chunk.size):
+                out.append(chunk)
+        return out
+
+    def warm(self, chunks: list[Chunk], budget: int) -> int:
+        """Make the bounds of at most `budget` of the chunks whose bound is not current (as
+        `rows` would, ahead of the question that needs them); how many were made."""
+        if chunks and chunks[0].dim != self._dim:
+            self._reset(chunks[0].dim)
+        todo = self.stale(chunks)[:budget]
+        for chunk in todo:
+            self._make(chunk)
+        return len(todo)
 
     def _take_row(self) -> int:
         if self._free:
