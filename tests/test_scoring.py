@@ -84,6 +84,39 @@ def test_targets_are_distinct_places():
     assert targets[0].score >= targets[1].score
 
 
+def _greedy_targets(scores, k, separation_m):
+    """The plain greedy: candidates best rank first (ties by cell), each kept unless a kept
+    one lies within `separation_m`, down to the first rank <= 0: (x, y) of the kept."""
+    order = np.lexsort((scores.cells[:, 1], scores.cells[:, 0], -scores.rank))
+    order = order[:scoring.candidate_count(k)]
+    centres = scoring.cell_centre(scores.cells[order], scores.resolution_m)
+    kept = []
+    for i in range(order.size):
+        if scores.rank[order[i]] <= 0 or len(kept) == k:
+            break
+        if all(math.hypot(*(centres[i] - centres[j])) >= separation_m for j in kept):
+            kept.append(i)
+    return [tuple(centres[i]) for i in kept]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_targets_are_the_plain_greedys(seed):
+    """`top_targets` (one vector step per target) picks what the plain greedy picks, on
+    crowded ranks with zeros and ties: the same places in the same order."""
+    rng = np.random.default_rng(seed)
+    cells = np.unique(rng.integers(0, 40, (900, 2)), axis=0)
+    rank = np.round(rng.uniform(-0.2, 1.0, cells.shape[0]), 2).astype(np.float32)
+    rank[rank < 0] = 0.0
+    z = np.zeros(cells.shape[0], np.float32)
+    scores = scoring.CellScores(cells=cells, cosine=z, coherence=z, confidence=z, heat=rank,
+                                rank=rank, resolution_m=0.1)
+    for k in (1, 3, 8, 40):
+        for separation in (0.05, 0.5, 1.3):
+            got = [(t.x_m, t.y_m) for t in scoring.top_targets(scores, k, separation, "stm")]
+            assert got == _greedy_targets(scores, k, separation)
+            assert 0 < len(got) <= k
+
+
 def test_heatmap_raster_and_region():
     layer = _layer([[2, 3], [4, 3]], [[1, 0, 0], [0, 1, 0]], [1.0, 1.0], [1.0, 1.0])
     scores = scoring.score_layers([scoring.PlacedLayer(layer, np.eye(4), False)],
@@ -523,6 +556,112 @@ def test_the_kept_state_composes_as_the_dense_sums_and_as_a_fresh_pass_after_eac
     check([moved[0], extra], 23.0)
     check(placed[:1], 23.0)  # one unturned layer: the single-layer state
     check(placed, 23.0)  # and back
+
+
+def _assert_states_equal(kept, fresh):
+    """Two `_CellState`s hold the same arrays, bit for bit (the merge's steps too)."""
+    for name in ("cells", "s_norm", "cohw", "weight", "mask"):
+        assert np.array_equal(kept.cells[name], fresh.cells[name]), name
+    for name in ("scale", "alive", "columns", "norm", "coherence", "confidence", "rank_weight"):
+        a, b = getattr(kept, name), getattr(fresh, name)
+        assert (a is None) == (b is None) and (a is None or np.array_equal(a, b)), name
+    assert kept.everywhere_positive == fresh.everywhere_positive
+    assert (kept.merge is None) == (fresh.merge is None)
+    if kept.merge is not None:
+        assert np.array_equal(kept.merge.first, fresh.merge.first)
+        assert len(kept.merge.steps) == len(fresh.merge.steps)
+        for (at, into), (at2, into2) in zip(kept.merge.steps, fresh.merge.steps, strict=True):
+            assert np.array_equal(at, at2) and np.array_equal(into, into2)
+    assert (kept.layout is None) == (fresh.layout is None)
+    for name in ("cell_bounds", "entry_bounds", "entry_cell", "position"):
+        if kept.layout is not None:
+            assert np.array_equal(getattr(kept.layout, name), getattr(fresh.layout, name)), name
+
+
+@pytest.mark.parametrize("decays", [True, False])
+def test_a_frame_recomposes_only_the_tiles_its_cells_land_in(decays):
+    """A write of a few cells of a big storage chunk recomposes the tiles (TILE_CELLS) those
+    cells land in, not the chunk's whole footprint; and the kept state, patched so through
+    writes, new cells, time going by and a cell whose records change in place (touched), is
+    the state a fresh cache composes, array for array."""
+    rng = np.random.default_rng(5)
+    config = MappingConfig().replace(fusion={"embedding_dtype": "float32", "chunk_cells": 32,
+                                             "stm_min_weight": 0.5, "stm_half_life_s": 2.0})
+    poses = [np.eye(4), se2_matrix(0.3, -0.2, math.radians(25)), se2_matrix(-0.1, 0.4, 2.0)]
+    placed = []
+    for pose in poses:
+        layer = CellLayer(16, 0.1, 32, "float32")
+        cells = np.unique(rng.integers(-30, 30, (2500, 2)), axis=0)
+        block = layer.block(cells, 0.0)
+        v = rng.normal(size=(len(block), 16))
+        block.write({"direction": (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(
+            np.float32), "s_norm": rng.uniform(0.1, 5.0, len(block)).astype(np.float32),
+            "weight": rng.uniform(0.0, 10.0, len(block)).astype(np.float32),
+            "coherence_weight": rng.uniform(5.0, 9.0, len(block)).astype(np.float32),
+            "viewpoints": rng.integers(0, 256, len(block)).astype(np.uint8),
+            "last_seen_s": rng.uniform(0.0, 20.0, len(block))})
+        placed.append(scoring.PlacedLayer(layer, pose, decays))
+    cache = scoring.ScoringCache()
+
+    def check(now):
+        layers = scoring._occupied(placed)
+        kept = cache.state(layers, now, config)
+        _assert_states_equal(kept, scoring.ScoringCache().state(layers, now, config))
+
+    check(21.0)
+    tiles = len(cache._map_chunks)
+    layer = placed[1].layer
+    for cells in (np.array([[3, 4], [4, 4], [3, 5], [-20, 7], [-21, 7]]),  # rewritten
+                  np.array([[40, 41], [41, 41]])):  # new cells, outside the layers' extent
+        block = layer.block(cells, 21.0)
+        v = rng.normal(size=(len(block), 16))
+        before = cache.map_chunks_composed
+        block.write({"direction": (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(
+            np.float32), "s_norm": np.full(len(block), 2.0, np.float32),
+            "weight": np.full(len(block), 3.0, np.float32),
+            "last_seen_s": np.full(len(block), 21.0)})
+        check(21.0)
+        landed = np.unique(scoring.pack_cells(np.floor_divide(scoring.place_cells(
+            cells, 0.1, placed[1].map_T_layer), scoring.TILE_CELLS)))
+        assert 0 < cache.map_chunks_composed - before <= landed.size < tiles / 20
+    # A cell's weight written in place, its slot touched: that slot's tile only.
+    chunk = next(c for c in placed[2].layer if c.size > 10)
+    chunk.weight[7] = 0.0
+    chunk.touch(np.array([7]))
+    before = cache.map_chunks_composed
+    check(21.0)
+    assert cache.map_chunks_composed - before == 1
+    for now in (22.5, 27.0, 140.0):  # entries fall below the threshold; a new reference time
+        check(now)
+
+
+def test_changed_since_names_the_entries_whose_figures_or_vectors_differ():
+    """`_ChunkPart.changed_since`: a vector rewritten (its slot's stamp), a figure changed in
+    place and slots added are found; nothing else; another placement compares as all."""
+    rng = np.random.default_rng(2)
+    config = MappingConfig().replace(fusion={"embedding_dtype": "float32"})
+    layer = _random_layer(rng, 40, 4, "float32", 3)
+    chunk = max(layer, key=lambda c: c.size)
+    p = scoring.PlacedLayer(layer, np.eye(4), False)
+
+    def part(placement=p):
+        return scoring._chunk_part(placement, chunk, (chunk.stamp, chunk.size,
+                                                      placement.map_T_layer.tobytes(), False,
+                                                      None, layer.order_key), 0.0, 0.0, config)
+
+    first = part()
+    assert [a.tolist() for a in part().changed_since(first)] == [[], []]
+    chunk.set_vectors(np.array([2]), rng.normal(size=(1, 4)))
+    chunk.coherence_weight[5] = chunk.coherence_weight[5] + 1.0
+    chunk.touch(np.array([5]))
+    second = part()
+    assert [a.tolist() for a in second.changed_since(first)] == [[2, 5], [2, 5]]
+    n = chunk.size
+    chunk.allocate(np.array([next(i for i in range(64) if chunk.lookup(np.array([i]))[0] < 0)]),
+                   0.0)
+    assert [a.tolist() for a in part().changed_since(second)] == [[n], []]
+    moved = scoring.PlacedLayer(layer, se2_matrix(0.1, 0.0, 0.0), False)
+    assert part(moved).changed_since(second) is None
 
 
 @pytest.mark.parametrize("dtype", ["float16", "int8"])

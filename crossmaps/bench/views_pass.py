@@ -8,7 +8,9 @@ every fourth within the left half of the world, as `bench views` makes them); th
 frame at a time, the frame is fused and every view answered in one pass (`score_views` under
 what would be the map lock, `view_targets` after it), as the mapper's views thread does when
 every view is due. The first and the last pass's answers are checked against each text asked
-alone (`FleetMap.query`): `answers_match`.
+alone (`FleetMap.query`): `answers_match`. The numeric libraries run on one thread, as in the
+mapper (`shared/threads.py`): on a shared 2-core machine their pools' spinning would otherwise
+count as the pass's CPU several times over.
 """
 
 from __future__ import annotations
@@ -30,9 +32,11 @@ def bench_views_pass(views: int = 100, rovers: int = 4, frames: int = 120, passe
     from crossmaps.shared.config import MappingConfig, TilingConfig
     from crossmaps.shared.sim.scenario import load_scenario
     from crossmaps.shared.sim.world import SimWorld
+    from crossmaps.shared.threads import one_thread_numerics
     from crossmaps.shared.tiles import TileLayout
     from crossmaps.tools.evaluation import _embedders, encode_stream
 
+    one_thread_numerics()  # as the mapper runs (`node.main`): pools' waits are not the pass's
     spec = load_scenario(scenario)
     texts = [q.text for q in spec.queries] or ["a chair"]
     probe_ms = machine_probe_ms()

@@ -18,7 +18,7 @@ which groups of cells cannot matter:
 - A map cell's cosine is sum_i s_i (q.d_i) / |sum_i s_i d_i| over the entries that land in it
   (one for a single layer). With every q.d_i in [L, U] and rho = sum_i s_i / |sum_i s_i d_i|
   (>= 1, by the triangle inequality), the cosine lies in [min(L, L rho), max(U, U rho)]; a
-  group of cells (a chunk of a single layer, a map chunk where layers compose) takes the
+  group of cells (a chunk of a single layer, a map tile where layers compose) takes the
   extremes of its chunks' bounds and its largest rho, and its rank is at most
   max(0, hi - b) * max(coherence * confidence).
 

@@ -61,6 +61,11 @@ KTH_SAMPLE = 2048
 """Values sampled to bracket a quantile (`kth_smallest`)."""
 SLOT_BITS = 20
 """An entry's uid is its slot's stamp << SLOT_BITS | its slot (so chunk_cells <= 1024)."""
+TILE_CELLS = 8
+"""Where layers overlap or turn, cells compose in map-frame tiles of this many cells a side
+(`_MapChunk`), each composed again only when an entry landing in it changed: a frame rewrites
+a few cells of a storage chunk, and a tile of 64 cells bounds what that costs (a tile the
+size of a 32-cell storage chunk made a frame recompose 40 % of a four-rover map)."""
 
 
 @dataclass(frozen=True)
@@ -155,7 +160,7 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     """Score every cell against k text embeddings (k x D) in one pass over the map.
 
     The per-cell bookkeeping (decay, coherence, confidence, overlaps) is done once per chunk
-    and map chunk and shared by the k queries; the dot products are one pass over each chunk's
+    and map tile and shared by the k queries; the dot products are one pass over each chunk's
     vectors whatever k is (see `_run_dot_jobs`). With an `executor`, the dot products run in
     DOT_PARTS parts beside the bookkeeping, and the k queries' scores are finished in parallel
     (numpy and torch release the GIL): the same numbers, sooner. With a `cache`, the
@@ -397,10 +402,11 @@ class _CellState:
 @dataclass(frozen=True)
 class CellLayout:
     """How a pass's cells and entries fall into groups: one per chunk of a single layer (its
-    alive slots are its cells), one per map chunk where layers compose. A group's cells are a
-    contiguous range of the pass's cells, its entries a contiguous range of the entries the
-    pass gathers (slots of the pass's chunks in order for a single layer; merge order where
-    layers compose), so a pass over some groups computes their cells exactly as a full pass."""
+    alive slots are its cells), one per map tile (`TILE_CELLS`) where layers compose. A
+    group's cells are a contiguous range of the pass's cells, its entries a contiguous range
+    of the entries the pass gathers (slots of the pass's chunks in order for a single layer;
+    merge order where layers compose), so a pass over some groups computes their cells
+    exactly as a full pass."""
 
     cell_bounds: NDArray[np.int64]
     """(G + 1,) group g's cells are [cell_bounds[g], cell_bounds[g + 1])."""
@@ -491,17 +497,42 @@ class _ChunkPart:
     dot_scale: NDArray[np.float64]
     """What an entry's stored dot product is multiplied by: s_norm, times the code scale of
     int8 storage (whose products are of the codes)."""
+    uids: NDArray[np.int64]
+    """Per entry, its vector's version when the part was made: its slot's stamp <<
+    SLOT_BITS | its slot (kept, not read later: the chunk's stamps move on with its writes)."""
     _by_map_chunk: dict[int, NDArray[np.int64]] | None = None
     _sorted_weight: NDArray[np.float64] | None = None
-    _uids: NDArray[np.int64] | None = None
 
     def alive(self, threshold: float) -> NDArray[np.bool_]:
         return (self.weight >= threshold) & (self.s_norm > 0)
 
-    def by_map_chunk(self, chunk_cells: int) -> dict[int, NDArray[np.int64]]:
-        """Entries (ascending) per packed map chunk they land in."""
+    def changed_since(self, old: _ChunkPart) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
+        """The entries whose part in the composition differs from `old`'s (an earlier part
+        of the same chunk): of this part and of `old`, those whose cell, vector (uid) or any
+        composed figure differs bit for bit, and the slots only one of them has. None where
+        the parts cannot be compared entry by entry (another placement or order): all differ.
+        A tile whose entries are all unchanged composes to the same bits (see
+        `_compose_map_chunks`), so only the tiles these land in need composing again."""
+        if old.version[2:4] != self.version[2:4] or old.order_key != self.order_key:
+            return None
+        m = min(old.keys.size, self.keys.size)
+        differ = (old.uids[:m] != self.uids[:m]) | (old.keys[:m] != self.keys[:m])
+        for name in ("s_norm", "cohw", "weight", "dot_scale"):
+            bits = getattr(old, name)[:m].view(np.int64), getattr(self, name)[:m].view(np.int64)
+            differ |= bits[0] != bits[1]
+        differ |= old.mask[:m] != self.mask[:m]
+        changed = np.flatnonzero(differ)
+        return (np.concatenate([changed, np.arange(m, self.keys.size)]),
+                np.concatenate([changed, np.arange(m, old.keys.size)]))
+
+    def tiles_of(self, entries: NDArray[np.int64]) -> list[int]:
+        """The packed tiles (`TILE_CELLS`) the given entries land in."""
+        return np.unique(pack_cells(np.floor_divide(self.cells[entries], TILE_CELLS))).tolist()
+
+    def by_map_chunk(self) -> dict[int, NDArray[np.int64]]:
+        """Entries (ascending) per packed map tile (`TILE_CELLS`) they land in."""
         if self._by_map_chunk is None:
-            where = pack_cells(np.floor_divide(self.cells, chunk_cells))
+            where = pack_cells(np.floor_divide(self.cells, TILE_CELLS))
             order = np.argsort(where, kind="stable")
             bounds = np.flatnonzero(np.diff(where[order], prepend=where[order[0]] - 1,
                                             append=where[order[-1]] + 1))
@@ -518,13 +549,6 @@ class _ChunkPart:
         lo, hi = min(a, b), max(a, b)
         at = np.searchsorted(self._sorted_weight[0], [lo, hi])
         return self._sorted_weight[1, at[0]:at[1]].astype(np.int64)
-
-    def uids(self) -> NDArray[np.int64]:
-        """Per entry, its vector's version: its slot's stamp << SLOT_BITS | its slot."""
-        if self._uids is None:
-            n = self.chunk.size
-            self._uids = (self.chunk.slot_stamps[:n] << SLOT_BITS) | np.arange(n)
-        return self._uids
 
 
 def _chunk_part(p: PlacedLayer, chunk: Chunk, version: tuple, reference_s: float,
@@ -545,23 +569,25 @@ def _chunk_part(p: PlacedLayer, chunk: Chunk, version: tuple, reference_s: float
             s_norm *= factor
             cohw *= factor
     shift = bin_shift(p.map_T_layer, fusion.viewpoint_bins)
-    mask = records["viewpoints"]
+    mask = records["viewpoints"].copy()  # a snapshot: the chunk's records change in place
     if shift:
         mask = rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
     coherence = rules.shaped_coherence(rules.coherence(s_norm, cohw),
                                        config.promotion).astype(np.float32)
     dot_scale = s_norm if chunk.code_scale is None else s_norm * chunk.code_scale[:n]
+    uids = (chunk.slot_stamps[:n] << SLOT_BITS) | np.arange(n)
     part = _ChunkPart(_pid(p.layer, chunk), (p.layer.order_key, chunk.key), chunk, version,
                       cells, pack_cells(cells), s_norm, cohw, weight, mask, p.decays, coherence,
-                      dot_scale)
-    for array in (cells, part.keys, s_norm, cohw, weight, mask, coherence, dot_scale):
+                      dot_scale, uids)
+    for array in (cells, part.keys, s_norm, cohw, weight, mask, coherence, dot_scale, uids):
         array.flags.writeable = False
     return part
 
 
 @dataclass
 class _MapChunk:
-    """The composed state of the cells of one map-frame chunk: per cell the sums over every
+    """The composed state of the cells of one map-frame tile (`TILE_CELLS` a side, the unit a
+    change recomposes): per cell the sums over every
     entry landing there, and the entries in merge order (cell by cell, each cell's in the
     canonical order of layers, chunks and slots)."""
 
@@ -575,7 +601,7 @@ class _MapChunk:
     entry_slot: NDArray[np.int64]
     entry_scale: NDArray[np.float32]
     entry_cell: NDArray[np.int64]
-    """Each entry's cell, as an index into this map chunk's cells."""
+    """Each entry's cell, as an index into this map tile's cells."""
     entry_position: NDArray[np.int16]
     """Each entry's place among its cell's entries (0 for the first)."""
     pair_uids: NDArray[np.int64]
@@ -586,7 +612,7 @@ class _MapChunk:
 class PairCosines:
     """How many cosines between the stored directions of entries sharing a cell were reused
     from the last pass (a pair is reused while both its terms are the same vectors: see
-    `_ChunkPart.uids`) or computed. The cosines themselves live with their map chunk."""
+    `_ChunkPart.uids`) or computed. The cosines themselves live with their map tile."""
 
     def __init__(self, count: Callable[[], int] = lambda: 0) -> None:
         self.hits = 0
@@ -603,8 +629,9 @@ class ScoringCache:
 
     Per chunk and placement, its entries as a pass needs them (`_ChunkPart`, kept while the
     chunk's stamp and size, the placement and the reference time stay); where layers overlap
-    or turn, the composed state of every map-frame chunk (`_MapChunk`), computed again only for
-    the map chunks where an entry changed, came, went or crossed the weight threshold as the
+    or turn, the composed state of every map-frame tile (`_MapChunk`, `TILE_CELLS` a side),
+    computed again only for the tiles where an entry changed, came, went or crossed the weight
+    threshold as the
     clock moved; the last pass's state while nothing changed at all (`prepare` lets a server
     compute it while a batch of queries gathers); and the recent questions' dot products
     (`DotCache`). A pass with a cache scores exactly (array_equal) as one without: both run
@@ -617,10 +644,10 @@ class ScoringCache:
         self._parts: dict[int, _ChunkPart] = {}
         self._map_chunks: dict[int, _MapChunk] = {}
         self._members: dict[int, set[int]] = {}
-        """Per map chunk, the parts with entries there."""
+        """Per map tile, the parts with entries there."""
         self._thresholds: dict[bool, float] = {}
         self._composed = False
-        """Whether the map chunks' states are those of `_parts` (the last pass composed)."""
+        """Whether the tiles' states are those of `_parts` (the last pass composed)."""
         self._context: tuple | None = None
         self._signature: tuple | None = None
         self._state: _CellState | None = None
@@ -629,7 +656,7 @@ class ScoringCache:
         self.reused = 0
         """Passes that found the state ready."""
         self.map_chunks_composed = 0
-        """Map chunks whose composed state was computed (again)."""
+        """Map tiles whose composed state was computed (again)."""
 
     def prepare(self, placed: list[PlacedLayer], now_s: float, config: MappingConfig) -> None:
         """Compute now the state that a pass at `now_s` will need."""
@@ -687,7 +714,7 @@ class ScoringCache:
             self._state = _single_layer_state(order, thresholds, g, config)
             self._map_chunks, self._members, self._composed = {}, {}, False
         else:
-            if not self._composed:  # the map chunks' states describe no earlier parts
+            if not self._composed:  # the tiles' states describe no earlier parts
                 self._parts, self._map_chunks, self._members = {}, {}, {}
             self._compose(parts, thresholds, config)
             self._composed = True
@@ -699,30 +726,37 @@ class ScoringCache:
 
     def _compose(self, parts: dict[int, _ChunkPart], thresholds: dict[bool, float],
                  config: MappingConfig) -> None:
-        """Bring every map chunk's composed state up to date with `parts` at `thresholds`."""
-        n = config.fusion.chunk_cells
+        """Bring every tile's composed state up to date with `parts` at `thresholds`: again
+        only the tiles where an entry changed, came or went (`_ChunkPart.changed_since`), or
+        crossed the weight threshold as the clock moved."""
         dirty: set[int] = set()
         for pid, old in self._parts.items():
             new = parts.get(pid)
             if new is not old:
-                for key in old.by_map_chunk(n):
+                for key in old.by_map_chunk():
                     self._members[key].discard(pid)
-                    dirty.add(key)
+                if new is None:  # gone: wherever it was
+                    dirty.update(old.by_map_chunk())
         for pid, part in parts.items():
             old = self._parts.get(pid)
-            groups = part.by_map_chunk(n)
             if old is not part:
-                for key in groups:
+                for key in part.by_map_chunk():
                     self._members.setdefault(key, set()).add(pid)
-                    dirty.add(key)
-                continue
+                changed = None if old is None else part.changed_since(old)
+                if changed is None:
+                    dirty.update(part.by_map_chunk())
+                    if old is not None:
+                        dirty.update(old.by_map_chunk())
+                    continue
+                dirty.update(part.tiles_of(changed[0]))
+                dirty.update(old.tiles_of(changed[1]))  # type: ignore[union-attr]
+            # Unchanged entries alive at one threshold and not at the other.
             before = self._thresholds.get(part.decays)
             now = thresholds[part.decays]
             if before is not None and before != now:
                 crossed = part.crossing(before, now)
                 if crossed.size:
-                    keys = pack_cells(np.floor_divide(part.cells[crossed], n))
-                    dirty.update(np.unique(keys).tolist())
+                    dirty.update(part.tiles_of(crossed))
         for key in [k for k, members in self._members.items() if not members]:
             del self._members[key]
         if dirty:
@@ -734,7 +768,7 @@ class ScoringCache:
             self.map_chunks_composed += len(dirty)
 
     def _assemble(self, order: list[_ChunkPart], g: float, config: MappingConfig) -> _CellState:
-        """The pass's state: the map chunks' states laid end to end (by map chunk)."""
+        """The pass's state: the tiles' states laid end to end (by tile)."""
         keys = sorted(self._map_chunks)
         chunks = [self._map_chunks[k] for k in keys]
         start_of = np.zeros(len(order), np.int64)
@@ -838,18 +872,20 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
                         parts: dict[int, _ChunkPart], thresholds: dict[bool, float],
                         previous: dict[int, _MapChunk], config: MappingConfig,
                         stats: PairCosines) -> dict[int, _MapChunk]:
-    """The composed state of the map chunks `keys` (ascending), all in one batch: the sums of
+    """The composed state of the map tiles `keys` (ascending), all in one batch: the sums of
     entries that share a cell run in the canonical order (layers by `order_key`, their chunks
-    by key, slots in order) one position at a time, so a map chunk composes to the same bits
+    by key, slots in order) one position at a time, so a tile composes to the same bits
     whatever else is in the batch, in whichever process; cosines of pairs are reused from
     `previous` where both terms are the same vectors."""
     pieces: list[tuple[int, _ChunkPart, NDArray[np.int64]]] = []
-    n = config.fusion.chunk_cells
+    alive: dict[int, NDArray[np.bool_]] = {}
     for key in keys:
         for pid in sorted(members.get(key, ()), key=lambda pid: parts[pid].order_key):
             part = parts[pid]
-            entries = part.by_map_chunk(n)[key]
-            entries = entries[part.alive(thresholds[part.decays])[entries]]
+            entries = part.by_map_chunk()[key]
+            if pid not in alive:
+                alive[pid] = part.alive(thresholds[part.decays])
+            entries = entries[alive[pid][entries]]
             if entries.size:
                 pieces.append((key, part, entries))
     if not pieces:
@@ -861,8 +897,8 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
     take = {name: np.concatenate([getattr(part, name)[e] for _, part, e in pieces])
             for name in ("keys", "s_norm", "cohw", "weight", "mask", "dot_scale")}
     cells = np.concatenate([part.cells[e] for _, part, e in pieces])
-    uids = np.concatenate([part.uids()[e] for _, part, e in pieces])
-    # By map chunk, then cell; a cell's entries stay in canonical order (lexsort is stable).
+    uids = np.concatenate([part.uids[e] for _, part, e in pieces])
+    # By tile, then cell; a cell's entries stay in canonical order (lexsort is stable).
     order = np.lexsort((take["keys"], map_key))
     sorted_keys = take["keys"][order]
     starts_new = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
@@ -903,7 +939,7 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
     out["s_norm"] = np.sqrt(np.maximum(square, 0.0))
     coherence = rules.shaped_coherence(rules.coherence(out["s_norm"], out["cohw"]),
                                        config.promotion).astype(np.float32)
-    # Split the batch back into its map chunks (cells, entries and pairs come in their order).
+    # Split the batch back into its tiles (cells, entries and pairs come in their order).
     cell_chunk = map_key[first]
     chunk_bounds = np.flatnonzero(np.r_[True, cell_chunk[1:] != cell_chunk[:-1], True])
     entry_bounds = [*starts[chunk_bounds[:-1]].tolist(), order.size]
@@ -1080,17 +1116,21 @@ def top_targets(scores: CellScores, k: int, separation_m: float, memory: str,
     best = best[np.lexsort((scores.cells[best, 1], scores.cells[best, 0],
                             -scores.rank[best]))][:candidates]
     centres = cell_centre(scores.cells[best], scores.resolution_m)
+    # Greedy by rank down to the first rank <= 0: each pick blocks the candidates within
+    # `separation_m` of it (one vector step per target, not one per candidate).
+    stop = np.flatnonzero(scores.rank[best] <= 0)
+    limit = int(stop[0]) if stop.size else best.size
+    blocked = np.zeros(limit, bool)
     chosen: list[int] = []
-    for i in range(best.size):
-        if scores.rank[best[i]] <= 0:
+    i = 0
+    while len(chosen) < k:
+        free = np.flatnonzero(~blocked[i:])
+        if free.size == 0:
             break
-        if chosen:
-            d = np.linalg.norm(centres[chosen] - centres[i], axis=1)
-            if np.any(d < separation_m):
-                continue
+        i += int(free[0])
         chosen.append(i)
-        if len(chosen) == k:
-            break
+        blocked |= np.linalg.norm(centres[:limit] - centres[i], axis=1) < separation_m
+        i += 1
     calibration = calibration or load_calibration()
     out = []
     for i in chosen:
