@@ -398,3 +398,54 @@ def test_in_the_simulator_the_explorer_points_where_the_map_is_thin() -> None:
     assert len(late_unseen) < 0.7 * len(early_unseen), (len(late_unseen), len(early_unseen))
     assert priority(late, "frontier") < priority(early, "frontier")
     assert np.mean(late_quality.coverage) > np.mean(early_quality.coverage)
+
+
+def test_views_passes_after_each_frame_answer_as_a_fresh_full_pass() -> None:
+    """Differential, frame by frame: three rovers (their submaps placed apart and turned, so
+    layers overlap) fuse one frame at a time; after each, the views' pass, whose caches
+    compose only the tiles the frame changed, gives cell scores array_equal to `scores_many`
+    with fresh caches on the same map, and the same answers as that fresh pass's targets."""
+    from crossmaps.services.mapper import scoring
+    from crossmaps.shared.config import MappingConfig, TilingConfig
+    from crossmaps.shared.sim.scenario import load_scenario
+    from crossmaps.shared.sim.world import SimWorld
+    from crossmaps.shared.tiles import TileLayout
+    from crossmaps.tools.evaluation import _embedders, encode_stream
+
+    spec = load_scenario("small-clean")
+    stream = encode_stream(spec, 3, max_frames=14)
+    texts = [q.text for q in spec.queries][:4]
+    vectors = _embedders(spec, 1)[0].embed_text(texts)
+    fleet = FleetMap(MappingConfig(), stream.steps[0][0].tiles.shape[1])
+    for i in range(3):
+        fleet.set_map_T_odom(f"r{i}", SimWorld(spec, i, 3).initial_map_T_odom)
+    layout = TileLayout.from_config(TilingConfig(), spec.camera.width, spec.camera.height)
+    registry = ViewRegistry()
+    width, height = spec.world.size_m
+    made = [registry.create(_spec(texts=[texts[i % len(texts)]], memory=memory, top_k=3,
+                                  region=None if i % 3 else (0.0, 0.0, width / 2, height)),
+                            vectors[i % len(texts)][None], vectors.shape[1], 0.0)
+            for i, memory in enumerate(["fused", "stm", "ltm", "fused", "fused", "stm"])]
+    for step in stream.steps:
+        for rover, frame in enumerate(step):
+            fleet.integrate(f"r{rover}", frame.stamp_s, frame.depth_m, frame.intrinsics,
+                            frame.odom_T_camera, frame.tiles, layout)
+            scores = score_views(fleet, made)
+            answers = {v.view_id: view_targets(fleet, v, scores[v.view_id]) for v in made}
+            kept = fleet._score_caches
+            fleet._score_caches = {m: scoring.ScoringCache() for m in kept}
+            try:
+                for view in made:
+                    fresh = fleet.scores_many(view.embeddings, view.spec.memory)[0]
+                    mine = scores[view.view_id][0]
+                    for name in ("cells", "cosine", "coherence", "confidence", "heat", "rank"):
+                        assert np.array_equal(getattr(mine, name), getattr(fresh, name)), name
+                    alone = fleet.targets(fresh, view.spec.memory, view.spec.top_k,
+                                          view.spec.region_m)
+                    assert [(t.x_m, t.y_m, t.score, t.confidence)
+                            for t in answers[view.view_id][0].targets] == \
+                        [(t.x_m, t.y_m, t.score, t.confidence) for t in alone.targets]
+            finally:
+                fleet._score_caches = kept
+    assert all(len(cache._map_chunks) for cache in kept.values())  # layers composed
+    assert any(answers[v.view_id][0].targets for v in made)

@@ -8,8 +8,9 @@ server-sent-event client, and the mapper's CPU is measured again for as long, wh
 event is timed: from `changed_wall_s` (the wall time of the first change of the map the answer
 reflects, which the mapper stamps right after fusing the frame) to its arrival at the SSE
 client, both on this machine's clock. A Zenoh subscriber on every view's answer key gives those
-stamps. The CPU share is per frame fused, so that a phase that fused more frames is not
-charged for them.
+stamps, and times each answer's arrival there too (`zenoh_push_ms_*`: the mapper's part of the
+push, without the query service's relay to the SSE clients). The CPU share is per frame
+fused, so that a phase that fused more frames is not charged for them.
 """
 
 from __future__ import annotations
@@ -119,10 +120,12 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
     http_port = free_port()
     url = f"http://127.0.0.1:{http_port}"
     stamps: dict[tuple[str, int], float] = {}
+    arrived: dict[tuple[str, int], float] = {}
 
     def on_answer(sample: zenoh.Sample) -> None:
         answer = wire.decode(sample.payload.to_bytes(), wire.ViewAnswer)
         stamps[(answer.view_id, answer.seq)] = answer.changed_wall_s
+        arrived[(answer.view_id, answer.seq)] = time.time()
 
     with tempfile.TemporaryDirectory(prefix="crossmaps-bench-") as logs:
         procs = _Processes(Path(logs))
@@ -179,6 +182,9 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
     # Every answer of the phase but the views' first (their creation, drained before it).
     pushes = [(at - stamps[(v, seq)]) * 1e3 for v, seq, at in events
               if (v, seq) in stamps and seq > 1]
+    # The same answers at the Zenoh subscriber: what the mapper took, less the relay.
+    zenoh_pushes = [(arrived[(v, seq)] - stamps[(v, seq)]) * 1e3 for v, seq, _ in events
+                    if (v, seq) in arrived and seq > 1]
     share = {name: phase["cpu_s"] / phase["wall_s"] for name, phase in
              (("without", without), ("with", with_views))}
     per_frame = {name: phase["cpu_s"] / max(1, phase["frames"]) for name, phase in
@@ -188,6 +194,8 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
         "push_ms_p99": round(_percentile(pushes, 0.99), 1) if pushes else None,
         "push_ms_max": round(max(pushes), 1) if pushes else None,
         "pushes": len(pushes),
+        "zenoh_push_ms_p50": round(statistics.median(zenoh_pushes), 1) if zenoh_pushes else None,
+        "zenoh_push_ms_p99": round(_percentile(zenoh_pushes, 0.99), 1) if zenoh_pushes else None,
         "events": len(events),
         "mapper_views_passes": counters.get("views_passes"),
         "mapper_views_answered": counters.get("views_answered"),

@@ -472,6 +472,11 @@ def _pid(layer: CellLayer, chunk: Chunk) -> int:
     return (layer.serial << 32) | chunk.serial
 
 
+_COMPOSED_FIELDS = ("x", "y", "keys", "s_norm", "cohw", "weight", "mask", "dot_scale", "uids")
+_COMPOSED_DTYPES = {"x": np.int64, "y": np.int64, "keys": np.int64, "uids": np.int64}
+"""The record's fields and their types where not float64 (the mask keeps its part's)."""
+
+
 @dataclass
 class _ChunkPart:
     """One chunk's entries as a pass needs them, under one placement (read-only arrays)."""
@@ -502,6 +507,21 @@ class _ChunkPart:
     SLOT_BITS | its slot (kept, not read later: the chunk's stamps move on with its writes)."""
     _by_map_chunk: dict[int, NDArray[np.int64]] | None = None
     _sorted_weight: NDArray[np.float64] | None = None
+    _rows: NDArray[np.void] | None = None
+
+    def rows(self) -> NDArray[np.void]:
+        """Per entry, everything composing reads of it as one record (`_COMPOSED_FIELDS`):
+        a tile's entries are gathered with one index per part, not one per field."""
+        if self._rows is None:
+            dtypes = {**_COMPOSED_DTYPES, "mask": self.mask.dtype}
+            rows = np.empty(self.keys.size, [(name, dtypes.get(name, np.float64))
+                                             for name in _COMPOSED_FIELDS])
+            rows["x"], rows["y"] = self.cells[:, 0], self.cells[:, 1]
+            rows["mask"] = self.mask
+            for name in ("keys", "s_norm", "cohw", "weight", "dot_scale", "uids"):
+                rows[name] = getattr(self, name)
+            self._rows = rows
+        return self._rows
 
     def alive(self, threshold: float) -> NDArray[np.bool_]:
         return (self.weight >= threshold) & (self.s_norm > 0)
@@ -894,10 +914,11 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
     map_key = np.repeat([key for key, _, _ in pieces], sizes)
     pid = np.repeat([part.pid for _, part, _ in pieces], sizes)
     slot = np.concatenate([e for _, _, e in pieces])
-    take = {name: np.concatenate([getattr(part, name)[e] for _, part, e in pieces])
+    rows = np.concatenate([part.rows()[e] for _, part, e in pieces])
+    take = {name: np.ascontiguousarray(rows[name])
             for name in ("keys", "s_norm", "cohw", "weight", "mask", "dot_scale")}
-    cells = np.concatenate([part.cells[e] for _, part, e in pieces])
-    uids = np.concatenate([part.uids[e] for _, part, e in pieces])
+    cells = np.stack([rows["x"], rows["y"]], axis=1)
+    uids = np.ascontiguousarray(rows["uids"])
     # By tile, then cell; a cell's entries stay in canonical order (lexsort is stable).
     order = np.lexsort((take["keys"], map_key))
     sorted_keys = take["keys"][order]

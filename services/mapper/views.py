@@ -340,9 +340,9 @@ def score_views(fleet: FleetMap, views: Sequence[View], executor: Executor | Non
 
 
 TargetsMemo = dict[tuple, object]
-"""What `view_targets` keeps within one pass: the targets of a (scores, region, top_k), and
-the cells of a (cells array, region) inside the region, keyed by the objects' ids (the pass's
-`score_views` result keeps them alive)."""
+"""What `view_targets` keeps within one pass: the targets of a (scores, region, top_k), the
+answer of a text with those targets, and the cells of a (cells array, region) inside the
+region, keyed by the objects' ids (the pass's `score_views` result keeps them alive)."""
 
 
 def view_targets(fleet: FleetMap, view: View, scores: Sequence[scoring.CellScores],
@@ -365,7 +365,11 @@ def view_targets(fleet: FleetMap, view: View, scores: Sequence[scoring.CellScore
                 wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score, confidence=t.confidence,
                             memory=t.memory, probability=t.probability)
                 for t in result.targets)
-        answers.append(wire.TextAnswer(text=text, targets=targets))  # type: ignore[arg-type]
+        answer = memo.get(("answer", text, key))
+        if answer is None:  # views asking one text the same way share one (frozen) answer
+            answer = memo[("answer", text, key)] = wire.TextAnswer(
+                text=text, targets=targets)  # type: ignore[arg-type]
+        answers.append(answer)  # type: ignore[arg-type]
     return answers
 
 
