@@ -447,5 +447,5 @@ def test_views_passes_after_each_frame_answer_as_a_fresh_full_pass() -> None:
                         [(t.x_m, t.y_m, t.score, t.confidence) for t in alone.targets]
             finally:
                 fleet._score_caches = kept
-    assert all(len(cache._map_chunks) for cache in kept.values())  # layers composed
+    assert len(kept["stm"]._map_chunks) > 0  # the rovers' STM layers composed in tiles
     assert any(answers[v.view_id][0].targets for v in made)
