@@ -472,9 +472,8 @@ def _pid(layer: CellLayer, chunk: Chunk) -> int:
     return (layer.serial << 32) | chunk.serial
 
 
-_COMPOSED_FIELDS = ("x", "y", "keys", "s_norm", "cohw", "weight", "mask", "dot_scale", "uids")
-_COMPOSED_DTYPES = {"x": np.int64, "y": np.int64, "keys": np.int64, "uids": np.int64}
-"""The record's fields and their types where not float64 (the mask keeps its part's)."""
+_COMPOSED_FIELDS = ("x", "y", "keys", "uids", "mask", "s_norm", "cohw", "weight", "dot_scale")
+"""The columns of `_ChunkPart.rows`: int64 to "mask", float64 bits from "s_norm" on."""
 
 
 @dataclass
@@ -507,19 +506,20 @@ class _ChunkPart:
     SLOT_BITS | its slot (kept, not read later: the chunk's stamps move on with its writes)."""
     _by_map_chunk: dict[int, NDArray[np.int64]] | None = None
     _sorted_weight: NDArray[np.float64] | None = None
-    _rows: NDArray[np.void] | None = None
+    _rows: NDArray[np.int64] | None = None
 
-    def rows(self) -> NDArray[np.void]:
-        """Per entry, everything composing reads of it as one record (`_COMPOSED_FIELDS`):
-        a tile's entries are gathered with one index per part, not one per field."""
+    def rows(self) -> NDArray[np.int64]:
+        """Per entry, everything composing reads of it as one row of 64-bit words
+        (`_COMPOSED_FIELDS`; floats as their bits, the mask widened): a tile's entries are
+        gathered with one index per part, not one per field."""
         if self._rows is None:
-            dtypes = {**_COMPOSED_DTYPES, "mask": self.mask.dtype}
-            rows = np.empty(self.keys.size, [(name, dtypes.get(name, np.float64))
-                                             for name in _COMPOSED_FIELDS])
-            rows["x"], rows["y"] = self.cells[:, 0], self.cells[:, 1]
-            rows["mask"] = self.mask
-            for name in ("keys", "s_norm", "cohw", "weight", "dot_scale", "uids"):
-                rows[name] = getattr(self, name)
+            rows = np.empty((self.keys.size, len(_COMPOSED_FIELDS)), np.int64)
+            rows[:, 0:2] = self.cells
+            rows[:, 2] = self.keys
+            rows[:, 3] = self.uids
+            rows[:, 4] = self.mask
+            for j, name in enumerate(("s_norm", "cohw", "weight", "dot_scale"), start=5):
+                rows[:, j] = getattr(self, name).view(np.int64)
             self._rows = rows
         return self._rows
 
@@ -915,10 +915,12 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
     pid = np.repeat([part.pid for _, part, _ in pieces], sizes)
     slot = np.concatenate([e for _, _, e in pieces])
     rows = np.concatenate([part.rows()[e] for _, part, e in pieces])
-    take = {name: np.ascontiguousarray(rows[name])
-            for name in ("keys", "s_norm", "cohw", "weight", "mask", "dot_scale")}
-    cells = np.stack([rows["x"], rows["y"]], axis=1)
-    uids = np.ascontiguousarray(rows["uids"])
+    take = {name: np.ascontiguousarray(rows[:, j]).view(np.float64)
+            for j, name in enumerate(("s_norm", "cohw", "weight", "dot_scale"), start=5)}
+    take["keys"] = np.ascontiguousarray(rows[:, 2])
+    take["mask"] = rows[:, 4].astype(np.result_type(*{part.mask.dtype for _, part, _ in pieces}))
+    cells = np.ascontiguousarray(rows[:, 0:2])
+    uids = np.ascontiguousarray(rows[:, 3])
     # By tile, then cell; a cell's entries stay in canonical order (lexsort is stable).
     order = np.lexsort((take["keys"], map_key))
     sorted_keys = take["keys"][order]
