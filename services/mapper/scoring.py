@@ -805,8 +805,11 @@ class ScoringCache:
         entry_cell = np.concatenate([m.entry_cell + offset
                                      for m, offset in zip(chunks, cells_before, strict=True)])
         entry_pid = np.concatenate([m.entry_pid for m in chunks])
-        at = by_pid[np.searchsorted(pids, entry_pid, sorter=by_pid)]
-        columns = start_of[at] + np.concatenate([m.entry_slot for m in chunks])
+        # Each entry's part's first column: a search in the sorted pids (searchsorted's
+        # `sorter` reads through the permutation, several times slower on 30k entries).
+        first_column = start_of[by_pid]
+        columns = first_column[np.searchsorted(pids[by_pid], entry_pid)] \
+            + np.concatenate([m.entry_slot for m in chunks])
         position = np.concatenate([m.entry_position for m in chunks])
         flat = {"cells": np.concatenate([m.cells for m in chunks]),
                 **{k: np.concatenate([getattr(m, k) for m in chunks])
