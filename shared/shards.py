@@ -1,0 +1,169 @@
+"""Which mapper shard owns which part of the map: square regions of chunks, rendezvous hashing.
+
+A site too big for one host is split spatially: the map frame is cut into square *regions* of
+`region_chunks` x `region_chunks` chunks (32 x 32 cells each), and every region belongs to
+exactly one shard. Ownership is a pure function of the shard set, so every service computes
+the same answer from what it sees (the live shards' liveliness tokens, or configuration) and
+no coordinator is needed:
+
+- a *static table* (configuration) names the owner of some regions outright;
+- every other region goes to the shard of highest weight w(shard, region), a stable hash of
+  both (rendezvous or highest-random-weight hashing, Thaler and Ravishankar 1998). When a shard
+  joins, it takes only the regions where it now weighs most; when one leaves, only its regions
+  move, each to its second-highest shard: the least movement any rule can have.
+
+The hash is BLAKE2b of the shard id and the region's two integers, never Python's `hash()`
+(salted per process), so two processes on two hosts agree. A table entry whose shard is not
+in the set falls back to rendezvous over the set, so a table never leaves a region unowned.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+Region = tuple[int, int]
+"""A region's integer coordinates: region (rx, ry) holds the cells with
+floor(x / region_cells) = rx and floor(y / region_cells) = ry."""
+
+DEFAULT_REGION_CHUNKS = 4
+"""Regions of 4 x 4 chunks: 128 x 128 cells, 12.8 m a side at 0.1 m. Small enough that a
+site of a few hundred metres has hundreds of regions to spread (rendezvous balances only
+many of them), large enough that a frame (a few metres of floor) meets one to four."""
+
+
+class ShardError(ValueError):
+    """A shard id or a shard table that cannot be used."""
+
+
+def validate_shard_id(shard_id: str) -> str:
+    """A shard id is one Zenoh key chunk of letters, digits, '_' and '-' (it names keys)."""
+    if (not isinstance(shard_id, str) or not 1 <= len(shard_id) <= 64
+            or not all(c.isascii() and (c.isalnum() or c in "_-") for c in shard_id)):
+        raise ShardError(f"shard id must be 1-64 characters of [A-Za-z0-9_-]: {shard_id!r:.80}")
+    return shard_id
+
+
+def weight(shard_id: str, region: Region) -> int:
+    """The rendezvous weight of a region for a shard: the first 8 bytes of BLAKE2b over the
+    shard id, a zero byte and the region's two coordinates as little-endian int64, read as an
+    unsigned little-endian integer."""
+    data = shard_id.encode() + b"\0" + struct.pack("<qq", int(region[0]), int(region[1]))
+    return int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little")
+
+
+def rendezvous_owner(shards: Iterable[str], region: Region) -> str:
+    """The shard of highest weight for the region (ties, a 2^-64 chance, to the smaller id)."""
+    best: tuple[int, str] | None = None
+    for shard in shards:
+        key = (weight(shard, region), shard)
+        if best is None or key[0] > best[0] or (key[0] == best[0] and shard < best[1]):
+            best = key
+    if best is None:
+        raise ShardError("no shard to own a region")
+    return best[1]
+
+
+def parse_table(table: Mapping[str, str]) -> dict[Region, str]:
+    """A static table from configuration: keys "rx,ry" (a region's coordinates), values
+    shard ids."""
+    out: dict[Region, str] = {}
+    for key, shard in table.items():
+        try:
+            rx, ry = (int(part) for part in str(key).split(","))
+        except ValueError:
+            raise ShardError(f"shard table key must be 'rx,ry' (two integers): {key!r}") from None
+        out[(rx, ry)] = validate_shard_id(shard)
+    return out
+
+
+@dataclass(frozen=True)
+class ShardConfig:
+    """How the map is split: the shard ids, the region size, and regions owned by table.
+
+    One shard (the default) is the map unsplit: a mapper with it fuses every point and a query
+    service asks the one mapper, exactly as without shards."""
+
+    shard_ids: tuple[str, ...] = ("main",)
+    """Every shard of the deployment (the query service's fan-out waits for these)."""
+    region_chunks: int = DEFAULT_REGION_CHUNKS
+    """A region's side in chunks."""
+    table: dict[str, str] = field(default_factory=dict)
+    """Static owners: "rx,ry" -> shard id; other regions by rendezvous over `shard_ids`."""
+
+    def __post_init__(self) -> None:
+        if not self.shard_ids or len(set(self.shard_ids)) != len(self.shard_ids):
+            raise ShardError("shard_ids must be distinct and at least one")
+        for shard in self.shard_ids:
+            validate_shard_id(shard)
+        if not 1 <= self.region_chunks <= 4096:
+            raise ShardError("region_chunks must be in [1, 4096]")
+        for shard in parse_table(self.table).values():
+            if shard not in self.shard_ids:
+                raise ShardError(f"shard table names {shard!r}, not one of {self.shard_ids}")
+
+    @property
+    def sharded(self) -> bool:
+        return len(self.shard_ids) > 1
+
+
+class Ownership:
+    """Region owners for one shard set (rendezvous over it, the static table first), with the
+    owner of each region seen kept: a frame meets a few regions, a query's cells a few
+    hundred, so the hashes are computed once per region."""
+
+    def __init__(self, shards: Iterable[str], region_cells: int,
+                 table: Mapping[Region, str] | None = None) -> None:
+        self.shards = tuple(sorted({validate_shard_id(s) for s in shards}))
+        if not self.shards:
+            raise ShardError("no shard to own the map")
+        if region_cells < 1:
+            raise ShardError("region_cells must be >= 1")
+        self.region_cells = int(region_cells)
+        self.table = {r: s for r, s in (table or {}).items() if s in self.shards}
+        """The table's entries whose shard is in the set (the others fall to rendezvous)."""
+        self._owners: dict[Region, str] = {}
+
+    @classmethod
+    def from_config(cls, config: ShardConfig, chunk_cells: int,
+                    live: Iterable[str] | None = None) -> Ownership:
+        """Over the configured shards, or over `live` ones where given."""
+        return cls(config.shard_ids if live is None else live,
+                   config.region_chunks * chunk_cells, parse_table(config.table))
+
+    def owner(self, region: Region) -> str:
+        region = (int(region[0]), int(region[1]))
+        found = self._owners.get(region)
+        if found is None:
+            found = self.table.get(region) or rendezvous_owner(self.shards, region)
+            self._owners[region] = found
+        return found
+
+    def regions_of(self, cells: NDArray[np.integer]) -> NDArray[np.int64]:
+        """(N, 2) region of each (N, 2) map cell (floor division: negative cells included)."""
+        return np.floor_divide(np.asarray(cells, np.int64).reshape(-1, 2), self.region_cells)
+
+    def mask(self, cells: NDArray[np.integer], shard: str) -> NDArray[np.bool_]:
+        """Whether each map cell lies in a region `shard` owns."""
+        regions = self.regions_of(cells)
+        if regions.shape[0] == 0:
+            return np.zeros(0, bool)
+        unique, inverse = np.unique(regions, axis=0, return_inverse=True)
+        owned = np.array([self.owner((int(r[0]), int(r[1]))) == shard for r in unique], bool)
+        return owned[inverse.reshape(-1)]
+
+    def owned_regions(self, regions: Iterable[Region], shard: str) -> list[Region]:
+        """Those of `regions` that `shard` owns."""
+        return [r for r in regions if self.owner(r) == shard]
+
+    def region_box_m(self, region: Region, resolution_m: float) -> tuple[float, float, float,
+                                                                          float]:
+        """[x0, y0, x1, y1] in map metres that a region covers."""
+        side = self.region_cells * resolution_m
+        return (region[0] * side, region[1] * side, (region[0] + 1) * side,
+                (region[1] + 1) * side)

@@ -1,0 +1,106 @@
+"""The shard ownership rule (`shared/shards.py`): stable weights, rendezvous, the table."""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from crossmaps.shared.shards import (
+    Ownership,
+    ShardConfig,
+    ShardError,
+    parse_table,
+    rendezvous_owner,
+    weight,
+)
+
+
+def test_weight_is_blake2b_of_the_spelled_out_bytes() -> None:
+    # "a", a zero byte, then rx = 1 and ry = -1 as little-endian int64, by hand.
+    data = b"a\x00" + bytes([1, 0, 0, 0, 0, 0, 0, 0]) + bytes([0xFF] * 8)
+    expected = int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little")
+    assert weight("a", (1, -1)) == expected
+
+
+def test_weights_are_pinned_across_processes() -> None:
+    # Literal values: a change of the hash (or Python's salted hash()) would move every region.
+    assert weight("a", (0, 0)) == 16417096793951574123
+    assert weight("b", (0, 0)) == 15916723399370324318
+    assert weight("c", (0, 0)) == 16768649195315087267
+    code = ("from crossmaps.shared.shards import weight; "
+            "print(weight('a', (0, 0)), weight('c', (1, 0)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env={"PYTHONHASHSEED": "12345"})
+    assert out.stdout.split() == ["16417096793951574123", "14810719174194791885"]
+
+
+def test_rendezvous_picks_the_highest_weight_by_hand() -> None:
+    # Region (0, 0): a 16417..., b 15916..., c 16768... -> c; without c, a.
+    assert rendezvous_owner(["a", "b", "c"], (0, 0)) == "c"
+    assert rendezvous_owner(["a", "b"], (0, 0)) == "a"
+    # Region (1, 0): a 1221..., b 2898..., c 14810... -> c; without c, b.
+    assert rendezvous_owner(["c", "b", "a"], (1, 0)) == "c"
+    assert rendezvous_owner(["a", "b"], (1, 0)) == "b"
+    # Region (-1, 2): a 6469..., b 7141..., c 4775... -> b with or without c.
+    assert rendezvous_owner(["a", "b", "c"], (-1, 2)) == "b"
+    with pytest.raises(ShardError):
+        rendezvous_owner([], (0, 0))
+
+
+def test_leaving_moves_only_the_leavers_regions_and_joining_only_the_joiners() -> None:
+    regions = list(itertools.product(range(-8, 8), range(-8, 8)))
+    three = Ownership(["a", "b", "c"], 128)
+    two = Ownership(["a", "b"], 128)
+    four = Ownership(["a", "b", "c", "d"], 128)
+    moved_on_leave = [r for r in regions if three.owner(r) != two.owner(r)]
+    assert moved_on_leave and all(three.owner(r) == "c" for r in moved_on_leave)
+    assert all(two.owner(r) in ("a", "b") for r in regions)
+    moved_on_join = [r for r in regions if three.owner(r) != four.owner(r)]
+    assert moved_on_join and all(four.owner(r) == "d" for r in moved_on_join)
+    # Balance: 256 regions over 3 shards, each far from empty.
+    counts = {s: sum(three.owner(r) == s for r in regions) for s in "abc"}
+    assert min(counts.values()) > 256 / 3 * 0.7, counts
+
+
+def test_cells_map_to_regions_by_floor_division() -> None:
+    own = Ownership(["a", "b", "c"], 128)
+    cells = np.array([[0, 0], [127, 127], [128, 0], [-1, 0], [-128, -129]])
+    assert own.regions_of(cells).tolist() == [[0, 0], [0, 0], [1, 0], [-1, 0], [-1, -2]]
+    mask = own.mask(cells, "c")
+    # (0, 0) and (1, 0) are c's (above); (-1, 0) and (-1, -2) by their weights.
+    assert mask.tolist() == [True, True, True, own.owner((-1, 0)) == "c",
+                             own.owner((-1, -2)) == "c"]
+    assert sum(own.mask(cells, s).astype(int) for s in "abc").tolist() == [1] * 5
+    assert own.region_box_m((1, -1), 0.1) == pytest.approx((12.8, -12.8, 25.6, 0.0))
+
+
+def test_the_static_table_wins_and_falls_back_when_its_shard_is_gone() -> None:
+    table = parse_table({"0,0": "a", "-1,2": "c"})
+    assert table == {(0, 0): "a", (-1, 2): "c"}
+    own = Ownership(["a", "b", "c"], 128, table)
+    assert own.owner((0, 0)) == "a"  # rendezvous says c
+    assert own.owner((-1, 2)) == "c"  # rendezvous says b
+    assert own.owner((1, 0)) == "c"
+    without_c = Ownership(["a", "b"], 128, table)
+    assert without_c.owner((-1, 2)) == "b"
+    with pytest.raises(ShardError):
+        parse_table({"0;0": "a"})
+    with pytest.raises(ShardError):
+        ShardConfig(shard_ids=("a", "b"), table={"0,0": "z"})
+
+
+def test_config_checks() -> None:
+    assert not ShardConfig().sharded
+    assert ShardConfig(shard_ids=("a", "b")).sharded
+    for bad in [(), ("a", "a"), ("a/b",), ("",)]:
+        with pytest.raises(ShardError):
+            ShardConfig(shard_ids=bad)
+    with pytest.raises(ShardError):
+        ShardConfig(region_chunks=0)
+    own = Ownership.from_config(ShardConfig(shard_ids=("a", "b", "c")), 32, live=["a", "b"])
+    assert own.shards == ("a", "b") and own.region_cells == 128
