@@ -401,7 +401,11 @@ def _cmd_mapper(args: argparse.Namespace) -> int:
     from crossmaps.services.mapper.node import serve
     from crossmaps.shared.transport import flags_from_args, open_session
 
-    overrides = {"store_path": args.store} if args.store else {}
+    overrides: dict[str, object] = {"store_path": args.store} if args.store else {}
+    if args.shard_id:
+        overrides["shard_id"] = args.shard_id
+    if args.shards:
+        overrides["shards"] = {"shard_ids": args.shards.split(",")}
     config = load_mapper_config(args.mapper_config, **overrides)
     stop = _stop_on_signals(MAPPER_SHUTDOWN_GRACE_S)
     with open_session(flags_from_args(args), stop) as session:
@@ -596,6 +600,12 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
                         help="mapper settings: [mapping.*] sections and [rovers.<id>] placements")
     mapper.add_argument("--store", default=None, metavar="FILE",
                         help="SQLite map file (restored at start, committed incrementally)")
+    mapper.add_argument("--shard-id", default=None, metavar="ID",
+                        help="run as this shard of a map split across mappers: fuse only the "
+                             "points in its regions, answer on crossmaps/mapper/ID/score")
+    mapper.add_argument("--shards", default=None, metavar="ID,ID,...",
+                        help="every shard of the deployment (else [shards] shard_ids of "
+                             "--mapper-config)")
     add_metrics_argument(mapper, MAPPER_METRICS_PORT)
     mapper.set_defaults(func=_cmd_mapper)
 

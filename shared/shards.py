@@ -20,8 +20,9 @@ in the set falls back to rendezvous over the set, so a table never leaves a regi
 from __future__ import annotations
 
 import hashlib
+import math
 import struct
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -167,3 +168,102 @@ class Ownership:
         side = self.region_cells * resolution_m
         return (region[0] * side, region[1] * side, (region[0] + 1) * side,
                 (region[1] + 1) * side)
+
+
+# -- merging the shards' answers (the query service's side) -------------------------------
+
+def candidate_count(k: int) -> int:
+    """How many of the best-ranked cells the greedy selection looks among for k targets: the
+    mapper's `scoring.candidate_count`, which a shard sends at most of."""
+    return max(64, 64 * k)
+
+
+def merged_background(samples: Sequence[NDArray[np.floating]], cells: Sequence[int],
+                      quantile: float | None, contrast_cells: int | None
+                      ) -> tuple[float, bool]:
+    """The background of one memory over every shard: the `quantile` of the union of their
+    cosine samples, as one map takes it of its cells (the k-th smallest, k = int(q n)), and
+    whether it is the one map's exactly: every shard sent all its cells and the map has no
+    more than `contrast_cells` (past that one map samples every n-th cell in its own order,
+    which shards cannot reproduce; their union's quantile is then the estimate)."""
+    if quantile is None:
+        return 0.0, True
+    union = np.concatenate([np.asarray(s, np.float32) for s in samples]) if samples else \
+        np.zeros(0, np.float32)
+    if union.size == 0:
+        return 0.0, True
+    total = int(sum(cells))
+    exact = union.size == total and (contrast_cells is None or total <= contrast_cells)
+    k = min(union.size - 1, int(quantile * union.size))
+    return float(np.partition(union, k)[k]), exact
+
+
+@dataclass(frozen=True)
+class MergedTarget:
+    x_m: float
+    y_m: float
+    score: float
+    confidence: float
+
+
+def merge_targets(cells: NDArray[np.int64], rank: NDArray[np.float32],
+                  heat: NDArray[np.float32], confidence: NDArray[np.float32], k: int,
+                  separation_m: float, resolution_m: float) -> list[MergedTarget]:
+    """The k best distinct places among every shard's candidates: best rank first (ties by
+    cell), skipping cells within `separation_m` of a better target, across region borders;
+    the same greedy walk over the same best `candidate_count(k)` cells as the mapper's
+    `scoring.top_targets` on one map (each shard sends its best that many, so the union holds
+    the map's best that many)."""
+    if cells.shape[0] == 0 or k <= 0:
+        return []
+    order = np.lexsort((cells[:, 1], cells[:, 0], -rank))[:candidate_count(k)]
+    centres = (cells[order].astype(np.float64) + 0.5) * resolution_m
+    chosen: list[int] = []
+    for i in range(order.size):
+        if rank[order[i]] <= 0:
+            break
+        if chosen and np.any(np.linalg.norm(centres[chosen] - centres[i], axis=1)
+                             < separation_m):
+            continue
+        chosen.append(i)
+        if len(chosen) == k:
+            break
+    return [MergedTarget(float(centres[i, 0]), float(centres[i, 1]), float(heat[order[i]]),
+                         float(confidence[order[i]])) for i in chosen]
+
+
+def stitch(rasters: Sequence[tuple[tuple[float, float], float, NDArray[np.float32]]]
+           ) -> tuple[tuple[float, float], NDArray[np.float32]] | None:
+    """One heatmap from the shards' (origin_m, resolution_m, values): each raster covers its
+    cells' bounding box with NaN where it has none, the shards' cells are disjoint, so each
+    cell of the union's box takes the one value that is not NaN. Origins are cell corners,
+    so they are placed by whole cells."""
+    if not rasters:
+        return None
+    res = rasters[0][1]
+    corners = [(round(o[0] / res), round(o[1] / res)) for o, _, _ in rasters]
+    x0 = min(c[0] for c in corners)
+    y0 = min(c[1] for c in corners)
+    x1 = max(c[0] + v.shape[1] for c, (_, _, v) in zip(corners, rasters, strict=True))
+    y1 = max(c[1] + v.shape[0] for c, (_, _, v) in zip(corners, rasters, strict=True))
+    out = np.full((y1 - y0, x1 - x0), np.nan, np.float32)
+    for (cx, cy), (_, _, values) in zip(corners, rasters, strict=True):
+        window = out[cy - y0:cy - y0 + values.shape[0], cx - x0:cx - x0 + values.shape[1]]
+        seen = ~np.isnan(values)
+        window[seen] = values[seen]
+    return (float(np.int64(x0) * res), float(np.int64(y0) * res)), out
+
+
+def regions_in_box(box_m: tuple[float, float, float, float], region_side_m: float,
+                   most: int = 4096) -> list[Region]:
+    """The regions that meet a box in metres (at most `most`, row by row)."""
+    x0, y0, x1, y1 = box_m
+    rx = range(math.floor(x0 / region_side_m), math.floor(x1 / region_side_m) + 1)
+    ry = range(math.floor(y0 / region_side_m), math.floor(y1 / region_side_m) + 1)
+    out: list[Region] = []
+    for y in ry:
+        for x in rx:
+            out.append((x, y))
+            if len(out) >= most:
+                return out
+    return out

@@ -58,6 +58,7 @@ import collections
 import dataclasses
 import functools
 import inspect
+import itertools
 import logging
 import math
 import re
@@ -1107,6 +1108,132 @@ class ScoreReply(Message):
     found: Flag
 
 
+MAX_SHARD_SAMPLE = 4 * 1024 * 1024
+"""Most cosines one shard sends for a background quantile, per memory (16 MiB of float32)."""
+ShardPhase = Literal["background", "answer"]
+"""background: a shard's cosines for the quantile every shard's ranks take; answer: its best
+candidates and heatmap ranked with the backgrounds given."""
+Cosine = Annotated[float, FloatIn(-1.0, 1.0)]
+
+
+@_record
+class ShardScoreRequest(Message):
+    """A question to every mapper shard at once (`Keys.shard_score(ANY)`), in two phases of one
+    `request_id`: `background` asks each shard for the cosines of its cells (all of them, or an
+    evenly strided sample on big maps), from which the query service takes the background
+    quantile over the whole map; `answer` gives that background (`backgrounds`: one per
+    memory of the pass, stm then ltm for ``fused``) and asks each shard for its best-ranked
+    cells, so that the greedy, separated selection over all of them is the one map's."""
+
+    TYPE: ClassVar[str] = "shard_score_request"
+    MAX_BYTES: ClassVar[int] = MAX_EMBEDDING_DIM * 4 + 1024
+
+    request_id: InstanceId
+    phase: ShardPhase
+    text_embedding: Annotated[bytes, MaxBytes(MAX_EMBEDDING_DIM * 4)]
+    dim: Dim
+    memory: Memory
+    top_k: TopK
+    region_m: Box | None
+    include_heatmap: Flag
+    backgrounds: Annotated[tuple[Cosine, ...], Items(0, 2)]
+
+    def _validate(self) -> None:
+        if len(self.text_embedding) != self.dim * 4:
+            raise WireError("shape", f"text_embedding holds {len(self.text_embedding)} bytes, "
+                                     f"dim {self.dim} float32 needs {self.dim * 4}")
+        if not np.all(np.isfinite(np.frombuffer(self.text_embedding, "<f4"))):
+            raise WireError("range", "text_embedding must be finite")
+        parts = 2 if self.memory == "fused" else 1
+        if self.phase == "answer" and len(self.backgrounds) != parts:
+            raise WireError("fields", f"an answer of {self.memory} needs {parts} backgrounds")
+        if self.phase == "background" and self.backgrounds:
+            raise WireError("fields", "the background phase takes no backgrounds")
+
+    def embedding_array(self) -> NDArray[np.float32]:
+        """(dim,) float32."""
+        return np.frombuffer(self.text_embedding, "<f4").astype(np.float32)
+
+
+@_record
+class ShardBackground(Message):
+    """A shard's cosines for the background quantile: per memory of the pass (stm then ltm
+    for ``fused``), `cells` it owns and scored and `sample_counts` cosines of them, all
+    concatenated in `cosines` (little-endian float32); `quantile` and `contrast_cells` are the
+    shard's `QueryConfig` (target_contrast_quantile, target_contrast_cells), None where off;
+    `extent_m` the box of its scored cells (None: it has none)."""
+
+    TYPE: ClassVar[str] = "shard_background"
+    MAX_BYTES: ClassVar[int] = 2 * MAX_SHARD_SAMPLE * 4 + 4096
+
+    shard_id: InstanceId
+    request_id: InstanceId
+    cells: Annotated[tuple[Count, ...], Items(1, 2)]
+    sample_counts: Annotated[tuple[Annotated[int, IntIn(0, MAX_SHARD_SAMPLE)], ...], Items(1, 2)]
+    cosines: Annotated[bytes, MaxBytes(2 * MAX_SHARD_SAMPLE * 4)]
+    quantile: Annotated[float, FloatIn(0.0, 1.0)] | None
+    contrast_cells: Count | None
+    extent_m: Extent | None
+    map_stamp_s: Stamp | None
+
+    def _validate(self) -> None:
+        if len(self.cells) != len(self.sample_counts):
+            raise WireError("fields", "one sample count per memory")
+        if any(n > c for n, c in zip(self.sample_counts, self.cells, strict=True)):
+            raise WireError("range", "more cosines sampled than cells")
+        if len(self.cosines) != 4 * sum(self.sample_counts):
+            raise WireError("shape", f"cosines hold {len(self.cosines)} bytes, "
+                                     f"{sum(self.sample_counts)} float32 need "
+                                     f"{4 * sum(self.sample_counts)}")
+
+    def samples(self) -> list[NDArray[np.float32]]:
+        """Each memory's cosines."""
+        values = np.frombuffer(self.cosines, "<f4").astype(np.float32)
+        bounds = np.cumsum((0, *self.sample_counts))
+        return [values[a:b] for a, b in itertools.pairwise(bounds)]
+
+
+@_record
+class ShardCandidates(Message):
+    """A shard's answer: its `count` best-ranked cells (map cells, int64 x and y) with their
+    rank, heat and confidence (float32), all little-endian, ranked with the backgrounds the
+    request gave; its heatmap (one value per cell over its cells' bounding box, NaN elsewhere)
+    when asked; how many of its cells it scored; `target_separation_m` of its config."""
+
+    TYPE: ClassVar[str] = "shard_candidates"
+    MAX_BYTES: ClassVar[int] = MAX_HEATMAP_CELLS * 4 + 64 * MAX_TOP_K * 64 + 4096
+
+    shard_id: InstanceId
+    request_id: InstanceId
+    count: Annotated[int, IntIn(0, 64 * MAX_TOP_K)]
+    cells: Annotated[bytes, MaxBytes(64 * MAX_TOP_K * 16)]
+    rank: Annotated[bytes, MaxBytes(64 * MAX_TOP_K * 4)]
+    heat: Annotated[bytes, MaxBytes(64 * MAX_TOP_K * 4)]
+    confidence: Annotated[bytes, MaxBytes(64 * MAX_TOP_K * 4)]
+    heatmap: Heatmap | None
+    cells_scored: Count
+    resolution_m: Resolution
+    target_separation_m: Annotated[float, FloatIn(0.0, 1e4)]
+    map_stamp_s: Stamp | None
+
+    def _validate(self) -> None:
+        if len(self.cells) != 16 * self.count:
+            raise WireError("shape", f"cells hold {len(self.cells)} bytes, {self.count} "
+                                     f"cells need {16 * self.count}")
+        for name in ("rank", "heat", "confidence"):
+            values = getattr(self, name)
+            if len(values) != 4 * self.count:
+                raise WireError("shape", f"{name} holds {len(values)} bytes, {self.count} "
+                                         f"float32 need {4 * self.count}")
+
+    def arrays(self) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.float32],
+                              NDArray[np.float32]]:
+        """(cells (count, 2), rank, heat, confidence)."""
+        return (np.frombuffer(self.cells, "<i8").astype(np.int64).reshape(-1, 2),
+                *(np.frombuffer(getattr(self, name), "<f4").astype(np.float32)
+                  for name in ("rank", "heat", "confidence")))
+
+
 @_record
 class MapStatsRequest(Message):
     """Ask the mapper for `MapStats`; it has no fields."""
@@ -1698,6 +1825,19 @@ class Keys:
 
     def mapper_alive(self) -> str:
         return f"{self.prefix}/mapper/alive"
+
+    def shard_alive(self, shard_id: str) -> str:
+        """Liveliness token of a mapper shard (`ANY` for every shard's)."""
+        if shard_id != ANY:
+            _validate_instance_id(shard_id, "shard_id")
+        return f"{self.prefix}/mapper/{shard_id}/alive"
+
+    def shard_score(self, shard_id: str) -> str:
+        """Queryable of a mapper shard: ShardScoreRequest -> ShardBackground or
+        ShardCandidates (`ANY` to ask every shard at once)."""
+        if shard_id != ANY:
+            _validate_instance_id(shard_id, "shard_id")
+        return f"{self.prefix}/mapper/{shard_id}/score"
 
     def query(self) -> str:
         """Queryable of the query service: TextQueryRequest -> ScoreReply."""

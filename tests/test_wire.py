@@ -136,6 +136,21 @@ def samples() -> list[wire.Message]:
         wire.ScoreRequest.build(rng.normal(size=16), include_heatmap=True,
                                 heatmap_grid=wire.HeatmapGrid(origin_m=(-3.0, 2.0), cell_m=0.4,
                                                               width=256, height=256)),
+        wire.ShardScoreRequest(request_id="q-1", phase="background",
+                               text_embedding=rng.normal(size=16).astype("<f4").tobytes(),
+                               dim=16, memory="stm", top_k=5, region_m=(-1.0, -2.0, 3.0, 4.0),
+                               include_heatmap=False, backgrounds=()),
+        wire.ShardBackground(shard_id="b", request_id="q-1", cells=(10, 0), sample_counts=(3, 0),
+                             cosines=rng.uniform(-1, 1, 3).astype("<f4").tobytes(),
+                             quantile=None, contrast_cells=None, extent_m=None,
+                             map_stamp_s=None),
+        wire.ShardCandidates(shard_id="b", request_id="q-1", count=2,
+                             cells=np.array([[1, -2], [-7, 3]], "<i8").tobytes(),
+                             rank=np.array([0.2, 0.1], "<f4").tobytes(),
+                             heat=np.array([0.4, 0.3], "<f4").tobytes(),
+                             confidence=np.array([0.6, 0.5], "<f4").tobytes(), heatmap=None,
+                             cells_scored=10, resolution_m=0.1, target_separation_m=0.5,
+                             map_stamp_s=2.5),
     ]
 
 
@@ -181,7 +196,7 @@ def _decodes_or_refuses(payload: bytes, expected: type[wire.Message]) -> None:
 
 def test_every_message_type_has_a_sample() -> None:
     assert {type(m) for m in SAMPLES} == set(wire.MESSAGE_TYPES.values())
-    assert len(wire.MESSAGE_TYPES) == 23
+    assert len(wire.MESSAGE_TYPES) == 26
 
 
 @pytest.mark.parametrize("message", SAMPLES, ids=lambda m: type(m).__name__)

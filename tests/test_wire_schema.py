@@ -121,6 +121,18 @@ def golden_messages() -> list[wire.Message]:
         wire.ConfidenceGrid(memory="stm", cells=1, confidence=wire.Heatmap(
             origin_m=(-0.5, -0.5), resolution_m=0.1, width=2, height=1,
             values=one_f32 + nan_f32)),
+        wire.ShardScoreRequest(request_id="q-1", phase="answer", text_embedding=one_f32 * 2,
+                               dim=2, memory="fused", top_k=3, region_m=(0, 0, 2, 1),
+                               include_heatmap=True, backgrounds=(0.25, -0.5)),
+        wire.ShardBackground(shard_id="a", request_id="q-1", cells=(4, 2), sample_counts=(2, 1),
+                             cosines=one_f32 * 3, quantile=0.5, contrast_cells=100000,
+                             extent_m=(0, 0, 2, 1), map_stamp_s=12.5),
+        wire.ShardCandidates(shard_id="a", request_id="q-1", count=1,
+                             cells=bytes([1] + [0] * 7 + [254] + [255] * 7), rank=one_f32,
+                             heat=one_f32, confidence=one_f32, heatmap=wire.Heatmap(
+                                 origin_m=(-0.5, -0.5), resolution_m=0.1, width=2, height=1,
+                                 values=one_f32 + nan_f32), cells_scored=4, resolution_m=0.1,
+                             target_separation_m=0.5, map_stamp_s=None),
     ]
 
 
@@ -162,6 +174,10 @@ GOLDEN_SHA256 = [
     "3319fa3450f23de1e1a72f8f8d07367fc0523da88f1000b4d396c0bfd3bca593",  # view_answer
     "a509eaaa9474ff5344d9c0388a686058d0fe61d698781cdd71945afecd8e6459",  # confidence_request
     "8d240857891396d0e44923e4e9234064d3d1b800f57ef1a633bd0b89421003fd",  # confidence_grid
+    # Added in version 4 (new types, no older peer sends them): the mapper shards' questions.
+    "0c1af7828526db5c3c6d717658a910b9f35f9f1bc655a75b80b735ed39065341",  # shard_score_request
+    "2c2f06d57c6b019e264e4438fe442e0ebf0c43295dede9e95ee86024b3478652",  # shard_background
+    "593bf75013f47f5dd7ee94e219f0bfc82ef7f55fbff63485b7345a6adaa47f47",  # shard_candidates
 ]
 
 

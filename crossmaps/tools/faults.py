@@ -429,6 +429,22 @@ def sample_messages() -> list[wire.Message]:
                             targets=(wire.Target(1.0, 2.0, 0.5, 0.5, "ltm", 0.9),)),),
             explore=(wire.ExploreTarget(x_m=1.0, y_m=1.0, reason="frontier", priority=4.0,
                                         cells=4),), changed_wall_s=1.0, answered_wall_s=1.1),
+        wire.ShardScoreRequest(request_id="q1", phase="answer",
+                               text_embedding=rng.normal(size=8).astype("<f4").tobytes(), dim=8,
+                               memory="fused", top_k=3, region_m=None, include_heatmap=True,
+                               backgrounds=(0.1, 0.2)),
+        wire.ShardBackground(shard_id="a", request_id="q1", cells=(3,), sample_counts=(2,),
+                             cosines=np.array([0.1, 0.5], "<f4").tobytes(), quantile=0.5,
+                             contrast_cells=100000, extent_m=(0.0, 0.0, 1.0, 1.0),
+                             map_stamp_s=1.0),
+        wire.ShardCandidates(shard_id="a", request_id="q1", count=1,
+                             cells=np.array([[1, -2]], "<i8").tobytes(),
+                             rank=np.array([0.2], "<f4").tobytes(),
+                             heat=np.array([0.4], "<f4").tobytes(),
+                             confidence=np.array([0.6], "<f4").tobytes(),
+                             heatmap=wire.Heatmap.build((0.0, 0.0), 0.1, rng.normal(size=(2, 2))),
+                             cells_scored=4, resolution_m=0.1, target_separation_m=0.5,
+                             map_stamp_s=1.0),
     ]
     missing = set(wire.MESSAGE_TYPES.values()) - {type(m) for m in messages}
     if missing:  # a new message type needs a seed here

@@ -11,6 +11,7 @@ import numpy as np
 from crossmaps.services.mapper.views import ViewsConfig
 from crossmaps.shared.config import ConfigError, MappingConfig
 from crossmaps.shared.geometry import pose_matrix, se2_matrix, validate_pose
+from crossmaps.shared.shards import ShardConfig, ShardError
 from crossmaps.shared.wire import DEFAULT_PREFIX, validate_rover_id
 
 
@@ -40,6 +41,10 @@ class MapperConfig:
     views_path: str | None = None
     """Where the views are saved (JSON); None: beside the map file (`<store>.views.json`),
     or nowhere when the map is in memory only."""
+    shard_id: str | None = None
+    """This mapper's shard (`--shard-id`); None: the whole map, as without shards."""
+    shards: ShardConfig = field(default_factory=ShardConfig)
+    """The deployment's shards, region size and static table (`[shards]`)."""
 
     def views_file(self) -> Path | None:
         """The file the views are kept in, if any."""
@@ -52,6 +57,9 @@ class MapperConfig:
             raise ConfigError("join_timeout_s and commit_interval_s must be > 0")
         if self.join_max_entries < 1 or self.queue_max_frames < 1 or self.query_threads < 1:
             raise ConfigError("join_max_entries, queue_max_frames and query_threads must be >= 1")
+        if self.shard_id is not None and self.shard_id not in self.shards.shard_ids:
+            raise ConfigError(f"shard {self.shard_id!r} is not one of "
+                              f"{self.shards.shard_ids} ([shards] shard_ids)")
         for rover_id, pose in self.map_T_odom.items():
             validate_rover_id(rover_id)
             validate_pose(np.asarray(pose, float).reshape(4, 4))
@@ -64,6 +72,15 @@ def load_mapper_config(path: str | Path | None, **overrides: object) -> MapperCo
     mapping = MappingConfig.from_dict(data.pop("mapping", {}))
     if "views" in data:
         data["views"] = ViewsConfig(**data["views"])
+    if "shards" in data or "shards" in overrides:
+        entry = overrides.pop("shards", None) or data.get("shards")
+        if isinstance(entry, dict):
+            try:
+                entry = ShardConfig(**{k: tuple(v) if k == "shard_ids" else v
+                                       for k, v in entry.items()})
+            except (TypeError, ShardError) as exc:
+                raise ConfigError(f"mapper config [shards]: {exc}") from exc
+        data["shards"] = entry
     poses: dict[str, tuple[float, ...]] = {}
     for rover_id, entry in data.pop("rovers", {}).items():
         if "xy_yaw" in entry:

@@ -308,9 +308,14 @@ class FleetMap:
             odom_T_camera)
 
     def integrate_projected(self, rover_id: str, frame: ProjectedFrame,
-                            odom_T_camera: NDArray[np.floating] | None = None) -> int:
+                            odom_T_camera: NDArray[np.floating] | None = None,
+                            select: Callable[[NDArray[np.float64] | None, ProjectedFrame],
+                                             ProjectedFrame] | None = None) -> int:
         """`integrate` of a frame that `project` prepared (with this map's config); the
-        camera pose (for submap boundaries and anchors) defaults to the frame's position."""
+        camera pose (for submap boundaries and anchors) defaults to the frame's position.
+        `select`, given the map <- odom of the piece the frame fuses into (None: unplaced),
+        keeps the frame's points to fuse (a mapper shard's: those in its regions); the frame
+        counts for the track (submaps, stamps) whatever it keeps."""
         rover = self.rover(rover_id)
         pose = np.eye(4)
         if odom_T_camera is not None:
@@ -318,6 +323,8 @@ class FleetMap:
         else:
             pose[:2, 3] = frame.camera_xy_m
         piece = rover.track.note_frame(frame.stamp_s, pose)
+        if select is not None:
+            frame = select(piece.map_T_odom, frame)
         result = fuse_frame(piece.layers["stm"], frame, self.config.fusion)
         self._promote(piece, result, frame.stamp_s)
         rover.frames_fused += 1

@@ -32,6 +32,7 @@ from crossmaps.services.mapper.overview import LandmarkCells, Trajectories, land
 from crossmaps.services.mapper.scoring import CellScores, pass_pool, pooled_heatmap
 from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.scoring import restrict as scoring_restrict
+from crossmaps.services.mapper.sharding import MapperShard
 from crossmaps.services.mapper.store import (
     BackgroundCommitter,
     MapStore,
@@ -211,6 +212,9 @@ class MapperNode:
         the rest owed after a pass that others waited for (`_run_views`)."""
         self._viewer = threading.Thread(target=self._run_views, name="mapper-views",
                                         daemon=True)
+        self.shard = (None if config.shard_id is None
+                      else MapperShard(config.shard_id, config.shards, config.mapping))
+        """This mapper's part of a map split across shards (`sharding.py`); None: all of it."""
         if config.store_path:
             self._open_existing_store()
         self._load_views()
@@ -256,12 +260,18 @@ class MapperNode:
             s.declare_subscriber(keys.tiles(wire.ANY), self._on_tiles),
             corrections_missed, corrections, trajectories_missed, trajectories,
             s.declare_queryable(keys.map_stats(), self._on_stats_query),
-            s.declare_queryable(keys.map_score(), self._on_score_query),
             s.declare_queryable(keys.map_poses(), self._on_poses_query),
             s.declare_queryable(keys.map_landmarks(), self._on_landmarks_query),
             s.declare_queryable(keys.map_confidence(), self._on_confidence_query),
             s.declare_queryable(keys.map_views(), self._on_views_query),
         ]
+        if self.shard is None or not self.config.shards.sharded:
+            # One shard's answer is not the map's: a split map answers through its shards'.
+            self._declared.append(s.declare_queryable(keys.map_score(), self._on_score_query))
+        if self.shard is not None:
+            self._declared += [
+                s.declare_queryable(keys.shard_score(self.shard.shard_id), self._on_shard_query),
+                s.liveliness().declare_token(keys.shard_alive(self.shard.shard_id))]
         self._updates = declare_update_publisher(s, keys)
         self._token = s.liveliness().declare_token(keys.mapper_alive())
         self._health = HealthResponder(s, keys, "mapper", "mapper", self.counters)
@@ -298,7 +308,8 @@ class MapperNode:
                 "cells_stm": cells["stm"], "cells_ltm": cells["ltm"],
                 **with_prefix("join", self.join.snapshot()),
                 **with_prefix("drop", self.drops.snapshot()),
-                **with_prefix("missed", self.missed.snapshot())}
+                **with_prefix("missed", self.missed.snapshot()),
+                **(self.shard.counters() if self.shard is not None else {})}
 
     def metrics_registry(self) -> CollectorRegistry:
         """The mapper's Prometheus metrics: its health counters (`METRICS`), the process's."""
@@ -421,8 +432,9 @@ class MapperNode:
                 self.drops.add("model_mismatch")
                 return
             try:
-                self.fleet.integrate_projected(frame.rover_id, projected,
-                                               frame.odom_T_camera_matrix())
+                self.fleet.integrate_projected(
+                    frame.rover_id, projected, frame.odom_T_camera_matrix(),
+                    None if self.shard is None else self.shard.select)
             except ValueError as exc:
                 logger.warning("frame %s/%d refused: %s", frame.rover_id, frame.seq, exc)
                 self.drops.add("frame_invalid")
@@ -886,6 +898,18 @@ class MapperNode:
         return wire.ScoreReply(memory=request.memory, targets=targets, heatmap=heat,
                                cells_scored=len(result.scores), map_stamp_s=stamp, found=found)
 
+    def _on_shard_query(self, query: zenoh.Query) -> None:
+        self._pool.submit(self._answer, query, wire.ShardScoreRequest, self.handle_shard)
+
+    def handle_shard(self, request: wire.ShardScoreRequest
+                     ) -> wire.ShardBackground | wire.ShardCandidates:
+        """This shard's half of a fanned-out question (`sharding.MapperShard`)."""
+        assert self.shard is not None
+        with self.lock:
+            if request.phase == "background":
+                return self.shard.background(self.fleet, request)
+            return self.shard.answer(self.fleet, request)
+
     def _answer_stats(self, query: zenoh.Query) -> None:
         self._answer(query, wire.MapStatsRequest, lambda _: self.stats())
 
@@ -1021,6 +1045,9 @@ METRICS = (
            "View answers published because they changed."),
     Series("views_passes", "crossmaps_mapper_views_passes_total",
            "Passes that answered every due view at once."),
+    Series("shard.", "crossmaps_mapper_shard_total",
+           "A mapper shard's work, by kind (points_kept and points_left by its regions, "
+           "questions, answers_without_background).", prefix=True, label="kind"),
     Series("submaps.", "crossmaps_mapper_submap_events_total",
            "What corrections did to the rovers' submaps, by event (map_T_odom, trajectory, "
            "submaps_reanchored, interpolated, splits, kept_whole, settled, "

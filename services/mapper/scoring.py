@@ -93,6 +93,10 @@ class CellScores:
     candidates: NDArray[np.int64] | None = None
     """Where known, the indices of the best-ranked cells in no order (`best_ranked`), found
     for a whole batch of queries in one call: `top_targets` looks among them."""
+    rank_weight: NDArray[np.float32] | None = None
+    """Where known (a memory's pass), coherence x confidence as `rank` was weighted with, so
+    that a mapper shard ranks again with a background taken over every shard's cells
+    (`services/mapper/sharding.py`), exactly as one map would."""
 
     def __len__(self) -> int:
         return int(self.cells.shape[0])
@@ -234,7 +238,8 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     return [CellScores(cells=state.cells["cells"], cosine=cosine[j], coherence=state.coherence,
                        confidence=state.confidence, heat=heat[j], rank=rank[j],
                        resolution_m=config.fusion.resolution_m,
-                       candidates=None if best is None else best[j])
+                       candidates=None if best is None else best[j],
+                       rank_weight=state.rank_weight)
             for j in range(len(queries))]
 
 

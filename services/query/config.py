@@ -12,6 +12,7 @@ from pathlib import Path
 
 from crossmaps.shared.config import ConfigError, FusionConfig
 from crossmaps.shared.config import parse_http_address as parse_http_address  # re-exported
+from crossmaps.shared.shards import ShardConfig
 from crossmaps.shared.transport import ZenohFlags
 from crossmaps.shared.wire import DEFAULT_PREFIX, Keys
 
@@ -53,6 +54,11 @@ class QuerySettings:
     keep it open (and a client that went away is noticed)."""
     instance_id: str = field(default_factory=default_instance_id)
     """This instance's id on `crossmaps/health/query/<id>`."""
+    shards: ShardConfig = field(default_factory=ShardConfig)
+    """The mapper shards to ask (`--shards a,b,c`); one (the default): the one mapper on
+    `map/score`, as without shards."""
+    shard_chunk_cells: int = FusionConfig().chunk_cells
+    """The mappers' chunk side in cells (regions are squares of chunks)."""
     tile_world_origin_m: tuple[float, float] = (-204.8, -204.8)
     """The lower-left corner of the square that XYZ tile z = 0 covers (map frame)."""
     tile_world_side_m: float = 409.6

@@ -13,6 +13,7 @@ import threading
 from typing import NoReturn
 
 from crossmaps.services.query.config import QuerySettings, parse_http_address
+from crossmaps.shared.shards import ShardConfig
 from crossmaps.shared.transport import ZenohFlags
 
 logger = logging.getLogger(__name__)
@@ -56,6 +57,9 @@ def add_query_arguments(parser: argparse.ArgumentParser) -> None:
                              "requires (default: no token)")
     parser.add_argument("--upstream-timeout-s", type=float, default=5.0,
                         help="how long to wait for the encoder and the mapper (default 5)")
+    parser.add_argument("--shards", default=None, metavar="ID,ID,...",
+                        help="the mapper shards of a split map: every question goes to all "
+                             "of them and their answers are merged (default: one mapper)")
 
 
 def run_from_args(args: argparse.Namespace) -> NoReturn:
@@ -63,8 +67,10 @@ def run_from_args(args: argparse.Namespace) -> NoReturn:
     from crossmaps.shared.transport import flags_from_args
 
     host, port = parse_http_address(args.http)
-    serve(flags_from_args(args), host, port, args.token_file,
-          upstream_timeout_s=args.upstream_timeout_s)
+    options: dict[str, object] = {"upstream_timeout_s": args.upstream_timeout_s}
+    if args.shards:
+        options["shards"] = ShardConfig(shard_ids=tuple(args.shards.split(",")))
+    serve(flags_from_args(args), host, port, args.token_file, **options)
     _end_process(0)
 
 

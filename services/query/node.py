@@ -27,6 +27,7 @@ import zenoh
 from numpy.typing import NDArray
 
 from crossmaps.services.query.config import QuerySettings
+from crossmaps.services.query.fanout import FanOutAnswer, ShardFanOut, ShardsUnavailableError
 from crossmaps.services.query.metrics import QueryMetrics
 from crossmaps.services.query.views import ViewFeeds
 from crossmaps.shared import wire
@@ -138,6 +139,11 @@ class QueryService:
         self._opened = threading.Event()
         self._declared: list = []
         self._health: HealthResponder | None = None
+        self.fanout = (ShardFanOut(self.keys, settings.shards, settings.shard_chunk_cells,
+                                   settings.tile_cell_m) if settings.shards.sharded else None)
+        """Questions to a map split across mapper shards (`fanout.py`); None: one mapper."""
+        self.last_fanout: FanOutAnswer | None = None
+        """The last sharded answer (whether it was partial, and what was missing)."""
         self._alive: dict[str, set[str]] = {"mapper": set(), "encoder": set()}
         self._pool = ThreadPoolExecutor(settings.zenoh_query_threads,
                                         thread_name_prefix="query-zenoh")
@@ -348,7 +354,10 @@ class QueryService:
                                             region_m=request.region_m,
                                             include_heatmap=request.include_heatmap,
                                             heatmap_grid=request.heatmap_grid)
-            reply = self._ask("mapper", self.keys.map_score(), score, wire.ScoreReply)
+            if self.fanout is not None:
+                reply = self.ask_shards(embedding, request).reply
+            else:
+                reply = self._ask("mapper", self.keys.map_score(), score, wire.ScoreReply)
         except UpstreamError as exc:
             self.metrics.queries.labels(request.memory, interface, str(exc.status)).inc()
             raise
@@ -359,6 +368,32 @@ class QueryService:
         self.metrics.queries.labels(request.memory, interface, "200").inc()
         self.metrics.latency.labels(request.memory).observe(time.perf_counter() - started)
         return reply
+
+    def ask_shards(self, embedding: NDArray[np.float32],
+                   request: wire.TextQueryRequest) -> FanOutAnswer:
+        """A question to every mapper shard, merged (`fanout.ShardFanOut`); partial, with
+        what is missing named, when a shard does not answer within the upstream timeout."""
+        assert self.fanout is not None
+        if request.heatmap_grid is not None:
+            raise UpstreamError("mapper", "heatmap tiles of a sharded map are not built yet")
+        session = self._session
+        if session is None:
+            raise UpstreamUnavailableError("zenoh", "the Zenoh session is not open yet")
+        try:
+            answer = self.fanout.ask(session, embedding, request,
+                                     self.settings.upstream_timeout_s)
+        except ShardsUnavailableError as exc:
+            self.metrics.upstream_errors.labels("mapper", "unavailable").inc()
+            raise UpstreamUnavailableError("mapper", str(exc)) from exc
+        except zenoh.ZError as exc:
+            self.metrics.upstream_errors.labels("mapper", "unavailable").inc()
+            raise UpstreamUnavailableError("mapper", f"Zenoh query failed: {exc}") from exc
+        if answer.partial:
+            self.metrics.upstream_errors.labels("mapper", "partial").inc()
+            logger.warning("partial answer: shards %s missing (%d regions)",
+                           ",".join(answer.missing_shards), len(answer.missing_regions))
+        self.last_fanout = answer
+        return answer
 
     def stats(self) -> wire.MapStats:
         return self._ask("mapper", self.keys.map_stats(), wire.MapStatsRequest(), wire.MapStats)

@@ -1,0 +1,282 @@
+"""A mapper as one shard of a map split across hosts (`crossmaps mapper --shard-id ID`).
+
+Every shard receives every rover's frames and tiles (Zenoh fans them out) and fuses only the
+points that land in its regions (`shared/shards.py`): a frame's points are back-projected as
+always, placed in the map frame by the map <- odom of the piece they fuse into (the placement
+the queries use, `scoring.place_cells`), and those in other shards' regions are left out before
+fusion. Fusion, promotion, passes and viewpoint bins are per cell, and every layer that holds a
+map cell is in the shard that owns it, so each shard's cells are exactly the one map's cells in
+its regions. The frame still counts for the rover's track (submaps, stamps) in every shard, so
+submap boundaries, settling and corrections are the same everywhere. A rover not yet placed has
+no map cells: every shard keeps all of its evidence, and answers only for its own regions once
+a correction places it.
+
+Questions come in two phases of one request id (`wire.ShardScoreRequest`). `background`: the
+shard scores the memory (the full pass, as one map's), keeps the scores of the cells it owns
+for the second phase and sends their cosines, from which the query service takes the
+background quantile over every shard's cells. `answer`: the shard ranks its cells with that
+background (the pass's own float32 arithmetic, with the pass's rank weights), so each cell's
+rank is the one map's, and sends its best-ranked cells, enough that the greedy, separated
+selection over all shards' candidates is the one map's (`shared/shards.py` `merge_targets`),
+and its heatmap, which the query service stitches.
+
+What is not built: membership changes (ownership is over the configured shard set, not the
+live one) and migration of cells that a correction moves across a border (such a cell is
+answered by the shard whose region it now lies in, from the evidence that shard holds).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import OrderedDict
+from concurrent.futures import Executor
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from crossmaps.services.mapper.fleet import FleetMap
+from crossmaps.services.mapper.fusion import ProjectedFrame
+from crossmaps.services.mapper.scoring import (
+    CellScores,
+    candidate_count,
+    contrast_stride,
+    fuse_memories_many,
+    heatmap,
+    place_cells,
+    restrict,
+)
+from crossmaps.shared import wire
+from crossmaps.shared.config import MappingConfig
+from crossmaps.shared.shards import Ownership, ShardConfig, validate_shard_id
+
+logger = logging.getLogger(__name__)
+
+PENDING_REQUESTS = 64
+"""Questions whose scores a shard keeps between their two phases (the oldest go first)."""
+PENDING_TTL_S = 30.0
+"""How long a question's scores wait for its answer phase (wall time)."""
+
+
+@dataclass
+class _Pending:
+    parts: list[CellScores]
+    """Per memory of the pass (stm then ltm for fused), the scores of the owned cells."""
+    stamp_s: float | None
+    created_mono: float
+
+
+class MapperShard:
+    """One shard's rule for fusion (`select`) and its half of a fanned-out question."""
+
+    def __init__(self, shard_id: str, config: ShardConfig, mapping: MappingConfig) -> None:
+        self.shard_id = validate_shard_id(shard_id)
+        if shard_id not in config.shard_ids:
+            raise ValueError(f"shard {shard_id!r} is not one of {config.shard_ids}")
+        self.config = config
+        self.mapping = mapping
+        self.ownership = Ownership.from_config(config, mapping.fusion.chunk_cells)
+        self._pending: OrderedDict[str, _Pending] = OrderedDict()
+        self._lock = threading.Lock()
+        self._owned_cache: tuple[NDArray[np.int64], NDArray[np.bool_]] | None = None
+        self.points_kept = 0
+        self.points_left = 0
+        self.questions = 0
+        self.answers_without_background = 0
+
+    # -- fusion -------------------------------------------------------------------------
+
+    def select(self, map_T_odom: NDArray[np.float64] | None,
+               frame: ProjectedFrame) -> ProjectedFrame:
+        """The frame's points that land in this shard's regions once placed by `map_T_odom`
+        (None: the rover is not placed yet, and every point is kept)."""
+        if map_T_odom is None or len(frame) == 0:
+            self.points_kept += len(frame)
+            return frame
+        cells = place_cells(frame.cells, self.mapping.fusion.resolution_m, map_T_odom)
+        keep = self.ownership.mask(cells, self.shard_id)
+        kept = int(keep.sum())
+        self.points_kept += kept
+        self.points_left += len(frame) - kept
+        if kept == len(frame):
+            return frame
+        return replace(frame, cells=frame.cells[keep], pair=frame.pair[keep],
+                       confidence=frame.confidence[keep])
+
+    # -- questions ----------------------------------------------------------------------
+
+    def owned(self, cells: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Which of a pass's map cells this shard answers for (the last pass's mask is kept:
+        an unchanged map gives its passes one cells array)."""
+        cached = self._owned_cache
+        if cached is not None and cached[0] is cells:
+            return cached[1]
+        mask = self.ownership.mask(cells, self.shard_id)
+        self._owned_cache = (cells, mask)
+        return mask
+
+    def _score(self, fleet: FleetMap, request: wire.ShardScoreRequest,
+               executor: Executor | None) -> list[CellScores]:
+        """The pass over each memory of the request (the caller holds the map lock), kept to
+        the owned cells."""
+        parts = ("stm", "ltm") if request.memory == "fused" else (request.memory,)
+        if request.dim != fleet.dim:
+            raise wire.WireError("shape", f"query width {request.dim} != map's {fleet.dim}")
+        out = []
+        for part in parts:
+            scores = fleet.scores_many(request.embedding_array()[None, :], part,
+                                       executor=executor)[0]
+            out.append(_kept(scores, self.owned(scores.cells)))
+        return out
+
+    def background(self, fleet: FleetMap | None, request: wire.ShardScoreRequest,
+                   executor: Executor | None = None) -> wire.ShardBackground:
+        """The first phase: score, keep the owned cells' scores, send their cosines (all of
+        them, or every n-th where they are more than the contrast sample takes)."""
+        self.questions += 1
+        query = self.mapping.query
+        stamp = None
+        if fleet is None:
+            parts: list[CellScores] = []
+        else:
+            parts = self._score(fleet, request, executor)
+            stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
+        self._remember(request.request_id, _Pending(parts, stamp, time.monotonic()))
+        samples = []
+        for scores in parts:
+            cosine = scores.cosine
+            stride = contrast_stride(cosine.size, self.mapping) if cosine.size else 1
+            stride = max(stride, -(-cosine.size // wire.MAX_SHARD_SAMPLE))
+            samples.append(np.ascontiguousarray(cosine[::stride], "<f4"))
+        if not parts:
+            samples = [np.zeros(0, "<f4")] * (2 if request.memory == "fused" else 1)
+        return wire.ShardBackground(
+            shard_id=self.shard_id, request_id=request.request_id,
+            cells=tuple(len(s) for s in parts) if parts else tuple(0 for _ in samples),
+            sample_counts=tuple(int(s.size) for s in samples),
+            cosines=b"".join(s.tobytes() for s in samples),
+            quantile=query.target_contrast_quantile, contrast_cells=query.target_contrast_cells,
+            extent_m=_extent_m(parts), map_stamp_s=stamp)
+
+    def answer(self, fleet: FleetMap | None, request: wire.ShardScoreRequest,
+               executor: Executor | None = None) -> wire.ShardCandidates:
+        """The second phase: rank the owned cells with the given backgrounds, send the best
+        and, when asked, the heatmap. A question whose first phase this shard never saw
+        (it started since, or dropped it) is scored now."""
+        pending = self._take(request.request_id)
+        if pending is None:
+            self.answers_without_background += 1
+            parts = self._score(fleet, request, executor) if fleet is not None else []
+            stamp = (fleet.last_update_s if fleet is not None
+                     and math.isfinite(fleet.last_update_s) else None)
+        else:
+            parts, stamp = pending.parts, pending.stamp_s
+        res = self.mapping.fusion.resolution_m
+        separation = self.mapping.query.target_separation_m
+        if not parts:
+            return _candidates(self.shard_id, request.request_id, None, 0, None, res,
+                               separation, stamp)
+        ranked = [rerank(s, b) for s, b in zip(parts, request.backgrounds, strict=True)]
+        scores = ranked[0] if len(ranked) == 1 else fuse_memories_many(
+            [ranked[0]], [ranked[1]])[0]
+        if request.region_m is not None:
+            scores = restrict(scores, request.region_m)
+        best = best_candidates(scores, candidate_count(request.top_k))
+        raster = None
+        if request.include_heatmap and len(scores):
+            drawn = heatmap(scores)
+            raster = wire.Heatmap.build(drawn.origin_m, drawn.resolution_m, drawn.values)
+        return _candidates(self.shard_id, request.request_id, (scores, best), len(scores),
+                           raster, res, separation, stamp)
+
+    def _remember(self, request_id: str, pending: _Pending) -> None:
+        with self._lock:
+            self._pending[request_id] = pending
+            self._pending.move_to_end(request_id)
+            now = time.monotonic()
+            while self._pending and (
+                    len(self._pending) > PENDING_REQUESTS
+                    or now - next(iter(self._pending.values())).created_mono > PENDING_TTL_S):
+                self._pending.popitem(last=False)
+
+    def _take(self, request_id: str) -> _Pending | None:
+        with self._lock:
+            return self._pending.pop(request_id, None)
+
+    def counters(self) -> dict[str, int]:
+        return {"shard.points_kept": self.points_kept, "shard.points_left": self.points_left,
+                "shard.questions": self.questions,
+                "shard.answers_without_background": self.answers_without_background}
+
+
+def _kept(scores: CellScores, mask: NDArray[np.bool_]) -> CellScores:
+    """The scores of the masked cells (rank weights included)."""
+    if bool(mask.all()):
+        return replace(scores, candidates=None)
+    fields = ("cosine", "coherence", "confidence", "heat", "rank")
+    weight = None if scores.rank_weight is None else scores.rank_weight[mask]
+    return CellScores(cells=scores.cells[mask], resolution_m=scores.resolution_m,
+                      rank_weight=weight, **{f: getattr(scores, f)[mask] for f in fields})
+
+
+def _extent_m(parts: list[CellScores]) -> tuple[float, float, float, float] | None:
+    """[x0, y0, x1, y1] in metres over the cells of every part; None without cells."""
+    cells = [s.cells for s in parts if len(s)]
+    if not cells:
+        return None
+    every = np.concatenate(cells)
+    res = parts[0].resolution_m
+    lo, hi = every.min(axis=0) * res, (every.max(axis=0) + 1) * res
+    return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+
+
+def rerank(scores: CellScores, background: float) -> CellScores:
+    """Scores ranked with another background: max(0, cosine - b) x rank weight, in float32 as
+    the pass computes it (`scoring.score_layers_many`), so the ranks are bit for bit the one
+    map's when b is."""
+    if len(scores) == 0:
+        return scores
+    if scores.rank_weight is None:
+        raise ValueError("scores without rank weights cannot be ranked again")
+    rank = scores.cosine - np.float32(background)
+    np.maximum(rank, 0.0, out=rank)
+    rank *= scores.rank_weight
+    return replace(scores, rank=rank, candidates=None)
+
+
+def best_candidates(scores: CellScores, count: int) -> NDArray[np.int64]:
+    """Indices of the `count` best-ranked cells with a positive rank, best first (ties by
+    cell), as `scoring.top_targets` orders its candidates; cells of rank <= 0 are never
+    targets and are not sent."""
+    positive = np.flatnonzero(scores.rank > 0)
+    if positive.size > count:
+        part = np.argpartition(-scores.rank[positive], count - 1)
+        threshold = scores.rank[positive[part[count - 1]]]
+        positive = positive[scores.rank[positive] >= threshold]  # ties at the cut go along
+    cells = scores.cells[positive]
+    order = np.lexsort((cells[:, 1], cells[:, 0], -scores.rank[positive]))
+    return positive[order][:count]
+
+
+def _candidates(shard_id: str, request_id: str,
+                chosen: tuple[CellScores, NDArray[np.int64]] | None, cells_scored: int,
+                raster: wire.Heatmap | None, resolution_m: float, separation_m: float,
+                stamp: float | None) -> wire.ShardCandidates:
+    if chosen is None:
+        cells = np.zeros((0, 2), np.int64)
+        rank = heat = confidence = np.zeros(0, np.float32)
+    else:
+        scores, best = chosen
+        cells, rank = scores.cells[best], scores.rank[best]
+        heat, confidence = scores.heat[best], scores.confidence[best]
+    return wire.ShardCandidates(
+        shard_id=shard_id, request_id=request_id, count=int(cells.shape[0]),
+        cells=np.ascontiguousarray(cells, "<i8").tobytes(),
+        rank=np.ascontiguousarray(rank, "<f4").tobytes(),
+        heat=np.ascontiguousarray(heat, "<f4").tobytes(),
+        confidence=np.ascontiguousarray(confidence, "<f4").tobytes(),
+        heatmap=raster, cells_scored=cells_scored, resolution_m=resolution_m,
+        target_separation_m=separation_m, map_stamp_s=stamp)

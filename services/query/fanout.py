@@ -1,0 +1,177 @@
+"""A question to a map split across mapper shards: asked of every shard at once, merged exactly.
+
+Two Zenoh `get`s on `crossmaps/mapper/*/score` (`QueryTarget.ALL`, `ConsolidationMode.NONE`:
+every shard's reply, none merged away by Zenoh), both within the one deadline of the question:
+
+1. `background`: each shard scores its cells and sends their cosines; the background quantile
+   of each memory is taken over their union (`shards.merged_background`), the one map's.
+2. `answer`: each shard ranks its cells with those backgrounds and sends its best-ranked cells
+   and its heatmap; the targets are the greedy, separated walk over all of them
+   (`shards.merge_targets`) and the heatmap the shards' rasters stitched (`shards.stitch`).
+
+A shard that does not answer a phase before the deadline (or is not there) makes the answer
+partial: it is named, with the regions it owns inside the box of the shards that answered
+(grown by a region), and the answer is what the others hold. Nothing waits past the deadline.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from crossmaps.shared import wire
+from crossmaps.shared.calibration import load_calibration
+from crossmaps.shared.shards import (
+    Ownership,
+    Region,
+    ShardConfig,
+    merge_targets,
+    merged_background,
+    regions_in_box,
+    stitch,
+)
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FanOutAnswer:
+    """A sharded map's answer and how complete it is."""
+
+    reply: wire.ScoreReply
+    shards_answered: tuple[str, ...]
+    missing_shards: tuple[str, ...]
+    """Configured shards whose part is not in the answer (no reply before the deadline)."""
+    missing_regions: tuple[Region, ...]
+    """The regions those shards own inside the box of the others' cells, grown by a region."""
+    background_exact: bool
+    """Whether the background is the one map's (see `shards.merged_background`)."""
+
+    @property
+    def partial(self) -> bool:
+        return bool(self.missing_shards)
+
+
+class ShardsUnavailableError(RuntimeError):
+    """No shard answered at all."""
+
+
+class ShardFanOut:
+    """Ask every shard of `config` and merge (the query service's side of `sharding.py`)."""
+
+    def __init__(self, keys: wire.Keys, config: ShardConfig, chunk_cells: int,
+                 resolution_m: float) -> None:
+        self.keys = keys
+        self.config = config
+        self.resolution_m = resolution_m
+        """The map's cell side (for the regions a partial answer names)."""
+        self.ownership = Ownership.from_config(config, chunk_cells)
+        self.partial_answers = 0
+
+    def _gather(self, session: zenoh.Session, request: wire.ShardScoreRequest,
+                kind: type[wire.M], expected: set[str], deadline: float
+                ) -> tuple[dict[str, wire.M], list[str]]:
+        """Every shard's reply to one phase until all `expected` answered or the deadline."""
+        got: dict[str, wire.M] = {}
+        errors: list[str] = []
+        timeout_s = max(0.01, deadline - time.monotonic())
+        replies = session.get(self.keys.shard_score(wire.ANY), payload=wire.encode(request),
+                              encoding=zenoh.Encoding(wire.encoding_of(type(request))),
+                              target=zenoh.QueryTarget.ALL,
+                              consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
+        for reply in replies:
+            if reply.ok is not None:
+                try:
+                    message = wire.decode(reply.ok.payload.to_bytes(), kind)
+                except wire.WireError as exc:
+                    errors.append(f"bad reply ({exc})")
+                    continue
+                if message.request_id == request.request_id and message.shard_id in expected:
+                    got[message.shard_id] = message
+            else:
+                errors.append(reply.err.payload.to_string()[:300])
+            if expected <= got.keys() or time.monotonic() >= deadline:
+                break
+        return got, errors
+
+    def ask(self, session: zenoh.Session, embedding: np.ndarray,
+            request: wire.TextQueryRequest, timeout_s: float) -> FanOutAnswer:
+        """The answer of every shard that replies within `timeout_s`, merged."""
+        deadline = time.monotonic() + timeout_s
+        vector = np.asarray(embedding, "<f4")
+        base = dict(request_id=secrets.token_hex(8), text_embedding=vector.tobytes(),
+                    dim=int(vector.shape[0]), memory=request.memory, top_k=request.top_k,
+                    region_m=request.region_m, include_heatmap=request.include_heatmap)
+        expected = set(self.config.shard_ids)
+        first, errors = self._gather(
+            session, wire.ShardScoreRequest(phase="background", backgrounds=(), **base),
+            wire.ShardBackground, expected, deadline)
+        if not first:
+            raise ShardsUnavailableError("no shard answered" + (
+                ": " + "; ".join(errors) if errors else ""))
+        replies = list(first.values())
+        parts = len(replies[0].cells)
+        backgrounds, exact = [], True
+        for p in range(parts):
+            value, part_exact = merged_background(
+                [r.samples()[p] for r in replies], [r.cells[p] for r in replies],
+                replies[0].quantile, replies[0].contrast_cells)
+            backgrounds.append(value)
+            exact &= part_exact
+        second, errors = self._gather(
+            session, wire.ShardScoreRequest(phase="answer", backgrounds=tuple(backgrounds),
+                                            **base),
+            wire.ShardCandidates, set(first), deadline)
+        if errors:
+            logger.warning("shard answers refused: %s", "; ".join(errors)[:500])
+        answered = tuple(sorted(second))
+        missing = tuple(sorted(expected - second.keys()))
+        return FanOutAnswer(self._merge(request, list(second.values())), answered, missing,
+                            self._missing_regions(missing, replies), exact)
+
+    def _merge(self, request: wire.TextQueryRequest,
+               answers: list[wire.ShardCandidates]) -> wire.ScoreReply:
+        stamps = [a.map_stamp_s for a in answers if a.map_stamp_s is not None]
+        if not answers or not any(a.cells_scored for a in answers):
+            return wire.ScoreReply(memory=request.memory, targets=(), heatmap=None,
+                                   cells_scored=0, map_stamp_s=max(stamps, default=None),
+                                   found=False)
+        arrays = [a.arrays() for a in answers]
+        cells = np.concatenate([x[0] for x in arrays])
+        rank, heat, confidence = (np.concatenate([x[i] for x in arrays]) for i in (1, 2, 3))
+        resolution = answers[0].resolution_m
+        merged = merge_targets(cells, rank, heat, confidence, request.top_k,
+                               answers[0].target_separation_m, resolution)
+        calibration = load_calibration()
+        targets = tuple(wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score,
+                                    confidence=t.confidence, memory=request.memory,
+                                    probability=calibration.probability(t.score, t.confidence))
+                        for t in merged)
+        raster = None
+        if request.include_heatmap:
+            stitched = stitch([(a.heatmap.origin_m, a.heatmap.resolution_m, a.heatmap.array())
+                               for a in answers if a.heatmap is not None])
+            if stitched is not None:
+                raster = wire.Heatmap.build(stitched[0], resolution, stitched[1])
+        found = bool(targets) and calibration.found(targets[0].probability)
+        return wire.ScoreReply(memory=request.memory, targets=targets, heatmap=raster,
+                               cells_scored=sum(a.cells_scored for a in answers),
+                               map_stamp_s=max(stamps, default=None), found=found)
+
+    def _missing_regions(self, missing: tuple[str, ...],
+                         seen: list[wire.ShardBackground]) -> tuple[Region, ...]:
+        if not missing:
+            return ()
+        self.partial_answers += 1
+        boxes = [r.extent_m for r in seen if r.extent_m is not None]
+        if not boxes:
+            return ()
+        side = self.ownership.region_cells * self.resolution_m
+        box = (min(b[0] for b in boxes) - side, min(b[1] for b in boxes) - side,
+               max(b[2] for b in boxes) + side, max(b[3] for b in boxes) + side)
+        return tuple(r for r in regions_in_box(box, side) if self.ownership.owner(r) in missing)

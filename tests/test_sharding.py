@@ -1,0 +1,187 @@
+"""A map split across mapper shards answers as the one map (in process; the processes and
+Zenoh are in tests/test_shards_stack.py): each shard fuses the points in its regions, the two
+phases of a question are merged by the query service's own code."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from crossmaps.services.encoder.embedder import FrameForEncoding
+from crossmaps.services.encoder.oracle import LabelOracleEmbedder
+from crossmaps.services.mapper import scoring
+from crossmaps.services.mapper.fleet import FleetMap, project
+from crossmaps.services.mapper.sharding import MapperShard, best_candidates, rerank
+from crossmaps.services.query.fanout import ShardFanOut
+from crossmaps.shared import wire
+from crossmaps.shared.shards import (
+    ShardConfig,
+    merge_targets,
+    merged_background,
+    stitch,
+)
+from crossmaps.shared.sim.scenario import scenario_from_toml
+from crossmaps.shared.sim.world import SimWorld
+from crossmaps.shared.tiles import TileLayout
+from tests.helpers import small_config
+from tests.test_submaps import DRIFTING_SQUARE
+
+SHARDS = ("a", "b", "c")
+
+
+class InProcessFanOut(ShardFanOut):
+    """The query service's fan-out with the shards called directly instead of over Zenoh."""
+
+    def __init__(self, shards: dict[str, tuple[MapperShard, FleetMap]], config: ShardConfig,
+                 chunk_cells: int, resolution_m: float, down: frozenset[str] = frozenset()):
+        super().__init__(wire.Keys(), config, chunk_cells, resolution_m)
+        self.shards = shards
+        self.down = down
+
+    def _gather(self, session, request, kind, expected, deadline):
+        request = wire.decode(wire.encode(request), wire.ShardScoreRequest)
+        got = {}
+        for shard_id, (shard, fleet) in self.shards.items():
+            if shard_id in self.down or shard_id not in expected:
+                continue
+            reply = (shard.background(fleet, request) if request.phase == "background"
+                     else shard.answer(fleet, request))
+            got[shard_id] = wire.decode(wire.encode(reply), kind)
+        return got, []
+
+
+@pytest.fixture(scope="module")
+def maps():
+    """The drifting square's first 90 frames (placed at the identity: no corrections, so no
+    cell crosses a border) into one map and into three shards of regions of one 8-cell chunk
+    (0.8 m: the objects straddle many borders)."""
+    oracle = LabelOracleEmbedder()
+    world = SimWorld(scenario_from_toml(DRIFTING_SQUARE))
+    config = small_config().replace(fusion={"resolution_m": 0.1, "chunk_cells": 8})
+    shard_config = ShardConfig(shard_ids=SHARDS, region_chunks=1)
+    layout = TileLayout.from_config(config.tiling, world.intrinsics.width,
+                                    world.intrinsics.height)
+    one = FleetMap(config, oracle.dim)
+    shards = {s: (MapperShard(s, shard_config, config), FleetMap(config, oracle.dim))
+              for s in SHARDS}
+    for i, frame in enumerate(world):
+        if i >= 90:
+            break
+        tiles = oracle.embed_tiles([FrameForEncoding(frame.rgb, frame.class_image,
+                                                     frame.class_names, frame.stamp_s)], layout)
+        projected = project(config, frame.stamp_s, frame.depth_m, frame.intrinsics,
+                            frame.odom_T_camera, tiles[0], layout)
+        one.integrate_projected("r", projected, frame.odom_T_camera)
+        for shard, fleet in shards.values():
+            fleet.integrate_projected("r", projected, frame.odom_T_camera, shard.select)
+    texts = list(oracle.embed_text(["a sofa", "a bookshelf", "a plant", "the floor"]))
+    return one, shards, shard_config, config, texts
+
+
+def test_shards_hold_the_one_maps_cells_between_them(maps):
+    one, shards, _, _, _ = maps
+    for memory in ("stm", "ltm"):
+        whole = one.cell_counts()[memory]
+        parts = [fleet.cell_counts()[memory] for _, fleet in shards.values()]
+        assert whole > 0 and sum(parts) == whole, (memory, whole, parts)
+        assert memory == "ltm" or all(p > 0 for p in parts), parts
+    kept = sum(s.points_kept for s, _ in shards.values())
+    left = sum(s.points_left for s, _ in shards.values())
+    assert left == 2 * kept  # every point is kept by exactly one shard of three
+
+
+@pytest.mark.parametrize("memory", ["stm", "ltm", "fused"])
+def test_sharded_answers_equal_the_one_maps(maps, memory):
+    one, shards, shard_config, config, texts = maps
+    fanout = InProcessFanOut(shards, shard_config, config.fusion.chunk_cells,
+                             config.fusion.resolution_m)
+    answered = 0
+    for text in texts:
+        for top_k, region in ((5, None), (3, (1.0, 1.0, 4.0, 4.5))):
+            expected = one.query(text, memory, top_k, region)
+            request = wire.TextQueryRequest(text="x", memory=memory, top_k=top_k,
+                                            region_m=region, include_heatmap=True)
+            answer = fanout.ask(None, text, request, 5.0)
+            assert not answer.partial and answer.background_exact
+            got = [(t.x_m, t.y_m, t.score, t.confidence) for t in answer.reply.targets]
+            want = [(t.x_m, t.y_m, t.score, t.confidence) for t in expected.targets]
+            assert got == want, (memory, top_k, region)
+            answered += bool(want)
+            assert answer.reply.cells_scored == len(expected.scores)
+            if len(expected.scores) == 0:
+                assert answer.reply.heatmap is None
+                continue
+            raster = scoring.heatmap(expected.scores)
+            assert answer.reply.heatmap.origin_m == raster.origin_m
+            np.testing.assert_array_equal(answer.reply.heatmap.array(), raster.values)
+    assert answered >= 4
+
+
+def test_a_shard_that_is_down_makes_the_answer_partial_and_names_its_regions(maps):
+    one, shards, shard_config, config, texts = maps
+    fanout = InProcessFanOut(shards, shard_config, config.fusion.chunk_cells,
+                             config.fusion.resolution_m, down=frozenset({"b"}))
+    request = wire.TextQueryRequest(text="x", memory="stm", top_k=5, include_heatmap=True)
+    started = time.monotonic()
+    answer = fanout.ask(None, texts[0], request, 5.0)
+    assert time.monotonic() - started < 5.0
+    assert answer.partial and answer.missing_shards == ("b",)
+    assert answer.shards_answered == ("a", "c")
+    assert answer.missing_regions
+    assert all(fanout.ownership.owner(r) == "b" for r in answer.missing_regions)
+    # The regions of b that hold cells of the one map are all named.
+    cells = one.scores(texts[0], "stm").cells
+    regions_b = {tuple(r) for r in fanout.ownership.regions_of(cells)
+                 if fanout.ownership.owner(tuple(r)) == "b"}
+    assert regions_b <= set(answer.missing_regions)
+    b_cells = shards["b"][1].cell_counts()["stm"]
+    assert answer.reply.cells_scored == len(cells) - b_cells
+
+
+def test_rerank_is_the_passes_own_arithmetic(maps):
+    one, _, _, _, texts = maps
+    scores = one.scores(texts[0], "stm")
+    quantile = one.config.query.target_contrast_quantile
+    k = min(len(scores) - 1, int(quantile * len(scores)))
+    background = float(np.partition(scores.cosine, k)[k])
+    np.testing.assert_array_equal(rerank(scores, background).rank, scores.rank)
+    value, exact = merged_background([scores.cosine[:100], scores.cosine[100:]],
+                                     [100, len(scores) - 100], quantile, None)
+    assert (value, exact) == (background, True)
+    _, inexact = merged_background([scores.cosine[::2]], [len(scores)], quantile, None)
+    assert not inexact
+
+
+def test_merge_targets_by_hand() -> None:
+    # Four cells of 1 m: (0,0) rank 4, (0,1) rank 3 lies within 1.5 m of it, (5,0) rank 2,
+    # (9,9) rank 0 is never a target.
+    cells = np.array([[0, 1], [5, 0], [0, 0], [9, 9]])
+    rank = np.array([3, 2, 4, 0], np.float32)
+    heat = np.array([0.3, 0.2, 0.4, 0.9], np.float32)
+    conf = np.array([0.5, 0.6, 0.7, 0.8], np.float32)
+    out = merge_targets(cells, rank, heat, conf, 5, 1.5, 1.0)
+    assert [(t.x_m, t.y_m, t.score) for t in out] == [(0.5, 0.5, pytest.approx(0.4)),
+                                                     (5.5, 0.5, pytest.approx(0.2))]
+    assert [t.x_m for t in merge_targets(cells, rank, heat, conf, 5, 0.5, 1.0)] == [
+        0.5, 0.5, 5.5]
+
+
+def test_best_candidates_keep_ties_and_drop_ranks_of_zero() -> None:
+    rank = np.array([0.0, 0.5, 0.5, 0.9, 0.1], np.float32)
+    cells = np.array([[0, 0], [3, 0], [1, 0], [2, 0], [4, 0]])
+    scores = scoring.CellScores(cells=cells, cosine=rank, coherence=rank, confidence=rank,
+                                heat=rank, rank=rank, resolution_m=0.1)
+    # best first, the tie of 0.5 by cell: (1, 0) before (3, 0); count cuts after the order.
+    assert best_candidates(scores, 2).tolist() == [3, 2]
+    assert best_candidates(scores, 9).tolist() == [3, 2, 1, 4]
+
+
+def test_stitch_places_rasters_by_whole_cells() -> None:
+    a = np.array([[1.0, np.nan]], np.float32)  # cells (2, 3), (3, 3) at 0.5 m
+    b = np.array([[np.nan], [7.0]], np.float32)  # cells (3, 2), (3, 3)... (3, 3) empty in a
+    origin, values = stitch([((1.0, 1.5), 0.5, a), ((1.5, 1.0), 0.5, b)])
+    assert origin == (1.0, 1.0)
+    np.testing.assert_array_equal(values, np.array([[np.nan, np.nan], [1.0, 7.0]],
+                                                   np.float32))
