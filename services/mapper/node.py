@@ -274,7 +274,9 @@ class MapperNode:
                 s.liveliness().declare_token(keys.shard_alive(self.shard.shard_id))]
         self._updates = declare_update_publisher(s, keys)
         self._token = s.liveliness().declare_token(keys.mapper_alive())
-        self._health = HealthResponder(s, keys, "mapper", "mapper", self.counters)
+        self._health = HealthResponder(
+            s, keys, "mapper", "mapper" if self.shard is None else self.shard.shard_id,
+            self.counters)
         with self._views_lock:
             for view_id in self.views.views:
                 self._declare_view_publisher(view_id)
@@ -313,7 +315,8 @@ class MapperNode:
 
     def metrics_registry(self) -> CollectorRegistry:
         """The mapper's Prometheus metrics: its health counters (`METRICS`), the process's."""
-        return service_registry("mapper", "mapper", self.counters, METRICS)
+        return service_registry("mapper", "mapper" if self.shard is None else self.shard.shard_id,
+                                self.counters, METRICS)
 
     def close(self) -> None:
         self._stop.set()

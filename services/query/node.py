@@ -142,8 +142,6 @@ class QueryService:
         self.fanout = (ShardFanOut(self.keys, settings.shards, settings.shard_chunk_cells,
                                    settings.tile_cell_m) if settings.shards.sharded else None)
         """Questions to a map split across mapper shards (`fanout.py`); None: one mapper."""
-        self.last_fanout: FanOutAnswer | None = None
-        """The last sharded answer (whether it was partial, and what was missing)."""
         self._alive: dict[str, set[str]] = {"mapper": set(), "encoder": set()}
         self._pool = ThreadPoolExecutor(settings.zenoh_query_threads,
                                         thread_name_prefix="query-zenoh")
@@ -347,7 +345,13 @@ class QueryService:
 
     def query(self, request: wire.TextQueryRequest, interface: str = "http") -> wire.ScoreReply:
         """Embed the text and score it on the mapper; counted under `interface`."""
+        return self.query_coverage(request, interface)[0]
+
+    def query_coverage(self, request: wire.TextQueryRequest, interface: str = "http"
+                       ) -> tuple[wire.ScoreReply, FanOutAnswer | None]:
+        """`query`, and on a sharded map which shards answered (None: one mapper)."""
         started = time.perf_counter()
+        fanned: FanOutAnswer | None = None
         try:
             embedding = self.embed(request.text)
             score = wire.ScoreRequest.build(embedding, memory=request.memory, top_k=request.top_k,
@@ -355,7 +359,8 @@ class QueryService:
                                             include_heatmap=request.include_heatmap,
                                             heatmap_grid=request.heatmap_grid)
             if self.fanout is not None:
-                reply = self.ask_shards(embedding, request).reply
+                fanned = self.ask_shards(embedding, request)
+                reply = fanned.reply
             else:
                 reply = self._ask("mapper", self.keys.map_score(), score, wire.ScoreReply)
         except UpstreamError as exc:
@@ -367,7 +372,7 @@ class QueryService:
             raise UpstreamError("encoder", f"unusable embedding: {exc}") from exc
         self.metrics.queries.labels(request.memory, interface, "200").inc()
         self.metrics.latency.labels(request.memory).observe(time.perf_counter() - started)
-        return reply
+        return reply, fanned
 
     def ask_shards(self, embedding: NDArray[np.float32],
                    request: wire.TextQueryRequest) -> FanOutAnswer:
@@ -392,7 +397,6 @@ class QueryService:
             self.metrics.upstream_errors.labels("mapper", "partial").inc()
             logger.warning("partial answer: shards %s missing (%d regions)",
                            ",".join(answer.missing_shards), len(answer.missing_regions))
-        self.last_fanout = answer
         return answer
 
     def stats(self) -> wire.MapStats:

@@ -32,6 +32,7 @@ from crossmaps.services.query.schemas import (
     QueryText,
     ReadyResponse,
     RoversResponse,
+    ShardCoverage,
     TileSquare,
     ViewCreateRequest,
     ViewResponse,
@@ -107,8 +108,12 @@ ops = APIRouter()
 async def post_query(body: QueryRequest, service: ServiceDep, limiter: LimiterDep) -> Response:
     """Embed the text (through an encoder, cached) and score it against one memory of the map
     (on the mapper): the best `top_k` distinct places, and the heatmap grid."""
-    reply = await in_thread(limiter, service.query, body.to_wire())
-    answer = QueryResponse.from_wire(reply)
+    reply, fanned = await in_thread(limiter, service.query_coverage, body.to_wire())
+    coverage = None if fanned is None else ShardCoverage(
+        partial=fanned.partial, shards_answered=list(fanned.shards_answered),
+        missing_shards=list(fanned.missing_shards),
+        missing_regions=[tuple(r) for r in fanned.missing_regions])
+    answer = QueryResponse.from_wire(reply, coverage)
     return Response(answer.model_dump_json(), media_type="application/json")
 
 

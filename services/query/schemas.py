@@ -108,6 +108,18 @@ class HeatmapModel(BaseModel):
                    values=rows.tolist())
 
 
+class ShardCoverage(BaseModel):
+    """Which mapper shards a sharded map's answer holds (`crossmaps query --shards`)."""
+
+    partial: bool = Field(description="Whether some shard's part is missing from the answer "
+                                      "(it did not answer before the deadline).")
+    shards_answered: list[str]
+    missing_shards: list[str]
+    missing_regions: list[tuple[int, int]] = Field(
+        description="The regions (x, y: squares of region_chunks chunks) that the missing "
+                    "shards own, inside the box of the cells that the others hold.")
+
+
 class QueryResponse(BaseModel):
     """The answer to a question: targets best first, and the heatmap when asked for."""
 
@@ -124,13 +136,18 @@ class QueryResponse(BaseModel):
     cells_scored: wire.Count
     map_stamp_s: wire.Stamp | None = Field(
         description="Sensor time of the map's last update; null while the map is empty.")
+    shards: ShardCoverage | None = Field(
+        default=None, description="On a map split across mapper shards, which answered; "
+                                  "null for one mapper.")
 
     @classmethod
-    def from_wire(cls, reply: wire.ScoreReply) -> QueryResponse:
+    def from_wire(cls, reply: wire.ScoreReply,
+                  coverage: ShardCoverage | None = None) -> QueryResponse:
         return cls(
             memory=reply.memory, targets=list(reply.targets),
             heatmap=None if reply.heatmap is None else HeatmapModel.from_wire(reply.heatmap),
-            cells_scored=reply.cells_scored, map_stamp_s=reply.map_stamp_s, found=reply.found)
+            cells_scored=reply.cells_scored, map_stamp_s=reply.map_stamp_s, found=reply.found,
+            shards=coverage)
 
 
 class TileSquare(BaseModel):

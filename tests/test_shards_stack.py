@@ -1,0 +1,153 @@
+"""The differential test of a split map, as deployed: a router, an oracle encoder, one whole
+mapper and three mapper shards (a, b, c; regions of one chunk, 3.2 m), each a process of its
+own on 127.0.0.1, fed by one simulated rover; a query service process with `--shards a,b,c`
+answers over Zenoh and HTTP. The same stream reaches all four mappers, so the shards' merged
+answers must equal the whole mapper's: targets exactly, heatmaps within float tolerance. Then
+shard b is killed (SIGKILL): the answer comes back within the deadline, flagged partial, with
+b's regions named."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from crossmaps.shared import wire
+from crossmaps.shared.client import MapClient
+from crossmaps.shared.transport import ZenohFlags, open_session
+from crossmaps.tools.procs import free_port, wait_port
+from tests.conftest import STARTUP_TIMEOUT_S, Processes
+
+SHARDS = ("a", "b", "c")
+TEXTS = ("a chair", "a table", "a plant", "a sofa")
+DEADLINE_S = 4.0
+
+
+def _mapper_config(tmp: Path) -> Path:
+    path = tmp / "mapper.toml"
+    path.write_text('[shards]\nshard_ids = ["a", "b", "c"]\nregion_chunks = 1\n')
+    return path
+
+
+def _counters(session, shard: str) -> dict[str, int]:
+    for health in MapClient(session).health("mapper"):
+        if health.instance_id == shard:
+            return dict(health.counters)
+    return {}
+
+
+def _ask(session, text: str, memory: str, top_k: int) -> wire.ScoreReply:
+    request = wire.TextQueryRequest(text, memory=memory, top_k=top_k, include_heatmap=True)
+    for reply in session.get(wire.Keys().query(), payload=wire.encode(request), timeout=10.0):
+        if reply.ok is not None:
+            return wire.decode(reply.ok.payload.to_bytes(), wire.ScoreReply)
+        raise AssertionError(reply.err.payload.to_string())
+    raise AssertionError("no answer from the query service")
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory):
+    tmp = tmp_path_factory.mktemp("shards")
+    processes = Processes(tmp)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    http_port = free_port()
+    config = _mapper_config(tmp)
+    try:
+        processes.spawn("router", "router", "--listen", endpoint)
+        processes.spawn("encoder", "encoder", "--connect", endpoint, "--encoder", "oracle")
+        processes.spawn("whole", "mapper", "--connect", endpoint)
+        for shard in SHARDS:
+            processes.spawn(f"shard-{shard}", "mapper", "--connect", endpoint, "--shard-id",
+                            shard, "--mapper-config", str(config))
+        processes.spawn("query", "query", "--connect", endpoint, "--http",
+                        f"127.0.0.1:{http_port}", "--shards", ",".join(SHARDS),
+                        "--upstream-timeout-s", str(DEADLINE_S))
+        with open_session(ZenohFlags(connect=(endpoint,))) as session:
+            deadline = time.monotonic() + STARTUP_TIMEOUT_S
+            while True:
+                alive = [s for s in SHARDS
+                         if list(session.liveliness().get(wire.Keys().shard_alive(s),
+                                                          timeout=1.0))]
+                if len(alive) == 3 and all(MapClient(session).alive().values()):
+                    break
+                processes.check_running()
+                assert time.monotonic() < deadline, processes.logs()
+                time.sleep(0.3)
+            wait_port(http_port, STARTUP_TIMEOUT_S)
+            processes.spawn("bridge", "bridge", "--connect", endpoint, "--source",
+                            "sim:small-clean", "--rover-id", "rover0", "--speed", "max")
+            assert processes.wait("bridge", 300) == 0, processes.logs()
+            # Every mapper fuses every frame (each acknowledges; wait for the slowest).
+            deadline = time.monotonic() + 60
+            while True:
+                fused = {s: _counters(session, s).get("frames_fused", -1)
+                         for s in ("mapper", *SHARDS)}
+                stats = MapClient(session).stats()
+                sent = sum(r.frames_fused for r in stats.rovers)
+                if len(set(fused.values())) == 1 and fused["mapper"] == sent > 0:
+                    break
+                assert time.monotonic() < deadline, (fused, sent, processes.logs())
+                time.sleep(0.5)
+            yield endpoint, http_port, processes, session
+    finally:
+        processes.stop()
+
+
+def test_every_shard_fused_every_frame_and_holds_its_part(stack):
+    _, _, _, session = stack
+    whole = _counters(session, "mapper")
+    parts = [_counters(session, s) for s in SHARDS]
+    assert whole["frames_fused"] > 20
+    assert all(p["frames_fused"] == whole["frames_fused"] for p in parts)
+    assert all(p.get("drop.queue_full", 0) == 0 for p in [whole, *parts])
+    assert sum(p["cells_stm"] for p in parts) == whole["cells_stm"]
+    assert sum(p["cells_ltm"] for p in parts) == whole["cells_ltm"]
+    assert all(p["shard.points_kept"] > 0 and p["shard.points_left"] > 0 for p in parts)
+
+
+@pytest.mark.parametrize("memory", ["stm", "ltm", "fused"])
+def test_three_shards_answer_as_one_mapper(stack, memory):
+    _, _, _, session = stack
+    client = MapClient(session)
+    _, vectors = client.embed_text(list(TEXTS))
+    found = 0
+    for text, vector in zip(TEXTS, vectors, strict=True):
+        want = client.score(vector, memory=memory, top_k=5, include_heatmap=True)
+        got = _ask(session, text, memory, 5)
+        assert [(t.x_m, t.y_m) for t in got.targets] == [(t.x_m, t.y_m) for t in want.targets]
+        np.testing.assert_allclose([(t.score, t.confidence) for t in got.targets],
+                                   [(t.score, t.confidence) for t in want.targets],
+                                   rtol=0, atol=1e-6)
+        assert got.cells_scored == want.cells_scored
+        found += bool(want.targets)
+        if want.heatmap is None:
+            assert got.heatmap is None
+            continue
+        assert got.heatmap.origin_m == pytest.approx(want.heatmap.origin_m)
+        np.testing.assert_allclose(got.heatmap.array(), want.heatmap.array(), rtol=0,
+                                   atol=1e-6, equal_nan=True)
+    assert found >= 2
+
+
+def test_a_killed_shard_makes_the_answer_partial_within_the_deadline(stack):
+    _, http_port, processes, _ = stack
+    body = {"text": "a chair", "memory": "stm", "top_k": 3}
+    with httpx.Client(base_url=f"http://127.0.0.1:{http_port}", timeout=30) as http:
+        whole = http.post("/api/v1/query", json=body).json()
+        assert whole["shards"] == {"partial": False, "shards_answered": list(SHARDS),
+                                   "missing_shards": [], "missing_regions": []}
+        processes.running["shard-b"].kill()
+        processes.running["shard-b"].wait()
+        started = time.monotonic()
+        answer = http.post("/api/v1/query", json=body)
+        elapsed = time.monotonic() - started
+    assert answer.status_code == 200, answer.text
+    shards = answer.json()["shards"]
+    assert shards["partial"] and shards["missing_shards"] == ["b"]
+    assert shards["shards_answered"] == ["a", "c"]
+    assert shards["missing_regions"]
+    assert elapsed < DEADLINE_S + 1.0
+    assert answer.json()["cells_scored"] < whole["cells_scored"]
