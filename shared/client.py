@@ -54,6 +54,14 @@ class MapClient:
                                           region_m=region_m, include_heatmap=include_heatmap)
         return self._ask(self.keys.map_score(), request, wire.ScoreReply)
 
+    def ask(self, text: str, memory: str = "fused", top_k: int = 5,
+            include_heatmap: bool = False) -> wire.ScoreReply:
+        """A question in words to the query service (`crossmaps/query`), which embeds it and
+        asks the mapper, or every shard of a split map."""
+        request = wire.TextQueryRequest(text, memory=memory, top_k=top_k,
+                                        include_heatmap=include_heatmap)
+        return self._ask(self.keys.query(), request, wire.ScoreReply)
+
     def stats(self) -> wire.MapStats:
         return self._ask(self.keys.map_stats(), wire.MapStatsRequest(), wire.MapStats)
 

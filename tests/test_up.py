@@ -61,3 +61,26 @@ def test_up_starts_ros2_out_beside_the_stack(tmp_path: Path) -> None:
     poses = ros_keys.typestore_for("jazzy").deserialize_cdr(got[-1], msgtype)
     assert poses.header.frame_id == "map" and 1 <= len(poses.poses) <= 5
     assert "ros2-out did not stop" not in stderr
+
+
+def test_up_splits_the_map_across_shards(tmp_path: Path) -> None:
+    """`up --shards 2`: two mapper shards, each with a store of its own, between them every
+    cell of the map; the scenario's questions answered through the query service."""
+    from crossmaps.tools.procs import free_port
+
+    done = subprocess.run(
+        [sys.executable, "-m", "crossmaps.cli", "--log-level", "warning", "up", "--scenario",
+         "small-clean", "--rovers", "1", "--speed", "max", "--shards", "2", "--store",
+         str(tmp_path / "map.sqlite"), "--http", f"127.0.0.1:{free_port()}",
+         "--exit-when-done"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    shards = next(line for line in done.stdout.splitlines() if line.startswith("shards: "))
+    counts = [int(part.split()[1]) for part in shards[len("shards: "):].split(", ")]
+    assert len(counts) == 2 and all(c > 0 for c in counts), shards
+    assert "0 unaccounted" in done.stdout
+    assert "'a cabinet'" in done.stdout and "nothing scored" not in done.stdout
+    assert (tmp_path / "map.shard0.sqlite").exists() and (tmp_path / "map.shard1.sqlite").exists()
+    refused = subprocess.run(
+        [sys.executable, "-m", "crossmaps.cli", "up", "--shards", "2", "--http", ""],
+        capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert refused.returncode == 2 and "needs the query service" in refused.stderr

@@ -57,6 +57,10 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ros2-out", action="append", default=None, metavar="TEXT",
                         help="also run `crossmaps ros2-out` for a view of these texts "
                              "(repeat it), on the stack's router (needs --http)")
+    parser.add_argument("--shards", type=int, default=1, metavar="N",
+                        help="split the map across N mapper shards (shard0..shardN-1, each "
+                             "its own process and store: FILE.shardK.EXT); the query service "
+                             "asks them all (default 1: one mapper)")
     parser.add_argument("--rerun", default=None, metavar="FILE|spawn",
                         help="record the live map for Rerun: into an .rrd file, or to a viewer "
                              "it spawns")
@@ -141,7 +145,41 @@ def _copy_lines(proc: subprocess.Popen, kept: collections.deque[str]) -> None:
             kept.append(line.decode(errors="replace").rstrip("\n"))
 
 
+UP_REGION_CHUNKS = 1
+"""`up`'s scenarios are rooms of about 10 m: regions of one chunk (3.2 m) split them between
+the shards (the default 12.8 m would put most of a room in one)."""
+
+
+def shard_ids(count: int) -> list[str]:
+    return [f"shard{i}" for i in range(count)]
+
+
+def shard_argvs(zenoh_argv: list[str], count: int, store: str | None, config_dir: Path,
+                settings: str) -> list[tuple[str, list[str]]]:
+    """(name, argv) of each of `count` mapper shards: its shard id, the stack's mapper
+    settings with the shard set, and a store of its own beside `store` (FILE.shardK.EXT)."""
+    config = config_dir / "shards.toml"
+    ids = shard_ids(count)
+    config.write_text(settings + "[shards]\nshard_ids = [" + ", ".join(f'"{i}"' for i in ids)
+                      + f"]\nregion_chunks = {UP_REGION_CHUNKS}\n")
+    out = []
+    for shard in ids:
+        argv = ["mapper", *zenoh_argv, "--shard-id", shard, "--mapper-config", str(config)]
+        if store:
+            path = Path(store)
+            argv += ["--store", str(path.with_name(f"{path.stem}.{shard}{path.suffix}"))]
+        out.append((shard, argv))
+    return out
+
+
 def up(args: argparse.Namespace) -> int:
+    if args.shards < 1:
+        logger.error("--shards must be at least 1")
+        return 2
+    if args.shards > 1 and (args.rerun or args.ros2_out or not args.http):
+        logger.error("--shards N > 1 needs the query service (--http) and takes neither "
+                     "--rerun nor --ros2-out yet (views and recordings ask one mapper)")
+        return 2
     endpoint = args.router or f"tcp/127.0.0.1:{free_port()}"
     zenoh_argv = ["--connect", endpoint] + (["--no-shm"] if args.no_shm else [])
     stack = Stack(endpoint)
@@ -164,7 +202,12 @@ def up(args: argparse.Namespace) -> int:
             config = Path(placement.name) / "mapper.toml"
             config.write_text(settings)
             mapper_argv += ["--mapper-config", str(config)]
-        stack.spawn("mapper", mapper_argv)
+        if args.shards == 1:
+            stack.spawn("mapper", mapper_argv)
+        else:
+            for shard, argv in shard_argvs(zenoh_argv, args.shards, args.store,
+                                           Path(placement.name), settings):
+                stack.spawn(shard, argv)
         encoder_argv = ["encoder", *zenoh_argv, "--encoder", args.encoder]
         for option in args.embedder_option or []:
             encoder_argv += ["--embedder-option", option]
@@ -178,8 +221,11 @@ def up(args: argparse.Namespace) -> int:
         if args.ros2_out and not args.http:
             logger.error("--ros2-out needs the query service (--http)")
             return 2
+        query_argv = ["query", *zenoh_argv, "--http", args.http]
+        if args.shards > 1:
+            query_argv += ["--shards", ",".join(shard_ids(args.shards))]
         if args.http:
-            stack.spawn("query", ["query", *zenoh_argv, "--http", args.http])
+            stack.spawn("query", query_argv)
         try:
             _wait_for_services(endpoint, stop, stack)
         except ServiceFailedError as exc:
@@ -216,7 +262,7 @@ def up(args: argparse.Namespace) -> int:
         if not stop.is_set():
             watcher.bar.close()
             print(watcher.account())  # waits for the last frames through the mapper
-            _report(endpoint, scenario)
+            _report(endpoint, scenario, sharded=args.shards > 1)
             watcher.record_answers(_scenario_texts(scenario))
             watcher.close()
             watcher = None
@@ -299,15 +345,22 @@ def _wait_for_services(endpoint: str, stop: threading.Event, stack: Stack,
                                  f"{timeout_s:.0f} s")
 
 
-def _report(endpoint: str, scenario: str | None) -> None:
-    """Print the map's statistics and the answers to the scenario's questions."""
+def _report(endpoint: str, scenario: str | None, sharded: bool = False) -> None:
+    """Print the map's statistics and the answers to the scenario's questions (a split map's
+    through the query service, which asks every shard)."""
     from crossmaps.shared.client import MapClient
     from crossmaps.shared.transport import ZenohFlags, open_session
 
     with open_session(ZenohFlags(connect=(endpoint,))) as session:
         client = MapClient(session)
         stats = client.stats()
-        print(f"map: {stats.cells} cells, extent {stats.extent_m}, rovers "
+        if sharded:  # each shard's stats are its own part: count the cells of all
+            parts = {h.instance_id: h.counters for h in client.health("mapper")}
+            print("shards: " + ", ".join(
+                f"{shard} {c.get('cells_stm', 0)} stm + {c.get('cells_ltm', 0)} ltm cells"
+                for shard, c in sorted(parts.items())))
+        print(f"map{' (a shard)' if sharded else ''}: {stats.cells} cells, extent "
+              f"{stats.extent_m}, rovers "
               + ", ".join(f"{r.rover_id} ({r.frames_fused} frames"
                           f"{'' if r.placed else ', not placed yet'})" for r in stats.rovers))
         if scenario is None:
@@ -315,8 +368,11 @@ def _report(endpoint: str, scenario: str | None) -> None:
         from crossmaps.shared.sim.scenario import load_scenario
 
         for spec in load_scenario(scenario).queries:
-            _, vectors = client.embed_text([spec.text])
-            reply = client.score(vectors[0], memory="ltm", top_k=1)
+            if sharded:
+                reply = client.ask(spec.text, memory="ltm", top_k=1)
+            else:
+                _, vectors = client.embed_text([spec.text])
+                reply = client.score(vectors[0], memory="ltm", top_k=1)
             best = reply.targets[0] if reply.targets else None
             where = ("nothing scored" if best is None else
                      f"({best.x_m:.2f}, {best.y_m:.2f}) m, p {best.probability:.2f}"
