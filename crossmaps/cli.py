@@ -59,6 +59,14 @@ def _bench_bigmap(args: argparse.Namespace) -> dict:
                         embedding_dtype=args.embedding_dtype, threads=args.threads)
 
 
+def _bench_shards(args: argparse.Namespace) -> dict:
+    from crossmaps.bench.shards import bench_shards
+
+    return bench_shards(cells=args.cells, shards=args.shards, dim=args.dim,
+                        queries=args.queries, region_chunks=args.region_chunks,
+                        embedding_dtype=args.embedding_dtype)
+
+
 def _bench_int8(args: argparse.Namespace) -> dict:
     from crossmaps.bench.bigmap import bench_int8
 
@@ -191,6 +199,15 @@ def _register_benches() -> None:
         p.add_argument("--embedding-dtype", default="int8",
                        help="int8 (default: what a big map is stored in) | float16 | float32")
 
+    def shards_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--cells", type=int, default=2_000_000)
+        p.add_argument("--shards", type=int, default=2, help="mapper shards (processes)")
+        p.add_argument("--dim", type=int, default=768)
+        p.add_argument("--queries", type=int, default=9)
+        p.add_argument("--region-chunks", type=int, default=4,
+                       help="a region's side in chunks (default 4: 12.8 m)")
+        p.add_argument("--embedding-dtype", default="int8")
+
     def int8_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--frames", type=int, default=120,
                        help="frames of each scenario fused (default 120)")
@@ -299,6 +316,7 @@ def _register_benches() -> None:
     BENCHES["query"] = (query_args, _bench_query)
     BENCHES["bigmap"] = (bigmap_args, _bench_bigmap)
     BENCHES["int8"] = (int8_args, _bench_int8)
+    BENCHES["shards"] = (shards_args, _bench_shards)
     BENCHES["persistence"] = (persistence_args, _bench_persistence)
     BENCHES["encoder"] = (encoder_args, _bench_encoder)
     BENCHES["render"] = (render_args, _bench_render)
@@ -330,6 +348,7 @@ BENCH_QUICK: dict[str, dict[str, object]] = {
     "fusion": {"frames": 3, "reference_frames": 2, "rounds": 1},
     "query": {"cells": 5000, "queries": 4},
     "bigmap": {"cells": 20_000, "dim": 64, "queries": 3, "uniform_queries": 1},
+    "shards": {"cells": 20_000, "dim": 64, "queries": 3, "region_chunks": 1},
     "int8": {"frames": 8, "scenario": ["small-clean"]},
     "persistence": {"cells": 5000, "kills": 1, "frames": 10},
     "pipeline": {"rovers": 1, "seconds": 3.0},

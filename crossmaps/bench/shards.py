@@ -1,0 +1,192 @@
+"""One map on one mapper against the same map split across mapper shards, each a process:
+the same questions asked of both, back to back, and their answers compared.
+
+The map is `bigmap.room_site` (rooms, walls and objects; two rovers' LTM layers overlapping on a
+tenth of the site), committed once whole to a map file and once per shard to a file of the
+cells the shard owns (`shared/shards.py`: regions of `region_chunks` chunks, rendezvous
+hashing); a mapper process restores each (`crossmaps mapper --store`, and `--shard-id` for the
+shards), on one router. Each question (an object kind's prototype with noise, a new one each
+time, so no process has its products cached) goes to the whole mapper (`map/score`, one pass)
+and to the shards through the query service's own fan-out (`services/query/fanout.py`: the
+background phase, then the answer phase, every shard at once), alternating, so both see the
+same machine. `query_ms_p50_single` and `query_ms_p50_sharded` are the medians, `speedup`
+their ratio, `answers_equal` whether every question got the same targets (position, score and
+confidence) from both. The background quantile is taken over every cell here (the mappers'
+`target_contrast_cells` above the map's size), so that the shards' merged background is the
+one map's exactly; with the default sample of 100,000 cells a split map's background is the
+quantile of its shards' samples, close but not the same.
+
+Then one shard is killed (SIGKILL) and a question asked: `partial_answers_flagged` counts the
+answers that came back within the deadline flagged partial with the missing shard named
+(`partial_answer_ms`). What is not built is not reported: migration of cells across borders
+and a shard's restart under a stream (`migrated_cells`, `frames_lost_on_shard_kill`).
+"""
+
+from __future__ import annotations
+
+import gc
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from crossmaps.bench.bigmap import FLOOR_KINDS, OBJECT_KINDS, WALL_KINDS, room_site
+from crossmaps.bench.probe import machine_probe_ms
+from crossmaps.tools.procs import free_port, services
+
+MODEL_ID = "bench:shards"
+DEADLINE_S = 120.0
+"""A question's deadline: a pass over millions of cells on a busy 2-core VM takes seconds."""
+
+
+def _split_layers(placed: list, ownership, shard: str, config):
+    """The rovers' layers holding only the cells whose map cells `shard` owns (exact copies
+    of their arrays, in chunks of their own)."""
+    from crossmaps.services.mapper.cells import CellLayer, Chunk
+    from crossmaps.services.mapper.scoring import place_cells
+
+    out = []
+    for p in placed:
+        layer = CellLayer(p.layer.dim, config.fusion.resolution_m, config.fusion.chunk_cells,
+                          config.fusion.embedding_dtype)
+        for chunk in p.layer:
+            if chunk.size == 0:
+                continue
+            cells = place_cells(chunk.cells(), config.fusion.resolution_m, p.map_T_layer)
+            chosen = np.flatnonzero(ownership.mask(cells, shard))
+            if chosen.size:
+                arrays = chunk.arrays()
+                layer.chunks[chunk.key] = Chunk.from_arrays(
+                    chunk.key, chunk.chunk_cells, {k: v[chosen] for k, v in arrays.items()})
+        out.append((layer, p.map_T_layer))
+    return out
+
+
+def _commit(path: Path, layers: list, config, dim: int) -> int:
+    """A map file of the rovers' LTM layers (rover0, rover1, placed by their poses)."""
+    from crossmaps.services.mapper.fleet import FleetMap
+    from crossmaps.services.mapper.store import MapStore, snapshot_dirty
+
+    fleet = FleetMap(config, dim)
+    for i, (layer, pose) in enumerate(layers):
+        rover = f"rover{i}"
+        fleet.rover(rover).ltm = layer
+        fleet.set_map_T_odom(rover, pose)
+        layer.mark_dirty(list(layer.chunks))
+    with MapStore(path, config, dim, MODEL_ID) as store:
+        chunks, rovers = snapshot_dirty(fleet)
+        store.commit(chunks, rovers)
+    return sum(fleet.cell_counts().values())
+
+
+def _questions(protos: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    kinds = FLOOR_KINDS + WALL_KINDS + rng.integers(0, OBJECT_KINDS, count)
+    dim = protos.shape[1]
+    return (protos[kinds] + 0.3 * rng.normal(size=(count, dim)) / np.sqrt(dim)).astype(
+        np.float32)
+
+
+def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, queries: int = 9,
+                 top_k: int = 5, region_chunks: int = 4, embedding_dtype: str = "int8") -> dict:
+    from crossmaps.services.query.fanout import ShardFanOut
+    from crossmaps.shared import wire
+    from crossmaps.shared.client import MapClient
+    from crossmaps.shared.config import MappingConfig
+    from crossmaps.shared.shards import Ownership, ShardConfig
+    from crossmaps.shared.transport import ZenohFlags, open_session
+
+    probe_before = machine_probe_ms()
+    contrast_cells = 4 * cells + 1000  # every cell: the merged background is exact
+    config = MappingConfig().replace(fusion={"embedding_dtype": embedding_dtype},
+                                     query={"target_contrast_cells": contrast_cells})
+    ids = tuple(f"shard{i}" for i in range(shards))
+    shard_config = ShardConfig(shard_ids=ids, region_chunks=region_chunks)
+    ownership = Ownership.from_config(shard_config, config.fusion.chunk_cells)
+    rng = np.random.default_rng(1)
+    start = time.perf_counter()
+    placed, protos = room_site(cells, dim, config, rng)
+    build_s = time.perf_counter() - start
+    with tempfile.TemporaryDirectory(prefix="crossmaps-bench-shards-") as tmp:
+        root = Path(tmp)
+        toml = (f'[mapping.fusion]\nembedding_dtype = "{embedding_dtype}"\n'
+                f"[mapping.query]\ntarget_contrast_cells = {contrast_cells}\n"
+                f"[shards]\nshard_ids = [{', '.join(repr(i) for i in ids)}]\n"
+                f"region_chunks = {region_chunks}\n").replace("'", '"')
+        (root / "mapper.toml").write_text(toml)
+        start = time.perf_counter()
+        shard_cells = {}
+        for shard in ids:
+            shard_cells[shard] = _commit(root / f"{shard}.sqlite",
+                                         _split_layers(placed, ownership, shard, config),
+                                         config, dim)
+        whole_cells = _commit(root / "whole.sqlite",
+                              [(p.layer, p.map_T_layer) for p in placed], config, dim)
+        commit_s = time.perf_counter() - start
+        del placed
+        gc.collect()
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        with services(root / "logs") as procs:
+            procs.spawn("router", "router", "--listen", endpoint)
+            procs.spawn("whole", "mapper", "--connect", endpoint, "--store",
+                        str(root / "whole.sqlite"), "--mapper-config", str(root / "mapper.toml"))
+            for shard in ids:
+                procs.spawn(shard, "mapper", "--connect", endpoint, "--store",
+                            str(root / f"{shard}.sqlite"), "--shard-id", shard,
+                            "--mapper-config", str(root / "mapper.toml"))
+            start = time.perf_counter()
+            for name in ("whole", *ids):
+                procs.wait_log(name, "mapper ready", 600)
+            restart_s = time.perf_counter() - start
+            with open_session(ZenohFlags(connect=(endpoint,))) as session:
+                client = MapClient(session, timeout_s=DEADLINE_S)
+                fanout = ShardFanOut(wire.Keys(), shard_config, config.fusion.chunk_cells,
+                                     config.fusion.resolution_m)
+
+                def single(q: np.ndarray) -> tuple[wire.ScoreReply, float]:
+                    begun = time.perf_counter()
+                    reply = client.score(q, memory="ltm", top_k=top_k)
+                    return reply, (time.perf_counter() - begun) * 1e3
+
+                def sharded(q: np.ndarray):
+                    request = wire.TextQueryRequest("bench", memory="ltm", top_k=top_k)
+                    begun = time.perf_counter()
+                    answer = fanout.ask(session, q, request, DEADLINE_S)
+                    return answer, (time.perf_counter() - begun) * 1e3
+
+                warm = _questions(protos, 1, rng)[0]
+                single(warm)  # the first pass builds each process's pass state
+                sharded(warm)
+                single_ms, sharded_ms, equal, complete, exact = [], [], True, True, True
+                for q in _questions(protos, queries, rng):
+                    one, t1 = single(q)
+                    split, t2 = sharded(q)
+                    single_ms.append(t1)
+                    sharded_ms.append(t2)
+                    complete &= not split.partial
+                    exact &= split.background_exact
+                    equal &= ([(t.x_m, t.y_m, t.score, t.confidence) for t in one.targets]
+                              == [(t.x_m, t.y_m, t.score, t.confidence)
+                                  for t in split.reply.targets]) and bool(one.targets)
+                procs.kill(ids[-1])
+                partial, partial_ms = sharded(_questions(protos, 1, rng)[0])
+                flagged = int(partial.partial and partial.missing_shards == (ids[-1],)
+                              and bool(partial.missing_regions))
+        p50_single, p50_sharded = statistics.median(single_ms), statistics.median(sharded_ms)
+    return {
+        "cells": whole_cells, "shards": shards, "shard_cells": list(shard_cells.values()),
+        "dim": dim, "embedding_dtype": embedding_dtype, "region_chunks": region_chunks,
+        "queries": queries,
+        "answers_equal": bool(equal and complete and exact),
+        "background_exact": bool(exact),
+        "query_ms_p50_single": round(p50_single, 1),
+        "query_ms_p50_sharded": round(p50_sharded, 1),
+        "query_ms_single": [round(t, 1) for t in single_ms],
+        "query_ms_sharded": [round(t, 1) for t in sharded_ms],
+        "speedup": round(p50_single / p50_sharded, 2),
+        "partial_answers_flagged": flagged, "partial_answer_ms": round(partial_ms, 1),
+        "build_s": round(build_s, 1), "commit_s": round(commit_s, 1),
+        "restart_s": round(restart_s, 1),
+        "machine_probe_ms": round((probe_before + machine_probe_ms()) / 2, 1),
+    }
