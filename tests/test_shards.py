@@ -104,3 +104,24 @@ def test_config_checks() -> None:
         ShardConfig(region_chunks=0)
     own = Ownership.from_config(ShardConfig(shard_ids=("a", "b", "c")), 32, live=["a", "b"])
     assert own.shards == ("a", "b") and own.region_cells == 128
+
+
+def test_the_deployed_shard_settings_load() -> None:
+    """deploy/hosts/shard-host.env's mapper options parse and mapper-shards.toml gives the
+    shard set and table every shard host shares."""
+    import shlex
+    from pathlib import Path
+
+    from crossmaps.cli import build_parser
+    from crossmaps.services.mapper.config import load_mapper_config
+
+    deploy = Path(__file__).parents[1] / "deploy" / "hosts"
+    env = dict(line.split("=", 1) for line in (deploy / "shard-host.env").read_text()
+               .splitlines() if line and not line.startswith("#"))
+    args = build_parser().parse_args(["mapper", "--connect", env["CROSSMAPS_CONNECT"],
+                                      *shlex.split(env["CROSSMAPS_MAPPER_OPTS"])])
+    config = load_mapper_config(deploy / "mapper-shards.toml", shard_id=args.shard_id)
+    assert config.shard_id == "shard1"
+    assert config.shards.shard_ids == ("shard0", "shard1")
+    own = Ownership.from_config(config.shards, config.mapping.fusion.chunk_cells)
+    assert own.region_cells == 128 and own.owner((0, 0)) == "shard0"

@@ -74,6 +74,8 @@ def load_mapper_config(path: str | Path | None, **overrides: object) -> MapperCo
         data["views"] = ViewsConfig(**data["views"])
     if "shards" in data or "shards" in overrides:
         entry = overrides.pop("shards", None) or data.get("shards")
+        if isinstance(entry, dict) and isinstance(data.get("shards"), dict):
+            entry = {**data["shards"], **entry}  # --shards names the ids, the file the rest
         if isinstance(entry, dict):
             try:
                 entry = ShardConfig(**{k: tuple(v) if k == "shard_ids" else v

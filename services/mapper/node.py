@@ -215,6 +215,9 @@ class MapperNode:
         self.shard = (None if config.shard_id is None
                       else MapperShard(config.shard_id, config.shards, config.mapping))
         """This mapper's part of a map split across shards (`sharding.py`); None: all of it."""
+        self._shard_pool = (None if self.shard is None
+                            else pass_pool(config.query_threads, "mapper-shard"))
+        """The shard's passes run on threads as the score batches' do (`_run_scorer`)."""
         if config.store_path:
             self._open_existing_store()
         self._load_views()
@@ -337,6 +340,8 @@ class MapperNode:
             self._health.close()
             self._token.undeclare()
         self._pool.shutdown(wait=True)
+        if self._shard_pool is not None:
+            self._shard_pool.shutdown(wait=True)
         with self.lock:
             if self.writer is not None:
                 self.writer.flush()
@@ -910,8 +915,8 @@ class MapperNode:
         assert self.shard is not None
         with self.lock:
             if request.phase == "background":
-                return self.shard.background(self.fleet, request)
-            return self.shard.answer(self.fleet, request)
+                return self.shard.background(self.fleet, request, self._shard_pool)
+            return self.shard.answer(self.fleet, request, self._shard_pool)
 
     def _answer_stats(self, query: zenoh.Query) -> None:
         self._answer(query, wire.MapStatsRequest, lambda _: self.stats())
