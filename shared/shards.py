@@ -146,17 +146,37 @@ class Ownership:
         return found
 
     def regions_of(self, cells: NDArray[np.integer]) -> NDArray[np.int64]:
-        """(N, 2) region of each (N, 2) map cell (floor division: negative cells included)."""
-        return np.floor_divide(np.asarray(cells, np.int64).reshape(-1, 2), self.region_cells)
+        """(N, 2) region of each (N, 2) map cell (floor division: negative cells included; an
+        arithmetic shift where the side is a power of two, which is the same and 5x faster)."""
+        cells = np.asarray(cells, np.int64).reshape(-1, 2)
+        side = self.region_cells
+        if side & (side - 1) == 0:
+            return np.right_shift(cells, side.bit_length() - 1)
+        return np.floor_divide(cells, side)
 
     def mask(self, cells: NDArray[np.integer], shard: str) -> NDArray[np.bool_]:
-        """Whether each map cell lies in a region `shard` owns."""
+        """Whether each map cell lies in a region `shard` owns: the owners of the regions in
+        the cells' bounding box in a small table, looked up by each cell's region (linear in
+        the cells: a pass's million cells cost milliseconds, where sorting them for their
+        distinct regions took seconds)."""
         regions = self.regions_of(cells)
         if regions.shape[0] == 0:
             return np.zeros(0, bool)
-        unique, inverse = np.unique(regions, axis=0, return_inverse=True)
-        owned = np.array([self.owner((int(r[0]), int(r[1]))) == shard for r in unique], bool)
-        return owned[inverse.reshape(-1)]
+        rx, ry = np.ascontiguousarray(regions.T)  # column reductions of (N, 2) are 10x slower
+        lo = (int(rx.min()), int(ry.min()))
+        width, height = int(rx.max()) - lo[0] + 1, int(ry.max()) - lo[1] + 1
+        if width * height > 4 * regions.shape[0] + 1024:  # scattered cells: only theirs
+            unique, inverse = np.unique(regions, axis=0, return_inverse=True)
+            owned = np.array([self.owner((int(r[0]), int(r[1]))) == shard for r in unique],
+                             bool)
+            return owned[inverse.reshape(-1)]
+        table = np.array([[self.owner((lo[0] + x, lo[1] + y)) == shard
+                           for y in range(height)] for x in range(width)], bool)
+        rx -= lo[0]
+        rx *= height
+        rx += ry
+        rx -= lo[1]
+        return table.reshape(-1).take(rx)
 
     def owned_regions(self, regions: Iterable[Region], shard: str) -> list[Region]:
         """Those of `regions` that `shard` owns."""

@@ -66,6 +66,8 @@ def maps():
     one = FleetMap(config, oracle.dim)
     shards = {s: (MapperShard(s, shard_config, config), FleetMap(config, oracle.dim))
               for s in SHARDS}
+    solo = (MapperShard("solo", ShardConfig(shard_ids=("solo",)), config),
+            FleetMap(config, oracle.dim))
     for i, frame in enumerate(world):
         if i >= 90:
             break
@@ -74,14 +76,14 @@ def maps():
         projected = project(config, frame.stamp_s, frame.depth_m, frame.intrinsics,
                             frame.odom_T_camera, tiles[0], layout)
         one.integrate_projected("r", projected, frame.odom_T_camera)
-        for shard, fleet in shards.values():
+        for shard, fleet in (*shards.values(), solo):
             fleet.integrate_projected("r", projected, frame.odom_T_camera, shard.select)
     texts = list(oracle.embed_text(["a sofa", "a bookshelf", "a plant", "the floor"]))
-    return one, shards, shard_config, config, texts
+    return one, shards, shard_config, config, texts, solo
 
 
 def test_shards_hold_the_one_maps_cells_between_them(maps):
-    one, shards, _, _, _ = maps
+    one, shards, _, _, _, _ = maps
     for memory in ("stm", "ltm"):
         whole = one.cell_counts()[memory]
         parts = [fleet.cell_counts()[memory] for _, fleet in shards.values()]
@@ -94,7 +96,7 @@ def test_shards_hold_the_one_maps_cells_between_them(maps):
 
 @pytest.mark.parametrize("memory", ["stm", "ltm", "fused"])
 def test_sharded_answers_equal_the_one_maps(maps, memory):
-    one, shards, shard_config, config, texts = maps
+    one, shards, shard_config, config, texts, _ = maps
     fanout = InProcessFanOut(shards, shard_config, config.fusion.chunk_cells,
                              config.fusion.resolution_m)
     answered = 0
@@ -120,7 +122,7 @@ def test_sharded_answers_equal_the_one_maps(maps, memory):
 
 
 def test_a_shard_that_is_down_makes_the_answer_partial_and_names_its_regions(maps):
-    one, shards, shard_config, config, texts = maps
+    one, shards, shard_config, config, texts, _ = maps
     fanout = InProcessFanOut(shards, shard_config, config.fusion.chunk_cells,
                              config.fusion.resolution_m, down=frozenset({"b"}))
     request = wire.TextQueryRequest(text="x", memory="stm", top_k=5, include_heatmap=True)
@@ -140,8 +142,18 @@ def test_a_shard_that_is_down_makes_the_answer_partial_and_names_its_regions(map
     assert answer.reply.cells_scored == len(cells) - b_cells
 
 
+def test_one_shard_is_the_one_map_bit_for_bit(maps):
+    one, _, _, _, texts, (shard, fleet) = maps
+    assert shard.points_left == 0 and shard.points_kept > 0
+    for memory in ("stm", "ltm", "fused"):
+        for text in texts:
+            a, b = one.scores(text, memory), fleet.scores(text, memory)
+            for name in ("cells", "cosine", "coherence", "confidence", "heat", "rank"):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name), name)
+
+
 def test_rerank_is_the_passes_own_arithmetic(maps):
-    one, _, _, _, texts = maps
+    one, _, _, _, texts, _ = maps
     scores = one.scores(texts[0], "stm")
     quantile = one.config.query.target_contrast_quantile
     k = min(len(scores) - 1, int(quantile * len(scores)))

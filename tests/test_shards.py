@@ -125,3 +125,17 @@ def test_the_deployed_shard_settings_load() -> None:
     assert config.shards.shard_ids == ("shard0", "shard1")
     own = Ownership.from_config(config.shards, config.mapping.fusion.chunk_cells)
     assert own.region_cells == 128 and own.owner((0, 0)) == "shard0"
+
+
+@pytest.mark.parametrize("region_cells", [128, 96])
+@pytest.mark.parametrize("spread", [300, 10**7])
+def test_mask_equals_the_owner_of_each_cell(region_cells: int, spread: int) -> None:
+    """The table lookup (dense cells) and the distinct regions (scattered ones) against the
+    owner of each cell's region, floor-divided by hand."""
+    rng = np.random.default_rng(region_cells + spread)
+    cells = rng.integers(-spread, spread, size=(5000, 2))
+    own = Ownership(["a", "b", "c"], region_cells)
+    for shard in "abc":
+        want = [own.owner((x // region_cells, y // region_cells)) == shard
+                for x, y in cells.tolist()]
+        assert own.mask(cells, shard).tolist() == want

@@ -10,11 +10,12 @@ time, so no process has its products cached) goes to the whole mapper (`map/scor
 and to the shards through the query service's own fan-out (`services/query/fanout.py`: the
 background phase, then the answer phase, every shard at once), alternating, so both see the
 same machine. `query_ms_p50_single` and `query_ms_p50_sharded` are the medians, `speedup`
-their ratio, `answers_equal` whether every question got the same targets (position, score and
-confidence) from both. The background quantile is taken over every cell here (the mappers'
-`target_contrast_cells` above the map's size), so that the shards' merged background is the
-one map's exactly; with the default sample of 100,000 cells a split map's background is the
-quantile of its shards' samples, close but not the same.
+their ratio, `shard_background_ms_mean` and `shard_answer_ms_mean` what a shard spent on each
+phase of a question (its pass is the first), `answers_equal` whether every question got the
+same targets (position, score and confidence) from both. The background quantile is taken
+over every cell here (the mappers' `target_contrast_cells` above the map's size), so that the
+shards' merged background is the one map's exactly; with the default sample of 100,000 cells
+a split map's background is the quantile of its shards' samples, close but not the same.
 
 Then one shard is killed (SIGKILL) and a question asked: `partial_answers_flagged` counts the
 answers that came back within the deadline flagged partial with the missing shard named
@@ -169,6 +170,10 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
                     equal &= ([(t.x_m, t.y_m, t.score, t.confidence) for t in one.targets]
                               == [(t.x_m, t.y_m, t.score, t.confidence)
                                   for t in split.reply.targets]) and bool(one.targets)
+                spent = {h.instance_id: h.counters for h in client.health("mapper")}
+                phases = {name: round(sum(spent.get(shard, {}).get(f"shard.{name}_ms", 0)
+                                          for shard in ids) / (len(ids) * (queries + 1)), 1)
+                          for name in ("background", "answer")}
                 procs.kill(ids[-1])
                 partial, partial_ms = sharded(_questions(protos, 1, rng)[0])
                 flagged = int(partial.partial and partial.missing_shards == (ids[-1],)
@@ -185,6 +190,8 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
         "query_ms_single": [round(t, 1) for t in single_ms],
         "query_ms_sharded": [round(t, 1) for t in sharded_ms],
         "speedup": round(p50_single / p50_sharded, 2),
+        "shard_background_ms_mean": phases["background"],
+        "shard_answer_ms_mean": phases["answer"],
         "partial_answers_flagged": flagged, "partial_answer_ms": round(partial_ms, 1),
         "build_s": round(build_s, 1), "commit_s": round(commit_s, 1),
         "restart_s": round(restart_s, 1),

@@ -215,9 +215,6 @@ class MapperNode:
         self.shard = (None if config.shard_id is None
                       else MapperShard(config.shard_id, config.shards, config.mapping))
         """This mapper's part of a map split across shards (`sharding.py`); None: all of it."""
-        self._shard_pool = (None if self.shard is None
-                            else pass_pool(config.query_threads, "mapper-shard"))
-        """The shard's passes run on threads as the score batches' do (`_run_scorer`)."""
         if config.store_path:
             self._open_existing_store()
         self._load_views()
@@ -340,8 +337,6 @@ class MapperNode:
             self._health.close()
             self._token.undeclare()
         self._pool.shutdown(wait=True)
-        if self._shard_pool is not None:
-            self._shard_pool.shutdown(wait=True)
         with self.lock:
             if self.writer is not None:
                 self.writer.flush()
@@ -911,12 +906,13 @@ class MapperNode:
 
     def handle_shard(self, request: wire.ShardScoreRequest
                      ) -> wire.ShardBackground | wire.ShardCandidates:
-        """This shard's half of a fanned-out question (`sharding.MapperShard`)."""
+        """This shard's half of a fanned-out question (`sharding.MapperShard`), its pass on
+        this one thread: shards that share a host share its cores between them."""
         assert self.shard is not None
         with self.lock:
             if request.phase == "background":
-                return self.shard.background(self.fleet, request, self._shard_pool)
-            return self.shard.answer(self.fleet, request, self._shard_pool)
+                return self.shard.background(self.fleet, request)
+            return self.shard.answer(self.fleet, request)
 
     def _answer_stats(self, query: zenoh.Query) -> None:
         self._answer(query, wire.MapStatsRequest, lambda _: self.stats())
@@ -1055,7 +1051,8 @@ METRICS = (
            "Passes that answered every due view at once."),
     Series("shard.", "crossmaps_mapper_shard_total",
            "A mapper shard's work, by kind (points_kept and points_left by its regions, "
-           "questions, answers_without_background).", prefix=True, label="kind"),
+           "questions, answers_without_background; background_ms and answer_ms: "
+           "milliseconds in each phase of its questions).", prefix=True, label="kind"),
     Series("submaps.", "crossmaps_mapper_submap_events_total",
            "What corrections did to the rovers' submaps, by event (map_T_odom, trajectory, "
            "submaps_reanchored, interpolated, splits, kept_whole, settled, "

@@ -86,6 +86,9 @@ class MapperShard:
         self.points_left = 0
         self.questions = 0
         self.answers_without_background = 0
+        self.background_ms = 0.0
+        self.answer_ms = 0.0
+        """Time spent in each phase (wall, under the map lock), for where a question's goes."""
 
     # -- fusion -------------------------------------------------------------------------
 
@@ -136,6 +139,14 @@ class MapperShard:
                    executor: Executor | None = None) -> wire.ShardBackground:
         """The first phase: score, keep the owned cells' scores, send their cosines (all of
         them, or every n-th where they are more than the contrast sample takes)."""
+        began = time.perf_counter()
+        try:
+            return self._background(fleet, request, executor)
+        finally:
+            self.background_ms += (time.perf_counter() - began) * 1e3
+
+    def _background(self, fleet: FleetMap | None, request: wire.ShardScoreRequest,
+                    executor: Executor | None) -> wire.ShardBackground:
         self.questions += 1
         query = self.mapping.query
         stamp = None
@@ -166,6 +177,14 @@ class MapperShard:
         """The second phase: rank the owned cells with the given backgrounds, send the best
         and, when asked, the heatmap. A question whose first phase this shard never saw
         (it started since, or dropped it) is scored now."""
+        began = time.perf_counter()
+        try:
+            return self._answer(fleet, request, executor)
+        finally:
+            self.answer_ms += (time.perf_counter() - began) * 1e3
+
+    def _answer(self, fleet: FleetMap | None, request: wire.ShardScoreRequest,
+                executor: Executor | None) -> wire.ShardCandidates:
         pending = self._take(request.request_id)
         if pending is None:
             self.answers_without_background += 1
@@ -209,7 +228,9 @@ class MapperShard:
     def counters(self) -> dict[str, int]:
         return {"shard.points_kept": self.points_kept, "shard.points_left": self.points_left,
                 "shard.questions": self.questions,
-                "shard.answers_without_background": self.answers_without_background}
+                "shard.answers_without_background": self.answers_without_background,
+                "shard.background_ms": int(self.background_ms),
+                "shard.answer_ms": int(self.answer_ms)}
 
 
 def _kept(scores: CellScores, mask: NDArray[np.bool_]) -> CellScores:
