@@ -32,6 +32,11 @@ def _mapper_config(tmp: Path) -> Path:
     return path
 
 
+def _shard_argv(endpoint: str, shard: str, tmp: Path, config: Path) -> list[str]:
+    return ["mapper", "--connect", endpoint, "--shard-id", shard, "--mapper-config",
+            str(config), "--store", str(tmp / f"{shard}.sqlite")]
+
+
 def _counters(session, shard: str) -> dict[str, int]:
     for health in MapClient(session).health("mapper"):
         if health.instance_id == shard:
@@ -60,8 +65,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory):
         processes.spawn("encoder", "encoder", "--connect", endpoint, "--encoder", "oracle")
         processes.spawn("whole", "mapper", "--connect", endpoint)
         for shard in SHARDS:
-            processes.spawn(f"shard-{shard}", "mapper", "--connect", endpoint, "--shard-id",
-                            shard, "--mapper-config", str(config))
+            processes.spawn(f"shard-{shard}", *_shard_argv(endpoint, shard, tmp, config))
         processes.spawn("query", "query", "--connect", endpoint, "--http",
                         f"127.0.0.1:{http_port}", "--shards", ",".join(SHARDS),
                         "--upstream-timeout-s", str(DEADLINE_S))
@@ -91,13 +95,13 @@ def stack(tmp_path_factory: pytest.TempPathFactory):
                     break
                 assert time.monotonic() < deadline, (fused, sent, processes.logs())
                 time.sleep(0.5)
-            yield endpoint, http_port, processes, session
+            yield endpoint, http_port, processes, session, tmp, config
     finally:
         processes.stop()
 
 
 def test_every_shard_fused_every_frame_and_holds_its_part(stack):
-    _, _, _, session = stack
+    session = stack[3]
     whole = _counters(session, "mapper")
     parts = [_counters(session, s) for s in SHARDS]
     assert whole["frames_fused"] > 20
@@ -110,7 +114,7 @@ def test_every_shard_fused_every_frame_and_holds_its_part(stack):
 
 @pytest.mark.parametrize("memory", ["stm", "ltm", "fused"])
 def test_three_shards_answer_as_one_mapper(stack, memory):
-    _, _, _, session = stack
+    session = stack[3]
     client = MapClient(session)
     _, vectors = client.embed_text(list(TEXTS))
     found = 0
@@ -133,7 +137,7 @@ def test_three_shards_answer_as_one_mapper(stack, memory):
 
 
 def test_a_killed_shard_makes_the_answer_partial_within_the_deadline(stack):
-    _, http_port, processes, _ = stack
+    http_port, processes = stack[1], stack[2]
     body = {"text": "a chair", "memory": "stm", "top_k": 3}
     with httpx.Client(base_url=f"http://127.0.0.1:{http_port}", timeout=30) as http:
         whole = http.post("/api/v1/query", json=body).json()
@@ -151,3 +155,29 @@ def test_a_killed_shard_makes_the_answer_partial_within_the_deadline(stack):
     assert shards["missing_regions"]
     assert elapsed < DEADLINE_S + 1.0
     assert answer.json()["cells_scored"] < whole["cells_scored"]
+
+
+def test_a_shard_restarts_from_its_store_and_answers_as_before(stack):
+    """Shard b (killed above, after the stream ended: its store has every frame) restores its
+    map file and the merged answers are the whole mapper's again."""
+    endpoint, _, processes, session, tmp, config = stack
+    if processes.running["shard-b"].poll() is None:  # run alone: kill it here
+        processes.running["shard-b"].kill()
+        processes.running["shard-b"].wait()
+    processes.spawn("shard-b", *_shard_argv(endpoint, "b", tmp, config))
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while not list(session.liveliness().get(wire.Keys().shard_alive("b"), timeout=1.0)):
+        processes.check_running("router", "encoder", "whole", "query", "shard-b")
+        assert time.monotonic() < deadline, processes.logs()
+        time.sleep(0.3)
+    whole = _counters(session, "mapper")
+    parts = [_counters(session, s) for s in SHARDS]
+    assert sum(p["cells_stm"] for p in parts) == whole["cells_stm"]
+    assert sum(p["cells_ltm"] for p in parts) == whole["cells_ltm"]
+    assert parts[1]["frames_fused"] == 0 and parts[1]["restored_stamp_ms.rover0"] > 0
+    client = MapClient(session)
+    _, vectors = client.embed_text(list(TEXTS))
+    for text, vector in zip(TEXTS, vectors, strict=True):
+        want = client.score(vector, memory="fused", top_k=5, include_heatmap=True)
+        got = _ask(session, text, "fused", 5)
+        assert [(t.x_m, t.y_m) for t in got.targets] == [(t.x_m, t.y_m) for t in want.targets]

@@ -159,6 +159,13 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
                 warm = _questions(protos, 1, rng)[0]
                 single(warm)  # the first pass builds each process's pass state
                 sharded(warm)
+
+                def phase_ms() -> dict[str, float]:
+                    spent = {h.instance_id: h.counters for h in client.health("mapper")}
+                    return {name: sum(spent.get(shard, {}).get(f"shard.{name}_ms", 0)
+                                      for shard in ids) for name in ("background", "answer")}
+
+                warmed = phase_ms()
                 single_ms, sharded_ms, equal, complete, exact = [], [], True, True, True
                 for q in _questions(protos, queries, rng):
                     one, t1 = single(q)
@@ -170,10 +177,9 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
                     equal &= ([(t.x_m, t.y_m, t.score, t.confidence) for t in one.targets]
                               == [(t.x_m, t.y_m, t.score, t.confidence)
                                   for t in split.reply.targets]) and bool(one.targets)
-                spent = {h.instance_id: h.counters for h in client.health("mapper")}
-                phases = {name: round(sum(spent.get(shard, {}).get(f"shard.{name}_ms", 0)
-                                          for shard in ids) / (len(ids) * (queries + 1)), 1)
-                          for name in ("background", "answer")}
+                done = phase_ms()
+                phases = {name: round((done[name] - warmed[name]) / (len(ids) * queries), 1)
+                          for name in done}
                 procs.kill(ids[-1])
                 partial, partial_ms = sharded(_questions(protos, 1, rng)[0])
                 flagged = int(partial.partial and partial.missing_shards == (ids[-1],)
