@@ -197,3 +197,24 @@ def test_stitch_places_rasters_by_whole_cells() -> None:
     assert origin == (1.0, 1.0)
     np.testing.assert_array_equal(values, np.array([[np.nan, np.nan], [1.0, 7.0]],
                                                    np.float32))
+
+
+def test_missed_frames_are_those_fused_elsewhere_in_the_gap() -> None:
+    """Restored up to 10 s; the others fused frames at 10 (kept), 10.5, 11 and 11.5 (one
+    reported twice, by two mappers); this shard's first new frame is at 11.5: 2 missed."""
+    from crossmaps.services.mapper.sharding import MissedFrames
+
+    def update(seq: int, stamp: float, rover: str = "r") -> wire.MapUpdate:
+        return wire.MapUpdate(rover_id=rover, seq=seq, stamp_s=stamp, cells_updated=0,
+                              cells_stm=0, cells_ltm=0, fused_wall_s=1.0)
+
+    missed = MissedFrames({"r": 10.0})
+    for u in (update(20, 10.0), update(21, 10.5), update(22, 11.0), update(22, 11.0)):
+        missed.seen(u)
+    assert missed.count() == 2  # no new frame yet: the gap is still open
+    missed.fused("r", 11.5)
+    missed.seen(update(23, 11.5))  # this shard's own and the others' update of it
+    missed.seen(update(24, 12.0))
+    missed.seen(update(5, 3.0, rover="q"))  # a rover new to it: its first frame closes the gap
+    missed.fused("q", 3.0)
+    assert missed.count() == 2

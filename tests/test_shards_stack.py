@@ -181,3 +181,34 @@ def test_a_shard_restarts_from_its_store_and_answers_as_before(stack):
         want = client.score(vector, memory="fused", top_k=5, include_heatmap=True)
         got = _ask(session, text, "fused", 5)
         assert [(t.x_m, t.y_m) for t in got.targets] == [(t.x_m, t.y_m) for t in want.targets]
+
+
+def test_frames_a_shard_misses_while_killed_are_counted(stack):
+    """A second rover streams; shard c is SIGKILLed in the middle and restarted from its file:
+    the frames it never fused (its last commit interval and its time down) are counted, so
+    that its rover1 frames plus the count are the whole mapper's."""
+    endpoint, _, processes, session, tmp, config = stack
+    processes.spawn("bridge1", "bridge", "--connect", endpoint, "--source", "sim:small-clean",
+                    "--source-option", "rover_index=1", "--source-option", "rover_count=2",
+                    "--rover-id", "rover1", "--speed", "max")
+    deadline = time.monotonic() + 120
+    while _counters(session, "mapper").get("rover_frames.rover1", 0) < 20:
+        assert time.monotonic() < deadline and processes.running["bridge1"].poll() is None, \
+            processes.logs()
+        time.sleep(0.1)
+    processes.running["shard-c"].kill()
+    processes.running["shard-c"].wait()
+    time.sleep(1.0)
+    processes.spawn("shard-c", *_shard_argv(endpoint, "c", tmp, config))
+    assert processes.wait("bridge1", 300) == 0, processes.logs()
+    deadline = time.monotonic() + 60
+    while True:
+        whole, shard = _counters(session, "mapper"), _counters(session, "c")
+        frames = whole.get("rover_frames.rover1", 0)
+        done = shard.get("rover_frames.rover1", 0) + shard.get("shard.frames_missed", 0)
+        if frames > 20 and done == frames:
+            break
+        assert time.monotonic() < deadline, (whole, shard, processes.logs())
+        time.sleep(0.5)
+    assert shard["shard.frames_missed"] > 0
+    assert shard["rover_frames.rover0"] == whole["rover_frames.rover0"]

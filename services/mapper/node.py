@@ -32,7 +32,7 @@ from crossmaps.services.mapper.overview import LandmarkCells, Trajectories, land
 from crossmaps.services.mapper.scoring import CellScores, pass_pool, pooled_heatmap
 from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.scoring import restrict as scoring_restrict
-from crossmaps.services.mapper.sharding import MapperShard
+from crossmaps.services.mapper.sharding import MapperShard, MissedFrames
 from crossmaps.services.mapper.store import (
     BackgroundCommitter,
     MapStore,
@@ -215,6 +215,8 @@ class MapperNode:
         self.shard = (None if config.shard_id is None
                       else MapperShard(config.shard_id, config.shards, config.mapping))
         """This mapper's part of a map split across shards (`sharding.py`); None: all of it."""
+        self.missed_frames: MissedFrames | None = None
+        """A restarted shard's count of the frames it never fused (`sharding.MissedFrames`)."""
         if config.store_path:
             self._open_existing_store()
         self._load_views()
@@ -272,6 +274,13 @@ class MapperNode:
             self._declared += [
                 s.declare_queryable(keys.shard_score(self.shard.shard_id), self._on_shard_query),
                 s.liveliness().declare_token(keys.shard_alive(self.shard.shard_id))]
+            if self.restored_stamps and self.config.shards.sharded:
+                # Restarted: the others' updates (their caches, then live) say what we missed.
+                self.missed_frames = MissedFrames(self.restored_stamps)
+                self._declared.append(zext.declare_advanced_subscriber(
+                    s, keys.map_update(), self._on_update_elsewhere,
+                    history=zext.HistoryConfig(detect_late_publishers=True,
+                                               max_samples=UPDATE_CACHE_SAMPLES)))
         self._updates = declare_update_publisher(s, keys)
         self._token = s.liveliness().declare_token(keys.mapper_alive())
         self._health = HealthResponder(
@@ -297,7 +306,9 @@ class MapperNode:
                     for rover, stamp in self.restored_stamps.items()}
         with self.lock:
             submaps: dict[str, int] = {}
+            rover_frames: dict[str, int] = {}
             for rover in (self.fleet.rovers.values() if self.fleet is not None else ()):
+                rover_frames[rover.rover_id] = rover.frames_fused
                 for name, count in rover.track.counts.items():
                     submaps[name] = submaps.get(name, 0) + count
         with self._views_lock:
@@ -306,12 +317,15 @@ class MapperNode:
                 "views": views, "views_answered": self.views_answered,
                 "views_published": self.views_published, "views_passes": self.views_passes,
                 **writer, **restored, **with_prefix("submaps", submaps),
+                **with_prefix("rover_frames", rover_frames),
                 "queue": self._work.qsize(), "join_pending": self.join.pending(),
                 "cells_stm": cells["stm"], "cells_ltm": cells["ltm"],
                 **with_prefix("join", self.join.snapshot()),
                 **with_prefix("drop", self.drops.snapshot()),
                 **with_prefix("missed", self.missed.snapshot()),
-                **(self.shard.counters() if self.shard is not None else {})}
+                **(self.shard.counters() if self.shard is not None else {}),
+                **({} if self.missed_frames is None
+                   else {"shard.frames_missed": self.missed_frames.count()})}
 
     def metrics_registry(self) -> CollectorRegistry:
         """The mapper's Prometheus metrics: its health counters (`METRICS`), the process's."""
@@ -443,6 +457,8 @@ class MapperNode:
                 self.drops.add("frame_invalid")
                 return
             self.frames_fused += 1
+            if self.missed_frames is not None:
+                self.missed_frames.fused(frame.rover_id, frame.stamp_s)
             self.trajectories.record(frame.rover_id, frame.stamp_s, frame.odom_T_camera_matrix())
             counts = self.fleet.cell_counts()
             changed = self._changed_box(frame.rover_id, projected.cells)
@@ -901,6 +917,15 @@ class MapperNode:
         return wire.ScoreReply(memory=request.memory, targets=targets, heatmap=heat,
                                cells_scored=len(result.scores), map_stamp_s=stamp, found=found)
 
+    def _on_update_elsewhere(self, sample: zenoh.Sample) -> None:
+        try:
+            update = wire.decode(sample.payload.to_bytes(), wire.MapUpdate)
+        except wire.WireError as exc:
+            self.drops.record(exc)
+            return
+        if self.missed_frames is not None:
+            self.missed_frames.seen(update)
+
     def _on_shard_query(self, query: zenoh.Query) -> None:
         self._pool.submit(self._answer, query, wire.ShardScoreRequest, self.handle_shard)
 
@@ -1049,10 +1074,14 @@ METRICS = (
            "View answers published because they changed."),
     Series("views_passes", "crossmaps_mapper_views_passes_total",
            "Passes that answered every due view at once."),
+    Series("rover_frames.", "crossmaps_mapper_rover_frames",
+           "Frames of each rover in the map, those restored from its file included.",
+           kind="gauge", prefix=True, label="rover_id"),
     Series("shard.", "crossmaps_mapper_shard_total",
            "A mapper shard's work, by kind (points_kept and points_left by its regions, "
            "questions, answers_without_background; background_ms and answer_ms: "
-           "milliseconds in each phase of its questions).", prefix=True, label="kind"),
+           "milliseconds in each phase of its questions; frames_missed: frames a restarted "
+           "shard never fused).", prefix=True, label="kind"),
     Series("submaps.", "crossmaps_mapper_submap_events_total",
            "What corrections did to the rovers' submaps, by event (map_T_odom, trajectory, "
            "submaps_reanchored, interpolated, splits, kept_whole, settled, "

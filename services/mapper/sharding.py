@@ -61,6 +61,46 @@ PENDING_TTL_S = 30.0
 """How long a question's scores wait for its answer phase (wall time)."""
 
 
+class MissedFrames:
+    """Frames a restarted shard never fused, counted from the others' map updates.
+
+    Every mapper of a split map fuses every frame and publishes a `MapUpdate` for it (with a
+    cache of its last ones, `node.UPDATE_CACHE_SAMPLES`). A shard restarted from its map file
+    knows, per rover, the stamp of the last frame the file holds; the frames the others fused
+    after that stamp and before this shard's first new frame of the rover are the ones it lost:
+    those of its last commit interval before it died and those that arrived while it was
+    down. They are counted (`shard.frames_missed`), not replayed: frames are not kept anywhere
+    (see README, Shards)."""
+
+    def __init__(self, restored_stamps: dict[str, float]) -> None:
+        self.restored = dict(restored_stamps)
+        self._first_new: dict[str, float] = {}
+        self._others: dict[str, dict[tuple[int, float], None]] = {}
+        self._lock = threading.Lock()
+
+    def fused(self, rover_id: str, stamp_s: float) -> None:
+        """This shard fused a frame (the first one of a rover closes its gap)."""
+        with self._lock:
+            self._first_new.setdefault(rover_id, stamp_s)
+
+    def seen(self, update: wire.MapUpdate) -> None:
+        """A map update of any mapper (this one's too: its frames are after its first)."""
+        restored = self.restored.get(update.rover_id, -math.inf)
+        if update.stamp_s <= restored:
+            return
+        with self._lock:
+            first = self._first_new.get(update.rover_id, math.inf)
+            if update.stamp_s < first:
+                self._others.setdefault(update.rover_id, {})[(update.seq, update.stamp_s)] = None
+
+    def count(self) -> int:
+        """Frames missed so far: those seen elsewhere before each rover's first new frame."""
+        with self._lock:
+            return sum(sum(1 for _, stamp in frames
+                           if stamp < self._first_new.get(rover, math.inf))
+                       for rover, frames in self._others.items())
+
+
 @dataclass
 class _Pending:
     parts: list[CellScores]
