@@ -184,13 +184,14 @@ def test_a_shard_restarts_from_its_store_and_answers_as_before(stack):
 
 
 def test_frames_a_shard_misses_while_killed_are_counted(stack):
-    """A second rover streams; shard c is SIGKILLed in the middle and restarted from its file:
-    the frames it never fused (its last commit interval and its time down) are counted, so
-    that its rover1 frames plus the count are the whole mapper's."""
+    """A second rover streams (in real time); shard c is SIGKILLed in the middle and restarted
+    from its file while the stream goes on: the frames it never fused (its last commit
+    interval and its time down) are counted, so that its rover1 frames plus the count are the
+    whole mapper's."""
     endpoint, _, processes, session, tmp, config = stack
     processes.spawn("bridge1", "bridge", "--connect", endpoint, "--source", "sim:small-clean",
                     "--source-option", "rover_index=1", "--source-option", "rover_count=2",
-                    "--rover-id", "rover1", "--speed", "max")
+                    "--rover-id", "rover1", "--speed", "1")  # 47 s: c is back before its end
     deadline = time.monotonic() + 120
     while _counters(session, "mapper").get("rover_frames.rover1", 0) < 20:
         assert time.monotonic() < deadline and processes.running["bridge1"].poll() is None, \
@@ -210,5 +211,7 @@ def test_frames_a_shard_misses_while_killed_are_counted(stack):
             break
         assert time.monotonic() < deadline, (whole, shard, processes.logs())
         time.sleep(0.5)
-    assert shard["shard.frames_missed"] > 0
+    assert shard["shard.frames_missed"] > 0 and shard["frames_fused"] > 0, shard  # after restart
     assert shard["rover_frames.rover0"] == whole["rover_frames.rover0"]
+    print(f"rover1: {frames} frames; shard c fused {shard['rover_frames.rover1']}, "
+          f"missed {shard['shard.frames_missed']}")
