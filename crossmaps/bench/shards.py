@@ -19,8 +19,10 @@ a split map's background is the quantile of its shards' samples, close but not t
 
 Then one shard is killed (SIGKILL) and a question asked: `partial_answers_flagged` counts the
 answers that came back within the deadline flagged partial with the missing shard named
-(`partial_answer_ms`). What is not built is not reported: migration of cells across borders
-and a shard's restart under a stream (`migrated_cells`, `frames_lost_on_shard_kill`).
+(`partial_answer_ms`). Not reported: `migrated_cells` (migration across borders is not built)
+and `frames_lost_on_shard_kill` (a restarted shard counts the frames it missed,
+`shard.frames_missed`, which tests/test_shards_stack.py checks under a stream; this bench
+streams nothing).
 """
 
 from __future__ import annotations
