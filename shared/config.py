@@ -186,6 +186,27 @@ class PromotionConfig:
     leaves the LTM. None: only promoted cells contradict (the paper's rule). Chosen on train:
     0.3 retired nothing more; 0.15 and 0.08 alike (stale 18 -> 16 of 34, transient
     promotions 7 -> 2, LTM top-1 0.905 -> 0.900)."""
+    retire_after_misses: int | None = None
+    """Retirement by expected-but-missing observations (`rules.column_misses`): a frame in
+    which a landmark's column (its cell centre at `miss_heights_m`, in its layer's frame, the
+    floor at z = 0) lies in view and every visible sample's ray went on past it (measured depth
+    beyond the expected by the margin) counts one miss for the landmark; a frame in which
+    some sample's ray ends at it (something stands there) resets the count; after this many
+    misses the landmark is retired. The old place of a moved object is mostly seen again as
+    the floor behind it, not as evidence landing in its cells. None: off."""
+    miss_heights_m: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
+    """Heights above the floor at which a landmark's column is sampled. Not lower: a ray aimed
+    at 0.1 m meets the floor within the margin just behind the cell."""
+    miss_margin_m: float = 0.25
+    """A ray passed a sample when its measured depth exceeds the expected by this plus
+    `miss_margin_per_m` x the expected depth (depth noise grows with range), and ended at it
+    when within that of it."""
+    miss_margin_per_m: float = 0.05
+    miss_min_samples: int = 2
+    """Samples of a column that must be seen (passed or ended at, not hidden behind something
+    nearer) for a frame to count a miss."""
+    miss_range_m: float = 4.0
+    """Landmarks farther from the camera than this (on the floor) are not judged."""
     replacement_gain: float = 2.5
     """Evidence multiplier of a replacing observation."""
     ltm_weight_cap: float = 200.0
@@ -206,6 +227,17 @@ class PromotionConfig:
         _check(self.retire_min_confidence is None or 0.0 <= self.retire_min_confidence <= 1.0,
                "retire_min_confidence in [0, 1] or None")
         _check(-1.0 <= self.contradiction_cos <= 1.0, "contradiction_cos in [-1, 1]")
+        # TOML and msgpack give a list: keep the frozen config hashable
+        object.__setattr__(self, "miss_heights_m", tuple(float(h) for h in self.miss_heights_m))
+        _check(self.retire_after_misses is None or self.retire_after_misses >= 1,
+               "retire_after_misses >= 1 or None")
+        _check(len(self.miss_heights_m) >= 1 and all(h > 0.0 for h in self.miss_heights_m),
+               "miss_heights_m: at least one height, all > 0")
+        _check(self.miss_margin_m >= 0.0 and self.miss_margin_per_m >= 0.0,
+               "miss margins >= 0")
+        _check(1 <= self.miss_min_samples <= len(self.miss_heights_m),
+               "miss_min_samples in [1, len(miss_heights_m)]")
+        _check(self.miss_range_m > 0.0, "miss_range_m > 0")
         _check(self.ltm_weight_cap > 0.0, "ltm_weight_cap > 0")
         _check(0.0 <= self.coherence_floor < 1.0, "coherence_floor in [0, 1)")
         _check(self.coherence_power > 0.0, "coherence_power > 0")

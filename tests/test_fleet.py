@@ -11,7 +11,7 @@ from crossmaps.services.encoder.oracle import LabelOracleEmbedder
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.services.mapper.fusion import ProjectedFrame, fuse_frame
 from crossmaps.shared.config import MappingConfig
-from crossmaps.shared.geometry import se2_matrix
+from crossmaps.shared.geometry import Intrinsics, se2_matrix
 from crossmaps.shared.sim.world import SimWorld
 from crossmaps.shared.tiles import TileLayout
 
@@ -171,3 +171,32 @@ def test_an_agreeing_promotion_keeps_another_layers_landmark():
     _see(fleet, "b", 600.0, [0.8, 0.6, 0, 0])
     assert fleet.retired_landmarks == 0
     assert _ltm_landmark(fleet, "a")[1] > 0 and _ltm_landmark(fleet, "b")[1] > 0
+
+
+def test_a_landmark_seen_through_three_times_in_a_row_is_retired():
+    # Rover a holds a landmark (and STM evidence) at cell (20, 0), centre (2.05, 0.05) at
+    # 0.1 m. Rover b's camera stands 1 m up at the origin looking along +x: the column's
+    # samples at 0.25-1.5 m lie 2.05 m ahead (optical z) at u = 48, v = 77 ... 16. A depth of
+    # 5 m everywhere sees through all six (5 > 2.05 + 0.25 + 0.05 * 2.05): a miss; a depth of
+    # 2.05 m ends at them: something stands there, the count starts again. Three misses in a
+    # row retire the landmark and empty a's STM there.
+    config = _one_pass_config().replace(promotion={"retire_after_misses": 3})
+    fleet = FleetMap(config, 4)
+    _see(fleet, "a", 0.0, [1.0, 0, 0, 0], cells=((20, 0),))
+    assert _ltm_landmark(fleet, "a")[1] > 0
+    intrinsics = Intrinsics(fx=100.0, fy=100.0, cx=50.0, cy=40.0, width=100, height=80)
+    camera = np.eye(4)
+    camera[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    camera[2, 3] = 1.0
+    misses = []
+    for i, depth in enumerate([5.0, 5.0, 2.05, 5.0, 5.0, 5.0]):
+        frame = ProjectedFrame(1.0 + i, np.zeros((0, 2), np.int64), np.zeros(0, np.int64),
+                               np.zeros(0), np.zeros((1, 4), np.float32), np.zeros(2),
+                               depth_m=np.full((80, 100), depth, np.float32),
+                               intrinsics=intrinsics, layer_T_camera=camera)
+        fleet.integrate_projected("b", frame, camera)
+        misses.append(int(fleet.rovers["a"].ltm.gather()["passes"][0]))
+    assert misses == [1, 2, 0, 1, 2, 0]
+    assert fleet.retired_landmarks == 1
+    assert _ltm_landmark(fleet, "a")[1] == 0.0
+    assert float(fleet.rovers["a"].stm.gather()["s_norm"][0]) == 0.0

@@ -170,6 +170,32 @@ def test_retirement_and_evidence_age_match_reference(dtype, rtol):
     _compare(rover.ltm, reference.ltm, rtol * 5)
 
 
+@pytest.mark.parametrize("dtype,rtol", [("float32", 2e-5), ("float16", 2e-2)])
+def test_retirement_by_misses_matches_reference(dtype, rtol):
+    # Random depth puts each landmark's column now behind, now in front of the surface seen:
+    # misses count, presences reset them, and two misses in a row retire a landmark (and
+    # empty its STM cell), in the fleet as in the reference.
+    config = small_config().replace(
+        fusion={"stm_weight_cap": 3.0, "stm_half_life_s": 5.0, "pass_gap_s": 2.9,
+                "embedding_dtype": dtype},
+        promotion={"min_confidence": 0.2, "min_coherence": 0.1, "min_passes_by_bins": 1,
+                   "retire_after_misses": 2, "miss_margin_m": 0.1})
+    rng = np.random.default_rng(11)
+    dim = 12
+    fleet, reference = FleetMap(config, dim), ReferenceMap(config, dim)
+    theme = rng.normal(size=dim)
+    for i in range(10):
+        depth, intrinsics, pose, embeddings, layout = random_frame(rng, config, dim)
+        embeddings = (0.4 * embeddings + theme).astype(np.float32)
+        fleet.integrate("r", 1.5 * i, depth, intrinsics, pose, embeddings, layout)
+        reference.integrate(depth, intrinsics, pose, embeddings, layout, 1.5 * i)
+    rover = fleet.rovers["r"]
+    assert fleet.retired_landmarks > 0, "the test must retire landmarks by misses"
+    assert any(c.passes == 1 for c in reference.ltm.values()), "the test must count misses"
+    _compare(rover.stm, reference.stm, rtol)
+    _compare(rover.ltm, reference.ltm, rtol * 5)
+
+
 def _fuse_against_reference(decay_embedding, dtype, rtol, max_table_cells, monkeypatch,
                             promotion):
     monkeypatch.setattr(cells_module, "MAX_TABLE_CELLS", max_table_cells)

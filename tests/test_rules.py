@@ -7,6 +7,7 @@ import pytest
 
 from crossmaps.services.mapper import rules
 from crossmaps.shared.config import FusionConfig, PromotionConfig
+from crossmaps.shared.geometry import Intrinsics
 
 # The authors' values, so the hand-computed numbers below read as in their guide.
 FUSION = FusionConfig(confidence_saturation_w=5.0)
@@ -77,3 +78,39 @@ def test_shaped_coherence():
                                                                                     rel=1e-5)
     raw = PromotionConfig(coherence_floor=0.0, coherence_power=1.0)
     assert rules.shaped_coherence(np.array([0.42]), raw)[0] == pytest.approx(0.42)
+
+
+def test_column_depths_projects_a_cell_column_by_hand():
+    # A camera at the origin looking along +x (optical z = +x, x = -y, y = -z), 1 m up.
+    intrinsics = Intrinsics(fx=100.0, fy=100.0, cx=50.0, cy=40.0, width=100, height=80)
+    layer_T_camera = np.eye(4)
+    layer_T_camera[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    layer_T_camera[2, 3] = 1.0
+    camera_T_layer = np.linalg.inv(layer_T_camera)
+    # (2, 0.5) at 0.5 m: optical (x, y, z) = (-0.5, 0.5, 2): u = 100 * -0.25 + 50 = 25,
+    # v = 100 * 0.25 + 40 = 65; at 1.5 m: y = -0.5, v = 15. Behind the camera: NaN.
+    u, v, z = rules.column_depths(np.array([[2.0, 0.5], [-1.0, 0.0]]), (0.5, 1.5),
+                                  camera_T_layer, intrinsics)
+    assert u[0].tolist() == [25, 25] and v[0].tolist() == [65, 15]
+    np.testing.assert_allclose(z[0], [2.0, 2.0])
+    assert np.isnan(z[1]).all() and u[1].tolist() == [0, 0]
+    # Outside the image: (2, -2) at 1 m has u = 100 * 1 + 50 = 150 >= 100.
+    assert np.isnan(rules.column_depths(np.array([[2.0, -2.0]]), (1.0,), camera_T_layer,
+                                        intrinsics)[2]).all()
+
+
+def test_column_misses_by_hand():
+    prom = PromotionConfig(miss_margin_m=0.2, miss_margin_per_m=0.1, miss_min_samples=2)
+    nan = np.nan
+    # expected 2 m: margin 0.2 + 0.1 * 2 = 0.4. Seen through: measured > 2.4; ended: 1.6-2.4.
+    expected = np.array([[2.0, 2.0, 2.0],    # two through, one nearer surface: missing
+                         [2.0, 2.0, 2.0],    # one through, one ended: present
+                         [2.0, 2.0, nan],    # one through, one without depth: too few seen
+                         [2.0, 2.0, 2.0]])   # all hidden behind something nearer: nothing
+    measured = np.array([[2.5, 3.0, 1.0],
+                         [2.5, 2.3, 1.0],
+                         [2.5, nan, 9.0],
+                         [1.0, 1.5, 0.5]])
+    missing, present = rules.column_misses(expected, measured, prom)
+    assert missing.tolist() == [True, False, False, False]
+    assert present.tolist() == [False, True, False, False]

@@ -320,6 +320,8 @@ class FleetMap:
         piece = rover.track.note_frame(frame.stamp_s, pose)
         result = fuse_frame(piece.layers["stm"], frame, self.config.fusion)
         self._promote(piece, result, frame.stamp_s)
+        if self.config.promotion.retire_after_misses is not None:
+            self.retired_landmarks += self._expected_misses(piece, frame)
         rover.frames_fused += 1
         rover.last_stamp_s = max(rover.last_stamp_s, frame.stamp_s)
         self.last_update_s = max(self.last_update_s, frame.stamp_s)
@@ -408,6 +410,122 @@ class FleetMap:
                 if changed:
                     layer.mark_dirty(changed)
         return retired
+
+    def _expected_misses(self, piece: Piece[Layers], frame: ProjectedFrame) -> int:
+        """Retirement by expected-but-missing observations (`PromotionConfig.
+        retire_after_misses`): in every placed LTM layer, the landmarks within miss_range_m of
+        the camera whose column the frame saw through (`rules.column_misses`) count a miss in
+        their `passes` (an LTM cell's passes count its misses), those it saw holding something
+        start again at 0, and those that reach retire_after_misses misses are retired.
+        Returns the landmarks retired."""
+        own = piece.map_T_odom
+        if own is None or frame.depth_m is None or frame.intrinsics is None \
+                or frame.layer_T_camera is None:
+            return 0
+        prom, res = self.config.promotion, self.config.fusion.resolution_m
+        map_T_camera = own @ frame.layer_T_camera
+        reach = prom.miss_range_m
+        cx, cy = float(map_T_camera[0, 3]), float(map_T_camera[1, 3])
+        retired = 0
+        gone_m: list[NDArray[np.float64]] = []
+        for rover in self.rovers.values():
+            for layer, pose in rover.layers("ltm"):
+                if pose is None or not layer.chunks:
+                    continue
+                n = layer.chunk_cells
+                x0, y0, x1, y1 = self._summary(layer).chunk_box
+                box = _placed_box((x0 * n, y0 * n, (x1 + 1) * n, (y1 + 1) * n), pose, res)
+                if (box[0] > cx + reach or box[2] < cx - reach or box[1] > cy + reach
+                        or box[3] < cy - reach):
+                    continue
+                layer_T_camera = np.linalg.inv(pose) @ map_T_camera
+                camera_T_layer = np.linalg.inv(layer_T_camera)
+                near = layer_T_camera[:2, 3] / (n * res)  # the camera, in chunks
+                span = reach / (n * res)
+                changed: list[tuple[int, int]] = []
+                for key, chunk in layer.chunks.items():
+                    if (key[0] > near[0] + span or key[0] + 1 < near[0] - span
+                            or key[1] > near[1] + span or key[1] + 1 < near[1] - span
+                            or chunk.size == 0):
+                        continue
+                    gone = self._judge_columns(chunk, camera_T_layer, layer_T_camera,
+                                               frame.depth_m, frame.intrinsics, changed)
+                    if gone.size:
+                        retired += int(gone.shape[0])
+                        gone_m.append(_apply(pose, cell_centre(gone, res)))
+                if changed:
+                    layer.mark_dirty(changed)
+        if gone_m:
+            self._clear_stm(np.concatenate(gone_m))
+        return retired
+
+    def _clear_stm(self, centres_m: NDArray[np.float64]) -> None:
+        """Empty every placed STM layer's cells under map-frame points: the evidence of what a
+        landmark retired by misses was (the place was seen through again and again), so that
+        it is not promoted back from the STM before it decays."""
+        res = self.config.fusion.resolution_m
+        for rover in self.rovers.values():
+            for layer, pose in rover.layers("stm"):
+                if pose is None or not layer.chunks:
+                    continue
+                theirs = np.unique(cell_of(_apply(np.linalg.inv(pose), centres_m), res), axis=0)
+                refs = layer.locate(theirs, create=False)
+                changed = []
+                for key, slots in zip(refs.chunk_keys, refs.slots, strict=True):
+                    chunk = layer.chunks.get(key)
+                    sl = slots[slots >= 0] if chunk is not None else slots[:0]
+                    if chunk is None or sl.size == 0:
+                        continue
+                    chunk.direction[sl] = 0
+                    for name in ("s_norm", "weight", "coherence_weight"):
+                        getattr(chunk, name)[sl] = 0.0
+                    chunk.count[sl] = 0
+                    chunk.viewpoints[sl] = 0
+                    chunk.passes[sl] = 0
+                    chunk.touch(sl)
+                    changed.append(key)
+                if changed:
+                    layer.mark_dirty(changed)
+
+    def _judge_columns(self, chunk: Chunk, camera_T_layer: NDArray[np.float64],
+                       layer_T_camera: NDArray[np.float64], depth_m: NDArray[np.float32],
+                       intrinsics: Intrinsics, changed: list[tuple[int, int]]
+                       ) -> NDArray[np.int64]:
+        """One chunk's part of `_expected_misses`: update its landmarks' misses, retire those
+        that reach the count; returns the retired cells (layer frame)."""
+        prom, res = self.config.promotion, self.config.fusion.resolution_m
+        none = np.zeros((0, 2), np.int64)
+        slots = np.flatnonzero(chunk.s_norm[:chunk.size] > 0)
+        if slots.size == 0:
+            return none
+        centres = cell_centre(chunk.cells()[slots], res)
+        d = centres - layer_T_camera[:2, 3]
+        close = np.einsum("ij,ij->i", d, d) <= prom.miss_range_m ** 2
+        slots, centres = slots[close], centres[close]
+        if slots.size == 0:
+            return none
+        u, v, expected = rules.column_depths(centres, prom.miss_heights_m, camera_T_layer,
+                                             intrinsics)
+        measured = np.where(np.isfinite(expected), depth_m[v, u], np.nan)
+        missing, present = rules.column_misses(expected, measured, prom)
+        old = chunk.passes[slots].astype(np.int64)
+        misses = np.where(present, 0, np.minimum(old + missing, 255))
+        moved = misses != old
+        if not moved.any():
+            return none
+        retire = misses >= prom.retire_after_misses
+        gone = slots[retire]
+        chunk.passes[slots[moved]] = misses[moved]
+        if gone.size:
+            chunk.direction[gone] = 0
+            for name in ("s_norm", "weight", "coherence_weight"):
+                getattr(chunk, name)[gone] = 0.0
+            chunk.count[gone] = 0
+            chunk.viewpoints[gone] = 0
+            chunk.passes[gone] = 0
+        chunk.touch(slots[moved])
+        changed.append(chunk.key)
+        return chunk.cells()[slots[retire]]
 
     def _support_layers(self, piece: Piece[Layers], cells: NDArray[np.int64], stamp_s: float
                         ) -> list[tuple[CellLayer, NDArray[np.float64]]]:

@@ -71,6 +71,11 @@ class ProjectedFrame:
     """(P, D) unit point embedding of each (coarse, fine) tile pair of the sampling grid."""
     camera_xy_m: NDArray[np.float64]
     """Camera position in the layer's frame (for the viewpoint bins)."""
+    depth_m: NDArray[np.float32] | None = None
+    """The whole depth image, `intrinsics` and `layer_T_camera` (4 x 4): what the camera saw
+    where, for retirement by expected-but-missing observations (None: not kept)."""
+    intrinsics: Intrinsics | None = None
+    layer_T_camera: NDArray[np.float64] | None = None
 
     def __len__(self) -> int:
         return int(self.pair.shape[0])
@@ -166,6 +171,8 @@ def project_frame(
         confidence=rules.point_confidence(z, boost, config.fusion),
         pair_embeddings=mixed,
         camera_xy_m=np.asarray(layer_T_camera[:2, 3], np.float64),
+        depth_m=depth_m, intrinsics=intrinsics,
+        layer_T_camera=np.asarray(layer_T_camera, np.float64),
     )
 
 

@@ -45,6 +45,52 @@ class ReferenceMap:
                   layout: TileLayout, stamp_s: float) -> None:
         touched = self.fuse(depth_m, intrinsics, odom_T_camera, tile_embeddings, layout, stamp_s)
         self.promote(touched, stamp_s)
+        if self.config.promotion.retire_after_misses is not None:
+            self.judge_columns(depth_m, intrinsics, odom_T_camera)
+
+    def judge_columns(self, depth_m: NDArray[np.float32], intrinsics: Intrinsics,
+                      odom_T_camera: NDArray[np.float64]) -> None:
+        """Retirement by expected-but-missing observations, landmark by landmark and height
+        by height: a landmark's `passes` counts the frames that saw through its column."""
+        prom, res = self.config.promotion, self.config.fusion.resolution_m
+        camera_T_odom = np.linalg.inv(odom_T_camera)
+        camera_xy = (float(odom_T_camera[0, 3]), float(odom_T_camera[1, 3]))
+        for key, landmark in self.ltm.items():
+            if not np.any(landmark.s):
+                continue
+            x, y = (key[0] + 0.5) * res, (key[1] + 0.5) * res
+            if math.hypot(x - camera_xy[0], y - camera_xy[1]) > prom.miss_range_m:
+                continue
+            through = ended = 0
+            for h in prom.miss_heights_m:
+                cx, cy, cz = camera_T_odom[:3, :3] @ np.array([x, y, h]) + camera_T_odom[:3, 3]
+                if cz <= 1e-6:
+                    continue
+                u = round(intrinsics.fx * cx / cz + intrinsics.cx)
+                v = round(intrinsics.fy * cy / cz + intrinsics.cy)
+                if not (0 <= u < intrinsics.width and 0 <= v < intrinsics.height):
+                    continue
+                measured = float(depth_m[v, u])
+                if not math.isfinite(measured):
+                    continue
+                margin = prom.miss_margin_m + prom.miss_margin_per_m * cz
+                if measured > cz + margin:
+                    through += 1
+                elif abs(measured - cz) <= margin:
+                    ended += 1
+            if ended:
+                landmark.passes = 0
+            elif through >= prom.miss_min_samples:
+                landmark.passes = min(landmark.passes + 1, 255)
+            if landmark.passes >= prom.retire_after_misses:
+                landmark.s = np.zeros(self.dim)
+                landmark.weight = landmark.coherence_weight = 0.0
+                landmark.count = landmark.viewpoints = landmark.passes = 0
+                cell = self.stm.get(key)
+                if cell is not None:
+                    cell.s = np.zeros(self.dim)
+                    cell.weight = cell.coherence_weight = 0.0
+                    cell.count = cell.viewpoints = cell.passes = 0
 
     def fuse(self, depth_m: NDArray[np.float32], intrinsics: Intrinsics,
              odom_T_camera: NDArray[np.float64], tile_embeddings: NDArray[np.floating],

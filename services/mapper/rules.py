@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crossmaps.shared.config import FusionConfig, PromotionConfig
+from crossmaps.shared.geometry import Intrinsics
 
 _LN2 = math.log(2.0)
 
@@ -115,3 +116,46 @@ def shaped_coherence(coh: NDArray[np.floating],
     floor = promotion.coherence_floor
     shaped = np.minimum(np.maximum((c - floor) / (1.0 - floor), 0.0), 1.0)
     return shaped ** promotion.coherence_power
+
+
+def column_depths(centres_xy_m: NDArray[np.floating], heights_m: tuple[float, ...],
+                  camera_T_layer: NDArray[np.floating], intrinsics: Intrinsics
+                  ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """Where a camera sees the columns above some cells: the pixel (u, v), nearest, and the
+    expected optical depth z of each cell centre at each height (n x h each). z is NaN where
+    the sample lies behind the camera or outside the image (u, v are then 0)."""
+    xy = np.asarray(centres_xy_m, np.float64)
+    n, h = xy.shape[0], len(heights_m)
+    points = np.empty((n, h, 3))
+    points[:, :, :2] = xy[:, None, :]
+    points[:, :, 2] = np.asarray(heights_m, np.float64)[None, :]
+    pose = np.asarray(camera_T_layer, np.float64)
+    cam = points @ pose[:3, :3].T + pose[:3, 3]
+    z = cam[..., 2]
+    ahead = z > 1e-6
+    safe = np.where(ahead, z, 1.0)
+    u = np.rint(intrinsics.fx * cam[..., 0] / safe + intrinsics.cx)
+    v = np.rint(intrinsics.fy * cam[..., 1] / safe + intrinsics.cy)
+    inside = ahead & (u >= 0) & (u < intrinsics.width) & (v >= 0) & (v < intrinsics.height)
+    return (np.where(inside, u, 0).astype(np.int64), np.where(inside, v, 0).astype(np.int64),
+            np.where(inside, z, np.nan))
+
+
+def column_misses(expected_z_m: NDArray[np.floating], measured_z_m: NDArray[np.floating],
+                  promotion: PromotionConfig) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Per column (row) of samples: (missing, present). With the margin m = miss_margin_m +
+    miss_margin_per_m * expected, a sample whose ray went on past it (measured > expected + m)
+    was seen through, one whose ray ended at it (|measured - expected| <= m) was seen holding
+    something; a nearer surface (measured < expected - m), no depth or no pixel says nothing.
+    missing: at least miss_min_samples samples seen and every one seen through (the place was
+    in view and nothing stood there); present: some sample ended at it."""
+    expected = np.asarray(expected_z_m, np.float64)
+    measured = np.asarray(measured_z_m, np.float64)
+    valid = np.isfinite(expected) & np.isfinite(measured)
+    margin = promotion.miss_margin_m + promotion.miss_margin_per_m * np.where(valid, expected, 0)
+    with np.errstate(invalid="ignore"):
+        through = valid & (measured > expected + margin)
+        ended = valid & (np.abs(measured - expected) <= margin)
+    seen = np.count_nonzero(through | ended, axis=1)
+    missing = (seen >= promotion.miss_min_samples) & (np.count_nonzero(ended, axis=1) == 0)
+    return missing, ended.any(axis=1)
