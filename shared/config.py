@@ -186,22 +186,25 @@ class PromotionConfig:
     leaves the LTM. None: only promoted cells contradict (the paper's rule). Chosen on train:
     0.3 retired nothing more; 0.15 and 0.08 alike (stale 18 -> 16 of 34, transient
     promotions 7 -> 2, LTM top-1 0.905 -> 0.900)."""
-    retire_after_misses: int | None = None
+    retire_after_misses: int | None = 2
     """Retirement by expected-but-missing observations (`rules.column_misses`): a frame in
     which a landmark's column (its cell centre at `miss_heights_m`, in its layer's frame, the
     floor at z = 0) lies in view and every visible sample's ray went on past it (measured depth
     beyond the expected by the margin) counts one miss for the landmark; a frame in which
-    some sample's ray ends at it (something stands there) resets the count; after this many
-    misses the landmark is retired. The old place of a moved object is mostly seen again as
-    the floor behind it, not as evidence landing in its cells. None: off."""
+    some sample's ray ends at it (something stands there) resets the count; this many misses
+    in a row retire the landmark and empty the STM there. The old place of a moved or removed
+    object is mostly seen again as the floor or wall behind it, few points landing in its own
+    cells. None: off. Chosen on train with the margins below (stale after move 16 -> 3 of 34,
+    LTM top-1 0.900 -> 0.932, transient promotions 2 -> 0); 3 misses alike, 5 keep 13 stale."""
     miss_heights_m: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
     """Heights above the floor at which a landmark's column is sampled. Not lower: a ray aimed
     at 0.1 m meets the floor within the margin just behind the cell."""
-    miss_margin_m: float = 0.25
+    miss_margin_m: float = 0.1
     """A ray passed a sample when its measured depth exceeds the expected by this plus
     `miss_margin_per_m` x the expected depth (depth noise grows with range), and ended at it
-    when within that of it."""
-    miss_margin_per_m: float = 0.05
+    when within that of it. Chosen on train: at 0.25 + 0.05 / m a wall just behind an object
+    that moved away still ended the rays (stale 5 of 34 against 3)."""
+    miss_margin_per_m: float = 0.03
     miss_min_samples: int = 2
     """Samples of a column that must be seen (passed or ended at, not hidden behind something
     nearer) for a frame to count a miss."""

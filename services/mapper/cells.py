@@ -19,7 +19,9 @@ Per cell (one slot of a chunk):
   embeddings fused, in [0, 1] by the triangle inequality whatever decay and caps do;
 - `count`: observations fused; `viewpoints`: bitmask of azimuth bins; `passes`: separate
   passes (visits after `pass_gap_s` unseen) whose evidence agreed with the cell's, counted
-  beside the bins for promotion (see `fusion.py`); `first_seen_s`,
+  beside the bins for promotion (see `fusion.py`); in an LTM layer, where nothing is
+  promoted by passes, `passes` counts the landmark's misses instead (frames in a row that saw
+  through its place, `FleetMap._expected_misses`); `first_seen_s`,
   `last_seen_s`: sensor time; `mean_seen_s`: the mean sensor time of the evidence, weighted as
   W is (where along its rover's trajectory the cell's evidence comes from: submaps split by it).
 Values are stored "as of last_seen_s": decay to another time is applied when read.
