@@ -177,7 +177,7 @@ def test_a_landmark_seen_through_three_times_in_a_row_is_retired():
     # Rover a holds a landmark (and STM evidence) at cell (20, 0), centre (2.05, 0.05) at
     # 0.1 m. Rover b's camera stands 1 m up at the origin looking along +x: the column's
     # samples at 0.25-1.5 m lie 2.05 m ahead (optical z) at u = 48, v = 77 ... 16. A depth of
-    # 5 m everywhere sees through all six (5 > 2.05 + 0.25 + 0.05 * 2.05): a miss; a depth of
+    # 5 m everywhere sees through all six (5 > 2.05 + 0.1 + 0.03 * 2.05): a miss; a depth of
     # 2.05 m ends at them: something stands there, the count starts again. Three misses in a
     # row retire the landmark and empty a's STM there.
     config = _one_pass_config().replace(promotion={"retire_after_misses": 3})
