@@ -212,8 +212,10 @@ def test_with_no_correction_submaps_answer_exactly_as_one_layer():
     """Differential: a rover's submaps (a new one every second) with no correction, and with
     corrections that do not change its placement, score bit for bit as the single STM and LTM
     layer that fusion and promotion build without submaps."""
+    # No retirement by misses: it is FleetMap's (across layers), not fuse_frame's nor promote's
     config = small_config().replace(
-        promotion={"min_confidence": 0.3, "min_coherence": 0.2, "min_passes_by_bins": 1},
+        promotion={"min_confidence": 0.3, "min_coherence": 0.2, "min_passes_by_bins": 1,
+                   "retire_after_misses": None},
         submaps={"span_s": 1.0, "span_m": 0.5})
     frames = _frames(24, config=config)
     fleet = FleetMap(config, DIM)
