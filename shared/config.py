@@ -205,6 +205,13 @@ class PromotionConfig:
     when within that of it. Chosen on train: at 0.25 + 0.05 / m a wall just behind an object
     that moved away still ended the rays (stale 5 of 34 against 3)."""
     miss_margin_per_m: float = 0.03
+    miss_max_pose_error_m: float = 0.25
+    """A rover whose odometry drifts (a SLAM correction moved its placement) is judged with
+    margins grown by the error its pose may have gathered since that fix (drift rate, as the
+    fix showed it, times the travel since), and not at all past this error: a drifted pose
+    sees through landmarks that are still there (loop-closure LTM precision 0.95 -> 0.85
+    with the rule and no such bound). Chosen on `loop-closure`, reported on
+    `loop-closure-path` (the generated splits have no drift: unchanged there)."""
     miss_min_samples: int = 2
     """Samples of a column that must be seen (passed or ended at, not hidden behind something
     nearer) for a frame to count a miss."""
@@ -241,6 +248,7 @@ class PromotionConfig:
         _check(1 <= self.miss_min_samples <= len(self.miss_heights_m),
                "miss_min_samples in [1, len(miss_heights_m)]")
         _check(self.miss_range_m > 0.0, "miss_range_m > 0")
+        _check(self.miss_max_pose_error_m >= 0.0, "miss_max_pose_error_m >= 0")
         _check(self.ltm_weight_cap > 0.0, "ltm_weight_cap > 0")
         _check(0.0 <= self.coherence_floor < 1.0, "coherence_floor in [0, 1)")
         _check(self.coherence_power > 0.0, "coherence_power > 0")

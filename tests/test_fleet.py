@@ -200,3 +200,61 @@ def test_a_landmark_seen_through_three_times_in_a_row_is_retired():
     assert fleet.retired_landmarks == 1
     assert _ltm_landmark(fleet, "a")[1] == 0.0
     assert float(fleet.rovers["a"].stm.gather()["s_norm"][0]) == 0.0
+
+
+def _empty_frame(stamp_s: float) -> ProjectedFrame:
+    return ProjectedFrame(stamp_s, np.zeros((0, 2), np.int64), np.zeros(0, np.int64),
+                          np.zeros(0), np.zeros((1, 4), np.float32), np.zeros(2))
+
+
+def test_a_drift_fix_gives_the_rate_and_the_pose_error_after_it():
+    # A placement before the first frame is no fix. The camera then moves 1 m a frame along
+    # x: after 4 frames (3 m) a correction shifts the map <- odom by 0.3 m in y, moving the
+    # camera's map position 0.3 m: drift 0.3 / 3 = 0.1 a metre. Two frames later (2 m more)
+    # the pose may be 0.2 m off; the next fix, 1 m after, of 0.05 m: 0.05 a metre.
+    fleet = FleetMap(MappingConfig(), 4)
+    fleet.set_map_T_odom("a", se2_matrix(5.0, 0.0, 0.0))
+    rover = fleet.rovers["a"]
+    assert rover.drift_per_m == 0.0
+
+    def drive(x: float) -> None:
+        camera = np.eye(4)
+        camera[0, 3] = x
+        fleet.integrate_projected("a", _empty_frame(x), camera)
+
+    for x in range(4):
+        drive(float(x))
+    assert rover.odometer_m == pytest.approx(3.0) and rover.pose_error_m() == 0.0
+    fleet.correct("a", se2_matrix(5.0, 0.3, 0.0), None, 3.5)
+    assert rover.drift_per_m == pytest.approx(0.1) and rover.fixed_at_m == pytest.approx(3.0)
+    drive(4.0)
+    drive(5.0)
+    assert rover.pose_error_m() == pytest.approx(0.2)
+    drive(6.0)
+    fleet.correct("a", se2_matrix(5.0, 0.35, 0.0), None, 6.5)
+    assert rover.drift_per_m == pytest.approx(0.05 / 3.0)
+    fleet.correct("a", se2_matrix(5.0, 0.35, 0.0), None, 6.6)  # the same again: no fix
+    assert rover.drift_per_m == pytest.approx(0.05 / 3.0)
+
+
+def test_a_rover_whose_pose_may_have_drifted_too_far_judges_no_landmark():
+    # As the test above it, but rover b's pose may be 1 m off (> miss_max_pose_error_m 0.25):
+    # seeing through the landmark's place counts nothing.
+    config = _one_pass_config().replace(promotion={"retire_after_misses": 1})
+    fleet = FleetMap(config, 4)
+    _see(fleet, "a", 0.0, [1.0, 0, 0, 0], cells=((20, 0),))
+    b = fleet.rover("b")
+    b.drift_per_m, b.fixed_at_m, b.odometer_m = 1.0, 0.0, 1.0
+    intrinsics = Intrinsics(fx=100.0, fy=100.0, cx=50.0, cy=40.0, width=100, height=80)
+    camera = np.eye(4)
+    camera[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    camera[2, 3] = 1.0
+    frame = ProjectedFrame(1.0, np.zeros((0, 2), np.int64), np.zeros(0, np.int64),
+                           np.zeros(0), np.zeros((1, 4), np.float32), np.zeros(2),
+                           depth_m=np.full((80, 100), 5.0, np.float32),
+                           intrinsics=intrinsics, layer_T_camera=camera)
+    fleet.integrate_projected("b", frame, camera)
+    assert fleet.retired_landmarks == 0 and _ltm_landmark(fleet, "a")[1] > 0
+    b.odometer_m = 0.1  # 0.1 m of possible error: judged, with margins 0.1 m wider
+    fleet.integrate_projected("b", frame, camera)
+    assert fleet.retired_landmarks == 1

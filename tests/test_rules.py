@@ -114,3 +114,8 @@ def test_column_misses_by_hand():
     missing, present = rules.column_misses(expected, measured, prom)
     assert missing.tolist() == [True, False, False, False]
     assert present.tolist() == [False, True, False, False]
+    # A pose that may be 0.2 m off: margin 0.6, ended is 1.4-2.6 and through > 2.6: 2.5 and
+    # 1.5 now end at their columns, so every row holds something and none is missing.
+    missing, present = rules.column_misses(expected, measured, prom, pose_error_m=0.2)
+    assert missing.tolist() == [False, False, False, False]
+    assert present.tolist() == [True, True, True, True]

@@ -208,6 +208,33 @@ class RoverState:
     track: Track[Layers]
     frames_fused: int = 0
     last_stamp_s: float = -math.inf
+    odometer_m: float = 0.0
+    """Camera travel in its odom frame over every frame fused (this process's)."""
+    last_xy: tuple[float, float] | None = None
+    """The camera's odom position at the last frame fused."""
+    fixed_at_m: float = 0.0
+    """`odometer_m` when a correction last moved the rover's placement (a drift fix)."""
+    drift_per_m: float = 0.0
+    """How far that fix moved the camera's map position, per metre travelled since the
+    fix before it: the odometry's drift rate as SLAM last showed it (0: never shown)."""
+
+    def pose_error_m(self) -> float:
+        """The camera's map position error to expect now: the drift rate times the travel
+        since the last fix (`PromotionConfig.miss_max_pose_error_m`)."""
+        return self.drift_per_m * (self.odometer_m - self.fixed_at_m)
+
+    def note_fix(self, before: NDArray[np.float64] | None, after: NDArray[np.float64]) -> None:
+        """A correction from `before` to `after` (map <- odom): when it moves the camera's
+        map position of a rover that has fused frames, it is a drift fix (a placement before
+        the first frame is not)."""
+        if before is None or self.last_xy is None:
+            return
+        at = np.array([*self.last_xy, 0.0, 1.0])
+        moved = float(np.linalg.norm((after @ at)[:2] - (before @ at)[:2]))
+        if moved < 1e-6:
+            return
+        self.drift_per_m = moved / max(self.odometer_m - self.fixed_at_m, 1.0)
+        self.fixed_at_m = self.odometer_m
 
     @property
     def stm(self) -> CellLayer:
@@ -304,13 +331,20 @@ class FleetMap:
                 applies_from_s: float | None = None, stamp_s: float = -math.inf) -> None:
         """A map <- odom for a rover's evidence stamped at or after `applies_from_s` (None:
         all of it), known at sensor time `stamp_s` (see `submaps.Track.correct`)."""
-        self.rover(rover_id).track.correct(map_T_odom, applies_from_s, stamp_s)
+        rover = self.rover(rover_id)
+        before = rover.track.current
+        rover.track.correct(map_T_odom, applies_from_s, stamp_s)
+        rover.note_fix(before, rover.track.current)
 
     def correct_trajectory(self, rover_id: str, stamps_s: Sequence[float],
                            map_T_odom: Sequence[NDArray[np.floating]], stamp_s: float) -> int:
         """A re-optimised trajectory of a rover: map <- odom at increasing stamps, known at
         `stamp_s`; returns the submaps re-anchored (see `submaps.Track.correct_trajectory`)."""
-        return self.rover(rover_id).track.correct_trajectory(stamps_s, map_T_odom, stamp_s)
+        rover = self.rover(rover_id)
+        before = rover.track.current
+        moved = rover.track.correct_trajectory(stamps_s, map_T_odom, stamp_s)
+        rover.note_fix(before, rover.track.current)
+        return moved
 
     def integrate(self, rover_id: str, stamp_s: float, depth_m: NDArray[np.float32],
                   intrinsics: Intrinsics, odom_T_camera: NDArray[np.floating],
@@ -336,12 +370,18 @@ class FleetMap:
         else:
             pose[:2, 3] = frame.camera_xy_m
         piece = rover.track.note_frame(frame.stamp_s, pose)
+        xy = (float(pose[0, 3]), float(pose[1, 3]))
+        if rover.last_xy is not None:
+            rover.odometer_m += math.dist(xy, rover.last_xy)
+        rover.last_xy = xy
         if select is not None:
             frame = select(piece.map_T_odom, frame)
         result = fuse_frame(piece.layers["stm"], frame, self.config.fusion)
         self._promote(piece, result, frame.stamp_s)
-        if self.config.promotion.retire_after_misses is not None:
-            self.retired_landmarks += self._expected_misses(piece, frame)
+        if (self.config.promotion.retire_after_misses is not None
+                and rover.pose_error_m() <= self.config.promotion.miss_max_pose_error_m):
+            self.retired_landmarks += self._expected_misses(piece, frame,
+                                                            rover.pose_error_m())
         rover.frames_fused += 1
         rover.last_stamp_s = max(rover.last_stamp_s, frame.stamp_s)
         self.last_update_s = max(self.last_update_s, frame.stamp_s)
@@ -431,12 +471,14 @@ class FleetMap:
                     layer.mark_dirty(changed)
         return retired
 
-    def _expected_misses(self, piece: Piece[Layers], frame: ProjectedFrame) -> int:
+    def _expected_misses(self, piece: Piece[Layers], frame: ProjectedFrame,
+                         pose_error_m: float = 0.0) -> int:
         """Retirement by expected-but-missing observations (`PromotionConfig.
         retire_after_misses`): in every placed LTM layer, the landmarks within miss_range_m of
         the camera whose column the frame saw through (`rules.column_misses`) count a miss in
         their `passes` (an LTM cell's passes count its misses), those it saw holding something
-        start again at 0, and those that reach retire_after_misses misses are retired.
+        start again at 0, and those that reach retire_after_misses misses are retired. The
+        margins grow by `pose_error_m`, the error the rover's drift may have put in its pose.
         Returns the landmarks retired."""
         own = piece.map_T_odom
         if own is None or frame.depth_m is None or frame.intrinsics is None \
@@ -469,7 +511,8 @@ class FleetMap:
                             or chunk.size == 0):
                         continue
                     gone = self._judge_columns(chunk, camera_T_layer, layer_T_camera,
-                                               frame.depth_m, frame.intrinsics, changed)
+                                               frame.depth_m, frame.intrinsics, changed,
+                                               pose_error_m)
                     if gone.size:
                         retired += int(gone.shape[0])
                         gone_m.append(_apply(pose, cell_centre(gone, res)))
@@ -509,8 +552,8 @@ class FleetMap:
 
     def _judge_columns(self, chunk: Chunk, camera_T_layer: NDArray[np.float64],
                        layer_T_camera: NDArray[np.float64], depth_m: NDArray[np.float32],
-                       intrinsics: Intrinsics, changed: list[tuple[int, int]]
-                       ) -> NDArray[np.int64]:
+                       intrinsics: Intrinsics, changed: list[tuple[int, int]],
+                       pose_error_m: float = 0.0) -> NDArray[np.int64]:
         """One chunk's part of `_expected_misses`: update its landmarks' misses, retire those
         that reach the count; returns the retired cells (layer frame)."""
         prom, res = self.config.promotion, self.config.fusion.resolution_m
@@ -527,7 +570,7 @@ class FleetMap:
         u, v, expected = rules.column_depths(centres, prom.miss_heights_m, camera_T_layer,
                                              intrinsics)
         measured = np.where(np.isfinite(expected), depth_m[v, u], np.nan)
-        missing, present = rules.column_misses(expected, measured, prom)
+        missing, present = rules.column_misses(expected, measured, prom, pose_error_m)
         old = chunk.passes[slots].astype(np.int64)
         misses = np.where(present, 0, np.minimum(old + missing, 255))
         moved = misses != old

@@ -142,9 +142,11 @@ def column_depths(centres_xy_m: NDArray[np.floating], heights_m: tuple[float, ..
 
 
 def column_misses(expected_z_m: NDArray[np.floating], measured_z_m: NDArray[np.floating],
-                  promotion: PromotionConfig) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+                  promotion: PromotionConfig, pose_error_m: float = 0.0
+                  ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Per column (row) of samples: (missing, present). With the margin m = miss_margin_m +
-    miss_margin_per_m * expected, a sample whose ray went on past it (measured > expected + m)
+    miss_margin_per_m * expected + pose_error_m (what drift may have put in the camera's
+    pose since SLAM last fixed it), a sample whose ray went on past it (measured > expected + m)
     was seen through, one whose ray ended at it (|measured - expected| <= m) was seen holding
     something; a nearer surface (measured < expected - m), no depth or no pixel says nothing.
     missing: at least miss_min_samples samples seen and every one seen through (the place was
@@ -152,7 +154,8 @@ def column_misses(expected_z_m: NDArray[np.floating], measured_z_m: NDArray[np.f
     expected = np.asarray(expected_z_m, np.float64)
     measured = np.asarray(measured_z_m, np.float64)
     valid = np.isfinite(expected) & np.isfinite(measured)
-    margin = promotion.miss_margin_m + promotion.miss_margin_per_m * np.where(valid, expected, 0)
+    margin = (promotion.miss_margin_m + pose_error_m
+              + promotion.miss_margin_per_m * np.where(valid, expected, 0))
     with np.errstate(invalid="ignore"):
         through = valid & (measured > expected + margin)
         ended = valid & (np.abs(measured - expected) <= margin)
