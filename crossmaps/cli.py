@@ -380,11 +380,25 @@ MAPPER_SHUTDOWN_GRACE_S = 60.0
 """The mapper's last commit of a big map may take a while: it has longer."""
 
 
+ALARM_AFTER_GRACE_S = 5
+"""After the grace, the kernel ends the process by SIGALRM if it is still there: the grace's
+thread needs the GIL, which a native call stuck on a peer that has gone may hold (a mapper
+outlived its bench's SIGKILL by more than its grace in a clean-clone CI run)."""
+
+
 def _stop_on_signals(grace_s: float = SHUTDOWN_GRACE_S) -> threading.Event:
-    """An event set by SIGINT or SIGTERM; `grace_s` after it, the process exits regardless."""
+    """An event set by SIGINT or SIGTERM; `grace_s` after it, the process exits regardless: by
+    a thread of its own (status 1, a warning), and failing that by an alarm whose default
+    action, taken by the kernel, ends it (`ALARM_AFTER_GRACE_S` later)."""
     stop = threading.Event()
+
+    def on_signal(*_: object) -> None:
+        if not stop.is_set():
+            signal.alarm(math.ceil(grace_s) + ALARM_AFTER_GRACE_S)
+        stop.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
 
     def leave_when_stuck() -> None:
         stop.wait()

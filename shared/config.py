@@ -186,7 +186,7 @@ class PromotionConfig:
     leaves the LTM. None: only promoted cells contradict (the paper's rule). Chosen on train:
     0.3 retired nothing more; 0.15 and 0.08 alike (stale 18 -> 16 of 34, transient
     promotions 7 -> 2, LTM top-1 0.905 -> 0.900)."""
-    retire_after_misses: int | None = 2
+    retire_after_misses: int | None = None
     """Retirement by expected-but-missing observations (`rules.column_misses`): a frame in
     which a landmark's column (its cell centre at `miss_heights_m`, in its layer's frame, the
     floor at z = 0) lies in view and every visible sample's ray went on past it (measured depth
@@ -194,8 +194,13 @@ class PromotionConfig:
     some sample's ray ends at it (something stands there) resets the count; this many misses
     in a row retire the landmark and empty the STM there. The old place of a moved or removed
     object is mostly seen again as the floor or wall behind it, few points landing in its own
-    cells. None: off. Chosen on train with the margins below (stale after move 16 -> 3 of 34,
-    LTM top-1 0.900 -> 0.932, transient promotions 2 -> 0); 3 misses alike, 5 keep 13 stale."""
+    cells. None: off. Off by default: nothing says how tall a landmark is, so the column of
+    every flat one (the floor, a rug, a pallet, a mark on the ground) is free space, seen
+    through, and retired with its STM evidence (small-clean's LTM 2,171 -> 631 cells, with two
+    rovers 2,753 -> 546; LTM recall 0.28 -> 0.25 and 0.34 -> 0.21). It needs a per-cell
+    height of its evidence, or agreement of the frame's own points at the cell, before it can
+    be on. With 2 misses and the margins below, on train: stale after move 16 -> 3 of 34,
+    LTM top-1 0.900 -> 0.932, transient promotions 2 -> 0 (README)."""
     miss_heights_m: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
     """Heights above the floor at which a landmark's column is sampled. Not lower: a ray aimed
     at 0.1 m meets the floor within the margin just behind the cell."""

@@ -118,3 +118,33 @@ def test_a_service_stuck_in_its_shutdown_leaves_after_its_grace() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+GIL_HOLDING_SERVICE = """
+import ctypes
+from crossmaps.cli import _stop_on_signals
+stop = _stop_on_signals(grace_s=1.0)
+print("ready", flush=True)
+stop.wait()
+ctypes.PyDLL(None).sleep(120)  # a native call that keeps the GIL: no Python thread runs
+"""
+
+
+def test_a_service_whose_stop_holds_the_gil_is_ended_by_its_alarm() -> None:
+    """Its grace thread cannot run; the alarm set by the signal, acted on by the kernel, ends
+    it ALARM_AFTER_GRACE_S after its grace."""
+    from crossmaps.cli import ALARM_AFTER_GRACE_S
+
+    proc = subprocess.Popen([sys.executable, "-c", GIL_HOLDING_SERVICE],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+        started = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == -signal.SIGALRM
+        assert time.monotonic() - started >= 1.0 + ALARM_AFTER_GRACE_S - 0.5
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+

@@ -118,16 +118,22 @@ class Services:
         return "\n".join(out)
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        for proc in reversed(list(self.running.values())):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout_s
-        for proc in self.running.values():
-            try:
-                proc.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        """SIGTERM to every service (the last started first), then to the router once they
+        are gone, so that none closes its session on a router that is going too; each group
+        gets `timeout_s`, then SIGKILL."""
+        order = list(reversed(self.running.items()))
+        for group in ([p for n, p in order if n != "router"],
+                      [p for n, p in order if n == "router"]):
+            for proc in group:
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + timeout_s
+            for proc in group:
+                try:
+                    proc.wait(max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
 
 
 @contextmanager

@@ -114,11 +114,23 @@ class Stack:
                 f"lines:\n{self.last_lines(name)}")
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        for proc in self.processes.values():
+        """SIGTERM to every service, then to the router once they are gone: a service that
+        closes its session while the router goes too may wait on it (ros2-out took over 10 s
+        in a clean-clone CI run). Each group gets `timeout_s`, then SIGKILL."""
+        services = {n: p for n, p in self.processes.items() if n != "router"}
+        router = {n: p for n, p in self.processes.items() if n == "router"}
+        for group in (services, router):
+            self._stop_group(group, timeout_s)
+        for copier in self._copiers:
+            copier.join(timeout=1.0)
+
+    @staticmethod
+    def _stop_group(group: dict[str, subprocess.Popen], timeout_s: float) -> None:
+        for proc in group.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + timeout_s
-        for name, proc in self.processes.items():
+        for name, proc in group.items():
             try:
                 proc.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
@@ -128,8 +140,6 @@ class Stack:
                 continue
             if proc.returncode != 0:
                 logger.warning("%s stopped with exit status %s", name, proc.returncode)
-        for copier in self._copiers:
-            copier.join(timeout=1.0)
 
 
 def _copy_lines(proc: subprocess.Popen, kept: collections.deque[str]) -> None:
