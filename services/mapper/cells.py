@@ -259,6 +259,16 @@ class Chunk:
             self.direction[slots], self.code_scale[slots] = quantize(vectors)
         self.touch(slots)
 
+    def empty(self, slots: NDArray[np.integer]) -> None:
+        """Empty some slots' evidence (a retired landmark, cleared STM): no direction, norm,
+        weight, count or viewpoints; the slots stay, and take a new stamp (see `touch`)."""
+        self.direction[slots] = 0
+        for name in ("s_norm", "weight", "coherence_weight"):
+            getattr(self, name)[slots] = 0.0
+        self.count[slots] = 0
+        self.viewpoints[slots] = 0
+        self.touch(slots)
+
     def cells(self) -> NDArray[np.int64]:
         """Global (ix, iy) of the occupied cells (size x 2); cached until the chunk changes."""
         if self._cells is None or self._cells.shape[0] != self.size:

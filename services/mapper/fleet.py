@@ -459,12 +459,7 @@ class FleetMap:
                     gone = sl[(chunk.s_norm[sl] > 0) & (cos < prom.contradiction_cos)]
                     if gone.size == 0:
                         continue
-                    chunk.direction[gone] = 0
-                    for name in ("s_norm", "weight", "coherence_weight"):
-                        getattr(chunk, name)[gone] = 0.0
-                    chunk.count[gone] = 0
-                    chunk.viewpoints[gone] = 0
-                    chunk.touch(gone)
+                    chunk.empty(gone)
                     changed.append(key)
                     retired += int(gone.size)
                 if changed:
@@ -539,13 +534,8 @@ class FleetMap:
                     sl = slots[slots >= 0] if chunk is not None else slots[:0]
                     if chunk is None or sl.size == 0:
                         continue
-                    chunk.direction[sl] = 0
-                    for name in ("s_norm", "weight", "coherence_weight"):
-                        getattr(chunk, name)[sl] = 0.0
-                    chunk.count[sl] = 0
-                    chunk.viewpoints[sl] = 0
                     chunk.passes[sl] = 0
-                    chunk.touch(sl)
+                    chunk.empty(sl)
                     changed.append(key)
                 if changed:
                     layer.mark_dirty(changed)
@@ -580,12 +570,8 @@ class FleetMap:
         gone = slots[retire]
         chunk.passes[slots[moved]] = misses[moved]
         if gone.size:
-            chunk.direction[gone] = 0
-            for name in ("s_norm", "weight", "coherence_weight"):
-                getattr(chunk, name)[gone] = 0.0
-            chunk.count[gone] = 0
-            chunk.viewpoints[gone] = 0
             chunk.passes[gone] = 0
+            chunk.empty(gone)
         chunk.touch(slots[moved])
         changed.append(chunk.key)
         return chunk.cells()[slots[retire]]
