@@ -184,6 +184,9 @@ def test_garbage_on_every_key_is_counted_and_harmless(stack, two_rovers):
         if not name.startswith("bridge"):
             assert proc.poll() is None, f"{name} died"
     assert all(stack.client.alive().values())
+    deadline = time.monotonic() + 20.0  # a loaded machine counts the last ones late
+    while _dropped(stack.client) - counted_before < 20 and time.monotonic() < deadline:
+        time.sleep(0.5)
     assert _dropped(stack.client) - counted_before >= 20
 
 
