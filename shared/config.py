@@ -186,21 +186,21 @@ class PromotionConfig:
     leaves the LTM. None: only promoted cells contradict (the paper's rule). Chosen on train:
     0.3 retired nothing more; 0.15 and 0.08 alike (stale 18 -> 16 of 34, transient
     promotions 7 -> 2, LTM top-1 0.905 -> 0.900)."""
-    retire_after_misses: int | None = None
+    retire_after_misses: int | None = 2
     """Retirement by expected-but-missing observations (`rules.column_misses`): a frame in
     which a landmark's column (its cell centre at `miss_heights_m`, in its layer's frame, the
-    floor at z = 0) lies in view and every visible sample's ray went on past it (measured depth
-    beyond the expected by the margin) counts one miss for the landmark; a frame in which
-    some sample's ray ends at it (something stands there) resets the count; this many misses
-    in a row retire the landmark and empty the STM there. The old place of a moved or removed
-    object is mostly seen again as the floor or wall behind it, few points landing in its own
-    cells. None: off. Off by default: nothing says how tall a landmark is, so the column of
-    every flat one (the floor, a rug, a pallet, a mark on the ground) is free space, seen
-    through, and retired with its STM evidence (small-clean's LTM 2,171 -> 631 cells, with two
-    rovers 2,753 -> 546; LTM recall 0.28 -> 0.25 and 0.34 -> 0.21). It needs a per-cell
-    height of its evidence, or agreement of the frame's own points at the cell, before it can
-    be on. With 2 misses and the margins below, on train: stale after move 16 -> 3 of 34,
-    LTM top-1 0.900 -> 0.932, transient promotions 2 -> 0 (README)."""
+    floor at z = 0) lies in view and every visible sample was seen through (measured depth
+    beyond the expected by the margin), one at least at or below the landmark's height
+    (`top_m`, the highest point its evidence reached), counts one miss for the landmark; a
+    frame in which some sample's ray ends at it (something stands there) resets the count;
+    this many misses in a row retire the landmark, with the lower landmarks of the same thing
+    near it (`miss_spill_cells`), and empty the STM there. The old place of a moved or
+    removed object is mostly seen again as the floor or wall behind it, few points landing
+    in its own cells, so the contradiction rules rarely see it. A flat landmark (the floor, a rug, a
+    pallet: lower than every sample) is never judged so: the free space above it says
+    nothing of it. None: off. Chosen on train (README): stale after move 16 -> 3 of 34,
+    transient promotions 2 -> 0; before the height was kept, the rule saw through every flat
+    landmark and retired it (small-clean's LTM 2,171 -> 631 cells; with heights 2,160)."""
     miss_heights_m: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
     """Heights above the floor at which a landmark's column is sampled. Not lower: a ray aimed
     at 0.1 m meets the floor within the margin just behind the cell."""
@@ -219,7 +219,11 @@ class PromotionConfig:
     `loop-closure-path` (the generated splits have no drift: unchanged there)."""
     miss_min_samples: int = 2
     """Samples of a column that must be seen (passed or ended at, not hidden behind something
-    nearer) for a frame to count a miss."""
+    nearer) for a frame to count a miss; one of them, at least, at or below the landmark's
+    height (`retire_after_misses`)."""
+    miss_spill_cells: int = 2
+    """How far (in cells, Chebyshev) from a landmark retired by misses the lower landmarks and
+    STM cells of the same thing go with it (`FleetMap._retire_spill`)."""
     miss_range_m: float = 4.0
     """Landmarks farther from the camera than this (on the floor) are not judged."""
     replacement_gain: float = 2.5
@@ -253,6 +257,7 @@ class PromotionConfig:
         _check(1 <= self.miss_min_samples <= len(self.miss_heights_m),
                "miss_min_samples in [1, len(miss_heights_m)]")
         _check(self.miss_range_m > 0.0, "miss_range_m > 0")
+        _check(self.miss_spill_cells >= 0, "miss_spill_cells >= 0")
         _check(self.miss_max_pose_error_m >= 0.0, "miss_max_pose_error_m >= 0")
         _check(self.ltm_weight_cap > 0.0, "ltm_weight_cap > 0")
         _check(0.0 <= self.coherence_floor < 1.0, "coherence_floor in [0, 1)")

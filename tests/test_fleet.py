@@ -131,15 +131,17 @@ def _one_pass_config():
                                    promotion={"min_passes_by_bins": 1})
 
 
-def _see(fleet, rover, stamp, direction, cells=((0, 0),)):
+def _see(fleet, rover, stamp, direction, cells=((0, 0),), height_m=0.8):
     """Rover `rover` sees `cells` with embedding `direction` from two bearings (bins 0 and 2),
-    20 points of confidence 1 each, and promotes what qualifies."""
+    20 points of confidence 1 each, the highest `height_m` above the floor, and promotes what
+    qualifies."""
     e = np.array([direction], np.float32)
     layer = fleet.rover(rover).stm
     for camera in ([1.0, 0.05], [0.05, 1.0]):
         points = [list(c) for c in cells for _ in range(10)]
         frame = ProjectedFrame(stamp, np.array(points), np.zeros(len(points), np.int64),
-                               np.full(len(points), 1.0), e, np.array(camera))
+                               np.full(len(points), 1.0), e, np.array(camera),
+                               height_m=np.linspace(0.0, height_m, len(points)))
         result = fuse_frame(layer, frame, fleet.config.fusion)
     fleet._promote(fleet.rovers[rover].track.live, result, stamp)
 
@@ -149,19 +151,22 @@ def _ltm_landmark(fleet, rover):
     return data["direction"][0], float(data["s_norm"][0])
 
 
-def test_a_contradicting_promotion_retires_another_layers_landmark():
+@pytest.mark.parametrize("dtype", ["float32", "int8"])
+def test_a_contradicting_promotion_retires_another_layers_landmark(dtype):
     # Rover a holds a landmark e0 at cell (0, 0); 10 minutes later (a's STM long decayed) rover
-    # b sees the same place confidently from two bins holding e1 (cos 0 < contradiction_cos):
-    # a's landmark is emptied, so the composed LTM answers e1 there, not the sum of both.
-    fleet = FleetMap(_one_pass_config(), 4)
+    # b sees the same place confidently from two bins holding e1 (cos 0.6 < contradiction_cos
+    # 0.7): a's landmark is emptied, so the composed LTM answers e1 there, not the sum of
+    # both. int8 storage compares the decoded directions (the codes' dot product is ~76).
+    fleet = FleetMap(_one_pass_config().replace(fusion={"embedding_dtype": dtype}), 4)
     _see(fleet, "a", 0.0, [1.0, 0, 0, 0])
     assert _ltm_landmark(fleet, "a")[1] > 0
-    _see(fleet, "b", 600.0, [0, 1.0, 0, 0])
+    _see(fleet, "b", 600.0, [0.6, 0.8, 0, 0])
     assert fleet.retired_landmarks == 1
     assert _ltm_landmark(fleet, "a")[1] == 0.0
-    np.testing.assert_allclose(_ltm_landmark(fleet, "b")[0], [0, 1, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(_ltm_landmark(fleet, "b")[0], [0.6, 0.8, 0, 0], atol=1e-2)
     scores = fleet.scores(np.array([1.0, 0, 0, 0]), "ltm")
-    assert scores.cells.tolist() == [[0, 0]] and scores.cosine.tolist() == [0.0]
+    assert scores.cells.tolist() == [[0, 0]]
+    assert scores.cosine.tolist() == pytest.approx([0.6], abs=1e-2)
 
 
 def test_an_agreeing_promotion_keeps_another_layers_landmark():
@@ -173,33 +178,99 @@ def test_an_agreeing_promotion_keeps_another_layers_landmark():
     assert _ltm_landmark(fleet, "a")[1] > 0 and _ltm_landmark(fleet, "b")[1] > 0
 
 
-def test_a_landmark_seen_through_three_times_in_a_row_is_retired():
-    # Rover a holds a landmark (and STM evidence) at cell (20, 0), centre (2.05, 0.05) at
-    # 0.1 m. Rover b's camera stands 1 m up at the origin looking along +x: the column's
-    # samples at 0.25-1.5 m lie 2.05 m ahead (optical z) at u = 48, v = 77 ... 16. A depth of
-    # 5 m everywhere sees through all six (5 > 2.05 + 0.1 + 0.03 * 2.05): a miss; a depth of
-    # 2.05 m ends at them: something stands there, the count starts again. Three misses in a
-    # row retire the landmark and empty a's STM there.
-    config = _one_pass_config().replace(promotion={"retire_after_misses": 3})
-    fleet = FleetMap(config, 4)
-    _see(fleet, "a", 0.0, [1.0, 0, 0, 0], cells=((20, 0),))
-    assert _ltm_landmark(fleet, "a")[1] > 0
+def _look_along_x(fleet, rover, depths_m):
+    """Rover `rover`'s camera stands 1 m up at the origin looking along +x, one frame per
+    depth (the same everywhere in the image), with no points; returns each frame's miss count
+    of the first landmark of rover a."""
     intrinsics = Intrinsics(fx=100.0, fy=100.0, cx=50.0, cy=40.0, width=100, height=80)
     camera = np.eye(4)
     camera[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
     camera[2, 3] = 1.0
     misses = []
-    for i, depth in enumerate([5.0, 5.0, 2.05, 5.0, 5.0, 5.0]):
+    for i, depth in enumerate(depths_m):
         frame = ProjectedFrame(1.0 + i, np.zeros((0, 2), np.int64), np.zeros(0, np.int64),
                                np.zeros(0), np.zeros((1, 4), np.float32), np.zeros(2),
                                depth_m=np.full((80, 100), depth, np.float32),
                                intrinsics=intrinsics, layer_T_camera=camera)
-        fleet.integrate_projected("b", frame, camera)
+        fleet.integrate_projected(rover, frame, camera)
         misses.append(int(fleet.rovers["a"].ltm.gather()["passes"][0]))
-    assert misses == [1, 2, 0, 1, 2, 0]
+    return misses
+
+
+def test_a_landmark_seen_through_three_times_in_a_row_is_retired():
+    # Rover a holds a landmark 0.8 m tall (and STM evidence) at cell (20, 0), centre
+    # (2.05, 0.05) at 0.1 m. Rover b's camera stands 1 m up at the origin looking along +x:
+    # the column's samples at 0.25-1.5 m lie 2.05 m ahead (optical z) at u = 48, v = 77 ... 16.
+    # A depth of 5 m everywhere sees through all six (5 > 2.05 + 0.1 + 0.03 * 2.05), three
+    # of them below the top: a miss; a depth of 2.05 m ends at them: something stands there,
+    # the count starts again. Three misses in a row retire the landmark and empty a's STM.
+    config = _one_pass_config().replace(promotion={"retire_after_misses": 3})
+    fleet = FleetMap(config, 4)
+    _see(fleet, "a", 0.0, [1.0, 0, 0, 0], cells=((20, 0),))
+    assert _ltm_landmark(fleet, "a")[1] > 0
+    assert float(fleet.rovers["a"].ltm.gather()["top_m"][0]) == pytest.approx(0.8, abs=1e-3)
+    assert _look_along_x(fleet, "b", [5.0, 5.0, 2.05, 5.0, 5.0, 5.0]) == [1, 2, 0, 1, 2, 0]
     assert fleet.retired_landmarks == 1
     assert _ltm_landmark(fleet, "a")[1] == 0.0
     assert float(fleet.rovers["a"].stm.gather()["s_norm"][0]) == 0.0
+
+
+def _holds(layer):
+    """Per cell of a layer, whether it holds evidence."""
+    data = layer.gather()
+    return {tuple(c): float(n) > 0
+            for c, n in zip(data["cells"].tolist(), data["s_norm"], strict=True)}
+
+
+def test_the_low_landmarks_of_the_same_thing_near_a_retired_one_go_with_it():
+    # Rover a holds a landmark 0.8 m tall at (20, 0) and, 0.1 m high (its foot: floor points
+    # that took its label), the same thing at (21, 0) and (22, 0), within miss_spill_cells (2)
+    # of it, and at (23, 0), three cells away, and another thing, low, at (19, 0). Retiring
+    # (20, 0) by misses takes (21, 0) and (22, 0) with it: near it, lower than every sample,
+    # cos 1 >= contradiction_cos. (19, 0) holds another thing (cos 0), (23, 0) is too far:
+    # both stay.
+    config = _one_pass_config().replace(promotion={"retire_after_misses": 2})
+    fleet = FleetMap(config, 4)
+    same, other = [1.0, 0, 0, 0], [0, 1.0, 0, 0]
+    _see(fleet, "a", 0.0, same, cells=((20, 0),))
+    _see(fleet, "a", 0.0, same, cells=((21, 0), (22, 0), (23, 0)), height_m=0.1)
+    _see(fleet, "a", 0.0, other, cells=((19, 0),), height_m=0.1)
+    _look_along_x(fleet, "b", [5.0, 5.0])
+    assert fleet.retired_landmarks == 3
+    kept = _holds(fleet.rovers["a"].ltm)
+    assert kept == {(19, 0): True, (20, 0): False, (21, 0): False, (22, 0): False,
+                    (23, 0): True}
+    assert _holds(fleet.rovers["a"].stm) == kept  # the STM of the same thing there is emptied too
+
+
+def test_low_stm_evidence_of_the_same_thing_near_a_retired_landmark_is_emptied():
+    # STM evidence at (21, 0), 0.1 m high, of the thing retired at (20, 0), not promoted (one
+    # bearing only): emptied with it, so it cannot promote the thing back; another thing's
+    # there is kept.
+    config = _one_pass_config().replace(promotion={"retire_after_misses": 2})
+    fleet = FleetMap(config, 4)
+    _see(fleet, "a", 0.0, [1.0, 0, 0, 0], cells=((20, 0),))
+    layer = fleet.rover("a").stm
+    for cell, direction in (((21, 0), [1.0, 0, 0, 0]), ((19, 0), [0, 1.0, 0, 0])):
+        frame = ProjectedFrame(0.0, np.array([cell] * 10), np.zeros(10, np.int64),
+                               np.full(10, 1.0), np.array([direction], np.float32),
+                               np.array([1.0, 0.05]), height_m=np.full(10, 0.1, np.float32))
+        fuse_frame(layer, frame, fleet.config.fusion)
+    _look_along_x(fleet, "b", [5.0, 5.0])
+    assert _holds(fleet.rovers["a"].stm) == {(19, 0): True, (20, 0): False, (21, 0): False}
+    assert len(fleet.rovers["a"].ltm) == 1  # (21, 0) never was a landmark
+
+
+@pytest.mark.parametrize("height_m,misses", [(0.2, [0, 0, 0]), (0.3, [1, 2, 0])])
+def test_a_flat_landmark_is_not_judged_by_the_free_space_above_it(height_m, misses):
+    # The same landmark, its evidence 0.2 m high (a rug): every sample (0.25 m and up) lies
+    # above it, so seeing through the column says nothing and it is never retired. 0.3 m tall
+    # (a toolbox), the sample at 0.25 m lies below its top: judged, retired at the third miss.
+    config = _one_pass_config().replace(promotion={"retire_after_misses": 3})
+    fleet = FleetMap(config, 4)
+    _see(fleet, "a", 0.0, [1.0, 0, 0, 0], cells=((20, 0),), height_m=height_m)
+    assert _look_along_x(fleet, "b", [5.0, 5.0, 5.0]) == misses
+    assert fleet.retired_landmarks == (height_m > 0.25)
 
 
 def _empty_frame(stamp_s: float) -> ProjectedFrame:

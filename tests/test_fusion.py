@@ -121,6 +121,7 @@ def _compare(fleet_layer, reference_cells, rtol):
         assert data["count"][row] == ref.count
         assert data["viewpoints"][row] == ref.viewpoints
         assert data["passes"][row] == ref.passes
+        assert data["top_m"][row] == pytest.approx(ref.top_m, abs=2e-3)
         assert data["first_seen_s"][row] == ref.first_seen_s
         assert data["last_seen_s"][row] == ref.last_seen_s
         assert data["mean_seen_s"][row] == pytest.approx(ref.mean_seen_s, rel=rtol, abs=1e-6)
@@ -171,16 +172,31 @@ def test_retirement_and_evidence_age_match_reference(dtype, rtol):
 
 
 @pytest.mark.parametrize("dtype,rtol", [("float32", 2e-5), ("float16", 2e-2)])
-def test_retirement_by_misses_matches_reference(dtype, rtol):
+@pytest.mark.parametrize("seed,heights", [(11, None), (12, (0.6, 0.9, 1.2))],
+                         ids=["default-heights", "samples-from-0.6m"])
+def test_retirement_by_misses_matches_reference(dtype, rtol, seed, heights, monkeypatch):
     # Random depth puts each landmark's column now behind, now in front of the surface seen:
     # misses count, presences reset them, and two misses in a row retire a landmark (and
-    # empty its STM cell), in the fleet as in the reference.
+    # empty its STM cell), in the fleet as in the reference. With samples from 0.6 m up, some
+    # landmarks stand lower than every sample: those beside a retired one that agree with it
+    # go with it.
+    promotion = {"min_confidence": 0.2, "min_coherence": 0.1, "min_passes_by_bins": 1,
+                 "retire_after_misses": 2, "miss_margin_m": 0.1}
+    if heights is not None:
+        promotion["miss_heights_m"] = heights
     config = small_config().replace(
         fusion={"stm_weight_cap": 3.0, "stm_half_life_s": 5.0, "pass_gap_s": 2.9,
-                "embedding_dtype": dtype},
-        promotion={"min_confidence": 0.2, "min_coherence": 0.1, "min_passes_by_bins": 1,
-                   "retire_after_misses": 2, "miss_margin_m": 0.1})
-    rng = np.random.default_rng(11)
+                "embedding_dtype": dtype}, promotion=promotion)
+    spilled = []
+    retire_spill = FleetMap._retire_spill
+
+    def counted(self, centres_m, vectors):
+        out = retire_spill(self, centres_m, vectors)
+        spilled.append(out.shape[0])
+        return out
+
+    monkeypatch.setattr(FleetMap, "_retire_spill", counted)
+    rng = np.random.default_rng(seed)
     dim = 12
     fleet, reference = FleetMap(config, dim), ReferenceMap(config, dim)
     theme = rng.normal(size=dim)
@@ -191,7 +207,14 @@ def test_retirement_by_misses_matches_reference(dtype, rtol):
         reference.integrate(depth, intrinsics, pose, embeddings, layout, 1.5 * i)
     rover = fleet.rovers["r"]
     assert fleet.retired_landmarks > 0, "the test must retire landmarks by misses"
-    assert any(c.passes == 1 for c in reference.ltm.values()), "the test must count misses"
+    if heights is None:
+        assert any(c.passes == 1 for c in reference.ltm.values()), "the test must count misses"
+        lows = config.promotion.miss_heights_m
+        tops = [c.top_m for c in reference.ltm.values() if np.any(c.s)]
+        assert any(min(lows) <= t < max(lows) for t in tops), \
+            "the test must judge landmarks by part of their column"
+    else:
+        assert sum(spilled) > 0, "the test must retire low landmarks beside retired ones"
     _compare(rover.stm, reference.stm, rtol)
     _compare(rover.ltm, reference.ltm, rtol * 5)
 

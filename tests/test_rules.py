@@ -119,3 +119,23 @@ def test_column_misses_by_hand():
     missing, present = rules.column_misses(expected, measured, prom, pose_error_m=0.2)
     assert missing.tolist() == [False, False, False, False]
     assert present.tolist() == [True, True, True, True]
+
+
+def test_column_misses_need_a_sample_seen_through_below_the_landmarks_top():
+    # Samples at 0.25, 0.5 and 1.0 m, expected 2 m away: margin 0.2 + 0.1 * 2 = 0.4, seen
+    # through past 2.4 m, ended within 1.6-2.4 m; two samples seen make a judgement.
+    prom = PromotionConfig(miss_heights_m=(0.25, 0.5, 1.0), miss_margin_m=0.2,
+                           miss_margin_per_m=0.1, miss_min_samples=2)
+    expected = np.full((5, 3), 2.0)
+    measured = np.array([[3.0, 3.0, 3.0],     # top 0.1 m: a flat landmark, nothing below it
+                         [3.0, 9.0, 3.0],     # top 0.3 m: 0.25 m seen through, below the top
+                         [1.0, 3.0, 3.0],     # top 0.3 m: 0.25 m hidden, only free space above
+                         [3.0, 3.0, 2.0],     # top 0.6 m: the ray at 1.0 m ended there
+                         [3.0, np.nan, 1.0]])  # top 0.6 m: one sample seen: too few
+    top = np.array([0.1, 0.3, 0.3, 0.6, 0.6])
+    missing, present = rules.column_misses(expected, measured, prom, top_m=top)
+    assert missing.tolist() == [False, True, False, False, False]
+    assert present.tolist() == [False, False, False, True, False]
+    # Without tops any sample may be the one: the flat landmark's free column is a miss.
+    missing, _ = rules.column_misses(expected, measured, prom)
+    assert missing.tolist() == [True, True, True, False, False]

@@ -163,5 +163,5 @@ def test_a_restart_restores_every_submap_and_transform(tmp_path):
     MapStore(old, config, DIM, "m").close()
     with sqlite3.connect(old) as db:
         db.execute("PRAGMA user_version = 1")
-    with pytest.raises(StoreError, match="schema version 1; this build reads 3"):
+    with pytest.raises(StoreError, match="schema version 1; this build reads 4"):
         MapStore(old, config, DIM, "m")

@@ -24,7 +24,10 @@ Per cell (one slot of a chunk):
   passes (visits after `pass_gap_s` unseen) whose evidence agreed with the cell's, counted
   beside the bins for promotion (see `fusion.py`); in an LTM layer, where nothing is
   promoted by passes, `passes` counts the landmark's misses instead (frames in a row that saw
-  through its place, `FleetMap._expected_misses`); `first_seen_s`,
+  through its place, `FleetMap._expected_misses`); `top_m`: the highest point of the evidence
+  above the layer's floor (z = 0), the most any frame's points in the cell reached (float16, in
+  the record's padding: no byte more a cell), which says how tall a landmark is, so that a flat
+  one (the floor, a rug) is never judged by what passes above it; `first_seen_s`,
   `last_seen_s`: sensor time; `mean_seen_s`: the mean sensor time of the evidence, weighted as
   W is (where along its rover's trajectory the cell's evidence comes from: submaps split by it).
 Values are stored "as of last_seen_s": decay to another time is applied when read.
@@ -48,6 +51,7 @@ SCALAR_FIELDS: dict[str, type] = {
     "count": np.uint32,
     "viewpoints": np.uint8,
     "passes": np.uint8,
+    "top_m": np.float16,
     "first_seen_s": np.float64,
     "last_seen_s": np.float64,
     "mean_seen_s": np.float64,
@@ -164,6 +168,7 @@ class Chunk:
     count = _ScalarField()
     viewpoints = _ScalarField()
     passes = _ScalarField()
+    top_m = _ScalarField()
     first_seen_s = _ScalarField()
     last_seen_s = _ScalarField()
     mean_seen_s = _ScalarField()
@@ -261,9 +266,9 @@ class Chunk:
 
     def empty(self, slots: NDArray[np.integer]) -> None:
         """Empty some slots' evidence (a retired landmark, cleared STM): no direction, norm,
-        weight, count or viewpoints; the slots stay, and take a new stamp (see `touch`)."""
+        weight, count, viewpoints or height; the slots stay, and take a new stamp (see `touch`)."""
         self.direction[slots] = 0
-        for name in ("s_norm", "weight", "coherence_weight"):
+        for name in ("s_norm", "weight", "coherence_weight", "top_m"):
             getattr(self, name)[slots] = 0.0
         self.count[slots] = 0
         self.viewpoints[slots] = 0
@@ -312,7 +317,7 @@ class Chunk:
         """Bytes held for occupied cells (what a cell costs, not the spare capacity)."""
         per_cell = self.dim * self.direction.dtype.itemsize
         per_cell += 0 if self.code_scale is None else self.code_scale.itemsize
-        per_cell += sum(np.dtype(k).itemsize for k in SCALAR_FIELDS.values())
+        per_cell += SCALAR_RECORD.itemsize  # the record as held, padding included
         return self.size * per_cell + self._slot_of_local.nbytes
 
 

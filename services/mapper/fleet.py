@@ -454,8 +454,7 @@ class FleetMap:
                     if chunk is None or not np.any(present):
                         continue
                     sl = slots[present]
-                    cos = np.vecdot(chunk.direction[sl].astype(np.float32),
-                                    direction[members[present]])
+                    cos = np.vecdot(chunk.vectors(sl), direction[members[present]])
                     gone = sl[(chunk.s_norm[sl] > 0) & (cos < prom.contradiction_cos)]
                     if gone.size == 0:
                         continue
@@ -472,9 +471,10 @@ class FleetMap:
         retire_after_misses`): in every placed LTM layer, the landmarks within miss_range_m of
         the camera whose column the frame saw through (`rules.column_misses`) count a miss in
         their `passes` (an LTM cell's passes count its misses), those it saw holding something
-        start again at 0, and those that reach retire_after_misses misses are retired. The
-        margins grow by `pose_error_m`, the error the rover's drift may have put in its pose.
-        Returns the landmarks retired."""
+        start again at 0, and those that reach retire_after_misses misses are retired, with
+        the landmarks of the same thing beside them that no column can judge (`_retire_spill`).
+        The margins grow by `pose_error_m`, the error the rover's drift may have put in its
+        pose. Returns the landmarks retired."""
         own = piece.map_T_odom
         if own is None or frame.depth_m is None or frame.intrinsics is None \
                 or frame.layer_T_camera is None:
@@ -485,6 +485,7 @@ class FleetMap:
         cx, cy = float(map_T_camera[0, 3]), float(map_T_camera[1, 3])
         retired = 0
         gone_m: list[NDArray[np.float64]] = []
+        gone_vectors: list[NDArray[np.float32]] = []
         for rover in self.rovers.values():
             for layer, pose in rover.layers("ltm"):
                 if pose is None or not layer.chunks:
@@ -505,17 +506,76 @@ class FleetMap:
                             or key[1] > near[1] + span or key[1] + 1 < near[1] - span
                             or chunk.size == 0):
                         continue
-                    gone = self._judge_columns(chunk, camera_T_layer, layer_T_camera,
-                                               frame.depth_m, frame.intrinsics, changed,
-                                               pose_error_m)
+                    gone, vectors = self._judge_columns(chunk, camera_T_layer, layer_T_camera,
+                                                        frame.depth_m, frame.intrinsics,
+                                                        changed, pose_error_m)
                     if gone.size:
                         retired += int(gone.shape[0])
                         gone_m.append(_apply(pose, cell_centre(gone, res)))
+                        gone_vectors.append(vectors)
                 if changed:
                     layer.mark_dirty(changed)
         if gone_m:
-            self._clear_stm(np.concatenate(gone_m))
+            centres = np.concatenate(gone_m)
+            spill = self._retire_spill(centres, np.concatenate(gone_vectors))
+            retired += spill.shape[0]
+            self._clear_stm(np.concatenate([centres, spill]))
         return retired
+
+    def _retire_spill(self, centres_m: NDArray[np.float64],
+                      vectors: NDArray[np.float32]) -> NDArray[np.float64]:
+        """Retire, in every placed LTM layer, the landmarks within `miss_spill_cells` of those
+        just retired by misses (at `centres_m`, map frame, with their directions `vectors`)
+        that hold the same thing (cos >= contradiction_cos) and stand lower than every column
+        sample, and empty the STM cells that do: the cells at the foot of an object, which
+        took its label from the image tiles they shared with it, hold only floor points, and
+        no column test can judge them. Returns the centres of the landmarks retired."""
+        prom = self.config.promotion
+        lowest = min(prom.miss_heights_m)
+        r = prom.miss_spill_cells
+        offsets = np.array([(dx, dy) for dy in range(-r, r + 1) for dx in range(-r, r + 1)],
+                           np.int64)
+        out: list[NDArray[np.float64]] = [np.zeros((0, 2))]
+        for rover in self.rovers.values():
+            for memory in LAYER_MEMORIES:
+                for layer, pose in rover.layers(memory):
+                    if pose is None or not layer.chunks:
+                        continue
+                    spill = self._spill_in(layer, pose, centres_m, vectors, offsets, lowest)
+                    if memory == "ltm":
+                        out.append(spill)
+        return np.concatenate(out)
+
+    def _spill_in(self, layer: CellLayer, pose: NDArray[np.float64],
+                  centres_m: NDArray[np.float64], vectors: NDArray[np.float32],
+                  offsets: NDArray[np.int64], lowest_m: float) -> NDArray[np.float64]:
+        """One layer's part of `_retire_spill`: empties its low cells of the same thing near
+        `centres_m` and returns their centres (map frame)."""
+        prom, res = self.config.promotion, self.config.fusion.resolution_m
+        theirs = cell_of(_apply(np.linalg.inv(pose), centres_m), res)
+        beside = (theirs[:, None, :] + offsets[None]).reshape(-1, 2)
+        owner = np.repeat(np.arange(theirs.shape[0]), offsets.shape[0])
+        refs = layer.locate(beside, create=False)
+        out: list[NDArray[np.float64]] = [np.zeros((0, 2))]
+        changed = []
+        for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots, strict=True):
+            chunk = layer.chunks.get(key)
+            present = slots >= 0
+            if chunk is None or not np.any(present):
+                continue
+            sl = slots[present]
+            cos = np.vecdot(chunk.vectors(sl), vectors[owner[members[present]]])
+            gone = np.unique(sl[(chunk.s_norm[sl] > 0) & (chunk.top_m[sl] < lowest_m)
+                                & (cos >= prom.contradiction_cos)])
+            if gone.size == 0:
+                continue
+            out.append(_apply(pose, cell_centre(chunk.cells()[gone], res)))
+            chunk.passes[gone] = 0
+            chunk.empty(gone)
+            changed.append(key)
+        if changed:
+            layer.mark_dirty(changed)
+        return np.concatenate(out)
 
     def _clear_stm(self, centres_m: NDArray[np.float64]) -> None:
         """Empty every placed STM layer's cells under map-frame points: the evidence of what a
@@ -543,11 +603,12 @@ class FleetMap:
     def _judge_columns(self, chunk: Chunk, camera_T_layer: NDArray[np.float64],
                        layer_T_camera: NDArray[np.float64], depth_m: NDArray[np.float32],
                        intrinsics: Intrinsics, changed: list[tuple[int, int]],
-                       pose_error_m: float = 0.0) -> NDArray[np.int64]:
+                       pose_error_m: float = 0.0
+                       ) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
         """One chunk's part of `_expected_misses`: update its landmarks' misses, retire those
-        that reach the count; returns the retired cells (layer frame)."""
+        that reach the count; returns the retired cells (layer frame) and their directions."""
         prom, res = self.config.promotion, self.config.fusion.resolution_m
-        none = np.zeros((0, 2), np.int64)
+        none = (np.zeros((0, 2), np.int64), np.zeros((0, chunk.dim), np.float32))
         slots = np.flatnonzero(chunk.s_norm[:chunk.size] > 0)
         if slots.size == 0:
             return none
@@ -560,7 +621,8 @@ class FleetMap:
         u, v, expected = rules.column_depths(centres, prom.miss_heights_m, camera_T_layer,
                                              intrinsics)
         measured = np.where(np.isfinite(expected), depth_m[v, u], np.nan)
-        missing, present = rules.column_misses(expected, measured, prom, pose_error_m)
+        missing, present = rules.column_misses(expected, measured, prom, pose_error_m,
+                                               chunk.top_m[slots])
         old = chunk.passes[slots].astype(np.int64)
         misses = np.where(present, 0, np.minimum(old + missing, 255))
         moved = misses != old
@@ -568,13 +630,14 @@ class FleetMap:
             return none
         retire = misses >= prom.retire_after_misses
         gone = slots[retire]
+        vectors = chunk.vectors(gone)
         chunk.passes[slots[moved]] = misses[moved]
         if gone.size:
             chunk.passes[gone] = 0
             chunk.empty(gone)
         chunk.touch(slots[moved])
         changed.append(chunk.key)
-        return chunk.cells()[slots[retire]]
+        return chunk.cells()[gone], vectors
 
     def _support_layers(self, piece: Piece[Layers], cells: NDArray[np.int64], stamp_s: float
                         ) -> list[tuple[CellLayer, NDArray[np.float64]]]:
@@ -664,8 +727,7 @@ class FleetMap:
                          | (own_state["last_seen_s"][idx] + fusion.pass_gap_s
                             <= chunk.first_seen_s[sl]))
                 if np.any(apart):
-                    cos = np.vecdot(chunk.direction[sl].astype(np.float32),
-                                    own_state["direction"][idx])
+                    cos = np.vecdot(chunk.vectors(sl), own_state["direction"][idx])
                     counted = apart & (cos >= fusion.pass_agreement_cos)
                     np.add.at(passes, idx[counted], chunk.passes[sl][counted].astype(np.int64))
                 found.append((chunk, idx, sl))

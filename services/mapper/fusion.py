@@ -18,6 +18,8 @@ very same rules point by point):
 7. Passes: a new cell has 1; a cell unseen for `pass_gap_s` or more (t - last_seen) starts a new
    pass: passes + 1 when the frame's sum c'_p e_p has cos >= `pass_agreement_cos` with the
    cell's embedding before the frame, else 1 (something else stands there now).
+8. Height: top <- max(top, the highest of the frame's points in the cell above the layer's floor,
+   z = 0), kept in float16 (0 for a new cell; points below the floor raise nothing).
 
 The work grows with the frame's distinct (cell, tile pair) groups, not with points x D: all points
 of a group share one embedding, so the group's confidences are summed before touching vectors.
@@ -28,7 +30,7 @@ from __future__ import annotations
 import functools
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -71,6 +73,9 @@ class ProjectedFrame:
     """(P, D) unit point embedding of each (coarse, fine) tile pair of the sampling grid."""
     camera_xy_m: NDArray[np.float64]
     """Camera position in the layer's frame (for the viewpoint bins)."""
+    height_m: NDArray[np.float32] | None = None
+    """(N,) each point's height above the layer's floor (its z): how tall what the cell holds
+    is (rule 8). None: heights not known (every touched cell keeps its top)."""
     depth_m: NDArray[np.float32] | None = None
     """The whole depth image, `intrinsics` and `layer_T_camera` (4 x 4): what the camera saw
     where, for retirement by expected-but-missing observations (None: not kept)."""
@@ -79,6 +84,12 @@ class ProjectedFrame:
 
     def __len__(self) -> int:
         return int(self.pair.shape[0])
+
+    def subset(self, keep: NDArray[np.bool_]) -> ProjectedFrame:
+        """The same frame with only the points where `keep` is set."""
+        return replace(self, cells=self.cells[keep], pair=self.pair[keep],
+                       confidence=self.confidence[keep],
+                       height_m=None if self.height_m is None else self.height_m[keep])
 
 
 @dataclass(frozen=True)
@@ -106,6 +117,15 @@ class _PixelGrid:
         xy += layer_T_camera[:2, 3:4]
         xy /= resolution_m
         return np.floor(xy, out=xy).astype(np.int64).T
+
+    def heights(self, index: NDArray[np.int64], z_m: NDArray[np.float32],
+                layer_T_camera: NDArray[np.float64]) -> NDArray[np.float32]:
+        """(N,) layer-frame z of grid samples `index` at depths `z_m`: (R ray z + t)_z."""
+        along = layer_T_camera[2, :2] @ self.ray_xy.take(index, axis=1)
+        along += layer_T_camera[2, 2]
+        along *= z_m
+        along += layer_T_camera[2, 3]
+        return along.astype(np.float32)
 
     def mix(self, tiles: NDArray[np.float32], coarse_weight: float) -> NDArray[np.float32]:
         """(P, D) unit(w * unit(coarse tile) + (1 - w) * unit(fine tile)) for every pair.
@@ -171,6 +191,7 @@ def project_frame(
         confidence=rules.point_confidence(z, boost, config.fusion),
         pair_embeddings=mixed,
         camera_xy_m=np.asarray(layer_T_camera[:2, 3], np.float64),
+        height_m=grid.heights(index, z, layer_T_camera),
         depth_m=depth_m, intrinsics=intrinsics,
         layer_T_camera=np.asarray(layer_T_camera, np.float64),
     )
@@ -238,12 +259,23 @@ def fuse_frame(layer: CellLayer, frame: ProjectedFrame, fusion: FusionConfig) ->
         "count": state["count"] + points_per_cell,
         "viewpoints": state["viewpoints"] | view_bit,
         "passes": passes,
+        "top_m": _tops(state["top_m"], cell_of_point, frame.height_m),
         "last_seen_s": np.maximum(state["last_seen_s"], t),
         "mean_seen_s": mean_seen,
     }
     block.write(update)
     update["first_seen_s"] = state["first_seen_s"]
     return FusionResult(cells, len(frame), update)
+
+
+def _tops(top_m: NDArray[np.float16], cell_of_point: NDArray[np.int64],
+          height_m: NDArray[np.float32] | None) -> NDArray[np.float16]:
+    """Rule 8: each touched cell's top after this frame (the highest of its points, if higher)."""
+    if height_m is None:
+        return top_m
+    top = top_m.astype(np.float32)
+    np.maximum.at(top, cell_of_point, height_m)
+    return top.astype(np.float16)
 
 
 def _passes(state: dict[str, NDArray[np.generic]], added: NDArray[np.float32], stamp_s: float,
@@ -382,7 +414,8 @@ def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: Mapping
     chosen = candidate[passed]
     qualifies[chosen] = True
     _accumulate_landmarks(ltm, cells[chosen], direction[passed], coh[passed],
-                          (conf * coh01)[passed] * prom.gain, views[chosen], stamp_s, prom)
+                          (conf * coh01)[passed] * prom.gain, views[chosen], s["top_m"][chosen],
+                          stamp_s, prom)
     return Promotion(qualifies, np.ascontiguousarray(direction[passed], np.float32))
 
 
@@ -446,12 +479,14 @@ def _composed_stm(s: dict[str, NDArray[np.generic]], candidate: NDArray[np.int64
 def _accumulate_landmarks(ltm: CellLayer, cells: NDArray[np.int64],
                           stm_direction: NDArray[np.float32], stm_coherence: NDArray[np.float64],
                           evidence: NDArray[np.float64], viewpoints: NDArray[np.uint8],
-                          stamp_s: float, prom: PromotionConfig) -> None:
+                          top_m: NDArray[np.float16], stamp_s: float, prom: PromotionConfig
+                          ) -> None:
     """Add each cell's evidence x its STM mean vector (direction x coherence) to its landmark,
-    or replace a contradicted landmark (see `promote`)."""
+    or replace a contradicted landmark (see `promote`); the landmark's top is the higher of
+    its own and the STM cell's (the STM's alone for a replacement)."""
     block = ltm.block(cells, stamp_s)
     order = block.order
-    stm_direction, viewpoints = stm_direction[order], viewpoints[order]
+    stm_direction, viewpoints, top_m = stm_direction[order], viewpoints[order], top_m[order]
     old = block.state()
     cos = np.vecdot(stm_direction, old["direction"])
     replace = (old["s_norm"] > 0) & (cos < prom.contradiction_cos)
@@ -473,6 +508,7 @@ def _accumulate_landmarks(ltm: CellLayer, cells: NDArray[np.int64],
         "coherence_weight": coh_weight * scale,
         "count": np.where(replace, 0, old["count"]) + 1,
         "viewpoints": np.where(replace, 0, old["viewpoints"]).astype(np.uint8) | viewpoints,
+        "top_m": np.where(replace, top_m, np.maximum(old["top_m"], top_m)),
         "first_seen_s": np.where(replace, stamp_s, old["first_seen_s"]),
         "last_seen_s": np.maximum(old["last_seen_s"], stamp_s),
         "mean_seen_s": _mean_time(kept_weight, old["mean_seen_s"], ev, stamp_s),

@@ -157,7 +157,8 @@ class LandmarkCells:
 
 
 def landmarks(fleet: FleetMap) -> LandmarkCells:
-    """Every rover's LTM cells placed in the map and composed (weights add, masks OR)."""
+    """Every rover's LTM cells that hold a landmark (a retired one's slot stays, emptied),
+    placed in the map and composed (weights add, masks OR)."""
     fusion = fleet.config.fusion
     res = fusion.resolution_m
     cells, weights, masks = [], [], []
@@ -167,13 +168,14 @@ def landmarks(fleet: FleetMap) -> LandmarkCells:
                 continue  # an unplaced rover's evidence answers nothing
             shift = round(yaw_of(map_T_odom) / (2.0 * math.pi / fusion.viewpoint_bins))
             for chunk in layer:
-                if chunk.size == 0:
+                held = np.flatnonzero(chunk.s_norm[:chunk.size] > 0)  # not retired, emptied
+                if held.size == 0:
                     continue
-                centres = cell_centre(chunk.cells(), res)
+                centres = cell_centre(chunk.cells()[held], res)
                 moved = centres @ map_T_odom[:2, :2].T + map_T_odom[:2, 3]
                 cells.append(cell_of(moved, res))
-                weights.append(np.asarray(chunk.weight[:chunk.size], np.float64))
-                masks.append(rules.rotate_mask(chunk.viewpoints[:chunk.size], shift,
+                weights.append(np.asarray(chunk.weight[held], np.float64))
+                masks.append(rules.rotate_mask(chunk.viewpoints[held], shift,
                                                fusion.viewpoint_bins))
     if not cells:
         return LandmarkCells(np.zeros((0, 2), np.int64), np.zeros(0, np.float32), res)

@@ -27,6 +27,9 @@ class ReferenceCell:
     count: int = 0
     viewpoints: int = 0
     passes: int = 0
+    top_m: float = 0.0
+    """The highest point fused above the floor (z), kept as the fast code keeps it: float16 of
+    the float32 height."""
     first_seen_s: float = 0.0
     last_seen_s: float = 0.0
     mean_seen_s: float = 0.0
@@ -55,13 +58,14 @@ class ReferenceMap:
         prom, res = self.config.promotion, self.config.fusion.resolution_m
         camera_T_odom = np.linalg.inv(odom_T_camera)
         camera_xy = (float(odom_T_camera[0, 3]), float(odom_T_camera[1, 3]))
+        retired: list[tuple[tuple[int, int], NDArray[np.float64]]] = []
         for key, landmark in self.ltm.items():
             if not np.any(landmark.s):
                 continue
             x, y = (key[0] + 0.5) * res, (key[1] + 0.5) * res
             if math.hypot(x - camera_xy[0], y - camera_xy[1]) > prom.miss_range_m:
                 continue
-            through = ended = 0
+            through = ended = through_below = 0
             for h in prom.miss_heights_m:
                 cx, cy, cz = camera_T_odom[:3, :3] @ np.array([x, y, h]) + camera_T_odom[:3, 3]
                 if cz <= 1e-6:
@@ -76,21 +80,35 @@ class ReferenceMap:
                 margin = prom.miss_margin_m + prom.miss_margin_per_m * cz
                 if measured > cz + margin:
                     through += 1
+                    through_below += h <= landmark.top_m
                 elif abs(measured - cz) <= margin:
                     ended += 1
             if ended:
                 landmark.passes = 0
-            elif through >= prom.miss_min_samples:
+            elif through >= prom.miss_min_samples and through_below:
                 landmark.passes = min(landmark.passes + 1, 255)
             if landmark.passes >= prom.retire_after_misses:
-                landmark.s = np.zeros(self.dim)
-                landmark.weight = landmark.coherence_weight = 0.0
-                landmark.count = landmark.viewpoints = landmark.passes = 0
-                cell = self.stm.get(key)
-                if cell is not None:
-                    cell.s = np.zeros(self.dim)
-                    cell.weight = cell.coherence_weight = 0.0
-                    cell.count = cell.viewpoints = cell.passes = 0
+                retired.append((key, landmark.s))
+                self._empty_place(key)
+        # The lower landmarks and STM cells of the same thing near each one retired go with it.
+        lowest, r = min(prom.miss_heights_m), prom.miss_spill_cells
+        for (x, y), s in retired:
+            for dx in range(-r, r + 1):
+                for dy in range(-r, r + 1):
+                    for memory in (self.ltm, self.stm):
+                        near = memory.get((x + dx, y + dy))
+                        if near is None or not np.any(near.s) or near.top_m >= lowest:
+                            continue
+                        cos = float(near.s @ s) / float(np.linalg.norm(near.s)
+                                                        * np.linalg.norm(s))
+                        if cos >= prom.contradiction_cos:
+                            _empty(near, self.dim)
+
+    def _empty_place(self, key: tuple[int, int]) -> None:
+        """Retire the landmark at `key` and empty the STM cell there."""
+        for cell in (self.ltm.get(key), self.stm.get(key)):
+            if cell is not None:
+                _empty(cell, self.dim)
 
     def fuse(self, depth_m: NDArray[np.float32], intrinsics: Intrinsics,
              odom_T_camera: NDArray[np.float64], tile_embeddings: NDArray[np.floating],
@@ -102,6 +120,7 @@ class ReferenceMap:
         boost = w * coarse.boost + (1 - w) * fine.boost
         before: dict[tuple[int, int], NDArray[np.float64] | None] = {}
         added: dict[tuple[int, int], NDArray[np.float64]] = {}
+        highest: dict[tuple[int, int], float] = {}
         camera_xy = (float(odom_T_camera[0, 3]), float(odom_T_camera[1, 3]))
         height, width = depth_m.shape
         offset = sampling.stride_px // 2
@@ -154,6 +173,7 @@ class ReferenceMap:
                 cell.weight += c
                 cell.coherence_weight += c
                 cell.count += 1
+                highest[key] = max(highest.get(key, -math.inf), float(world[2]))
 
         for key in before:
             cell = self.stm[key]
@@ -168,6 +188,7 @@ class ReferenceMap:
                 cos = float(a @ direction) / norm if norm > 0 else 0.0
                 cell.passes = cell.passes + 1 if cos >= fusion.pass_agreement_cos else 1
             cell.passes = min(max(cell.passes, 1), 255)
+            cell.top_m = max(cell.top_m, float(np.float16(np.float32(highest[key]))))
             cx = (key[0] + 0.5) * fusion.resolution_m
             cy = (key[1] + 0.5) * fusion.resolution_m
             bearing = math.atan2(camera_xy[1] - cy, camera_xy[0] - cx) % (2 * math.pi)
@@ -216,6 +237,7 @@ class ReferenceMap:
                 landmark.s = np.zeros(self.dim)
                 landmark.weight = landmark.coherence_weight = 0.0
                 landmark.count = landmark.viewpoints = 0
+                landmark.top_m = 0.0
                 landmark.first_seen_s = stamp_s
             landmark.s = landmark.s + evidence * mean_vec
             landmark.mean_seen_s = ((landmark.weight * landmark.mean_seen_s + evidence * stamp_s)
@@ -224,6 +246,7 @@ class ReferenceMap:
             landmark.coherence_weight += evidence
             landmark.count += 1
             landmark.viewpoints |= cell.viewpoints
+            landmark.top_m = max(landmark.top_m, cell.top_m)
             if landmark.weight > prom.ltm_weight_cap:
                 f = prom.ltm_weight_cap / landmark.weight
                 landmark.s, landmark.weight, landmark.coherence_weight = (
@@ -246,6 +269,13 @@ class ReferenceMap:
         landmark.s = np.zeros(self.dim)
         landmark.weight = landmark.coherence_weight = 0.0
         landmark.count = landmark.viewpoints = 0
+        landmark.top_m = 0.0
+
+
+def _empty(cell: ReferenceCell, dim: int) -> None:
+    cell.s = np.zeros(dim)
+    cell.weight = cell.coherence_weight = cell.top_m = 0.0
+    cell.count = cell.viewpoints = cell.passes = 0
 
 
 def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -142,15 +142,18 @@ def column_depths(centres_xy_m: NDArray[np.floating], heights_m: tuple[float, ..
 
 
 def column_misses(expected_z_m: NDArray[np.floating], measured_z_m: NDArray[np.floating],
-                  promotion: PromotionConfig, pose_error_m: float = 0.0
+                  promotion: PromotionConfig, pose_error_m: float = 0.0,
+                  top_m: NDArray[np.floating] | None = None
                   ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Per column (row) of samples: (missing, present). With the margin m = miss_margin_m +
     miss_margin_per_m * expected + pose_error_m (what drift may have put in the camera's
     pose since SLAM last fixed it), a sample whose ray went on past it (measured > expected + m)
     was seen through, one whose ray ended at it (|measured - expected| <= m) was seen holding
     something; a nearer surface (measured < expected - m), no depth or no pixel says nothing.
-    missing: at least miss_min_samples samples seen and every one seen through (the place was
-    in view and nothing stood there); present: some sample ended at it."""
+    missing: at least miss_min_samples samples seen, every one seen through, and one of them
+    at or below the landmark's `top_m` (its evidence's height; None: any height): above a
+    landmark there is free space whether it stands there or not, so a column seen through
+    above it alone says nothing of it (the floor, a rug); present: some sample ended at it."""
     expected = np.asarray(expected_z_m, np.float64)
     measured = np.asarray(measured_z_m, np.float64)
     valid = np.isfinite(expected) & np.isfinite(measured)
@@ -161,4 +164,8 @@ def column_misses(expected_z_m: NDArray[np.floating], measured_z_m: NDArray[np.f
         ended = valid & (np.abs(measured - expected) <= margin)
     seen = np.count_nonzero(through | ended, axis=1)
     missing = (seen >= promotion.miss_min_samples) & (np.count_nonzero(ended, axis=1) == 0)
+    if top_m is not None:
+        heights = np.asarray(promotion.miss_heights_m, np.float64)
+        below = heights[None, :] <= np.asarray(top_m, np.float64)[:, None]
+        missing &= (through & below).any(axis=1)
     return missing, ended.any(axis=1)

@@ -146,8 +146,7 @@ class MapperShard:
         self.points_left += len(frame) - kept
         if kept == len(frame):
             return frame
-        return replace(frame, cells=frame.cells[keep], pair=frame.pair[keep],
-                       confidence=frame.confidence[keep])
+        return frame.subset(keep)
 
     # -- questions ----------------------------------------------------------------------
 

@@ -40,10 +40,10 @@ from crossmaps.shared.config import MappingConfig
 logger = logging.getLogger(__name__)
 
 APPLICATION_ID = 0x43524D50  # "CRMP"
-SCHEMA_VERSION = 3
-"""3: a cell's `passes` (promotion by separate passes). 2: submaps (pieces of layers with
-their transforms) and rover tracks. Older files are refused: re-map from the rovers, or keep a
-build that reads them."""
+SCHEMA_VERSION = 4
+"""4: a cell's `top_m` (how tall its evidence stands). 3: a cell's `passes` (promotion by
+separate passes). 2: submaps (pieces of layers with their transforms) and rover tracks.
+Older files are refused: re-map from the rovers, or keep a build that reads them."""
 SQLITE_MAGIC = b"SQLite format 3\x00"
 _ARRAY_COLUMNS = ("direction", *SCALAR_FIELDS)
 SETTLED_PIECE = -1
