@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from crossmaps.bench.shards import map_chunks
 from crossmaps.services.encoder.embedder import FrameForEncoding
 from crossmaps.services.encoder.oracle import LabelOracleEmbedder
 from crossmaps.services.mapper import scoring
@@ -199,22 +200,127 @@ def test_stitch_places_rasters_by_whole_cells() -> None:
                                                    np.float32))
 
 
-def test_missed_frames_are_those_fused_elsewhere_in_the_gap() -> None:
-    """Restored up to 10 s; the others fused frames at 10 (kept), 10.5, 11 and 11.5 (one
-    reported twice, by two mappers); this shard's first new frame is at 11.5: 2 missed."""
+def _update(seq: int, stamp: float, rover: str = "r") -> wire.MapUpdate:
+    return wire.MapUpdate(rover_id=rover, seq=seq, stamp_s=stamp, cells_updated=0,
+                          cells_stm=0, cells_ltm=0, fused_wall_s=1.0)
+
+
+def test_missed_frames_are_judged_once_a_newer_frame_is_fused() -> None:
+    """Restored up to 10 s. The others fused 10 (the file holds it), 10.5, 11 (reported twice,
+    by two mappers), 11.5 and 12; this shard fuses 10.5 and, the history no longer holding
+    11, goes on at 11.5: 11 is missed, once; 12 is not judged until a newer frame is fused
+    here, then it is not missed since this shard fused it."""
     from crossmaps.services.mapper.sharding import MissedFrames
 
-    def update(seq: int, stamp: float, rover: str = "r") -> wire.MapUpdate:
-        return wire.MapUpdate(rover_id=rover, seq=seq, stamp_s=stamp, cells_updated=0,
-                              cells_stm=0, cells_ltm=0, fused_wall_s=1.0)
-
     missed = MissedFrames({"r": 10.0})
-    for u in (update(20, 10.0), update(21, 10.5), update(22, 11.0), update(22, 11.0)):
+    assert missed.holds("r", 10.0) and not missed.holds("r", 10.5)
+    assert not missed.holds("q", -1e9)  # a rover the file never saw
+    for u in (_update(20, 10.0), _update(21, 10.5), _update(22, 11.0), _update(22, 11.0)):
         missed.seen(u)
-    assert missed.count() == 2  # no new frame yet: the gap is still open
+    assert missed.count() == 0  # nothing fused here yet: 10.5 and 11 may still come
+    missed.fused("r", 10.5)
+    assert missed.count() == 0
     missed.fused("r", 11.5)
-    missed.seen(update(23, 11.5))  # this shard's own and the others' update of it
-    missed.seen(update(24, 12.0))
-    missed.seen(update(5, 3.0, rover="q"))  # a rover new to it: its first frame closes the gap
-    missed.fused("q", 3.0)
+    assert missed.count() == 1  # 11 is older than a frame fused here
+    missed.seen(_update(23, 11.5))  # the others' update of a frame fused here
+    missed.seen(_update(22, 11.0))  # a third mapper's late update of the missed one
+    missed.seen(_update(24, 12.0))
+    missed.seen(_update(5, 3.0, rover="q"))  # a rover new to this shard
+    assert missed.count() == 1
+    missed.fused("r", 12.0)
+    missed.fused("r", 12.5)
+    missed.seen(_update(25, 12.2))  # older than 12.5, never fused here: missed at once
     assert missed.count() == 2
+    missed.fused("q", 3.5)
+    assert missed.count() == 3  # q's 3.0 came before its first frame here
+
+
+def _layers(fleet: FleetMap) -> dict[tuple, dict[str, np.ndarray]]:
+    """Every chunk's arrays, with its cells, by (rover, piece, memory, chunk key)."""
+    return {key: {**chunk.arrays(), "cells": chunk.cells()} for key, chunk in map_chunks(fleet)}
+
+
+def assert_same_map(a: FleetMap, b: FleetMap) -> None:
+    """Bit for bit: the same chunks, cells, slots and values; the same rover records."""
+    left, right = _layers(a), _layers(b)
+    assert left.keys() == right.keys()
+    for key, arrays in left.items():
+        assert arrays.keys() == right[key].keys(), key
+        for name, values in arrays.items():
+            np.testing.assert_array_equal(values, right[key][name], f"{key} {name}")
+            assert values.dtype == right[key][name].dtype
+    assert {r: (s.frames_fused, s.last_stamp_s) for r, s in a.rovers.items()} == \
+        {r: (s.frames_fused, s.last_stamp_s) for r, s in b.rovers.items()}
+
+
+@pytest.fixture(scope="module")
+def stream():
+    """The drifting square's first 80 frames, projected, for shard b of three (regions of one
+    8-cell chunk), placed at the identity."""
+    oracle = LabelOracleEmbedder()
+    world = SimWorld(scenario_from_toml(DRIFTING_SQUARE))
+    config = small_config().replace(fusion={"resolution_m": 0.1, "chunk_cells": 8})
+    layout = TileLayout.from_config(config.tiling, world.intrinsics.width,
+                                    world.intrinsics.height)
+    frames = []
+    for i, frame in enumerate(world):
+        if i >= 80:
+            break
+        tiles = oracle.embed_tiles([FrameForEncoding(frame.rgb, frame.class_image,
+                                                     frame.class_names, frame.stamp_s)], layout)
+        frames.append((frame.stamp_s, project(config, frame.stamp_s, frame.depth_m,
+                                              frame.intrinsics, frame.odom_T_camera, tiles[0],
+                                              layout), frame.odom_T_camera))
+    return config, oracle.dim, frames, MapperShard("b", ShardConfig(shard_ids=SHARDS,
+                                                                    region_chunks=1), config)
+
+
+@pytest.mark.parametrize("history_from", [30, 45])
+def test_a_restarted_shard_replays_its_history_into_the_map_that_never_died(
+        stream, tmp_path, history_from):
+    """Shard b commits after frame 40 and dies after frame 50 (41-50 were fused, not
+    committed); restarted from its file, it is given the publishers' histories from frame
+    `history_from` on (30: from before the file's stamp, the frames the file holds skipped;
+    45: the history no longer holds 41-44) and the live frames after them, and the others'
+    updates of every frame. With the whole history its map is, bit for bit, the map of a
+    shard that never died, and nothing is counted missed; with the short one, the four frames
+    are counted missed, and the map is the one that never had them."""
+    from crossmaps.services.mapper.sharding import MissedFrames
+    from crossmaps.services.mapper.store import MapStore, snapshot_dirty
+
+    config, dim, frames, shard = stream
+    never_died, died = FleetMap(config, dim), FleetMap(config, dim)
+    path = tmp_path / "b.sqlite"
+    for i, (_, projected, pose) in enumerate(frames):
+        never_died.integrate_projected("r", projected, pose, shard.select)
+        if i <= 50:
+            died.integrate_projected("r", projected, pose, shard.select)
+        if i == 40:
+            with MapStore(path, config, dim, "oracle") as store:
+                store.commit(*snapshot_dirty(died))
+    restarted = FleetMap(config, dim)
+    with MapStore(path, config, dim, "oracle") as store:
+        store.load_into(restarted)
+    assert restarted.rovers["r"].last_stamp_s == frames[40][0]
+    missed = MissedFrames({"r": restarted.rovers["r"].last_stamp_s})
+    held = 0
+    for i, (stamp, projected, pose) in enumerate(frames):
+        missed.seen(_update(i, stamp))  # the others fuse every frame (in the order it comes)
+        if i < history_from:
+            continue  # the history begins here
+        if missed.holds("r", stamp):
+            held += 1
+            continue
+        restarted.integrate_projected("r", projected, pose, shard.select)
+        missed.fused("r", stamp)
+    lost = range(41, history_from)
+    assert held == max(0, 41 - history_from)
+    assert missed.count() == len(lost)
+    if not lost:
+        assert_same_map(restarted, never_died)
+        return
+    without = FleetMap(config, dim)  # the map of a shard that never had the lost frames
+    for i, (_, projected, pose) in enumerate(frames):
+        if i not in lost:
+            without.integrate_projected("r", projected, pose, shard.select)
+    assert_same_map(restarted, without)

@@ -63,7 +63,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory):
     try:
         processes.spawn("router", "router", "--listen", endpoint)
         processes.spawn("encoder", "encoder", "--connect", endpoint, "--encoder", "oracle")
-        processes.spawn("whole", "mapper", "--connect", endpoint)
+        processes.spawn("whole", "mapper", "--connect", endpoint, "--store",
+                        str(tmp / "whole.sqlite"))
         for shard in SHARDS:
             processes.spawn(f"shard-{shard}", *_shard_argv(endpoint, shard, tmp, config))
         processes.spawn("query", "query", "--connect", endpoint, "--http",
@@ -183,11 +184,16 @@ def test_a_shard_restarts_from_its_store_and_answers_as_before(stack):
         assert [(t.x_m, t.y_m) for t in got.targets] == [(t.x_m, t.y_m) for t in want.targets]
 
 
-def test_frames_a_shard_misses_while_killed_are_counted(stack):
+def test_a_shard_killed_under_a_stream_loses_no_frame_and_doubles_none(stack):
     """A second rover streams (in real time); shard c is SIGKILLed in the middle and restarted
-    from its file while the stream goes on: the frames it never fused (its last commit
-    interval and its time down) are counted, so that its rover1 frames plus the count are the
-    whole mapper's."""
+    from its file while the stream goes on. The frames of its last commit interval and of its
+    time down come back from the bridge's and the encoder's caches: it fuses every frame of
+    rover1 the whole mapper fused, none twice, and counts none missed; its map file then
+    holds, bit for bit, the whole map's cells in its regions, as shard a's (never killed)
+    does."""
+    from crossmaps.bench.shards import cells_unlike_whole
+    from crossmaps.shared.config import MappingConfig
+
     endpoint, _, processes, session, tmp, config = stack
     processes.spawn("bridge1", "bridge", "--connect", endpoint, "--source", "sim:small-clean",
                     "--source-option", "rover_index=1", "--source-option", "rover_count=2",
@@ -199,6 +205,7 @@ def test_frames_a_shard_misses_while_killed_are_counted(stack):
         time.sleep(0.1)
     processes.running["shard-c"].kill()
     processes.running["shard-c"].wait()
+    killed_at = _counters(session, "mapper")["rover_frames.rover1"]
     time.sleep(1.0)
     processes.spawn("shard-c", *_shard_argv(endpoint, "c", tmp, config))
     assert processes.wait("bridge1", 300) == 0, processes.logs()
@@ -206,12 +213,23 @@ def test_frames_a_shard_misses_while_killed_are_counted(stack):
     while True:
         whole, shard = _counters(session, "mapper"), _counters(session, "c")
         frames = whole.get("rover_frames.rover1", 0)
-        done = shard.get("rover_frames.rover1", 0) + shard.get("shard.frames_missed", 0)
-        if frames > 20 and done == frames:
+        if frames > killed_at and shard.get("rover_frames.rover1") == frames \
+                and shard.get("queue", 1) == 0:
             break
         assert time.monotonic() < deadline, (whole, shard, processes.logs())
         time.sleep(0.5)
-    assert shard["shard.frames_missed"] > 0 and shard["frames_fused"] > 0, shard  # after restart
-    assert shard["rover_frames.rover0"] == whole["rover_frames.rover0"]
-    print(f"rover1: {frames} frames; shard c fused {shard['rover_frames.rover1']}, "
-          f"missed {shard['shard.frames_missed']}")
+    restored = shard["restored_stamp_ms.rover1"] / 1e3
+    assert shard["frames_fused"] > 0 and shard["shard.frames_held"] > 0, shard  # replayed
+    assert shard["shard.frames_missed"] == 0, shard
+    assert shard.get("drop.queue_full", 0) == 0 and shard["rover_frames.rover0"] == \
+        whole["rover_frames.rover0"], shard
+    print(f"rover1: {frames} frames, killed at {killed_at}, file up to {restored:.1f} s; "
+          f"shard c fused {shard['frames_fused']} after its restart, skipped "
+          f"{shard['shard.frames_held']} its file held")
+    for name in ("shard-c", "shard-a", "whole"):  # they commit as they stop
+        processes.stop(name)
+    mapping = MappingConfig()
+    for shard_id in ("a", "c"):
+        cells, unlike = cells_unlike_whole(tmp / f"{shard_id}.sqlite", tmp / "whole.sqlite",
+                                           mapping)
+        assert cells > 0 and unlike == 0, (shard_id, cells, unlike)

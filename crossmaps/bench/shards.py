@@ -19,25 +19,28 @@ a split map's background is the quantile of its shards' samples, close but not t
 
 Then one shard is killed (SIGKILL) and a question asked: `partial_answers_flagged` counts the
 answers that came back within the deadline flagged partial with the missing shard named
-(`partial_answer_ms`). Not reported: `migrated_cells` (migration across borders is not built)
-and `frames_lost_on_shard_kill` (a restarted shard counts the frames it missed,
-`shard.frames_missed`, which tests/test_shards_stack.py checks under a stream; this bench
-streams nothing).
+(`partial_answer_ms`). Then a shard is killed under a stream and restarted from its file
+(`shard_kill_under_stream`: its own small stack, as the big map's model is no encoder's):
+`frames_lost_on_shard_kill` and `frames_doubled_on_shard_kill` compare its file with a whole
+mapper's that never died, `killed_shard_cells_unlike_whole` its cells with the whole map's,
+bit for bit. Not reported: `migrated_cells` (migration across borders is not built).
 """
 
 from __future__ import annotations
 
 import gc
+import signal
 import statistics
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from crossmaps.bench.bigmap import FLOOR_KINDS, OBJECT_KINDS, WALL_KINDS, room_site
 from crossmaps.bench.probe import machine_probe_ms
-from crossmaps.tools.procs import free_port, services
+from crossmaps.tools.procs import free_port, services, sim_bridge_argv
 
 MODEL_ID = "bench:shards"
 DEADLINE_S = 120.0
@@ -82,6 +85,149 @@ def _commit(path: Path, layers: list, config, dim: int) -> int:
         chunks, rovers = snapshot_dirty(fleet)
         store.commit(chunks, rovers)
     return sum(fleet.cell_counts().values())
+
+
+def _load(path: Path, config):
+    """The map a map file holds (a FleetMap)."""
+    from crossmaps.services.mapper.fleet import FleetMap
+    from crossmaps.services.mapper.store import MapStore, read_map_meta
+
+    meta = read_map_meta(path)
+    if meta is None:
+        raise RuntimeError(f"{path}: no map file")
+    fleet = FleetMap(config, int(meta["dim"]), default_map_T_odom=None)
+    with MapStore(path, config, int(meta["dim"]), meta["model_id"], read_only=True) as store:
+        store.load_into(fleet)
+    return fleet
+
+
+def map_chunks(fleet) -> Iterator[tuple[tuple, object]]:
+    """Every occupied chunk of a map, keyed (rover, piece, memory, chunk key): each rover's
+    pieces and its settled layers, the whole state fusion writes."""
+    for rover_id, rover in fleet.rovers.items():
+        owned = [(p.piece_id, p.layers) for p in rover.track.pieces]
+        owned.append(("settled", rover.track.settled))
+        for piece_id, layers in owned:
+            for memory in ("stm", "ltm"):
+                for key, chunk in layers[memory].chunks.items():
+                    if chunk.size:
+                        yield (rover_id, piece_id, memory, key), chunk
+
+
+def _per_cell(path: Path, config) -> dict[tuple, dict[str, np.ndarray]]:
+    """A map file's cells, by (rover, piece, memory, cell), each with its values."""
+    out = {}
+    for (rover_id, piece_id, memory, _), chunk in map_chunks(_load(path, config)):
+        arrays = chunk.arrays()
+        for i, cell in enumerate(chunk.cells().tolist()):
+            out[(rover_id, piece_id, memory, tuple(cell))] = {
+                name: values[i] for name, values in arrays.items()}
+    return out
+
+
+def cells_unlike_whole(shard_path: Path, whole_path: Path, config) -> tuple[int, int]:
+    """(cells in a shard's map file, those not bit for bit the whole map's same cell): a shard
+    holds exactly the one map's cells in its regions (`sharding.py`), so a shard that lost a
+    frame, or fused one twice, differs from the whole map in the cells it touched."""
+    shard, whole = _per_cell(shard_path, config), _per_cell(whole_path, config)
+    unlike = 0
+    for key, values in shard.items():
+        other = whole.get(key)
+        unlike += other is None or any(
+            v.dtype != other[name].dtype or not np.array_equal(v, other[name], equal_nan=True)
+            for name, v in values.items())
+    return len(shard), unlike
+
+
+STREAM_KILL_AFTER = 20
+"""Frames of the stream the whole mapper fuses before a shard is killed under it."""
+STREAM_RESTART_S = 1.0
+"""How long the killed shard stays down before it is started again (its start-up adds more)."""
+
+
+def shard_kill_under_stream(root: Path, shards: int, timeout_s: float = 300.0) -> dict:
+    """A rover streams (sim:small-clean, rover 1 of 2, in real time: 47 s) through an oracle
+    encoder into a whole mapper and `shards` mapper shards (regions of one chunk), each with
+    a map file; after STREAM_KILL_AFTER frames the last shard is SIGKILLed, and started
+    again from its file STREAM_RESTART_S later while the stream goes on. Once the stream has
+    ended and every mapper has fused what it will, every process commits as it stops and the
+    killed shard's file is compared with the whole mapper's: `frames_lost_on_shard_kill` and
+    `frames_doubled_on_shard_kill` from the rover's frames in each (the file's record, the
+    frames restored included), `killed_shard_cells_unlike_whole` the cells of the killed
+    shard not bit for bit the whole map's (0: it holds exactly the one map's cells in its
+    regions, as a shard that never died), `killed_shard_frames_missed` its own count of the
+    frames it knows it never fused, and `killed_shard_frames_held` the frames of the
+    replayed histories its file already held."""
+    from crossmaps.shared.client import MapClient
+    from crossmaps.shared.config import MappingConfig
+    from crossmaps.shared.transport import ZenohFlags, open_session
+
+    ids = tuple(f"shard{i}" for i in range(shards))
+    killed = ids[-1]
+    toml = root / "stream.toml"
+    toml.write_text(f"[shards]\nshard_ids = [{', '.join(f'{i!r}' for i in ids)}]\n"
+                    "region_chunks = 1\n".replace("'", '"'))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def shard_argv(shard: str) -> list[str]:
+        return ["mapper", "--connect", endpoint, "--store", str(root / f"stream-{shard}.sqlite"),
+                "--shard-id", shard, "--mapper-config", str(toml)]
+
+    with services(root / "stream-logs") as procs, \
+            open_session(ZenohFlags(connect=(endpoint,))) as session:
+        procs.spawn("router", "router", "--listen", endpoint)
+        procs.spawn("encoder", "encoder", "--connect", endpoint, "--encoder", "oracle")
+        procs.spawn("whole", "mapper", "--connect", endpoint, "--store",
+                    str(root / "stream-whole.sqlite"))
+        for shard in ids:
+            procs.spawn(shard, *shard_argv(shard))
+        for name in ("encoder", "whole", *ids):
+            procs.wait_log(name, "ready", 120)
+        client = MapClient(session)
+
+        def counters() -> dict[str, dict[str, int]]:
+            return {h.instance_id: dict(h.counters) for h in client.health("mapper")}
+
+        procs.spawn("bridge", *sim_bridge_argv(["--connect", endpoint], "small-clean", 1, 2,
+                                               "1"))
+        deadline = time.monotonic() + timeout_s
+        while counters().get("mapper", {}).get("rover_frames.rover1", 0) < STREAM_KILL_AFTER:
+            if time.monotonic() > deadline or procs.exited("bridge"):
+                raise RuntimeError(f"the stream never reached the mappers\n{procs.logs()}")
+            time.sleep(0.1)
+        procs.kill(killed)
+        time.sleep(STREAM_RESTART_S)
+        procs.spawn(killed, *shard_argv(killed))
+        while procs.exited("bridge").get("bridge") is None:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the stream did not end\n{procs.logs()}")
+            time.sleep(0.5)
+        settled, last = 0, None
+        while settled < 4 and time.monotonic() < deadline:  # 2 s of nothing new anywhere
+            now = counters()
+            seen = {k: (c.get("frames_fused"), c.get("queue")) for k, c in now.items()}
+            settled = settled + 1 if seen == last and all(q == 0 for _, q in seen.values()) \
+                else 0
+            last = seen
+            time.sleep(0.5)
+        after = now.get(killed, {})
+        for name in (killed, "whole"):  # each commits as it stops
+            procs.running[name].send_signal(signal.SIGTERM)
+            procs.running[name].wait(60)
+
+    def frames(path: Path) -> int:
+        rover = _load(path, MappingConfig()).rovers.get("rover1")
+        return 0 if rover is None else rover.frames_fused
+
+    whole, shard = frames(root / "stream-whole.sqlite"), frames(root / f"stream-{killed}.sqlite")
+    cells, unlike = cells_unlike_whole(root / f"stream-{killed}.sqlite",
+                                       root / "stream-whole.sqlite", MappingConfig())
+    return {"stream_frames": whole, "frames_lost_on_shard_kill": max(0, whole - shard),
+            "frames_doubled_on_shard_kill": max(0, shard - whole),
+            "killed_shard_cells": cells, "killed_shard_cells_unlike_whole": unlike,
+            "killed_shard_frames_missed": after.get("shard.frames_missed", -1),
+            "killed_shard_frames_held": after.get("shard.frames_held", -1),
+            "killed_shard_frames_fused_after_restart": after.get("frames_fused", -1)}
 
 
 def _questions(protos: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -186,6 +332,7 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
                 partial, partial_ms = sharded(_questions(protos, 1, rng)[0])
                 flagged = int(partial.partial and partial.missing_shards == (ids[-1],)
                               and bool(partial.missing_regions))
+        kill = shard_kill_under_stream(root, shards)
         p50_single, p50_sharded = statistics.median(single_ms), statistics.median(sharded_ms)
     return {
         "cells": whole_cells, "shards": shards, "shard_cells": list(shard_cells.values()),
@@ -201,6 +348,7 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
         "shard_background_ms_mean": phases["background"],
         "shard_answer_ms_mean": phases["answer"],
         "partial_answers_flagged": flagged, "partial_answer_ms": round(partial_ms, 1),
+        **kill,
         "build_s": round(build_s, 1), "commit_s": round(commit_s, 1),
         "restart_s": round(restart_s, 1),
         "machine_probe_ms": round((probe_before + machine_probe_ms()) / 2, 1),

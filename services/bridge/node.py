@@ -71,6 +71,25 @@ def declare_correction_publisher(session: zenoh.Session, keys: wire.Keys, rover_
         publisher_detection=True)
 
 
+def declare_frame_publisher(session: zenoh.Session, keys: wire.Keys, rover_id: str,
+                            cache_samples: int, replay: bool) -> zext.AdvancedPublisher:
+    """A rover's frames, the last `cache_samples` kept (`put` only adds to memory: it never
+    waits for a subscriber), with sequence numbers and heartbeats: a mapper shard restarted
+    from its map file recovers the frames it missed, in order, from the cache. Live, a frame
+    that meets a congested link is dropped (the rover must never wait on the network; a
+    subscriber with recovery fetches it from the cache); a replay at --speed max has one frame
+    in flight and must lose none (BLOCK: a router that drops a frame's fragments on its way to
+    the mapper, its queue full for a moment as on a loaded host, while the encoder gets them
+    leaves tiles with no frame)."""
+    return zext.declare_advanced_publisher(
+        session, keys.frame(rover_id), encoding=zenoh.Encoding(wire.encoding_of(wire.Frame)),
+        congestion_control=(zenoh.CongestionControl.BLOCK if replay
+                            else zenoh.CongestionControl.DROP),
+        cache=zext.CacheConfig(cache_samples),
+        sample_miss_detection=zext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
+        publisher_detection=True)
+
+
 class CorrectionSender:
     """Puts a rover's corrections on a thread of its own, in order, so that the frame loop
     never waits for them: `send` only queues (at most `capacity`, the oldest dropped and
@@ -247,11 +266,18 @@ class BridgeConfig:
     """At start, how long to wait for a subscriber of our frames (an encoder, the mapper)."""
     correction_drain_s: float = 10.0
     """At the end, how long queued corrections may take to go out."""
+    frame_cache_samples: int = 128
+    """Frames the frame publisher keeps (`declare_frame_publisher`) for a mapper shard that
+    restarted or lost some on the way (its advanced subscriber asks for them): 12.8 s at
+    10 Hz. A 320 x 240 frame (JPEG colour, PNG depth) is ~60-140 kB on the wire, so 128 cost
+    at most ~18 MB of the rover's memory."""
 
     def __post_init__(self) -> None:
         wire.validate_rover_id(self.rover_id)
         if not self.speed > 0:
             raise ValueError("speed must be > 0 (math.inf for max)")
+        if self.frame_cache_samples < 1:
+            raise ValueError("frame_cache_samples must be >= 1")
 
 
 @dataclass
@@ -394,15 +420,11 @@ class Bridge:
         stop = stop or threading.Event()
         cfg, keys = self.config, self.keys
         token = self.session.liveliness().declare_token(keys.rover_alive(cfg.rover_id))
-        # Live, a frame that meets a congested link is dropped: the rover must never wait on
-        # the network. A replay at --speed max has one frame in flight and must lose none: a
-        # router that drops a frame's fragments on its way to the mapper (its queue full for a
-        # moment, as on a loaded host) while the encoder gets them leaves tiles with no frame.
         replay = math.isinf(cfg.speed)
-        frames = self.session.declare_publisher(
-            keys.frame(cfg.rover_id), encoding=zenoh.Encoding(wire.encoding_of(wire.Frame)),
-            congestion_control=(zenoh.CongestionControl.BLOCK if replay
-                                else zenoh.CongestionControl.DROP))
+        frames = declare_frame_publisher(self.session, keys, cfg.rover_id,
+                                         cfg.frame_cache_samples, replay)
+        # Never put on: its matching status says whether our frames reach a subscriber.
+        matching = self.session.declare_publisher(keys.frame(cfg.rover_id))
         corrections = CorrectionSender(self.session, keys, cfg.rover_id)
         # Acknowledgements are heard at any speed (the account at the end); only a replay
         # waits for them, watching the pipeline meanwhile.
@@ -417,7 +439,7 @@ class Bridge:
                     "corrections_pending": corrections.pending(), **source.stats()}
 
         health = HealthResponder(self.session, keys, "bridge", cfg.rover_id, counters)
-        self._wait_for_subscribers(frames, stop, watch)
+        self._wait_for_subscribers(matching, stop, watch)
         start_wall = time.monotonic()
         first_stamp: float | None = None
         last_progress = start_wall
@@ -462,6 +484,7 @@ class Bridge:
             for entity in reversed(updates):
                 entity.undeclare()
             health.close()
+            matching.undeclare()
             frames.undeclare()
             corrections.close(cfg.correction_drain_s)
             self._count_corrections(corrections)

@@ -22,12 +22,14 @@ import socket
 import threading
 import time
 import zlib
+from collections import OrderedDict
 from concurrent.futures import CancelledError, Future
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
+import zenoh.ext as zext
 
 from crossmaps.services.encoder.batching import (
     BatcherConfig,
@@ -50,6 +52,8 @@ logger = logging.getLogger(__name__)
 
 TEXT_BATCH = 64
 """Most texts embedded by one call of the text model."""
+HEARTBEAT_S = 0.5
+"""Heartbeat of the tiles publishers: how a mapper shard notices tiles it never got."""
 
 
 def default_encoder_id() -> str:
@@ -69,8 +73,21 @@ class EncoderConfig:
     seconds a frame): frames still waiting are dropped at once, and a batch still running
     after this is abandoned with the process, so that SIGINT/SIGTERM stop it within a second."""
 
+    tiles_cache_samples: int = 128
+    """Tile sets each rover's tiles publisher keeps for a mapper shard that restarted or lost
+    some on the way (its advanced subscriber asks for them; pairs with the bridge's
+    `frame_cache_samples`). One is tile_count x dim float16: 12 tiles of 512 are 12 kB, so
+    128 cost ~1.6 MB per rover (at most `TILE_PUBLISHERS` rovers)."""
+
     def __post_init__(self) -> None:
         wire.Keys(self.key_prefix).encoder_alive(self.encoder_id)  # validates the id
+        if self.tiles_cache_samples < 1:
+            raise ValueError("tiles_cache_samples must be >= 1")
+
+
+TILE_PUBLISHERS = 64
+"""Rovers whose tiles publishers (and caches) an encoder keeps; past this the one that
+published least recently is undeclared (its cache with it)."""
 
 
 def owner_rank(rover_id: str, seq: int, encoders: int) -> int:
@@ -118,6 +135,9 @@ class EncoderNode:
         self._peers_lock = threading.Lock()
         self._layouts: dict[tuple[int, int], TileLayout] = {}
         self._declared: list = []
+        self._tiles: OrderedDict[str, zext.AdvancedPublisher] = OrderedDict()
+        """Each rover's tiles publisher, the most recently used last."""
+        self._tiles_lock = threading.Lock()
         self.frames_encoded = 0
         self.frames_skipped_other_shard = 0
         self.text_batches = 0
@@ -137,7 +157,6 @@ class EncoderNode:
             s.declare_subscriber(keys.frame(wire.ANY), self._on_frame),
             s.declare_queryable(keys.encoder_text(), self._on_text),
         ]
-        self._tiles_encoding = zenoh.Encoding(wire.encoding_of(wire.TileEmbeddings))
         # Alive once it subscribes: a replaying bridge that sees the token may send at once.
         self._token = s.liveliness().declare_token(keys.encoder_alive(self.config.encoder_id))
         self._text_worker.start()
@@ -178,6 +197,10 @@ class EncoderNode:
         if self._text_worker.is_alive():
             self._text_worker.join(timeout=self.config.stop_timeout_s)
         refuse_queued(self._text_queries, "the encoder is closing")
+        with self._tiles_lock:
+            for publisher in self._tiles.values():
+                publisher.undeclare()
+            self._tiles.clear()
         self._token.undeclare()
 
     def __enter__(self) -> EncoderNode:
@@ -257,13 +280,34 @@ class EncoderNode:
             model_id=self.embedder.model_id, layout=layout, embeddings=embeddings,
             encoder_id=self.config.encoder_id, encode_ms=(time.perf_counter() - started) * 1e3,
             stream_id=frame.stream_id)
-        # BLOCK: tiles dropped on a congested link orphan a frame that crossed the rover's
-        # link (a replay's window then waits on it for nothing); waiting here holds the model
-        # back only as long as the mapper cannot take more anyway.
-        self.session.put(self.keys.tiles(frame.rover_id), wire.encode(message),
-                         encoding=self._tiles_encoding,
-                         congestion_control=zenoh.CongestionControl.BLOCK)
+        with self._tiles_lock:
+            if self._stop.is_set():
+                return
+            self._tiles_publisher(frame.rover_id).put(wire.encode(message))
         self.frames_encoded += 1
+
+    def _tiles_publisher(self, rover_id: str) -> zext.AdvancedPublisher:
+        """A rover's tiles publisher (the caller holds `_tiles_lock`), cached with heartbeat
+        miss detection so that a restarted mapper shard recovers the tiles of the frames it
+        missed (`EncoderConfig.tiles_cache_samples`). BLOCK: tiles dropped on a congested
+        link orphan a frame that crossed the rover's link (a replay's window then waits on
+        it for nothing); waiting here holds the model back only as long as the mapper cannot
+        take more anyway."""
+        publisher = self._tiles.get(rover_id)
+        if publisher is not None:
+            self._tiles.move_to_end(rover_id)
+            return publisher
+        while len(self._tiles) >= TILE_PUBLISHERS:
+            _, oldest = self._tiles.popitem(last=False)
+            oldest.undeclare()
+        publisher = self._tiles[rover_id] = zext.declare_advanced_publisher(
+            self.session, self.keys.tiles(rover_id),
+            encoding=zenoh.Encoding(wire.encoding_of(wire.TileEmbeddings)),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            cache=zext.CacheConfig(self.config.tiles_cache_samples),
+            sample_miss_detection=zext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
+            publisher_detection=True)
+        return publisher
 
     # -- text ---------------------------------------------------------------------------
 

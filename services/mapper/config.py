@@ -29,6 +29,18 @@ class MapperConfig:
     240 frame holds ~140 kB (colour and depth), so 1,024 cost at most ~150 MB."""
     queue_max_frames: int = 64
     """Joined frames waiting for fusion; past this the oldest is dropped (and counted)."""
+    shard_history_frames: int = 128
+    """Frames a shard asks of each rover's frame publisher, and tile sets of each encoder's
+    publisher for a rover, when it starts or meets a publisher (the bridge's
+    `frame_cache_samples` and the encoder's `tiles_cache_samples` bound what there is): a
+    shard restarted from its map file fuses those after the file's stamp, so that its last
+    commit interval and its time down are not lost (`sharding.MissedFrames`). 128 is 12.8 s
+    of a 10 Hz rover. At most `join_max_entries`: a history's frames may all wait in the join
+    for their tiles."""
+    shard_replay_frames: int = 512
+    """Room a shard's fusion queue has beyond `queue_max_frames`, for the frames a history
+    replays at once (faster than fusion takes them): 4 rovers' histories of 128. A waiting
+    320 x 240 frame and its tiles hold ~150 kB, so 512 cost at most ~80 MB."""
     store_path: str | None = None
     """SQLite map file; None keeps the map in memory only."""
     commit_interval_s: float = 0.5
@@ -57,6 +69,10 @@ class MapperConfig:
             raise ConfigError("join_timeout_s and commit_interval_s must be > 0")
         if self.join_max_entries < 1 or self.queue_max_frames < 1 or self.query_threads < 1:
             raise ConfigError("join_max_entries, queue_max_frames and query_threads must be >= 1")
+        if not 1 <= self.shard_history_frames <= self.join_max_entries:
+            raise ConfigError("shard_history_frames must be in 1..join_max_entries")
+        if self.shard_replay_frames < 0:
+            raise ConfigError("shard_replay_frames must be >= 0")
         if self.shard_id is not None and self.shard_id not in self.shards.shard_ids:
             raise ConfigError(f"shard {self.shard_id!r} is not one of "
                               f"{self.shards.shard_ids} ([shards] shard_ids)")

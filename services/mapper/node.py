@@ -149,21 +149,33 @@ def declare_update_publisher(session: zenoh.Session, keys: wire.Keys) -> zext.Ad
         publisher_detection=True)
 
 
+def declare_history_subscriber(
+        session: zenoh.Session, key_expr: str, on_sample: Callable[[zenoh.Sample], None],
+        on_miss: Callable[[zext.Miss], None], history: int) -> tuple[zext.AdvancedSubscriber,
+                                                                     zext.SampleMissListener]:
+    """Samples of `key_expr` with the last `history` of each publisher's cache when the
+    publisher is discovered (before we came, or again after a reconnection), then live ones:
+    each sample delivered once and, per publisher, in its order (live samples wait for the
+    history before them; a gap is recovered from the cache), and what cannot be recovered
+    reported to `on_miss`."""
+    subscriber = zext.declare_advanced_subscriber(
+        session, key_expr, on_sample,
+        history=zext.HistoryConfig(detect_late_publishers=True, max_samples=history),
+        recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+    return subscriber, subscriber.sample_miss_listener(on_miss)
+
+
 def declare_correction_subscriber(
         session: zenoh.Session, keys: wire.Keys, on_sample: Callable[[zenoh.Sample], None],
         on_miss: Callable[[zext.Miss], None], key_expr: str | None = None,
         history: int = CORRECTION_HISTORY) -> tuple[zext.AdvancedSubscriber,
                                                     zext.SampleMissListener]:
     """Every rover's map <- odom corrections (or, with `key_expr`, its trajectory
-    corrections): the last `history` of its publisher's cache when a rover is discovered (before
-    we came, or again after a reconnection: each sample is delivered once), and what cannot be
-    recovered reported to `on_miss`. Pairs with the bridge's correction publishers. A
-    correction applied twice, or late, changes nothing: the newest information wins."""
-    subscriber = zext.declare_advanced_subscriber(
-        session, key_expr or keys.correction(wire.ANY), on_sample,
-        history=zext.HistoryConfig(detect_late_publishers=True, max_samples=history),
-        recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
-    return subscriber, subscriber.sample_miss_listener(on_miss)
+    corrections), with the history of its publisher's cache (`declare_history_subscriber`).
+    Pairs with the bridge's correction publishers. A correction applied twice, or late,
+    changes nothing: the newest information wins."""
+    return declare_history_subscriber(session, key_expr or keys.correction(wire.ANY),
+                                      on_sample, on_miss, history)
 
 
 class MapperNode:
@@ -185,8 +197,10 @@ class MapperNode:
         self.model_id: str | None = None
         self.writer: BackgroundCommitter | None = None
         self.lock = WaitedLock()
+        # A shard's queue has room for the histories it replays (`shard_replay_frames`).
         self._work: WorkQueue[object] = WorkQueue(
-            config.queue_max_frames, lambda item: not isinstance(item, _Correction))
+            config.queue_max_frames + (config.shard_replay_frames if config.shard_id else 0),
+            lambda item: not isinstance(item, _Correction))
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(config.query_threads, thread_name_prefix="mapper-query")
         self._declared: list = []
@@ -224,10 +238,15 @@ class MapperNode:
         self.shard = (None if config.shard_id is None
                       else MapperShard(config.shard_id, config.shards, config.mapping))
         """This mapper's part of a map split across shards (`sharding.py`); None: all of it."""
-        self.missed_frames: MissedFrames | None = None
-        """A restarted shard's count of the frames it never fused (`sharding.MissedFrames`)."""
+        self.frames_held = 0
+        """Frames (of a replayed history) a restarted shard skipped: its map file held them."""
         if config.store_path:
             self._open_existing_store()
+        self.missed_frames: MissedFrames | None = None
+        """A restarted shard's account of what its file holds and what it never fused
+        (`sharding.MissedFrames`), known before the first sample of a history can come."""
+        if self.shard is not None and self.restored_stamps and config.shards.sharded:
+            self.missed_frames = MissedFrames(self.restored_stamps)
         self._load_views()
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -266,9 +285,19 @@ class MapperNode:
         trajectories, trajectories_missed = declare_correction_subscriber(
             s, keys, self._on_trajectory, lambda miss: self.missed.add("trajectory", miss.nb),
             key_expr=keys.trajectory(wire.ANY), history=TRAJECTORY_HISTORY)
+        if self.shard is None:
+            self._declared += [s.declare_subscriber(keys.frame(wire.ANY), self._on_frame),
+                               s.declare_subscriber(keys.tiles(wire.ANY), self._on_tiles)]
+        else:
+            # A shard asks the publishers' caches for what it missed (its last commit
+            # interval and its time down, if it restarted): in order, each frame once.
+            for key, handle, kind in ((keys.frame(wire.ANY), self._on_frame, "frame"),
+                                      (keys.tiles(wire.ANY), self._on_tiles, "tiles")):
+                subscriber, listener = declare_history_subscriber(
+                    s, key, handle, functools.partial(self._on_miss, kind),
+                    self.config.shard_history_frames)
+                self._declared += [listener, subscriber]
         self._declared += [
-            s.declare_subscriber(keys.frame(wire.ANY), self._on_frame),
-            s.declare_subscriber(keys.tiles(wire.ANY), self._on_tiles),
             corrections_missed, corrections, trajectories_missed, trajectories,
             s.declare_queryable(keys.map_stats(), self._on_stats_query),
             s.declare_queryable(keys.map_poses(), self._on_poses_query),
@@ -283,9 +312,8 @@ class MapperNode:
             self._declared += [
                 s.declare_queryable(keys.shard_score(self.shard.shard_id), self._on_shard_query),
                 s.liveliness().declare_token(keys.shard_alive(self.shard.shard_id))]
-            if self.restored_stamps and self.config.shards.sharded:
+            if self.missed_frames is not None:
                 # Restarted: the others' updates (their caches, then live) say what we missed.
-                self.missed_frames = MissedFrames(self.restored_stamps)
                 self._declared.append(zext.declare_advanced_subscriber(
                     s, keys.map_update(), self._on_update_elsewhere,
                     history=zext.HistoryConfig(detect_late_publishers=True,
@@ -334,7 +362,8 @@ class MapperNode:
                 **with_prefix("missed", self.missed.snapshot()),
                 **(self.shard.counters() if self.shard is not None else {}),
                 **({} if self.missed_frames is None
-                   else {"shard.frames_missed": self.missed_frames.count()})}
+                   else {"shard.frames_missed": self.missed_frames.count(),
+                         "shard.frames_held": self.frames_held})}
 
     def metrics_registry(self) -> CollectorRegistry:
         """The mapper's Prometheus metrics: its health counters (`METRICS`), the process's."""
@@ -386,15 +415,26 @@ class MapperNode:
             logger.debug("dropped %s on %s: %s", kind.TYPE, sample.key_expr, exc)
             return None
 
+    def _on_miss(self, kind: str, miss: zext.Miss) -> None:
+        self.missed.add(kind, miss.nb)
+
+    def _held(self, part: wire.Frame | wire.TileEmbeddings) -> bool:
+        """Whether a restarted shard's map file already holds this frame (a history replays
+        what the file holds too: it is skipped, never fused twice)."""
+        return self.missed_frames is not None and self.missed_frames.holds(part.rover_id,
+                                                                           part.stamp_s)
+
     def _on_frame(self, sample: zenoh.Sample) -> None:
         frame = self._decode(sample, wire.Frame)
-        if frame is not None:
+        if frame is not None and self._held(frame):
+            self.frames_held += 1
+        elif frame is not None:
             key = (frame.rover_id, frame.stream_id, frame.seq)
             self._join(self.join.add_frame(key, frame, time.monotonic()))
 
     def _on_tiles(self, sample: zenoh.Sample) -> None:
         tiles = self._decode(sample, wire.TileEmbeddings)
-        if tiles is not None:
+        if tiles is not None and not self._held(tiles):
             key = (tiles.rover_id, tiles.stream_id, tiles.seq)
             self._join(self.join.add_tiles(key, tiles, time.monotonic()))
 
@@ -1130,7 +1170,9 @@ METRICS = (
            "A mapper shard's work, by kind (points_kept and points_left by its regions, "
            "questions, answers_without_background; background_ms and answer_ms: "
            "milliseconds in each phase of its questions; frames_missed: frames a restarted "
-           "shard never fused).", prefix=True, label="kind"),
+           "shard never fused, the publishers' histories no longer holding them; "
+           "frames_held: frames of a history its map file already held, skipped).",
+           prefix=True, label="kind"),
     Series("submaps.", "crossmaps_mapper_submap_events_total",
            "What corrections did to the rovers' submaps, by event (map_T_odom, trajectory, "
            "submaps_reanchored, interpolated, splits, kept_whole, settled, "

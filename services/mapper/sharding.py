@@ -62,43 +62,79 @@ PENDING_TTL_S = 30.0
 
 
 class MissedFrames:
-    """Frames a restarted shard never fused, counted from the others' map updates.
+    """Frames a restarted shard never fused, judged from the others' map updates.
 
     Every mapper of a split map fuses every frame and publishes a `MapUpdate` for it (with a
     cache of its last ones, `node.UPDATE_CACHE_SAMPLES`). A shard restarted from its map file
-    knows, per rover, the stamp of the last frame the file holds; the frames the others fused
-    after that stamp and before this shard's first new frame of the rover are the ones it lost:
-    those of its last commit interval before it died and those that arrived while it was
-    down. They are counted (`shard.frames_missed`), not replayed: frames are not kept anywhere
-    (see README, Shards)."""
+    knows, per rover, the stamp of the last frame the file holds (`holds`: what it skips when
+    the publishers' histories replay it). The frames of its last commit interval and of its
+    time down come back from the frame and tile publishers' caches (`MapperConfig.
+    shard_history_frames`) and are fused in sensor-time order; what a cache no longer held is
+    lost for good. A frame the others fused after the file's stamp is judged once this shard
+    has fused a newer frame of its rover (fusion is in sensor-time order, so it can no longer
+    come): missed unless this shard fused it too (`shard.frames_missed`), each frame once
+    however many mappers report it. The frames fused here and those judged missed are
+    remembered per rover for the last `window` of each, so that an update arriving late is
+    still matched."""
 
-    def __init__(self, restored_stamps: dict[str, float]) -> None:
+    def __init__(self, restored_stamps: dict[str, float], window: int = 4096) -> None:
+        if window < 1:
+            raise ValueError("window >= 1")
         self.restored = dict(restored_stamps)
-        self._first_new: dict[str, float] = {}
-        self._others: dict[str, dict[tuple[int, float], None]] = {}
+        self.window = window
+        self._fused: dict[str, OrderedDict[float, None]] = {}
+        self._judged: dict[str, OrderedDict[float, None]] = {}
+        """Per rover, the stamps counted missed."""
+        self._newest: dict[str, float] = {}
+        self._waiting: dict[str, set[float]] = {}
+        """Per rover, stamps fused elsewhere and not here, not yet judged."""
+        self._missed = 0
         self._lock = threading.Lock()
 
+    def holds(self, rover_id: str, stamp_s: float) -> bool:
+        """Whether the map file already held this frame (at or before its rover's stamp)."""
+        return stamp_s <= self.restored.get(rover_id, -math.inf)
+
     def fused(self, rover_id: str, stamp_s: float) -> None:
-        """This shard fused a frame (the first one of a rover closes its gap)."""
+        """This shard fused a frame: it judges the others' older frames still waiting."""
         with self._lock:
-            self._first_new.setdefault(rover_id, stamp_s)
+            self._remember(self._fused, rover_id, stamp_s)
+            self._newest[rover_id] = max(stamp_s, self._newest.get(rover_id, -math.inf))
+            waiting = self._waiting.get(rover_id)
+            if waiting:
+                waiting.discard(stamp_s)
+                for stamp in sorted(s for s in waiting if s < stamp_s):
+                    self._count_missed(rover_id, stamp)
+                    waiting.discard(stamp)
 
     def seen(self, update: wire.MapUpdate) -> None:
-        """A map update of any mapper (this one's too: its frames are after its first)."""
-        restored = self.restored.get(update.rover_id, -math.inf)
-        if update.stamp_s <= restored:
+        """A map update of any mapper (this one's own included: it fused that frame)."""
+        rover, stamp = update.rover_id, update.stamp_s
+        if self.holds(rover, stamp):
             return
         with self._lock:
-            first = self._first_new.get(update.rover_id, math.inf)
-            if update.stamp_s < first:
-                self._others.setdefault(update.rover_id, {})[(update.seq, update.stamp_s)] = None
+            if stamp in self._fused.get(rover, ()) or stamp in self._judged.get(rover, ()):
+                return
+            if stamp < self._newest.get(rover, -math.inf):
+                self._count_missed(rover, stamp)  # a newer frame was fused here: never now
+            else:
+                self._waiting.setdefault(rover, set()).add(stamp)
+
+    def _count_missed(self, rover_id: str, stamp_s: float) -> None:
+        self._missed += 1
+        self._remember(self._judged, rover_id, stamp_s)
+
+    def _remember(self, stamps: dict[str, OrderedDict[float, None]], rover_id: str,
+                  stamp_s: float) -> None:
+        kept = stamps.setdefault(rover_id, OrderedDict())
+        kept[stamp_s] = None
+        while len(kept) > self.window:
+            kept.popitem(last=False)
 
     def count(self) -> int:
-        """Frames missed so far: those seen elsewhere before each rover's first new frame."""
+        """Frames missed for good so far."""
         with self._lock:
-            return sum(sum(1 for _, stamp in frames
-                           if stamp < self._first_new.get(rover, math.inf))
-                       for rover, frames in self._others.items())
+            return self._missed
 
 
 @dataclass
