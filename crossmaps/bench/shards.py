@@ -145,7 +145,8 @@ STREAM_RESTART_S = 1.0
 """How long the killed shard stays down before it is started again (its start-up adds more)."""
 
 
-def shard_kill_under_stream(root: Path, shards: int, timeout_s: float = 300.0) -> dict:
+def shard_kill_under_stream(root: Path, shards: int, history_frames: int | None = None,
+                            timeout_s: float = 300.0) -> dict:
     """A rover streams (sim:small-clean, rover 1 of 2, in real time: 47 s) through an oracle
     encoder into a whole mapper and `shards` mapper shards (regions of one chunk), each with
     a map file; after STREAM_KILL_AFTER frames the last shard is SIGKILLed, and started
@@ -157,15 +158,16 @@ def shard_kill_under_stream(root: Path, shards: int, timeout_s: float = 300.0) -
     shard not bit for bit the whole map's (0: it holds exactly the one map's cells in its
     regions, as a shard that never died), `killed_shard_frames_missed` its own count of the
     frames it knows it never fused, and `killed_shard_frames_held` the frames of the
-    replayed histories its file already held."""
-    from crossmaps.shared.client import MapClient
+    replayed histories its file already held. `history_frames` sets the shards'
+    `shard_history_frames` (None: the default), to see what a short history loses."""
     from crossmaps.shared.config import MappingConfig
     from crossmaps.shared.transport import ZenohFlags, open_session
 
     ids = tuple(f"shard{i}" for i in range(shards))
     killed = ids[-1]
     toml = root / "stream.toml"
-    toml.write_text(f"[shards]\nshard_ids = [{', '.join(f'{i!r}' for i in ids)}]\n"
+    history = "" if history_frames is None else f"shard_history_frames = {history_frames}\n"
+    toml.write_text(f"{history}[shards]\nshard_ids = [{', '.join(f'{i!r}' for i in ids)}]\n"
                     "region_chunks = 1\n".replace("'", '"'))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
 
@@ -173,8 +175,7 @@ def shard_kill_under_stream(root: Path, shards: int, timeout_s: float = 300.0) -
         return ["mapper", "--connect", endpoint, "--store", str(root / f"stream-{shard}.sqlite"),
                 "--shard-id", shard, "--mapper-config", str(toml)]
 
-    with services(root / "stream-logs") as procs, \
-            open_session(ZenohFlags(connect=(endpoint,))) as session:
+    with services(root / "stream-logs") as procs:
         procs.spawn("router", "router", "--listen", endpoint)
         procs.spawn("encoder", "encoder", "--connect", endpoint, "--encoder", "oracle")
         procs.spawn("whole", "mapper", "--connect", endpoint, "--store",
@@ -183,34 +184,8 @@ def shard_kill_under_stream(root: Path, shards: int, timeout_s: float = 300.0) -
             procs.spawn(shard, *shard_argv(shard))
         for name in ("encoder", "whole", *ids):
             procs.wait_log(name, "ready", 120)
-        client = MapClient(session)
-
-        def counters() -> dict[str, dict[str, int]]:
-            return {h.instance_id: dict(h.counters) for h in client.health("mapper")}
-
-        procs.spawn("bridge", *sim_bridge_argv(["--connect", endpoint], "small-clean", 1, 2,
-                                               "1"))
-        deadline = time.monotonic() + timeout_s
-        while counters().get("mapper", {}).get("rover_frames.rover1", 0) < STREAM_KILL_AFTER:
-            if time.monotonic() > deadline or procs.exited("bridge"):
-                raise RuntimeError(f"the stream never reached the mappers\n{procs.logs()}")
-            time.sleep(0.1)
-        procs.kill(killed)
-        time.sleep(STREAM_RESTART_S)
-        procs.spawn(killed, *shard_argv(killed))
-        while procs.exited("bridge").get("bridge") is None:
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the stream did not end\n{procs.logs()}")
-            time.sleep(0.5)
-        settled, last = 0, None
-        while settled < 4 and time.monotonic() < deadline:  # 2 s of nothing new anywhere
-            now = counters()
-            seen = {k: (c.get("frames_fused"), c.get("queue")) for k, c in now.items()}
-            settled = settled + 1 if seen == last and all(q == 0 for _, q in seen.values()) \
-                else 0
-            last = seen
-            time.sleep(0.5)
-        after = now.get(killed, {})
+        with open_session(ZenohFlags(connect=(endpoint,))) as session:
+            after = _stream_and_kill(procs, session, endpoint, killed, shard_argv, timeout_s)
         for name in (killed, "whole"):  # each commits as it stops
             procs.running[name].send_signal(signal.SIGTERM)
             procs.running[name].wait(60)
@@ -228,6 +203,41 @@ def shard_kill_under_stream(root: Path, shards: int, timeout_s: float = 300.0) -
             "killed_shard_frames_missed": after.get("shard.frames_missed", -1),
             "killed_shard_frames_held": after.get("shard.frames_held", -1),
             "killed_shard_frames_fused_after_restart": after.get("frames_fused", -1)}
+
+
+def _stream_and_kill(procs, session, endpoint: str, killed: str, shard_argv,
+                     timeout_s: float) -> dict[str, int]:
+    """Stream, kill `killed` after STREAM_KILL_AFTER frames, restart it, wait for the stream's
+    end and for every mapper to settle (2 s with nothing new anywhere); the killed shard's
+    counters then."""
+    from crossmaps.shared.client import MapClient
+
+    client = MapClient(session)
+
+    def counters() -> dict[str, dict[str, int]]:
+        return {h.instance_id: dict(h.counters) for h in client.health("mapper")}
+
+    procs.spawn("bridge", *sim_bridge_argv(["--connect", endpoint], "small-clean", 1, 2, "1"))
+    deadline = time.monotonic() + timeout_s
+    while counters().get("mapper", {}).get("rover_frames.rover1", 0) < STREAM_KILL_AFTER:
+        if time.monotonic() > deadline or procs.exited("bridge"):
+            raise RuntimeError(f"the stream never reached the mappers\n{procs.logs()}")
+        time.sleep(0.1)
+    procs.kill(killed)
+    time.sleep(STREAM_RESTART_S)
+    procs.spawn(killed, *shard_argv(killed))
+    while not procs.exited("bridge"):
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the stream did not end\n{procs.logs()}")
+        time.sleep(0.5)
+    settled, last, now = 0, None, counters()
+    while settled < 4 and time.monotonic() < deadline:
+        now = counters()
+        seen = {k: (c.get("frames_fused"), c.get("queue")) for k, c in now.items()}
+        settled = settled + 1 if seen == last and all(q == 0 for _, q in seen.values()) else 0
+        last = seen
+        time.sleep(0.5)
+    return now.get(killed, {})
 
 
 def _questions(protos: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:

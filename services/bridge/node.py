@@ -269,8 +269,8 @@ class BridgeConfig:
     frame_cache_samples: int = 128
     """Frames the frame publisher keeps (`declare_frame_publisher`) for a mapper shard that
     restarted or lost some on the way (its advanced subscriber asks for them): 12.8 s at
-    10 Hz. A 320 x 240 frame (JPEG colour, PNG depth) is ~60-140 kB on the wire, so 128 cost
-    at most ~18 MB of the rover's memory."""
+    10 Hz. A frame is its JPEG colour and encoded depth: 6-14 kB at the simulator's 160 x 120,
+    at most ~140 kB at 320 x 240, so 128 cost at most ~18 MB of the rover's memory."""
 
     def __post_init__(self) -> None:
         wire.validate_rover_id(self.rover_id)

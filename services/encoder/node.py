@@ -76,8 +76,8 @@ class EncoderConfig:
     tiles_cache_samples: int = 128
     """Tile sets each rover's tiles publisher keeps for a mapper shard that restarted or lost
     some on the way (its advanced subscriber asks for them; pairs with the bridge's
-    `frame_cache_samples`). One is tile_count x dim float16: 12 tiles of 512 are 12 kB, so
-    128 cost ~1.6 MB per rover (at most `TILE_PUBLISHERS` rovers)."""
+    `frame_cache_samples`). One is tile_count x dim float16: the default layout's 160 tiles
+    of 512 are 164 kB, so 128 cost ~21 MB per rover (at most `TILE_PUBLISHERS` rovers)."""
 
     def __post_init__(self) -> None:
         wire.Keys(self.key_prefix).encoder_alive(self.encoder_id)  # validates the id
@@ -85,8 +85,9 @@ class EncoderConfig:
             raise ValueError("tiles_cache_samples must be >= 1")
 
 
-TILE_PUBLISHERS = 64
-"""Rovers whose tiles publishers (and caches) an encoder keeps; past this the one that
+TILE_PUBLISHERS = 32
+"""Rovers whose tiles publishers (and caches) an encoder keeps, twice the 16-rover fleet the
+mapper's join is sized for (~670 MB of caches at most, at dim 512); past this the one that
 published least recently is undeclared (its cache with it)."""
 
 

@@ -40,7 +40,8 @@ class MapperConfig:
     shard_replay_frames: int = 512
     """Room a shard's fusion queue has beyond `queue_max_frames`, for the frames a history
     replays at once (faster than fusion takes them): 4 rovers' histories of 128. A waiting
-    320 x 240 frame and its tiles hold ~150 kB, so 512 cost at most ~80 MB."""
+    frame and its tiles hold ~300 kB (a 320 x 240 frame ~140 kB, 160 tiles of 512 float16
+    164 kB), so 512 cost at most ~150 MB."""
     store_path: str | None = None
     """SQLite map file; None keeps the map in memory only."""
     commit_interval_s: float = 0.5

@@ -20,6 +20,11 @@ rank is the one map's, and sends its best-ranked cells, enough that the greedy, 
 selection over all shards' candidates is the one map's (`shared/shards.py` `merge_targets`),
 and its heatmap, which the query service stitches.
 
+A shard killed and restarted from its map file loses nothing the publishers still hold: its
+frame and tile subscribers ask the bridge's and the encoders' caches for their history
+(`node.declare_history_subscriber`), it skips what its file holds and fuses the rest in
+order; what the caches no longer held is counted (`MissedFrames`).
+
 What is not built: membership changes (ownership is over the configured shard set, not the
 live one) and migration of cells that a correction moves across a border (such a cell is
 answered by the shard whose region it now lies in, from the evidence that shard holds).
