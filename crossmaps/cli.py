@@ -457,7 +457,7 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     extra = {"encoder_id": args.encoder_id} if args.encoder_id else {}
     if args.tile_grids:
         extra["tiling"] = _tiling(args.tile_grids)
-    config = EncoderConfig(**extra, batch=BatcherConfig(
+    config = EncoderConfig(**extra, tiles_cache_samples=args.tiles_cache, batch=BatcherConfig(
         max_batch_tiles=args.max_batch_tiles, max_wait_ms=args.max_wait_ms,
         max_queue_wait_ms=args.max_queue_wait_ms))
     stop = _stop_on_signals()
@@ -512,7 +512,8 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
     if args.list:
         return _list_ros2_topics(args.source, options, args.list_timeout_s)
     stop = _stop_on_signals()
-    config = BridgeConfig(rover_id=args.rover_id, speed=args.speed, max_frames=args.max_frames)
+    config = BridgeConfig(rover_id=args.rover_id, speed=args.speed, max_frames=args.max_frames,
+                          frame_cache_samples=args.frame_cache)
     go = threading.Event()
     if args.hold:
         signal.signal(signal.SIGUSR1, lambda *_: go.set())
@@ -657,6 +658,9 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
     encoder.add_argument("--max-queue-wait-ms", type=float, default=None,
                          help="give up frames that waited longer (below the mapper's join "
                               "timeout; default: never)")
+    encoder.add_argument("--tiles-cache", type=int, default=128, metavar="N",
+                         help="tile sets kept per rover for a restarted mapper shard "
+                              "(~164 kB each at 160 tiles of 512)")
     add_metrics_argument(encoder, ENCODER_METRICS_PORT)
     encoder.set_defaults(func=_cmd_encoder)
 
@@ -671,6 +675,8 @@ def _add_services(sub: argparse._SubParsersAction) -> None:
                         help="replay speed over sensor time, or 'max' (as fast as the "
                              "pipeline takes it)")
     bridge.add_argument("--max-frames", type=int, default=None, help="stop after N frames")
+    bridge.add_argument("--frame-cache", type=int, default=128, metavar="N",
+                        help="frames kept for a restarted mapper shard (12.8 s at 10 Hz)")
     bridge.add_argument("--hold", action="store_true",
                         help="once the source is open, log 'source ready' and stream only on "
                              "SIGUSR1 (a bench starts a fleet together, after every rover's "

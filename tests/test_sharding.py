@@ -286,7 +286,7 @@ def test_a_restarted_shard_replays_its_history_into_the_map_that_never_died(
     shard that never died, and nothing is counted missed; with the short one, the four frames
     are counted missed, and the map is the one that never had them."""
     from crossmaps.services.mapper.sharding import MissedFrames
-    from crossmaps.services.mapper.store import MapStore, snapshot_dirty
+    from crossmaps.services.mapper.store import MapStore, read_rover_stamps, snapshot_dirty
 
     config, dim, frames, shard = stream
     never_died, died = FleetMap(config, dim), FleetMap(config, dim)
@@ -298,6 +298,8 @@ def test_a_restarted_shard_replays_its_history_into_the_map_that_never_died(
         if i == 40:
             with MapStore(path, config, dim, "oracle") as store:
                 store.commit(*snapshot_dirty(died))
+    assert read_rover_stamps(tmp_path / "none.sqlite") == {}
+    assert read_rover_stamps(path) == {"r": frames[40][0]}  # what a shard reads first
     restarted = FleetMap(config, dim)
     with MapStore(path, config, dim, "oracle") as store:
         store.load_into(restarted)

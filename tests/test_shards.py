@@ -123,6 +123,7 @@ def test_the_deployed_shard_settings_load() -> None:
     config = load_mapper_config(deploy / "mapper-shards.toml", shard_id=args.shard_id)
     assert config.shard_id == "shard1"
     assert config.shards.shard_ids == ("shard0", "shard1")
+    assert (config.shard_history_frames, config.shard_replay_frames) == (128, 512)
     own = Ownership.from_config(config.shards, config.mapping.fusion.chunk_cells)
     assert own.region_cells == 128 and own.owner((0, 0)) == "shard0"
 

@@ -70,18 +70,19 @@ def _split_layers(placed: list, ownership, shard: str, config):
     return out
 
 
-def _commit(path: Path, layers: list, config, dim: int) -> int:
-    """A map file of the rovers' LTM layers (rover0, rover1, placed by their poses)."""
+def _commit(path: Path, layers: list, config, dim: int, model_id: str = MODEL_ID,
+            rover: str = "rover") -> int:
+    """A map file of the rovers' LTM layers (rover0, rover1 by default, placed by their
+    poses)."""
     from crossmaps.services.mapper.fleet import FleetMap
     from crossmaps.services.mapper.store import MapStore, snapshot_dirty
 
     fleet = FleetMap(config, dim)
     for i, (layer, pose) in enumerate(layers):
-        rover = f"rover{i}"
-        fleet.rover(rover).ltm = layer
-        fleet.set_map_T_odom(rover, pose)
+        fleet.rover(f"{rover}{i}").ltm = layer
+        fleet.set_map_T_odom(f"{rover}{i}", pose)
         layer.mark_dirty(list(layer.chunks))
-    with MapStore(path, config, dim, MODEL_ID) as store:
+    with MapStore(path, config, dim, model_id) as store:
         chunks, rovers = snapshot_dirty(fleet)
         store.commit(chunks, rovers)
     return sum(fleet.cell_counts().values())
@@ -114,10 +115,14 @@ def map_chunks(fleet) -> Iterator[tuple[tuple, object]]:
                         yield (rover_id, piece_id, memory, key), chunk
 
 
-def _per_cell(path: Path, config) -> dict[tuple, dict[str, np.ndarray]]:
-    """A map file's cells, by (rover, piece, memory, cell), each with its values."""
+def _per_cell(path: Path, config, rovers: tuple[str, ...] | None
+              ) -> dict[tuple, dict[str, np.ndarray]]:
+    """A map file's cells (of `rovers`, None: all), by (rover, piece, memory, cell), each
+    with its values."""
     out = {}
     for (rover_id, piece_id, memory, _), chunk in map_chunks(_load(path, config)):
+        if rovers is not None and rover_id not in rovers:
+            continue
         arrays = chunk.arrays()
         for i, cell in enumerate(chunk.cells().tolist()):
             out[(rover_id, piece_id, memory, tuple(cell))] = {
@@ -125,11 +130,14 @@ def _per_cell(path: Path, config) -> dict[tuple, dict[str, np.ndarray]]:
     return out
 
 
-def cells_unlike_whole(shard_path: Path, whole_path: Path, config) -> tuple[int, int]:
-    """(cells in a shard's map file, those not bit for bit the whole map's same cell): a shard
-    holds exactly the one map's cells in its regions (`sharding.py`), so a shard that lost a
-    frame, or fused one twice, differs from the whole map in the cells it touched."""
-    shard, whole = _per_cell(shard_path, config), _per_cell(whole_path, config)
+def cells_unlike_whole(shard_path: Path, whole_path: Path, config,
+                       rovers: tuple[str, ...] | None = None) -> tuple[int, int]:
+    """(cells in a shard's map file, of `rovers` or all, those not bit for bit the whole
+    map's same cell): a shard holds exactly the one map's cells in its regions
+    (`sharding.py`), so a shard that lost a frame, or fused one twice, differs from the whole
+    map in the cells it touched."""
+    shard = _per_cell(shard_path, config, rovers)
+    whole = _per_cell(whole_path, config, rovers)
     unlike = 0
     for key, values in shard.items():
         other = whole.get(key)
@@ -146,7 +154,7 @@ STREAM_RESTART_S = 1.0
 
 
 def shard_kill_under_stream(root: Path, shards: int, history_frames: int | None = None,
-                            timeout_s: float = 300.0) -> dict:
+                            site_cells: int = 0, timeout_s: float = 900.0) -> dict:
     """A rover streams (sim:small-clean, rover 1 of 2, in real time: 47 s) through an oracle
     encoder into a whole mapper and `shards` mapper shards (regions of one chunk), each with
     a map file; after STREAM_KILL_AFTER frames the last shard is SIGKILLed, and started
@@ -159,7 +167,11 @@ def shard_kill_under_stream(root: Path, shards: int, history_frames: int | None 
     regions, as a shard that never died), `killed_shard_frames_missed` its own count of the
     frames it knows it never fused, and `killed_shard_frames_held` the frames of the
     replayed histories its file already held. `history_frames` sets the shards'
-    `shard_history_frames` (None: the default), to see what a short history loses."""
+    `shard_history_frames` (None: the default), to see what a short history loses.
+    `site_cells` puts a room site of that many cells (`bigmap.room_site`, two other rovers'
+    LTM at the oracle's width, int8) in every map file first, split by the shards' regions,
+    so that the killed shard's restore takes as long as a big map's (`shard_restore_s`);
+    the comparison is over the streamed rover's cells."""
     from crossmaps.shared.config import MappingConfig
     from crossmaps.shared.transport import ZenohFlags, open_session
 
@@ -167,8 +179,12 @@ def shard_kill_under_stream(root: Path, shards: int, history_frames: int | None 
     killed = ids[-1]
     toml = root / "stream.toml"
     history = "" if history_frames is None else f"shard_history_frames = {history_frames}\n"
-    toml.write_text(f"{history}[shards]\nshard_ids = [{', '.join(f'{i!r}' for i in ids)}]\n"
+    toml.write_text(f"{history}[mapping.fusion]\nembedding_dtype = \"int8\"\n"
+                    f"[shards]\nshard_ids = [{', '.join(f'{i!r}' for i in ids)}]\n"
                     "region_chunks = 1\n".replace("'", '"'))
+    config = MappingConfig().replace(fusion={"embedding_dtype": "int8"})
+    if site_cells:
+        _commit_site(root, site_cells, ids, config)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
 
     def shard_argv(shard: str) -> list[str]:
@@ -179,25 +195,27 @@ def shard_kill_under_stream(root: Path, shards: int, history_frames: int | None 
         procs.spawn("router", "router", "--listen", endpoint)
         procs.spawn("encoder", "encoder", "--connect", endpoint, "--encoder", "oracle")
         procs.spawn("whole", "mapper", "--connect", endpoint, "--store",
-                    str(root / "stream-whole.sqlite"))
+                    str(root / "stream-whole.sqlite"), "--mapper-config", str(toml))
         for shard in ids:
             procs.spawn(shard, *shard_argv(shard))
         for name in ("encoder", "whole", *ids):
-            procs.wait_log(name, "ready", 120)
+            procs.wait_log(name, "mapper ready" if name != "encoder" else "ready", timeout_s)
         with open_session(ZenohFlags(connect=(endpoint,))) as session:
-            after = _stream_and_kill(procs, session, endpoint, killed, shard_argv, timeout_s)
+            after, restore_s = _stream_and_kill(procs, session, endpoint, killed, shard_argv,
+                                                timeout_s)
         for name in (killed, "whole"):  # each commits as it stops
             procs.running[name].send_signal(signal.SIGTERM)
             procs.running[name].wait(60)
 
     def frames(path: Path) -> int:
-        rover = _load(path, MappingConfig()).rovers.get("rover1")
+        rover = _load(path, config).rovers.get("rover1")
         return 0 if rover is None else rover.frames_fused
 
     whole, shard = frames(root / "stream-whole.sqlite"), frames(root / f"stream-{killed}.sqlite")
     cells, unlike = cells_unlike_whole(root / f"stream-{killed}.sqlite",
-                                       root / "stream-whole.sqlite", MappingConfig())
-    return {"stream_frames": whole, "frames_lost_on_shard_kill": max(0, whole - shard),
+                                       root / "stream-whole.sqlite", config, ("rover1",))
+    return {"stream_frames": whole, "shard_restore_s": round(restore_s, 1),
+            "stream_site_cells": site_cells, "frames_lost_on_shard_kill": max(0, whole - shard),
             "frames_doubled_on_shard_kill": max(0, shard - whole),
             "killed_shard_cells": cells, "killed_shard_cells_unlike_whole": unlike,
             "killed_shard_frames_missed": after.get("shard.frames_missed", -1),
@@ -206,10 +224,10 @@ def shard_kill_under_stream(root: Path, shards: int, history_frames: int | None 
 
 
 def _stream_and_kill(procs, session, endpoint: str, killed: str, shard_argv,
-                     timeout_s: float) -> dict[str, int]:
+                     timeout_s: float) -> tuple[dict[str, int], float]:
     """Stream, kill `killed` after STREAM_KILL_AFTER frames, restart it, wait for the stream's
     end and for every mapper to settle (2 s with nothing new anywhere); the killed shard's
-    counters then."""
+    counters then, and how long its second start took (to "mapper ready")."""
     from crossmaps.shared.client import MapClient
 
     client = MapClient(session)
@@ -226,6 +244,13 @@ def _stream_and_kill(procs, session, endpoint: str, killed: str, shard_argv,
     procs.kill(killed)
     time.sleep(STREAM_RESTART_S)
     procs.spawn(killed, *shard_argv(killed))
+    began = time.monotonic()
+    log = procs.log_dir / f"{killed}.log"
+    while log.read_text(errors="replace").count("mapper ready") < 2:  # the log appends
+        if time.monotonic() > deadline or procs.exited(killed):
+            raise RuntimeError(f"{killed} did not start again\n{procs.logs()}")
+        time.sleep(0.1)
+    restore_s = time.monotonic() - began
     while not procs.exited("bridge"):
         if time.monotonic() > deadline:
             raise RuntimeError(f"the stream did not end\n{procs.logs()}")
@@ -237,7 +262,24 @@ def _stream_and_kill(procs, session, endpoint: str, killed: str, shard_argv,
         settled = settled + 1 if seen == last and all(q == 0 for _, q in seen.values()) else 0
         last = seen
         time.sleep(0.5)
-    return now.get(killed, {})
+    return now.get(killed, {}), restore_s
+
+
+def _commit_site(root: Path, cells: int, ids: tuple[str, ...], config) -> None:
+    """A room site of about `cells` cells (rovers site0 and site1, at the oracle's width) in
+    the stream's whole map file and, split by regions of one chunk, in each shard's."""
+    from crossmaps.services.encoder.oracle import TEXT_DIM, TEXT_MODEL_NAME
+    from crossmaps.shared.shards import Ownership, ShardConfig
+
+    ownership = Ownership.from_config(ShardConfig(shard_ids=ids, region_chunks=1),
+                                      config.fusion.chunk_cells)
+    placed, _ = room_site(cells, TEXT_DIM, config, np.random.default_rng(2))
+    model = f"oracle:{TEXT_MODEL_NAME}"
+    for shard in ids:
+        _commit(root / f"stream-{shard}.sqlite", _split_layers(placed, ownership, shard, config),
+                config, TEXT_DIM, model, "site")
+    _commit(root / "stream-whole.sqlite", [(p.layer, p.map_T_layer) for p in placed], config,
+            TEXT_DIM, model, "site")
 
 
 def _questions(protos: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -342,7 +384,7 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
                 partial, partial_ms = sharded(_questions(protos, 1, rng)[0])
                 flagged = int(partial.partial and partial.missing_shards == (ids[-1],)
                               and bool(partial.missing_regions))
-        kill = shard_kill_under_stream(root, shards)
+        kill = shard_kill_under_stream(root, shards, site_cells=cells)
         p50_single, p50_sharded = statistics.median(single_ms), statistics.median(sharded_ms)
     return {
         "cells": whole_cells, "shards": shards, "shard_cells": list(shard_cells.values()),

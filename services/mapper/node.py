@@ -39,6 +39,7 @@ from crossmaps.services.mapper.store import (
     MapStore,
     StoreError,
     read_map_meta,
+    read_rover_stamps,
     snapshot_dirty,
 )
 from crossmaps.services.mapper.views import (
@@ -240,13 +241,19 @@ class MapperNode:
         """This mapper's part of a map split across shards (`sharding.py`); None: all of it."""
         self.frames_held = 0
         """Frames (of a replayed history) a restarted shard skipped: its map file held them."""
-        if config.store_path:
+        self._restore_in_start = self.shard is not None and bool(config.store_path)
+        """A shard restores its map file in `start`, once it subscribes to frames and tiles:
+        what comes while a big file is read waits in the queue, so the publishers' histories
+        need to cover only the shard's time down and its process's start, not its restore."""
+        if config.store_path and not self._restore_in_start:
             self._open_existing_store()
         self.missed_frames: MissedFrames | None = None
         """A restarted shard's account of what its file holds and what it never fused
         (`sharding.MissedFrames`), known before the first sample of a history can come."""
-        if self.shard is not None and self.restored_stamps and config.shards.sharded:
-            self.missed_frames = MissedFrames(self.restored_stamps)
+        stamps = (read_rover_stamps(Path(config.store_path))
+                  if self._restore_in_start and config.shards.sharded else {})
+        if stamps:
+            self.missed_frames = MissedFrames(stamps)
         self._load_views()
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -280,6 +287,8 @@ class MapperNode:
 
     def start(self) -> MapperNode:
         keys, s = self.keys, self.session
+        # Subscribed first: a shard restores its file next (`_restore_in_start`), while what
+        # comes waits in the queue; it answers and says it is alive only once restored.
         corrections, corrections_missed = declare_correction_subscriber(
             s, keys, self._on_correction, lambda miss: self.missed.add("correction", miss.nb))
         trajectories, trajectories_missed = declare_correction_subscriber(
@@ -297,8 +306,17 @@ class MapperNode:
                     s, key, handle, functools.partial(self._on_miss, kind),
                     self.config.shard_history_frames)
                 self._declared += [listener, subscriber]
+        self._declared += [corrections_missed, corrections, trajectories_missed, trajectories]
+        if self._restore_in_start:
+            try:
+                with self.lock:
+                    self._open_existing_store()
+            except BaseException:
+                for entity in self._declared:
+                    entity.undeclare()
+                self._declared.clear()
+                raise
         self._declared += [
-            corrections_missed, corrections, trajectories_missed, trajectories,
             s.declare_queryable(keys.map_stats(), self._on_stats_query),
             s.declare_queryable(keys.map_poses(), self._on_poses_query),
             s.declare_queryable(keys.map_landmarks(), self._on_landmarks_query),

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import sqlite3
 import threading
@@ -176,6 +177,17 @@ def read_map_meta(path: Path) -> dict[str, str] | None:
     check_map_file(path)
     with closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
         return dict(db.execute("SELECT key, value FROM meta"))
+
+
+def read_rover_stamps(path: Path) -> dict[str, float]:
+    """Per rover, the sensor stamp of the last frame an existing map file holds (none where
+    there is no file): read before the map itself, which takes long for a big one."""
+    if read_map_meta(path) is None:
+        return {}
+    with closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+        return {rover: float(stamp) for rover, stamp in
+                db.execute("SELECT rover_id, last_stamp_s FROM rovers")
+                if stamp is not None and math.isfinite(stamp)}
 
 
 class MapStore:
