@@ -20,7 +20,8 @@ a split map's background is the quantile of its shards' samples, close but not t
 Then one shard is killed (SIGKILL) and a question asked: `partial_answers_flagged` counts the
 answers that came back within the deadline flagged partial with the missing shard named
 (`partial_answer_ms`). Then a shard is killed under a stream and restarted from its file
-(`shard_kill_under_stream`: its own small stack, as the big map's model is no encoder's):
+(`shard_kill_under_stream`: its own stack, as the big map's model is no encoder's, with the
+same number of site cells at the oracle's width in its files, so that it restores as long):
 `frames_lost_on_shard_kill` and `frames_doubled_on_shard_kill` compare its file with a whole
 mapper's that never died, `killed_shard_cells_unlike_whole` its cells with the whole map's,
 bit for bit. Not reported: `migrated_cells` (migration across borders is not built).
