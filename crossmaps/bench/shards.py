@@ -19,25 +19,29 @@ a split map's background is the quantile of its shards' samples, close but not t
 
 Then one shard is killed (SIGKILL) and a question asked: `partial_answers_flagged` counts the
 answers that came back within the deadline flagged partial with the missing shard named
-(`partial_answer_ms`). Not reported: `migrated_cells` (migration across borders is not built)
-and `frames_lost_on_shard_kill` (a restarted shard counts the frames it missed,
-`shard.frames_missed`, which tests/test_shards_stack.py checks under a stream; this bench
-streams nothing).
+(`partial_answer_ms`). Then a shard is killed under a stream and restarted from its file
+(`shard_kill_under_stream`: its own stack, as the big map's model is no encoder's, with the
+same number of site cells at the oracle's width in its files, so that it restores as long):
+`frames_lost_on_shard_kill` and `frames_doubled_on_shard_kill` compare its file with a whole
+mapper's that never died, `killed_shard_cells_unlike_whole` its cells with the whole map's,
+bit for bit. Not reported: `migrated_cells` (migration across borders is not built).
 """
 
 from __future__ import annotations
 
 import gc
+import signal
 import statistics
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from crossmaps.bench.bigmap import FLOOR_KINDS, OBJECT_KINDS, WALL_KINDS, room_site
 from crossmaps.bench.probe import machine_probe_ms
-from crossmaps.tools.procs import free_port, services
+from crossmaps.tools.procs import free_port, services, sim_bridge_argv
 
 MODEL_ID = "bench:shards"
 DEADLINE_S = 120.0
@@ -67,21 +71,216 @@ def _split_layers(placed: list, ownership, shard: str, config):
     return out
 
 
-def _commit(path: Path, layers: list, config, dim: int) -> int:
-    """A map file of the rovers' LTM layers (rover0, rover1, placed by their poses)."""
+def _commit(path: Path, layers: list, config, dim: int, model_id: str = MODEL_ID,
+            rover: str = "rover") -> int:
+    """A map file of the rovers' LTM layers (rover0, rover1 by default, placed by their
+    poses)."""
     from crossmaps.services.mapper.fleet import FleetMap
     from crossmaps.services.mapper.store import MapStore, snapshot_dirty
 
     fleet = FleetMap(config, dim)
     for i, (layer, pose) in enumerate(layers):
-        rover = f"rover{i}"
-        fleet.rover(rover).ltm = layer
-        fleet.set_map_T_odom(rover, pose)
+        fleet.rover(f"{rover}{i}").ltm = layer
+        fleet.set_map_T_odom(f"{rover}{i}", pose)
         layer.mark_dirty(list(layer.chunks))
-    with MapStore(path, config, dim, MODEL_ID) as store:
+    with MapStore(path, config, dim, model_id) as store:
         chunks, rovers = snapshot_dirty(fleet)
         store.commit(chunks, rovers)
     return sum(fleet.cell_counts().values())
+
+
+def _load(path: Path, config):
+    """The map a map file holds (a FleetMap)."""
+    from crossmaps.services.mapper.fleet import FleetMap
+    from crossmaps.services.mapper.store import MapStore, read_map_meta
+
+    meta = read_map_meta(path)
+    if meta is None:
+        raise RuntimeError(f"{path}: no map file")
+    fleet = FleetMap(config, int(meta["dim"]), default_map_T_odom=None)
+    with MapStore(path, config, int(meta["dim"]), meta["model_id"], read_only=True) as store:
+        store.load_into(fleet)
+    return fleet
+
+
+def map_chunks(fleet) -> Iterator[tuple[tuple, object]]:
+    """Every occupied chunk of a map, keyed (rover, piece, memory, chunk key): each rover's
+    pieces and its settled layers, the whole state fusion writes."""
+    for rover_id, rover in fleet.rovers.items():
+        owned = [(p.piece_id, p.layers) for p in rover.track.pieces]
+        owned.append(("settled", rover.track.settled))
+        for piece_id, layers in owned:
+            for memory in ("stm", "ltm"):
+                for key, chunk in layers[memory].chunks.items():
+                    if chunk.size:
+                        yield (rover_id, piece_id, memory, key), chunk
+
+
+def _per_cell(path: Path, config, rovers: tuple[str, ...] | None
+              ) -> dict[tuple, dict[str, np.ndarray]]:
+    """A map file's cells (of `rovers`, None: all), by (rover, piece, memory, cell), each
+    with its values."""
+    out = {}
+    for (rover_id, piece_id, memory, _), chunk in map_chunks(_load(path, config)):
+        if rovers is not None and rover_id not in rovers:
+            continue
+        arrays = chunk.arrays()
+        for i, cell in enumerate(chunk.cells().tolist()):
+            out[(rover_id, piece_id, memory, tuple(cell))] = {
+                name: values[i] for name, values in arrays.items()}
+    return out
+
+
+def cells_unlike_whole(shard_path: Path, whole_path: Path, config,
+                       rovers: tuple[str, ...] | None = None) -> tuple[int, int]:
+    """(cells in a shard's map file, of `rovers` or all, those not bit for bit the whole
+    map's same cell): a shard holds exactly the one map's cells in its regions
+    (`sharding.py`), so a shard that lost a frame, or fused one twice, differs from the whole
+    map in the cells it touched."""
+    shard = _per_cell(shard_path, config, rovers)
+    whole = _per_cell(whole_path, config, rovers)
+    unlike = 0
+    for key, values in shard.items():
+        other = whole.get(key)
+        unlike += other is None or any(
+            v.dtype != other[name].dtype or not np.array_equal(v, other[name], equal_nan=True)
+            for name, v in values.items())
+    return len(shard), unlike
+
+
+STREAM_KILL_AFTER = 20
+"""Frames of the stream the whole mapper fuses before a shard is killed under it."""
+STREAM_RESTART_S = 1.0
+"""How long the killed shard stays down before it is started again (its start-up adds more)."""
+
+
+def shard_kill_under_stream(root: Path, shards: int, history_frames: int | None = None,
+                            site_cells: int = 0, timeout_s: float = 900.0) -> dict:
+    """A rover streams (sim:small-clean, rover 1 of 2, in real time: 47 s) through an oracle
+    encoder into a whole mapper and `shards` mapper shards (regions of one chunk), each with
+    a map file; after STREAM_KILL_AFTER frames the last shard is SIGKILLed, and started
+    again from its file STREAM_RESTART_S later while the stream goes on. Once the stream has
+    ended and every mapper has fused what it will, every process commits as it stops and the
+    killed shard's file is compared with the whole mapper's: `frames_lost_on_shard_kill` and
+    `frames_doubled_on_shard_kill` from the rover's frames in each (the file's record, the
+    frames restored included), `killed_shard_cells_unlike_whole` the cells of the killed
+    shard not bit for bit the whole map's (0: it holds exactly the one map's cells in its
+    regions, as a shard that never died), `killed_shard_frames_missed` its own count of the
+    frames it knows it never fused, and `killed_shard_frames_held` the frames of the
+    replayed histories its file already held. `history_frames` sets the shards'
+    `shard_history_frames` (None: the default), to see what a short history loses.
+    `site_cells` puts a room site of that many cells (`bigmap.room_site`, two other rovers'
+    LTM at the oracle's width, int8) in every map file first, split by the shards' regions,
+    so that the killed shard's restore takes as long as a big map's (`shard_restore_s`);
+    the comparison is over the streamed rover's cells."""
+    from crossmaps.shared.config import MappingConfig
+    from crossmaps.shared.transport import ZenohFlags, open_session
+
+    ids = tuple(f"shard{i}" for i in range(shards))
+    killed = ids[-1]
+    toml = root / "stream.toml"
+    history = "" if history_frames is None else f"shard_history_frames = {history_frames}\n"
+    toml.write_text(f"{history}[mapping.fusion]\nembedding_dtype = \"int8\"\n"
+                    f"[shards]\nshard_ids = [{', '.join(f'{i!r}' for i in ids)}]\n"
+                    "region_chunks = 1\n".replace("'", '"'))
+    config = MappingConfig().replace(fusion={"embedding_dtype": "int8"})
+    if site_cells:
+        _commit_site(root, site_cells, ids, config)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def shard_argv(shard: str) -> list[str]:
+        return ["mapper", "--connect", endpoint, "--store", str(root / f"stream-{shard}.sqlite"),
+                "--shard-id", shard, "--mapper-config", str(toml)]
+
+    with services(root / "stream-logs") as procs:
+        procs.spawn("router", "router", "--listen", endpoint)
+        procs.spawn("encoder", "encoder", "--connect", endpoint, "--encoder", "oracle")
+        procs.spawn("whole", "mapper", "--connect", endpoint, "--store",
+                    str(root / "stream-whole.sqlite"), "--mapper-config", str(toml))
+        for shard in ids:
+            procs.spawn(shard, *shard_argv(shard))
+        for name in ("encoder", "whole", *ids):
+            procs.wait_log(name, "mapper ready" if name != "encoder" else "ready", timeout_s)
+        with open_session(ZenohFlags(connect=(endpoint,))) as session:
+            after, restore_s = _stream_and_kill(procs, session, endpoint, killed, shard_argv,
+                                                timeout_s)
+        for name in (killed, "whole"):  # each commits as it stops
+            procs.running[name].send_signal(signal.SIGTERM)
+            procs.running[name].wait(60)
+
+    def frames(path: Path) -> int:
+        rover = _load(path, config).rovers.get("rover1")
+        return 0 if rover is None else rover.frames_fused
+
+    whole, shard = frames(root / "stream-whole.sqlite"), frames(root / f"stream-{killed}.sqlite")
+    cells, unlike = cells_unlike_whole(root / f"stream-{killed}.sqlite",
+                                       root / "stream-whole.sqlite", config, ("rover1",))
+    return {"stream_frames": whole, "shard_restore_s": round(restore_s, 1),
+            "stream_site_cells": site_cells, "frames_lost_on_shard_kill": max(0, whole - shard),
+            "frames_doubled_on_shard_kill": max(0, shard - whole),
+            "killed_shard_cells": cells, "killed_shard_cells_unlike_whole": unlike,
+            "killed_shard_frames_missed": after.get("shard.frames_missed", -1),
+            "killed_shard_frames_held": after.get("shard.frames_held", -1),
+            "killed_shard_frames_fused_after_restart": after.get("frames_fused", -1)}
+
+
+def _stream_and_kill(procs, session, endpoint: str, killed: str, shard_argv,
+                     timeout_s: float) -> tuple[dict[str, int], float]:
+    """Stream, kill `killed` after STREAM_KILL_AFTER frames, restart it, wait for the stream's
+    end and for every mapper to settle (2 s with nothing new anywhere); the killed shard's
+    counters then, and how long its second start took (to "mapper ready")."""
+    from crossmaps.shared.client import MapClient
+
+    client = MapClient(session)
+
+    def counters() -> dict[str, dict[str, int]]:
+        return {h.instance_id: dict(h.counters) for h in client.health("mapper")}
+
+    procs.spawn("bridge", *sim_bridge_argv(["--connect", endpoint], "small-clean", 1, 2, "1"))
+    deadline = time.monotonic() + timeout_s
+    while counters().get("mapper", {}).get("rover_frames.rover1", 0) < STREAM_KILL_AFTER:
+        if time.monotonic() > deadline or procs.exited("bridge"):
+            raise RuntimeError(f"the stream never reached the mappers\n{procs.logs()}")
+        time.sleep(0.1)
+    procs.kill(killed)
+    time.sleep(STREAM_RESTART_S)
+    procs.spawn(killed, *shard_argv(killed))
+    began = time.monotonic()
+    log = procs.log_dir / f"{killed}.log"
+    while log.read_text(errors="replace").count("mapper ready") < 2:  # the log appends
+        if time.monotonic() > deadline or procs.exited(killed):
+            raise RuntimeError(f"{killed} did not start again\n{procs.logs()}")
+        time.sleep(0.1)
+    restore_s = time.monotonic() - began
+    while not procs.exited("bridge"):
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the stream did not end\n{procs.logs()}")
+        time.sleep(0.5)
+    settled, last, now = 0, None, counters()
+    while settled < 4 and time.monotonic() < deadline:
+        now = counters()
+        seen = {k: (c.get("frames_fused"), c.get("queue")) for k, c in now.items()}
+        settled = settled + 1 if seen == last and all(q == 0 for _, q in seen.values()) else 0
+        last = seen
+        time.sleep(0.5)
+    return now.get(killed, {}), restore_s
+
+
+def _commit_site(root: Path, cells: int, ids: tuple[str, ...], config) -> None:
+    """A room site of about `cells` cells (rovers site0 and site1, at the oracle's width) in
+    the stream's whole map file and, split by regions of one chunk, in each shard's."""
+    from crossmaps.services.encoder.oracle import TEXT_DIM, TEXT_MODEL_NAME
+    from crossmaps.shared.shards import Ownership, ShardConfig
+
+    ownership = Ownership.from_config(ShardConfig(shard_ids=ids, region_chunks=1),
+                                      config.fusion.chunk_cells)
+    placed, _ = room_site(cells, TEXT_DIM, config, np.random.default_rng(2))
+    model = f"oracle:{TEXT_MODEL_NAME}"
+    for shard in ids:
+        _commit(root / f"stream-{shard}.sqlite", _split_layers(placed, ownership, shard, config),
+                config, TEXT_DIM, model, "site")
+    _commit(root / "stream-whole.sqlite", [(p.layer, p.map_T_layer) for p in placed], config,
+            TEXT_DIM, model, "site")
 
 
 def _questions(protos: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -186,6 +385,7 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
                 partial, partial_ms = sharded(_questions(protos, 1, rng)[0])
                 flagged = int(partial.partial and partial.missing_shards == (ids[-1],)
                               and bool(partial.missing_regions))
+        kill = shard_kill_under_stream(root, shards, site_cells=cells)
         p50_single, p50_sharded = statistics.median(single_ms), statistics.median(sharded_ms)
     return {
         "cells": whole_cells, "shards": shards, "shard_cells": list(shard_cells.values()),
@@ -201,6 +401,7 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
         "shard_background_ms_mean": phases["background"],
         "shard_answer_ms_mean": phases["answer"],
         "partial_answers_flagged": flagged, "partial_answer_ms": round(partial_ms, 1),
+        **kill,
         "build_s": round(build_s, 1), "commit_s": round(commit_s, 1),
         "restart_s": round(restart_s, 1),
         "machine_probe_ms": round((probe_before + machine_probe_ms()) / 2, 1),
