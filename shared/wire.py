@@ -96,12 +96,14 @@ from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """2: `RoverStats` says whether a rover is placed and how many submaps it has; trajectory
 corrections. 3: targets carry a calibrated probability, replies say `found`. 4: score and
 text-query requests may ask for the heatmap on a grid of their own (`HeatmapGrid`: XYZ tiles,
-a region at a coarser resolution). A peer of another version is refused as
-``schema_version``."""
+a region at a coarser resolution). 5: a mapper's score reply carries its targets' cell
+directions (`TargetDirections`), from which the query service measures the question's
+agreement with them over its negative phrases (shared/negatives.py) for the calibrated
+probability. A peer of another version is refused as ``schema_version``."""
 DEFAULT_PREFIX = "crossmaps"
 MSGPACK_ENCODING = "application/msgpack"
 """Zenoh encoding of every payload; `encoding_of` adds the message type and version as schema."""
@@ -1090,13 +1092,46 @@ class Heatmap(_Record):
 
 
 @_record
+class TargetDirections(_Record):
+    """Each target's cell direction S / |S| (`scoring.cell_directions`), `dim` little-endian
+    float16 per target in target order (zero where a cell holds no vector)."""
+
+    dim: Dim
+    values: Annotated[bytes, MaxBytes(MAX_TOP_K * MAX_EMBEDDING_DIM * 2)]
+
+    def _validate(self) -> None:
+        if len(self.values) % (2 * self.dim):
+            raise WireError("shape", f"directions hold {len(self.values)} bytes, not a whole "
+                                     f"number of {self.dim} float16")
+        if not np.all(np.isfinite(np.frombuffer(self.values, "<f2"))):
+            raise WireError("range", "directions must be finite")
+
+    @classmethod
+    def build(cls, vectors: NDArray[np.floating]) -> TargetDirections:
+        """From a (targets, dim) float array."""
+        grid = np.asarray(vectors)
+        if grid.ndim != 2:
+            raise WireError("shape", f"directions must be 2-D, got {grid.shape}")
+        return cls(dim=int(grid.shape[1]), values=grid.astype("<f2").tobytes())
+
+    def array(self) -> NDArray[np.float32]:
+        """(targets, dim) float32."""
+        return np.frombuffer(self.values, "<f2").astype(np.float32).reshape(-1, self.dim)
+
+
+@_record
 class ScoreReply(Message):
     """Targets (best first) and optionally a heatmap; map_stamp_s None when the map is empty.
     `found` says whether the best target's probability reaches the calibration's threshold:
-    false when nothing like the query was seen (the targets are then the best of the rest)."""
+    false when nothing like the query was seen (the targets are then the best of the rest).
+    `directions` (a mapper's reply; None in the query service's) are the targets' cell
+    directions: the mapper, which has no text model, gives each target the probability of
+    its score and confidence alone, and the query service, which embeds the question and the
+    negative phrases, gives it the probability with its agreement (shared/calibration.py)."""
 
     TYPE: ClassVar[str] = "score_reply"
-    MAX_BYTES: ClassVar[int] = MAX_HEATMAP_CELLS * 4 + 64 * 1024
+    MAX_BYTES: ClassVar[int] = (MAX_HEATMAP_CELLS * 4 + MAX_TOP_K * MAX_EMBEDDING_DIM * 2
+                                + 64 * 1024)
     MAX_ARRAY_LEN: ClassVar[int] = MAX_TOP_K
     MAX_ELEMENTS: ClassVar[int] = (2 + len(dataclasses.fields(Target))) * MAX_TOP_K + 64
 
@@ -1106,6 +1141,13 @@ class ScoreReply(Message):
     cells_scored: Count
     map_stamp_s: Stamp | None
     found: Flag
+    directions: TargetDirections | None = None
+
+    def _validate(self) -> None:
+        if self.directions is not None and (
+                len(self.directions.values) != 2 * self.directions.dim * len(self.targets)):
+            raise WireError("shape", f"{len(self.targets)} targets need "
+                                     f"{len(self.targets)} directions of {self.directions.dim}")
 
 
 MAX_SHARD_SAMPLE = 4 * 1024 * 1024

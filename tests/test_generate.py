@@ -5,6 +5,7 @@ summary and calibration on hand-built rows."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import math
 import subprocess
@@ -265,7 +266,7 @@ def _row(moves: int, top1: float, stale: int, events: int, adaptation: int | Non
 
 def _q(absent: bool, probability: float | None, correct: bool) -> dict[str, Any]:
     return {"absent": absent, "probability": probability, "correct": correct,
-            "score": None, "confidence": None, "class": "x"}
+            "score": None, "confidence": None, "agreement": None, "class": "x"}
 
 
 def test_summary_figures_by_hand() -> None:
@@ -367,16 +368,26 @@ def test_apply_calibration_recomputes_probabilities_and_summary() -> None:
     from crossmaps.tools.suite import apply_calibration
 
     q = {"absent": True, "probability": 0.9, "correct": False, "score": 0.5,
-         "confidence": 1.0, "class": "x"}
-    result = {"worlds": [_row(0, 1.0, 0, 0, None, [q])], "summary": {}}
-    calibration = TargetCalibration(bias=-1.0, score_weight=2.0, confidence_weight=-1.0,
-                                    threshold=0.3)
-    out = apply_calibration(result, calibration)
+         "confidence": 1.0, "agreement": -2.0, "class": "x"}
+    result = {"worlds": [_row(0, 1.0, 0, 0, None, [q, dict(q, agreement=None)])],
+              "summary": {}}
+    plain = TargetCalibration(bias=-1.0, score_weight=2.0, confidence_weight=-1.0,
+                              threshold=0.3)
+    out = apply_calibration(result, plain)
     # z = -1 + 2 * 0.5 - 1 = -1: p = 1 / (1 + e) = 0.269 < 0.3, so not a false positive.
     got = out["worlds"][0]["fusions"]["crossmaps"]["queries"][0]["probability"]
     assert got == pytest.approx(1.0 / (1.0 + math.e))
     assert out["summary"]["absent_false_positive_rate"] == 0.0
     assert result["worlds"][0]["fusions"]["crossmaps"]["queries"][0]["probability"] == 0.9
+    # With the agreement: z = -1 + 2 * 0.5 - 1 + 0.5 * -2 = -2; a query without one takes the
+    # fallback, z = 1 + 2 * 0.5 - 1 = 1.
+    model = dataclasses.replace(plain, agreement_weight=0.5,
+                                fallback=dataclasses.replace(plain, bias=1.0))
+    out = apply_calibration(result, model)
+    first, second = out["worlds"][0]["fusions"]["crossmaps"]["queries"]
+    assert first["probability"] == pytest.approx(1.0 / (1.0 + math.exp(2.0)))
+    assert second["probability"] == pytest.approx(1.0 / (1.0 + math.exp(-1.0)))
+    assert out["summary"]["absent_false_positive_rate"] == 0.5
 
 
 def test_cli_suite_refuses_to_fit_on_test() -> None:

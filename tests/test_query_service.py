@@ -41,6 +41,7 @@ from crossmaps.shared import wire
 from crossmaps.shared.calibration import load_calibration
 from crossmaps.shared.client import MapClient
 from crossmaps.shared.config import ConfigError
+from crossmaps.shared.negatives import agreement
 from crossmaps.shared.sim.scenario import load_scenario
 from crossmaps.shared.sim.world import SimWorld
 from crossmaps.shared.transport import ZenohFlags, open_session
@@ -488,15 +489,32 @@ def test_top_ltm_target_is_the_right_object(http: httpx.Client) -> None:
 
 @pytest.mark.integration
 def test_found_says_whether_the_best_probability_reaches_the_threshold(
-        http: httpx.Client) -> None:
+        http: httpx.Client, live: LiveServer) -> None:
+    """Each target's probability is the calibration's with its agreement, from the mapper's
+    direction of its cell and the phrases the query service embedded (shared/negatives.py);
+    the mapper's own reply carries the directions and the probability of score and
+    confidence alone. Asked for a unicorn in the office, nothing is found; a chair is."""
     calibration = load_calibration()
-    for text in ("a unicorn", "a chair"):
-        body = http.post("/api/v1/query", json={"text": text, "memory": "ltm",
-                                                "top_k": 3}).json()
-        best = body["targets"][0]
-        assert best["probability"] == pytest.approx(
-            calibration.probability(best["score"], best["confidence"]), rel=1e-6)
-        assert body["found"] == (best["probability"] >= calibration.threshold)
+    assert calibration.uses_agreement
+    service = live.service
+    with open_session(live.settings.zenoh) as session:
+        mapper = MapClient(session)
+        for text, found in (("a unicorn", False), ("a chair", True)):
+            body = http.post("/api/v1/query", json={"text": text, "memory": "ltm",
+                                                    "top_k": 3}).json()
+            assert body["found"] is found, (text, body["targets"][0])
+            assert body["found"] == (body["targets"][0]["probability"] >= calibration.threshold)
+            embedding = service.embed(text)
+            raw = mapper.score(embedding, memory="ltm", top_k=3)
+            assert raw.directions is not None and raw.directions.dim == embedding.shape[0]
+            for got, plain, direction in zip(body["targets"], raw.targets,
+                                             raw.directions.array(), strict=True):
+                assert (got["x_m"], got["y_m"]) == (plain.x_m, plain.y_m)
+                assert plain.probability == pytest.approx(
+                    calibration.without_agreement().probability(plain.score, plain.confidence))
+                assert got["probability"] == pytest.approx(calibration.probability(
+                    plain.score, plain.confidence,
+                    agreement(embedding, direction, service.phrases())), abs=1e-6)
 
 
 @pytest.mark.integration

@@ -221,16 +221,9 @@ def _fleet_of_layers(rng, dtype, decays, dim=16):
             for pose in poses]
 
 
-@pytest.mark.parametrize("dtype", ["float16", "float32"])
-@pytest.mark.parametrize("decays", [False, True])
-def test_overlaps_compose_as_the_dense_sum(dtype, decays):
-    # Ground truth: per map cell, S = sum of s_norm * direction over every layer's entries
-    # that land there, in float64; cosine = q . S / |S|.
-    rng = np.random.default_rng(7)
-    placed = _fleet_of_layers(rng, dtype, decays)
-    config = RAW.replace(fusion={"embedding_dtype": dtype, "stm_min_weight": 0.0})
-    q = rng.normal(size=16)
-    now = 25.0
+def _dense_sums(placed, config, now, decays):
+    """Per map cell, S = sum of s_norm * direction (decayed to `now` where the layers decay)
+    over every layer's entries that land there, in float64; and how many entries do."""
     sums: dict[tuple[int, int], np.ndarray] = {}
     depth: dict[tuple[int, int], int] = {}
     for p in placed:
@@ -243,6 +236,40 @@ def test_overlaps_compose_as_the_dense_sum(dtype, decays):
             for cell, vec in zip(map(tuple, cells), s, strict=True):
                 sums[cell] = sums.get(cell, 0.0) + vec
                 depth[cell] = depth.get(cell, 0) + 1
+    return sums, depth
+
+
+def _dense_case(seed, dtype, decays):
+    """Four overlapping random layers at 25 s, and their dense sums (`_dense_sums`)."""
+    rng = np.random.default_rng(seed)
+    placed = _fleet_of_layers(rng, dtype, decays)
+    config = RAW.replace(fusion={"embedding_dtype": dtype, "stm_min_weight": 0.0})
+    now = 25.0
+    return rng, placed, config, now, *_dense_sums(placed, config, now, decays)
+
+
+@pytest.mark.parametrize("dtype", ["float16", "float32"])
+@pytest.mark.parametrize("decays", [False, True])
+def test_cell_directions_are_the_dense_sums_directions(dtype, decays):
+    # A target's direction (what the query service contrasts with its phrases) is the
+    # composed S / |S| of its cell, overlaps and decay included; zero off the map.
+    _, placed, config, now, sums, depth = _dense_case(8, dtype, decays)
+    deep = [c for c, n in depth.items() if n > 1][:5]
+    cells = np.array([*deep, *list(sums)[:5], (1000, 1000)], np.int64)
+    got = scoring.cell_directions(placed, cells, now, config, 16)
+    want = np.array([sums[tuple(c)] / np.linalg.norm(sums[tuple(c)]) for c in cells[:-1]])
+    tolerance = 2e-3 if dtype == "float16" else 1e-5
+    assert np.allclose(got[:-1], want, atol=tolerance)
+    assert not got[-1].any()
+
+
+@pytest.mark.parametrize("dtype", ["float16", "float32"])
+@pytest.mark.parametrize("decays", [False, True])
+def test_overlaps_compose_as_the_dense_sum(dtype, decays):
+    # Ground truth: per map cell, S = sum of s_norm * direction over every layer's entries
+    # that land there, in float64; cosine = q . S / |S|.
+    rng, placed, config, now, sums, depth = _dense_case(7, dtype, decays)
+    q = rng.normal(size=16)
     scores = scoring.score_layers(placed, q, now, config)
     assert len(scores) == len(sums)
     assert max(depth.values()) > 2, "the layers must overlap three deep somewhere"
@@ -717,3 +744,40 @@ def test_a_map_keeps_a_region_pass_state_per_box_and_scores_as_a_fresh_pass(
         assert len(fleet._region_caches) <= 2
         assert ("stm", whole) not in fleet._region_caches
     assert sum(c.reused for c in fleet._region_caches.values()) > 0
+
+
+def test_a_maps_target_directions_give_its_cosines():
+    """`FleetMap.directions` at a query's targets: unit vectors whose cosine with the query is
+    the target cell's (the fused memory's is the STM's or the LTM's, the higher cosine); a
+    baseline's likewise, from its one map."""
+    from crossmaps.services.mapper.baselines import BASELINES
+    from crossmaps.services.mapper.fleet import FleetMap
+    from crossmaps.shared.geometry import cell_of
+    from tests.helpers import random_frame, small_config
+
+    config = small_config().replace(fusion={"embedding_dtype": "float16"})
+    rng = np.random.default_rng(3)
+    maps = [FleetMap(config, 16), *(make(config, 16) for make in BASELINES.values())]
+    for i in range(8):
+        frame = random_frame(rng, config, 16)
+        for m in maps:
+            m.integrate("a", float(i), *frame)
+    for m in maps:
+        for memory in ("stm", "ltm", "fused"):
+            q = rng.normal(size=16)
+            unit = q / np.linalg.norm(q)
+            result = m.query(q, memory, top_k=4)
+            if memory != "ltm":
+                assert result.targets, (type(m).__name__, memory)
+            cells = cell_of(np.array([[t.x_m, t.y_m] for t in result.targets]).reshape(-1, 2),
+                            config.fusion.resolution_m)
+            got = m.directions(cells, memory, q)
+            assert np.allclose(np.linalg.norm(got, axis=1), 1.0, atol=2e-3)
+            if memory == "fused" and isinstance(m, FleetMap):
+                parts = [m.scores(q, part) for part in ("stm", "ltm")]
+                want = [max(float(s.cosine[(s.cells == c).all(1)][0])
+                             for s in parts if (s.cells == c).all(1).any()) for c in cells]
+            else:
+                at = [np.flatnonzero((result.scores.cells == c).all(1))[0] for c in cells]
+                want = result.scores.cosine[at]
+            assert np.allclose(got @ unit, want, atol=2e-3), (type(m).__name__, memory)

@@ -151,6 +151,10 @@ def samples() -> list[wire.Message]:
                              confidence=np.array([0.6, 0.5], "<f4").tobytes(), heatmap=None,
                              cells_scored=10, resolution_m=0.1, target_separation_m=0.5,
                              map_stamp_s=2.5),
+        wire.ScoreReply(memory="ltm", targets=(wire.Target(1.0, 2.0, 0.5, 0.5, "ltm", 0.9),
+                                               wire.Target(0.0, 1.0, 0.4, 0.7, "ltm", 0.2)),
+                        heatmap=None, cells_scored=12, map_stamp_s=1.0, found=True,
+                        directions=wire.TargetDirections.build(rng.normal(size=(2, 16)))),
     ]
 
 
@@ -693,3 +697,17 @@ def test_bench_codec_reports_figures() -> None:
     assert figures["payload_bytes"] > 0 and figures["width"] == 64
     assert all(figures[k] > 0 for k in ("encode_images_ms", "encode_ms", "decode_ms",
                                          "decode_rgb_ms", "decode_depth_ms"))
+
+
+def test_target_directions_must_be_one_per_target_and_finite() -> None:
+    raw = _raw(SAMPLES[-1])
+    raw["targets"] = raw["targets"][:1]
+    assert _refused(_pack(raw), wire.ScoreReply).reason == "shape"
+    raw = _raw(SAMPLES[-1])
+    raw["directions"]["values"] = raw["directions"]["values"][:-1]
+    assert _refused(_pack(raw), wire.ScoreReply).reason == "shape"
+    raw = _raw(SAMPLES[-1])
+    raw["directions"]["values"] = np.full(32, np.inf, "<f2").tobytes()
+    assert _refused(_pack(raw), wire.ScoreReply).reason == "range"
+    vectors = wire.decode(wire.encode(SAMPLES[-1]), wire.ScoreReply).directions.array()
+    assert vectors.shape == (2, 16) and vectors.dtype == np.float32

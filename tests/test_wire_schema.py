@@ -83,7 +83,9 @@ def golden_messages() -> list[wire.Message]:
                                  wire.Target(-1, 0.5, -0.2, 0, "stm", 0)),
                         heatmap=wire.Heatmap(origin_m=(-0.5, -0.5), resolution_m=0.1, width=2,
                                              height=1, values=one_f32 + nan_f32),
-                        cells_scored=12, map_stamp_s=99.0, found=True),
+                        cells_scored=12, map_stamp_s=99.0, found=True,
+                        directions=wire.TargetDirections(dim=2, values=bytes([0, 60, 0, 0,
+                                                                              0, 188, 0, 0]))),
         wire.ScoreReply(memory="stm", targets=(), heatmap=None, cells_scored=0, map_stamp_s=None,
                         found=False),
         wire.MapStatsRequest(),
@@ -137,47 +139,47 @@ def golden_messages() -> list[wire.Message]:
 
 
 GOLDEN_SHA256 = [
-    # Wire version 4, byte for byte: a change here is a change older peers would not read, and
-    # needs a SCHEMA_VERSION of its own. Version 4 added the requests' heatmap_grid and the
-    # confidence grids' messages (version 3's digests are in this file at 415f1f4, version
-    # 2's at 5f033fd, version 1's at 6d52ab2).
-    "cd81db829717a134f4b63fcf230fef8968fdec2f668ef08e31c38f44973334dd",  # frame
-    "6e0b707892681ec857304cd50e8e6ff011af96c10cfab16d7b70bae3ee7970e4",  # frame
-    "06095cb6641029c222cafac6f75966b393a29edd8704ef1b5f3b398493ca780c",  # tile_embeddings
-    "0b9e80b1c450b3167c5807b7c16dffd6ec604b9b7b578a4ce293e6b2c62b21a5",  # map_correction
-    "1b7d5918617439848871b3f5aa1c67996901a4bacef6db7b50835bd428c4d6bf",  # map_correction
-    "27df8679f17b1ffe238c311b9b70c67444184f94dee194a3cbe8739ef06e1431",  # map_update
-    "7e557ed0cd65caf25e00a0594427c565118b1e2864145d155dfe437b14fe5e7b",  # map_update
-    "d325bbc742196b4b807e0b968344eb0d12b9b90e174d3663efdbb840a7901a25",  # text_embedding_request
-    "5731c2fa35f42d8ea5d6ef62f24c91ded7880803d114a4e21be73d00cdf05619",  # text_embedding_reply
-    "cb378c18059c3be3d4a75125f1153e0a0ba3ed08e12f7a51ad1a0c06e5f0cf85",  # text_embedding_reply
-    "59d2df764d8693e58f690a8146d7c923b4c34714ac6c3acf0891efc1ab368df1",  # score_request
-    "67b66714d3c49a13e7c87225ec2e4b5b6cd54f3ee832a03b7b5cc43ee0f9e17f",  # score_request
-    "f75a72becaf49a862f38b83ba0bf4bfe8a7b61cf959ae2572d1b302d60fa6976",  # text_query_request
-    "49dc4945905976667c45eb4298976baec2520e8ecc7579d55a6a0e160a317d04",  # text_query_request
-    "2c940eb96205201a82a2760af0e646d5c01b9db5e1cf48b7567e9fc0a1223706",  # score_reply
-    "fed42478baef9f9a926d9cf7b486dd8210c0cba4e571884da5d2308ad3c19e43",  # score_reply
-    "0d2251a07ac93cc4ecb4fae2174765548e8ed8ffab08185f5d28d402c0c6b479",  # map_stats_request
-    "77ce5faa84eb75ec31de7bafc4d9d6778256d450b8e027245f00c74e5e4a9e29",  # map_stats
-    "9fbffa5fab6e8919a23fdc2a68cff675315155ca7a3fe8f0c4d2cb1ad71f2391",  # map_stats
-    "d92d3053699e7f41393b4fdd382d151e92b63bb7a2884902d9ef307cfbae4cc4",  # health_request
-    "b5dc37d359c973e76d2c3007a03a85ec8cd224ef3fcca499e216848fdc210be1",  # service_health
-    "4dd61167461df58dff26cfcc1a06968bf25801699173c9de095ee0c856395e44",  # rover_poses_request
-    "9d77e7c695209677c4b91b69a7f05b2b467512be0397d6575f8611a10e4cc8ed",  # rover_poses
-    "84f8e624c6231e84f8001e98aa6b9d0446aef66ad1084c0f16162e7d79ac7cca",  # rover_poses
-    "56f0c3d7acb178105278f8eefa578bf79b7ac2d6add7248b21901007888b0cda",  # landmarks_request
-    "511ab3181ad30f38938f1f2e9c0837ba958fa6430a476f6f8649774e557a3a9b",  # landmarks
-    "208c37367cff8adad6cd28e05fdc715eafe51c019e76f6906c6761f3d1a09d70",  # landmarks
-    "f7b10e294afe1cb869bfc282b7e262dc95d2a227a9398e1711aa7cac2e33db14",  # trajectory_correction
-    "18e28ae645b0db2b028964451db259b25a04eaf0ed95b390d77466a2e8b7f2b3",  # view_request
-    "452da8ec2130f7c6d5a9727e700d4de75adfe79e65e0fe650438766563d414fc",  # view_reply
-    "3319fa3450f23de1e1a72f8f8d07367fc0523da88f1000b4d396c0bfd3bca593",  # view_answer
-    "a509eaaa9474ff5344d9c0388a686058d0fe61d698781cdd71945afecd8e6459",  # confidence_request
-    "8d240857891396d0e44923e4e9234064d3d1b800f57ef1a633bd0b89421003fd",  # confidence_grid
+    # Wire version 5, byte for byte: a change here is a change older peers would not read, and
+    # needs a SCHEMA_VERSION of its own. Version 5 added the score reply's target directions
+    # (version 4's digests are in this file at 61cacd5, version 3's at 415f1f4, version 2's at
+    # 5f033fd, version 1's at 6d52ab2).
+    "9e5de8384790ebd173a830dcec28953a09d11a1f0b1890aaa347260a948a13d9",  # frame
+    "9c787362be525bf5b818829e2f0f1476e7d20b35a49e74891f6073b39ef53ac1",  # frame
+    "a2e05d353b4359996d489c0bbdb210fed1aeb658933f177d5e2d01d7d51ab679",  # tile_embeddings
+    "41a92ada01a54c1208e1e4e84241d9a37a6e6bfe5b52dca24ae89c6a489252c1",  # map_correction
+    "5adb17a238c4c6f38b38352c62303891d5bb7009436adf70b04c27701a2b4b72",  # map_correction
+    "9cf6185011ec06cc3899accdef0bfb837716f54ef7cbdebd7ebe1a8143661ec0",  # map_update
+    "5125aca220d4f1751b11d36ad6321d551d1b47eb52f7cdef95b757674009e525",  # map_update
+    "064d922e44bb17d65e122c1b02590a951eaf97131463fb21680273e8ddf034ec",  # text_embedding_request
+    "13189db030bc59f6b7d93eca81df30809ca74af51e1d704208ad9d92bb29f74e",  # text_embedding_reply
+    "c31340aca1d31a5f02b758728eb42a020ba40141acc056a79ca8feeea2d0dde7",  # text_embedding_reply
+    "1dc54a5e4deadd8e79f5c0f29a5b07ae64d8ca1e28dcb804ce1bb9904645f7cd",  # score_request
+    "25c2ff6f4e22f84bf59365dce58e7ebae88db560eed00c46670fccdab5f5ebb2",  # score_request
+    "4bb981b4c51494c8710bc27bf10bebd0426a9e493369ab6a69b6d9a1b6a17300",  # text_query_request
+    "ee198fe0364afcc87d3af6115c0b6ce7648f411dba20bc5a810f73c5df97b54b",  # text_query_request
+    "37d476e2817e13754c7edc1cd9416bdc6286922fe40693d92eafade763057f81",  # score_reply
+    "8fbc0d34a34292e75db5e8a72f585bb50d22744526e7d5b2a77d425941536b8a",  # score_reply
+    "24796158f1b6c56dcb2da2a52e5c90a11c9c75b67ad3a2d3ede84bae36b12060",  # map_stats_request
+    "7ae9bad800494c1ad1663177edd7012638d1fea90cd094624944fcf5f5403c9f",  # map_stats
+    "a1785c3acbbd7c883a709b37a0d92901d25c2a2a81e94b3d6898db2fd0eeb676",  # map_stats
+    "4da768d9f849e29da467171991f3af9f6ef1360ff75467745c1ebea555b427c8",  # health_request
+    "c6f2db99b3948da6b1bc42683f330ecc83eafcef530e44ee7e6aa9dd1bdf2c08",  # service_health
+    "2aa67efe2eeb0f372bad74614d6f576c4475016e467d2c9f10e097cd50fba1bb",  # rover_poses_request
+    "104cb346b73b1afe3aab83323818758d7bf666b0257bd36252cf0ea09e36d7f8",  # rover_poses
+    "cecb09aac4485e9141805f9f67ce5f1cfbcd17d5d6d204a7a1e4d95729085a3f",  # rover_poses
+    "49f04e79735d2fff95627eaebc2d28893e0374b6ec7c030133e6d806f79a8ad1",  # landmarks_request
+    "679e1b7b933aed6b8c573674d07f9a41de4c619a66d0d2deb09ef7199e059de5",  # landmarks
+    "2dfbde29a3020276d6f4e133f53f65c58a7b919ce20443612b22159451d87bfd",  # landmarks
+    "8cb4a39215806f772fafa32779ef67900c421f42db955110cca68caa9a5b5047",  # trajectory_correction
+    "970c2048d9f61d353ff429eb345597274f491b64cbdd55063711141357b1c204",  # view_request
+    "b060201cb83a8db00b2b19e2d79c1b621488c8b0d847227f3cdff730cd7905f8",  # view_reply
+    "bab397563a0c2187d3938568a071e05c23b52143d116021d6d68e3558ffa9dbf",  # view_answer
+    "ad10ecf9324d5de8785e72e1c3b3578dc71e908d8536edd42161fe103eb2285e",  # confidence_request
+    "cc0ebb6a6d4e2a30fd7a15fa8ef4888d707955d4d7d532a4254911528a3a88ab",  # confidence_grid
     # Added in version 4 (new types, no older peer sends them): the mapper shards' questions.
-    "0c1af7828526db5c3c6d717658a910b9f35f9f1bc655a75b80b735ed39065341",  # shard_score_request
-    "2c2f06d57c6b019e264e4438fe442e0ebf0c43295dede9e95ee86024b3478652",  # shard_background
-    "593bf75013f47f5dd7ee94e219f0bfc82ef7f55fbff63485b7345a6adaa47f47",  # shard_candidates
+    "af2b1ee39e2181b6be0989c7496726402ac6c4a4de771d275cee41c117aaaa3e",  # shard_score_request
+    "9192c082a8c906baa4dca34b1ecbed005ff887489581d4032e4095c2b0e2e81c",  # shard_background
+    "0d1dc141a3261fdd85e147e0d07cbb664f2c7e7a482aa9073302115010d524a5",  # shard_candidates
 ]
 
 

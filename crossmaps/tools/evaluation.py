@@ -38,7 +38,9 @@ answers all three with its one map):
   (no map can know of a move before it sees the object again). Over several events, the slowest.
 
 An `absent` query (a class not in the scenario) is never scorable: its details (the top-1's
-`top1_score` and `top1_confidence`, recorded for every query) feed the target calibration
+`top1_score` and `top1_confidence`, recorded for every query, and the LTM top-1's
+`top1_agreement` with the negative phrases at the target's cell direction,
+`shared/negatives.py`, as the query service computes it) feed the target calibration
 (`crossmaps.tools.suite`).
 
 Top level: `ltm_precision`, `ltm_recall` (the LTM's), `transient_promotions` (LTM cells under a
@@ -75,13 +77,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crossmaps.services.encoder.embedder import FrameForEncoding
-from crossmaps.services.encoder.oracle import LabelOracleEmbedder, class_embeddings, class_phrase
+from crossmaps.services.encoder.oracle import (
+    LabelOracleEmbedder,
+    class_embeddings,
+    class_phrase,
+    negative_phrase_embeddings,
+)
 from crossmaps.services.mapper import scoring
 from crossmaps.services.mapper.baselines import BASELINES
 from crossmaps.services.mapper.cells import pack_cells
 from crossmaps.services.mapper.fleet import MEMORIES, FleetMap, QueryResult
+from crossmaps.shared import negatives
 from crossmaps.shared.config import MappingConfig, TileScale, TilingConfig
-from crossmaps.shared.geometry import Intrinsics, cell_centre
+from crossmaps.shared.geometry import Intrinsics, cell_centre, cell_of
+from crossmaps.shared.negatives import NEGATIVE_PHRASES
 from crossmaps.shared.progress import QUIET_ENV
 from crossmaps.shared.progress import progress as progress_bar
 from crossmaps.shared.sim.scenario import (
@@ -91,6 +100,7 @@ from crossmaps.shared.sim.scenario import (
     load_scenario,
     shipped_scenarios,
 )
+from crossmaps.shared.sim.vocabulary import VOCABULARY
 from crossmaps.shared.sim.world import SimWorld
 from crossmaps.shared.threads import one_thread_numerics
 from crossmaps.shared.tiles import TileLayout
@@ -133,6 +143,10 @@ class SemanticMap(Protocol):
     def query(self, text_embedding: NDArray[np.floating], memory: str = "ltm",
               top_k: int | None = None, region_m: tuple[float, float, float, float] | None = None,
               now_s: float | None = None) -> QueryResult: ...
+
+    def directions(self, cells: NDArray[np.int64], memory: str,
+                   text_embedding: NDArray[np.floating], now_s: float | None = None
+                   ) -> NDArray[np.float32]: ...
 
 
 def make_map(fusion: str, config: MappingConfig, dim: int) -> SemanticMap:
@@ -600,6 +614,7 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
             for cell in object_cells(obj, res):
                 footprint.setdefault(cell, set()).add(index[obj.class_name])
     query_vectors = embedder.embed_text([q.text for q in spec.queries])
+    phrases = negative_phrase_embeddings(contrast_phrases())
     positives = {q.class_name: frozenset() if q.absent
                  else world.class_footprint(q.class_name, end_s, res) for q in spec.queries}
 
@@ -625,11 +640,17 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
             distance = target_distance_m(target, objects, q.class_name)
             ap = average_precision(result.scores.heat,
                                    cells_in(result.scores.cells, positives[q.class_name]))
+            agreement = None
+            if memory == "ltm" and target is not None:
+                cell = cell_of(np.array([[target.x_m, target.y_m]]), res)
+                agreement = negatives.agreement(
+                    vector, semantic_map.directions(cell, memory, vector)[0], phrases)
             detail[memory] = {
                 "top1_xy_m": None if target is None else [round(target.x_m, 3),
                                                           round(target.y_m, 3)],
                 "top1_score": None if target is None else round(target.score, 5),
                 "top1_confidence": None if target is None else round(target.confidence, 5),
+                "top1_agreement": None if agreement is None else round(agreement, 5),
                 "distance_m": None if distance is None else round(distance, 3),
                 "ap": round(ap, 4),
                 "landmark_error_m": None if error is None else round(error, 3),
@@ -673,6 +694,31 @@ def _score(spec: Scenario, world: SimWorld, semantic_map: SemanticMap,
         "queries": per_query,
     })
     return out
+
+
+GENERAL_PHRASES_ENV = "CROSSMAPS_EVAL_GENERAL_PHRASES"
+"""Set (to anything): targets are contrasted with `general_phrases()` alone, to measure what
+the phrases that name the simulator's classes bring (`crossmaps eval --general-phrases`)."""
+
+
+def simulator_overlap(phrases: Sequence[str] = NEGATIVE_PHRASES) -> list[str]:
+    """The phrases that name a class of the simulator: a vocabulary class (or floor, wall,
+    ceiling) with its article, or one of a class's paraphrased queries."""
+    names = {e.name for e in VOCABULARY} | set(ROOM_CLASSES)
+    queries = {text for e in VOCABULARY for text in e.queries}
+    return [p for p in phrases
+            if re.sub(r"^(a|an|the) ", "", p) in names or p in queries]
+
+
+def general_phrases() -> tuple[str, ...]:
+    """`NEGATIVE_PHRASES` less `simulator_overlap`."""
+    named = set(simulator_overlap())
+    return tuple(p for p in NEGATIVE_PHRASES if p not in named)
+
+
+def contrast_phrases() -> tuple[str, ...]:
+    """The phrases this process contrasts targets with (see GENERAL_PHRASES_ENV)."""
+    return general_phrases() if os.environ.get(GENERAL_PHRASES_ENV) else NEGATIVE_PHRASES
 
 
 def stale_after_move(spec: Scenario, found: BestClasses, resolution_m: float,

@@ -19,7 +19,8 @@ fusion (a baseline answers every memory with its one map):
   is); `present_miss_rate`: the fraction of present queries whose top-1 falls below it (or that
   have no target); `target_ece`: the calibration error of those probabilities against whether
   the top-1 is right (an absent query's never is). Probabilities come from
-  `crossmaps.shared.calibration` (fitted on train: `--fit-calibration`).
+  `crossmaps.shared.calibration` (fitted on train: `--fit-calibration`), with each top-1's
+  agreement (`shared/negatives.py`) where the calibration takes one.
 
 Worlds run in a process pool (`jobs`, spawned workers with one BLAS thread each) with a progress
 bar over worlds on stderr; rows come back in split order, so the output does not depend on jobs.
@@ -56,6 +57,7 @@ from crossmaps.shared.sim.scenario import Scenario
 from crossmaps.shared.threads import one_thread_numerics
 from crossmaps.tools.evaluation import (
     FUSIONS,
+    GENERAL_PHRASES_ENV,
     encode_stream,
     expected_calibration_error,
     replace_between_markers,
@@ -98,14 +100,13 @@ def evaluate_world(scenario: Scenario, config: MappingConfig | None = None,
             ltm = q["ltm"]
             if not (q["absent"] or q["present_at_end"]):
                 continue
-            probability = (None if ltm["top1_score"] is None else
-                           calibration.probability(ltm["top1_score"], ltm["top1_confidence"]))
             queries.append({
                 "class": q["class"], "absent": q["absent"], "score": ltm["top1_score"],
-                "confidence": ltm["top1_confidence"], "probability": probability,
+                "confidence": ltm["top1_confidence"], "agreement": ltm["top1_agreement"],
                 "correct": (not q["absent"] and ltm["distance_m"] is not None
                             and ltm["distance_m"] <= 0.5),
             })
+            queries[-1]["probability"] = query_probability(queries[-1], calibration)
         row["fusions"][fusion] = {
             "ltm_top1": result["ltm"]["top1_success"], "stm_top1": result["stm"]["top1_success"],
             "heatmap_ap": result["ltm"]["heatmap_ap"], "ltm_precision": result["ltm_precision"],
@@ -117,6 +118,17 @@ def evaluate_world(scenario: Scenario, config: MappingConfig | None = None,
             "seconds": result["seconds"], "queries": queries,
         }
     return row
+
+
+def query_probability(query: Mapping[str, Any],
+                      calibration: TargetCalibration) -> float | None:
+    """A suite query's top-1 probability (None without a target), with its agreement where
+    the calibration takes one."""
+    if query["score"] is None:
+        return None
+    if query["agreement"] is None:
+        calibration = calibration.without_agreement()
+    return calibration.probability(query["score"], query["confidence"], query["agreement"])
 
 
 def _mean(values: Sequence[float | None]) -> float | None:
@@ -288,17 +300,20 @@ def fit_suite_calibration(result: Mapping[str, Any]) -> TargetCalibration:
     every = [q for row in result["worlds"] for q in row["fusions"]["crossmaps"]["queries"]]
     queries = [q for q in every if q["score"] is not None]
     absent = sum(q["absent"] for q in queries)
-    model = fit_calibration(
-        [q["score"] for q in queries], [q["confidence"] for q in queries],
-        [q["correct"] for q in queries])
-    probabilities = [None if q["score"] is None else model.probability(q["score"],
-                                                                        q["confidence"])
-                     for q in every]
-    threshold = balanced_threshold(probabilities, [q["absent"] for q in every])
-    return dataclasses.replace(
-        model, threshold=threshold,
-        fitted_on=f"train{' --quick' if result['quick'] else ''}: {len(result['worlds'])} "
-                  f"worlds, {len(queries) - absent} present and {absent} absent queries")
+    fitted_on = (f"train{' --quick' if result['quick'] else ''}: {len(result['worlds'])} "
+                 f"worlds, {len(queries) - absent} present and {absent} absent queries")
+    args = ([q["score"] for q in queries], [q["confidence"] for q in queries],
+            [q["correct"] for q in queries])
+    plain = fit_calibration(*args)
+    plain = dataclasses.replace(plain, threshold=_threshold(every, plain), fitted_on=fitted_on)
+    model = fit_calibration(*args, agreements=[q["agreement"] for q in queries])
+    model = dataclasses.replace(model, fallback=plain)
+    return dataclasses.replace(model, threshold=_threshold(every, model), fitted_on=fitted_on)
+
+
+def _threshold(queries: Sequence[Mapping[str, Any]], model: TargetCalibration) -> float:
+    return balanced_threshold([query_probability(q, model) for q in queries],
+                              [q["absent"] for q in queries])
 
 
 def apply_calibration(result: Mapping[str, Any],
@@ -309,8 +324,7 @@ def apply_calibration(result: Mapping[str, Any],
     for row in out["worlds"]:
         for figures in row["fusions"].values():
             for q in figures["queries"]:
-                q["probability"] = (None if q["score"] is None else
-                                    calibration.probability(q["score"], q["confidence"]))
+                q["probability"] = query_probability(q, calibration)
     out["calibration"] = calibration.to_dict()
     out["summary"] = summarise(out["worlds"], calibration.threshold)
     return out
@@ -351,9 +365,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fit-calibration", metavar="JSON", default=None,
                         help="train only: fit the target probabilities on it, write them")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--general-phrases", action="store_true",
+                        help="contrast targets with the negative phrases that name no "
+                             "simulator class only (what the others bring: README)")
     args = parser.parse_args(argv)
     if args.quiet:
         os.environ[QUIET_ENV] = "1"
+    if args.general_phrases:
+        os.environ[GENERAL_PHRASES_ENV] = "1"  # read by every worker's evaluation
     if args.jobs < 1:
         parser.error("--jobs must be >= 1")
     if args.fit_calibration and args.suite != "train":

@@ -35,6 +35,7 @@ from crossmaps.services.encoder.embedder import (
     FrameForEncoding,
     register_embedder,
 )
+from crossmaps.shared.negatives import NEGATIVE_PHRASES
 from crossmaps.shared.progress import quiet_library_bars
 from crossmaps.shared.tiles import TileLayout
 
@@ -138,6 +139,14 @@ def class_embeddings(names: list[str] | tuple[str, ...],
     if not names:
         return np.zeros((0, TEXT_DIM), np.float32)
     return _text_model().encode_cached([class_phrase(n, text_template) for n in names])
+
+
+def negative_phrase_embeddings(phrases: tuple[str, ...] = NEGATIVE_PHRASES
+                               ) -> NDArray[np.float32]:
+    """(N, 384) unit text embeddings of negative phrases (`NEGATIVE_PHRASES` of
+    shared/negatives.py by default), cached for the process: what the evaluation contrasts a
+    target with, as the query service does with its encoder's."""
+    return _text_model().encode_cached(list(phrases))
 
 
 # --------------------------------------------------------------------------------------------

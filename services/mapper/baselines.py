@@ -245,15 +245,8 @@ class BaselineMap(abc.ABC):
         """Combine entries (of several rovers, or cells a rotation folds together) that land in
         one map cell: for each map cell, the index of one entry and the combined vector."""
 
-    def scores(self, text_embedding: NDArray[np.floating], memory: str = "ltm",
-               now_s: float | None = None) -> scoring.CellScores:
-        """Per map cell: cosine to the query (H = rank = cosine, confidence 1). `memory` and
-        `now_s` are accepted for `FleetMap` compatibility; a baseline has one timeless map."""
-        if memory not in MEMORIES:
-            raise ValueError(f"unknown memory {memory!r}; expected one of {MEMORIES}")
-        q = scoring.unit_query(text_embedding)
-        if q.shape[0] != self.dim:
-            raise ValueError(f"query width {q.shape[0]} != map's {self.dim}")
+    def _cell_vectors(self) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+        """Every map cell and its combined vector (the rovers' pieces placed and merged)."""
         res = self.config.fusion.resolution_m
         parts: dict[str, list[NDArray]] = {"cells": [], "vector": [], "stamp": []}
         for track in self.tracks.values():
@@ -268,12 +261,26 @@ class BaselineMap(abc.ABC):
                 parts["vector"].append(layer.vector[:n])
                 parts["stamp"].append(layer.last_seen_s[:n])
         if not parts["cells"]:
-            z = np.zeros(0, np.float32)
-            return scoring.CellScores(np.zeros((0, 2), np.int64), z, z, z, z, z, res)
+            return np.zeros((0, 2), np.int64), np.zeros((0, self.dim), np.float32)
         cells = np.concatenate(parts["cells"])
         index, vectors = self._merge(pack_cells(cells), np.concatenate(parts["vector"]),
                                      np.concatenate(parts["stamp"]))
-        cells = cells[index]
+        return cells[index], vectors
+
+    def scores(self, text_embedding: NDArray[np.floating], memory: str = "ltm",
+               now_s: float | None = None) -> scoring.CellScores:
+        """Per map cell: cosine to the query (H = rank = cosine, confidence 1). `memory` and
+        `now_s` are accepted for `FleetMap` compatibility; a baseline has one timeless map."""
+        if memory not in MEMORIES:
+            raise ValueError(f"unknown memory {memory!r}; expected one of {MEMORIES}")
+        q = scoring.unit_query(text_embedding)
+        if q.shape[0] != self.dim:
+            raise ValueError(f"query width {q.shape[0]} != map's {self.dim}")
+        res = self.config.fusion.resolution_m
+        cells, vectors = self._cell_vectors()
+        if not cells.shape[0]:
+            z = np.zeros(0, np.float32)
+            return scoring.CellScores(np.zeros((0, 2), np.int64), z, z, z, z, z, res)
         norms = np.linalg.norm(vectors, axis=1)
         dots = vectors @ q
         cosine = np.clip(np.divide(dots, norms, out=np.zeros_like(dots, np.float64),
@@ -282,6 +289,25 @@ class BaselineMap(abc.ABC):
         return scoring.CellScores(cells=cells, cosine=cosine, coherence=ones, confidence=ones,
                                   heat=cosine.copy(), rank=np.maximum(cosine, 0.0),
                                   resolution_m=res)
+
+    def directions(self, cells: NDArray[np.int64], memory: str,
+                   text_embedding: NDArray[np.floating], now_s: float | None = None
+                   ) -> NDArray[np.float32]:
+        """(M, D) unit directions of map cells (as `FleetMap.directions`; one map for every
+        memory); zero where a cell holds no vector."""
+        if memory not in MEMORIES:
+            raise ValueError(f"unknown memory {memory!r}; expected one of {MEMORIES}")
+        cells = np.asarray(cells, np.int64).reshape(-1, 2)
+        have, vectors = self._cell_vectors()
+        row = dict(zip(pack_cells(have).tolist(), range(have.shape[0]), strict=True))
+        out = np.zeros((cells.shape[0], self.dim), np.float32)
+        for i, key in enumerate(pack_cells(cells).tolist()):
+            if key in row:
+                v = vectors[row[key]].astype(np.float64)
+                norm = np.linalg.norm(v)
+                if norm > 0:
+                    out[i] = v / norm
+        return out
 
     def query(self, text_embedding: NDArray[np.floating], memory: str = "ltm",
               top_k: int | None = None, region_m: tuple[float, float, float, float] | None = None,

@@ -818,6 +818,22 @@ class FleetMap:
         now = self.last_update_s if now_s is None else now_s
         return 0.0 if not math.isfinite(now) else now
 
+    def directions(self, cells: NDArray[np.int64], memory: str,
+                   text_embedding: NDArray[np.floating], now_s: float | None = None
+                   ) -> NDArray[np.float32]:
+        """(M, D) unit directions of map cells in one memory (`scoring.cell_directions`); in
+        the fused memory each cell's is the STM's or the LTM's, whichever the query's cosine
+        is higher with (the memory that answers it better)."""
+        if memory not in MEMORIES:
+            raise ValueError(f"unknown memory {memory!r}; expected one of {MEMORIES}")
+        now = self._now(now_s)
+        if memory != "fused":
+            return scoring.cell_directions(self.placed_layers(memory), cells, now, self.config,
+                                           self.dim)
+        stm, ltm = (self.directions(cells, m, text_embedding, now) for m in ("stm", "ltm"))
+        q = scoring.unit_query(text_embedding)
+        return np.where((ltm @ q > stm @ q)[:, None], ltm, stm)
+
     def query(self, text_embedding: NDArray[np.floating], memory: str = "ltm",
               top_k: int | None = None, region_m: tuple[float, float, float, float] | None = None,
               now_s: float | None = None) -> QueryResult:

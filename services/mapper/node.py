@@ -15,7 +15,7 @@ import queue
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +30,7 @@ from crossmaps.services.mapper.fleet import FleetMap, QueryResult, project
 from crossmaps.services.mapper.join import JoinBuffer
 from crossmaps.services.mapper.overview import LandmarkCells, Trajectories, landmarks
 from crossmaps.services.mapper.pruning import PruneStats
-from crossmaps.services.mapper.scoring import CellScores, pass_pool, pooled_heatmap
+from crossmaps.services.mapper.scoring import CellScores, Target, pass_pool, pooled_heatmap
 from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.scoring import restrict as scoring_restrict
 from crossmaps.services.mapper.sharding import MapperShard, MissedFrames
@@ -55,7 +55,7 @@ from crossmaps.services.mapper.views import (
 from crossmaps.services.mapper.work import WorkQueue
 from crossmaps.shared import wire
 from crossmaps.shared.calibration import load_calibration
-from crossmaps.shared.geometry import cell_centre
+from crossmaps.shared.geometry import cell_centre, cell_of
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import Series, metrics_server, service_registry
 from crossmaps.shared.threads import one_thread_numerics
@@ -137,6 +137,17 @@ class WaitedLock:
 
     def __exit__(self, *exc: object) -> None:
         self._lock.release()
+
+
+def target_directions(fleet: FleetMap, targets: Sequence[Target],
+                      request: wire.ScoreRequest) -> wire.TargetDirections | None:
+    """The targets' cell directions (`FleetMap.directions`), for the query service's agreement
+    (`shared/negatives.py`); None without targets. The caller holds the map lock."""
+    if not targets:
+        return None
+    cells = cell_of(np.array([[t.x_m, t.y_m] for t in targets]), fleet.config.fusion.resolution_m)
+    return wire.TargetDirections.build(
+        fleet.directions(cells, request.memory, request.embedding_array()))
 
 
 def declare_update_publisher(session: zenoh.Session, keys: wire.Keys) -> zext.AdvancedPublisher:
@@ -907,7 +918,10 @@ class MapperNode:
         # Targets and rasters need only these per-query arrays: fusion may go on meanwhile.
         def answer(pair: tuple[CellScores, wire.ScoreRequest]) -> wire.ScoreReply:
             s, r = pair
-            return self._reply(fleet.targets(s, r.memory, r.top_k, r.region_m), r, stamp)
+            result = fleet.targets(s, r.memory, r.top_k, r.region_m)
+            with self.lock:  # a few cells read back; fusion may have moved on since the pass
+                directions = target_directions(fleet, result.targets, r)
+            return self._reply(result, r, stamp, directions)
 
         pairs = list(zip(scores, requests, strict=True))
         return (executor.map(answer, pairs) if executor is not None and len(pairs) > 1
@@ -926,7 +940,9 @@ class MapperNode:
         return wire.ScoreReply(
             memory=request.memory, targets=targets, heatmap=None, map_stamp_s=stamp,
             cells_scored=stats.cells_scored,
-            found=bool(targets) and load_calibration().found(targets[0].probability))
+            found=bool(targets) and load_calibration().without_agreement().found(
+                targets[0].probability),
+            directions=target_directions(fleet, found, request))
 
     def _picture(self, request: wire.ScoreRequest) -> wire.ScoreReply:
         """The heatmap on the request's grid, from the cells in the grid's box (a pass over
@@ -953,7 +969,8 @@ class MapperNode:
             found=False)
 
     def _reply(self, result: QueryResult, request: wire.ScoreRequest,
-               stamp: float | None) -> wire.ScoreReply:
+               stamp: float | None,
+               directions: wire.TargetDirections | None = None) -> wire.ScoreReply:
         heat = None
         if request.include_heatmap and len(result.scores):
             raster = rasterise(result.scores)
@@ -962,9 +979,11 @@ class MapperNode:
                                     confidence=t.confidence, memory=t.memory,
                                     probability=t.probability)
                         for t in result.targets)
-        found = bool(targets) and load_calibration().found(targets[0].probability)
+        found = bool(targets) and load_calibration().without_agreement().found(
+            targets[0].probability)
         return wire.ScoreReply(memory=request.memory, targets=targets, heatmap=heat,
-                               cells_scored=len(result.scores), map_stamp_s=stamp, found=found)
+                               cells_scored=len(result.scores), map_stamp_s=stamp, found=found,
+                               directions=directions)
 
     def _on_update_elsewhere(self, sample: zenoh.Sample) -> None:
         try:

@@ -543,7 +543,7 @@ def pruned_targets(placed: list[PlacedLayer], text_embedding: NDArray[np.floatin
     same targets, scoring only the groups of cells whose bounds say they may matter (module
     docstring)."""
     stats = stats if stats is not None else PruneStats()
-    calibration = calibration or load_calibration()
+    calibration = (calibration or load_calibration()).without_agreement()
     query = unit_query(text_embedding)
     for p in placed:
         if p.layer.dim != query.size:

@@ -187,6 +187,13 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     layers = _occupied(placed)
     if region_m is not None:
         layers = chunks_meeting(layers, region_m)
+    return _score_chunks(layers, queries, now_s, config, executor, cache, candidates)
+
+
+def _score_chunks(layers: list[tuple[PlacedLayer, list[Chunk]]], queries: NDArray[np.float32],
+                  now_s: float, config: MappingConfig, executor: Executor | None = None,
+                  cache: ScoringCache | None = None, candidates: int = 0) -> list[CellScores]:
+    """`score_layers_many` of unit queries over the chunks given of each layer."""
     if not layers:
         return [_empty_scores(config.fusion.resolution_m) for _ in queries]
     chunks = [chunk for _, layer_chunks in layers for chunk in layer_chunks]
@@ -1135,7 +1142,9 @@ def restrict(scores: CellScores, region_m: tuple[float, float, float, float],
 def top_targets(scores: CellScores, k: int, separation_m: float, memory: str,
                 calibration: TargetCalibration | None = None) -> list[Target]:
     """The k best distinct places: greedy by rank, skipping cells within `separation_m` of a
-    better target; each with its probability by `calibration` (the shipped one by default)."""
+    better target; each with its probability by `calibration` (the shipped one by default) of
+    its score and confidence alone (`without_agreement`: the mapper has no text model; the
+    query service gives it the agreement's, `shared/negatives.py`)."""
     if len(scores) == 0 or k <= 0:
         return []
     candidates = min(len(scores), candidate_count(k))
@@ -1164,13 +1173,49 @@ def top_targets(scores: CellScores, k: int, separation_m: float, memory: str,
         chosen.append(i)
         blocked |= np.linalg.norm(centres[:limit] - centres[i], axis=1) < separation_m
         i += 1
-    calibration = calibration or load_calibration()
+    calibration = (calibration or load_calibration()).without_agreement()  # no text here
     out = []
     for i in chosen:
         score, confidence = float(scores.heat[best[i]]), float(scores.confidence[best[i]])
         out.append(Target(x_m=float(centres[i, 0]), y_m=float(centres[i, 1]), score=score,
                           confidence=confidence, memory=memory,
                           probability=calibration.probability(score, confidence)))
+    return out
+
+
+def cell_directions(placed: list[PlacedLayer], cells: NDArray[np.int64], now_s: float,
+                    config: MappingConfig, dim: int) -> NDArray[np.float32]:
+    """(M, D) the unit direction S / |S| of each of M map cells as a query sees it (the
+    layers composed, STM decayed to `now_s`); zero where a cell holds no vector.
+
+    A target's direction is what `shared/negatives.py` contrasts a query with: the composed
+    vector is never stored, so it is read back through the scoring pass itself, the D unit
+    axes as queries over the chunks that meet a small box around any of the cells (each
+    cell's composition exact, as a region pass's): the cosine of axis j is S_j / |S|, by the
+    very arithmetic that gave the target its score."""
+    cells = np.asarray(cells, np.int64).reshape(-1, 2)
+    if any(p.layer.dim != dim for p in placed):
+        raise ValueError(f"the layers of the map must be {dim} wide")
+    out = np.zeros((cells.shape[0], dim), np.float32)
+    res = config.fusion.resolution_m
+    layers: dict[int, tuple[PlacedLayer, dict[int, Chunk]]] = {}
+    occupied = _occupied(placed)
+    for x, y in cell_centre(cells, res):
+        box = (x - res / 4, y - res / 4, x + res / 4, y + res / 4)
+        for p, chunks in chunks_meeting(occupied, box):
+            kept = layers.setdefault(id(p), (p, {}))[1]
+            kept.update((id(chunk), chunk) for chunk in chunks)
+    if not layers:
+        return out
+    # The chunks in their layer's order, as a pass over the map meets them.
+    order = [(p, [c for c in chunks if id(c) in kept]) for p, chunks in occupied
+             if id(p) in layers for kept in (layers[id(p)][1],)]
+    scores = _score_chunks(order, np.eye(dim, dtype=np.float32), now_s,
+                           config.replace(query={"target_contrast_quantile": None}))
+    row = dict(zip(pack_cells(scores[0].cells).tolist(), range(len(scores[0])), strict=True))
+    for i, key in enumerate(pack_cells(cells).tolist()):
+        if key in row:
+            out[i] = [s.cosine[row[key]] for s in scores]
     return out
 
 

@@ -147,7 +147,7 @@ class ShardFanOut:
         resolution = answers[0].resolution_m
         merged = merge_targets(cells, rank, heat, confidence, request.top_k,
                                answers[0].target_separation_m, resolution)
-        calibration = load_calibration()
+        calibration = load_calibration().without_agreement()  # shards send no directions
         targets = tuple(wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score,
                                     confidence=t.confidence, memory=request.memory,
                                     probability=calibration.probability(t.score, t.confidence))

@@ -3,8 +3,11 @@
 A question in words is answered in two Zenoh queries: the text goes to an encoder (its
 `encoder/text` queryable) for an embedding, which is cached here (LRU by text, one encoder call
 for many identical concurrent questions), and the embedding goes to the mapper (`map/score`),
-which scores it next to the map. The same answer is served over HTTP (`app.py`) and on the Zenoh
-queryable `keys.query()` (`TextQueryRequest` -> `ScoreReply`).
+which scores it next to the map. The mapper, which has no text model, sends its targets' cell
+directions; the query service classifies the question and each direction into the negative
+phrases (shared/negatives.py, embedded through an encoder once) and gives each target its
+calibrated probability and the answer its `found`. The same answer is served over HTTP
+(`app.py`) and on the Zenoh queryable `keys.query()` (`TextQueryRequest` -> `ScoreReply`).
 
 Zenoh's `get` blocks, so every upstream call runs on a worker thread; Zenoh's own callbacks
 (liveliness, the queryable) only record or hand over work. The session opens in the background:
@@ -14,6 +17,7 @@ the mapper and an encoder hold their liveliness tokens.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import secrets
 import threading
@@ -31,8 +35,10 @@ from crossmaps.services.query.fanout import FanOutAnswer, ShardFanOut, ShardsUna
 from crossmaps.services.query.metrics import QueryMetrics
 from crossmaps.services.query.views import ViewFeeds
 from crossmaps.shared import wire
+from crossmaps.shared.calibration import load_calibration
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import label_totals
+from crossmaps.shared.negatives import NEGATIVE_PHRASES, agreement
 from crossmaps.shared.transport import open_session
 
 logger = logging.getLogger(__name__)
@@ -130,6 +136,10 @@ class QueryService:
         self.metrics = metrics or QueryMetrics()
         self.keys = wire.Keys(settings.key_prefix)
         self.cache = TextEmbeddingCache(settings.text_cache_entries)
+        self._phrases: NDArray[np.float32] | None = None
+        """The negative phrases' embeddings (shared/negatives.py), embedded at the first
+        question and again after the encoders change."""
+        self._phrases_lock = threading.Lock()
         self.drops = wire.DropCounter()
         self.feeds = ViewFeeds(self.keys, self.drops.record)
         """The followed views' answers, fanned out to their event-stream clients."""
@@ -253,6 +263,7 @@ class QueryService:
                 # Another encoder may run another model: embeddings cached from the old set
                 # could be scored against a map they do not belong to.
                 self.cache.clear()
+                self._phrases = None
             if changed:
                 logger.info("%s tokens alive: %d", service, len(self._alive[service]))
         return on_token
@@ -343,6 +354,43 @@ class QueryService:
         self.metrics.cache.labels("hit" if hit else "miss").inc()
         return vector
 
+    def phrases(self) -> NDArray[np.float32]:
+        """(N, D) embeddings of `NEGATIVE_PHRASES`, from an encoder (MAX_TEXTS at a time) once."""
+        with self._phrases_lock:
+            if self._phrases is None:
+                parts = []
+                for at in range(0, len(NEGATIVE_PHRASES), wire.MAX_TEXTS):
+                    texts = NEGATIVE_PHRASES[at:at + wire.MAX_TEXTS]
+                    reply = self._ask("encoder", self.keys.encoder_text(),
+                                      wire.TextEmbeddingRequest(texts), wire.TextEmbeddingReply)
+                    if reply.count != len(texts):
+                        raise UpstreamError("encoder", f"{reply.count} embeddings for "
+                                                       f"{len(texts)} texts")
+                    parts.append(reply.embeddings_array())
+                self._phrases = np.concatenate(parts).astype(np.float32)
+            return self._phrases
+
+    def contrasted(self, reply: wire.ScoreReply, embedding: NDArray[np.float32]
+                   ) -> wire.ScoreReply:
+        """A mapper's reply with each target's probability, and `found`, given by the
+        calibration with the target's agreement (shared/negatives.py: the question and the
+        target's cell direction over the negative phrases); the directions dropped. Without
+        directions (or a calibration that takes none) the mapper's probabilities stand."""
+        calibration = load_calibration()
+        directions = reply.directions
+        if directions is None or not calibration.uses_agreement or not reply.targets:
+            return dataclasses.replace(reply, directions=None)
+        phrases = self.phrases()
+        if phrases.shape[1] != directions.dim or embedding.shape[0] != directions.dim:
+            logger.warning("directions of width %d against phrases of %d: no agreement",
+                           directions.dim, phrases.shape[1])
+            return dataclasses.replace(reply, directions=None)
+        targets = tuple(dataclasses.replace(t, probability=calibration.probability(
+            t.score, t.confidence, agreement(embedding, d, phrases)))
+            for t, d in zip(reply.targets, directions.array(), strict=True))
+        return dataclasses.replace(reply, targets=targets, directions=None,
+                                   found=calibration.found(targets[0].probability))
+
     def query(self, request: wire.TextQueryRequest, interface: str = "http") -> wire.ScoreReply:
         """Embed the text and score it on the mapper; counted under `interface`."""
         return self.query_coverage(request, interface)[0]
@@ -362,7 +410,9 @@ class QueryService:
                 fanned = self.ask_shards(embedding, request)
                 reply = fanned.reply
             else:
-                reply = self._ask("mapper", self.keys.map_score(), score, wire.ScoreReply)
+                reply = self.contrasted(
+                    self._ask("mapper", self.keys.map_score(), score, wire.ScoreReply),
+                    embedding)
         except UpstreamError as exc:
             self.metrics.queries.labels(request.memory, interface, str(exc.status)).inc()
             raise
