@@ -30,7 +30,7 @@ from crossmaps.services.mapper.fleet import FleetMap, QueryResult, project
 from crossmaps.services.mapper.join import JoinBuffer
 from crossmaps.services.mapper.overview import LandmarkCells, Trajectories, landmarks
 from crossmaps.services.mapper.pruning import PruneStats
-from crossmaps.services.mapper.scoring import CellScores, Target, pass_pool, pooled_heatmap
+from crossmaps.services.mapper.scoring import Target, pass_pool, pooled_heatmap
 from crossmaps.services.mapper.scoring import heatmap as rasterise
 from crossmaps.services.mapper.scoring import restrict as scoring_restrict
 from crossmaps.services.mapper.sharding import MapperShard, MissedFrames
@@ -909,23 +909,25 @@ class MapperNode:
                 scores = fleet.scores_many(embeddings, requests[0].memory, executor=executor,
                                            candidates=candidates)
                 stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
+                # The targets (a walk over each query's candidates) and their cells'
+                # directions, read from the map as the pass saw it.
+                results = [fleet.targets(s, r.memory, r.top_k, r.region_m)
+                           for s, r in zip(scores, requests, strict=True)]
+                directions = [target_directions(fleet, q.targets, r)
+                              for q, r in zip(results, requests, strict=True)]
         if any(alone):  # targets alone of a big map: the pruned pass; the others the full one
             answered = iter(pruned)
             rest = self.score_many([r for r, a in zip(requests, alone, strict=True) if not a],
                                    executor) if not all(alone) else iter(())
             return iter([next(answered) if a else next(rest) for a in alone])
 
-        # Targets and rasters need only these per-query arrays: fusion may go on meanwhile.
-        def answer(pair: tuple[CellScores, wire.ScoreRequest]) -> wire.ScoreReply:
-            s, r = pair
-            result = fleet.targets(s, r.memory, r.top_k, r.region_m)
-            with self.lock:  # a few cells read back; fusion may have moved on since the pass
-                directions = target_directions(fleet, result.targets, r)
-            return self._reply(result, r, stamp, directions)
+        # Rasters need only these per-query arrays: fusion may go on meanwhile.
+        def answer(i: int) -> wire.ScoreReply:
+            return self._reply(results[i], requests[i], stamp, directions[i])
 
-        pairs = list(zip(scores, requests, strict=True))
-        return (executor.map(answer, pairs) if executor is not None and len(pairs) > 1
-                else map(answer, pairs))
+        order = range(len(requests))
+        return (executor.map(answer, order) if executor is not None and len(order) > 1
+                else map(answer, order))
 
     def _pruned(self, fleet: FleetMap, request: wire.ScoreRequest) -> wire.ScoreReply:
         """Targets alone of a big map, by the pruned pass (`FleetMap.pruned_targets`): the

@@ -187,13 +187,6 @@ def score_layers_many(placed: list[PlacedLayer], text_embeddings: NDArray[np.flo
     layers = _occupied(placed)
     if region_m is not None:
         layers = chunks_meeting(layers, region_m)
-    return _score_chunks(layers, queries, now_s, config, executor, cache, candidates)
-
-
-def _score_chunks(layers: list[tuple[PlacedLayer, list[Chunk]]], queries: NDArray[np.float32],
-                  now_s: float, config: MappingConfig, executor: Executor | None = None,
-                  cache: ScoringCache | None = None, candidates: int = 0) -> list[CellScores]:
-    """`score_layers_many` of unit queries over the chunks given of each layer."""
     if not layers:
         return [_empty_scores(config.fusion.resolution_m) for _ in queries]
     chunks = [chunk for _, layer_chunks in layers for chunk in layer_chunks]
@@ -1186,37 +1179,39 @@ def top_targets(scores: CellScores, k: int, separation_m: float, memory: str,
 def cell_directions(placed: list[PlacedLayer], cells: NDArray[np.int64], now_s: float,
                     config: MappingConfig, dim: int) -> NDArray[np.float32]:
     """(M, D) the unit direction S / |S| of each of M map cells as a query sees it (the
-    layers composed, STM decayed to `now_s`); zero where a cell holds no vector.
+    layers composed, STM decayed to `now_s`, the entries a pass keeps); zero where a cell
+    holds no vector.
 
-    A target's direction is what `shared/negatives.py` contrasts a query with: the composed
-    vector is never stored, so it is read back through the scoring pass itself, the D unit
-    axes as queries over the chunks that meet a small box around any of the cells (each
-    cell's composition exact, as a region pass's): the cosine of axis j is S_j / |S|, by the
-    very arithmetic that gave the target its score."""
+    A target's direction is what `shared/negatives.py` contrasts a query with. The composed
+    vector is never stored: it is summed here from the entries that land in each cell, with
+    the factors the pass's dot products take (`_chunk_part`: s_norm, decayed where the layer
+    decays, times the codes' scale), over the chunks that meet a small box around the cell
+    only, so its cost follows the number of targets, not the map."""
     cells = np.asarray(cells, np.int64).reshape(-1, 2)
     if any(p.layer.dim != dim for p in placed):
         raise ValueError(f"the layers of the map must be {dim} wide")
-    out = np.zeros((cells.shape[0], dim), np.float32)
     res = config.fusion.resolution_m
-    layers: dict[int, tuple[PlacedLayer, dict[int, Chunk]]] = {}
+    wanted, inverse = np.unique(pack_cells(cells), return_inverse=True)
+    row = {key: i for i, key in enumerate(wanted.tolist())}
     occupied = _occupied(placed)
+    any_decays = any(p.decays for p, _ in occupied)
+    reference = reference_time(now_s, config.fusion.stm_half_life_s)
+    seen: dict[tuple[int, int], tuple[PlacedLayer, Chunk]] = {}
     for x, y in cell_centre(cells, res):
         box = (x - res / 4, y - res / 4, x + res / 4, y + res / 4)
         for p, chunks in chunks_meeting(occupied, box):
-            kept = layers.setdefault(id(p), (p, {}))[1]
-            kept.update((id(chunk), chunk) for chunk in chunks)
-    if not layers:
-        return out
-    # The chunks in their layer's order, as a pass over the map meets them.
-    order = [(p, [c for c in chunks if id(c) in kept]) for p, chunks in occupied
-             if id(p) in layers for kept in (layers[id(p)][1],)]
-    scores = _score_chunks(order, np.eye(dim, dtype=np.float32), now_s,
-                           config.replace(query={"target_contrast_quantile": None}))
-    row = dict(zip(pack_cells(scores[0].cells).tolist(), range(len(scores[0])), strict=True))
-    for i, key in enumerate(pack_cells(cells).tolist()):
-        if key in row:
-            out[i] = [s.cosine[row[key]] for s in scores]
-    return out
+            seen.update(((id(p), id(chunk)), (p, chunk)) for chunk in chunks)
+    sums = np.zeros((wanted.size, dim), np.float64)
+    for p, chunk in seen.values():
+        part = _chunk_part(p, chunk, (), reference, now_s, config)
+        threshold = _threshold(p.decays, any_decays, now_s, reference, config.fusion)
+        hits = np.flatnonzero(np.isin(part.keys, wanted) & part.alive(threshold))
+        for e in hits.tolist():
+            sums[row[int(part.keys[e])]] += part.dot_scale[e] * chunk.direction[e].astype(
+                np.float64)
+    norms = np.linalg.norm(sums, axis=1, keepdims=True)
+    unit = np.divide(sums, norms, out=np.zeros_like(sums), where=norms > 0)
+    return unit[inverse.reshape(-1)].astype(np.float32)
 
 
 def heatmap(scores: CellScores) -> Heatmap:
