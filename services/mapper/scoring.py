@@ -1135,7 +1135,9 @@ def restrict(scores: CellScores, region_m: tuple[float, float, float, float],
 def top_targets(scores: CellScores, k: int, separation_m: float, memory: str,
                 calibration: TargetCalibration | None = None) -> list[Target]:
     """The k best distinct places: greedy by rank, skipping cells within `separation_m` of a
-    better target; each with its probability by `calibration` (the shipped one by default)."""
+    better target; each with its probability by `calibration` (the shipped one by default) of
+    its score and confidence alone (`without_agreement`: the mapper has no text model; the
+    query service gives it the agreement's, `shared/negatives.py`)."""
     if len(scores) == 0 or k <= 0:
         return []
     candidates = min(len(scores), candidate_count(k))
@@ -1164,7 +1166,7 @@ def top_targets(scores: CellScores, k: int, separation_m: float, memory: str,
         chosen.append(i)
         blocked |= np.linalg.norm(centres[:limit] - centres[i], axis=1) < separation_m
         i += 1
-    calibration = calibration or load_calibration()
+    calibration = (calibration or load_calibration()).without_agreement()  # no text here
     out = []
     for i in chosen:
         score, confidence = float(scores.heat[best[i]]), float(scores.confidence[best[i]])
@@ -1172,6 +1174,44 @@ def top_targets(scores: CellScores, k: int, separation_m: float, memory: str,
                           confidence=confidence, memory=memory,
                           probability=calibration.probability(score, confidence)))
     return out
+
+
+def cell_directions(placed: list[PlacedLayer], cells: NDArray[np.int64], now_s: float,
+                    config: MappingConfig, dim: int) -> NDArray[np.float32]:
+    """(M, D) the unit direction S / |S| of each of M map cells as a query sees it (the
+    layers composed, STM decayed to `now_s`, the entries a pass keeps); zero where a cell
+    holds no vector.
+
+    A target's direction is what `shared/negatives.py` contrasts a query with. The composed
+    vector is never stored: it is summed here from the entries that land in each cell, with
+    the factors the pass's dot products take (`_chunk_part`: s_norm, decayed where the layer
+    decays, times the codes' scale), over the chunks that meet a small box around the cell
+    only, so its cost follows the number of targets, not the map."""
+    cells = np.asarray(cells, np.int64).reshape(-1, 2)
+    if any(p.layer.dim != dim for p in placed):
+        raise ValueError(f"the layers of the map must be {dim} wide")
+    res = config.fusion.resolution_m
+    wanted, inverse = np.unique(pack_cells(cells), return_inverse=True)
+    row = {key: i for i, key in enumerate(wanted.tolist())}
+    occupied = _occupied(placed)
+    any_decays = any(p.decays for p, _ in occupied)
+    reference = reference_time(now_s, config.fusion.stm_half_life_s)
+    seen: dict[tuple[int, int], tuple[PlacedLayer, Chunk]] = {}
+    for x, y in cell_centre(cells, res):
+        box = (x - res / 4, y - res / 4, x + res / 4, y + res / 4)
+        for p, chunks in chunks_meeting(occupied, box):
+            seen.update(((id(p), id(chunk)), (p, chunk)) for chunk in chunks)
+    sums = np.zeros((wanted.size, dim), np.float64)
+    for p, chunk in seen.values():
+        part = _chunk_part(p, chunk, (), reference, now_s, config)
+        threshold = _threshold(p.decays, any_decays, now_s, reference, config.fusion)
+        hits = np.flatnonzero(np.isin(part.keys, wanted) & part.alive(threshold))
+        for e in hits.tolist():
+            sums[row[int(part.keys[e])]] += part.dot_scale[e] * chunk.direction[e].astype(
+                np.float64)
+    norms = np.linalg.norm(sums, axis=1, keepdims=True)
+    unit = np.divide(sums, norms, out=np.zeros_like(sums), where=norms > 0)
+    return unit[inverse.reshape(-1)].astype(np.float32)
 
 
 def heatmap(scores: CellScores) -> Heatmap:
