@@ -425,7 +425,10 @@ def _parse_option(text: str) -> tuple[str, object]:
 def _cmd_router(args: argparse.Namespace) -> int:
     from crossmaps.shared.transport import run_router
 
-    run_router(args.listen or [], args.zenoh_config, shared_memory=not args.no_shm)
+    # The grace and the alarm of every service: a router whose close hangs in zenoh's native
+    # code (its clients gone under load) outlived a bench's SIGKILL by minutes in CI.
+    run_router(args.listen or [], args.zenoh_config, stop=_stop_on_signals(),
+               shared_memory=not args.no_shm)
     return 0
 
 

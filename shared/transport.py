@@ -180,13 +180,15 @@ def open_session(flags: ZenohFlags, stop: threading.Event | None = None) -> zeno
 
 def run_router(listen: list[str], config_file: str | None = None,
                stop: threading.Event | None = None, shared_memory: bool = True) -> None:
-    """Serve as a Zenoh router (no zenohd binary is packaged) until SIGINT/SIGTERM or `stop`."""
+    """Serve as a Zenoh router (no zenohd binary is packaged) until `stop` is set (without
+    one: until SIGINT/SIGTERM)."""
     flags = ZenohFlags(connect=(), listen=tuple(listen or [DEFAULT_ROUTER_ENDPOINT]),
                        config_file=config_file, mode="router", shared_memory=shared_memory)
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    if stop is None:
+        stop = threading.Event()
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
     zenoh.init_log_from_env_or("error")
     with zenoh.open(zenoh_config(flags)) as session:
         logger.info("zenoh router %s listening on %s", session.zid(), ", ".join(flags.listen))

@@ -382,6 +382,9 @@ def main(argv: list[str] | None = None) -> int:
         calibration = fit_suite_calibration(result)
         write_calibration(calibration, args.fit_calibration)
         fitted = apply_calibration(result, calibration)
+        if args.update_readme:  # the split's table under the fit just written
+            replace_between_markers(args.update_readme, suite_markers(args.suite),
+                                    summary_table(fitted))
         print(json.dumps({"calibration": calibration.to_dict(), "summary": fitted["summary"]},
                          sort_keys=True))
     elif args.update_readme:

@@ -404,7 +404,8 @@ class ExploreCells:
 
 
 def explore_cells(fleet: FleetMap, memory: str, now_s: float | None = None) -> ExploreCells:
-    """Compose every placed layer of `memory` (``fused``: both) per map cell: decayed weights
+    """Compose every placed layer of `memory` (``fused``: both) per map cell that holds
+    evidence (emptied, retired slots left out): decayed weights
     and observations add, viewpoint bins are OR'ed (turned with their layer), last-seen is
     the newest; then confidence from weight and bins as the map defines it."""
     config = fleet.config
@@ -416,14 +417,16 @@ def explore_cells(fleet: FleetMap, memory: str, now_s: float | None = None) -> E
         for placed in fleet.placed_layers(part):
             shift = scoring.bin_shift(placed.map_T_layer, config.fusion.viewpoint_bins)
             for chunk in placed.layer:
-                if chunk.size == 0:
+                held = chunk.s_norm[:chunk.size] > 0  # a retired slot stays, emptied
+                if not held.any():
                     continue
-                a = chunk.arrays()
+                a = {name: values[held] for name, values in chunk.arrays().items()}
                 w = a["weight"].astype(np.float64)
                 if placed.decays:
                     w = w * np.exp2(-np.maximum(now - a["last_seen_s"], 0.0)
                                     / config.fusion.stm_half_life_s)
-                cells.append(scoring.place_cells(chunk.cells(), res, placed.map_T_layer))
+                cells.append(scoring.place_cells(chunk.cells()[held], res,
+                                                 placed.map_T_layer))
                 weight.append(w)
                 masks.append(rules.rotate_mask(a["viewpoints"], shift,
                                                config.fusion.viewpoint_bins))
