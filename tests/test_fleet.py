@@ -178,17 +178,18 @@ def test_an_agreeing_promotion_keeps_another_layers_landmark():
     assert _ltm_landmark(fleet, "a")[1] > 0 and _ltm_landmark(fleet, "b")[1] > 0
 
 
-def _look_along_x(fleet, rover, depths_m):
+def _look_along_x(fleet, rover, depths_m, first_stamp_s=1.0):
     """Rover `rover`'s camera stands 1 m up at the origin looking along +x, one frame per
-    depth (the same everywhere in the image), with no points; returns each frame's miss count
-    of the first landmark of rover a."""
+    depth (the same everywhere in the image), with no points, stamped first_stamp_s + i;
+    returns each frame's miss count of the first landmark of rover a."""
     intrinsics = Intrinsics(fx=100.0, fy=100.0, cx=50.0, cy=40.0, width=100, height=80)
     camera = np.eye(4)
     camera[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
     camera[2, 3] = 1.0
     misses = []
     for i, depth in enumerate(depths_m):
-        frame = ProjectedFrame(1.0 + i, np.zeros((0, 2), np.int64), np.zeros(0, np.int64),
+        frame = ProjectedFrame(first_stamp_s + i, np.zeros((0, 2), np.int64),
+                               np.zeros(0, np.int64),
                                np.zeros(0), np.zeros((1, 4), np.float32), np.zeros(2),
                                depth_m=np.full((80, 100), depth, np.float32),
                                intrinsics=intrinsics, layer_T_camera=camera)
@@ -213,6 +214,42 @@ def test_a_landmark_seen_through_three_times_in_a_row_is_retired():
     assert fleet.retired_landmarks == 1
     assert _ltm_landmark(fleet, "a")[1] == 0.0
     assert float(fleet.rovers["a"].stm.gather()["s_norm"][0]) == 0.0
+
+
+@pytest.mark.parametrize("look_at_s,withdrawn", [(4.0, True), (5.0, False)])
+def test_a_landmark_promoted_by_a_frame_that_sees_through_it_is_withdrawn(look_at_s, withdrawn):
+    # Rover a promotes a landmark at (20, 0) at 4 s (one promotion: count 1, last seen 4 s).
+    # A frame of the same stamp sees through its column (depth 5 m, as in the test above): the
+    # place is empty now, so the landmark is withdrawn at that first miss, alone: a's STM
+    # there stays (it is not evidence of a removal yet). Seen through a second later, it was
+    # judged by no frame of its promotion: one miss, kept, as retire_after_misses (2) says.
+    config = _one_pass_config().replace(promotion={"retire_after_misses": 2})
+    fleet = FleetMap(config, 4)
+    _see(fleet, "a", 4.0, [1.0, 0, 0, 0], cells=((20, 0),))
+    assert _look_along_x(fleet, "b", [5.0], first_stamp_s=look_at_s) == [0 if withdrawn else 1]
+    assert (_ltm_landmark(fleet, "a")[1] == 0.0) == withdrawn
+    assert fleet.retired_landmarks == int(withdrawn)
+    assert _holds(fleet.rovers["a"].stm) == {(20, 0): True}
+
+
+@pytest.mark.parametrize("other_height_m,top_m", [(None, 0.1), (0.8, 0.8), (0.05, 0.1)])
+def test_a_landmark_promoted_with_other_layers_support_stands_as_high_as_they_saw(
+        other_height_m, top_m):
+    # Rover a saw the cell (5, 0) from one bearing (not promoted), its points up to
+    # other_height_m; rover b then sees its foot, points up to 0.1 m, from two bearings and
+    # promotes it, a's evidence supporting. The landmark's top is the highest of the views
+    # that made it: a's 0.8 m (so seeing through its column can judge it), b's 0.1 m where a
+    # saw lower or nothing.
+    fleet = FleetMap(_one_pass_config(), 4)
+    if other_height_m is not None:
+        frame = ProjectedFrame(0.0, np.array([(5, 0)] * 10), np.zeros(10, np.int64),
+                               np.full(10, 1.0), np.array([[1.0, 0, 0, 0]], np.float32),
+                               np.array([1.0, 0.05]),
+                               height_m=np.full(10, other_height_m, np.float32))
+        fuse_frame(fleet.rover("a").stm, frame, fleet.config.fusion)
+        assert len(fleet.rovers["a"].ltm) == 0
+    _see(fleet, "b", 1.0, [1.0, 0, 0, 0], cells=((5, 0),), height_m=0.1)
+    assert float(fleet.rovers["b"].ltm.gather()["top_m"][0]) == pytest.approx(top_m, abs=1e-3)
 
 
 def _holds(layer):

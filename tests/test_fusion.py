@@ -179,7 +179,7 @@ def test_retirement_by_misses_matches_reference(dtype, rtol, seed, heights, monk
     # misses count, presences reset them, and two misses in a row retire a landmark (and
     # empty its STM cell), in the fleet as in the reference. With samples from 0.6 m up, some
     # landmarks stand lower than every sample: those beside a retired one that agree with it
-    # go with it.
+    # go with it. A landmark that the frame promoting it sees through is withdrawn at once.
     promotion = {"min_confidence": 0.2, "min_coherence": 0.1, "min_passes_by_bins": 1,
                  "retire_after_misses": 2, "miss_margin_m": 0.1}
     if heights is not None:
@@ -195,7 +195,16 @@ def test_retirement_by_misses_matches_reference(dtype, rtol, seed, heights, monk
         spilled.append(out.shape[0])
         return out
 
+    withdrawn = []
+    judge_columns = FleetMap._judge_columns
+
+    def judged(self, *args, **kwargs):
+        out = judge_columns(self, *args, **kwargs)
+        withdrawn.append(out[2])
+        return out
+
     monkeypatch.setattr(FleetMap, "_retire_spill", counted)
+    monkeypatch.setattr(FleetMap, "_judge_columns", judged)
     rng = np.random.default_rng(seed)
     dim = 12
     fleet, reference = FleetMap(config, dim), ReferenceMap(config, dim)
@@ -207,6 +216,7 @@ def test_retirement_by_misses_matches_reference(dtype, rtol, seed, heights, monk
         reference.integrate(depth, intrinsics, pose, embeddings, layout, 1.5 * i)
     rover = fleet.rovers["r"]
     assert fleet.retired_landmarks > 0, "the test must retire landmarks by misses"
+    assert sum(withdrawn) > 0, "the test must withdraw landmarks as they are promoted"
     if heights is None:
         assert any(c.passes == 1 for c in reference.ltm.values()), "the test must count misses"
         lows = config.promotion.miss_heights_m

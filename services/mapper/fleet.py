@@ -473,8 +473,10 @@ class FleetMap:
         their `passes` (an LTM cell's passes count its misses), those it saw holding something
         start again at 0, and those that reach retire_after_misses misses are retired, with
         the landmarks of the same thing beside them that no column can judge (`_retire_spill`).
-        The margins grow by `pose_error_m`, the error the rover's drift may have put in its
-        pose. Returns the landmarks retired."""
+        A landmark that this very frame promoted and sees through is withdrawn at once, alone:
+        its place is empty now, and nothing else of it has been judged. The margins grow by
+        `pose_error_m`, the error the rover's drift may have put in its pose. Returns the
+        landmarks retired or withdrawn."""
         own = piece.map_T_odom
         if own is None or frame.depth_m is None or frame.intrinsics is None \
                 or frame.layer_T_camera is None:
@@ -506,9 +508,9 @@ class FleetMap:
                             or key[1] > near[1] + span or key[1] + 1 < near[1] - span
                             or chunk.size == 0):
                         continue
-                    gone, vectors = self._judge_columns(chunk, camera_T_layer, layer_T_camera,
-                                                        frame.depth_m, frame.intrinsics,
-                                                        changed, pose_error_m)
+                    gone, vectors, withdrawn = self._judge_columns(
+                        chunk, camera_T_layer, layer_T_camera, frame, changed, pose_error_m)
+                    retired += withdrawn
                     if gone.size:
                         retired += int(gone.shape[0])
                         gone_m.append(_apply(pose, cell_centre(gone, res)))
@@ -601,14 +603,16 @@ class FleetMap:
                     layer.mark_dirty(changed)
 
     def _judge_columns(self, chunk: Chunk, camera_T_layer: NDArray[np.float64],
-                       layer_T_camera: NDArray[np.float64], depth_m: NDArray[np.float32],
-                       intrinsics: Intrinsics, changed: list[tuple[int, int]],
-                       pose_error_m: float = 0.0
-                       ) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+                       layer_T_camera: NDArray[np.float64], frame: ProjectedFrame,
+                       changed: list[tuple[int, int]], pose_error_m: float = 0.0
+                       ) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
         """One chunk's part of `_expected_misses`: update its landmarks' misses, retire those
-        that reach the count; returns the retired cells (layer frame) and their directions."""
+        that reach the count and withdraw those the frame promoted (one promotion's count,
+        last seen at its stamp) and sees through; returns the retired cells (layer frame),
+        their directions and the number withdrawn."""
         prom, res = self.config.promotion, self.config.fusion.resolution_m
-        none = (np.zeros((0, 2), np.int64), np.zeros((0, chunk.dim), np.float32))
+        assert frame.depth_m is not None and frame.intrinsics is not None
+        none = (np.zeros((0, 2), np.int64), np.zeros((0, chunk.dim), np.float32), 0)
         slots = np.flatnonzero(chunk.s_norm[:chunk.size] > 0)
         if slots.size == 0:
             return none
@@ -619,8 +623,8 @@ class FleetMap:
         if slots.size == 0:
             return none
         u, v, expected = rules.column_depths(centres, prom.miss_heights_m, camera_T_layer,
-                                             intrinsics)
-        measured = np.where(np.isfinite(expected), depth_m[v, u], np.nan)
+                                             frame.intrinsics)
+        measured = np.where(np.isfinite(expected), frame.depth_m[v, u], np.nan)
         missing, present = rules.column_misses(expected, measured, prom, pose_error_m,
                                                chunk.top_m[slots])
         old = chunk.passes[slots].astype(np.int64)
@@ -629,15 +633,18 @@ class FleetMap:
         if not moved.any():
             return none
         retire = misses >= prom.retire_after_misses
+        born = (chunk.count[slots] == 1) & (chunk.last_seen_s[slots] == frame.stamp_s)
+        withdraw = slots[missing & born & ~retire]
         gone = slots[retire]
         vectors = chunk.vectors(gone)
         chunk.passes[slots[moved]] = misses[moved]
-        if gone.size:
-            chunk.passes[gone] = 0
-            chunk.empty(gone)
+        for emptied in (gone, withdraw):
+            if emptied.size:
+                chunk.passes[emptied] = 0
+                chunk.empty(emptied)
         chunk.touch(slots[moved])
         changed.append(chunk.key)
-        return chunk.cells()[gone], vectors
+        return chunk.cells()[gone], vectors, int(withdraw.size)
 
     def _support_layers(self, piece: Piece[Layers], cells: NDArray[np.int64], stamp_s: float
                         ) -> list[tuple[CellLayer, NDArray[np.float64]]]:
@@ -738,19 +745,22 @@ class FleetMap:
             weight = np.zeros(candidates.size)
             cohw = np.zeros(candidates.size)
             s_vector = np.zeros((candidates.size, self.dim))
+            top_m = np.zeros(candidates.size, np.float16)
             for chunk, idx, sl in found:
                 rows = at[idx]
                 keep = rows >= 0
                 if not np.any(keep):
                     continue
                 rows, sl = rows[keep], sl[keep]
+                held = chunk.s_norm[sl] > 0
+                np.maximum.at(top_m, rows[held], chunk.top_m[sl][held])
                 lam = rules.decay_factor(stamp_s - chunk.last_seen_s[sl], fusion.stm_half_life_s)
                 lam_s = lam if fusion.decay_embedding else np.ones_like(lam)
                 np.add.at(weight, rows, chunk.weight[sl] * lam)
                 np.add.at(cohw, rows, chunk.coherence_weight[sl] * lam_s)
                 np.add.at(s_vector, rows, chunk.vectors(sl).astype(np.float64)
                           * (chunk.s_norm[sl] * lam_s)[:, None])
-            return Support(weight, cohw, s_vector)
+            return Support(weight, cohw, s_vector, top_m)
 
         return mask, passes, support
 

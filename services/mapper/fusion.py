@@ -342,6 +342,8 @@ class Support:
     """(n,) decayed coherence weight."""
     s_vector: NDArray[np.float64]
     """(n, D) decayed S."""
+    top_m: NDArray[np.float16]
+    """(n,) the highest top of the layers holding evidence there (0 where none does)."""
 
 
 @dataclass(frozen=True)
@@ -402,8 +404,8 @@ def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: Mapping
                                & (s["s_norm"] > 0))
     if candidate.size == 0:
         return none
-    direction, s_norm, stm_weight, coh_weight = _composed_stm(s, candidate, stamp_s, fusion,
-                                                              support)
+    direction, s_norm, stm_weight, coh_weight, top_m = _composed_stm(s, candidate, stamp_s,
+                                                                     fusion, support)
     conf = rules.cell_confidence(stm_weight, views[candidate], fusion)
     coh = rules.coherence(s_norm, coh_weight)
     coh01 = rules.shaped_coherence(coh, prom)
@@ -414,7 +416,7 @@ def promote(fused: FusionResult, ltm: CellLayer, stamp_s: float, config: Mapping
     chosen = candidate[passed]
     qualifies[chosen] = True
     _accumulate_landmarks(ltm, cells[chosen], direction[passed], coh[passed],
-                          (conf * coh01)[passed] * prom.gain, views[chosen], s["top_m"][chosen],
+                          (conf * coh01)[passed] * prom.gain, views[chosen], top_m[passed],
                           stamp_s, prom)
     return Promotion(qualifies, np.ascontiguousarray(direction[passed], np.float32))
 
@@ -445,8 +447,8 @@ def recent_contradictions(fused: FusionResult, promoted: Promotion, stamp_s: flo
         return none
     views = s["viewpoints"] if extra_viewpoints is None else s["viewpoints"] | extra_viewpoints
     fusion = config.fusion
-    direction, s_norm, weight, coh_weight = _composed_stm(s, candidate, stamp_s, fusion,
-                                                          support)
+    direction, s_norm, weight, coh_weight, _ = _composed_stm(s, candidate, stamp_s, fusion,
+                                                             support)
     conf = rules.cell_confidence(weight, views[candidate], fusion)
     coh01 = rules.shaped_coherence(rules.coherence(s_norm, coh_weight), prom)
     passed = (conf >= prom.retire_min_confidence) & (coh01 >= prom.min_coherence)
@@ -458,13 +460,17 @@ def _composed_stm(s: dict[str, NDArray[np.generic]], candidate: NDArray[np.int64
                   stamp_s: float, fusion: FusionConfig,
                   support: Callable[[NDArray[np.int64]], Support] | None
                   ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.float64],
-                             NDArray[np.float64]]:
-    """(direction, |S|, W decayed to `stamp_s`, coherence weight) of the candidate cells' STM,
-    with the other layers' `support` added where given: what promotion and retirement judge."""
+                             NDArray[np.float64], NDArray[np.float16]]:
+    """(direction, |S|, W decayed to `stamp_s`, coherence weight, top) of the candidate cells'
+    STM, with the other layers' `support` added where given: what promotion and retirement
+    judge. The top is the highest of the layers' that hold evidence there: a landmark promoted
+    from the composed STM stood as high as any of the views that made it (so that seeing
+    through its column judges it, though this layer saw only its foot)."""
     weight = s["weight"][candidate] * rules.decay_factor(
         stamp_s - s["last_seen_s"][candidate], fusion.stm_half_life_s)
     s_norm, coh_weight = s["s_norm"][candidate], s["coherence_weight"][candidate]
     direction = s["direction"][candidate]
+    top_m = s["top_m"][candidate]
     if support is not None:
         extra = support(candidate)
         s_vector = direction.astype(np.float64) * s_norm[:, None] + extra.s_vector
@@ -473,7 +479,8 @@ def _composed_stm(s: dict[str, NDArray[np.generic]], candidate: NDArray[np.int64
                                 _inverse(s_norm).astype(np.float32))
         weight = weight + extra.weight
         coh_weight = coh_weight + extra.coherence_weight
-    return direction, s_norm, weight, coh_weight
+        top_m = np.maximum(top_m, extra.top_m)
+    return direction, s_norm, weight, coh_weight, top_m
 
 
 def _accumulate_landmarks(ltm: CellLayer, cells: NDArray[np.int64],

@@ -49,12 +49,13 @@ class ReferenceMap:
         touched = self.fuse(depth_m, intrinsics, odom_T_camera, tile_embeddings, layout, stamp_s)
         self.promote(touched, stamp_s)
         if self.config.promotion.retire_after_misses is not None:
-            self.judge_columns(depth_m, intrinsics, odom_T_camera)
+            self.judge_columns(depth_m, intrinsics, odom_T_camera, stamp_s)
 
     def judge_columns(self, depth_m: NDArray[np.float32], intrinsics: Intrinsics,
-                      odom_T_camera: NDArray[np.float64]) -> None:
+                      odom_T_camera: NDArray[np.float64], stamp_s: float) -> None:
         """Retirement by expected-but-missing observations, landmark by landmark and height
-        by height: a landmark's `passes` counts the frames that saw through its column."""
+        by height: a landmark's `passes` counts the frames that saw through its column; one
+        that this frame promoted (count 1, last seen now) and sees through is withdrawn alone."""
         prom, res = self.config.promotion, self.config.fusion.resolution_m
         camera_T_odom = np.linalg.inv(odom_T_camera)
         camera_xy = (float(odom_T_camera[0, 3]), float(odom_T_camera[1, 3]))
@@ -87,6 +88,10 @@ class ReferenceMap:
                 landmark.passes = 0
             elif through >= prom.miss_min_samples and through_below:
                 landmark.passes = min(landmark.passes + 1, 255)
+                if (landmark.passes < prom.retire_after_misses and landmark.count == 1
+                        and landmark.last_seen_s == stamp_s):
+                    _empty(landmark, self.dim)
+                    continue
             if landmark.passes >= prom.retire_after_misses:
                 retired.append((key, landmark.s))
                 self._empty_place(key)
