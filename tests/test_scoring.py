@@ -204,7 +204,7 @@ def _random_layer(rng, n, dim, dtype, spread, stamp_max_s=0.0):
     for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots, strict=True):
         chunk = layer.chunks[key]
         v = rng.normal(size=(members.size, dim))
-        chunk.direction[slots] = v / np.linalg.norm(v, axis=1, keepdims=True)
+        chunk.set_vectors(slots, v / np.linalg.norm(v, axis=1, keepdims=True))
         chunk.s_norm[slots] = rng.uniform(0.1, 5.0, members.size)
         chunk.weight[slots] = rng.uniform(0.0, 10.0, members.size)
         chunk.coherence_weight[slots] = chunk.s_norm[slots] * rng.uniform(1.0, 3.0, members.size)
@@ -231,7 +231,7 @@ def _dense_sums(placed, config, now, decays):
             n = chunk.size
             lam = np.exp(-math.log(2) * (now - chunk.last_seen_s[:n])
                          / config.fusion.stm_half_life_s) if decays else np.ones(n)
-            s = chunk.direction[:n].astype(np.float64) * (chunk.s_norm[:n] * lam)[:, None]
+            s = chunk.vectors(slice(0, n)).astype(np.float64) * (chunk.s_norm[:n] * lam)[:, None]
             cells = scoring.place_cells(chunk.cells(), 0.1, p.map_T_layer)
             for cell, vec in zip(map(tuple, cells), s, strict=True):
                 sums[cell] = sums.get(cell, 0.0) + vec
@@ -248,7 +248,7 @@ def _dense_case(seed, dtype, decays):
     return rng, placed, config, now, *_dense_sums(placed, config, now, decays)
 
 
-@pytest.mark.parametrize("dtype", ["float16", "float32"])
+@pytest.mark.parametrize("dtype", ["float16", "float32", "int8"])
 @pytest.mark.parametrize("decays", [False, True])
 def test_cell_directions_are_the_dense_sums_directions(dtype, decays):
     # A target's direction (what the query service contrasts with its phrases) is the
@@ -258,7 +258,7 @@ def test_cell_directions_are_the_dense_sums_directions(dtype, decays):
     cells = np.array([*deep, *list(sums)[:5], (1000, 1000)], np.int64)
     got = scoring.cell_directions(placed, cells, now, config, 16)
     want = np.array([sums[tuple(c)] / np.linalg.norm(sums[tuple(c)]) for c in cells[:-1]])
-    tolerance = 2e-3 if dtype == "float16" else 1e-5
+    tolerance = {"float16": 2e-3, "float32": 1e-5, "int8": 2e-3}[dtype]  # int8: of the decoded
     assert np.allclose(got[:-1], want, atol=tolerance)
     assert not got[-1].any()
 
@@ -276,7 +276,7 @@ def test_overlaps_compose_as_the_dense_sum(dtype, decays):
     unit = q / np.linalg.norm(q)
     expected = np.array([unit @ sums[tuple(c)] / np.linalg.norm(sums[tuple(c)])
                          for c in scores.cells])
-    tolerance = 2e-3 if dtype == "float16" else 1e-5
+    tolerance = {"float16": 2e-3, "float32": 1e-5, "int8": 2e-3}[dtype]  # int8: of the decoded
     assert np.allclose(scores.cosine, expected, atol=tolerance)
     batch = scoring.score_layers_many(placed, np.stack([q] * scoring.GEMM_MIN_QUERIES), now,
                                       config)
