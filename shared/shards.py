@@ -22,7 +22,9 @@ from __future__ import annotations
 import hashlib
 import math
 import struct
-from collections.abc import Iterable, Mapping, Sequence
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,6 +85,22 @@ def parse_table(table: Mapping[str, str]) -> dict[Region, str]:
     return out
 
 
+def shard_config_from_toml(path: str, shard_ids: Sequence[str] | None = None) -> ShardConfig:
+    """The `[shards]` table of a mapper settings file (the one the shards read, so that the
+    query service computes their owners: region size, table, hold), with `shard_ids` over
+    the file's where given."""
+    import tomllib
+
+    with open(path, "rb") as handle:
+        entry = dict(tomllib.load(handle).get("shards", {}))
+    if shard_ids:
+        entry["shard_ids"] = tuple(shard_ids)
+    try:
+        return ShardConfig(**{k: tuple(v) if k == "shard_ids" else v for k, v in entry.items()})
+    except TypeError as exc:
+        raise ShardError(f"{path} [shards]: {exc}") from None
+
+
 @dataclass(frozen=True)
 class ShardConfig:
     """How the map is split: the shard ids, the region size, and regions owned by table.
@@ -95,7 +113,14 @@ class ShardConfig:
     region_chunks: int = DEFAULT_REGION_CHUNKS
     """A region's side in chunks."""
     table: dict[str, str] = field(default_factory=dict)
-    """Static owners: "rx,ry" -> shard id; other regions by rendezvous over `shard_ids`."""
+    """Static owners: "rx,ry" -> shard id; other regions by rendezvous over the shards."""
+    live_owners: bool = True
+    """Owners over the live shards (their liveliness tokens, `Membership`): a gone shard's
+    regions are taken by the survivors the rule gives. False: over `shard_ids` always (a gone
+    shard's regions are only reported missing)."""
+    rejoin_hold_s: float = 2.0
+    """A token that comes back after it went counts once it has held this long without a
+    break (the flap debounce, `Membership`)."""
 
     def __post_init__(self) -> None:
         if not self.shard_ids or len(set(self.shard_ids)) != len(self.shard_ids):
@@ -104,6 +129,8 @@ class ShardConfig:
             validate_shard_id(shard)
         if not 1 <= self.region_chunks <= 4096:
             raise ShardError("region_chunks must be in [1, 4096]")
+        if not 0.0 <= self.rejoin_hold_s <= 3600.0:
+            raise ShardError("rejoin_hold_s must be in [0, 3600]")
         for shard in parse_table(self.table).values():
             if shard not in self.shard_ids:
                 raise ShardError(f"shard table names {shard!r}, not one of {self.shard_ids}")
@@ -111,6 +138,87 @@ class ShardConfig:
     @property
     def sharded(self) -> bool:
         return len(self.shard_ids) > 1
+
+
+class Membership:
+    """The live shard set, from liveliness tokens as one process sees them, with the flap rule.
+
+    - A token never seen before by this process counts at once (a deployment starting, or
+      this process starting among shards already up).
+    - A token that goes stops counting at once: its regions go to the survivors the rule
+      gives from that moment (every frame meanwhile would otherwise be fused by no one).
+    - A token that comes back after it went counts only once it has been there for
+      `hold_s` without a break. A token that blinks therefore moves its regions away at its
+      first blink and back once, `hold_s` after it steadies: never back and forth per frame.
+    - This process's own shard always counts (it fuses its regions whatever it sees).
+    - Tokens of shards not configured are ignored and counted (`unknown`).
+
+    Thread-safe: Zenoh's threads report tokens, the fusion and query threads read `live`."""
+
+    def __init__(self, configured: Iterable[str], hold_s: float, own: str | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.configured = frozenset(validate_shard_id(s) for s in configured)
+        if hold_s < 0:
+            raise ShardError("hold_s must be >= 0")
+        self.hold_s = float(hold_s)
+        self.own = own
+        self.clock = clock
+        """Seconds, for the hold (monotonic wall time; a test's own clock)."""
+        self._since: dict[str, float] = {}
+        """Present tokens: when each counts from (-inf: at once)."""
+        self._seen: set[str] = set()
+        self.unknown = 0
+        self.departures = 0
+        self.returns = 0
+        self._lock = threading.Lock()
+
+    def present(self, shard: str, now: float | None = None) -> None:
+        """A shard's token is there (a put, or a history's replay of one)."""
+        now = self.clock() if now is None else now
+        with self._lock:
+            if shard not in self.configured:
+                self.unknown += 1
+                return
+            if shard in self._since:
+                return
+            returning = shard in self._seen
+            self._since[shard] = now + self.hold_s if returning else -math.inf
+            self.returns += returning
+            self._seen.add(shard)
+
+    def gone(self, shard: str) -> None:
+        """A shard's token went (undeclared, or its session lost): it counts no more, at
+        once."""
+        with self._lock:
+            if shard in self._since and shard != self.own:
+                del self._since[shard]
+                self.departures += 1
+
+    def live(self, now: float | None = None) -> frozenset[str]:
+        """The shards that count now (never empty where this process is a shard)."""
+        now = self.clock() if now is None else now
+        with self._lock:
+            out = {s for s, since in self._since.items() if since <= now}
+        if self.own is not None:
+            out.add(self.own)
+        return frozenset(out)
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return {"shard.departures": self.departures, "shard.returns": self.returns,
+                    "shard.unknown_tokens": self.unknown}
+
+
+def shard_of_alive_key(key: str) -> str | None:
+    """The shard id of a `crossmaps/mapper/<shard>/alive` key (any prefix), None where the
+    key is not one."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[-1] != "alive" or parts[-3] != "mapper":
+        return None
+    try:
+        return validate_shard_id(parts[-2])
+    except ShardError:
+        return None
 
 
 class Ownership:

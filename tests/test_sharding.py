@@ -326,3 +326,131 @@ def test_a_restarted_shard_replays_its_history_into_the_map_that_never_died(
         if i not in lost:
             without.integrate_projected("r", projected, pose, shard.select)
     assert_same_map(restarted, without)
+
+
+def _owned_cells(fleet: FleetMap, ownership, shard: str, memory: str) -> set[tuple[int, int]]:
+    """The map cells of a fleet's placed layers that lie in `shard`'s regions."""
+    out = set()
+    for rover in fleet.rovers.values():
+        for layer, pose in rover.layers(memory):
+            for chunk in layer:
+                cells = scoring.place_cells(chunk.cells(), fleet.config.fusion.resolution_m,
+                                            pose)
+                out |= {tuple(c) for c in cells[ownership.mask(cells, shard)].tolist()}
+    return out
+
+
+def test_a_gone_shards_regions_are_taken_and_given_back(stream, tmp_path):
+    """Shards a, b, c of three; c commits after frame 39 and its token goes (t = 1 s). a and b
+    take its regions at once: frames 40-59 fall to them there, and the answer names c gone and
+    its regions taken, with no partial part; what the takers hold there is exactly what a map
+    fed only frames 40-59 holds there. c comes back (t = 3 s) restored from its file with the
+    histories' frames 40-69 (the file's skipped); until its token has held for 2 s (t = 5 s)
+    the query service still asks a and b, c's reply is not awaited and its regions stay
+    flagged. From t = 5 s a and b drop what they took (their own regions untouched: each is
+    bit for bit the shard that never saw c go) and the merged answers are the one map's."""
+    from crossmaps.services.mapper.store import MapStore, snapshot_dirty
+    from crossmaps.shared.shards import Membership, Ownership
+
+    config, dim, frames, _ = stream
+    shard_config = ShardConfig(shard_ids=SHARDS, region_chunks=1)
+    clock = [0.0]
+
+    def membership(own: str | None) -> Membership:
+        members = Membership(SHARDS, 2.0, own=own, clock=lambda: clock[0])
+        for shard in SHARDS:
+            members.present(shard)
+        return members
+
+    members = {s: membership(s) for s in SHARDS}
+    shards = {s: (MapperShard(s, shard_config, config, members[s]), FleetMap(config, dim))
+              for s in SHARDS}
+    never = {s: (MapperShard(s, shard_config, config), FleetMap(config, dim)) for s in "ab"}
+    one, since = FleetMap(config, dim), FleetMap(config, dim)
+    query_members = membership(None)
+    fanout = InProcessFanOut(shards, shard_config, config.fusion.chunk_cells,
+                             config.fusion.resolution_m)
+    fanout.membership = query_members
+    path = tmp_path / "c.sqlite"
+    home = Ownership.from_config(shard_config, config.fusion.chunk_cells)
+
+    def fuse(i: int, who: tuple[str, ...]) -> None:
+        _, projected, pose = frames[i]
+        for shard_id in who:
+            shard, fleet = shards[shard_id]
+            shard.follow(fleet)
+            fleet.integrate_projected("r", projected, pose, shard.select)
+
+    def ask(memory: str = "stm"):
+        request = wire.TextQueryRequest(text="x", memory=memory, top_k=5,
+                                        include_heatmap=True)
+        return fanout.ask(None, texts[0], request, 5.0)
+
+    oracle = LabelOracleEmbedder()
+    texts = list(oracle.embed_text(["a sofa", "a bookshelf", "a plant"]))
+    for i, (_, projected, pose) in enumerate(frames):
+        one.integrate_projected("r", projected, pose)
+        for shard, fleet in never.values():
+            fleet.integrate_projected("r", projected, pose, shard.select)
+        if 40 <= i < 60:
+            since.integrate_projected("r", projected, pose)
+    for i in range(40):
+        fuse(i, SHARDS)
+    with MapStore(path, config, dim, "oracle") as store:
+        store.commit(*snapshot_dirty(shards["c"][1]))
+    clock[0] = 1.0
+    for m in (members["a"], members["b"], query_members):
+        m.gone("c")
+    fanout.down = frozenset({"c"})
+    for i in range(40, 60):
+        fuse(i, ("a", "b"))
+    taken = ask()
+    assert not taken.partial and taken.gone_shards == ("c",)
+    assert taken.taken_regions and all(home.owner(r) == "c" for r in taken.taken_regions)
+    assert taken.shards_answered == ("a", "b")
+    held = set().union(*(_owned_cells(shards[s][1], home, "c", "stm") for s in "ab"))
+    assert held and held == _owned_cells(since, home, "c", "stm")
+    # c restarts: its file (frames 0-39), then the histories' 40-69, while a and b go on.
+    restarted = FleetMap(config, dim)
+    with MapStore(path, config, dim, "oracle") as store:
+        store.load_into(restarted)
+    shards["c"] = (MapperShard("c", shard_config, config, membership("c")), restarted)
+    fanout.shards = shards
+    fanout.down = frozenset()
+    clock[0] = 3.0
+    for m in (members["a"], members["b"], query_members):
+        m.present("c")  # back: counts from t = 5 s
+    for i in range(60, 70):
+        fuse(i, ("a", "b"))
+    b_file = MapStore(tmp_path / "b.sqlite", config, dim, "oracle")
+    b_file.commit(*snapshot_dirty(shards["b"][1]))  # b's file holds what it took
+    for i in range(40, 70):
+        fuse(i, ("c",))
+    held = ask()
+    assert held.gone_shards == ("c",) and held.shards_answered == ("a", "b")
+    assert all(shards[s][0].taken_cells_dropped == 0 for s in "ab")
+    clock[0] = 5.0
+    for i in range(70, 80):
+        fuse(i, SHARDS)
+    for shard_id in "ab":
+        shard, fleet = shards[shard_id]
+        assert shard.taken_cells_dropped > 0
+        assert_same_map(fleet, never[shard_id][1])  # what it took is gone, its own intact
+    for memory in ("stm", "ltm", "fused"):
+        for text in texts:
+            request = wire.TextQueryRequest(text="x", memory=memory, top_k=5,
+                                            include_heatmap=True)
+            answer = fanout.ask(None, text, request, 5.0)
+            assert not answer.partial and not answer.gone_shards and not answer.taken_regions
+            expected = one.query(text, memory, 5, None)
+            assert [(t.x_m, t.y_m, t.score, t.confidence) for t in answer.reply.targets] == \
+                [(t.x_m, t.y_m, t.score, t.confidence) for t in expected.targets], memory
+            assert answer.reply.cells_scored == len(expected.scores)
+    assert fanout.candidates_not_theirs == 0
+    # b's file loses what b dropped at its next commit: it loads as the b that never took.
+    with b_file:
+        b_file.commit(*snapshot_dirty(shards["b"][1]))
+    reloaded = FleetMap(config, dim)
+    with MapStore(tmp_path / "b.sqlite", config, dim, "oracle") as store:
+        store.load_into(reloaded)
+    assert_same_map(reloaded, never["b"][1])

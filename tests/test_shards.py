@@ -11,11 +11,13 @@ import numpy as np
 import pytest
 
 from crossmaps.shared.shards import (
+    Membership,
     Ownership,
     ShardConfig,
     ShardError,
     parse_table,
     rendezvous_owner,
+    shard_of_alive_key,
     weight,
 )
 
@@ -65,6 +67,74 @@ def test_leaving_moves_only_the_leavers_regions_and_joining_only_the_joiners() -
     # Balance: 256 regions over 3 shards, each far from empty.
     counts = {s: sum(three.owner(r) == s for r in regions) for s in "abc"}
     assert min(counts.values()) > 256 / 3 * 0.7, counts
+
+
+def test_live_set_owners_by_hand() -> None:
+    """The weights of test_rendezvous_picks_the_highest_weight_by_hand: with a, b and c live,
+    (0, 0) and (1, 0) are c's and (-1, 2) b's; c's token goes: (0, 0) to a (a 16417... over
+    b 15916...), (1, 0) to b (2898... over 1221...), (-1, 2) stays b's: only c's regions
+    move, each to its second-highest shard. c back (its hold passed): as before."""
+    clock = [0.0]
+    members = Membership(["a", "b", "c"], hold_s=2.0, clock=lambda: clock[0])
+    for shard in "abc":
+        members.present(shard)  # first seen: counts at once
+    regions = [(0, 0), (1, 0), (-1, 2)]
+
+    def owners() -> list[str]:
+        return [Ownership(members.live(), 128).owner(r) for r in regions]
+
+    assert owners() == ["c", "c", "b"]
+    clock[0] = 1.0
+    members.gone("c")
+    assert members.live() == {"a", "b"} and owners() == ["a", "b", "b"]
+    clock[0] = 5.0
+    members.present("c")  # back: counts from 7.0
+    assert owners() == ["a", "b", "b"]
+    clock[0] = 6.99
+    assert owners() == ["a", "b", "b"]
+    clock[0] = 7.0
+    assert owners() == ["c", "c", "b"]
+    assert members.counters() == {"shard.departures": 1, "shard.returns": 1,
+                                  "shard.unknown_tokens": 0}
+
+
+def test_a_blinking_token_moves_its_regions_away_once_and_back_once() -> None:
+    clock = [0.0]
+    members = Membership(["a", "b", "c"], hold_s=2.0, clock=lambda: clock[0])
+    for shard in "abc":
+        members.present(shard)
+    live = []
+    # c blinks every 0.5 s for 3 s (a frame each 0.1 s), then holds its token.
+    for step in range(60):
+        clock[0] = step * 0.1
+        if step <= 30 and step % 5 == 0 and step:
+            (members.gone if (step // 5) % 2 else members.present)("c")
+        live.append("c" in members.live())
+    changes = sum(a != b for a, b in itertools.pairwise(live))
+    # Gone at 0.5 s; present again at 1.0, 2.0 and 3.0 s, each time restarting the hold:
+    # back at 3.0 + 2.0 s, not before. One move away, one back.
+    assert changes == 2
+    assert live.index(False) == 5 and live[49] is False and live[50] is True
+    # A present token reported again (a history replaying it) does not restart the hold.
+    clock[0] = 10.0
+    members.present("c")
+    assert "c" in members.live()
+
+
+def test_own_shard_always_counts_and_unknown_tokens_are_ignored() -> None:
+    members = Membership(["a", "b"], hold_s=2.0, own="a", clock=lambda: 0.0)
+    assert members.live() == {"a"}  # nobody seen yet: a shard alone owns all
+    members.gone("a")
+    members.present("z")
+    assert members.live() == {"a"} and members.counters()["shard.unknown_tokens"] == 1
+    members.present("b")
+    assert members.live() == {"a", "b"}
+    assert shard_of_alive_key("crossmaps/mapper/b/alive") == "b"
+    assert shard_of_alive_key("site2/crossmaps/mapper/shard0/alive") == "shard0"
+    assert shard_of_alive_key("crossmaps/mapper/alive") is None
+    assert shard_of_alive_key("crossmaps/encoder/e/alive") is None
+    with pytest.raises(ShardError):
+        ShardConfig(shard_ids=("a", "b"), rejoin_hold_s=-1.0)
 
 
 def test_cells_map_to_regions_by_floor_division() -> None:

@@ -17,6 +17,8 @@ import pytest
 
 from crossmaps.shared import wire
 from crossmaps.shared.client import MapClient
+from crossmaps.shared.config import MappingConfig
+from crossmaps.shared.shards import Ownership
 from crossmaps.shared.transport import ZenohFlags, open_session
 from crossmaps.tools.procs import free_port, wait_port
 from tests.conftest import STARTUP_TIMEOUT_S, Processes
@@ -53,6 +55,23 @@ def _ask(session, text: str, memory: str, top_k: int) -> wire.ScoreReply:
     raise AssertionError("no answer from the query service")
 
 
+def _coverage(http_port: int, text: str = "a chair") -> dict:
+    with httpx.Client(base_url=f"http://127.0.0.1:{http_port}", timeout=30) as http:
+        answer = http.post("/api/v1/query", json={"text": text, "memory": "stm", "top_k": 3,
+                                                  "include_heatmap": True})
+    assert answer.status_code == 200, answer.text
+    return answer.json()
+
+
+def _wait_unflagged(http_port: int, timeout_s: float = 20.0) -> None:
+    """Until the answers hold every shard's part again (a returning shard counts once its
+    token has held for `rejoin_hold_s`)."""
+    deadline = time.monotonic() + timeout_s
+    while (shards := _coverage(http_port)["shards"])["gone_shards"] or shards["partial"]:
+        assert time.monotonic() < deadline, shards
+        time.sleep(0.3)
+
+
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory):
     tmp = tmp_path_factory.mktemp("shards")
@@ -69,6 +88,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory):
             processes.spawn(f"shard-{shard}", *_shard_argv(endpoint, shard, tmp, config))
         processes.spawn("query", "query", "--connect", endpoint, "--http",
                         f"127.0.0.1:{http_port}", "--shards", ",".join(SHARDS),
+                        "--shards-config", str(config),
                         "--upstream-timeout-s", str(DEADLINE_S))
         with open_session(ZenohFlags(connect=(endpoint,))) as session:
             deadline = time.monotonic() + STARTUP_TIMEOUT_S
@@ -143,18 +163,28 @@ def test_a_killed_shard_makes_the_answer_partial_within_the_deadline(stack):
     with httpx.Client(base_url=f"http://127.0.0.1:{http_port}", timeout=30) as http:
         whole = http.post("/api/v1/query", json=body).json()
         assert whole["shards"] == {"partial": False, "shards_answered": list(SHARDS),
-                                   "missing_shards": [], "missing_regions": []}
+                                   "missing_shards": [], "missing_regions": [],
+                                   "gone_shards": [], "taken_regions": []}
         processes.running["shard-b"].kill()
         processes.running["shard-b"].wait()
-        started = time.monotonic()
-        answer = http.post("/api/v1/query", json=body)
-        elapsed = time.monotonic() - started
-    assert answer.status_code == 200, answer.text
-    shards = answer.json()["shards"]
-    assert shards["partial"] and shards["missing_shards"] == ["b"]
-    assert shards["shards_answered"] == ["a", "c"]
-    assert shards["missing_regions"]
-    assert elapsed < DEADLINE_S + 1.0
+        killed = time.monotonic()
+        while True:
+            started = time.monotonic()
+            answer = http.post("/api/v1/query", json=body)
+            elapsed = time.monotonic() - started
+            assert answer.status_code == 200, answer.text
+            assert elapsed < DEADLINE_S + 1.0
+            shards = answer.json()["shards"]
+            assert shards["shards_answered"] == ["a", "c"]
+            if not shards["gone_shards"]:  # b's token not seen gone yet: b is missing
+                assert shards["partial"] and shards["missing_shards"] == ["b"]
+                assert shards["missing_regions"]
+            else:  # gone: a and c answer for b's regions, flagged taken
+                break
+            assert time.monotonic() - killed < DEADLINE_S, shards
+    assert not shards["partial"] and shards["gone_shards"] == ["b"]
+    assert shards["taken_regions"] and not shards["missing_regions"]
+    # The stream has ended: the takers fused nothing of b's regions since.
     assert answer.json()["cells_scored"] < whole["cells_scored"]
 
 
@@ -176,6 +206,7 @@ def test_a_shard_restarts_from_its_store_and_answers_as_before(stack):
     assert sum(p["cells_stm"] for p in parts) == whole["cells_stm"]
     assert sum(p["cells_ltm"] for p in parts) == whole["cells_ltm"]
     assert parts[1]["frames_fused"] == 0 and parts[1]["restored_stamp_ms.rover0"] > 0
+    _wait_unflagged(stack[1])
     client = MapClient(session)
     _, vectors = client.embed_text(list(TEXTS))
     for text, vector in zip(TEXTS, vectors, strict=True):
@@ -192,7 +223,6 @@ def test_a_shard_killed_under_a_stream_loses_no_frame_and_doubles_none(stack):
     holds, bit for bit, the whole map's cells in its regions, as shard a's (never killed)
     does."""
     from crossmaps.bench.shards import cells_unlike_whole
-    from crossmaps.shared.config import MappingConfig
 
     endpoint, _, processes, session, tmp, config = stack
     processes.spawn("bridge1", "bridge", "--connect", endpoint, "--source", "sim:small-clean",
@@ -205,8 +235,28 @@ def test_a_shard_killed_under_a_stream_loses_no_frame_and_doubles_none(stack):
         time.sleep(0.1)
     processes.running["shard-c"].kill()
     processes.running["shard-c"].wait()
+    killed = time.monotonic()
     killed_at = _counters(session, "mapper")["rover_frames.rover1"]
-    time.sleep(1.0)
+    # Within the deadline c's regions are answered by a and b, flagged taken; with the rover
+    # still streaming, they hold cells there fused since (c's regions by the one rule).
+    ownership = Ownership(SHARDS, MappingConfig().fusion.chunk_cells)  # region_chunks 1
+    while not (coverage := _coverage(stack[1]))["shards"]["gone_shards"]:
+        assert time.monotonic() - killed < DEADLINE_S, coverage["shards"]
+    taken_after_s = time.monotonic() - killed
+    assert coverage["shards"]["gone_shards"] == ["c"] and coverage["shards"]["taken_regions"]
+    assert all(ownership.owner(tuple(r)) == "c" for r in coverage["shards"]["taken_regions"])
+    while True:  # what the takers fused there since (at most 3 s more: c's history holds
+        heat = _coverage(stack[1])["heatmap"]  # 12.8 s of its time down and start-up)
+        values = np.array(heat["values"], dtype=float)
+        rows, cols = np.nonzero(~np.isnan(values))
+        corner = np.round(np.asarray(heat["origin_m"]) / heat["resolution_m"]).astype(int)
+        in_c = ownership.mask(np.stack([corner[0] + cols, corner[1] + rows], axis=1), "c")
+        if in_c.any() or time.monotonic() - killed > 3.0:
+            break
+        time.sleep(0.2)
+    print(f"c's regions answered by a and b {taken_after_s:.2f} s after its SIGKILL; "
+          f"{int(in_c.sum())} cells there {time.monotonic() - killed:.1f} s after it")
+    assert in_c.any()  # fused since by the takers, the one shard down
     processes.spawn("shard-c", *_shard_argv(endpoint, "c", tmp, config))
     assert processes.wait("bridge1", 300) == 0, processes.logs()
     deadline = time.monotonic() + 60
@@ -226,6 +276,19 @@ def test_a_shard_killed_under_a_stream_loses_no_frame_and_doubles_none(stack):
     print(f"rover1: {frames} frames, killed at {killed_at}, file up to {restored:.1f} s; "
           f"shard c fused {shard['frames_fused']} after its restart, skipped "
           f"{shard['shard.frames_held']} its file held")
+    # c back: a and b dropped what they took, and the answers are the whole mapper's again.
+    _wait_unflagged(stack[1])
+    takers = [_counters(session, s) for s in ("a", "b")]
+    assert all(t["shard.departures"] >= 1 and t["shard.returns"] >= 1 for t in takers)
+    assert all(t["shard.taken_cells_dropped"] > 0 for t in takers), takers
+    print("dropped by the takers:", [t["shard.taken_cells_dropped"] for t in takers])
+    client = MapClient(session)
+    _, vectors = client.embed_text(list(TEXTS))
+    for text, vector in zip(TEXTS, vectors, strict=True):
+        want = client.score(vector, memory="fused", top_k=5)
+        got = _ask(session, text, "fused", 5)
+        assert [(t.x_m, t.y_m) for t in got.targets] == [(t.x_m, t.y_m) for t in want.targets]
+        assert got.cells_scored == want.cells_scored
     for name in ("shard-c", "shard-a", "whole"):  # they commit as they stop
         processes.stop(name)
     mapping = MappingConfig()

@@ -233,7 +233,8 @@ def up(args: argparse.Namespace) -> int:
             return 2
         query_argv = ["query", *zenoh_argv, "--http", args.http]
         if args.shards > 1:
-            query_argv += ["--shards", ",".join(shard_ids(args.shards))]
+            query_argv += ["--shards", ",".join(shard_ids(args.shards)),
+                           "--shards-config", str(Path(placement.name) / "shards.toml")]
         if args.http:
             stack.spawn("query", query_argv)
         try:

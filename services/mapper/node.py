@@ -59,6 +59,7 @@ from crossmaps.shared.calibration import load_calibration
 from crossmaps.shared.geometry import cell_centre, cell_of
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import Series, metrics_server, service_registry
+from crossmaps.shared.shards import Membership, shard_of_alive_key
 from crossmaps.shared.threads import one_thread_numerics
 from crossmaps.shared.transport import refuse_queued
 
@@ -247,8 +248,15 @@ class MapperNode:
         the rest owed after a pass that others waited for (`_run_views`)."""
         self._viewer = threading.Thread(target=self._run_views, name="mapper-views",
                                         daemon=True)
+        self.membership = (Membership(config.shards.shard_ids, config.shards.rejoin_hold_s,
+                                      own=config.shard_id)
+                           if config.shard_id is not None and config.shards.sharded
+                           and config.shards.live_owners else None)
+        """The live shards, from their liveliness tokens (`shards.Membership`); None: owners
+        over the configured shards."""
         self.shard = (None if config.shard_id is None
-                      else MapperShard(config.shard_id, config.shards, config.mapping))
+                      else MapperShard(config.shard_id, config.shards, config.mapping,
+                                       self.membership))
         """This mapper's part of a map split across shards (`sharding.py`); None: all of it."""
         self.frames_held = 0
         """Frames (of a replayed history) a restarted shard skipped: its map file held them."""
@@ -341,6 +349,10 @@ class MapperNode:
             self._declared += [
                 s.declare_queryable(keys.shard_score(self.shard.shard_id), self._on_shard_query),
                 s.liveliness().declare_token(keys.shard_alive(self.shard.shard_id))]
+            if self.membership is not None:
+                # The others' tokens (those up now first, as history): who owns what.
+                self._declared.append(s.liveliness().declare_subscriber(
+                    keys.shard_alive(wire.ANY), self._on_shard_token, history=True))
             if self.missed_frames is not None:
                 # Restarted: the others' updates (their caches, then live) say what we missed.
                 self._declared.append(zext.declare_advanced_subscriber(
@@ -444,6 +456,17 @@ class MapperNode:
             logger.debug("dropped %s on %s: %s", kind.TYPE, sample.key_expr, exc)
             return None
 
+    def _on_shard_token(self, sample: zenoh.Sample) -> None:
+        """A shard's liveliness token came or went (`shards.Membership` keeps the rule)."""
+        shard = shard_of_alive_key(str(sample.key_expr))
+        if self.membership is None or shard is None:
+            return
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.membership.gone(shard)
+            logger.warning("shard %s gone: its regions are taken by the live shards", shard)
+        else:
+            self.membership.present(shard)
+
     def _on_miss(self, kind: str, miss: zext.Miss) -> None:
         self.missed.add(kind, miss.nb)
 
@@ -499,6 +522,9 @@ class MapperNode:
                 logger.exception("fusion failed")
                 self.drops.add("fusion_error")
             self.join.expire(time.monotonic())
+            if self.shard is not None and self.shard.owners_changed():
+                with self.lock:  # a taken region given back is dropped even with no frame
+                    self.shard.follow(self.fleet)
             if time.monotonic() - self._last_commit >= self.config.commit_interval_s:
                 with self.lock:
                     self._commit()
@@ -526,6 +552,8 @@ class MapperNode:
             if tiles.model_id != self.model_id or tiles.dim != self.fleet.dim:
                 self.drops.add("model_mismatch")
                 return
+            if self.shard is not None:
+                self.shard.follow(self.fleet)
             try:
                 self.fleet.integrate_projected(
                     frame.rover_id, projected, frame.odom_T_camera_matrix(),
@@ -1210,7 +1238,10 @@ METRICS = (
            "questions, answers_without_background; background_ms and answer_ms: "
            "milliseconds in each phase of its questions; frames_missed: frames a restarted "
            "shard never fused, the publishers' histories no longer holding them; "
-           "frames_held: frames of a history its map file already held, skipped).",
+           "frames_held: frames of a history its map file already held, skipped; "
+           "departures and returns: shards' tokens seen go and come back, unknown_tokens: "
+           "tokens of shards not configured; taken_cells_dropped: cells fused for a gone "
+           "shard, dropped once it was back).",
            prefix=True, label="kind"),
     Series("submaps.", "crossmaps_mapper_submap_events_total",
            "What corrections did to the rovers' submaps, by event (map_T_odom, trajectory, "

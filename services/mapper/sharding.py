@@ -25,8 +25,16 @@ frame and tile subscribers ask the bridge's and the encoders' caches for their h
 (`node.declare_history_subscriber`), it skips what its file holds and fuses the rest in
 order; what the caches no longer held is counted (`MissedFrames`).
 
-What is not built: membership changes (ownership is over the configured shard set, not the
-live one) and migration of cells that a correction moves across a border (such a cell is
+Membership (`shards.Membership`): owners are computed over the live shards, as this process
+sees their liveliness tokens. A shard that goes has its regions taken, from that moment, by
+the survivors the rule gives: each fuses the points that now land in its regions and answers
+for them from what it fused since (the query service flags those regions, `taken_regions`).
+When the owner is back (its token held for `rejoin_hold_s`), it holds its regions again from
+its own file and the publishers' histories; the taker stops fusing them and drops what it
+fused there (`shard.taken_cells_dropped`): migrating it back would count twice every frame
+the owner's history replay fused too. A shard always fuses its own regions.
+
+What is not built: migration of cells that a correction moves across a border (such a cell is
 answered by the shard whose region it now lies in, from the evidence that shard holds).
 """
 
@@ -43,6 +51,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from crossmaps.services.mapper.cells import Chunk
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.services.mapper.fusion import ProjectedFrame
 from crossmaps.services.mapper.scoring import (
@@ -56,7 +65,7 @@ from crossmaps.services.mapper.scoring import (
 )
 from crossmaps.shared import wire
 from crossmaps.shared.config import MappingConfig
-from crossmaps.shared.shards import Ownership, ShardConfig, validate_shard_id
+from crossmaps.shared.shards import Membership, Ownership, ShardConfig, validate_shard_id
 
 logger = logging.getLogger(__name__)
 
@@ -153,16 +162,23 @@ class _Pending:
 class MapperShard:
     """One shard's rule for fusion (`select`) and its half of a fanned-out question."""
 
-    def __init__(self, shard_id: str, config: ShardConfig, mapping: MappingConfig) -> None:
+    def __init__(self, shard_id: str, config: ShardConfig, mapping: MappingConfig,
+                 membership: Membership | None = None) -> None:
         self.shard_id = validate_shard_id(shard_id)
         if shard_id not in config.shard_ids:
             raise ValueError(f"shard {shard_id!r} is not one of {config.shard_ids}")
         self.config = config
         self.mapping = mapping
-        self.ownership = Ownership.from_config(config, mapping.fusion.chunk_cells)
+        self.membership = membership
+        """The live shards as this process sees them; None: owners over the configured set."""
+        self._ownerships: dict[frozenset[str], Ownership] = {}
+        self._fusing = self.ownership()
+        """The owners the last frame was fused under (`follow` drops what a change took)."""
         self._pending: OrderedDict[str, _Pending] = OrderedDict()
         self._lock = threading.Lock()
-        self._owned_cache: tuple[NDArray[np.int64], NDArray[np.bool_]] | None = None
+        self._owned_cache: tuple[NDArray[np.int64], Ownership, NDArray[np.bool_]] | None = None
+        self.taken_cells_dropped = 0
+        """Cells this shard fused for a gone shard and dropped once that shard was back."""
         self.points_kept = 0
         self.points_left = 0
         self.questions = 0
@@ -171,7 +187,41 @@ class MapperShard:
         self.answer_ms = 0.0
         """Time spent in each phase (wall, under the map lock), for where a question's goes."""
 
+    def ownership(self, now: float | None = None) -> Ownership:
+        """The owners now: over the live shards (this one always among them), or over the
+        configured ones without a membership. One `Ownership` per shard set is kept (its
+        region owners are cached), so a set that comes back costs no hashing again."""
+        shards = (frozenset(self.config.shard_ids) if self.membership is None
+                  else self.membership.live(now))
+        found = self._ownerships.get(shards)
+        if found is None:
+            if len(self._ownerships) >= 64:
+                self._ownerships.clear()
+            found = self._ownerships[shards] = Ownership.from_config(
+                self.config, self.mapping.fusion.chunk_cells, live=shards)
+        return found
+
     # -- fusion -------------------------------------------------------------------------
+
+    def owners_changed(self) -> bool:
+        """Whether the owners now are not those the last frame was fused under."""
+        return self.ownership() is not self._fusing
+
+    def follow(self, fleet: FleetMap | None) -> int:
+        """Before a frame is fused (the fusion thread, under the map lock): take the owners
+        of now, and where a shard came back, drop the cells this one fused for it. Returns
+        the cells dropped."""
+        now = self.ownership()
+        before, self._fusing = self._fusing, now
+        came = set(now.shards) - set(before.shards)
+        if fleet is None or not came:
+            return 0  # only shards gone (or none changed): this one only gained regions
+        dropped = drop_unowned(fleet, now, self.shard_id)
+        self.taken_cells_dropped += dropped
+        if dropped:
+            logger.info("shard %s: dropped %d cells of regions back with their owners (%s)",
+                        self.shard_id, dropped, ",".join(sorted(came)))
+        return dropped
 
     def select(self, map_T_odom: NDArray[np.float64] | None,
                frame: ProjectedFrame) -> ProjectedFrame:
@@ -181,7 +231,7 @@ class MapperShard:
             self.points_kept += len(frame)
             return frame
         cells = place_cells(frame.cells, self.mapping.fusion.resolution_m, map_T_odom)
-        keep = self.ownership.mask(cells, self.shard_id)
+        keep = self._fusing.mask(cells, self.shard_id)
         kept = int(keep.sum())
         self.points_kept += kept
         self.points_left += len(frame) - kept
@@ -194,11 +244,12 @@ class MapperShard:
     def owned(self, cells: NDArray[np.int64]) -> NDArray[np.bool_]:
         """Which of a pass's map cells this shard answers for (the last pass's mask is kept:
         an unchanged map gives its passes one cells array)."""
+        ownership = self.ownership()
         cached = self._owned_cache
-        if cached is not None and cached[0] is cells:
-            return cached[1]
-        mask = self.ownership.mask(cells, self.shard_id)
-        self._owned_cache = (cells, mask)
+        if cached is not None and cached[0] is cells and cached[1] is ownership:
+            return cached[2]
+        mask = ownership.mask(cells, self.shard_id)
+        self._owned_cache = (cells, ownership, mask)
         return mask
 
     def _score(self, fleet: FleetMap, request: wire.ShardScoreRequest,
@@ -310,7 +361,42 @@ class MapperShard:
                 "shard.questions": self.questions,
                 "shard.answers_without_background": self.answers_without_background,
                 "shard.background_ms": int(self.background_ms),
-                "shard.answer_ms": int(self.answer_ms)}
+                "shard.answer_ms": int(self.answer_ms),
+                "shard.taken_cells_dropped": self.taken_cells_dropped,
+                **({} if self.membership is None else self.membership.counters())}
+
+
+def drop_unowned(fleet: FleetMap, ownership: Ownership, shard_id: str) -> int:
+    """Remove from every placed layer the cells that, placed in the map, lie outside the
+    regions `shard_id` owns (a taken region whose owner is back); an unplaced rover's layers
+    are kept whole, as every shard keeps them. The kept cells keep their slots' order and
+    their chunks' places (a chunk left with none goes), so what the shard answers for its own
+    regions is unchanged; the chunks are marked dirty, so the map file loses the dropped cells
+    at the next commit."""
+    res = fleet.config.fusion.resolution_m
+    dropped = 0
+    for rover in fleet.rovers.values():
+        for memory in ("stm", "ltm"):
+            for layer, pose in rover.layers(memory):
+                if pose is None or not layer.chunks:
+                    continue
+                changed = []
+                for key, chunk in list(layer.chunks.items()):
+                    if chunk.size == 0:
+                        continue
+                    keep = ownership.mask(place_cells(chunk.cells(), res, pose), shard_id)
+                    if bool(keep.all()):
+                        continue
+                    dropped += int(keep.size - keep.sum())
+                    if not keep.any():  # the row goes from the map file with it
+                        del layer.chunks[key]
+                    else:
+                        arrays = {name: a[keep] for name, a in chunk.arrays().items()}
+                        layer.chunks[key] = Chunk.from_arrays(key, layer.chunk_cells, arrays)
+                    changed.append(key)
+                if changed:
+                    layer.mark_dirty(changed)
+    return dropped
 
 
 def _kept(scores: CellScores, mask: NDArray[np.bool_]) -> CellScores:

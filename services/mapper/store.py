@@ -123,6 +123,7 @@ class ChunkRecord:
     memory: str
     key: tuple[int, int]
     arrays: dict[str, bytes]
+    """Empty: the chunk was removed from the map, and its row goes."""
     cells: int
 
 
@@ -239,7 +240,9 @@ class MapStore:
         """Write changed chunks, rover records and new track points in one transaction
         (durable on return)."""
         rows = [(c.rover_id, c.piece_id, c.memory, c.key[0], c.key[1], c.cells,
-                 *(c.arrays[name] for name in _ARRAY_COLUMNS)) for c in chunks]
+                 *(c.arrays[name] for name in _ARRAY_COLUMNS)) for c in chunks if c.arrays]
+        removed = [(c.rover_id, c.piece_id, c.memory, c.key[0], c.key[1]) for c in chunks
+                   if not c.arrays]
         marks = ", ".join("?" for _ in range(6 + len(_ARRAY_COLUMNS)))
         with self._transaction():
             for r in rovers:
@@ -253,6 +256,9 @@ class MapStore:
                     self._db.executemany("INSERT INTO submaps VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                                          r.submaps or [])
             self._db.executemany(f"INSERT OR REPLACE INTO chunks VALUES ({marks})", rows)
+            if removed:
+                self._db.executemany("DELETE FROM chunks WHERE rover_id = ? AND piece_id = ? AND "
+                                     "memory = ? AND cx = ? AND cy = ?", removed)
             self._db.executemany(
                 "INSERT OR REPLACE INTO rovers VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 [(r.rover_id, _pose_blob(r.map_T_odom), r.current_s, r.frames_fused,
@@ -373,7 +379,8 @@ def snapshot_dirty(fleet: FleetMap) -> tuple[list[ChunkRecord], list[RoverRecord
                 layer: CellLayer = layers[memory]
                 for key in layer.take_dirty():
                     chunk = layer.chunks.get(key)
-                    if chunk is None:
+                    if chunk is None:  # removed (a shard's taken region given back)
+                        chunks.append(ChunkRecord(rover.rover_id, piece_id, memory, key, {}, 0))
                         continue
                     arrays = {name: np.ascontiguousarray(a).astype(a.dtype.newbyteorder("<"))
                               .tobytes() for name, a in chunk.arrays().items()}

@@ -9,9 +9,20 @@ every shard's reply, none merged away by Zenoh), both within the one deadline of
    and its heatmap; the targets are the greedy, separated walk over all of them
    (`shards.merge_targets`) and the heatmap the shards' rasters stitched (`shards.stitch`).
 
-A shard that does not answer a phase before the deadline (or is not there) makes the answer
-partial: it is named, with the regions it owns inside the box of the shards that answered
-(grown by a region), and the answer is what the others hold. Nothing waits past the deadline.
+The shards asked for are the live ones (`shards.Membership`, from their liveliness tokens as
+this service sees them; the configured ones with `live_owners` off), and each region is
+answered by its owner over them. A gone shard's regions are answered by the survivors that
+took them, from what they fused since the token went: the answer names them (`gone_shards`,
+`taken_regions`: the regions of the gone shards inside the box of the answering shards'
+cells, grown by a region), so that a planner knows the evidence there is short. Each shard's
+candidates are kept only in the regions this service's owners give it: while a returning
+shard's token is held (`rejoin_hold_s`) or where two processes see a change a moment apart,
+a region is never answered twice.
+
+A shard that does not answer a phase before the deadline (a live one: its token has not gone
+yet) makes the answer partial: it is named, with the regions it owns inside the box of the
+shards that answered (grown by a region), and the answer is what the others hold. Nothing
+waits past the deadline.
 """
 
 from __future__ import annotations
@@ -27,6 +38,7 @@ import zenoh
 from crossmaps.shared import wire
 from crossmaps.shared.calibration import load_calibration
 from crossmaps.shared.shards import (
+    Membership,
     Ownership,
     Region,
     ShardConfig,
@@ -51,6 +63,11 @@ class FanOutAnswer:
     """The regions those shards own inside the box of the others' cells, grown by a region."""
     background_exact: bool
     """Whether the background is the one map's (see `shards.merged_background`)."""
+    gone_shards: tuple[str, ...] = ()
+    """Configured shards not live (their tokens gone): their regions are answered by others."""
+    taken_regions: tuple[Region, ...] = ()
+    """The gone shards' regions inside the box of the answering shards' cells, grown by a
+    region: answered by the shard that took them, from what it fused since."""
 
     @property
     def partial(self) -> bool:
@@ -65,13 +82,42 @@ class ShardFanOut:
     """Ask every shard of `config` and merge (the query service's side of `sharding.py`)."""
 
     def __init__(self, keys: wire.Keys, config: ShardConfig, chunk_cells: int,
-                 resolution_m: float) -> None:
+                 resolution_m: float, membership: Membership | None = None) -> None:
         self.keys = keys
         self.config = config
         self.resolution_m = resolution_m
         """The map's cell side (for the regions a partial answer names)."""
+        self.chunk_cells = chunk_cells
+        self.membership = membership
+        """The live shards (None: the configured ones always)."""
         self.ownership = Ownership.from_config(config, chunk_cells)
+        """The owners over every configured shard: each region's owner when all are live."""
+        self._live: Ownership = self.ownership
         self.partial_answers = 0
+        self.taken_answers = 0
+        self.candidates_not_theirs = 0
+        """Candidates a shard sent for a region this service's owners give another (a
+        change seen a moment apart): left out."""
+
+    def counters(self) -> dict[str, int]:
+        """For the query service's health: partial and taken answers, candidates left out,
+        and what its membership saw."""
+        return {"shards.partial_answers": self.partial_answers,
+                "shards.taken_answers": self.taken_answers,
+                "shards.candidates_not_theirs": self.candidates_not_theirs,
+                **({} if self.membership is None else {
+                    k.replace("shard.", "shards."): v
+                    for k, v in self.membership.counters().items()})}
+
+    def live_ownership(self) -> Ownership:
+        """The owners over the shards live now (kept while the set is unchanged)."""
+        if self.membership is None:
+            return self.ownership
+        shards = self.membership.live()
+        if set(shards) != set(self._live.shards):
+            self._live = (self.ownership if shards == frozenset(self.config.shard_ids) else
+                          Ownership.from_config(self.config, self.chunk_cells, live=shards))
+        return self._live
 
     def _gather(self, session: zenoh.Session, request: wire.ShardScoreRequest,
                 kind: type[wire.M], expected: set[str], deadline: float
@@ -107,7 +153,10 @@ class ShardFanOut:
         base = dict(request_id=secrets.token_hex(8), text_embedding=vector.tobytes(),
                     dim=int(vector.shape[0]), memory=request.memory, top_k=request.top_k,
                     region_m=request.region_m, include_heatmap=request.include_heatmap)
-        expected = set(self.config.shard_ids)
+        if self.membership is not None and not self.membership.live():
+            raise ShardsUnavailableError("no shard is live (no liveliness token)")
+        live = self.live_ownership()
+        expected = set(live.shards)
         first, errors = self._gather(
             session, wire.ShardScoreRequest(phase="background", backgrounds=(), **base),
             wire.ShardBackground, expected, deadline)
@@ -131,17 +180,26 @@ class ShardFanOut:
             logger.warning("shard answers refused: %s", "; ".join(errors)[:500])
         answered = tuple(sorted(second))
         missing = tuple(sorted(expected - second.keys()))
-        return FanOutAnswer(self._merge(request, list(second.values())), answered, missing,
-                            self._missing_regions(missing, replies), exact)
+        gone = tuple(sorted(set(self.config.shard_ids) - expected))
+        box = self._box(replies)
+        taken = self._regions_of(gone, box, self.ownership)
+        if taken:
+            self.taken_answers += 1
+        return FanOutAnswer(self._merge(request, list(second.values()), live), answered,
+                            missing, self._missing_regions(missing, box, live), exact, gone,
+                            taken)
 
-    def _merge(self, request: wire.TextQueryRequest,
-               answers: list[wire.ShardCandidates]) -> wire.ScoreReply:
+    def _merge(self, request: wire.TextQueryRequest, answers: list[wire.ShardCandidates],
+               live: Ownership | None = None) -> wire.ScoreReply:
         stamps = [a.map_stamp_s for a in answers if a.map_stamp_s is not None]
         if not answers or not any(a.cells_scored for a in answers):
             return wire.ScoreReply(memory=request.memory, targets=(), heatmap=None,
                                    cells_scored=0, map_stamp_s=max(stamps, default=None),
                                    found=False)
         arrays = [a.arrays() for a in answers]
+        if live is not None:
+            arrays = [self._theirs(a.shard_id, x, live) for a, x in zip(answers, arrays,
+                                                                        strict=True)]
         cells = np.concatenate([x[0] for x in arrays])
         rank, heat, confidence = (np.concatenate([x[i] for x in arrays]) for i in (1, 2, 3))
         resolution = answers[0].resolution_m
@@ -163,15 +221,40 @@ class ShardFanOut:
                                cells_scored=sum(a.cells_scored for a in answers),
                                map_stamp_s=max(stamps, default=None), found=found)
 
+    def _theirs(self, shard_id: str, arrays: tuple[np.ndarray, ...], live: Ownership
+                ) -> tuple[np.ndarray, ...]:
+        """A shard's candidates in the regions the live owners give it (all, unless this
+        service and that shard saw a membership change a moment apart)."""
+        if arrays[0].shape[0] == 0:
+            return arrays
+        keep = live.mask(arrays[0], shard_id)
+        if bool(keep.all()):
+            return arrays
+        self.candidates_not_theirs += int(keep.size - keep.sum())
+        return tuple(x[keep] for x in arrays)
+
+    def _box(self, seen: list[wire.ShardBackground]
+             ) -> tuple[float, float, float, float] | None:
+        """The box of the answering shards' cells, grown by a region (None: no cells)."""
+        boxes = [r.extent_m for r in seen if r.extent_m is not None]
+        if not boxes:
+            return None
+        side = self.ownership.region_cells * self.resolution_m
+        return (min(b[0] for b in boxes) - side, min(b[1] for b in boxes) - side,
+                max(b[2] for b in boxes) + side, max(b[3] for b in boxes) + side)
+
+    def _regions_of(self, shards: tuple[str, ...], box: tuple[float, float, float, float] | None,
+                    ownership: Ownership) -> tuple[Region, ...]:
+        """The regions of `box` that `ownership` gives to one of `shards`."""
+        if not shards or box is None:
+            return ()
+        side = self.ownership.region_cells * self.resolution_m
+        return tuple(r for r in regions_in_box(box, side) if ownership.owner(r) in shards)
+
     def _missing_regions(self, missing: tuple[str, ...],
-                         seen: list[wire.ShardBackground]) -> tuple[Region, ...]:
+                         box: tuple[float, float, float, float] | None,
+                         live: Ownership) -> tuple[Region, ...]:
         if not missing:
             return ()
         self.partial_answers += 1
-        boxes = [r.extent_m for r in seen if r.extent_m is not None]
-        if not boxes:
-            return ()
-        side = self.ownership.region_cells * self.resolution_m
-        box = (min(b[0] for b in boxes) - side, min(b[1] for b in boxes) - side,
-               max(b[2] for b in boxes) + side, max(b[3] for b in boxes) + side)
-        return tuple(r for r in regions_in_box(box, side) if self.ownership.owner(r) in missing)
+        return self._regions_of(missing, box, live)

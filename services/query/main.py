@@ -13,7 +13,7 @@ import threading
 from typing import NoReturn
 
 from crossmaps.services.query.config import QuerySettings, parse_http_address
-from crossmaps.shared.shards import ShardConfig
+from crossmaps.shared.shards import ShardConfig, shard_config_from_toml
 from crossmaps.shared.transport import ZenohFlags
 
 logger = logging.getLogger(__name__)
@@ -60,6 +60,10 @@ def add_query_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shards", default=None, metavar="ID,ID,...",
                         help="the mapper shards of a split map: every question goes to all "
                              "of them and their answers are merged (default: one mapper)")
+    parser.add_argument("--shards-config", default=None, metavar="FILE",
+                        help="the shards' mapper settings file: its [shards] table (region "
+                             "size, static table, rejoin hold) gives the owners the query "
+                             "service computes; --shards names the ids over the file's")
 
 
 def run_from_args(args: argparse.Namespace) -> NoReturn:
@@ -68,8 +72,14 @@ def run_from_args(args: argparse.Namespace) -> NoReturn:
 
     host, port = parse_http_address(args.http)
     options: dict[str, object] = {"upstream_timeout_s": args.upstream_timeout_s}
-    if args.shards:
-        options["shards"] = ShardConfig(shard_ids=tuple(args.shards.split(",")))
+    ids = tuple(args.shards.split(",")) if args.shards else None
+    if args.shards_config:
+        try:
+            options["shards"] = shard_config_from_toml(args.shards_config, ids)
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f"crossmaps query: --shards-config: {exc}") from None
+    elif ids:
+        options["shards"] = ShardConfig(shard_ids=ids)
     serve(flags_from_args(args), host, port, args.token_file, **options)
     _end_process(0)
 

@@ -58,7 +58,9 @@ class QueryMetrics:
         self.upstream_errors = prometheus_client.Counter(
             "crossmaps_query_upstream_errors_total",
             "Failed requests to an upstream service, by service and kind "
-            "(unavailable, timeout, error).",
+            "(unavailable, timeout, error; partial: a sharded answer without a live shard's "
+            "part; taken: one with a gone shard's regions answered by the shards that took "
+            "them).",
             ("service", "kind"), registry=registry)
         self.cache = prometheus_client.Counter(
             "crossmaps_query_text_cache_total",

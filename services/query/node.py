@@ -39,6 +39,7 @@ from crossmaps.shared.calibration import load_calibration
 from crossmaps.shared.health import HealthResponder, with_prefix
 from crossmaps.shared.metrics import label_totals
 from crossmaps.shared.negatives import NEGATIVE_PHRASES, agreement
+from crossmaps.shared.shards import Membership, shard_of_alive_key
 from crossmaps.shared.transport import open_session
 
 logger = logging.getLogger(__name__)
@@ -149,8 +150,11 @@ class QueryService:
         self._opened = threading.Event()
         self._declared: list = []
         self._health: HealthResponder | None = None
-        self.fanout = (ShardFanOut(self.keys, settings.shards, settings.shard_chunk_cells,
-                                   settings.tile_cell_m) if settings.shards.sharded else None)
+        self.fanout = (ShardFanOut(
+            self.keys, settings.shards, settings.shard_chunk_cells, settings.tile_cell_m,
+            Membership(settings.shards.shard_ids, settings.shards.rejoin_hold_s)
+            if settings.shards.live_owners else None)
+            if settings.shards.sharded else None)
         """Questions to a map split across mapper shards (`fanout.py`); None: one mapper."""
         self._alive: dict[str, set[str]] = {"mapper": set(), "encoder": set()}
         self._pool = ThreadPoolExecutor(settings.zenoh_query_threads,
@@ -208,6 +212,9 @@ class QueryService:
                                               self._presence("encoder"), history=True),
                 session.declare_subscriber(self.keys.map_update(), self._on_map_update),
             ]
+            if self.fanout is not None and self.fanout.membership is not None:
+                self._declared.append(liveliness.declare_subscriber(
+                    self.keys.shard_alive(wire.ANY), self._on_shard_token, history=True))
             self._health = HealthResponder(session, self.keys, "query",
                                            self.settings.instance_id, self.counters)
             if self.settings.zenoh_queryable:
@@ -244,9 +251,21 @@ class QueryService:
                  for (result,), count in label_totals(self.metrics.cache).items()}
         return {**with_prefix("queries", by_status), **with_prefix("cache", cache),
                 "view_clients": self.feeds.clients(), "view_events": self.feeds.events,
-                "cache.entries": len(self.cache), **with_prefix("drop", self.drops.snapshot())}
+                "cache.entries": len(self.cache), **with_prefix("drop", self.drops.snapshot()),
+                **({} if self.fanout is None else self.fanout.counters())}
 
     # -- presence -------------------------------------------------------------------------
+
+    def _on_shard_token(self, sample: zenoh.Sample) -> None:
+        """A mapper shard's token came or went: the live shards a question goes to."""
+        shard = shard_of_alive_key(str(sample.key_expr))
+        membership = None if self.fanout is None else self.fanout.membership
+        if membership is None or shard is None:
+            return
+        if sample.kind == zenoh.SampleKind.DELETE:
+            membership.gone(shard)
+        else:
+            membership.present(shard)
 
     def _presence(self, service: str) -> Callable[[zenoh.Sample], None]:
         def on_token(sample: zenoh.Sample) -> None:
@@ -447,6 +466,8 @@ class QueryService:
             self.metrics.upstream_errors.labels("mapper", "partial").inc()
             logger.warning("partial answer: shards %s missing (%d regions)",
                            ",".join(answer.missing_shards), len(answer.missing_regions))
+        if answer.taken_regions:
+            self.metrics.upstream_errors.labels("mapper", "taken").inc()
         return answer
 
     def stats(self) -> wire.MapStats:

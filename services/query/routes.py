@@ -112,7 +112,9 @@ async def post_query(body: QueryRequest, service: ServiceDep, limiter: LimiterDe
     coverage = None if fanned is None else ShardCoverage(
         partial=fanned.partial, shards_answered=list(fanned.shards_answered),
         missing_shards=list(fanned.missing_shards),
-        missing_regions=[tuple(r) for r in fanned.missing_regions])
+        missing_regions=[tuple(r) for r in fanned.missing_regions],
+        gone_shards=list(fanned.gone_shards),
+        taken_regions=[tuple(r) for r in fanned.taken_regions])
     answer = QueryResponse.from_wire(reply, coverage)
     return Response(answer.model_dump_json(), media_type="application/json")
 

@@ -118,6 +118,15 @@ class ShardCoverage(BaseModel):
     missing_regions: list[tuple[int, int]] = Field(
         description="The regions (x, y: squares of region_chunks chunks) that the missing "
                     "shards own, inside the box of the cells that the others hold.")
+    gone_shards: list[str] = Field(
+        default_factory=list,
+        description="Configured shards whose liveliness token is gone: their regions are "
+                    "answered by the live shards that took them.")
+    taken_regions: list[tuple[int, int]] = Field(
+        default_factory=list,
+        description="The gone shards' regions inside the box of the answering shards' "
+                    "cells: answered by the shard that took each, from only what it fused "
+                    "since the owner's token went (short evidence).")
 
 
 class QueryResponse(BaseModel):
