@@ -96,14 +96,17 @@ from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 """2: `RoverStats` says whether a rover is placed and how many submaps it has; trajectory
 corrections. 3: targets carry a calibrated probability, replies say `found`. 4: score and
 text-query requests may ask for the heatmap on a grid of their own (`HeatmapGrid`: XYZ tiles,
 a region at a coarser resolution). 5: a mapper's score reply carries its targets' cell
 directions (`TargetDirections`), from which the query service measures the question's
 agreement with them over its negative phrases (shared/negatives.py) for the calibrated
-probability. A peer of another version is refused as ``schema_version``."""
+probability. 6: a sharded question's third phase, `directions`: each shard sends the cell
+directions of the merged targets in its regions (`ShardDirections`), so that a split map's
+targets take the same calibrated probability as one map's. A peer of another version is
+refused as ``schema_version``."""
 DEFAULT_PREFIX = "crossmaps"
 MSGPACK_ENCODING = "application/msgpack"
 """Zenoh encoding of every payload; `encoding_of` adds the message type and version as schema."""
@@ -1152,7 +1155,7 @@ class ScoreReply(Message):
 
 MAX_SHARD_SAMPLE = 4 * 1024 * 1024
 """Most cosines one shard sends for a background quantile, per memory (16 MiB of float32)."""
-ShardPhase = Literal["background", "answer"]
+ShardPhase = Literal["background", "answer", "directions"]
 """background: a shard's cosines for the quantile every shard's ranks take; answer: its best
 candidates and heatmap ranked with the backgrounds given."""
 Cosine = Annotated[float, FloatIn(-1.0, 1.0)]
@@ -1165,10 +1168,12 @@ class ShardScoreRequest(Message):
     evenly strided sample on big maps), from which the query service takes the background
     quantile over the whole map; `answer` gives that background (`backgrounds`: one per
     memory of the pass, stm then ltm for ``fused``) and asks each shard for its best-ranked
-    cells, so that the greedy, separated selection over all of them is the one map's."""
+    cells, so that the greedy, separated selection over all of them is the one map's;
+    `directions` gives the merged targets' map cells (`target_cells`, little-endian int64 x
+    and y) and asks each shard for the cell directions of those in its regions."""
 
     TYPE: ClassVar[str] = "shard_score_request"
-    MAX_BYTES: ClassVar[int] = MAX_EMBEDDING_DIM * 4 + 1024
+    MAX_BYTES: ClassVar[int] = MAX_EMBEDDING_DIM * 4 + MAX_TOP_K * 16 + 1024
 
     request_id: InstanceId
     phase: ShardPhase
@@ -1179,8 +1184,13 @@ class ShardScoreRequest(Message):
     region_m: Box | None
     include_heatmap: Flag
     backgrounds: Annotated[tuple[Cosine, ...], Items(0, 2)]
+    target_cells: Annotated[bytes, MaxBytes(MAX_TOP_K * 16)] = b""
 
     def _validate(self) -> None:
+        if (self.phase == "directions") != bool(self.target_cells) \
+                or len(self.target_cells) % 16:
+            raise WireError("fields", "the directions phase, and it alone, takes target_cells "
+                                      "(whole int64 x, y pairs)")
         if len(self.text_embedding) != self.dim * 4:
             raise WireError("shape", f"text_embedding holds {len(self.text_embedding)} bytes, "
                                      f"dim {self.dim} float32 needs {self.dim * 4}")
@@ -1195,6 +1205,38 @@ class ShardScoreRequest(Message):
     def embedding_array(self) -> NDArray[np.float32]:
         """(dim,) float32."""
         return np.frombuffer(self.text_embedding, "<f4").astype(np.float32)
+
+    def target_cells_array(self) -> NDArray[np.int64]:
+        """(n, 2) int64 map cells of the directions phase."""
+        return np.frombuffer(self.target_cells, "<i8").astype(np.int64).reshape(-1, 2)
+
+
+@_record
+class ShardDirections(Message):
+    """A shard's reply to the `directions` phase: of the targets' cells asked, those in its
+    regions (`cells`, little-endian int64 x and y) and their cell directions (`directions`,
+    in the same order; None where it owns none of them)."""
+
+    TYPE: ClassVar[str] = "shard_directions"
+    MAX_BYTES: ClassVar[int] = MAX_TOP_K * (16 + MAX_EMBEDDING_DIM * 2) + 1024
+
+    shard_id: InstanceId
+    request_id: InstanceId
+    cells: Annotated[bytes, MaxBytes(MAX_TOP_K * 16)]
+    directions: TargetDirections | None
+
+    def _validate(self) -> None:
+        count = len(self.cells) // 16
+        if len(self.cells) % 16:
+            raise WireError("shape", f"cells hold {len(self.cells)} bytes, not whole cells")
+        held = 0 if self.directions is None else \
+            len(self.directions.values) // (2 * self.directions.dim)
+        if held != count:
+            raise WireError("shape", f"{count} cells with {held} directions")
+
+    def cells_array(self) -> NDArray[np.int64]:
+        """(n, 2) int64 map cells."""
+        return np.frombuffer(self.cells, "<i8").astype(np.int64).reshape(-1, 2)
 
 
 @_record

@@ -48,6 +48,7 @@ class InProcessFanOut(ShardFanOut):
             if shard_id in self.down or shard_id not in expected:
                 continue
             reply = (shard.background(fleet, request) if request.phase == "background"
+                     else shard.directions(fleet, request) if request.phase == "directions"
                      else shard.answer(fleet, request))
             got[shard_id] = wire.decode(wire.encode(reply), kind)
         return got, []
@@ -120,6 +121,52 @@ def test_sharded_answers_equal_the_one_maps(maps, memory):
             assert answer.reply.heatmap.origin_m == raster.origin_m
             np.testing.assert_array_equal(answer.reply.heatmap.array(), raster.values)
     assert answered >= 4
+
+
+@pytest.mark.parametrize("memory", ["stm", "ltm", "fused"])
+def test_sharded_targets_take_the_one_maps_calibrated_probability(maps, memory):
+    """The third phase: each shard sends the directions of the merged targets in its regions;
+    they are, bit for bit, the one mapper's for its targets (`node.target_directions`), so the
+    query service gives them the same three-feature probability (its own `contrasted`)."""
+    from types import SimpleNamespace
+
+    from crossmaps.services.mapper.node import target_directions
+    from crossmaps.services.query.node import QueryService
+    from crossmaps.shared.calibration import load_calibration
+    from crossmaps.shared.negatives import NEGATIVE_PHRASES
+
+    one, shards, shard_config, config, texts, _ = maps
+    assert load_calibration().uses_agreement  # the shipped calibration takes the agreement
+    phrases = np.asarray(LabelOracleEmbedder().embed_text(list(NEGATIVE_PHRASES)), np.float32)
+    service = SimpleNamespace(phrases=lambda: phrases)
+    fanout = InProcessFanOut(shards, shard_config, config.fusion.chunk_cells,
+                             config.fusion.resolution_m)
+    compared = moved = 0
+    for text in texts:
+        request = wire.TextQueryRequest(text="x", memory=memory, top_k=5)
+        answer = fanout.ask(None, text, request, 5.0)
+        score = wire.ScoreRequest.build(text, memory=memory, top_k=5)
+        expected = one.query(text, memory, 5, None)
+        targets = tuple(wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score,
+                                    confidence=t.confidence, memory=t.memory,
+                                    probability=t.probability) for t in expected.targets)
+        want = wire.ScoreReply(memory=memory, targets=targets, heatmap=None,
+                               cells_scored=len(expected.scores), map_stamp_s=None,
+                               found=False,
+                               directions=target_directions(one, expected.targets, score))
+        if not want.targets:
+            assert answer.reply.directions is None
+            continue
+        assert answer.reply.directions == want.directions  # bit for bit
+        got = QueryService.contrasted(service, answer.reply, text)
+        wanted = QueryService.contrasted(service, want, text)
+        assert [t.probability for t in got.targets] == [t.probability for t in wanted.targets]
+        assert got.found == wanted.found
+        # Not the two-feature fallback: the agreement moves the probabilities.
+        moved += [t.probability for t in got.targets] != [t.probability for t in
+                                                           answer.reply.targets]
+        compared += 1
+    assert compared >= 2 and moved >= 1 and fanout.directions_short == 0
 
 
 def test_a_shard_that_is_down_makes_the_answer_partial_and_names_its_regions(maps):

@@ -155,6 +155,15 @@ def samples() -> list[wire.Message]:
                                                wire.Target(0.0, 1.0, 0.4, 0.7, "ltm", 0.2)),
                         heatmap=None, cells_scored=12, map_stamp_s=1.0, found=True,
                         directions=wire.TargetDirections.build(rng.normal(size=(2, 16)))),
+        wire.ShardScoreRequest(request_id="q-1", phase="directions",
+                               text_embedding=rng.normal(size=16).astype("<f4").tobytes(),
+                               dim=16, memory="fused", top_k=2, region_m=None,
+                               include_heatmap=False, backgrounds=(),
+                               target_cells=np.array([[1, -2], [-7, 3]], "<i8").tobytes()),
+        wire.ShardDirections(shard_id="b", request_id="q-1",
+                             cells=np.array([[-7, 3]], "<i8").tobytes(),
+                             directions=wire.TargetDirections.build(rng.normal(size=(1, 16)))),
+        wire.ShardDirections(shard_id="c", request_id="q-1", cells=b"", directions=None),
     ]
 
 
@@ -200,7 +209,7 @@ def _decodes_or_refuses(payload: bytes, expected: type[wire.Message]) -> None:
 
 def test_every_message_type_has_a_sample() -> None:
     assert {type(m) for m in SAMPLES} == set(wire.MESSAGE_TYPES.values())
-    assert len(wire.MESSAGE_TYPES) == 26
+    assert len(wire.MESSAGE_TYPES) == 27
 
 
 @pytest.mark.parametrize("message", SAMPLES, ids=lambda m: type(m).__name__)
@@ -699,15 +708,19 @@ def test_bench_codec_reports_figures() -> None:
                                          "decode_rgb_ms", "decode_depth_ms"))
 
 
+DIRECTED = next(m for m in SAMPLES if isinstance(m, wire.ScoreReply) and m.directions)
+"""The sample score reply that carries its targets' directions."""
+
+
 def test_target_directions_must_be_one_per_target_and_finite() -> None:
-    raw = _raw(SAMPLES[-1])
+    raw = _raw(DIRECTED)
     raw["targets"] = raw["targets"][:1]
     assert _refused(_pack(raw), wire.ScoreReply).reason == "shape"
-    raw = _raw(SAMPLES[-1])
+    raw = _raw(DIRECTED)
     raw["directions"]["values"] = raw["directions"]["values"][:-1]
     assert _refused(_pack(raw), wire.ScoreReply).reason == "shape"
-    raw = _raw(SAMPLES[-1])
+    raw = _raw(DIRECTED)
     raw["directions"]["values"] = np.full(32, np.inf, "<f2").tobytes()
     assert _refused(_pack(raw), wire.ScoreReply).reason == "range"
-    vectors = wire.decode(wire.encode(SAMPLES[-1]), wire.ScoreReply).directions.array()
+    vectors = wire.decode(wire.encode(DIRECTED), wire.ScoreReply).directions.array()
     assert vectors.shape == (2, 16) and vectors.dtype == np.float32

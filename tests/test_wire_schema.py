@@ -135,51 +135,62 @@ def golden_messages() -> list[wire.Message]:
                                  origin_m=(-0.5, -0.5), resolution_m=0.1, width=2, height=1,
                                  values=one_f32 + nan_f32), cells_scored=4, resolution_m=0.1,
                              target_separation_m=0.5, map_stamp_s=None),
+        wire.ShardScoreRequest(request_id="q-1", phase="directions", text_embedding=one_f32 * 2,
+                               dim=2, memory="ltm", top_k=1, region_m=None,
+                               include_heatmap=False, backgrounds=(),
+                               target_cells=bytes([1] + [0] * 7 + [254] + [255] * 7)),
+        wire.ShardDirections(shard_id="a", request_id="q-1",
+                             cells=bytes([1] + [0] * 7 + [254] + [255] * 7),
+                             directions=wire.TargetDirections(dim=2, values=bytes([0, 60] * 2))),
     ]
 
 
 GOLDEN_SHA256 = [
-    # Wire version 5, byte for byte: a change here is a change older peers would not read, and
-    # needs a SCHEMA_VERSION of its own. Version 5 added the score reply's target directions
-    # (version 4's digests are in this file at 61cacd5, version 3's at 415f1f4, version 2's at
-    # 5f033fd, version 1's at 6d52ab2).
-    "9e5de8384790ebd173a830dcec28953a09d11a1f0b1890aaa347260a948a13d9",  # frame
-    "9c787362be525bf5b818829e2f0f1476e7d20b35a49e74891f6073b39ef53ac1",  # frame
-    "a2e05d353b4359996d489c0bbdb210fed1aeb658933f177d5e2d01d7d51ab679",  # tile_embeddings
-    "41a92ada01a54c1208e1e4e84241d9a37a6e6bfe5b52dca24ae89c6a489252c1",  # map_correction
-    "5adb17a238c4c6f38b38352c62303891d5bb7009436adf70b04c27701a2b4b72",  # map_correction
-    "9cf6185011ec06cc3899accdef0bfb837716f54ef7cbdebd7ebe1a8143661ec0",  # map_update
-    "5125aca220d4f1751b11d36ad6321d551d1b47eb52f7cdef95b757674009e525",  # map_update
-    "064d922e44bb17d65e122c1b02590a951eaf97131463fb21680273e8ddf034ec",  # text_embedding_request
-    "13189db030bc59f6b7d93eca81df30809ca74af51e1d704208ad9d92bb29f74e",  # text_embedding_reply
-    "c31340aca1d31a5f02b758728eb42a020ba40141acc056a79ca8feeea2d0dde7",  # text_embedding_reply
-    "1dc54a5e4deadd8e79f5c0f29a5b07ae64d8ca1e28dcb804ce1bb9904645f7cd",  # score_request
-    "25c2ff6f4e22f84bf59365dce58e7ebae88db560eed00c46670fccdab5f5ebb2",  # score_request
-    "4bb981b4c51494c8710bc27bf10bebd0426a9e493369ab6a69b6d9a1b6a17300",  # text_query_request
-    "ee198fe0364afcc87d3af6115c0b6ce7648f411dba20bc5a810f73c5df97b54b",  # text_query_request
-    "37d476e2817e13754c7edc1cd9416bdc6286922fe40693d92eafade763057f81",  # score_reply
-    "8fbc0d34a34292e75db5e8a72f585bb50d22744526e7d5b2a77d425941536b8a",  # score_reply
-    "24796158f1b6c56dcb2da2a52e5c90a11c9c75b67ad3a2d3ede84bae36b12060",  # map_stats_request
-    "7ae9bad800494c1ad1663177edd7012638d1fea90cd094624944fcf5f5403c9f",  # map_stats
-    "a1785c3acbbd7c883a709b37a0d92901d25c2a2a81e94b3d6898db2fd0eeb676",  # map_stats
-    "4da768d9f849e29da467171991f3af9f6ef1360ff75467745c1ebea555b427c8",  # health_request
-    "c6f2db99b3948da6b1bc42683f330ecc83eafcef530e44ee7e6aa9dd1bdf2c08",  # service_health
-    "2aa67efe2eeb0f372bad74614d6f576c4475016e467d2c9f10e097cd50fba1bb",  # rover_poses_request
-    "104cb346b73b1afe3aab83323818758d7bf666b0257bd36252cf0ea09e36d7f8",  # rover_poses
-    "cecb09aac4485e9141805f9f67ce5f1cfbcd17d5d6d204a7a1e4d95729085a3f",  # rover_poses
-    "49f04e79735d2fff95627eaebc2d28893e0374b6ec7c030133e6d806f79a8ad1",  # landmarks_request
-    "679e1b7b933aed6b8c573674d07f9a41de4c619a66d0d2deb09ef7199e059de5",  # landmarks
-    "2dfbde29a3020276d6f4e133f53f65c58a7b919ce20443612b22159451d87bfd",  # landmarks
-    "8cb4a39215806f772fafa32779ef67900c421f42db955110cca68caa9a5b5047",  # trajectory_correction
-    "970c2048d9f61d353ff429eb345597274f491b64cbdd55063711141357b1c204",  # view_request
-    "b060201cb83a8db00b2b19e2d79c1b621488c8b0d847227f3cdff730cd7905f8",  # view_reply
-    "bab397563a0c2187d3938568a071e05c23b52143d116021d6d68e3558ffa9dbf",  # view_answer
-    "ad10ecf9324d5de8785e72e1c3b3578dc71e908d8536edd42161fe103eb2285e",  # confidence_request
-    "cc0ebb6a6d4e2a30fd7a15fa8ef4888d707955d4d7d532a4254911528a3a88ab",  # confidence_grid
+    # Wire version 6, byte for byte: a change here is a change older peers would not read, and
+    # needs a SCHEMA_VERSION of its own. Version 6 added the shards' directions phase
+    # (ShardScoreRequest.target_cells, ShardDirections); version 5 the score reply's target
+    # directions (version 5's digests are in this file at e6fa2e0, version 4's at 61cacd5,
+    # version 3's at 415f1f4, version 2's at 5f033fd, version 1's at 6d52ab2).
+    "0a8ffb485b198010c8a307ecc1da508a90864fb50516da4735545231acd569d9",  # frame
+    "0b0f7a5a396b3ce3a9d15d4f68aa69c0df9e2f792a992da8b313b83333c2829b",  # frame
+    "32e2071c6dcb3cd2abc5e35c4c5b88785f68cc8da67d4ed06aa7b200941a3e37",  # tile_embeddings
+    "f075f7d3ff85ee08437d7045203bce602593db02fd4837e7fcbc6e8e28b929e7",  # map_correction
+    "fc60861f26fe449662f70178d58c4dd9dcb85164e28e8bc45b42a003b858cea0",  # map_correction
+    "76811d90ed342d234c3a73183be6ca3b13c1885e2911a8b86665f7c0e1cf544e",  # map_update
+    "9f00b5bfeeb382cf6e2cdcfa7911ce3a1fa4df7bf1da95d2450d90478438d688",  # map_update
+    "032938e8b911bc7313b7a9d910ee22525db630705c5afec2c913429f3259359e",  # text_embedding_request
+    "24f24873cae25d7219f1d90503bf37568e59bbc2453abea6a1c4a1ce62205ab9",  # text_embedding_reply
+    "b7ae7e2c90fcc5fe5dbfbce450b0faa932fde809c49e160efb75a49308a989b7",  # text_embedding_reply
+    "cd0aa1303b02e1cbe59d15fbed34241438bcb2a3e9f73a7f39cc9083570544cc",  # score_request
+    "2ad35fc280f903653a45e74601b0f6d7266f5d8189abf21cddd2050d03e2cf3e",  # score_request
+    "407076b01990e3d95da0c401e390d893f15508b91fdc31af22c3283e3e33eea4",  # text_query_request
+    "b940f964280aa653bee96dd1a9185cb8021a328bf6786faf672314c320235144",  # text_query_request
+    "e27bb4eaf4cba2c76114d07cbcc4280ef03270324064441fd6fd05b30ce71e77",  # score_reply
+    "b09a304c6b82f852683df8057fbe314b70aa890dd6c61b3d15326128c59aa5c3",  # score_reply
+    "f1c4b335e6d18fbe4c0393528bb51136dcb1815b59953f7db2e8afbc13b86554",  # map_stats_request
+    "a0926cc43eb265cdf4431a96adce97306b94bc182792b7da88703de732852b3e",  # map_stats
+    "23c01a386994df77305efe40f5e33739c598ac12a25b2dc4a77445e97af9d2ae",  # map_stats
+    "df258121cce62b7222c6528d0339cc1219bea4865ac491c99f88b79b8d132524",  # health_request
+    "b22ab706738ed44adecb2faeaab7f16072225eb3c9ed392387cc24aba4245726",  # service_health
+    "d3c48ba50b269e7111ff14e6d4e4e5512d90a9bd0bbf40023542122d9eeaa1e1",  # rover_poses_request
+    "21dd776c495f3e96d9ca2f086729a2782f53810efac29a2e5227b695b22358dc",  # rover_poses
+    "6fdf43e123ec57a05a1e53054c5cf33f689ddba8c872cfb329c29636ce66c68e",  # rover_poses
+    "dfcf44576f0116ab5291af42ecd723d7346e5bcbf20b69b9cb2b73f897604c0c",  # landmarks_request
+    "2887441ffbcbc0c76585a9f50f34862ed0a4d36ff5791c7f209ab80b14eb69fc",  # landmarks
+    "29205af233682ba17402ddd6957992caaac937dca1c046585615b1a0b8f878e8",  # landmarks
+    "a6353a3a683385d5bac98744fdcdf3051ee8187ecca2f82315a2eabb1c9af275",  # trajectory_correction
+    "44136230a6eb4e88108691e071bf9ca1091c7cfe3775294466a55bddaf62ab31",  # view_request
+    "0792fabee182e39dc96966ac7662a60d75bdc18ad1179cd03095fc939f802f26",  # view_reply
+    "3d959e545fb2377466b77036dbfc7dff305088e6af05e0281a5c364d75cafaf0",  # view_answer
+    "e9bdeb01bc9f919323d025af0195dd9282a143f7fac5f13c0f739e7e23e7f7ce",  # confidence_request
+    "1b91f12e184864bf8e83f01d7416f0e1455f736dd99dd1da9db3ea3ae022bc60",  # confidence_grid
     # Added in version 4 (new types, no older peer sends them): the mapper shards' questions.
-    "af2b1ee39e2181b6be0989c7496726402ac6c4a4de771d275cee41c117aaaa3e",  # shard_score_request
-    "9192c082a8c906baa4dca34b1ecbed005ff887489581d4032e4095c2b0e2e81c",  # shard_background
-    "0d1dc141a3261fdd85e147e0d07cbb664f2c7e7a482aa9073302115010d524a5",  # shard_candidates
+    "9154039c434dc12ef80c76899e123e0a0c84b9531290c0f9b00e3624b8d0fa97",  # shard_score_request
+    "2b59a13f7df3db120c309f029382b697e06652e15a6002c98386c11a112e4bef",  # shard_background
+    "5f781b5eb692e5eda0d530c7611c034810064c204562ae7226bdd54284ea6172",  # shard_candidates
+    # Added in version 6: the directions phase.
+    "5ccf047ac53c179ab01af14a0ad89eabf2c3493e2e5029afb0c375abac5f5ba3",  # shard_score_request
+    "6ca29f1f52140921bafec6267558d7577ad41fe9bedb9ea06ea350bfcfac7bd5",  # shard_directions
 ]
 
 

@@ -448,6 +448,14 @@ def sample_messages() -> list[wire.Message]:
                              heatmap=wire.Heatmap.build((0.0, 0.0), 0.1, rng.normal(size=(2, 2))),
                              cells_scored=4, resolution_m=0.1, target_separation_m=0.5,
                              map_stamp_s=1.0),
+        wire.ShardScoreRequest(request_id="q1", phase="directions",
+                               text_embedding=rng.normal(size=8).astype("<f4").tobytes(), dim=8,
+                               memory="ltm", top_k=3, region_m=None, include_heatmap=False,
+                               backgrounds=(),
+                               target_cells=np.array([[1, -2], [3, 4]], "<i8").tobytes()),
+        wire.ShardDirections(shard_id="a", request_id="q1",
+                             cells=np.array([[1, -2]], "<i8").tobytes(),
+                             directions=wire.TargetDirections.build(rng.normal(size=(1, 8)))),
     ]
     missing = set(wire.MESSAGE_TYPES.values()) - {type(m) for m in messages}
     if missing:  # a new message type needs a seed here

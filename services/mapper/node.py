@@ -1086,13 +1086,15 @@ class MapperNode:
         self._pool.submit(self._answer, query, wire.ShardScoreRequest, self.handle_shard)
 
     def handle_shard(self, request: wire.ShardScoreRequest
-                     ) -> wire.ShardBackground | wire.ShardCandidates:
+                     ) -> wire.ShardBackground | wire.ShardCandidates | wire.ShardDirections:
         """This shard's half of a fanned-out question (`sharding.MapperShard`), its pass on
         this one thread: shards that share a host share its cores between them."""
         assert self.shard is not None
         with self.lock:
             if request.phase == "background":
                 return self.shard.background(self.fleet, request)
+            if request.phase == "directions":
+                return self.shard.directions(self.fleet, request)
             return self.shard.answer(self.fleet, request)
 
     def _answer_stats(self, query: zenoh.Query) -> None:

@@ -11,14 +11,15 @@ submap boundaries, settling and corrections are the same everywhere. A rover not
 no map cells: every shard keeps all of its evidence, and answers only for its own regions once
 a correction places it.
 
-Questions come in two phases of one request id (`wire.ShardScoreRequest`). `background`: the
+Questions come in phases of one request id (`wire.ShardScoreRequest`). `background`: the
 shard scores the memory (the full pass, as one map's), keeps the scores of the cells it owns
 for the second phase and sends their cosines, from which the query service takes the
 background quantile over every shard's cells. `answer`: the shard ranks its cells with that
 background (the pass's own float32 arithmetic, with the pass's rank weights), so each cell's
 rank is the one map's, and sends its best-ranked cells, enough that the greedy, separated
 selection over all shards' candidates is the one map's (`shared/shards.py` `merge_targets`),
-and its heatmap, which the query service stitches.
+and its heatmap, which the query service stitches. `directions`: the cell directions of the
+merged targets in its regions, for the calibration's agreement feature.
 
 A shard killed and restarted from its map file loses nothing the publishers still hold: its
 frame and tile subscribers ask the bridge's and the encoders' caches for their history
@@ -341,6 +342,24 @@ class MapperShard:
             raster = wire.Heatmap.build(drawn.origin_m, drawn.resolution_m, drawn.values)
         return _candidates(self.shard_id, request.request_id, (scores, best), len(scores),
                            raster, res, separation, stamp)
+
+    def directions(self, fleet: FleetMap | None, request: wire.ShardScoreRequest
+                   ) -> wire.ShardDirections:
+        """The third phase: the cell directions of the merged targets' cells in this shard's
+        regions (`FleetMap.directions`, as one mapper gives its targets'), for the query
+        service's agreement feature. The caller holds the map lock."""
+        cells = request.target_cells_array()
+        if fleet is not None and request.dim != fleet.dim:
+            raise wire.WireError("shape", f"query width {request.dim} != map's {fleet.dim}")
+        mine = cells[self.ownership().mask(cells, self.shard_id)] if len(cells) else cells
+        if fleet is None or not len(mine):
+            return wire.ShardDirections(shard_id=self.shard_id, request_id=request.request_id,
+                                        cells=b"", directions=None)
+        vectors = fleet.directions(mine, request.memory, request.embedding_array())
+        return wire.ShardDirections(
+            shard_id=self.shard_id, request_id=request.request_id,
+            cells=np.ascontiguousarray(mine, "<i8").tobytes(),
+            directions=wire.TargetDirections.build(vectors))
 
     def _remember(self, request_id: str, pending: _Pending) -> None:
         with self._lock:

@@ -1,13 +1,16 @@
 """A question to a map split across mapper shards: asked of every shard at once, merged exactly.
 
-Two Zenoh `get`s on `crossmaps/mapper/*/score` (`QueryTarget.ALL`, `ConsolidationMode.NONE`:
-every shard's reply, none merged away by Zenoh), both within the one deadline of the question:
+Zenoh `get`s on `crossmaps/mapper/*/score` (`QueryTarget.ALL`, `ConsolidationMode.NONE`:
+every shard's reply, none merged away by Zenoh), all within the one deadline of the question:
 
 1. `background`: each shard scores its cells and sends their cosines; the background quantile
    of each memory is taken over their union (`shards.merged_background`), the one map's.
 2. `answer`: each shard ranks its cells with those backgrounds and sends its best-ranked cells
    and its heatmap; the targets are the greedy, separated walk over all of them
    (`shards.merge_targets`) and the heatmap the shards' rasters stitched (`shards.stitch`).
+3. `directions` (where the calibration takes the agreement): each shard sends the cell
+   directions of the merged targets in its regions, so that the query service gives them the
+   three-feature probability, as one mapper's targets (`QueryService.contrasted`).
 
 The shards asked for are the live ones (`shards.Membership`, from their liveliness tokens as
 this service sees them; the configured ones with `live_owners` off), and each region is
@@ -30,13 +33,14 @@ from __future__ import annotations
 import logging
 import secrets
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import zenoh
 
 from crossmaps.shared import wire
 from crossmaps.shared.calibration import load_calibration
+from crossmaps.shared.geometry import cell_of
 from crossmaps.shared.shards import (
     Membership,
     Ownership,
@@ -95,6 +99,8 @@ class ShardFanOut:
         self._live: Ownership = self.ownership
         self.partial_answers = 0
         self.taken_answers = 0
+        self.directions_short = 0
+        """Answers whose targets' directions did not all come in time (two-feature model)."""
         self.candidates_not_theirs = 0
         """Candidates a shard sent for a region this service's owners give another (a
         change seen a moment apart): left out."""
@@ -105,6 +111,7 @@ class ShardFanOut:
         return {"shards.partial_answers": self.partial_answers,
                 "shards.taken_answers": self.taken_answers,
                 "shards.candidates_not_theirs": self.candidates_not_theirs,
+                "shards.directions_short": self.directions_short,
                 **({} if self.membership is None else {
                     k.replace("shard.", "shards."): v
                     for k, v in self.membership.counters().items()})}
@@ -178,6 +185,9 @@ class ShardFanOut:
             wire.ShardCandidates, set(first), deadline)
         if errors:
             logger.warning("shard answers refused: %s", "; ".join(errors)[:500])
+        reply = self._merge(request, list(second.values()), live)
+        if reply.targets and load_calibration().uses_agreement:
+            reply = self._with_directions(session, reply, base, set(second), deadline)
         answered = tuple(sorted(second))
         missing = tuple(sorted(expected - second.keys()))
         gone = tuple(sorted(set(self.config.shard_ids) - expected))
@@ -185,9 +195,34 @@ class ShardFanOut:
         taken = self._regions_of(gone, box, self.ownership)
         if taken:
             self.taken_answers += 1
-        return FanOutAnswer(self._merge(request, list(second.values()), live), answered,
-                            missing, self._missing_regions(missing, box, live), exact, gone,
-                            taken)
+        return FanOutAnswer(reply, answered, missing, self._missing_regions(missing, box, live),
+                            exact, gone, taken)
+
+    def _with_directions(self, session: zenoh.Session, reply: wire.ScoreReply, base: dict,
+                         asked: set[str], deadline: float) -> wire.ScoreReply:
+        """The reply with its targets' cell directions (the third phase: each owner sends
+        those of the targets in its regions), from which the query service gives the
+        targets the calibration's agreement feature, as for one mapper. Without all of them
+        before the deadline, none (the two-feature model stands, `directions_short`)."""
+        cells = cell_of(np.array([[t.x_m, t.y_m] for t in reply.targets]), self.resolution_m)
+        request = wire.ShardScoreRequest(
+            phase="directions", backgrounds=(),
+            target_cells=np.ascontiguousarray(cells, "<i8").tobytes(), **base)
+        got, errors = self._gather(session, request, wire.ShardDirections, asked, deadline)
+        if errors:
+            logger.warning("shard directions refused: %s", "; ".join(errors)[:500])
+        by_cell: dict[tuple[int, int], np.ndarray] = {}
+        for message in got.values():
+            if message.directions is None:
+                continue
+            for cell, vector in zip(message.cells_array().tolist(),
+                                    message.directions.array(), strict=True):
+                by_cell[(cell[0], cell[1])] = vector
+        vectors = [by_cell.get((int(c[0]), int(c[1]))) for c in cells]
+        if any(v is None for v in vectors):
+            self.directions_short += 1
+            return reply
+        return replace(reply, directions=wire.TargetDirections.build(np.stack(vectors)))
 
     def _merge(self, request: wire.TextQueryRequest, answers: list[wire.ShardCandidates],
                live: Ownership | None = None) -> wire.ScoreReply:
@@ -205,7 +240,7 @@ class ShardFanOut:
         resolution = answers[0].resolution_m
         merged = merge_targets(cells, rank, heat, confidence, request.top_k,
                                answers[0].target_separation_m, resolution)
-        calibration = load_calibration().without_agreement()  # shards send no directions
+        calibration = load_calibration().without_agreement()  # until the directions come
         targets = tuple(wire.Target(x_m=t.x_m, y_m=t.y_m, score=t.score,
                                     confidence=t.confidence, memory=request.memory,
                                     probability=calibration.probability(t.score, t.confidence))

@@ -427,6 +427,8 @@ class QueryService:
                                             heatmap_grid=request.heatmap_grid)
             if self.fanout is not None:
                 fanned = self.ask_shards(embedding, request)
+                fanned = dataclasses.replace(fanned,
+                                             reply=self.contrasted(fanned.reply, embedding))
                 reply = fanned.reply
             else:
                 reply = self.contrasted(
