@@ -105,7 +105,8 @@ directions (`TargetDirections`), from which the query service measures the quest
 agreement with them over its negative phrases (shared/negatives.py) for the calibrated
 probability. 6: a sharded question's third phase, `directions`: each shard sends the cell
 directions of the merged targets in its regions (`ShardDirections`), so that a split map's
-targets take the same calibrated probability as one map's. A peer of another version is
+targets take the same calibrated probability as one map's; a shard's candidates say its
+region size (`ShardCandidates.region_cells`). A peer of another version is
 refused as ``schema_version``."""
 DEFAULT_PREFIX = "crossmaps"
 MSGPACK_ENCODING = "application/msgpack"
@@ -1299,6 +1300,9 @@ class ShardCandidates(Message):
     resolution_m: Resolution
     target_separation_m: Annotated[float, FloatIn(0.0, 1e4)]
     map_stamp_s: Stamp | None
+    region_cells: Annotated[int, IntIn(1, 2**31 - 1)] | None = None
+    """The side in cells of the shard's regions (`ShardConfig`): the query service computes
+    the owners too, and refuses to judge candidates by regions of another size."""
 
     def _validate(self) -> None:
         if len(self.cells) != 16 * self.count:

@@ -501,3 +501,23 @@ def test_a_gone_shards_regions_are_taken_and_given_back(stream, tmp_path):
     with MapStore(tmp_path / "b.sqlite", config, dim, "oracle") as store:
         store.load_into(reloaded)
     assert_same_map(reloaded, never["b"][1])
+
+
+def test_a_query_service_of_another_region_size_does_not_judge_the_shards_candidates(maps):
+    """Shards of one-chunk regions, a query service configured with four-chunk ones (no
+    --shards-config): the candidates come with their region size, so the mismatch is counted
+    and the merge is left whole (the one map's targets), not cut by owners that are not the
+    shards'."""
+    one, shards, _, config, texts, _ = maps
+    fanout = InProcessFanOut(shards, ShardConfig(shard_ids=SHARDS, region_chunks=4),
+                             config.fusion.chunk_cells, config.fusion.resolution_m)
+    request = wire.TextQueryRequest(text="x", memory="stm", top_k=5)
+    answer = fanout.ask(None, texts[0], request, 5.0)
+    expected = one.query(texts[0], "stm", 5, None)
+    assert [(t.x_m, t.y_m) for t in answer.reply.targets] == \
+        [(t.x_m, t.y_m) for t in expected.targets]
+    assert fanout.region_mismatch == 1 and fanout.candidates_not_theirs == 0
+    same = InProcessFanOut(shards, ShardConfig(shard_ids=SHARDS, region_chunks=1),
+                           config.fusion.chunk_cells, config.fusion.resolution_m)
+    same.ask(None, texts[0], request, 5.0)
+    assert same.region_mismatch == 0

@@ -158,6 +158,7 @@ def test_three_shards_answer_as_one_mapper(stack, memory):
     # Every answer's targets took their directions from their shards (the third phase).
     query = next(dict(h.counters) for h in MapClient(session).health("query"))
     assert query["shards.directions_short"] == 0 and query["shards.candidates_not_theirs"] == 0
+    assert query["shards.region_mismatch"] == 0
 
 
 def test_a_killed_shard_makes_the_answer_partial_within_the_deadline(stack):

@@ -164,6 +164,10 @@ def samples() -> list[wire.Message]:
                              cells=np.array([[-7, 3]], "<i8").tobytes(),
                              directions=wire.TargetDirections.build(rng.normal(size=(1, 16)))),
         wire.ShardDirections(shard_id="c", request_id="q-1", cells=b"", directions=None),
+        wire.ShardCandidates(shard_id="c", request_id="q-1", count=0, cells=b"", rank=b"",
+                             heat=b"", confidence=b"", heatmap=None, cells_scored=0,
+                             resolution_m=0.1, target_separation_m=0.5, map_stamp_s=None,
+                             region_cells=128),
     ]
 
 

@@ -142,6 +142,10 @@ def golden_messages() -> list[wire.Message]:
         wire.ShardDirections(shard_id="a", request_id="q-1",
                              cells=bytes([1] + [0] * 7 + [254] + [255] * 7),
                              directions=wire.TargetDirections(dim=2, values=bytes([0, 60] * 2))),
+        wire.ShardCandidates(shard_id="b", request_id="q-1", count=0, cells=b"", rank=b"",
+                             heat=b"", confidence=b"", heatmap=None, cells_scored=0,
+                             resolution_m=0.1, target_separation_m=0.5, map_stamp_s=None,
+                             region_cells=32),
     ]
 
 
@@ -187,10 +191,11 @@ GOLDEN_SHA256 = [
     # Added in version 4 (new types, no older peer sends them): the mapper shards' questions.
     "9154039c434dc12ef80c76899e123e0a0c84b9531290c0f9b00e3624b8d0fa97",  # shard_score_request
     "2b59a13f7df3db120c309f029382b697e06652e15a6002c98386c11a112e4bef",  # shard_background
-    "5f781b5eb692e5eda0d530c7611c034810064c204562ae7226bdd54284ea6172",  # shard_candidates
+    "0b46374230f15135b6588551eef73ba47521456361356e4bfe7b8a1e5f4098e8",  # shard_candidates
     # Added in version 6: the directions phase.
     "5ccf047ac53c179ab01af14a0ad89eabf2c3493e2e5029afb0c375abac5f5ba3",  # shard_score_request
     "6ca29f1f52140921bafec6267558d7577ad41fe9bedb9ea06ea350bfcfac7bd5",  # shard_directions
+    "efb26b69720505948a77c0bf14d0976131b6aafa415c2013056095ee0b626251",  # shard_candidates
 ]
 
 

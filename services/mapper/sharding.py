@@ -311,7 +311,8 @@ class MapperShard:
         (it started since, or dropped it) is scored now."""
         began = time.perf_counter()
         try:
-            return self._answer(fleet, request, executor)
+            return replace(self._answer(fleet, request, executor),
+                           region_cells=self._fusing.region_cells)
         finally:
             self.answer_ms += (time.perf_counter() - began) * 1e3
 

@@ -99,6 +99,8 @@ class ShardFanOut:
         self._live: Ownership = self.ownership
         self.partial_answers = 0
         self.taken_answers = 0
+        self.region_mismatch = 0
+        """Answers whose shards' region size was not this service's (a configuration error)."""
         self.directions_short = 0
         """Answers whose targets' directions did not all come in time (two-feature model)."""
         self.candidates_not_theirs = 0
@@ -112,6 +114,7 @@ class ShardFanOut:
                 "shards.taken_answers": self.taken_answers,
                 "shards.candidates_not_theirs": self.candidates_not_theirs,
                 "shards.directions_short": self.directions_short,
+                "shards.region_mismatch": self.region_mismatch,
                 **({} if self.membership is None else {
                     k.replace("shard.", "shards."): v
                     for k, v in self.membership.counters().items()})}
@@ -232,7 +235,7 @@ class ShardFanOut:
                                    cells_scored=0, map_stamp_s=max(stamps, default=None),
                                    found=False)
         arrays = [a.arrays() for a in answers]
-        if live is not None:
+        if live is not None and self._same_regions(answers):
             arrays = [self._theirs(a.shard_id, x, live) for a, x in zip(answers, arrays,
                                                                         strict=True)]
         cells = np.concatenate([x[0] for x in arrays])
@@ -255,6 +258,20 @@ class ShardFanOut:
         return wire.ScoreReply(memory=request.memory, targets=targets, heatmap=raster,
                                cells_scored=sum(a.cells_scored for a in answers),
                                map_stamp_s=max(stamps, default=None), found=found)
+
+    def _same_regions(self, answers: list[wire.ShardCandidates]) -> bool:
+        """Whether the shards' regions are this service's (else its owners are not theirs:
+        candidates are not judged by them, and the answer's regions are counted wrong:
+        `shards.region_mismatch`; `crossmaps query --shards-config` gives the shards' file)."""
+        theirs = {a.region_cells for a in answers if a.region_cells is not None}
+        if theirs <= {self.ownership.region_cells}:
+            return True
+        if not self.region_mismatch:
+            logger.error("the shards' regions are %s cells, this service's %d: pass the "
+                         "shards' settings file (--shards-config)", sorted(theirs),
+                         self.ownership.region_cells)
+        self.region_mismatch += 1
+        return False
 
     def _theirs(self, shard_id: str, arrays: tuple[np.ndarray, ...], live: Ownership
                 ) -> tuple[np.ndarray, ...]:
