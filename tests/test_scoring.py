@@ -691,6 +691,43 @@ def test_changed_since_names_the_entries_whose_figures_or_vectors_differ():
     assert part(moved).changed_since(second) is None
 
 
+@pytest.mark.parametrize("dtype", ["float16", "float32"])
+@pytest.mark.parametrize("decays", [False, True])
+def test_tiles_composed_in_batches_score_as_one_batch(dtype, decays, monkeypatch):
+    """`ScoringCache._compose` composes COMPOSE_BATCH_TILES map tiles at a time (a bounded
+    working set at 10 M cells): a state made three tiles at a time, and one brought up to
+    date after a change three at a time, score bit for bit as the whole map in one batch."""
+    rng = np.random.default_rng(5)
+    placed = _fleet_of_layers(rng, dtype, decays)
+    config = RAW.replace(fusion={"embedding_dtype": dtype, "stm_min_weight": 0.5})
+    q = rng.normal(size=(2, 16))
+
+    def scores(cache, now_s=25.0):
+        return scoring.score_layers_many(placed, q, now_s, config, cache=cache)
+
+    whole = scores(None)
+    monkeypatch.setattr(scoring, "COMPOSE_BATCH_TILES", 3)
+    cache = scoring.ScoringCache()
+    batched = scores(cache)
+    assert len(cache._map_chunks) > 4 * 3, "several batches"
+    fields = ("cells", "cosine", "coherence", "confidence", "heat", "rank")
+    for a, b in zip(whole, batched, strict=True):
+        for name in fields:
+            assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+    block = placed[1].layer.block(next(iter(placed[1].layer)).cells()[:6], 21.0)
+    v = rng.normal(size=(len(block), 16))
+    block.write({"direction": (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32),
+                 "s_norm": np.full(len(block), 2.0, np.float32),
+                 "weight": np.full(len(block), 3.0, np.float32),
+                 "last_seen_s": np.full(len(block), 21.0)})
+    again = scores(cache, 26.0)
+    monkeypatch.setattr(scoring, "COMPOSE_BATCH_TILES", 1 << 20)
+    fresh = scores(None, 26.0)
+    for a, b in zip(fresh, again, strict=True):
+        for name in fields:
+            assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+
+
 @pytest.mark.parametrize("dtype", ["float16", "int8"])
 @pytest.mark.parametrize("decays", [False, True])
 def test_a_region_pass_scores_the_regions_cells_as_the_full_pass(dtype, decays,

@@ -389,6 +389,10 @@ class _Agreement:
                 "heatmap_max_error": round(self.worst, 5)}
 
 
+COMMIT_CHUNKS = 1024
+"""Chunks the restart bench writes to the map file in one transaction (~1 M cells)."""
+
+
 def _restart(placed: list[scoring.PlacedLayer], config: MappingConfig, dim: int,
              top_k: int) -> dict:
     """Commit the site to a map file (a row per chunk), drop it, and time a restart: opening
@@ -406,19 +410,24 @@ def _restart(placed: list[scoring.PlacedLayer], config: MappingConfig, dim: int,
         rover = f"rover{i}"
         fleet.rover(rover).ltm = p.layer
         fleet.set_map_T_odom(rover, p.map_T_layer)
-        p.layer.mark_dirty(list(p.layer.chunks))
     q = placed[0].layer.chunks[next(iter(placed[0].layer.chunks))].vectors(slice(0, 1))[0]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bigmap.sqlite"
         start = time.perf_counter()
         with MapStore(path, config, dim, "bench:bigmap") as store:
-            chunks, rovers = snapshot_dirty(fleet)
-            store.commit(chunks, rovers)
-            del chunks
+            # COMMIT_CHUNKS at a time, each dropped once written: a snapshot of the whole
+            # map at once is a second copy of it (9 GB at 10 M cells).
+            for p in placed:
+                keys = list(p.layer.chunks)
+                for lo in range(0, len(keys), COMMIT_CHUNKS):
+                    p.layer.mark_dirty(keys[lo:lo + COMMIT_CHUNKS])
+                    chunks, rovers = snapshot_dirty(fleet)
+                    store.commit(chunks, rovers)
+                    del chunks
+                    for key in keys[lo:lo + COMMIT_CHUNKS]:
+                        del p.layer.chunks[key]
         commit_s = time.perf_counter() - start
         file_mb = path.stat().st_size / 2**20
-        for p in placed:
-            p.layer.chunks.clear()
         del fleet
         gc.collect()
         start = time.perf_counter()

@@ -66,6 +66,9 @@ TILE_CELLS = 8
 (`_MapChunk`), each composed again only when an entry landing in it changed: a frame rewrites
 a few cells of a storage chunk, and a tile of 64 cells bounds what that costs (a tile the
 size of a 32-cell storage chunk made a frame recompose 40 % of a four-rover map)."""
+COMPOSE_BATCH_TILES = 2048
+"""Map tiles composed in one batch (`ScoringCache._compose`): ~130k cells, whose working
+arrays (~500 bytes an entry) stay near 70 MB whatever the map's size."""
 
 
 @dataclass(frozen=True)
@@ -491,25 +494,38 @@ class _ChunkPart:
     version: tuple
     cells: NDArray[np.int64]
     """(n, 2) map-frame cells."""
-    keys: NDArray[np.int64]
-    """Packed map cells."""
-    s_norm: NDArray[np.float64]
-    cohw: NDArray[np.float64]
-    weight: NDArray[np.float64]
-    """Relative to the reference time where the layer decays (see REFERENCE_HALF_LIVES)."""
+    s_norm: NDArray[np.floating]
+    cohw: NDArray[np.floating]
+    weight: NDArray[np.floating]
+    """Relative to the reference time where the layer decays (see REFERENCE_HALF_LIVES):
+    float64 where decay scaled them, else the stored float32 (exact in float64, and half the
+    bytes: 12 an entry); every use reads them as float64 (`rows`, `alive`)."""
     mask: NDArray[np.integer]
     """Viewpoint bins turned to the map frame."""
     decays: bool
     coherence: NDArray[np.float32]
     """Each entry's shaped coherence on its own (what a cell of one entry has)."""
-    dot_scale: NDArray[np.float64]
-    """What an entry's stored dot product is multiplied by: s_norm, times the code scale of
-    int8 storage (whose products are of the codes)."""
     uids: NDArray[np.int64]
     """Per entry, its vector's version when the part was made: its slot's stamp <<
     SLOT_BITS | its slot (kept, not read later: the chunk's stamps move on with its writes)."""
-    _by_map_chunk: dict[int, NDArray[np.int64]] | None = None
+    _by_map_chunk: dict[int, NDArray[np.int32]] | None = None
     _sorted_weight: NDArray[np.float64] | None = None
+
+    @property
+    def keys(self) -> NDArray[np.int64]:
+        """Packed map cells (made when read: 8 bytes an entry not kept)."""
+        return pack_cells(self.cells)
+
+    @property
+    def dot_scale(self) -> NDArray[np.float64]:
+        """What an entry's stored dot product is multiplied by: s_norm, times the code scale
+        of int8 storage (whose products are of the codes). Made when read from the chunk's
+        scales, which are this part's while the part is current (its version is the
+        chunk's); an older part's are never read (`changed_since` compares s_norm and the
+        uids, which a new code scale changes)."""
+        s_norm = self.s_norm.astype(np.float64)
+        code_scale = self.chunk.code_scale
+        return s_norm if code_scale is None else s_norm * code_scale[:self.s_norm.size]
 
     def rows(self) -> NDArray[np.int64]:
         """Per entry, everything composing reads of it as one row of 64-bit words
@@ -522,11 +538,13 @@ class _ChunkPart:
         rows[:, 3] = self.uids
         rows[:, 4] = self.mask
         for j, name in enumerate(("s_norm", "cohw", "weight", "dot_scale"), start=5):
-            rows[:, j] = getattr(self, name).view(np.int64)
+            rows[:, j] = getattr(self, name).astype(np.float64).view(np.int64)
         return rows
 
     def alive(self, threshold: float) -> NDArray[np.bool_]:
-        return (self.weight >= threshold) & (self.s_norm > 0)
+        # A numpy float64 threshold: float32 weights compare as float64 (a Python float
+        # would be cast to float32 under NEP 50).
+        return (self.weight >= np.float64(threshold)) & (self.s_norm > 0)
 
     def changed_since(self, old: _ChunkPart) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
         """The entries whose part in the composition differs from `old`'s (an earlier part
@@ -537,15 +555,16 @@ class _ChunkPart:
         `_compose_map_chunks`), so only the tiles these land in need composing again."""
         if old.version[2:4] != self.version[2:4] or old.order_key != self.order_key:
             return None
-        m = min(old.keys.size, self.keys.size)
-        differ = (old.uids[:m] != self.uids[:m]) | (old.keys[:m] != self.keys[:m])
-        for name in ("s_norm", "cohw", "weight", "dot_scale"):
-            bits = getattr(old, name)[:m].view(np.int64), getattr(self, name)[:m].view(np.int64)
-            differ |= bits[0] != bits[1]
+        m = min(old.uids.size, self.uids.size)
+        differ = (old.uids[:m] != self.uids[:m]) | (old.cells[:m] != self.cells[:m]).any(axis=1)
+        for name in ("s_norm", "cohw", "weight"):  # dot_scale: s_norm and the uid's code
+            a, b = getattr(old, name)[:m], getattr(self, name)[:m]
+            bits = np.int64 if a.itemsize == 8 else np.int32
+            differ |= a.view(bits) != b.view(bits)
         differ |= old.mask[:m] != self.mask[:m]
         changed = np.flatnonzero(differ)
-        return (np.concatenate([changed, np.arange(m, self.keys.size)]),
-                np.concatenate([changed, np.arange(m, old.keys.size)]))
+        return (np.concatenate([changed, np.arange(m, self.uids.size)]),
+                np.concatenate([changed, np.arange(m, old.uids.size)]))
 
     def tiles_of(self, entries: NDArray[np.int64]) -> list[int]:
         """The packed tiles (`TILE_CELLS`) the given entries land in."""
@@ -558,6 +577,7 @@ class _ChunkPart:
             order = np.argsort(where, kind="stable")
             bounds = np.flatnonzero(np.diff(where[order], prepend=where[order[0]] - 1,
                                             append=where[order[-1]] + 1))
+            order = order.astype(np.int32)  # slots < 2^SLOT_BITS: 4 bytes an entry saved
             self._by_map_chunk = {int(where[order[lo]]): order[lo:hi]
                                   for lo, hi in itertools.pairwise(bounds)}
         return self._by_map_chunk
@@ -579,29 +599,30 @@ def _chunk_part(p: PlacedLayer, chunk: Chunk, version: tuple, reference_s: float
     n = chunk.size
     records = chunk.scalars[:n]
     cells = place_cells(chunk.cells(), p.layer.resolution_m, p.map_T_layer)
-    s_norm = records["s_norm"].astype(np.float64)
-    cohw = records["coherence_weight"].astype(np.float64)
-    weight = records["weight"].astype(np.float64)
+    kept = {name: records[field].copy() for name, field in (
+        ("s_norm", "s_norm"), ("cohw", "coherence_weight"), ("weight", "weight"))}
+    s_norm, cohw, weight = (kept[name].astype(np.float64) for name in kept)
     if p.decays and math.isfinite(fusion.stm_half_life_s):
         # A stamp after `now` decays nothing, as `rules.decay_factor` has it.
         stamps = np.minimum(records["last_seen_s"], now_s)
         factor = np.exp((stamps - reference_s) * (_LN2 / fusion.stm_half_life_s))
         weight *= factor
+        kept["weight"] = weight
         if fusion.decay_embedding:
             s_norm *= factor
             cohw *= factor
+            kept["s_norm"], kept["cohw"] = s_norm, cohw
     shift = bin_shift(p.map_T_layer, fusion.viewpoint_bins)
     mask = records["viewpoints"].copy()  # a snapshot: the chunk's records change in place
     if shift:
         mask = rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
     coherence = rules.shaped_coherence(rules.coherence(s_norm, cohw),
                                        config.promotion).astype(np.float32)
-    dot_scale = s_norm if chunk.code_scale is None else s_norm * chunk.code_scale[:n]
     uids = (chunk.slot_stamps[:n] << SLOT_BITS) | np.arange(n)
     part = _ChunkPart(_pid(p.layer, chunk), (p.layer.order_key, chunk.key), chunk, version,
-                      cells, pack_cells(cells), s_norm, cohw, weight, mask, p.decays, coherence,
-                      dot_scale, uids)
-    for array in (cells, part.keys, s_norm, cohw, weight, mask, coherence, dot_scale, uids):
+                      cells, kept["s_norm"], kept["cohw"], kept["weight"], mask, p.decays,
+                      coherence, uids)
+    for array in (cells, *kept.values(), mask, coherence, uids):
         array.flags.writeable = False
     return part
 
@@ -620,9 +641,10 @@ class _MapChunk:
     mask: NDArray[np.integer]
     coherence: NDArray[np.float32]
     entry_pid: NDArray[np.int64]
-    entry_slot: NDArray[np.int64]
+    entry_slot: NDArray[np.int32]
+    """Each entry's slot in its chunk (< 2^SLOT_BITS)."""
     entry_scale: NDArray[np.float32]
-    entry_cell: NDArray[np.int64]
+    entry_cell: NDArray[np.int32]
     """Each entry's cell, as an index into this map tile's cells."""
     entry_position: NDArray[np.int16]
     """Each entry's place among its cell's entries (0 for the first)."""
@@ -782,8 +804,15 @@ class ScoringCache:
         for key in [k for k, members in self._members.items() if not members]:
             del self._members[key]
         if dirty:
-            computed = _compose_map_chunks(sorted(dirty), self._members, parts, thresholds,
-                                           self._map_chunks, config, self.cosines)
+            # In batches of tiles: a batch's working arrays are ~500 bytes an entry, a whole
+            # map's at once several gigabytes at 10 M cells. A tile composes to the same bits
+            # in any batch (see `_compose_map_chunks`).
+            keys = sorted(dirty)
+            computed: dict[int, _MapChunk] = {}
+            for lo in range(0, len(keys), COMPOSE_BATCH_TILES):
+                computed.update(_compose_map_chunks(
+                    keys[lo:lo + COMPOSE_BATCH_TILES], self._members, parts, thresholds,
+                    self._map_chunks, config, self.cosines))
             for key in dirty:
                 self._map_chunks.pop(key, None)
             self._map_chunks.update(computed)
@@ -804,7 +833,7 @@ class ScoringCache:
                            np.zeros(0, np.float32), None, np.zeros(0, np.int64), None,
                            np.zeros(0, np.float32), g, config)
         cells_before = np.cumsum([0] + [m.cells.shape[0] for m in chunks[:-1]])
-        entry_cell = np.concatenate([m.entry_cell + offset
+        entry_cell = np.concatenate([m.entry_cell.astype(np.int64) + offset
                                      for m, offset in zip(chunks, cells_before, strict=True)])
         entry_pid = np.concatenate([m.entry_pid for m in chunks])
         # Each entry's part's first column: a search in the sorted pids (searchsorted's
@@ -821,8 +850,19 @@ class ScoringCache:
         layout = CellLayout(
             np.cumsum([0] + [m.cells.shape[0] for m in chunks]),
             np.cumsum([0] + [m.entry_cell.size for m in chunks]), entry_cell, position)
-        return _finish(flat, np.concatenate([m.entry_scale for m in chunks]), None, columns,
-                       merge, coherence, g, config, layout)
+        scale = np.concatenate([m.entry_scale for m in chunks])
+        # The tiles keep views of the state's arrays, not arrays of their own: one copy of
+        # the composed cells, not two (~50 bytes a cell). A tile composed again gets arrays
+        # of its own until the next state is laid out.
+        for m, c0, c1, e0, e1 in zip(chunks, layout.cell_bounds[:-1].tolist(),
+                                     layout.cell_bounds[1:].tolist(),
+                                     layout.entry_bounds[:-1].tolist(),
+                                     layout.entry_bounds[1:].tolist(), strict=True):
+            m.cells, m.coherence = flat["cells"][c0:c1], coherence[c0:c1]
+            m.s_norm, m.cohw = flat["s_norm"][c0:c1], flat["cohw"][c0:c1]
+            m.weight, m.mask = flat["weight"][c0:c1], flat["mask"][c0:c1]
+            m.entry_scale, m.entry_position = scale[e0:e1], position[e0:e1]
+        return _finish(flat, scale, None, columns, merge, coherence, g, config, layout)
 
 
 def _threshold(decays: bool, any_decays: bool, now_s: float, reference_s: float,
@@ -844,8 +884,9 @@ def _single_layer_state(order: list[_ChunkPart], thresholds: dict[bool, float], 
     alive_parts = [part.alive(thresholds[part.decays]) for part in order]
     alive: NDArray[np.bool_] | None = np.concatenate(alive_parts)
     flat = {"cells": np.concatenate([part.cells for part in order]),
-            **{k: np.concatenate([getattr(part, k) for part in order])
-               for k in ("s_norm", "cohw", "weight", "mask")}}
+            "mask": np.concatenate([part.mask for part in order]),
+            **{k: np.concatenate([getattr(part, k) for part in order], dtype=np.float64)
+               for k in ("s_norm", "cohw", "weight")}}
     coherence = np.concatenate([part.coherence for part in order])
     scale = np.concatenate([part.dot_scale for part in order]).astype(np.float32)
     assert alive is not None
@@ -990,8 +1031,9 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
         chunk_state = _MapChunk(
             cells=out["cells"][c0:c1], s_norm=out["s_norm"][c0:c1],
             cohw=out["cohw"][c0:c1], weight=out["weight"][c0:c1], mask=out["mask"][c0:c1],
-            coherence=coherence[c0:c1], entry_pid=pid[entries], entry_slot=slot[entries],
-            entry_scale=scale[entries], entry_cell=group[e0:e1] - c0,
+            coherence=coherence[c0:c1], entry_pid=pid[entries],
+            entry_slot=slot[entries].astype(np.int32), entry_scale=scale[entries],
+            entry_cell=(group[e0:e1] - c0).astype(np.int32),
             entry_position=position[e0:e1],
             pair_uids=np.stack([uids[a[pairs]], uids[b[pairs]]]), pair_cosine=cosine[pairs])
         result[int(cell_chunk[c0])] = chunk_state
@@ -1205,10 +1247,10 @@ def cell_directions(placed: list[PlacedLayer], cells: NDArray[np.int64], now_s: 
     for p, chunk in seen.values():
         part = _chunk_part(p, chunk, (), reference, now_s, config)
         threshold = _threshold(p.decays, any_decays, now_s, reference, config.fusion)
-        hits = np.flatnonzero(np.isin(part.keys, wanted) & part.alive(threshold))
+        keys, dot_scale = part.keys, part.dot_scale
+        hits = np.flatnonzero(np.isin(keys, wanted) & part.alive(threshold))
         for e in hits.tolist():
-            sums[row[int(part.keys[e])]] += part.dot_scale[e] * chunk.direction[e].astype(
-                np.float64)
+            sums[row[int(keys[e])]] += dot_scale[e] * chunk.direction[e].astype(np.float64)
     norms = np.linalg.norm(sums, axis=1, keepdims=True)
     unit = np.divide(sums, norms, out=np.zeros_like(sums), where=norms > 0)
     return unit[inverse.reshape(-1)].astype(np.float32)
