@@ -754,6 +754,40 @@ def test_a_region_pass_scores_the_regions_cells_as_the_full_pass(dtype, decays,
     assert sum(len(c) for _, c in small) < chunks  # the small box read fewer chunks
 
 
+@pytest.mark.parametrize("decays", [False, True])
+def test_a_region_cache_reuses_the_map_caches_pair_cosines(decays, torch_on_one_thread):
+    """A cold region (`ScoringCache(cosines_from=...)`) takes its tiles' pair cosines from
+    the whole map's cache: it computes none the map has, and scores bit for bit as a region
+    pass that computes them all; a vector rewritten since is computed again."""
+    rng = np.random.default_rng(12)
+    placed = _fleet_of_layers(rng, "float16", decays)
+    config = MappingConfig().replace(fusion={"embedding_dtype": "float16"})
+    whole = scoring.ScoringCache()
+    q = rng.normal(size=(1, 16))
+    scoring.score_layers_many(placed, q, 25.0, config, cache=whole)
+    box = (-0.4, -0.3, 0.35, 0.5)
+
+    def region(cache):
+        return scoring.score_layers_many(placed, q, 25.0, config, cache=cache, region_m=box)[0]
+
+    for rewritten in (False, True):
+        if rewritten:  # a cell of the box's overlap seen again: its pairs are new
+            p = placed[0]
+            block = p.layer.block(np.array([[0, 0], [1, 1], [-1, 2]]), 24.0)
+            v = rng.normal(size=(len(block), 16))
+            block.write({"direction": (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(
+                np.float32), "s_norm": np.full(len(block), 2.0, np.float32),
+                "weight": np.full(len(block), 3.0, np.float32),
+                "last_seen_s": np.full(len(block), 24.0)})
+        fresh, reusing = scoring.ScoringCache(), scoring.ScoringCache(cosines_from=whole)
+        a, b = region(fresh), region(reusing)
+        for name in ("cells", "cosine", "coherence", "confidence", "heat", "rank"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert fresh.cosines.misses > 0 and fresh.cosines.hits == 0
+        assert reusing.cosines.hits == fresh.cosines.misses - reusing.cosines.misses
+        assert (reusing.cosines.misses > 0) == rewritten
+
+
 def test_a_map_keeps_a_region_pass_state_per_box_and_scores_as_a_fresh_pass(
         torch_on_one_thread, monkeypatch):
     """Tiles asked again (another question, a frame later) reuse their box's state: the

@@ -151,11 +151,12 @@ TILE_QUESTIONS = 5
 
 
 def _tile_ms(placed: list[scoring.PlacedLayer], config: MappingConfig,
-             questions: list[NDArray[np.float32]],
-             map_cells: NDArray[np.int64]) -> tuple[list[float], list[float]]:
+             questions: list[NDArray[np.float32]], map_cells: NDArray[np.int64],
+             map_cache: scoring.ScoringCache) -> tuple[list[float], list[float]]:
     """Milliseconds per XYZ tile as the mapper and the query service make it: the pass over
     the chunks that meet the tile (with the tile's own `ScoringCache`, as `FleetMap` keeps
-    one per box), its cells pooled to its pixels and drawn as a PNG. The tiles are a row of
+    one per box, reusing the pair cosines of the map's cache `map_cache`), its cells pooled
+    to its pixels and drawn as a PNG. The tiles are a row of
     them from the site's centre at the zoom of one pixel per cell of the default tiling
     square, one per question: each drawn first for its question (cold: the box's state made),
     then for the next question (warm: a new question on a tile already drawn)."""
@@ -182,7 +183,7 @@ def _tile_ms(placed: list[scoring.PlacedLayer], config: MappingConfig,
     for i, q in enumerate(questions):
         grid = tile_grid(zoom, column + i - len(questions) // 2, row,
                          tiling.tile_world_origin_m, tiling.tile_world_side_m)
-        cache = scoring.ScoringCache()
+        cache = scoring.ScoringCache(cosines_from=map_cache)
         cold.append(draw(grid, q, cache))
         warm.append(draw(grid, questions[(i + 1) % len(questions)], cache))
     return cold, warm
@@ -245,7 +246,7 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
         uniform_scored.append(stats.cells_scored / stats.cells)
     map_cell_array = cache.state(scoring._occupied(placed), 0.0, config).cells["cells"]
     tile_cold_ms, tile_ms = _tile_ms(placed, config, _questions(protos, TILE_QUESTIONS, rng),
-                                     map_cell_array)
+                                     map_cell_array, cache)
     layer_bytes = sum(p.layer.nbytes() for p in placed)
     map_cells = int(map_cell_array.shape[0])
     bound_bytes = index.nbytes

@@ -811,7 +811,8 @@ class FleetMap:
     def _region_cache(self, memory: str,
                       region_m: tuple[float, float, float, float]) -> scoring.ScoringCache:
         key = (memory, tuple(float(v) for v in region_m))
-        cache = self._region_caches.pop(key, None) or scoring.ScoringCache()
+        cache = self._region_caches.pop(key, None) or scoring.ScoringCache(
+            cosines_from=self._score_caches[memory])
         self._region_caches[key] = cache
         while len(self._region_caches) > REGION_CACHES:
             self._region_caches.popitem(last=False)

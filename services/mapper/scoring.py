@@ -683,8 +683,12 @@ class ScoringCache:
     time.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, cosines_from: ScoringCache | None = None) -> None:
         self.dots = DotCache()
+        self._cosines_from = cosines_from
+        """Another cache of the same map (a region's: its memory's whole-map cache) whose
+        tiles' pair cosines a tile composed here reuses: a pair is its two vectors' uids, the
+        same in any cache of the map, so a cold region costs no cosine the map has."""
         self._parts: dict[int, _ChunkPart] = {}
         self._map_chunks: dict[int, _MapChunk] = {}
         self._members: dict[int, set[int]] = {}
@@ -809,10 +813,13 @@ class ScoringCache:
             # in any batch (see `_compose_map_chunks`).
             keys = sorted(dirty)
             computed: dict[int, _MapChunk] = {}
+            donor = {} if self._cosines_from is None else self._cosines_from._map_chunks
             for lo in range(0, len(keys), COMPOSE_BATCH_TILES):
-                computed.update(_compose_map_chunks(
-                    keys[lo:lo + COMPOSE_BATCH_TILES], self._members, parts, thresholds,
-                    self._map_chunks, config, self.cosines))
+                batch = keys[lo:lo + COMPOSE_BATCH_TILES]
+                previous = {k: m for k in batch
+                            if (m := self._map_chunks.get(k, donor.get(k))) is not None}
+                computed.update(_compose_map_chunks(batch, self._members, parts, thresholds,
+                                                    previous, config, self.cosines))
             for key in dirty:
                 self._map_chunks.pop(key, None)
             self._map_chunks.update(computed)
