@@ -179,9 +179,11 @@ def _tile_ms(placed: list[scoring.PlacedLayer], config: MappingConfig,
                                               raster.values))
         return (time.perf_counter() - start) * 1e3
 
+    # The row kept inside the tiling (a 10 M-cell site reaches 316 m east of the origin).
+    first = min(max(column - len(questions) // 2, 0), (1 << zoom) - len(questions))
     cold, warm = [], []
     for i, q in enumerate(questions):
-        grid = tile_grid(zoom, column + i - len(questions) // 2, row,
+        grid = tile_grid(zoom, first + i, min(max(row, 0), (1 << zoom) - 1),
                          tiling.tile_world_origin_m, tiling.tile_world_side_m)
         cache = scoring.ScoringCache(cosines_from=map_cache)
         cold.append(draw(grid, q, cache))
