@@ -694,9 +694,10 @@ def test_changed_since_names_the_entries_whose_figures_or_vectors_differ():
 @pytest.mark.parametrize("dtype", ["float16", "float32"])
 @pytest.mark.parametrize("decays", [False, True])
 def test_tiles_composed_in_batches_score_as_one_batch(dtype, decays, monkeypatch):
-    """`ScoringCache._compose` composes COMPOSE_BATCH_TILES map tiles at a time (a bounded
-    working set at 10 M cells): a state made three tiles at a time, and one brought up to
-    date after a change three at a time, score bit for bit as the whole map in one batch."""
+    """`ScoringCache._compose` composes COMPOSE_BATCH_TILES map tiles at a time, and their
+    pairs' cosines COSINE_PAIRS at a time (a bounded working set at 10 M cells): a state made
+    three tiles and five pairs at a time, and one brought up to date after a change so,
+    score bit for bit as the whole map in one batch."""
     rng = np.random.default_rng(5)
     placed = _fleet_of_layers(rng, dtype, decays)
     config = RAW.replace(fusion={"embedding_dtype": dtype, "stm_min_weight": 0.5})
@@ -707,9 +708,11 @@ def test_tiles_composed_in_batches_score_as_one_batch(dtype, decays, monkeypatch
 
     whole = scores(None)
     monkeypatch.setattr(scoring, "COMPOSE_BATCH_TILES", 3)
+    monkeypatch.setattr(scoring, "COSINE_PAIRS", 5)
     cache = scoring.ScoringCache()
     batched = scores(cache)
     assert len(cache._map_chunks) > 4 * 3, "several batches"
+    assert cache.cosines.misses > 4 * 5, "several slices of pairs"
     fields = ("cells", "cosine", "coherence", "confidence", "heat", "rank")
     for a, b in zip(whole, batched, strict=True):
         for name in fields:
@@ -722,6 +725,7 @@ def test_tiles_composed_in_batches_score_as_one_batch(dtype, decays, monkeypatch
                  "last_seen_s": np.full(len(block), 21.0)})
     again = scores(cache, 26.0)
     monkeypatch.setattr(scoring, "COMPOSE_BATCH_TILES", 1 << 20)
+    monkeypatch.setattr(scoring, "COSINE_PAIRS", 1 << 20)
     fresh = scores(None, 26.0)
     for a, b in zip(fresh, again, strict=True):
         for name in fields:

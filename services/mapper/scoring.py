@@ -1080,7 +1080,11 @@ def _reused_cosines(uid_a: NDArray[np.int64], uid_b: NDArray[np.int64],
         position = starts[:-1]
         at_a = position[np.searchsorted(involved, pid[a[missing]])] + slot[a[missing]]
         at_b = position[np.searchsorted(involved, pid[b[missing]])] + slot[b[missing]]
-        cosine[missing] = _direction_cosines(at_a, at_b, table, starts)
+        # COSINE_PAIRS at a time: the distinct terms' vectors are gathered in float32 (3 kB
+        # each at D = 768), 800 MB for a batch of tiles in the rovers' overlap at once.
+        for lo in range(0, missing.size, COSINE_PAIRS):
+            hi = lo + COSINE_PAIRS
+            cosine[missing[lo:hi]] = _direction_cosines(at_a[lo:hi], at_b[lo:hi], table, starts)
     return cosine
 
 
@@ -1415,6 +1419,9 @@ class DotCache:
 
 PAIR_BLOCK = 2048
 """Pairs whose cosines are computed together (two float32 blocks that stay in cache)."""
+COSINE_PAIRS = 16384
+"""Pairs whose terms' vectors are gathered at once (`_reused_cosines`): at most 32,768
+float32 rows, 100 MB at D = 768. A pair's cosine is the same bits in any slice."""
 
 
 def _direction_cosines(a: NDArray[np.int64], b: NDArray[np.int64], chunk_table: list[Chunk],
