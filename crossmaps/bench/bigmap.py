@@ -151,11 +151,12 @@ TILE_QUESTIONS = 5
 
 
 def _tile_ms(placed: list[scoring.PlacedLayer], config: MappingConfig,
-             questions: list[NDArray[np.float32]],
-             map_cells: NDArray[np.int64]) -> tuple[list[float], list[float]]:
+             questions: list[NDArray[np.float32]], map_cells: NDArray[np.int64],
+             map_cache: scoring.ScoringCache) -> tuple[list[float], list[float]]:
     """Milliseconds per XYZ tile as the mapper and the query service make it: the pass over
     the chunks that meet the tile (with the tile's own `ScoringCache`, as `FleetMap` keeps
-    one per box), its cells pooled to its pixels and drawn as a PNG. The tiles are a row of
+    one per box, reusing the pair cosines of the map's cache `map_cache`), its cells pooled
+    to its pixels and drawn as a PNG. The tiles are a row of
     them from the site's centre at the zoom of one pixel per cell of the default tiling
     square, one per question: each drawn first for its question (cold: the box's state made),
     then for the next question (warm: a new question on a tile already drawn)."""
@@ -178,11 +179,13 @@ def _tile_ms(placed: list[scoring.PlacedLayer], config: MappingConfig,
                                               raster.values))
         return (time.perf_counter() - start) * 1e3
 
+    # The row kept inside the tiling (a 10 M-cell site reaches 316 m east of the origin).
+    first = min(max(column - len(questions) // 2, 0), (1 << zoom) - len(questions))
     cold, warm = [], []
     for i, q in enumerate(questions):
-        grid = tile_grid(zoom, column + i - len(questions) // 2, row,
+        grid = tile_grid(zoom, first + i, min(max(row, 0), (1 << zoom) - 1),
                          tiling.tile_world_origin_m, tiling.tile_world_side_m)
-        cache = scoring.ScoringCache()
+        cache = scoring.ScoringCache(cosines_from=map_cache)
         cold.append(draw(grid, q, cache))
         warm.append(draw(grid, questions[(i + 1) % len(questions)], cache))
     return cold, warm
@@ -245,7 +248,7 @@ def bench_bigmap(cells: int = 10_000_000, dim: int = 768, queries: int = 20, top
         uniform_scored.append(stats.cells_scored / stats.cells)
     map_cell_array = cache.state(scoring._occupied(placed), 0.0, config).cells["cells"]
     tile_cold_ms, tile_ms = _tile_ms(placed, config, _questions(protos, TILE_QUESTIONS, rng),
-                                     map_cell_array)
+                                     map_cell_array, cache)
     layer_bytes = sum(p.layer.nbytes() for p in placed)
     map_cells = int(map_cell_array.shape[0])
     bound_bytes = index.nbytes
@@ -389,6 +392,10 @@ class _Agreement:
                 "heatmap_max_error": round(self.worst, 5)}
 
 
+COMMIT_CHUNKS = 1024
+"""Chunks the restart bench writes to the map file in one transaction (~1 M cells)."""
+
+
 def _restart(placed: list[scoring.PlacedLayer], config: MappingConfig, dim: int,
              top_k: int) -> dict:
     """Commit the site to a map file (a row per chunk), drop it, and time a restart: opening
@@ -406,19 +413,24 @@ def _restart(placed: list[scoring.PlacedLayer], config: MappingConfig, dim: int,
         rover = f"rover{i}"
         fleet.rover(rover).ltm = p.layer
         fleet.set_map_T_odom(rover, p.map_T_layer)
-        p.layer.mark_dirty(list(p.layer.chunks))
     q = placed[0].layer.chunks[next(iter(placed[0].layer.chunks))].vectors(slice(0, 1))[0]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bigmap.sqlite"
         start = time.perf_counter()
         with MapStore(path, config, dim, "bench:bigmap") as store:
-            chunks, rovers = snapshot_dirty(fleet)
-            store.commit(chunks, rovers)
-            del chunks
+            # COMMIT_CHUNKS at a time, each dropped once written: a snapshot of the whole
+            # map at once is a second copy of it (9 GB at 10 M cells).
+            for p in placed:
+                keys = list(p.layer.chunks)
+                for lo in range(0, len(keys), COMMIT_CHUNKS):
+                    p.layer.mark_dirty(keys[lo:lo + COMMIT_CHUNKS])
+                    chunks, rovers = snapshot_dirty(fleet)
+                    store.commit(chunks, rovers)
+                    del chunks
+                    for key in keys[lo:lo + COMMIT_CHUNKS]:
+                        del p.layer.chunks[key]
         commit_s = time.perf_counter() - start
         file_mb = path.stat().st_size / 2**20
-        for p in placed:
-            p.layer.chunks.clear()
         del fleet
         gc.collect()
         start = time.perf_counter()
