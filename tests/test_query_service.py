@@ -41,7 +41,7 @@ from crossmaps.shared import wire
 from crossmaps.shared.calibration import load_calibration
 from crossmaps.shared.client import MapClient
 from crossmaps.shared.config import ConfigError
-from crossmaps.shared.negatives import agreement
+from crossmaps.shared.negatives import NEGATIVE_PHRASES, agreement
 from crossmaps.shared.sim.scenario import load_scenario
 from crossmaps.shared.sim.world import SimWorld
 from crossmaps.shared.transport import ZenohFlags, open_session
@@ -515,6 +515,20 @@ def test_found_says_whether_the_best_probability_reaches_the_threshold(
                 assert got["probability"] == pytest.approx(calibration.probability(
                     plain.score, plain.confidence,
                     agreement(embedding, direction, service.phrases())), abs=1e-6)
+
+
+@pytest.mark.integration
+def test_the_phrases_are_embedded_as_soon_as_an_encoder_comes(two_rover_map: Pipeline) -> None:
+    """A query service that has been asked nothing embeds the negative phrases once it sees an
+    encoder, so that its first question does not wait for their batches (on a busy host they
+    took longer than the question's deadline)."""
+    with LiveServer(_settings(two_rover_map.endpoint)) as server:
+        assert server.service.wait_open(20)
+        deadline = time.monotonic() + 60
+        while not server.service.phrases_ready:
+            assert time.monotonic() < deadline, "the phrases were not embedded ahead"
+            time.sleep(0.1)
+        assert server.service.phrases().shape[0] == len(NEGATIVE_PHRASES)
 
 
 @pytest.mark.integration

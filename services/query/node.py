@@ -138,9 +138,12 @@ class QueryService:
         self.keys = wire.Keys(settings.key_prefix)
         self.cache = TextEmbeddingCache(settings.text_cache_entries)
         self._phrases: NDArray[np.float32] | None = None
-        """The negative phrases' embeddings (shared/negatives.py), embedded at the first
-        question and again after the encoders change."""
+        """The negative phrases' embeddings (shared/negatives.py), embedded as soon as an
+        encoder comes (or by the first question that needs them) and again after the encoders
+        change."""
         self._phrases_lock = threading.Lock()
+        self._phrases_generation = 0
+        """Counts the encoder changes: phrases embedded across one are not kept."""
         self.drops = wire.DropCounter()
         self.feeds = ViewFeeds(self.keys, self.drops.record)
         """The followed views' answers, fanned out to their event-stream clients."""
@@ -283,6 +286,10 @@ class QueryService:
                 # could be scored against a map they do not belong to.
                 self.cache.clear()
                 self._phrases = None
+                self._phrases_generation += 1
+                if self._alive[service]:
+                    threading.Thread(target=self._warm_phrases, name="phrases",
+                                     daemon=True).start()
             if changed:
                 logger.info("%s tokens alive: %d", service, len(self._alive[service]))
         return on_token
@@ -373,21 +380,40 @@ class QueryService:
         self.metrics.cache.labels("hit" if hit else "miss").inc()
         return vector
 
+    @property
+    def phrases_ready(self) -> bool:
+        """Whether the negative phrases are embedded (a question need not wait for them)."""
+        return self._phrases is not None
+
+    def _warm_phrases(self) -> None:
+        """Embed the negative phrases as soon as an encoder comes, ahead of the first question
+        that needs them: on a busy host their batches took longer than a question's deadline
+        (a first question answered 504). One that fails is asked again by that question."""
+        try:
+            self.phrases()
+        except (UpstreamError, zenoh.ZError) as exc:
+            logger.info("the negative phrases were not embedded ahead: %s", exc)
+
     def phrases(self) -> NDArray[np.float32]:
         """(N, D) embeddings of `NEGATIVE_PHRASES`, from an encoder (MAX_TEXTS at a time) once."""
         with self._phrases_lock:
-            if self._phrases is None:
-                parts = []
-                for at in range(0, len(NEGATIVE_PHRASES), wire.MAX_TEXTS):
-                    texts = NEGATIVE_PHRASES[at:at + wire.MAX_TEXTS]
-                    reply = self._ask("encoder", self.keys.encoder_text(),
-                                      wire.TextEmbeddingRequest(texts), wire.TextEmbeddingReply)
-                    if reply.count != len(texts):
-                        raise UpstreamError("encoder", f"{reply.count} embeddings for "
-                                                       f"{len(texts)} texts")
-                    parts.append(reply.embeddings_array())
-                self._phrases = np.concatenate(parts).astype(np.float32)
-            return self._phrases
+            current = self._phrases  # read once: an encoder change may reset it meanwhile
+            if current is not None:
+                return current
+            generation = self._phrases_generation
+            parts = []
+            for at in range(0, len(NEGATIVE_PHRASES), wire.MAX_TEXTS):
+                texts = NEGATIVE_PHRASES[at:at + wire.MAX_TEXTS]
+                reply = self._ask("encoder", self.keys.encoder_text(),
+                                  wire.TextEmbeddingRequest(texts), wire.TextEmbeddingReply)
+                if reply.count != len(texts):
+                    raise UpstreamError("encoder", f"{reply.count} embeddings for "
+                                                   f"{len(texts)} texts")
+                parts.append(reply.embeddings_array())
+            phrases = np.concatenate(parts).astype(np.float32)
+            if generation == self._phrases_generation:
+                self._phrases = phrases
+            return phrases
 
     def contrasted(self, reply: wire.ScoreReply, embedding: NDArray[np.float32]
                    ) -> wire.ScoreReply:
