@@ -196,6 +196,27 @@ def test_bounds_warmed_ahead_are_those_a_pass_would_make():
     assert targets == _exhaustive(placed, q, 0.0, config, 3)
 
 
+def test_a_batch_of_chunks_takes_just_the_rows_it_needs():
+    """`rows` of chunks never seen makes room for them at once (not doubling: 11,000 chunks
+    of a 10 M-cell map took 16,384 rows), one chunk at a time grows by an eighth or more, and
+    either way every chunk's bound is the same."""
+    config = MappingConfig()
+    placed, protos = room_site(40_000, 32, config, np.random.default_rng(4))
+    chunks = [chunk for p in placed for chunk in p.layer if chunk.size]
+    assert len(chunks) > 32  # past the first growth of one at a time
+    batch, single = pruning.BoundIndex(), pruning.BoundIndex()
+    batch_rows = batch.rows(chunks)
+    assert batch._centres.shape[0] == len(chunks) and batch.nbytes == batch._centres.shape[0] \
+        * sum(a[0].nbytes for a in (batch._centres, batch._basis, batch._lo, batch._hi,
+                                     batch._residual))
+    single_rows = np.concatenate([single.rows(chunks[:i + 1])[i:] for i in range(len(chunks))])
+    assert len(chunks) <= single._centres.shape[0] < 2 * len(chunks)
+    np.testing.assert_array_equal(batch_rows, single_rows)  # rows taken lowest first
+    for got, want in zip(batch.product_bounds(protos[-1]), single.product_bounds(protos[-1]),
+                         strict=True):
+        np.testing.assert_array_equal(got[batch_rows], want[single_rows])
+
+
 def test_a_big_map_prunes_once_its_bounds_are_warm(monkeypatch):
     from crossmaps.services.mapper import fleet as fleet_module
 

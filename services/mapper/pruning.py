@@ -244,6 +244,7 @@ class BoundIndex:
         live = {chunk.serial for chunk in chunks}
         for serial in [s for s in self._row_of if s not in live]:
             self._free.append(self._row_of.pop(serial)[1])
+        self._reserve(sum(chunk.serial not in self._row_of for chunk in chunks))
         out = np.empty(len(chunks), np.int64)
         for i, chunk in enumerate(chunks):
             known = self._row_of.get(chunk.serial)
@@ -281,17 +282,23 @@ class BoundIndex:
         return len(todo)
 
     def _take_row(self) -> int:
-        if self._free:
-            return self._free.pop()
+        self._reserve(1)
+        return self._free.pop()
+
+    def _reserve(self, rows: int) -> None:
+        """Room for `rows` new chunks: the rows a batch needs, all at once (a row is ~37 kB
+        at D = 768; doubling, 11,000 chunks took 16,384 rows and held 24,576 while copying),
+        and at least an eighth more than held (so growing a chunk at a time stays amortised)."""
+        if rows <= len(self._free):
+            return
         row = self._centres.shape[0]
-        grow = max(16, row)
+        grow = max(rows - len(self._free), 16, row // 8)
         self._centres = _grown(self._centres, grow)
         self._basis = _grown(self._basis, grow)
         self._lo = _grown(self._lo, grow)
         self._hi = _grown(self._hi, grow)
         self._residual = _grown(self._residual, grow, -np.inf)  # no cluster
-        self._free.extend(range(row + grow - 1, row, -1))
-        return row
+        self._free.extend(range(row + grow - 1, row - 1, -1))  # popped lowest first
 
     def _store(self, row: int, bound: ChunkBound) -> None:
         self._centres[row] = bound.centre
