@@ -61,6 +61,25 @@ def test_overlapping_layers_compose_exactly():
     assert len(scores) == 2
 
 
+def test_a_pass_leaves_no_cells_cached_on_the_chunks():
+    """The chunk parts keep their own int32 copy of the cells; the chunks' int64 cache (16
+    bytes a cell) is left as the pass found it, and the cells come out int64."""
+    a = _layer([[0, 0], [5, 5], [-3, 9]], np.eye(3), [2.0, 1.0, 1.0], [2.0, 1.0, 1.0])
+    b = _layer([[0, 0]], [[0.0, 1.0, 0]], [1.0], [1.5])
+    chunk = next(iter(b))
+    cached = chunk.cells()
+    for placed in ([scoring.PlacedLayer(a, np.eye(4), False)],
+                   [scoring.PlacedLayer(a, np.eye(4), False),
+                    scoring.PlacedLayer(b, se2_matrix(0.2, 0.0, 0.3), False)]):
+        scores = scoring.score_layers(placed, np.array([1.0, 0.0, 0.0]), 0.0, RAW)
+        assert scores.cells.dtype == np.int64
+        assert all(c._cells is None for c in a)
+        assert chunk._cells is cached
+    got = np.concatenate([c.cells(keep=False) for c in a])
+    assert sorted(got.tolist()) == [[-3, 9], [0, 0], [5, 5]]
+    assert all(c._cells is None for c in a)
+
+
 def test_placed_layer_moves_with_its_transform():
     layer = _layer([[10, 0]], [[1.0, 0, 0]], [5.0], [5.0])  # centre (1.05, 0.05)
     pose = se2_matrix(1.0, 0.0, math.radians(90))
@@ -587,7 +606,7 @@ def test_the_kept_state_composes_as_the_dense_sums_and_as_a_fresh_pass_after_eac
 
 def _assert_states_equal(kept, fresh):
     """Two `_CellState`s hold the same arrays, bit for bit (the merge's steps too)."""
-    for name in ("cells", "s_norm", "cohw", "weight", "mask"):
+    for name in ("cells", "s_norm", "weight", "mask"):  # the coherence weights: `coherence`
         assert np.array_equal(kept.cells[name], fresh.cells[name]), name
     for name in ("scale", "alive", "columns", "norm", "coherence", "confidence", "rank_weight"):
         a, b = getattr(kept, name), getattr(fresh, name)

@@ -274,14 +274,18 @@ class Chunk:
         self.viewpoints[slots] = 0
         self.touch(slots)
 
-    def cells(self) -> NDArray[np.int64]:
-        """Global (ix, iy) of the occupied cells (size x 2); cached until the chunk changes."""
-        if self._cells is None or self._cells.shape[0] != self.size:
-            n = self.chunk_cells
-            local = self.local[: self.size].astype(np.int64)
-            self._cells = np.stack([self.key[0] * n + local % n, self.key[1] * n + local // n],
-                                   axis=1)
-        return self._cells
+    def cells(self, keep: bool = True) -> NDArray[np.int64]:
+        """Global (ix, iy) of the occupied cells (size x 2); cached until the chunk changes.
+        `keep=False` does not cache them (16 bytes a cell kept on the chunk for a caller that
+        keeps its own copy, as the scoring pass's chunk parts do)."""
+        if self._cells is not None and self._cells.shape[0] == self.size:
+            return self._cells
+        n = self.chunk_cells
+        local = self.local[: self.size].astype(np.int64)
+        cells = np.stack([self.key[0] * n + local % n, self.key[1] * n + local // n], axis=1)
+        if keep:
+            self._cells = cells
+        return cells
 
     def arrays(self) -> dict[str, NDArray[np.generic]]:
         """The chunk's state as plain arrays (views, trimmed to the occupied slots)."""

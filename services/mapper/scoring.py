@@ -35,6 +35,7 @@ from crossmaps.services.mapper.cells import (
 from crossmaps.shared.calibration import TargetCalibration, load_calibration
 from crossmaps.shared.config import FusionConfig, MappingConfig
 from crossmaps.shared.geometry import cell_centre, cell_of, yaw_of
+from crossmaps.shared.memory import give_back_freed
 
 T = TypeVar("T")
 _LN2 = math.log(2.0)
@@ -384,7 +385,7 @@ class _CellState:
     """What a pass needs of the cells whatever the queries: one entry per map cell."""
 
     cells: dict[str, NDArray]
-    """cells, s_norm, cohw, weight, mask."""
+    """cells, s_norm, weight, mask (the coherence weights are spent in `coherence`)."""
     scale: NDArray[np.float32]
     """Per entry the pass gathers: the dot products' factor."""
     alive: NDArray[np.bool_] | None
@@ -492,8 +493,9 @@ class _ChunkPart:
     """Where its entries stand among a cell's (its layer's `order_key`, then its chunk key)."""
     chunk: Chunk
     version: tuple
-    cells: NDArray[np.int64]
-    """(n, 2) map-frame cells."""
+    cells: NDArray[np.int32]
+    """(n, 2) map-frame cells, int32 (`pack_cells` takes 32-bit indices: 8 bytes an entry
+    saved; read as int64 where packed)."""
     s_norm: NDArray[np.floating]
     cohw: NDArray[np.floating]
     weight: NDArray[np.floating]
@@ -514,7 +516,7 @@ class _ChunkPart:
     @property
     def keys(self) -> NDArray[np.int64]:
         """Packed map cells (made when read: 8 bytes an entry not kept)."""
-        return pack_cells(self.cells)
+        return pack_cells(self.cells.astype(np.int64))
 
     @property
     def dot_scale(self) -> NDArray[np.float64]:
@@ -568,12 +570,12 @@ class _ChunkPart:
 
     def tiles_of(self, entries: NDArray[np.int64]) -> list[int]:
         """The packed tiles (`TILE_CELLS`) the given entries land in."""
-        return np.unique(pack_cells(np.floor_divide(self.cells[entries], TILE_CELLS))).tolist()
+        return np.unique(_tile_keys(self.cells[entries])).tolist()
 
     def by_map_chunk(self) -> dict[int, NDArray[np.int64]]:
         """Entries (ascending) per packed map tile (`TILE_CELLS`) they land in."""
         if self._by_map_chunk is None:
-            where = pack_cells(np.floor_divide(self.cells, TILE_CELLS))
+            where = _tile_keys(self.cells)
             order = np.argsort(where, kind="stable")
             bounds = np.flatnonzero(np.diff(where[order], prepend=where[order[0]] - 1,
                                             append=where[order[-1]] + 1))
@@ -593,12 +595,19 @@ class _ChunkPart:
         return self._sorted_weight[1, at[0]:at[1]].astype(np.int64)
 
 
+def _tile_keys(cells: NDArray[np.integer]) -> NDArray[np.int64]:
+    """The packed map tile (`TILE_CELLS`) of each (n, 2) cell."""
+    return pack_cells(np.floor_divide(cells.astype(np.int64), TILE_CELLS))
+
+
 def _chunk_part(p: PlacedLayer, chunk: Chunk, version: tuple, reference_s: float,
                 now_s: float, config: MappingConfig) -> _ChunkPart:
     fusion = config.fusion
     n = chunk.size
     records = chunk.scalars[:n]
-    cells = place_cells(chunk.cells(), p.layer.resolution_m, p.map_T_layer)
+    # The chunk's cells are not cached on it (the part keeps its own, in int32).
+    cells = place_cells(chunk.cells(keep=False), p.layer.resolution_m,
+                        p.map_T_layer).astype(np.int32)
     kept = {name: records[field].copy() for name, field in (
         ("s_norm", "s_norm"), ("cohw", "coherence_weight"), ("weight", "weight"))}
     s_norm, cohw, weight = (kept[name].astype(np.float64) for name in kept)
@@ -636,7 +645,6 @@ class _MapChunk:
 
     cells: NDArray[np.int64]
     s_norm: NDArray[np.float64]
-    cohw: NDArray[np.float64]
     weight: NDArray[np.float64]
     mask: NDArray[np.integer]
     coherence: NDArray[np.float32]
@@ -644,10 +652,9 @@ class _MapChunk:
     entry_slot: NDArray[np.int32]
     """Each entry's slot in its chunk (< 2^SLOT_BITS)."""
     entry_scale: NDArray[np.float32]
-    entry_cell: NDArray[np.int32]
-    """Each entry's cell, as an index into this map tile's cells."""
     entry_position: NDArray[np.int16]
-    """Each entry's place among its cell's entries (0 for the first)."""
+    """Each entry's place among its cell's entries (0 for the first: a cell's entries come
+    together, cell by cell, so this is also where each entry's cell is)."""
     pair_uids: NDArray[np.int64]
     """(2, pairs) the uids of the two terms of each pair of entries sharing a cell."""
     pair_cosine: NDArray[np.float64]
@@ -820,6 +827,10 @@ class ScoringCache:
                             if (m := self._map_chunks.get(k, donor.get(k))) is not None}
                 computed.update(_compose_map_chunks(batch, self._members, parts, thresholds,
                                                     previous, config, self.cosines))
+                if len(keys) > COMPOSE_BATCH_TILES:
+                    # The batch's working arrays, freed among the tiles' kept ones, would
+                    # stay resident (`shared.memory`): 138 MB at 1 M cells.
+                    give_back_freed()
             for key in dirty:
                 self._map_chunks.pop(key, None)
             self._map_chunks.update(computed)
@@ -835,40 +846,47 @@ class ScoringCache:
         by_pid = np.argsort(pids)
         if not chunks:
             z = np.zeros(0)
-            return _finish({"cells": np.zeros((0, 2), np.int64), "s_norm": z, "cohw": z,
-                            "weight": z, "mask": np.zeros(0, np.uint8)},
+            return _finish({"cells": np.zeros((0, 2), np.int64), "s_norm": z, "weight": z,
+                            "mask": np.zeros(0, np.uint8)},
                            np.zeros(0, np.float32), None, np.zeros(0, np.int64), None,
                            np.zeros(0, np.float32), g, config)
-        cells_before = np.cumsum([0] + [m.cells.shape[0] for m in chunks[:-1]])
-        entry_cell = np.concatenate([m.entry_cell.astype(np.int64) + offset
-                                     for m, offset in zip(chunks, cells_before, strict=True)])
         entry_pid = np.concatenate([m.entry_pid for m in chunks])
         # Each entry's part's first column: a search in the sorted pids (searchsorted's
         # `sorter` reads through the permutation, several times slower on 30k entries).
         first_column = start_of[by_pid]
-        columns = first_column[np.searchsorted(pids[by_pid], entry_pid)] \
-            + np.concatenate([m.entry_slot for m in chunks])
+        entry_slot = np.concatenate([m.entry_slot for m in chunks])
+        columns = first_column[np.searchsorted(pids[by_pid], entry_pid)] + entry_slot
         position = np.concatenate([m.entry_position for m in chunks])
+        # Entries come cell by cell, each cell's first at position 0.
+        entry_cell = np.cumsum(position == 0) - 1
         flat = {"cells": np.concatenate([m.cells for m in chunks]),
                 **{k: np.concatenate([getattr(m, k) for m in chunks])
-                   for k in ("s_norm", "cohw", "weight", "mask")}}
+                   for k in ("s_norm", "weight", "mask")}}
         coherence = np.concatenate([m.coherence for m in chunks])
         merge = _position_merge(entry_cell, position, flat["cells"].shape[0])
         layout = CellLayout(
             np.cumsum([0] + [m.cells.shape[0] for m in chunks]),
-            np.cumsum([0] + [m.entry_cell.size for m in chunks]), entry_cell, position)
+            np.cumsum([0] + [m.entry_position.size for m in chunks]), entry_cell, position)
         scale = np.concatenate([m.entry_scale for m in chunks])
+        pair_uids = np.concatenate([m.pair_uids for m in chunks], axis=1)
+        pair_cosine = np.concatenate([m.pair_cosine for m in chunks])
+        pair_bounds = np.cumsum([0] + [m.pair_cosine.size for m in chunks]).tolist()
         # The tiles keep views of the state's arrays, not arrays of their own: one copy of
-        # the composed cells, not two (~50 bytes a cell). A tile composed again gets arrays
-        # of its own until the next state is laid out.
-        for m, c0, c1, e0, e1 in zip(chunks, layout.cell_bounds[:-1].tolist(),
-                                     layout.cell_bounds[1:].tolist(),
-                                     layout.entry_bounds[:-1].tolist(),
-                                     layout.entry_bounds[1:].tolist(), strict=True):
+        # the composed cells, not two (~50 bytes a cell), and no batch's arrays kept by its
+        # tiles not composed again. A tile composed again has its batch's until the next
+        # state is laid out.
+        for i, (m, c0, c1, e0, e1) in enumerate(zip(chunks, layout.cell_bounds[:-1].tolist(),
+                                                    layout.cell_bounds[1:].tolist(),
+                                                    layout.entry_bounds[:-1].tolist(),
+                                                    layout.entry_bounds[1:].tolist(),
+                                                    strict=True)):
             m.cells, m.coherence = flat["cells"][c0:c1], coherence[c0:c1]
-            m.s_norm, m.cohw = flat["s_norm"][c0:c1], flat["cohw"][c0:c1]
+            m.s_norm = flat["s_norm"][c0:c1]
             m.weight, m.mask = flat["weight"][c0:c1], flat["mask"][c0:c1]
             m.entry_scale, m.entry_position = scale[e0:e1], position[e0:e1]
+            m.entry_pid, m.entry_slot = entry_pid[e0:e1], entry_slot[e0:e1]
+            p0, p1 = pair_bounds[i], pair_bounds[i + 1]
+            m.pair_uids, m.pair_cosine = pair_uids[:, p0:p1], pair_cosine[p0:p1]
         return _finish(flat, scale, None, columns, merge, coherence, g, config, layout)
 
 
@@ -890,10 +908,10 @@ def _single_layer_state(order: list[_ChunkPart], thresholds: dict[bool, float], 
     to end are the cells, nothing to merge."""
     alive_parts = [part.alive(thresholds[part.decays]) for part in order]
     alive: NDArray[np.bool_] | None = np.concatenate(alive_parts)
-    flat = {"cells": np.concatenate([part.cells for part in order]),
+    flat = {"cells": np.concatenate([part.cells for part in order], dtype=np.int64),
             "mask": np.concatenate([part.mask for part in order]),
             **{k: np.concatenate([getattr(part, k) for part in order], dtype=np.float64)
-               for k in ("s_norm", "cohw", "weight")}}
+               for k in ("s_norm", "weight")}}
     coherence = np.concatenate([part.coherence for part in order])
     scale = np.concatenate([part.dot_scale for part in order]).astype(np.float32)
     assert alive is not None
@@ -1028,21 +1046,24 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
     pair_order = np.argsort(pair_chunk, kind="stable")
     pair_bounds = np.searchsorted(pair_chunk[pair_order], cell_chunk[chunk_bounds[:-1]])
     pair_bounds = [*pair_bounds.tolist(), pair_order.size]
-    scale = take["dot_scale"].astype(np.float32)
+    # The batch's arrays in tile order, each tile a view of them: a few blocks a batch, not
+    # five more a tile among the batch's working arrays (re-viewed by `_assemble`).
+    entry_pid, entry_slot = pid[order], slot[order].astype(np.int32)
+    entry_scale = take["dot_scale"][order].astype(np.float32)
+    pair_uids = np.stack([uids[a[pair_order]], uids[b[pair_order]]])
+    pair_cosine = cosine[pair_order]
     result: dict[int, _MapChunk] = {}
     for i in range(chunk_bounds.size - 1):
         c0, c1 = int(chunk_bounds[i]), int(chunk_bounds[i + 1])
         e0, e1 = entry_bounds[i], entry_bounds[i + 1]
-        entries = order[e0:e1]
-        pairs = pair_order[pair_bounds[i]:pair_bounds[i + 1]]
+        p0, p1 = pair_bounds[i], pair_bounds[i + 1]
         chunk_state = _MapChunk(
             cells=out["cells"][c0:c1], s_norm=out["s_norm"][c0:c1],
-            cohw=out["cohw"][c0:c1], weight=out["weight"][c0:c1], mask=out["mask"][c0:c1],
-            coherence=coherence[c0:c1], entry_pid=pid[entries],
-            entry_slot=slot[entries].astype(np.int32), entry_scale=scale[entries],
-            entry_cell=(group[e0:e1] - c0).astype(np.int32),
+            weight=out["weight"][c0:c1], mask=out["mask"][c0:c1],
+            coherence=coherence[c0:c1], entry_pid=entry_pid[e0:e1],
+            entry_slot=entry_slot[e0:e1], entry_scale=entry_scale[e0:e1],
             entry_position=position[e0:e1],
-            pair_uids=np.stack([uids[a[pairs]], uids[b[pairs]]]), pair_cosine=cosine[pairs])
+            pair_uids=pair_uids[:, p0:p1], pair_cosine=pair_cosine[p0:p1])
         result[int(cell_chunk[c0])] = chunk_state
     return result
 
