@@ -70,7 +70,7 @@ def _bench_shards(args: argparse.Namespace) -> dict:
 def _bench_int8(args: argparse.Namespace) -> dict:
     from crossmaps.bench.bigmap import bench_int8
 
-    return bench_int8(frames=args.frames, scenarios=tuple(args.scenario) or None)
+    return bench_int8(frames=args.frames or None, scenarios=tuple(args.scenario) or None)
 
 
 def _bench_pipeline(args: argparse.Namespace) -> dict:
@@ -210,7 +210,7 @@ def _register_benches() -> None:
 
     def int8_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--frames", type=int, default=120,
-                       help="frames of each scenario fused (default 120)")
+                       help="frames of each scenario fused (default 120; 0: all of them)")
         p.add_argument("--scenario", action="append", default=[],
                        help="a shipped scenario (repeatable; default all)")
 

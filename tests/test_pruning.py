@@ -9,14 +9,14 @@ import math
 import numpy as np
 import pytest
 
-from crossmaps.bench.bigmap import room_site
+from crossmaps.bench.bigmap import room_site, same_object
 from crossmaps.bench.mapping import submap_pieces, synthetic_layer
 from crossmaps.services.encoder.embedder import FrameForEncoding
 from crossmaps.services.encoder.oracle import LabelOracleEmbedder
 from crossmaps.services.mapper import pruning, scoring
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.shared.config import MappingConfig
-from crossmaps.shared.sim.scenario import load_scenario
+from crossmaps.shared.sim.scenario import PlacedObject, load_scenario
 from crossmaps.shared.sim.world import SimWorld
 from crossmaps.shared.tiles import TileLayout
 
@@ -269,3 +269,19 @@ def test_scenario_maps_give_the_exhaustive_targets(scenario_fleet):
                 assert targets == _exhaustive(placed, q, now, config, 5, memory)
                 found += len(targets)
     assert found > 0
+
+
+def test_two_top1_targets_agree_when_they_send_a_robot_to_the_same_object():
+    # Two 1 m boxes, centred at x = 0 and x = 3; the eval's top-1 radius is 0.5 m.
+    boxes = [PlacedObject(i, "crate", (x, 0.0), (1.0, 1.0, 0.5), "box", 0.0, 0.0, True)
+             for i, x in enumerate((0.0, 3.0))]
+
+    def at(x: float, y: float = 0.0) -> scoring.Target:
+        return scoring.Target(x, y, 1.0, 1.0, "ltm", 0.5)
+
+    assert same_object(at(0.9), at(-0.2), boxes, 0.5)  # 0.4 m off and inside the first box
+    assert not same_object(at(0.9), at(2.2), boxes, 0.5)  # the first box against the second
+    # 1.1 and 0.9 m from the boxes: on neither, so they agree only within the separation
+    assert same_object(at(1.6), at(1.6, 0.3), boxes, 0.5)
+    assert not same_object(at(1.6, 0.9), at(1.6, -0.9), boxes, 0.5)
+    assert not same_object(at(1.6), at(0.0), boxes, 0.5)

@@ -299,8 +299,12 @@ def bench_int8(frames: int | None = 120, scenarios: tuple[str, ...] | None = Non
     float16 top-1 (an equally good place: an oracle map holds many cells of one score, and
     rounding breaks their ties otherwise); `heatmap_max_error`: the largest
     |H_int8 - H_float16| over the cells both hold; `bytes_per_cell` of each storage.
-    `float16_vs_float32` gives the same figures for float16 against float32 storage: how far
-    a finer storage's own rounding moves the answers (the ceiling of these metrics)."""
+    `top1_same_object`: the share whose two top-1 targets send a robot to the same object (the
+    same instance of the asked class within the eval's top-1 radius, or, both off every
+    instance, within target_separation_m of each other): the eval's top-1 asks exactly this of
+    one map, so it is the agreement a user of the answers sees; `float16_vs_float32` gives the
+    same figures for float16 against float32 storage: how far a finer storage's own rounding
+    moves the answers (the ceiling of these metrics)."""
     from crossmaps.services.encoder.oracle import class_phrase
     from crossmaps.services.mapper.fleet import FleetMap
     from crossmaps.shared.sim.scenario import load_scenario, shipped_scenarios
@@ -335,10 +339,14 @@ def bench_int8(frames: int | None = 120, scenarios: tuple[str, ...] | None = Non
         texts = {q.class_name: q.text for q in spec.queries}
         questions = [embedder.embed_text([texts.get(cls, class_phrase(cls))])[0]
                      for cls in spec.class_names]
+        objects = spec.placed_objects(stream.steps[-1][-1].stamp_s)
+        instances = [[o for o in objects if o.present and o.class_name == cls]
+                     for cls in spec.class_names]
         for pair, (finer, coarser) in pairs.items():
             same_before = tallies[pair].same
             asked_before = tallies[pair].asked
-            tallies[pair].compare(fleets[finer], fleets[coarser], questions, separation)
+            tallies[pair].compare(fleets[finer], fleets[coarser], questions, instances,
+                                  separation)
             if pair == "int8":
                 per_scenario[name] = {"asked": tallies[pair].asked - asked_before,
                                       "top1_same_cell": tallies[pair].same - same_before}
@@ -356,14 +364,16 @@ class _Agreement:
     """How often a coarser storage's answers agree with a finer one's (see `bench_int8`)."""
 
     def __init__(self) -> None:
-        self.asked = self.same = self.near = self.good = 0
+        self.asked = self.same = self.near = self.good = self.same_object = 0
         self.worst = 0.0
 
     def compare(self, finer, coarser, questions: list[NDArray[np.float32]],
-                separation_m: float) -> None:
+                instances: list[list], separation_m: float) -> None:
+        """Tally one scenario: `questions[i]` asks for the class whose present objects are
+        `instances[i]`."""
         from crossmaps.shared.geometry import cell_of
 
-        for q in questions:
+        for q, objects in zip(questions, instances, strict=True):
             for memory in ("stm", "ltm"):
                 a, b = (fleet.query(q, memory, top_k=1) for fleet in (finer, coarser))
                 if not a.targets and not b.targets:
@@ -374,6 +384,7 @@ class _Agreement:
                     distance = math.hypot(ta.x_m - tb.x_m, ta.y_m - tb.y_m)
                     self.same += distance < 1e-9
                     self.near += distance < separation_m
+                    self.same_object += same_object(ta, tb, objects, separation_m)
                     pick = np.flatnonzero((a.scores.cells == cell_of(
                         np.array([[tb.x_m, tb.y_m]]), a.scores.resolution_m)).all(axis=1))
                     best = float(a.scores.rank.max())
@@ -388,8 +399,28 @@ class _Agreement:
         asked = max(self.asked, 1)
         return {"asked": self.asked, "top1_agreement": round(self.same / asked, 4),
                 "top1_within_separation": round(self.near / asked, 4),
+                "top1_same_object": round(self.same_object / asked, 4),
                 "top1_as_good": round(self.good / asked, 4),
                 "heatmap_max_error": round(self.worst, 5)}
+
+
+def same_object(a: scoring.Target, b: scoring.Target, objects: list,
+                separation_m: float) -> bool:
+    """Whether two top-1 targets send a robot to the same place as the eval judges one: onto
+    the same one of `objects` (the nearest footprint within the eval's top-1 radius), or, both
+    onto none of them, within `separation_m` of each other."""
+    from crossmaps.tools.evaluation import TOP1_RADIUS_M, footprint_distance_m
+
+    def under(target: scoring.Target) -> int | None:
+        distances = [footprint_distance_m(o, target.x_m, target.y_m) for o in objects]
+        if not distances or min(distances) > TOP1_RADIUS_M:
+            return None
+        return int(np.argmin(distances))
+
+    which = under(a)
+    if which != under(b):
+        return False
+    return which is not None or math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) < separation_m
 
 
 COMMIT_CHUNKS = 1024
