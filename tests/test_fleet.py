@@ -125,6 +125,39 @@ def test_other_rovers_viewpoints_count_toward_promotion(oracle):
     assert len(alone.rovers["b"].ltm) == 0
 
 
+def _seen_once(fleet, rover, stamp, cells, direction=(1.0, 0, 0, 0)):
+    """Rover `rover` sees `cells` from one bearing (bin 0), 10 points of confidence 1 each."""
+    points = [list(c) for c in cells for _ in range(10)]
+    frame = ProjectedFrame(stamp, np.array(points), np.zeros(len(points), np.int64),
+                           np.full(len(points), 1.0), np.array([direction], np.float32),
+                           np.array([1.0, 0.05]))
+    return fuse_frame(fleet.rover(rover).stm, frame, fleet.config.fusion)
+
+
+@pytest.mark.parametrize("radius,earlier,direction,min_passes,promoted", [
+    (1, [(0, 0)], (1.0, 0, 0, 0), 2, True),  # a neighbour's pass counts
+    (0, [(0, 0)], (1.0, 0, 0, 0), 2, False),  # the same cell only
+    (1, [(-1, 0)], (1.0, 0, 0, 0), 2, False),  # two cells away
+    (2, [(-1, 0)], (1.0, 0, 0, 0), 2, True),
+    (1, [(0, 0)], (0.6, 0.8, 0, 0), 2, False),  # cos 0.6 < pass_agreement_cos
+    (1, [(0, 0), (1, 1)], (1.0, 0, 0, 0), 3, False),  # one pass in two cells counts once
+    (1, [(0, 0)], (1.0, 0, 0, 0), 3, False),
+])
+def test_another_layers_pass_counts_from_a_neighbouring_cell(radius, earlier, direction,
+                                                             min_passes, promoted):
+    # Rover a saw `earlier` cells at t = 0, rover b sees (1, 0) at t = 20 (pass_gap_s 10 s
+    # later), both from one bearing: b's cell has one bin and its own one pass, so it is
+    # promoted by passes only if a pass of a within `radius` cells agrees with it (passes 2,
+    # bins + passes - 1 = 2; confidence 1 - exp(-10 / 2) > 0.4 from b's own points).
+    config = MappingConfig().replace(fusion={"pass_radius_cells": radius},
+                                     promotion={"min_passes": min_passes})
+    fleet = FleetMap(config, 4)
+    _seen_once(fleet, "a", 0.0, earlier, direction)
+    result = _seen_once(fleet, "b", 20.0, [(1, 0)])
+    fleet._promote(fleet.rovers["b"].track.live, result, 20.0)
+    assert (len(fleet.rovers["b"].ltm) == 1) == promoted
+
+
 def _one_pass_config():
     """float32 storage, and bins alone promote (min_passes_by_bins 1): `_see` is one pass."""
     return MappingConfig().replace(fusion={"embedding_dtype": "float32"},

@@ -648,13 +648,15 @@ class FleetMap:
 
     def _support_layers(self, piece: Piece[Layers], cells: NDArray[np.int64], stamp_s: float
                         ) -> list[tuple[CellLayer, NDArray[np.float64]]]:
-        """The placed STM layers other than `piece`'s that may hold weight at `cells`."""
+        """The placed STM layers other than `piece`'s that may hold weight at `cells` or
+        within `pass_radius_cells` of them."""
         own = piece.map_T_odom
         if own is None or cells.shape[0] == 0:
             return []
         fusion = self.config.fusion
         n = fusion.chunk_cells
-        lo, hi = cells.min(axis=0), cells.max(axis=0)
+        r = fusion.pass_radius_cells
+        lo, hi = cells.min(axis=0) - r, cells.max(axis=0) + r
         box = _placed_box((lo[0], lo[1], hi[0] + 1, hi[1] + 1), own, fusion.resolution_m)
         found = []
         seen = 0
@@ -702,33 +704,41 @@ class FleetMap:
                                    Callable[[NDArray[np.int64]], Support]]:
         """The other layers' viewpoint bins at every cell of a frame (turned into the piece's
         odom frame), their passes that count beside the piece's, and what gives their decayed
-        S, W and coherence weight at some of them. Another layer's passes at a cell count when
+        S, W and coherence weight at some of them. Another layer's passes count at a cell when
         they ended pass_gap_s or more before the piece's evidence there began (or began as long
         after it ended) and its embedding agrees with the piece's (cos >= pass_agreement_cos):
-        earlier laps, cut off by a correction, or another rover."""
+        earlier laps, cut off by a correction, or another rover. They are looked for within
+        `pass_radius_cells` of the cell (each layer's best agreeing cell there counts, so one
+        pass seen in several neighbouring cells counts once): layers placed by different
+        transforms disagree by the error that their corrections leave. Bins and S, W come from
+        the same cell only, so that what is composed still adds exactly."""
         fusion = self.config.fusion
         res = fusion.resolution_m
         cells = fused.cells
+        n = cells.shape[0]
         own_state = fused.state
-        mask = np.zeros(cells.shape[0], np.uint8)
-        passes = np.zeros(cells.shape[0], np.int64)
+        mask = np.zeros(n, np.uint8)
+        passes = np.zeros(n, np.int64)
         own = piece.map_T_odom
         assert own is not None
         centres_map = _apply(own, cell_centre(cells, res))
+        offsets = rules.disc_offsets(fusion.pass_radius_cells)
         found: list[tuple[Chunk, NDArray[np.int64], NDArray[np.int32]]] = []
         for layer, pose in others:
             other_T_map = np.linalg.inv(pose)
             theirs = cell_of(_apply(other_T_map, centres_map), res)
-            refs = layer.locate(theirs, create=False)
             shift = round((yaw_of(pose) - yaw_of(own)) / (2 * math.pi / fusion.viewpoint_bins))
+            # offset k of cell i is row k * n + i; offset 0 is (0, 0), the cell itself
+            refs = layer.locate((theirs[None] + offsets[:, None]).reshape(-1, 2), create=False)
+            near = np.zeros((offsets.shape[0], n), np.int64)
             for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots,
                                            strict=True):
                 chunk = layer.chunks.get(key)
                 present = slots >= 0
                 if chunk is None or not np.any(present):
                     continue
-                idx, sl = members[present], slots[present]
-                mask[idx] |= rules.rotate_mask(chunk.viewpoints[sl], shift, fusion.viewpoint_bins)
+                rows, sl = members[present], slots[present]
+                offset, idx = np.divmod(rows, n)
                 apart = ((chunk.last_seen_s[sl] + fusion.pass_gap_s
                           <= own_state["first_seen_s"][idx])
                          | (own_state["last_seen_s"][idx] + fusion.pass_gap_s
@@ -736,8 +746,14 @@ class FleetMap:
                 if np.any(apart):
                     cos = np.vecdot(chunk.vectors(sl), own_state["direction"][idx])
                     counted = apart & (cos >= fusion.pass_agreement_cos)
-                    np.add.at(passes, idx[counted], chunk.passes[sl][counted].astype(np.int64))
-                found.append((chunk, idx, sl))
+                    near[offset[counted], idx[counted]] = chunk.passes[sl][counted]
+                same = offset == 0
+                if np.any(same):
+                    idx, sl = idx[same], sl[same]
+                    mask[idx] |= rules.rotate_mask(chunk.viewpoints[sl], shift,
+                                                   fusion.viewpoint_bins)
+                    found.append((chunk, idx, sl))
+            passes += near.max(axis=0)
 
         def support(candidates: NDArray[np.int64]) -> Support:
             at = np.full(cells.shape[0], -1, np.int64)

@@ -71,6 +71,14 @@ def rotate_mask(mask: NDArray[np.uint8], shift: int, bins: int) -> NDArray[np.ui
     return (((m << shift) | (m >> (bins - shift))) & full).astype(np.uint8)
 
 
+def disc_offsets(radius_cells: int) -> NDArray[np.int64]:
+    """(K, 2) cell offsets (dx, dy) with dx^2 + dy^2 <= radius^2, (0, 0) first."""
+    r = range(-radius_cells, radius_cells + 1)
+    ring = [(dx, dy) for dx in r for dy in r
+            if (dx, dy) != (0, 0) and dx * dx + dy * dy <= radius_cells * radius_cells]
+    return np.array([(0, 0), *ring], np.int64)
+
+
 def qualifies_by_bins(bins: NDArray[np.integer], passes: NDArray[np.integer],
                       promotion: PromotionConfig) -> NDArray[np.bool_]:
     """Seen from enough viewpoint bins over enough separate passes (support spread over time,
