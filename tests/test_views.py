@@ -134,6 +134,43 @@ def test_a_marked_view_is_due_once_per_interval() -> None:
     assert moved is not None and (moved.seq, moved.changed_wall_s) == (2, 3.0)
 
 
+def test_a_change_marked_while_a_pass_answers_stays_owed() -> None:
+    views = ViewRegistry()
+    view = views.create(_spec(interval=1.0), np.ones((1, 4)), 4, 0.0, "v1")
+    views.begin([view])
+    # A frame fused while the pass reads the map: the pass may not see it.
+    assert views.mark_changed(None, 0.4) == 1
+    assert views.mark_changed(None, 0.5) == 0  # owed already: kept 0.4
+    first = views.record(view, 1.0, [wire.TextAnswer("a chair", ())], [], 1.0, 1.0, SEP)
+    assert first is not None and first.changed_wall_s == 0.0  # the creation it answered
+    assert view.changed_wall_s == 0.4 and views.due(2.0) == [view]  # still marked
+    # Answered again without a change meanwhile: the mark is cleared.
+    views.begin([view])
+    views.record(view, 2.0, [wire.TextAnswer("a chair", ())], [], 2.0, 2.0, SEP)
+    assert view.changed_wall_s is None and views.due(5.0) == []
+    # A change before the pass began is the pass's own (marked as ever).
+    views.mark_changed(None, 3.0)
+    views.begin([view])
+    views.record(view, 3.0, [wire.TextAnswer("a chair", ())], [], 5.0, 5.0, SEP)
+    assert view.changed_wall_s is None
+
+
+def test_a_pass_waits_for_queued_frames_until_its_oldest_change_is_old() -> None:
+    views = ViewRegistry()
+    a = views.create(_spec(), np.ones((1, 4)), 4, 0.0, "a")
+    b = views.create(_spec(), np.ones((1, 4)), 4, 0.0, "b")
+    for view in (a, b):
+        views.record(view, None, [wire.TextAnswer("a chair", ())], [], 0.0, 0.0, SEP)
+    assert views.oldest_change_wall_s() is None
+    assert views.fusion_first_s(3, 10.0, 0.15) == 0.0  # nothing to answer
+    views.mark_changed(None, 10.0)
+    b.changed_wall_s = 10.05  # marked later
+    assert views.oldest_change_wall_s() == 10.0
+    assert views.fusion_first_s(0, 10.02, 0.15) == 0.0  # no frame waits: go
+    assert views.fusion_first_s(2, 10.02, 0.15) == pytest.approx(0.13)  # 10.0 + 0.15 - 10.02
+    assert views.fusion_first_s(2, 10.2, 0.15) == 0.0  # the oldest change waited enough
+
+
 def test_new_and_restored_views_are_fresh_until_answered(tmp_path) -> None:
     views = ViewRegistry()
     old = views.create(_spec(), np.ones((1, 4)), 4, 0.0, "old")

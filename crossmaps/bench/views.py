@@ -108,7 +108,6 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
 
     from crossmaps.bench.probe import machine_probe_ms
     from crossmaps.shared import wire
-    from crossmaps.shared.client import MapClient
     from crossmaps.shared.sim.scenario import load_scenario
     from crossmaps.shared.transport import ZenohFlags, open_session
 
@@ -166,12 +165,12 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
                         time.sleep(0.05)
                     while not sse.received.empty():
                         sse.received.get()  # the first events: the answers at creation
+                    counters_before = _mapper_counters(session)
                     with_views = _measure(client, mapper_pid, seconds)
                     events = []
                     while not sse.received.empty():
                         events.append(sse.received.get())
-                    counters = next((h.counters for h in MapClient(session).health("mapper")),
-                                    {})
+                    counters = _mapper_counters(session)
                 subscriber.undeclare()
                 for view_id in ids:
                     client.delete(f"/api/v1/views/{view_id}")
@@ -185,6 +184,9 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
     # The same answers at the Zenoh subscriber: what the mapper took, less the relay.
     zenoh_pushes = [(arrived[(v, seq)] - stamps[(v, seq)]) * 1e3 for v, seq, _ in events
                     if (v, seq) in arrived and seq > 1]
+    in_phase = {k: counters.get(k, 0) - counters_before.get(k, 0)
+                for k in ("views_passes", "views_pass_held_ms", "views_pass_cpu_ms",
+                          "drop.queue_full")}
     share = {name: phase["cpu_s"] / phase["wall_s"] for name, phase in
              (("without", without), ("with", with_views))}
     per_frame = {name: phase["cpu_s"] / max(1, phase["frames"]) for name, phase in
@@ -200,6 +202,12 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
         "mapper_views_passes": counters.get("views_passes"),
         "mapper_views_answered": counters.get("views_answered"),
         "mapper_views_published": counters.get("views_published"),
+        "phase_views_passes": in_phase["views_passes"],
+        "phase_pass_held_ms_mean": round(in_phase["views_pass_held_ms"]
+                                         / max(1, in_phase["views_passes"]), 1),
+        "phase_pass_cpu_ms_mean": round(in_phase["views_pass_cpu_ms"]
+                                        / max(1, in_phase["views_passes"]), 1),
+        "phase_frames_dropped_at_fusion": in_phase["drop.queue_full"],
         "events_per_s": round(len(events) / with_views["wall_s"], 1),
         "first_event_ms_max": round(max(first_ms), 1),
         "mapper_cpu_share_without_views": round(share["without"], 3),
@@ -214,6 +222,13 @@ def bench_views(views: int = 100, rovers: int = 4, seconds: float = 15.0,
         "min_interval_s": min_interval_s, "scenario": scenario,
         "cpu_count": os.cpu_count(), "machine_probe_ms": probe_ms,
     }
+
+
+def _mapper_counters(session) -> dict:
+    """The mapper's health counters now (empty when it does not answer)."""
+    from crossmaps.shared.client import MapClient
+
+    return next((h.counters for h in MapClient(session).health("mapper")), {})
 
 
 def _retry(call, attempts: int = 100) -> None:

@@ -110,8 +110,12 @@ VIEWS_SAVE_S = 10.0
 or deletion is saved at once)."""
 VIEWS_IDLE_S = 0.5
 """How often the views thread looks for leases that ran out while nothing is marked."""
+VIEWS_FUSION_FIRST_S = 0.15
+"""While frames wait for the fusion thread, a views pass waits for them to be fused, until
+the oldest change it would answer is this old (then it goes ahead): fusion keeps its pace
+and a push is still due within this and a pass (`_views_deferred_s`)."""
 VIEWS_LOCK_SHARE = 0.2
-"""Most of the map lock's time that answering views may take while others wait for it (see
+"""Most of the CPU that answering views may take while others wait for the map lock (see
 `_run_views`)."""
 
 
@@ -243,6 +247,10 @@ class MapperNode:
         self.views_answered = 0
         self.views_published = 0
         self.views_passes = 0
+        self.views_pass_held_ms = 0.0
+        """Wall time the views passes held the map lock (their scoring)."""
+        self.views_pass_cpu_ms = 0.0
+        """CPU time (the views thread's) of the same: what the rest is owed for."""
         self._views_rest_until = -math.inf
         """Monotonic time before which no views pass starts (but a new view's first answer):
         the rest owed after a pass that others waited for (`_run_views`)."""
@@ -394,6 +402,8 @@ class MapperNode:
         return {"frames_fused": self.frames_fused, "corrections": self.corrections_applied,
                 "views": views, "views_answered": self.views_answered,
                 "views_published": self.views_published, "views_passes": self.views_passes,
+                "views_pass_held_ms": int(self.views_pass_held_ms),
+                "views_pass_cpu_ms": int(self.views_pass_cpu_ms),
                 **writer, **restored, **with_prefix("submaps", submaps),
                 **with_prefix("rover_frames", rover_frames),
                 "queue": self._work.qsize(), "join_pending": self.join.pending(),
@@ -521,6 +531,8 @@ class MapperNode:
             except Exception:  # a bad frame must never stop the mapper
                 logger.exception("fusion failed")
                 self.drops.add("fusion_error")
+            if item is not None and self._work.qsize() == 0:
+                self._views_wake.set()  # a views pass waiting for fusion may go
             self.join.expire(time.monotonic())
             if self.shard is not None and self.shard.owners_changed():
                 with self.lock:  # a taken region given back is dropped even with no frame
@@ -725,18 +737,24 @@ class MapperNode:
         the answers that changed; expire leases; save renewed leases now and then.
 
         A new view (never answered) gets its first answer at once, from the current map, in
-        a pass of its own ahead of the others. The passes hold the map lock for at most
-        VIEWS_LOCK_SHARE of the time while fusion or queries want it: after a pass that held
-        it for t while another thread waited for it, the next waits at least
+        a pass of its own ahead of the others. The passes take at most VIEWS_LOCK_SHARE of
+        the CPU while fusion or queries want the map lock: after a pass that took t of CPU
+        under the lock while another thread waited for it, the next waits at least
         t (1 / share - 1), so that they get the rest however many views there are (the
-        views' intervals then stretch); a pass nobody waited for owes nothing."""
+        views' intervals then stretch); a pass nobody waited for owes nothing. CPU time, not
+        the lock's wall time: on a loaded machine a pass's wall time is mostly waiting for a
+        core, which the waiting thread would have waited for as well (a bench views trace on
+        this 2-core VM: 0.2-0.8 s held for 0.03-0.05 s of CPU), and a rest of 4x that wall
+        time held pushes back by seconds. Fusion first: while frames wait to be fused, a
+        pass waits for them, up to VIEWS_FUSION_FIRST_S after the change it owes."""
         while not self._stop.is_set():
             with self._views_lock:
                 now = time.monotonic()
                 fresh = bool(self.views.fresh())
                 wait_s = self.views.next_due_s(now)
-            if wait_s is not None:
-                wait_s = max(wait_s, self._views_rest_until - now)
+                if wait_s is not None:
+                    wait_s = max(wait_s, self._views_rest_until - now,
+                                 self._views_deferred_s())
             if not fresh and (wait_s is None or wait_s > 0):
                 self._views_wake.wait(VIEWS_IDLE_S if wait_s is None
                                       else min(wait_s, VIEWS_IDLE_S))
@@ -764,15 +782,24 @@ class MapperNode:
                 self._save_views()
             now = time.monotonic()
             fresh = self.views.fresh()
-            due = fresh or (self.views.due(now) if now >= self._views_rest_until else [])
+            due = fresh or (self.views.due(now) if now >= self._views_rest_until
+                            and self._views_deferred_s() == 0.0 else [])
         if due:
             self._answer_views(due, rest=not fresh)
+
+    def _views_deferred_s(self) -> float:
+        """How long a views pass should still wait for the frames queued for fusion
+        (`ViewRegistry.fusion_first_s`); the fusion thread wakes the views thread when its
+        queue runs dry (the caller holds `_views_lock`)."""
+        return self.views.fusion_first_s(self._work.qsize(), time.time(), VIEWS_FUSION_FIRST_S)
 
     def _answer_views(self, due: list[View], rest: bool) -> None:
         """Answer `due` in one pass per memory and publish the answers that changed; with
         `rest`, owe the rest of the map lock's share when others waited for it meanwhile."""
+        with self._views_lock:
+            self.views.begin(due)  # a change from now on is owed another answer
         with self.lock:  # the passes only: targets need only their scores
-            began = time.monotonic()  # the lock's time, not the wait for it
+            began, began_cpu = time.monotonic(), time.thread_time()  # not the wait for it
             waits = self.lock.waits
             fleet = self.fleet
             if fleet is not None:
@@ -780,8 +807,12 @@ class MapperNode:
                 quality = explore_quality(fleet, due)
                 stamp = fleet.last_update_s if math.isfinite(fleet.last_update_s) else None
             held_s, waited = time.monotonic() - began, self.lock.waits != waits
+            held_cpu_s = time.thread_time() - began_cpu
+        self.views_pass_held_ms += held_s * 1e3
+        self.views_pass_cpu_ms += held_cpu_s * 1e3
         if rest and waited:
-            self._views_rest_until = time.monotonic() + held_s * (1.0 / VIEWS_LOCK_SHARE - 1.0)
+            self._views_rest_until = (time.monotonic()
+                                      + held_cpu_s * (1.0 / VIEWS_LOCK_SHARE - 1.0))
         if fleet is not None:
             memo: TargetsMemo = {}
             answers = {v.view_id: view_targets(fleet, v, scores[v.view_id], memo) for v in due}
@@ -1232,6 +1263,10 @@ METRICS = (
            "View answers published because they changed."),
     Series("views_passes", "crossmaps_mapper_views_passes_total",
            "Passes that answered every due view at once."),
+    Series("views_pass_held_ms", "crossmaps_mapper_views_pass_held_seconds_total",
+           "Wall time the views passes held the map lock.", scale=1e-3),
+    Series("views_pass_cpu_ms", "crossmaps_mapper_views_pass_cpu_seconds_total",
+           "CPU time the views passes took while they held the map lock.", scale=1e-3),
     Series("rover_frames.", "crossmaps_mapper_rover_frames",
            "Frames of each rover in the map, those restored from its file included.",
            kind="gauge", prefix=True, label="rover_id"),

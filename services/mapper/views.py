@@ -162,6 +162,11 @@ class View:
     """Wall time of the first change of the map not yet answered (None: nothing to do)."""
     answered_mono_s: float = -math.inf
     """Monotonic time of the last answer (published or not)."""
+    answering: bool = False
+    """Whether a pass is answering it (`ViewRegistry.begin` to `record`)."""
+    changed_during_wall_s: float | None = None
+    """Wall time of the first change of the map marked while a pass answered the view: the
+    pass may not have seen it, so the view stays marked from then on when it is recorded."""
 
     def info(self, now_wall_s: float) -> wire.ViewInfo:
         return wire.ViewInfo(view_id=self.view_id, spec=self.spec,
@@ -218,13 +223,29 @@ class ViewRegistry:
 
     def mark_changed(self, changed_m: tuple[float, ...] | None, now_wall_s: float) -> int:
         """The map changed over `changed_m` (None: anywhere, e.g. a correction): mark the
-        views it may concern; returns how many were newly marked."""
+        views it may concern; returns how many were newly marked. A view that a pass is
+        answering (`begin`) is marked for after that pass: the change may have come after
+        the pass read the map, and the pass's `record` must not clear it (else the last
+        frame's change could go unanswered until the next one)."""
         marked = 0
         for view in self.views.values():
-            if view.changed_wall_s is None and boxes_touch(view.spec.region_m, changed_m):
+            if not boxes_touch(view.spec.region_m, changed_m):
+                continue
+            if view.answering:
+                if view.changed_during_wall_s is None:
+                    view.changed_during_wall_s = now_wall_s
+                    marked += 1
+            elif view.changed_wall_s is None:
                 view.changed_wall_s = now_wall_s
                 marked += 1
         return marked
+
+    def begin(self, views: Iterable[View]) -> None:
+        """A pass is about to read the map for `views`: changes marked from now on are owed
+        another answer after this one (`mark_changed`, `record`). Call it before the pass
+        takes the map lock, so that no change it does not see is cleared."""
+        for view in views:
+            view.answering = True
 
     def due(self, now_mono_s: float) -> list[View]:
         """Marked views whose interval since their last answer has passed."""
@@ -237,6 +258,22 @@ class ViewRegistry:
         return [v for v in self.views.values()
                 if v.changed_wall_s is not None and v.answered_mono_s == -math.inf]
 
+    def oldest_change_wall_s(self) -> float | None:
+        """Wall time of the oldest change not yet answered of any marked view (None: none
+        is marked): how long the next pass has kept its push waiting."""
+        marks = [v.changed_wall_s for v in self.views.values() if v.changed_wall_s is not None]
+        return min(marks) if marks else None
+
+    def fusion_first_s(self, frames_queued: int, now_wall_s: float, first_s: float) -> float:
+        """How long a pass should still wait for `frames_queued` frames to be fused first:
+        none when no frame waits or nothing is marked, else until the oldest change it would
+        answer is `first_s` old (then fusion's backlog waits for the pass instead, so that
+        pushes stay bounded however loaded the mapper is)."""
+        oldest = self.oldest_change_wall_s()
+        if frames_queued == 0 or oldest is None:
+            return 0.0
+        return max(0.0, oldest + first_s - now_wall_s)
+
     def next_due_s(self, now_mono_s: float) -> float | None:
         """Seconds until the next marked view is due (None: none is marked)."""
         waits = [v.answered_mono_s + v.spec.min_interval_s - now_mono_s
@@ -246,9 +283,11 @@ class ViewRegistry:
     def record(self, view: View, stamp_s: float | None, answers: Sequence[wire.TextAnswer],
                explore: Sequence[wire.ExploreTarget], now_mono_s: float, now_wall_s: float,
                separation_m: float) -> wire.ViewAnswer | None:
-        """Note that `view` was answered; the answer to publish when it changed, else None."""
+        """Note that `view` was answered; the answer to publish when it changed, else None.
+        A change marked while the pass answered it keeps it marked (`mark_changed`)."""
         changed_wall_s = view.changed_wall_s if view.changed_wall_s is not None else now_wall_s
-        view.changed_wall_s = None
+        view.changed_wall_s, view.changed_during_wall_s = view.changed_during_wall_s, None
+        view.answering = False
         view.answered_mono_s = now_mono_s
         if not answer_changed(view.last, answers, explore, separation_m,
                               self.config.confidence_step):
