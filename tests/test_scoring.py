@@ -186,6 +186,8 @@ def test_a_batch_fuses_the_memories_as_each_query_alone():
         stm.append(scores(stm_cells, a))
         ltm.append(scores(ltm_cells, b))
     many = scoring.fuse_memories_many(stm, ltm)
+    # One cells array for the batch (a region's mask of it is found once for all queries).
+    assert all(got.cells is many[0].cells for got in many)
     for got, s, m in zip(many, stm, ltm, strict=True):
         want = scoring.fuse_memories(s, m)
         assert np.array_equal(got.cells, want.cells)

@@ -1172,6 +1172,11 @@ def fuse_memories_many(stm: list[CellScores], ltm: list[CellScores]) -> list[Cel
     first_entry = order[starts]
     other_entry = np.where(paired, order[np.minimum(second, keys.size - 1)], first_entry)
     fields = ("cosine", "coherence", "confidence", "heat", "rank")
+    # A cell's two entries are the same cell: every query's fused cells are these, in this
+    # order, whichever memory it chose, so they share one array (and a region's mask of it,
+    # `views._restricted`).
+    fused_cells = cells[first_entry]
+    fused_cells.flags.writeable = False
     out = []
     for s, m in zip(stm, ltm, strict=True):
         rank = np.concatenate([s.rank, m.rank])
@@ -1180,7 +1185,7 @@ def fuse_memories_many(stm: list[CellScores], ltm: list[CellScores]) -> list[Cel
         # of `fuse_memories` puts NaN last).
         better = paired & ((b > a) | (np.isnan(a) & ~np.isnan(b)))
         chosen = np.where(better, other_entry, first_entry)
-        out.append(CellScores(cells=cells[chosen], resolution_m=s.resolution_m, **{
+        out.append(CellScores(cells=fused_cells, resolution_m=s.resolution_m, **{
             f: np.concatenate([getattr(s, f), getattr(m, f)])[chosen] for f in fields}))
     return out
 
