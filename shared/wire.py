@@ -96,7 +96,7 @@ from crossmaps.shared.tiles import TileLayout
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 """2: `RoverStats` says whether a rover is placed and how many submaps it has; trajectory
 corrections. 3: targets carry a calibrated probability, replies say `found`. 4: score and
 text-query requests may ask for the heatmap on a grid of their own (`HeatmapGrid`: XYZ tiles,
@@ -106,8 +106,10 @@ agreement with them over its negative phrases (shared/negatives.py) for the cali
 probability. 6: a sharded question's third phase, `directions`: each shard sends the cell
 directions of the merged targets in its regions (`ShardDirections`), so that a split map's
 targets take the same calibrated probability as one map's; a shard's candidates say its
-region size (`ShardCandidates.region_cells`). A peer of another version is
-refused as ``schema_version``."""
+region size (`ShardCandidates.region_cells`). 7: cells that a correction moves across a shard
+border migrate to their new owner (`CellMigration`, acknowledged by `MigrationAck`), and a
+shard's candidates name the regions whose cells it is handing over (`ShardCandidates.
+handover_regions`). A peer of another version is refused as ``schema_version``."""
 DEFAULT_PREFIX = "crossmaps"
 MSGPACK_ENCODING = "application/msgpack"
 """Zenoh encoding of every payload; `encoding_of` adds the message type and version as schema."""
@@ -1155,6 +1157,8 @@ class ScoreReply(Message):
 
 
 MAX_SHARD_SAMPLE = 4 * 1024 * 1024
+MAX_HANDOVER_REGIONS = 4096
+"""Most regions a shard names as being handed over."""
 """Most cosines one shard sends for a background quantile, per memory (16 MiB of float32)."""
 ShardPhase = Literal["background", "answer", "directions"]
 """background: a shard's cosines for the quantile every shard's ranks take; answer: its best
@@ -1303,8 +1307,14 @@ class ShardCandidates(Message):
     region_cells: Annotated[int, IntIn(1, 2**31 - 1)] | None = None
     """The side in cells of the shard's regions (`ShardConfig`): the query service computes
     the owners too, and refuses to judge candidates by regions of another size."""
+    handover_regions: Annotated[bytes, MaxBytes(MAX_HANDOVER_REGIONS * 16)] = b""
+    """The regions (little-endian int64 x, y pairs) whose cells this shard is handing over
+    to their new owner and that owner has not acknowledged (`CellMigration`): until then the
+    owner answers there without them, and the answer is flagged."""
 
     def _validate(self) -> None:
+        if len(self.handover_regions) % 16:
+            raise WireError("shape", "handover_regions must be whole int64 x, y pairs")
         if len(self.cells) != 16 * self.count:
             raise WireError("shape", f"cells hold {len(self.cells)} bytes, {self.count} "
                                      f"cells need {16 * self.count}")
@@ -1320,6 +1330,157 @@ class ShardCandidates(Message):
         return (np.frombuffer(self.cells, "<i8").astype(np.int64).reshape(-1, 2),
                 *(np.frombuffer(getattr(self, name), "<f4").astype(np.float32)
                   for name in ("rank", "heat", "confidence")))
+
+    def handover_array(self) -> NDArray[np.int64]:
+        """(n, 2) int64 regions being handed over."""
+        return np.frombuffer(self.handover_regions, "<i8").astype(np.int64).reshape(-1, 2)
+
+
+MAX_MIGRATION_CELLS = 4096
+"""Most cells one `CellMigration` carries (a layer's cells for one owner go in several)."""
+MIGRATED_STATE: tuple[tuple[str, str], ...] = (
+    ("s_norm", "<f4"), ("weight", "<f4"), ("coherence_weight", "<f4"), ("count", "<u4"),
+    ("viewpoints", "u1"), ("passes", "u1"), ("top_m", "<f2"), ("first_seen_s", "<f8"),
+    ("last_seen_s", "<f8"), ("mean_seen_s", "<f8"))
+"""A migrated cell's state besides its direction: every field of a chunk row (the mapper's
+`cells.SCALAR_FIELDS`) but its slot's `local`, which the cell gives; each field's array
+follows the last, in this order."""
+_STATE_ITEMSIZE = sum(np.dtype(kind).itemsize for _, kind in MIGRATED_STATE)
+_DIRECTION_ITEMSIZE = {"float16": 2, "float32": 4, "int8": 1}
+LayerDtype = Literal["float16", "float32", "int8"]
+
+
+@_record
+class CellMigration(Message):
+    """Cells of one layer (a rover's piece, named by its start, or its settled layers; one
+    memory) that a correction moved into a region of another shard, with their full state,
+    sent by the shard that held them to the region's owner (`Keys.shard_migrate`): `cells`
+    (map-frame cells of the layer, little-endian int64 x, y), `direction` (the stored rows:
+    float16, float32 or int8 codes), `code_scale` (int8's float32 scales, else empty) and
+    `state` (`MIGRATED_STATE`'s arrays one after another). `map_T_layer` is the sender's
+    placement of the layer: the receiver takes the cells only under the same one (else it
+    has not seen the correction yet, and refuses until it has). `migration_id` names it for
+    good: the sender keeps it in its map file until acknowledged and sends it again after a
+    restart, so the receiver that holds that id already does not apply it twice."""
+
+    TYPE: ClassVar[str] = "cell_migration"
+    MAX_BYTES: ClassVar[int] = MAX_MIGRATION_CELLS * (16 + MAX_EMBEDDING_DIM * 4 + 64) + 4096
+
+    migration_id: InstanceId
+    sender: InstanceId
+    receiver: InstanceId
+    rover_id: RoverId
+    memory: Literal["stm", "ltm"]
+    settled: Flag
+    piece_start_s: Stamp | None
+    """The piece's first submap's start (None: the rover's first piece, which starts at the
+    beginning of time); unused for the settled layers."""
+    map_T_layer: Pose
+    dim: Dim
+    dtype: LayerDtype
+    count: Annotated[int, IntIn(1, MAX_MIGRATION_CELLS)]
+    cells: Annotated[bytes, MaxBytes(MAX_MIGRATION_CELLS * 16)]
+    direction: Annotated[bytes, MaxBytes(MAX_MIGRATION_CELLS * MAX_EMBEDDING_DIM * 4)]
+    code_scale: Annotated[bytes, MaxBytes(MAX_MIGRATION_CELLS * 4)]
+    state: Annotated[bytes, MaxBytes(MAX_MIGRATION_CELLS * 64)]
+
+    def _validate(self) -> None:
+        n = self.count
+        checks = (("cells", self.cells, 16 * n),
+                  ("direction", self.direction, n * self.dim * _DIRECTION_ITEMSIZE[self.dtype]),
+                  ("code_scale", self.code_scale, 4 * n if self.dtype == "int8" else 0),
+                  ("state", self.state, n * _STATE_ITEMSIZE))
+        for name, data, size in checks:
+            if len(data) != size:
+                raise WireError("shape", f"{name} holds {len(data)} bytes, {n} cells need {size}")
+        if self.sender == self.receiver:
+            raise WireError("fields", "a shard migrates cells to another shard, not itself")
+        arrays = self.state_arrays()
+        floats = [a for a in (*arrays.values(), self.direction_array(), self.code_scale_array())
+                  if a.dtype.kind == "f"]
+        if not all(np.all(np.isfinite(a)) for a in floats):
+            raise WireError("range", "a migrated cell's values must be finite")
+        cells = self.cells_array()
+        if np.unique(cells, axis=0).shape[0] != n:
+            raise WireError("fields", "a migration holds a cell twice")
+
+    def cells_array(self) -> NDArray[np.int64]:
+        """(count, 2) int64 layer cells."""
+        return np.frombuffer(self.cells, "<i8").astype(np.int64).reshape(-1, 2)
+
+    def direction_array(self) -> NDArray[np.generic]:
+        """(count, dim) stored rows in the layer's dtype."""
+        kind = {"float16": "<f2", "float32": "<f4", "int8": "i1"}[self.dtype]
+        out = np.frombuffer(self.direction, kind).reshape(-1, self.dim)
+        return out.astype(out.dtype.newbyteorder("="))
+
+    def code_scale_array(self) -> NDArray[np.float32]:
+        return np.frombuffer(self.code_scale, "<f4").astype(np.float32)
+
+    def state_arrays(self) -> dict[str, NDArray[np.generic]]:
+        """Each field of `MIGRATED_STATE`, (count,) in native byte order."""
+        out, at = {}, 0
+        for name, kind in MIGRATED_STATE:
+            dt = np.dtype(kind)
+            size = dt.itemsize * self.count
+            out[name] = np.frombuffer(self.state[at:at + size], dt).astype(
+                dt.newbyteorder("="))
+            at += size
+        return out
+
+    def map_T_layer_matrix(self) -> NDArray[np.float64]:
+        return np.asarray(self.map_T_layer, np.float64).reshape(4, 4)
+
+    @classmethod
+    def build(cls, *, migration_id: str, sender: str, receiver: str, rover_id: str,
+              memory: str, settled: bool, piece_start_s: float | None,
+              map_T_layer: NDArray[np.floating], cells: NDArray[np.integer],
+              arrays: dict[str, NDArray[np.generic]]) -> CellMigration:
+        """From a layer's cells and their chunk-row arrays (`direction`, `code_scale` where
+        int8, and every field of `MIGRATED_STATE`)."""
+        direction = np.asarray(arrays["direction"])
+        dtype = {"f2": "float16", "f4": "float32", "i1": "int8"}.get(
+            f"{direction.dtype.kind}{direction.dtype.itemsize}")
+        if dtype is None or direction.ndim != 2:
+            raise WireError("type", f"direction rows of {direction.dtype} cannot migrate")
+        scale = (np.ascontiguousarray(arrays["code_scale"], "<f4").tobytes()
+                 if dtype == "int8" else b"")
+        return cls(
+            migration_id=migration_id, sender=sender, receiver=receiver, rover_id=rover_id,
+            memory=memory, settled=settled, piece_start_s=piece_start_s,
+            map_T_layer=np.asarray(map_T_layer, np.float64), dim=int(direction.shape[1]),
+            dtype=dtype, count=int(direction.shape[0]),
+            cells=np.ascontiguousarray(cells, "<i8").tobytes(),
+            direction=np.ascontiguousarray(direction, direction.dtype.newbyteorder("<"))
+            .tobytes(), code_scale=scale,
+            state=b"".join(np.ascontiguousarray(arrays[name], kind).tobytes()
+                           for name, kind in MIGRATED_STATE))
+
+
+MigrationStatus = Literal["applied", "duplicate", "refused"]
+"""applied: committed to the receiver's map file now; duplicate: it held that id already
+(committed before); refused: not taken (`reason`), the sender keeps the cells and asks again."""
+
+
+@_record
+class MigrationAck(Message):
+    """A receiver's answer to a `CellMigration`: `applied` or `duplicate` once the cells are
+    committed on its side (the sender may let them go), `refused` with a reason otherwise
+    (``pose``: it has not seen the correction that moved them yet; ``layer``: it holds no
+    such piece yet; ``shape``: another embedding width or dtype; ``no_map``: no map yet)."""
+
+    TYPE: ClassVar[str] = "migration_ack"
+    MAX_BYTES: ClassVar[int] = 1024
+
+    migration_id: InstanceId
+    receiver: InstanceId
+    status: MigrationStatus
+    cells: Count
+    reason: Annotated[str, Chars(1, 64)] | None = None
+
+    def _validate(self) -> None:
+        if (self.status == "refused") != (self.reason is not None):
+            raise WireError("fields", "a refusal, and it alone, gives a reason")
 
 
 @_record
@@ -1926,6 +2087,12 @@ class Keys:
         if shard_id != ANY:
             _validate_instance_id(shard_id, "shard_id")
         return f"{self.prefix}/mapper/{shard_id}/score"
+
+    def shard_migrate(self, shard_id: str) -> str:
+        """Queryable of a mapper shard: CellMigration -> MigrationAck (cells a correction
+        moved into its regions, from the shard that held them)."""
+        _validate_instance_id(shard_id, "shard_id")
+        return f"{self.prefix}/mapper/{shard_id}/migrate"
 
     def query(self) -> str:
         """Queryable of the query service: TextQueryRequest -> ScoreReply."""

@@ -300,10 +300,10 @@ def assert_same_map(a: FleetMap, b: FleetMap) -> None:
         {r: (s.frames_fused, s.last_stamp_s) for r, s in b.rovers.items()}
 
 
-@pytest.fixture(scope="module")
-def stream():
-    """The drifting square's first 80 frames, projected, for shard b of three (regions of one
-    8-cell chunk), placed at the identity."""
+def drifting_square(count: int):
+    """The drifting square's first `count` frames, projected (regions of one 8-cell chunk's
+    config): (config, dim, [(stamp_s, projected, odom_T_camera, trajectory or None)]), each
+    loop closure's trajectory correction with the frame it comes with."""
     oracle = LabelOracleEmbedder()
     world = SimWorld(scenario_from_toml(DRIFTING_SQUARE))
     config = small_config().replace(fusion={"resolution_m": 0.1, "chunk_cells": 8})
@@ -311,15 +311,23 @@ def stream():
                                     world.intrinsics.height)
     frames = []
     for i, frame in enumerate(world):
-        if i >= 80:
+        if i >= count:
             break
         tiles = oracle.embed_tiles([FrameForEncoding(frame.rgb, frame.class_image,
                                                      frame.class_names, frame.stamp_s)], layout)
         frames.append((frame.stamp_s, project(config, frame.stamp_s, frame.depth_m,
                                               frame.intrinsics, frame.odom_T_camera, tiles[0],
-                                              layout), frame.odom_T_camera))
-    return config, oracle.dim, frames, MapperShard("b", ShardConfig(shard_ids=SHARDS,
-                                                                    region_chunks=1), config)
+                                              layout), frame.odom_T_camera, frame.trajectory))
+    return config, oracle.dim, frames
+
+
+@pytest.fixture(scope="module")
+def stream():
+    """The drifting square's first 80 frames, projected, for shard b of three (regions of one
+    8-cell chunk), placed at the identity (its loop closures left out)."""
+    config, dim, frames = drifting_square(80)
+    return config, dim, [f[:3] for f in frames], MapperShard(
+        "b", ShardConfig(shard_ids=SHARDS, region_chunks=1), config)
 
 
 @pytest.mark.parametrize("history_from", [30, 45])

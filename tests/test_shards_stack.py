@@ -2,8 +2,9 @@
 mapper and three mapper shards (a, b, c; regions of one chunk, 3.2 m), each a process of its
 own on 127.0.0.1, fed by one simulated rover; a query service process with `--shards a,b,c`
 answers over Zenoh and HTTP. The same stream reaches all four mappers, so the shards' merged
-answers must equal the whole mapper's: targets exactly, heatmaps within float tolerance. Then
-shard b is killed (SIGKILL): the answer comes back within the deadline, flagged partial, with
+answers must equal the whole mapper's: targets exactly, heatmaps within float tolerance, and
+still after a correction that moves cells across borders (they migrate between the shards).
+Then shard b is killed (SIGKILL): the answer comes back within the deadline, flagged partial, with
 b's regions named."""
 
 from __future__ import annotations
@@ -159,6 +160,54 @@ def test_three_shards_answer_as_one_mapper(stack, memory):
     query = next(dict(h.counters) for h in MapClient(session).health("query"))
     assert query["shards.directions_short"] == 0 and query["shards.candidates_not_theirs"] == 0
     assert query["shards.region_mismatch"] == 0
+
+
+def test_a_correction_across_borders_migrates_and_the_answers_stay_the_one_mappers(stack):
+    """A correction moves rover0's evidence 2.3 m east, 1.1 m north and 5 degrees: every
+    mapper applies it, each shard hands the cells that left its regions over to their owners
+    (Zenoh gets, committed by the receiver before it acknowledges), and once every outbox is
+    empty the shards hold the whole map's cells between them and answer as it does."""
+    session = stack[3]
+    client = MapClient(session)
+    rover = next(r for r in client.stats().rovers if r.rover_id == "rover0")
+    c, s = np.cos(np.radians(5.0)), np.sin(np.radians(5.0))
+    moved = np.array([[c, -s, 0, 2.3], [s, c, 0, 1.1], [0, 0, 1, 0], [0, 0, 0, 1]])
+    before = {n: _counters(session, n).get("corrections", 0) for n in ("mapper", *SHARDS)}
+    correction = wire.MapCorrection(rover_id="rover0", stamp_s=rover.last_stamp_s + 1.0,
+                                    map_T_odom=moved)
+    session.put(wire.Keys().correction("rover0"), wire.encode(correction))
+    deadline = time.monotonic() + 60
+    while True:
+        counters = {n: _counters(session, n) for n in ("mapper", *SHARDS)}
+        applied = all(counters[n].get("corrections", 0) > before[n] for n in counters)
+        if applied and sum(counters[n]["migrations_pending"] for n in SHARDS) == 0:
+            break
+        assert time.monotonic() < deadline, (counters, stack[2].logs())
+        time.sleep(0.2)
+    parts = [counters[n] for n in SHARDS]
+    received = sum(p["shard.migrated_cells_in"] for p in parts)
+    assert received > 0 and received == sum(p["shard.migrated_cells_out"] for p in parts)
+    assert sum(p["cells_stm"] for p in parts) == counters["mapper"]["cells_stm"]
+    assert sum(p["cells_ltm"] for p in parts) == counters["mapper"]["cells_ltm"]
+    print(f"migrated {received} cells between the shards")
+    _, vectors = client.embed_text(list(TEXTS))
+    found = 0
+    for text, vector in zip(TEXTS, vectors, strict=True):
+        for memory in ("stm", "fused"):
+            want = client.score(vector, memory=memory, top_k=5, include_heatmap=True)
+            got = _ask(session, text, memory, 5)
+            assert [(t.x_m, t.y_m) for t in got.targets] == \
+                [(t.x_m, t.y_m) for t in want.targets]
+            np.testing.assert_allclose([(t.score, t.confidence) for t in got.targets],
+                                       [(t.score, t.confidence) for t in want.targets],
+                                       rtol=0, atol=1e-6)
+            assert got.cells_scored == want.cells_scored
+            found += bool(want.targets)
+            if want.heatmap is not None:
+                np.testing.assert_allclose(got.heatmap.array(), want.heatmap.array(), rtol=0,
+                                           atol=1e-6, equal_nan=True)
+    assert found >= 2
+    assert not _coverage(stack[1])["shards"]["handover_regions"]
 
 
 def test_a_killed_shard_makes_the_answer_partial_within_the_deadline(stack):

@@ -168,6 +168,20 @@ def samples() -> list[wire.Message]:
                              heat=b"", confidence=b"", heatmap=None, cells_scored=0,
                              resolution_m=0.1, target_separation_m=0.5, map_stamp_s=None,
                              region_cells=128),
+        wire.CellMigration.build(  # int8 codes with their scales
+            migration_id="b-7", sender="b", receiver="c", rover_id="r1", memory="stm",
+            settled=False, piece_start_s=None, map_T_layer=np.eye(4),
+            cells=np.array([[-1, 2], [0, 0], [9, -9]]),
+            arrays={"direction": rng.integers(-127, 128, (3, 16)).astype(np.int8),
+                    "code_scale": np.full(3, 0.01, np.float32),
+                    **{name: np.arange(3).astype(kind) for name, kind in wire.MIGRATED_STATE}}),
+        wire.MigrationAck(migration_id="b-7", receiver="c", status="refused", cells=3,
+                          reason="layer"),
+        wire.ShardCandidates(shard_id="b", request_id="q-1", count=0, cells=b"", rank=b"",
+                             heat=b"", confidence=b"", heatmap=None, cells_scored=0,
+                             resolution_m=0.1, target_separation_m=0.5, map_stamp_s=None,
+                             region_cells=32,
+                             handover_regions=np.array([[0, -1]], "<i8").tobytes()),
     ]
 
 
@@ -213,7 +227,7 @@ def _decodes_or_refuses(payload: bytes, expected: type[wire.Message]) -> None:
 
 def test_every_message_type_has_a_sample() -> None:
     assert {type(m) for m in SAMPLES} == set(wire.MESSAGE_TYPES.values())
-    assert len(wire.MESSAGE_TYPES) == 27
+    assert len(wire.MESSAGE_TYPES) == 29
 
 
 @pytest.mark.parametrize("message", SAMPLES, ids=lambda m: type(m).__name__)

@@ -146,56 +146,73 @@ def golden_messages() -> list[wire.Message]:
                              heat=b"", confidence=b"", heatmap=None, cells_scored=0,
                              resolution_m=0.1, target_separation_m=0.5, map_stamp_s=None,
                              region_cells=32),
+        wire.CellMigration.build(
+            migration_id="a-0f", sender="a", receiver="b", rover_id="r1", memory="stm",
+            settled=False, piece_start_s=2.5, map_T_layer=np.eye(4),
+            cells=np.array([[1, -2], [3, 4]]),
+            arrays={"direction": np.array([[0.6, 0.8], [1.0, 0.0]], np.float16),
+                    **{name: np.array([1, 2], kind) for name, kind in wire.MIGRATED_STATE}}),
+        wire.MigrationAck(migration_id="a-0f", receiver="b", status="applied", cells=2),
+        wire.MigrationAck(migration_id="a-0f", receiver="b", status="refused", cells=2,
+                          reason="pose"),
+        wire.ShardCandidates(shard_id="b", request_id="q-1", count=0, cells=b"", rank=b"",
+                             heat=b"", confidence=b"", heatmap=None, cells_scored=0,
+                             resolution_m=0.1, target_separation_m=0.5, map_stamp_s=None,
+                             region_cells=32,
+                             handover_regions=np.array([[0, -1]], "<i8").tobytes()),
     ]
 
 
 GOLDEN_SHA256 = [
-    # Wire version 6, byte for byte: a change here is a change older peers would not read, and
-    # needs a SCHEMA_VERSION of its own. Version 6 added the shards' directions phase
-    # (ShardScoreRequest.target_cells, ShardDirections); version 5 the score reply's target
-    # directions (version 5's digests are in this file at e6fa2e0, version 4's at 61cacd5,
-    # version 3's at 415f1f4, version 2's at 5f033fd, version 1's at 6d52ab2).
-    "0a8ffb485b198010c8a307ecc1da508a90864fb50516da4735545231acd569d9",  # frame
-    "0b0f7a5a396b3ce3a9d15d4f68aa69c0df9e2f792a992da8b313b83333c2829b",  # frame
-    "32e2071c6dcb3cd2abc5e35c4c5b88785f68cc8da67d4ed06aa7b200941a3e37",  # tile_embeddings
-    "f075f7d3ff85ee08437d7045203bce602593db02fd4837e7fcbc6e8e28b929e7",  # map_correction
-    "fc60861f26fe449662f70178d58c4dd9dcb85164e28e8bc45b42a003b858cea0",  # map_correction
-    "76811d90ed342d234c3a73183be6ca3b13c1885e2911a8b86665f7c0e1cf544e",  # map_update
-    "9f00b5bfeeb382cf6e2cdcfa7911ce3a1fa4df7bf1da95d2450d90478438d688",  # map_update
-    "032938e8b911bc7313b7a9d910ee22525db630705c5afec2c913429f3259359e",  # text_embedding_request
-    "24f24873cae25d7219f1d90503bf37568e59bbc2453abea6a1c4a1ce62205ab9",  # text_embedding_reply
-    "b7ae7e2c90fcc5fe5dbfbce450b0faa932fde809c49e160efb75a49308a989b7",  # text_embedding_reply
-    "cd0aa1303b02e1cbe59d15fbed34241438bcb2a3e9f73a7f39cc9083570544cc",  # score_request
-    "2ad35fc280f903653a45e74601b0f6d7266f5d8189abf21cddd2050d03e2cf3e",  # score_request
-    "407076b01990e3d95da0c401e390d893f15508b91fdc31af22c3283e3e33eea4",  # text_query_request
-    "b940f964280aa653bee96dd1a9185cb8021a328bf6786faf672314c320235144",  # text_query_request
-    "e27bb4eaf4cba2c76114d07cbcc4280ef03270324064441fd6fd05b30ce71e77",  # score_reply
-    "b09a304c6b82f852683df8057fbe314b70aa890dd6c61b3d15326128c59aa5c3",  # score_reply
-    "f1c4b335e6d18fbe4c0393528bb51136dcb1815b59953f7db2e8afbc13b86554",  # map_stats_request
-    "a0926cc43eb265cdf4431a96adce97306b94bc182792b7da88703de732852b3e",  # map_stats
-    "23c01a386994df77305efe40f5e33739c598ac12a25b2dc4a77445e97af9d2ae",  # map_stats
-    "df258121cce62b7222c6528d0339cc1219bea4865ac491c99f88b79b8d132524",  # health_request
-    "b22ab706738ed44adecb2faeaab7f16072225eb3c9ed392387cc24aba4245726",  # service_health
-    "d3c48ba50b269e7111ff14e6d4e4e5512d90a9bd0bbf40023542122d9eeaa1e1",  # rover_poses_request
-    "21dd776c495f3e96d9ca2f086729a2782f53810efac29a2e5227b695b22358dc",  # rover_poses
-    "6fdf43e123ec57a05a1e53054c5cf33f689ddba8c872cfb329c29636ce66c68e",  # rover_poses
-    "dfcf44576f0116ab5291af42ecd723d7346e5bcbf20b69b9cb2b73f897604c0c",  # landmarks_request
-    "2887441ffbcbc0c76585a9f50f34862ed0a4d36ff5791c7f209ab80b14eb69fc",  # landmarks
-    "29205af233682ba17402ddd6957992caaac937dca1c046585615b1a0b8f878e8",  # landmarks
-    "a6353a3a683385d5bac98744fdcdf3051ee8187ecca2f82315a2eabb1c9af275",  # trajectory_correction
-    "44136230a6eb4e88108691e071bf9ca1091c7cfe3775294466a55bddaf62ab31",  # view_request
-    "0792fabee182e39dc96966ac7662a60d75bdc18ad1179cd03095fc939f802f26",  # view_reply
-    "3d959e545fb2377466b77036dbfc7dff305088e6af05e0281a5c364d75cafaf0",  # view_answer
-    "e9bdeb01bc9f919323d025af0195dd9282a143f7fac5f13c0f739e7e23e7f7ce",  # confidence_request
-    "1b91f12e184864bf8e83f01d7416f0e1455f736dd99dd1da9db3ea3ae022bc60",  # confidence_grid
-    # Added in version 4 (new types, no older peer sends them): the mapper shards' questions.
-    "9154039c434dc12ef80c76899e123e0a0c84b9531290c0f9b00e3624b8d0fa97",  # shard_score_request
-    "2b59a13f7df3db120c309f029382b697e06652e15a6002c98386c11a112e4bef",  # shard_background
-    "0b46374230f15135b6588551eef73ba47521456361356e4bfe7b8a1e5f4098e8",  # shard_candidates
-    # Added in version 6: the directions phase.
-    "5ccf047ac53c179ab01af14a0ad89eabf2c3493e2e5029afb0c375abac5f5ba3",  # shard_score_request
-    "6ca29f1f52140921bafec6267558d7577ad41fe9bedb9ea06ea350bfcfac7bd5",  # shard_directions
-    "efb26b69720505948a77c0bf14d0976131b6aafa415c2013056095ee0b626251",  # shard_candidates
+    # Wire version 7, byte for byte: a change here is a change older peers would not read, and
+    # needs a SCHEMA_VERSION of its own. Version 7 added the shards' hand-over of cells across
+    # borders (CellMigration, MigrationAck, ShardCandidates.handover_regions); version 6 the
+    # directions phase (version 6's digests are in this file at 85926f0, version 5's at
+    # e6fa2e0, version 4's at 61cacd5, version 3's at 415f1f4, version 2's at 5f033fd,
+    # version 1's at 6d52ab2).
+    "6f5281dfb43aa0d4809f32f4053d0498d6aa98d5371b0d2c3f162389f4674e26",  # frame
+    "81681f5197aced4190fecc557f48f43e76282acc5d85b1af1621bb38da7a60e6",  # frame
+    "bca0d66c786ddab3908d3002cf39da5d293724312ae90c094a20ef34764846d6",  # tile_embeddings
+    "57764bade96bc2b8d1510adc7cde3f2606ac448c10cb3651918e2498813f2f2f",  # map_correction
+    "2dfb71f9ecd7af5d10d664024ab8be66697b96ebc703e9de0b026e6e537c2b15",  # map_correction
+    "9a3aa36e20cb25da79c4d10108660ce68dfefc1a56420324b93b91ff245ba0d0",  # map_update
+    "1006f22351ba79f23fecd6ac3581579cab5b7f577808514a5ecd62bcd67a7bc2",  # map_update
+    "558af594aae0fa20a0c2febf05dd67675d77e6e21a2190e581ffaca46c03ad27",  # text_embedding_request
+    "7d0dd55ef387912c13af6c490caea3b17424c4977464bc056a9d18bc8ee0e9a3",  # text_embedding_reply
+    "6502ae9647ea92696cda39e5cf031379bda8322376217057385d28704b81580f",  # text_embedding_reply
+    "e12783ae3a948a79778f9f159290684532d5eecd18c3d997b5335542ca49bb4e",  # score_request
+    "3f82e8881d53da5c72c57131b801491a0463df1e3e508e79f9f3d4825ad177a9",  # score_request
+    "34924fd47d21649bb1521130b44d116d5e99adb1f994a746de76e3415b0c19b3",  # text_query_request
+    "0692b9a88af11c796478da35ed2273aa57a0d00b0846ca87602566920ddd0a38",  # text_query_request
+    "affe91df0579248bc71d3f22c71e4a52ad15ab4998af2ae4796b5caed0b72cb4",  # score_reply
+    "d41f188b9df8940590236639f78b9339bd7fb32f1c3f37471a7e72db389a8f8c",  # score_reply
+    "f77fba4366c732296d6101c2c5efd7653ff3313d1b9ab6e053eb5521d3320d1c",  # map_stats_request
+    "9f8fe72d4be1a056049cdb05aa589e4ce0a55d4c25baa6aca20b75c97011afb0",  # map_stats
+    "a83072858e91bc40277a8b25c91d95cdbd49322e01bff25ff5e719a1368fc4a3",  # map_stats
+    "be2b927b1b14a02bdb8221583c9425e2f50d4e9770106cf39cd81ee21a5ea7ec",  # health_request
+    "61971f2f2d6274733e7a7322f8abd18c7682a02e8106e0822af46a4da85a1fa0",  # service_health
+    "a4809b2c85b3c082cca48a34c9e3503a1f9bd558cacc625fa4d6c74363e08ed5",  # rover_poses_request
+    "967b9c4c72b0942f8c7e8eba40a85d06a2caacf04fc4478c6341dcd6c7de6b70",  # rover_poses
+    "45055096baccec0b9d6871f07187475b227b3f02ca5a64f711441b58d1ac9bb5",  # rover_poses
+    "d99dc85fa872e7eb0c2c54225ec0e0099878f4627c4813fa053750448f06136c",  # landmarks_request
+    "af2143302b0428579e731586d809d1b316fbe0f2f0cc76c39e451413d155c899",  # landmarks
+    "214e0262a0fc1241b8834e4620b9af19d8e20ec87d5b2da860869a1fefd97bda",  # landmarks
+    "ef8035548e29877114cf70c89d17d04f9e651cbbcdb6fe4fc78c3c0787813e3a",  # trajectory_correction
+    "97880e389d74f153075d25a62df7cbeef6b7873dae4157ff8de51b99a2fc642e",  # view_request
+    "80d49dcd00d6d8bec7b036bef67cdb1eb996c5cdb701197e3662159fcdc5ef07",  # view_reply
+    "827278f75d526c1c1929eca36a06337fd2cbe144aa1f388e144695c6a03731b0",  # view_answer
+    "2af3517ce057d70950181843ca94518c8dd72372169ceeb609c0a500f82ce5d6",  # confidence_request
+    "197e2c3f5afeb491d27e1e38d29a28ecc71a458165736e4c8d3f089f06397b77",  # confidence_grid
+    "f30bfef8a068e3799ba000bd1088fa155da48b235fa693432ee0100a9cd74a56",  # shard_score_request
+    "bea9c8b71a7b42474595f9478e5557b38deccf171f0f899b728a0bef33520f54",  # shard_background
+    "e182439c6203661d26fb883660e64ee3564da818c20cfea0eb3a23ad3cf81462",  # shard_candidates
+    "3d6ec592b7e11bb8883b480b7742f1d2e89c3717a336a7b7558c64eaa6b00a0f",  # shard_score_request
+    "d22de46edcb4ed5dd544d931f0f023fe3adf97bab6392b13bbdbddcbc7281a30",  # shard_directions
+    "690ee2cb386e2aabd775b098881b7007df393c57ed61d1b98d1a21cb0966fb72",  # shard_candidates
+    "076ee59b308f7f4fbbb4c8997d1550d43b1334852311d0f030ab988fa2013566",  # cell_migration
+    "e7b6f4fe71d7cb560bd54ab7b3bd8358e19dbd44752de72e102b22680174971c",  # migration_ack
+    "d99abc63b7d397ab9d76ad239466b2eaa22cab4b892cf37e371ec1d35cfa8c15",  # migration_ack
+    "ed271f87b613e984cd7875c7b31bb7d10329315f02c9a0d60cedbba62c06b0fe",  # shard_candidates
 ]
 
 

@@ -24,12 +24,23 @@ answers that came back within the deadline flagged partial with the missing shar
 same number of site cells at the oracle's width in its files, so that it restores as long):
 `frames_lost_on_shard_kill` and `frames_doubled_on_shard_kill` compare its file with a whole
 mapper's that never died, `killed_shard_cells_unlike_whole` its cells with the whole map's,
-bit for bit. Not reported: `migrated_cells` (migration across borders is not built).
+bit for bit.
+
+Between the two, a correction moves one rover's layer (`MIGRATION_SHIFT_M` east and north, a
+few degrees of yaw) across region borders: every mapper applies it, each shard hands the cells
+that left its regions over to their new owners (`services/mapper/migration.py`), and once
+every shard's outbox is empty the questions are asked again: `migrated_cells` the cells the
+shards received (and acknowledged), `migration_s` how long from the correction until the
+last was acknowledged, `answers_equal_after_migration` whether the targets of both are the
+same places, with their scores and confidences within float32 rounding (a moved cell's
+accumulations sum in another order in another chunk), `handover_answers_flagged` the
+answers, asked while the outboxes were not empty, that named regions in hand-over.
 """
 
 from __future__ import annotations
 
 import gc
+import math
 import signal
 import statistics
 import tempfile
@@ -44,6 +55,8 @@ from crossmaps.bench.probe import machine_probe_ms
 from crossmaps.tools.procs import free_port, services, sim_bridge_argv
 
 MODEL_ID = "bench:shards"
+MIGRATION_SHIFT_M = (3.3, 1.7, 4.0)
+"""The correction that moves a rover's layer across borders: metres east, north, degrees."""
 DEADLINE_S = 120.0
 """A question's deadline: a pass over millions of cells on a busy 2-core VM takes seconds."""
 
@@ -283,6 +296,57 @@ def _commit_site(root: Path, cells: int, ids: tuple[str, ...], config) -> None:
             TEXT_DIM, model, "site")
 
 
+def _shifted(pose: np.ndarray) -> np.ndarray:
+    """`MIGRATION_SHIFT_M` applied to a placement (in the map frame)."""
+    dx, dy, yaw = MIGRATION_SHIFT_M
+    c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+    shift = np.array([[c, -s, 0, dx], [s, c, 0, dy], [0, 0, 1, 0], [0, 0, 0, 1]], float)
+    return shift @ np.asarray(pose, float)
+
+
+def _migrate(session, client, ids: tuple[str, ...], pose: np.ndarray, ask,
+             timeout_s: float = DEADLINE_S) -> dict:
+    """Publish a correction of rover0 to `pose` (all of its evidence), ask while the shards
+    hand over, and wait until every mapper applied it and every outbox is empty."""
+    import zenoh
+
+    from crossmaps.shared import wire
+
+    keys = wire.Keys()
+    correction = wire.MapCorrection(rover_id="rover0", stamp_s=1.0, map_T_odom=pose)
+    began = time.perf_counter()
+    session.put(keys.correction("rover0"), wire.encode(correction),
+                encoding=zenoh.Encoding(wire.encoding_of(wire.MapCorrection)))
+    deadline = time.monotonic() + timeout_s
+    flagged = asked = 0
+    while True:
+        counters = {h.instance_id: dict(h.counters) for h in client.health("mapper")}
+        applied = all(counters.get(n, {}).get("corrections", 0) >= 1 for n in ("mapper", *ids))
+        pending = sum(counters.get(n, {}).get("migrations_pending", 0) for n in ids)
+        if applied and pending == 0:
+            break
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the hand-over did not end: {counters}")
+        if applied and asked < 3:  # an answer meanwhile names the regions in hand-over
+            asked += 1
+            flagged += bool(ask().handover_regions)
+        time.sleep(0.05)
+    return {"migrated_cells": sum(counters[n].get("shard.migrated_cells_in", 0) for n in ids),
+            "migration_s": round(time.perf_counter() - began, 2),
+            "migrations_duplicate": sum(counters[n].get("shard.migrations_duplicate", 0)
+                                        for n in ids),
+            "handover_answers_flagged": flagged}
+
+
+def _same_targets(a, b) -> bool:
+    """The same places, their scores and confidences within float32 rounding."""
+    return bool(a) and len(a) == len(b) and all(
+        (x.x_m, x.y_m) == (y.x_m, y.y_m) and math.isclose(x.score, y.score, rel_tol=1e-6,
+                                                          abs_tol=1e-7)
+        and math.isclose(x.confidence, y.confidence, rel_tol=1e-6, abs_tol=1e-7)
+        for x, y in zip(a, b, strict=True))
+
+
 def _questions(protos: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
     kinds = FLOOR_KINDS + WALL_KINDS + rng.integers(0, OBJECT_KINDS, count)
     dim = protos.shape[1]
@@ -326,6 +390,7 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
         whole_cells = _commit(root / "whole.sqlite",
                               [(p.layer, p.map_T_layer) for p in placed], config, dim)
         commit_s = time.perf_counter() - start
+        moved_pose = _shifted(placed[0].map_T_layer)
         del placed
         gc.collect()
         endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -381,6 +446,15 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
                 done = phase_ms()
                 phases = {name: round((done[name] - warmed[name]) / (len(ids) * queries), 1)
                           for name in done}
+                probe = _questions(protos, 1, rng)[0]
+                migration = _migrate(session, client, ids, moved_pose,
+                                     lambda: sharded(probe)[0])
+                equal_after = True
+                for q in _questions(protos, queries, rng):
+                    one, split = single(q)[0], sharded(q)[0]
+                    equal_after &= _same_targets(one.targets, split.reply.targets)
+                    equal_after &= not split.partial and not split.handover_regions
+                migration["answers_equal_after_migration"] = bool(equal_after)
                 procs.kill(ids[-1])
                 partial, partial_ms = sharded(_questions(protos, 1, rng)[0])
                 flagged = int(partial.partial and partial.missing_shards == (ids[-1],)
@@ -400,6 +474,7 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
         "speedup": round(p50_single / p50_sharded, 2),
         "shard_background_ms_mean": phases["background"],
         "shard_answer_ms_mean": phases["answer"],
+        **migration,
         "partial_answers_flagged": flagged, "partial_answer_ms": round(partial_ms, 1),
         **kill,
         "build_s": round(build_s, 1), "commit_s": round(commit_s, 1),

@@ -456,6 +456,12 @@ def sample_messages() -> list[wire.Message]:
         wire.ShardDirections(shard_id="a", request_id="q1",
                              cells=np.array([[1, -2]], "<i8").tobytes(),
                              directions=wire.TargetDirections.build(rng.normal(size=(1, 8)))),
+        wire.CellMigration.build(  # a settled layer's cells, float32 rows
+            migration_id="s0-1", sender="s0", receiver="s1", rover_id="r2", memory="ltm",
+            settled=True, piece_start_s=None, map_T_layer=np.eye(4), cells=np.array([[5, 5]]),
+            arrays={"direction": rng.normal(size=(1, 8)).astype(np.float32),
+                    **{name: np.ones(1, kind) for name, kind in wire.MIGRATED_STATE}}),
+        wire.MigrationAck(migration_id="s0-1", receiver="s1", status="duplicate", cells=1),
     ]
     missing = set(wire.MESSAGE_TYPES.values()) - {type(m) for m in messages}
     if missing:  # a new message type needs a seed here

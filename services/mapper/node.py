@@ -141,6 +141,12 @@ class WaitedLock:
         self._lock.release()
 
 
+MIGRATION_RETRY_S = 1.0
+"""How often a shard sends again the cells its receivers have not acknowledged."""
+MIGRATION_TIMEOUT_S = 10.0
+"""How long a shard waits for a receiver to commit and acknowledge one migration."""
+
+
 def target_directions(fleet: FleetMap, targets: Sequence[Target],
                       request: wire.ScoreRequest) -> wire.TargetDirections | None:
     """The targets' cell directions (`FleetMap.directions`), for the query service's agreement
@@ -248,6 +254,10 @@ class MapperNode:
         the rest owed after a pass that others waited for (`_run_views`)."""
         self._viewer = threading.Thread(target=self._run_views, name="mapper-views",
                                         daemon=True)
+        self._migrate_wake = threading.Event()
+        self._migrator = threading.Thread(target=self._run_migrations, name="mapper-migrate",
+                                          daemon=True)
+        """A shard's sender of cells handed over across borders (`migration.py`)."""
         self.membership = (Membership(config.shards.shard_ids, config.shards.rejoin_hold_s,
                                       own=config.shard_id)
                            if config.shard_id is not None and config.shards.sharded
@@ -294,6 +304,11 @@ class MapperNode:
             chunks = store.load_into(fleet)
             for rover_id, points in store.load_tracks(self.trajectories.max_points).items():
                 self.trajectories.restore(rover_id, points)
+            if self.shard is not None:
+                outbox, applied = store.load_migrations()
+                self.shard.migrations.restore(outbox, applied, self.shard.ownership(),
+                                              self.config.mapping.fusion.resolution_m)
+                self._migrate_wake.set()  # a restarted sender sends its outbox again
             self.writer = BackgroundCommitter(store)
             self.restored_stamps = {r.rover_id: r.last_stamp_s for r in fleet.rovers.values()
                                     if math.isfinite(r.last_stamp_s)}
@@ -348,6 +363,8 @@ class MapperNode:
         if self.shard is not None:
             self._declared += [
                 s.declare_queryable(keys.shard_score(self.shard.shard_id), self._on_shard_query),
+                s.declare_queryable(keys.shard_migrate(self.shard.shard_id),
+                                    self._on_migration),
                 s.liveliness().declare_token(keys.shard_alive(self.shard.shard_id))]
             if self.membership is not None:
                 # The others' tokens (those up now first, as history): who owns what.
@@ -370,6 +387,8 @@ class MapperNode:
         self._thread.start()
         self._scorer.start()
         self._viewer.start()
+        if self.shard is not None and self.config.shards.sharded:
+            self._migrator.start()
         logger.info("mapper ready (store: %s)", self.config.store_path or "memory only")
         return self
 
@@ -414,7 +433,8 @@ class MapperNode:
     def close(self) -> None:
         self._stop.set()
         self._views_wake.set()
-        for thread in (self._thread, self._scorer, self._viewer):
+        self._migrate_wake.set()
+        for thread in (self._thread, self._scorer, self._viewer, self._migrator):
             if thread.is_alive():
                 thread.join(timeout=10)
         for entity in self._declared:
@@ -606,14 +626,93 @@ class MapperNode:
                 self.drops.add("correction_invalid")
                 return
             self.corrections_applied += 1
+            handed = self.shard.hand_over(self.fleet) if self.shard is not None else []
+        if handed:
+            # Sent once the outbox (and the cells gone from the chunks) is durable here: a
+            # sender that died after sending would otherwise restore the cells it sent.
+            if not self._commit_now():
+                logger.error("shard %s: the hand-over's commit failed; sent once committed",
+                             self.shard.shard_id)
+            self._migrate_wake.set()
         self._mark_views(None, time.time())  # a correction may move anything
 
     def _commit(self) -> None:
         """Snapshot what changed and hand it to the writer (if it is idle; else next time)."""
         if self.writer is None or self.fleet is None or not self.writer.idle():
             return
-        self.writer.submit(*snapshot_dirty(self.fleet), self.trajectories.take_unsaved())
+        migrations = None if self.shard is None else self.shard.migrations.take_unsaved()
+        self.writer.submit(
+            *snapshot_dirty(self.fleet), self.trajectories.take_unsaved(), migrations,
+            None if not migrations else functools.partial(self.shard.migrations.committed,
+                                                          migrations))
         self._last_commit = time.monotonic()
+
+    def _commit_now(self) -> bool:
+        """Commit what changed and wait until it is durable (the hand-over's steps); True
+        without a map file (nothing to wait for: the outbox may be sent at once)."""
+        writer = self.writer
+        if writer is None:
+            if self.shard is not None:
+                self.shard.migrations.committed(self.shard.migrations.take_unsaved(), True)
+            return True
+        with self.lock:  # no other commit can come between: this one holds what is unsaved
+            if not writer.flush():
+                return False
+            errors = writer.errors
+            self._commit()
+        return writer.flush() and writer.errors == errors
+
+    # -- cells across borders (`migration.py`) --------------------------------------------
+
+    def _on_migration(self, query: zenoh.Query) -> None:
+        self._pool.submit(self._receive, query)
+
+    def _receive(self, query: zenoh.Query) -> None:
+        """Cells handed over to this shard: applied under the map lock, committed, then
+        acknowledged (a duplicate is acknowledged at once: it was committed before)."""
+        assert self.shard is not None
+        try:
+            message = wire.decode(query.payload.to_bytes() if query.payload else b"",
+                                  wire.CellMigration)
+        except wire.WireError as exc:
+            self.drops.record(exc)
+            query.reply_err(f"{exc.reason}: {exc}"[:300])
+            return
+        with self.lock:
+            ack = self.shard.receive(self.fleet, message)
+        if ack.status == "applied" and not self._commit_now():
+            query.reply_err("commit failed")
+            return
+        query.reply(query.key_expr, wire.encode(ack),
+                    encoding=zenoh.Encoding(wire.encoding_of(wire.MigrationAck)))
+
+    def _run_migrations(self) -> None:
+        """Send the outbox to each receiver (a Zenoh get to its queryable) until it is
+        acknowledged: at once after a hand-over, again every `MIGRATION_RETRY_S`."""
+        assert self.shard is not None
+        while not self._stop.is_set():
+            self._migrate_wake.wait(MIGRATION_RETRY_S)
+            self._migrate_wake.clear()
+            for message in self.shard.migrations.sendable():
+                if self._stop.is_set():
+                    return
+                try:
+                    replies = self.session.get(
+                        self.keys.shard_migrate(message.receiver), payload=wire.encode(message),
+                        encoding=zenoh.Encoding(wire.encoding_of(wire.CellMigration)),
+                        timeout=MIGRATION_TIMEOUT_S)
+                    for reply in replies:
+                        if reply.ok is None:
+                            logger.warning("migration %s refused by %s: %s",
+                                           message.migration_id, message.receiver,
+                                           reply.err.payload.to_string()[:200])
+                            continue
+                        ack = wire.decode(reply.ok.payload.to_bytes(), wire.MigrationAck)
+                        if ack.migration_id == message.migration_id:
+                            self.shard.migrations.acknowledged(ack)
+                except (zenoh.ZError, wire.WireError) as exc:
+                    logger.warning("migration %s to %s: %s", message.migration_id,
+                                   message.receiver, exc)
 
     # -- views ----------------------------------------------------------------------------
 
@@ -1243,8 +1342,15 @@ METRICS = (
            "frames_held: frames of a history its map file already held, skipped; "
            "departures and returns: shards' tokens seen go and come back, unknown_tokens: "
            "tokens of shards not configured; taken_cells_dropped: cells fused for a gone "
-           "shard, dropped once it was back).",
+           "shard, dropped once it was back; migrated_cells_out and migrated_cells_in: "
+           "cells a correction moved across a border, handed over and acknowledged, and "
+           "received; migrations_duplicate: hand-overs received again, not applied twice; "
+           "migrations_refused: received and refused here, migrations_refused_there: sent "
+           "and refused, both asked again).",
            prefix=True, label="kind"),
+    Series("migrations_pending", "crossmaps_mapper_migrations_pending",
+           "A shard's hand-overs of cells across borders not yet acknowledged (its outbox).",
+           kind="gauge"),
     Series("submaps.", "crossmaps_mapper_submap_events_total",
            "What corrections did to the rovers' submaps, by event (map_T_odom, trajectory, "
            "submaps_reanchored, interpolated, splits, kept_whole, settled, "

@@ -35,8 +35,10 @@ its own file and the publishers' histories; the taker stops fusing them and drop
 fused there (`shard.taken_cells_dropped`): migrating it back would count twice every frame
 the owner's history replay fused too. A shard always fuses its own regions.
 
-What is not built: migration of cells that a correction moves across a border (such a cell is
-answered by the shard whose region it now lies in, from the evidence that shard holds).
+Corrections across borders (`migration.py`): after a correction, the cells of this shard's
+placed layers that now lie in another shard's region are taken out and handed over to that
+shard over Zenoh (`hand_over`, `receive`), acknowledged once committed on its side; until
+then the answers name those regions (`handover_regions`).
 """
 
 from __future__ import annotations
@@ -52,9 +54,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from crossmaps.services.mapper.cells import Chunk
 from crossmaps.services.mapper.fleet import FleetMap
 from crossmaps.services.mapper.fusion import ProjectedFrame
+from crossmaps.services.mapper.migration import Migrations, take_unowned
 from crossmaps.services.mapper.scoring import (
     CellScores,
     candidate_count,
@@ -180,6 +182,10 @@ class MapperShard:
         self._owned_cache: tuple[NDArray[np.int64], Ownership, NDArray[np.bool_]] | None = None
         self.taken_cells_dropped = 0
         """Cells this shard fused for a gone shard and dropped once that shard was back."""
+        self._home = Ownership.from_config(config, mapping.fusion.chunk_cells)
+        """The owners over every configured shard: where handed-over cells go."""
+        self.migrations = Migrations(self.shard_id)
+        """Cells handed over across borders after corrections, both ways (`migration.py`)."""
         self.points_kept = 0
         self.points_left = 0
         self.questions = 0
@@ -239,6 +245,25 @@ class MapperShard:
         if kept == len(frame):
             return frame
         return frame.subset(keep)
+
+    def hand_over(self, fleet: FleetMap | None) -> list[wire.CellMigration]:
+        """After a correction (the caller holds the map lock): the cells of this shard's
+        placed layers that now lie in other shards' regions, taken out and kept in the
+        outbox until their owners acknowledge them; returns the migrations to send. The
+        cells of a gone shard's home regions go to that shard (they wait until it is back,
+        flagged), not to the shard that took its regions: a taker drops what it holds there
+        once the owner is back. A taker keeps the moved cells that land in regions it took,
+        and drops them with the rest on the owner's return (`follow`)."""
+        if fleet is None:
+            return []
+        return self.migrations.hand_over(fleet, self._fusing,
+                                         self.mapping.fusion.resolution_m, self._home)
+
+    def receive(self, fleet: FleetMap | None, message: wire.CellMigration
+                ) -> wire.MigrationAck:
+        """Cells handed over to this shard (the caller holds the map lock; acknowledge once
+        the next commit is durable)."""
+        return self.migrations.receive(fleet, message)
 
     # -- questions ----------------------------------------------------------------------
 
@@ -311,8 +336,11 @@ class MapperShard:
         (it started since, or dropped it) is scored now."""
         began = time.perf_counter()
         try:
+            regions = self.migrations.handover_regions()[:wire.MAX_HANDOVER_REGIONS]
             return replace(self._answer(fleet, request, executor),
-                           region_cells=self._fusing.region_cells)
+                           region_cells=self._fusing.region_cells,
+                           handover_regions=np.asarray(regions, "<i8").reshape(-1, 2)
+                           .tobytes())
         finally:
             self.answer_ms += (time.perf_counter() - began) * 1e3
 
@@ -383,40 +411,16 @@ class MapperShard:
                 "shard.background_ms": int(self.background_ms),
                 "shard.answer_ms": int(self.answer_ms),
                 "shard.taken_cells_dropped": self.taken_cells_dropped,
+                **self.migrations.counters(),
                 **({} if self.membership is None else self.membership.counters())}
 
 
 def drop_unowned(fleet: FleetMap, ownership: Ownership, shard_id: str) -> int:
     """Remove from every placed layer the cells that, placed in the map, lie outside the
-    regions `shard_id` owns (a taken region whose owner is back); an unplaced rover's layers
-    are kept whole, as every shard keeps them. The kept cells keep their slots' order and
-    their chunks' places (a chunk left with none goes), so what the shard answers for its own
-    regions is unchanged; the chunks are marked dirty, so the map file loses the dropped cells
-    at the next commit."""
-    res = fleet.config.fusion.resolution_m
-    dropped = 0
-    for rover in fleet.rovers.values():
-        for memory in ("stm", "ltm"):
-            for layer, pose in rover.layers(memory):
-                if pose is None or not layer.chunks:
-                    continue
-                changed = []
-                for key, chunk in list(layer.chunks.items()):
-                    if chunk.size == 0:
-                        continue
-                    keep = ownership.mask(place_cells(chunk.cells(), res, pose), shard_id)
-                    if bool(keep.all()):
-                        continue
-                    dropped += int(keep.size - keep.sum())
-                    if not keep.any():  # the row goes from the map file with it
-                        del layer.chunks[key]
-                    else:
-                        arrays = {name: a[keep] for name, a in chunk.arrays().items()}
-                        layer.chunks[key] = Chunk.from_arrays(key, layer.chunk_cells, arrays)
-                    changed.append(key)
-                if changed:
-                    layer.mark_dirty(changed)
-    return dropped
+    regions `shard_id` owns (a taken region whose owner is back: migrating them back would
+    count twice what the owner's history replay fuses), as `migration.take_unowned` takes
+    them; returns how many."""
+    return sum(int(out.cells.shape[0]) for out in take_unowned(fleet, ownership, shard_id))
 
 
 def _kept(scores: CellScores, mask: NDArray[np.bool_]) -> CellScores:

@@ -25,7 +25,7 @@ import queue
 import sqlite3
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from crossmaps.services.mapper.cells import SCALAR_FIELDS, CellLayer, Chunk
 from crossmaps.services.mapper.fleet import FleetMap, Layers, RoverState
+from crossmaps.services.mapper.migration import MigrationRecords
 from crossmaps.services.mapper.submaps import Piece, Submap, Track
 from crossmaps.shared.config import MappingConfig
 
@@ -104,6 +105,24 @@ CREATE TABLE tracks (
 );
 """
 """`tracks`: each rover's thinned camera track in its odom frame (`overview.Trajectories`)."""
+
+_MIGRATION_TABLES = """
+CREATE TABLE IF NOT EXISTS migrations_out (
+    migration_id TEXT PRIMARY KEY,
+    receiver TEXT NOT NULL,
+    payload BLOB NOT NULL
+);
+CREATE TABLE IF NOT EXISTS migrations_in (
+    migration_id TEXT PRIMARY KEY,
+    sender TEXT NOT NULL,
+    cells INTEGER NOT NULL
+);
+"""
+"""A shard's hand-over of cells across a border (`migration.py`): `migrations_out`, the
+cells it took out of its layers and has not seen acknowledged (an encoded `CellMigration`,
+written in the transaction that deletes them from its chunks); `migrations_in`, the ids it
+applied, written with the cells they brought. Made on opening a file for writing (a file of
+before has none: no schema change), absent ones read as empty."""
 
 
 TrackPoint = tuple[str, float, float, float, float]
@@ -216,6 +235,7 @@ class MapStore:
             self._db.executescript(_SCHEMA)
             self._put_meta({"model_id": model_id, "dim": str(dim),
                             "config": json.dumps(config.to_dict(), sort_keys=True)})
+        self._db.executescript(_MIGRATION_TABLES)
         self._check_model(model_id, dim)
 
     def _check_model(self, model_id: str, dim: int) -> None:
@@ -236,9 +256,10 @@ class MapStore:
         return _Transaction(self._db)
 
     def commit(self, chunks: list[ChunkRecord], rovers: list[RoverRecord],
-               tracks: Sequence[TrackPoint] = ()) -> None:
-        """Write changed chunks, rover records and new track points in one transaction
-        (durable on return)."""
+               tracks: Sequence[TrackPoint] = (),
+               migrations: MigrationRecords | None = None) -> None:
+        """Write changed chunks, rover records, new track points and a shard's hand-over
+        records in one transaction (durable on return)."""
         rows = [(c.rover_id, c.piece_id, c.memory, c.key[0], c.key[1], c.cells,
                  *(c.arrays[name] for name in _ARRAY_COLUMNS)) for c in chunks if c.arrays]
         removed = [(c.rover_id, c.piece_id, c.memory, c.key[0], c.key[1]) for c in chunks
@@ -268,6 +289,25 @@ class MapStore:
             if tracks:
                 self._db.executemany("INSERT OR REPLACE INTO tracks VALUES (?, ?, ?, ?, ?)",
                                      tracks)
+            if migrations:
+                self._db.executemany("INSERT OR REPLACE INTO migrations_out VALUES (?, ?, ?)",
+                                     migrations.outbox)
+                self._db.executemany("DELETE FROM migrations_out WHERE migration_id = ?",
+                                     [(m,) for m in migrations.done])
+                self._db.executemany("INSERT OR IGNORE INTO migrations_in VALUES (?, ?, ?)",
+                                     migrations.applied)
+
+    def load_migrations(self) -> tuple[list[tuple[str, bytes]], list[str]]:
+        """A shard's outbox (id, encoded `CellMigration`) and the ids it applied."""
+        tables = {row[0] for row in self._db.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if "migrations_out" not in tables:
+            return [], []
+        outbox = [(str(m), bytes(p)) for m, p in self._db.execute(
+            "SELECT migration_id, payload FROM migrations_out ORDER BY rowid")]
+        applied = [str(m) for (m,) in self._db.execute(
+            "SELECT migration_id FROM migrations_in")]
+        return outbox, applied
 
     def load_tracks(self, last: int) -> dict[str, list[tuple[float, float, float, float]]]:
         """Per rover, its newest `last` track points (stamp_s, x_m, y_m, yaw_rad), oldest
@@ -437,8 +477,7 @@ class BackgroundCommitter:
         self.errors = 0
         self._idle = threading.Event()
         self._idle.set()
-        self._work: queue.Queue[tuple[list[ChunkRecord], list[RoverRecord],
-                                      Sequence[TrackPoint]] | None] = queue.Queue(maxsize=1)
+        self._work: queue.Queue[tuple | None] = queue.Queue(maxsize=1)
         self._thread = threading.Thread(target=self._run, name="map-writer", daemon=True)
         self._thread.start()
 
@@ -446,10 +485,13 @@ class BackgroundCommitter:
         return self._idle.is_set()
 
     def submit(self, chunks: list[ChunkRecord], rovers: list[RoverRecord],
-               tracks: Sequence[TrackPoint] = ()) -> None:
-        """Hand a snapshot over; call only when `idle()`."""
+               tracks: Sequence[TrackPoint] = (),
+               migrations: MigrationRecords | None = None,
+               done: Callable[[bool], None] | None = None) -> None:
+        """Hand a snapshot over; call only when `idle()`. `done` is told, on the writer's
+        thread, whether the commit is durable."""
         self._idle.clear()
-        self._work.put((chunks, rovers, tracks))
+        self._work.put((chunks, rovers, tracks, migrations, done))
 
     def flush(self, timeout_s: float = 30.0) -> bool:
         return self._idle.wait(timeout_s)
@@ -462,12 +504,17 @@ class BackgroundCommitter:
 
     def _run(self) -> None:
         while (item := self._work.get()) is not None:
+            *snapshot, done = item
             start = time.perf_counter()
+            ok = False
             try:
-                self.store.commit(*item)
+                self.store.commit(*snapshot)
                 self.commits += 1
+                ok = True
             except sqlite3.Error:
                 logger.exception("map commit failed")
                 self.errors += 1
             self.commit_ms_total += (time.perf_counter() - start) * 1e3
+            if done is not None:
+                done(ok)
             self._idle.set()

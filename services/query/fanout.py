@@ -72,6 +72,9 @@ class FanOutAnswer:
     taken_regions: tuple[Region, ...] = ()
     """The gone shards' regions inside the box of the answering shards' cells, grown by a
     region: answered by the shard that took them, from what it fused since."""
+    handover_regions: tuple[Region, ...] = ()
+    """Regions whose cells a correction moved from one shard to another and whose hand-over
+    is not acknowledged yet (`migration.py`): their owner answers there without them."""
 
     @property
     def partial(self) -> bool:
@@ -99,6 +102,8 @@ class ShardFanOut:
         self._live: Ownership = self.ownership
         self.partial_answers = 0
         self.taken_answers = 0
+        self.handover_answers = 0
+        """Answers with regions in hand-over between shards (`FanOutAnswer.handover_regions`)."""
         self.region_mismatch = 0
         """Answers whose shards' region size was not this service's (a configuration error)."""
         self.directions_short = 0
@@ -112,6 +117,7 @@ class ShardFanOut:
         and what its membership saw."""
         return {"shards.partial_answers": self.partial_answers,
                 "shards.taken_answers": self.taken_answers,
+                "shards.handover_answers": self.handover_answers,
                 "shards.candidates_not_theirs": self.candidates_not_theirs,
                 "shards.directions_short": self.directions_short,
                 "shards.region_mismatch": self.region_mismatch,
@@ -198,8 +204,12 @@ class ShardFanOut:
         taken = self._regions_of(gone, box, self.ownership)
         if taken:
             self.taken_answers += 1
+        handover = tuple(sorted({(int(r[0]), int(r[1])) for a in second.values()
+                                 for r in a.handover_array()}))
+        if handover:
+            self.handover_answers += 1
         return FanOutAnswer(reply, answered, missing, self._missing_regions(missing, box, live),
-                            exact, gone, taken)
+                            exact, gone, taken, handover)
 
     def _with_directions(self, session: zenoh.Session, reply: wire.ScoreReply, base: dict,
                          asked: set[str], deadline: float) -> wire.ScoreReply:

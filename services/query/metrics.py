@@ -60,7 +60,7 @@ class QueryMetrics:
             "Failed requests to an upstream service, by service and kind "
             "(unavailable, timeout, error; partial: a sharded answer without a live shard's "
             "part; taken: one with a gone shard's regions answered by the shards that took "
-            "them).",
+            "them; handover: one with regions whose cells are moving between shards).",
             ("service", "kind"), registry=registry)
         self.cache = prometheus_client.Counter(
             "crossmaps_query_text_cache_total",

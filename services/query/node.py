@@ -496,6 +496,8 @@ class QueryService:
                            ",".join(answer.missing_shards), len(answer.missing_regions))
         if answer.taken_regions:
             self.metrics.upstream_errors.labels("mapper", "taken").inc()
+        if answer.handover_regions:
+            self.metrics.upstream_errors.labels("mapper", "handover").inc()
         return answer
 
     def stats(self) -> wire.MapStats:

@@ -114,7 +114,8 @@ async def post_query(body: QueryRequest, service: ServiceDep, limiter: LimiterDe
         missing_shards=list(fanned.missing_shards),
         missing_regions=[tuple(r) for r in fanned.missing_regions],
         gone_shards=list(fanned.gone_shards),
-        taken_regions=[tuple(r) for r in fanned.taken_regions])
+        taken_regions=[tuple(r) for r in fanned.taken_regions],
+        handover_regions=[tuple(r) for r in fanned.handover_regions])
     answer = QueryResponse.from_wire(reply, coverage)
     return Response(answer.model_dump_json(), media_type="application/json")
 

@@ -127,6 +127,10 @@ class ShardCoverage(BaseModel):
         description="The gone shards' regions inside the box of the answering shards' "
                     "cells: answered by the shard that took each, from only what it fused "
                     "since the owner's token went (short evidence).")
+    handover_regions: list[tuple[int, int]] = Field(
+        default_factory=list,
+        description="Regions whose cells a correction moved from one shard to another and "
+                    "whose hand-over is not acknowledged yet: answered without those cells.")
 
 
 class QueryResponse(BaseModel):
