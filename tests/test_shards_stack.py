@@ -162,34 +162,31 @@ def test_three_shards_answer_as_one_mapper(stack, memory):
     assert query["shards.region_mismatch"] == 0
 
 
-def test_a_correction_across_borders_migrates_and_the_answers_stay_the_one_mappers(stack):
-    """A correction moves rover0's evidence 2.3 m east, 1.1 m north and 5 degrees: every
-    mapper applies it, each shard hands the cells that left its regions over to their owners
-    (Zenoh gets, committed by the receiver before it acknowledges), and once every outbox is
-    empty the shards hold the whole map's cells between them and answer as it does."""
+def _correct_and_compare(stack, pose: np.ndarray, stamp_s: float) -> int:
+    """Publish a correction of all of rover0's evidence to `pose`, wait until every mapper
+    applied it and every shard's outbox is empty, then compare the shards' cells and merged
+    answers with the whole mapper's; returns the cells the shards received."""
     session = stack[3]
     client = MapClient(session)
-    rover = next(r for r in client.stats().rovers if r.rover_id == "rover0")
-    c, s = np.cos(np.radians(5.0)), np.sin(np.radians(5.0))
-    moved = np.array([[c, -s, 0, 2.3], [s, c, 0, 1.1], [0, 0, 1, 0], [0, 0, 0, 1]])
-    before = {n: _counters(session, n).get("corrections", 0) for n in ("mapper", *SHARDS)}
-    correction = wire.MapCorrection(rover_id="rover0", stamp_s=rover.last_stamp_s + 1.0,
-                                    map_T_odom=moved)
+    before = {n: _counters(session, n) for n in ("mapper", *SHARDS)}
+    correction = wire.MapCorrection(rover_id="rover0", stamp_s=stamp_s, map_T_odom=pose)
     session.put(wire.Keys().correction("rover0"), wire.encode(correction))
     deadline = time.monotonic() + 60
     while True:
         counters = {n: _counters(session, n) for n in ("mapper", *SHARDS)}
-        applied = all(counters[n].get("corrections", 0) > before[n] for n in counters)
+        applied = all(counters[n].get("corrections", 0) > before[n].get("corrections", 0)
+                      for n in counters)
         if applied and sum(counters[n]["migrations_pending"] for n in SHARDS) == 0:
             break
         assert time.monotonic() < deadline, (counters, stack[2].logs())
         time.sleep(0.2)
-    parts = [counters[n] for n in SHARDS]
-    received = sum(p["shard.migrated_cells_in"] for p in parts)
-    assert received > 0 and received == sum(p["shard.migrated_cells_out"] for p in parts)
-    assert sum(p["cells_stm"] for p in parts) == counters["mapper"]["cells_stm"]
-    assert sum(p["cells_ltm"] for p in parts) == counters["mapper"]["cells_ltm"]
-    print(f"migrated {received} cells between the shards")
+    received, sent = (sum(counters[n][f"shard.migrated_cells_{way}"]
+                          - before[n].get(f"shard.migrated_cells_{way}", 0) for n in SHARDS)
+                      for way in ("in", "out"))
+    assert received > 0 and received == sent
+    assert sum(counters[n]["shard.migrations_duplicate"] for n in SHARDS) == 0
+    assert sum(counters[n]["cells_stm"] for n in SHARDS) == counters["mapper"]["cells_stm"]
+    assert sum(counters[n]["cells_ltm"] for n in SHARDS) == counters["mapper"]["cells_ltm"]
     _, vectors = client.embed_text(list(TEXTS))
     found = 0
     for text, vector in zip(TEXTS, vectors, strict=True):
@@ -208,6 +205,22 @@ def test_a_correction_across_borders_migrates_and_the_answers_stay_the_one_mappe
                                            atol=1e-6, equal_nan=True)
     assert found >= 2
     assert not _coverage(stack[1])["shards"]["handover_regions"]
+    return received
+
+
+def test_a_correction_across_borders_migrates_and_the_answers_stay_the_one_mappers(stack):
+    """A correction moves rover0's evidence 2.3 m east, 1.1 m north and 5 degrees: every
+    mapper applies it, each shard hands the cells that left its regions over to their owners
+    (Zenoh gets, committed by the receiver before it acknowledges), and once every outbox is
+    empty the shards hold the whole map's cells between them and answer as it does. A second
+    correction puts rover0 back where its bridge placed it (the identity, sim rover 0): the
+    cells migrate back, and the map is again the one the later tests expect."""
+    rover = next(r for r in MapClient(stack[3]).stats().rovers if r.rover_id == "rover0")
+    c, s = np.cos(np.radians(5.0)), np.sin(np.radians(5.0))
+    moved = np.array([[c, -s, 0, 2.3], [s, c, 0, 1.1], [0, 0, 1, 0], [0, 0, 0, 1]])
+    there = _correct_and_compare(stack, moved, rover.last_stamp_s + 1.0)
+    back = _correct_and_compare(stack, np.eye(4), rover.last_stamp_s + 2.0)
+    print(f"migrated {there} cells between the shards, and {back} back")
 
 
 def test_a_killed_shard_makes_the_answer_partial_within_the_deadline(stack):
@@ -217,7 +230,8 @@ def test_a_killed_shard_makes_the_answer_partial_within_the_deadline(stack):
         whole = http.post("/api/v1/query", json=body).json()
         assert whole["shards"] == {"partial": False, "shards_answered": list(SHARDS),
                                    "missing_shards": [], "missing_regions": [],
-                                   "gone_shards": [], "taken_regions": []}
+                                   "gone_shards": [], "taken_regions": [],
+                                   "handover_regions": []}
         processes.running["shard-b"].kill()
         processes.running["shard-b"].wait()
         killed = time.monotonic()
