@@ -67,7 +67,8 @@ class Split:
             mine = shard.hand_over(fleet) if self.migrate else []
             assert not shard.migrations.sendable()  # not before its file holds the outbox
             self.commit(shard_id)
-            assert shard.migrations.sendable() == mine
+            assert [m for m, _, _ in shard.migrations.sendable()] == \
+                [m.migration_id for m in mine]
             out += mine
         return out
 

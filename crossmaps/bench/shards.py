@@ -448,7 +448,7 @@ def bench_shards(cells: int = 2_000_000, shards: int = 2, dim: int = 768, querie
                           for name in done}
                 probe = _questions(protos, 1, rng)[0]
                 migration = _migrate(session, client, ids, moved_pose,
-                                     lambda: sharded(probe)[0])
+                                     lambda: sharded(probe)[0], timeout_s=600.0)
                 equal_after = True
                 for q in _questions(protos, queries, rng):
                     one, split = single(q)[0], sharded(q)[0]

@@ -261,7 +261,11 @@ def merge_rows(fleet: FleetMap, layer: CellLayer, decays: bool, cells: NDArray[n
 
 @dataclass
 class _Sent:
-    message: wire.CellMigration
+    """An outbox entry: the encoded migration (kept once: a big hand-over holds its cells'
+    rows here until acknowledged) and what the outbox needs to know of it."""
+
+    receiver: str
+    count: int
     payload: bytes
     regions: frozenset[tuple[int, int]]
     durable: bool = False
@@ -319,7 +323,8 @@ class Migrations:
                 out.append(message)
                 payload = wire.encode(message)
                 with self._lock:
-                    self._outbox[message.migration_id] = _Sent(message, payload, regions)
+                    self._outbox[message.migration_id] = _Sent(
+                        message.receiver, message.count, payload, regions)
                     self._unsaved.outbox.append((message.migration_id, message.receiver,
                                                  payload))
         if out:
@@ -328,16 +333,18 @@ class Migrations:
         return out
 
     def pending(self) -> list[wire.CellMigration]:
-        """The outbox: taken out and not acknowledged."""
+        """The outbox: taken out and not acknowledged (decoded)."""
         with self._lock:
-            return [sent.message for sent in self._outbox.values()]
+            payloads = [sent.payload for sent in self._outbox.values()]
+        return [wire.decode(p, wire.CellMigration) for p in payloads]
 
-    def sendable(self) -> list[wire.CellMigration]:
-        """The outbox entries committed here (`committed`): to send, or send again. One
-        sent before its sender's file held it could be restored into the sender's layers
-        after a crash and so be held twice."""
+    def sendable(self) -> list[tuple[str, str, bytes]]:
+        """(id, receiver, encoded migration) of the outbox entries committed here
+        (`committed`): to send, or send again. One sent before its sender's file held it
+        could be restored into the sender's layers after a crash and so be held twice."""
         with self._lock:
-            return [sent.message for sent in self._outbox.values() if sent.durable]
+            return [(m, sent.receiver, sent.payload) for m, sent in self._outbox.items()
+                    if sent.durable]
 
     def committed(self, records: MigrationRecords, ok: bool) -> None:
         """A commit of `records` (`take_unsaved`) is durable (`ok`), or failed: its records
@@ -358,14 +365,14 @@ class Migrations:
         deletes it); refused keeps it. Returns whether it went."""
         with self._lock:
             sent = self._outbox.get(ack.migration_id)
-            if sent is None or ack.receiver != sent.message.receiver:
+            if sent is None or ack.receiver != sent.receiver:
                 return False
             if ack.status == "refused":
                 self.refusals += 1
                 return False
             del self._outbox[ack.migration_id]
             self._unsaved.done.append(ack.migration_id)
-            self.cells_out += sent.message.count
+            self.cells_out += sent.count
             return True
 
     def handover_regions(self) -> list[tuple[int, int]]:
@@ -383,7 +390,8 @@ class Migrations:
                 regions = frozenset((int(r[0]), int(r[1])) for r in np.unique(
                     ownership.regions_of(place_cells(message.cells_array(), resolution_m,
                                                      message.map_T_layer_matrix())), axis=0))
-                self._outbox[migration_id] = _Sent(message, payload, regions, durable=True)
+                self._outbox[migration_id] = _Sent(message.receiver, message.count, payload,
+                                                   regions, durable=True)
 
     # -- receiver ------------------------------------------------------------------------
 

@@ -693,26 +693,24 @@ class MapperNode:
         while not self._stop.is_set():
             self._migrate_wake.wait(MIGRATION_RETRY_S)
             self._migrate_wake.clear()
-            for message in self.shard.migrations.sendable():
+            for migration_id, receiver, payload in self.shard.migrations.sendable():
                 if self._stop.is_set():
                     return
                 try:
                     replies = self.session.get(
-                        self.keys.shard_migrate(message.receiver), payload=wire.encode(message),
+                        self.keys.shard_migrate(receiver), payload=payload,
                         encoding=zenoh.Encoding(wire.encoding_of(wire.CellMigration)),
                         timeout=MIGRATION_TIMEOUT_S)
                     for reply in replies:
                         if reply.ok is None:
-                            logger.warning("migration %s refused by %s: %s",
-                                           message.migration_id, message.receiver,
-                                           reply.err.payload.to_string()[:200])
+                            logger.warning("migration %s refused by %s: %s", migration_id,
+                                           receiver, reply.err.payload.to_string()[:200])
                             continue
                         ack = wire.decode(reply.ok.payload.to_bytes(), wire.MigrationAck)
-                        if ack.migration_id == message.migration_id:
+                        if ack.migration_id == migration_id:
                             self.shard.migrations.acknowledged(ack)
                 except (zenoh.ZError, wire.WireError) as exc:
-                    logger.warning("migration %s to %s: %s", message.migration_id,
-                                   message.receiver, exc)
+                    logger.warning("migration %s to %s: %s", migration_id, receiver, exc)
 
     # -- views ----------------------------------------------------------------------------
 
