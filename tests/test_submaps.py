@@ -443,3 +443,20 @@ def test_merge_layer_adds_decayed_accumulators():
     assert cell["count"][0] == 2 and cell["viewpoints"][0] == 3
     assert cell["last_seen_s"][0] == 30.0 and cell["first_seen_s"][0] == 0.0
     assert cell["mean_seen_s"][0] == pytest.approx((2.0 * 0.0 + 1.0 * 30.0) / 3.0)
+
+
+@pytest.mark.parametrize("tops_m,merged_m", [((1.5,), 1.5), ((1.5, 0.25), 1.5),
+                                             ((0.25, 1.5), 1.5)])
+def test_merge_layer_keeps_the_highest_top(tops_m, merged_m):
+    # A settled cell stands as high as the highest evidence merged into it, a cell new to the
+    # settled layer as high as its own (it came out 0 before: seeing through never judged it).
+    fusion = small_config().fusion
+    into = CellLayer(2, fusion.resolution_m, fusion.chunk_cells, "float32")
+    for stamp, top_m in enumerate(tops_m):
+        layer = CellLayer(2, fusion.resolution_m, fusion.chunk_cells, "float32")
+        frame = ProjectedFrame(float(stamp), np.array([[0, 0]]), np.zeros(1, np.int64),
+                               np.array([1.0]), np.array([[1.0, 0.0]], np.float32),
+                               np.array([1.0, 0.0]), height_m=np.array([top_m], np.float32))
+        fuse_frame(layer, frame, fusion)
+        merge_layer(into, layer, np.eye(4), True, fusion)
+    assert float(into.gather()["top_m"][0]) == pytest.approx(merged_m, abs=1e-3)

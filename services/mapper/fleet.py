@@ -140,7 +140,8 @@ def merge_layer(into: CellLayer, layer: CellLayer, into_T_layer: NDArray[np.floa
     """Add a layer's evidence to `into`, each cell placed by `into_T_layer` with the rounding
     queries use (`scoring.place_cells`), so that the merged layer scores as the two composed:
     accumulators add (STM ones decayed to the later of their stamps first, as a query decays
-    each), masks turn with the transform and OR, counts add, passes take the larger."""
+    each), masks turn with the transform and OR, counts add, passes and tops take the larger
+    (a settled landmark keeps the height that lets seeing through its column judge it)."""
     data = layer.gather()
     if data["cells"].shape[0] == 0:
         return
@@ -188,6 +189,8 @@ def merge_layer(into: CellLayer, layer: CellLayer, into_T_layer: NDArray[np.floa
     np.maximum.at(passes, target, data["passes"])  # the same passes, seen twice: never more
     first_seen = np.where(has_old, old["first_seen_s"], np.inf)
     np.minimum.at(first_seen, target, data["first_seen_s"])
+    top = np.where(has_old, old["top_m"], -np.inf).astype(np.float32)
+    np.maximum.at(top, target, data["top_m"].astype(np.float32))
     s_norm = np.sqrt(np.einsum("ij,ij->i", s_vec, s_vec))
     direction = np.divide(s_vec, s_norm[:, None], out=np.zeros_like(s_vec),
                           where=s_norm[:, None] > 0)
@@ -197,6 +200,7 @@ def merge_layer(into: CellLayer, layer: CellLayer, into_T_layer: NDArray[np.floa
         "count": np.minimum(count, np.iinfo(np.uint32).max).astype(np.uint32),
         "viewpoints": views, "passes": passes, "first_seen_s": first_seen, "last_seen_s": last,
         "mean_seen_s": np.divide(timed, weight, out=last.copy(), where=weight > 0),
+        "top_m": top.astype(np.float16),
     })
 
 
