@@ -285,3 +285,28 @@ def test_two_top1_targets_agree_when_they_send_a_robot_to_the_same_object():
     assert same_object(at(1.6), at(1.6, 0.3), boxes, 0.5)
     assert not same_object(at(1.6, 0.9), at(1.6, -0.9), boxes, 0.5)
     assert not same_object(at(1.6), at(0.0), boxes, 0.5)
+
+
+@pytest.mark.parametrize("overlap", [0.2, None])
+def test_groups_made_a_block_at_a_time_are_those_made_at_once(overlap, monkeypatch):
+    """`_make_groups` works on GROUP_BLOCK_ENTRIES entries (whole groups) at a time: tiny
+    blocks (a group or a few each) give the pairs, rho, weights and zero norms of one block,
+    bit for bit, where layers compose (map tiles) and for a single layer (chunks)."""
+    config = CONFIGS["int8-sampled"]
+    rng = np.random.default_rng(12)
+    placed, _ = room_site(6000, 24, config, rng, overlap=overlap or 0.2)
+    if overlap is None:
+        placed = placed[:1]
+    layers = scoring._occupied(placed)
+    chunks = [chunk for _, layer_chunks in layers for chunk in layer_chunks]
+    state = scoring.ScoringCache().state(layers, 0.0, config)
+    assert (state.columns is None) == (overlap is None)
+    made = {}
+    for block in (1 << 30, 50, 1):
+        monkeypatch.setattr(pruning, "GROUP_BLOCK_ENTRIES", block)
+        made[block] = pruning._make_groups(state, chunks)
+    for block in (50, 1):
+        for name in ("columns", "scale", "pair_bounds", "pair_chunk", "rho", "zero_norm",
+                     "best_weight"):
+            assert np.array_equal(getattr(made[block], name), getattr(made[1 << 30], name)), name
+    assert made[1].pair_chunk.size >= made[1].pair_bounds.size - 1 > 1

@@ -877,3 +877,43 @@ def test_a_maps_target_directions_give_its_cosines():
                 at = [np.flatnonzero((result.scores.cells == c).all(1))[0] for c in cells]
                 want = result.scores.cosine[at]
             assert np.allclose(got @ unit, want, atol=2e-3), (type(m).__name__, memory)
+
+
+def test_a_tile_on_the_chunk_grid_of_a_layer_placed_by_whole_cells_reads_its_own_chunks(
+        torch_on_one_thread):
+    """A layer shifted by whole cells (no turn) lands each cell's centre on its map cell's:
+    a box on its chunk grid reads the chunks inside it (2 x 2 here), not the ring around
+    them, and scores its cells as the full pass; a shift of a fraction of a cell keeps the
+    ring (its cells may land a cell over)."""
+    rng = np.random.default_rng(5)
+    config = MappingConfig()
+    fusion = config.fusion
+    layer = CellLayer(16, fusion.resolution_m, 4, fusion.embedding_dtype)
+    side = 4 * fusion.resolution_m
+    cells = np.stack(np.meshgrid(np.arange(16), np.arange(16), indexing="ij"),
+                     axis=-1).reshape(-1, 2)
+    refs = layer.locate(cells, create=True)
+    for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots, strict=True):
+        chunk = layer.chunks[key]
+        v = rng.normal(size=(members.size, 16))
+        chunk.set_vectors(slots, v / np.linalg.norm(v, axis=1, keepdims=True))
+        chunk.s_norm[slots] = rng.uniform(0.1, 5.0, members.size)
+        chunk.weight[slots] = rng.uniform(0.5, 10.0, members.size)
+        chunk.coherence_weight[slots] = chunk.s_norm[slots] * 2.0
+    box = (side, side, 3 * side, 3 * side)  # chunks (1, 1) to (2, 2), shifted by (0, 0)
+    for shift_cells, expected in ((3, 4), (3.4, 16)):
+        shift = shift_cells * fusion.resolution_m
+        placed = [scoring.PlacedLayer(layer, se2_matrix(shift, 0.0, 0.0), decays=False)]
+        shifted = (box[0] + 3 * fusion.resolution_m, box[1], box[2] + 3 * fusion.resolution_m,
+                   box[3])
+        meeting = scoring.chunks_meeting(scoring._occupied(placed), shifted)
+        assert sum(len(c) for _, c in meeting) == expected
+        q = rng.normal(size=16)
+        full = scoring.restrict(scoring.score_layers(placed, q, 0.0, config), shifted)
+        region = scoring.restrict(scoring.score_layers_many(
+            placed, q[None, :], 0.0, config, region_m=shifted)[0], shifted)
+        assert len(full) == 64 if shift_cells == 3 else len(full) > 0
+        order_full = np.lexsort(full.cells.T[::-1])
+        order_region = np.lexsort(region.cells.T[::-1])
+        np.testing.assert_array_equal(full.cells[order_full], region.cells[order_region])
+        np.testing.assert_array_equal(full.heat[order_full], region.heat[order_region])

@@ -330,12 +330,10 @@ class _Groups:
     """What the pruned pass needs of a state's groups, whatever the query."""
 
     layout: CellLayout
-    columns: NDArray[np.int64]
+    columns: NDArray[np.integer]
     """Per entry (in the layout's entry order), its column among the pass's products."""
     scale: NDArray[np.float32]
     """Per entry, its product's factor."""
-    chunk_of_entry: NDArray[np.int64]
-    """Per entry, the index of its chunk among the pass's chunks."""
     pair_bounds: NDArray[np.int64]
     pair_chunk: NDArray[np.int64]
     """Group g draws on chunks pair_chunk[pair_bounds[g]:pair_bounds[g + 1]]."""
@@ -348,54 +346,78 @@ class _Groups:
     merges: dict[int, object] = field(default_factory=dict)
 
 
+GROUP_BLOCK_ENTRIES = 1 << 18
+"""Entries `_make_groups` works on at a time (whole groups): its working arrays, ~55 bytes an
+entry, were made for every entry at once, 600 MB at 10 M cells on the first question."""
+
+
 def _make_groups(state: _CellState, chunks: list[Chunk]) -> _Groups:
     layout = state.layout
     assert layout is not None
     starts = np.concatenate([[0], np.cumsum([c.size for c in chunks])]).astype(np.int64)
+    groups = layout.cell_bounds.size - 1
     if state.columns is None:  # single layer: entries are slots, cells the alive ones
         columns = (np.flatnonzero(state.alive) if state.alive is not None
                    else np.arange(starts[-1]))
         scale = state.scale[columns]
-        groups = layout.cell_bounds.size - 1
-        cell_of_entry = None
+        # For a single layer the group's cells are its alive slots, so its entry range in
+        # `columns` is its cell range.
+        entry_bounds = layout.cell_bounds
+        code_scale = None
     else:
-        columns = state.columns
-        scale = state.scale
-        groups = layout.cell_bounds.size - 1
-        cell_of_entry = layout.entry_cell
-    chunk_of_entry = np.searchsorted(starts, columns, side="right") - 1
-    # Entries of a group, by its entry range: for a single layer the group's cells are its
-    # alive slots, so its entry range in `columns` is its cell range.
-    entry_bounds = layout.cell_bounds if state.columns is None else layout.entry_bounds
-    entry_group = np.repeat(np.arange(groups), np.diff(entry_bounds))
-    pairs = np.unique(entry_group * (len(chunks) + 1) + chunk_of_entry)
-    pair_group, pair_chunk = np.divmod(pairs, len(chunks) + 1)
-    pair_bounds = np.searchsorted(pair_group, np.arange(groups + 1))
-    norm = state.norm.astype(np.float64)
-    if cell_of_entry is None:
-        ratio = np.ones(norm.size)
-    else:
-        # s_i of each entry: its product's factor, less int8 storage's code scale.
-        weight = scale.astype(np.float64)
-        if chunks[0].code_scale is not None:
-            code_scale = np.concatenate([c.code_scale[:c.size] for c in chunks])[columns]
-            weight = np.divide(weight, code_scale, out=np.zeros_like(weight),
-                               where=code_scale > 0)
-        sums = np.bincount(cell_of_entry, weights=weight, minlength=norm.size)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(norm > 0, sums / norm, 1.0)
+        columns, scale, entry_bounds = state.columns, state.scale, layout.entry_bounds
+        code_scale = (np.concatenate([c.code_scale[:c.size] for c in chunks])
+                      if chunks[0].code_scale is not None else None)
     cell_bounds = layout.cell_bounds
-    nonempty = np.diff(cell_bounds) > 0
     rho = np.ones(groups)
     best_weight = np.zeros(groups)
     zero_norm = np.zeros(groups, bool)
-    if norm.size:
-        at = cell_bounds[:-1][nonempty]
-        rho[nonempty] = np.maximum.reduceat(ratio, at)
-        best_weight[nonempty] = np.maximum.reduceat(state.rank_weight.astype(np.float64), at)
-        zero_norm[nonempty] = np.maximum.reduceat((norm <= 0).astype(np.int8), at) > 0
+    pair_group, pair_chunk = [], []
+    # Whole groups at a time, GROUP_BLOCK_ENTRIES entries or one group: every cell's entries
+    # lie in its group's range, so each block gives its groups' figures as one pass would.
+    g0 = 0
+    while g0 < groups:
+        g1 = max(g0 + 1, int(np.searchsorted(entry_bounds, entry_bounds[g0] + GROUP_BLOCK_ENTRIES,
+                                             side="right")) - 1)
+        g1 = min(g1, groups)
+        e0, e1 = int(entry_bounds[g0]), int(entry_bounds[g1])
+        c0, c1 = int(cell_bounds[g0]), int(cell_bounds[g1])
+        block_columns = columns[e0:e1]
+        chunk_of_entry = np.searchsorted(starts, block_columns, side="right") - 1
+        entry_group = np.repeat(np.arange(g0, g1), np.diff(entry_bounds[g0:g1 + 1]))
+        pairs = np.unique(entry_group * (len(chunks) + 1) + chunk_of_entry)
+        del chunk_of_entry, entry_group
+        block_group, block_chunk = np.divmod(pairs, len(chunks) + 1)
+        pair_group.append(block_group)
+        pair_chunk.append(block_chunk)
+        norm = state.norm[c0:c1].astype(np.float64)
+        if state.columns is None:
+            ratio = np.ones(norm.size)
+        else:
+            # s_i of each entry: its product's factor, less int8 storage's code scale.
+            weight = scale[e0:e1].astype(np.float64)
+            if code_scale is not None:
+                entry_code = code_scale[block_columns]
+                weight = np.divide(weight, entry_code, out=np.zeros_like(weight),
+                                   where=entry_code > 0)
+            sums = np.bincount(layout.entry_cell[e0:e1] - c0, weights=weight,
+                               minlength=norm.size)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.where(norm > 0, sums / norm, 1.0)
+        local = cell_bounds[g0:g1 + 1] - c0
+        nonempty = np.flatnonzero(np.diff(local) > 0)
+        if nonempty.size:
+            at = local[:-1][nonempty]
+            rho[g0 + nonempty] = np.maximum.reduceat(ratio, at)
+            best_weight[g0 + nonempty] = np.maximum.reduceat(
+                state.rank_weight[c0:c1].astype(np.float64), at)
+            zero_norm[g0 + nonempty] = np.maximum.reduceat((norm <= 0).astype(np.int8), at) > 0
+        g0 = g1
+    all_group = np.concatenate(pair_group) if pair_group else np.zeros(0, np.int64)
+    pair_bounds = np.searchsorted(all_group, np.arange(groups + 1))
     rho = rho * (1.0 + RELATIVE_MARGIN)
-    return _Groups(layout, columns, scale, chunk_of_entry, pair_bounds, pair_chunk, rho,
+    return _Groups(layout, columns, scale, pair_bounds,
+                   np.concatenate(pair_chunk) if pair_chunk else np.zeros(0, np.int64), rho,
                    zero_norm, best_weight * (1.0 + RELATIVE_MARGIN))
 
 
@@ -453,10 +475,11 @@ class _Pass:
             entries = np.repeat(first - np.cumsum(count) + count, count) + np.arange(local.size)
             merge = _position_merge(local, layout.position[entries], cells.size)
         columns = g.columns[entries]
+        chunk_of = np.searchsorted(self.starts, columns, side="right") - 1
         if self.products.dtype == np.float16:
-            values = self._gathered_products(columns, g.chunk_of_entry[entries])
+            values = self._gathered_products(columns, chunk_of)
         else:
-            self._multiply(np.unique(g.chunk_of_entry[entries]))
+            self._multiply(np.unique(chunk_of))
             values = torch.from_numpy(self.products[columns])
         qs = values.float().numpy()
         qs *= g.scale[entries]
@@ -524,10 +547,11 @@ class _Pass:
                 0, torch.from_numpy(g.columns[e0:e1])).float().numpy()
             qs *= g.scale[e0:e1]
             if layout.entry_cell is not None:
-                merge = g.merges.get(i)
-                if merge is None:
-                    merge = g.merges[i] = _position_merge(layout.entry_cell[e0:e1] - c0,
-                                                          layout.position[e0:e1], c1 - c0)
+                # A group of single-entry cells has no merge: kept as None, not made again.
+                if i not in g.merges:
+                    g.merges[i] = _position_merge(layout.entry_cell[e0:e1] - c0,
+                                                  layout.position[e0:e1], c1 - c0)
+                merge = g.merges[i]
                 if merge is not None:
                     qs = merge.apply(qs[None, :])[0]
             norm = self.state.norm[c0:c1]

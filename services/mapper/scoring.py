@@ -366,8 +366,8 @@ def _start(executor: Executor | None, work: Callable[[], T]) -> Future[T]:
 class _Merge:
     """How the entries' per-query sums fold into map cells (see `_merge_overlaps`)."""
 
-    first: NDArray[np.int64]
-    steps: list[tuple[NDArray[np.int64], NDArray[np.int64]]]
+    first: NDArray[np.integer]
+    steps: list[tuple[NDArray[np.integer], NDArray[np.integer]]]
 
     def apply(self, qs: NDArray[np.float32]) -> NDArray[np.float32]:
         # np.take and torch's index_add_ (one addition per cell and step, as += does): 2-3x
@@ -385,14 +385,16 @@ class _CellState:
     """What a pass needs of the cells whatever the queries: one entry per map cell."""
 
     cells: dict[str, NDArray]
-    """cells, s_norm, weight, mask (the coherence weights are spent in `coherence`)."""
+    """cells, s_norm (float32: the cosines' divisor, `norm`), weight, mask (the coherence
+    weights are spent in `coherence`)."""
     scale: NDArray[np.float32]
     """Per entry the pass gathers: the dot products' factor."""
     alive: NDArray[np.bool_] | None
     """Entries kept of every occupied slot (in layer and chunk order), None for all."""
-    columns: NDArray[np.int64] | None
+    columns: NDArray[np.integer] | None
     """Where overlaps are composed: the product column of each entry, in merge order (the
-    entries `alive` would keep, gathered instead); None: every slot in order."""
+    entries `alive` would keep, gathered instead; int32 where the columns fit); None: every
+    slot in order."""
     merge: _Merge | None
     """How kept entries fold into cells, None where each is a cell of its own."""
     norm: NDArray[np.float32]
@@ -420,8 +422,9 @@ class CellLayout:
     """(G + 1,) group g's cells are [cell_bounds[g], cell_bounds[g + 1])."""
     entry_bounds: NDArray[np.int64]
     """(G + 1,) group g's entries are [entry_bounds[g], entry_bounds[g + 1])."""
-    entry_cell: NDArray[np.int64] | None = None
-    """Where layers compose: each entry's cell (an index into the pass's cells)."""
+    entry_cell: NDArray[np.integer] | None = None
+    """Where layers compose: each entry's cell (an index into the pass's cells; int32 where
+    they fit)."""
     position: NDArray[np.int16] | None = None
     """Where layers compose: each entry's place among its cell's entries."""
 
@@ -430,17 +433,27 @@ def chunks_meeting(layers: list[tuple[PlacedLayer, list[Chunk]]],
                    region_m: tuple[float, float, float, float]
                    ) -> list[tuple[PlacedLayer, list[Chunk]]]:
     """Of each layer, the chunks whose placed footprint (grown by a cell: placing a cell's
-    centre moves it by up to half a diagonal) meets the box [x0, y0, x1, y1]."""
+    centre moves it by up to half a diagonal) meets the box [x0, y0, x1, y1]. A layer placed
+    by whole cells (no turn, a shift of whole cells) moves each cell's centre onto its map
+    cell's: there the footprint is its cells' centres (half a cell inside its edges), and a
+    box on the chunk grid (an XYZ tile) reads its own chunks, not the ring around them too
+    (64 chunks, not 100, for a tile of 8 x 8)."""
     x0, y0, x1, y1 = region_m
     kept = []
     for p, chunks in layers:
-        side_m = p.layer.chunk_cells * p.layer.resolution_m
+        resolution = p.layer.resolution_m
+        side_m = p.layer.chunk_cells * resolution
         keys = np.array([chunk.key for chunk in chunks], np.float64).reshape(-1, 2)
         corners = np.stack([keys + offset for offset in ((0, 0), (1, 0), (0, 1), (1, 1))],
                            axis=1) * side_m
         placed_corners = corners @ p.map_T_layer[:2, :2].T + p.map_T_layer[:2, 3]
-        low = placed_corners.min(axis=1) - p.layer.resolution_m
-        high = placed_corners.max(axis=1) + p.layer.resolution_m
+        shift = p.map_T_layer[:2, 3] / resolution
+        whole_cells = (np.array_equal(p.map_T_layer[:2, :2], np.eye(2))
+                       and bool(np.all(np.abs(shift - np.round(shift)) < 1e-6)))
+        # Half a cell in, less a millionth of a cell for the arithmetic of placing.
+        margin = (-0.5 + 1e-6) * resolution if whole_cells else resolution
+        low = placed_corners.min(axis=1) - margin
+        high = placed_corners.max(axis=1) + margin
         meets = (low[:, 0] <= x1) & (high[:, 0] >= x0) & (low[:, 1] <= y1) & (high[:, 1] >= y0)
         inside = [chunk for chunk, hit in zip(chunks, meets.tolist(), strict=True) if hit]
         if inside:
@@ -505,13 +518,25 @@ class _ChunkPart:
     mask: NDArray[np.integer]
     """Viewpoint bins turned to the map frame."""
     decays: bool
-    coherence: NDArray[np.float32]
-    """Each entry's shaped coherence on its own (what a cell of one entry has)."""
     uids: NDArray[np.int64]
     """Per entry, its vector's version when the part was made: its slot's stamp <<
     SLOT_BITS | its slot (kept, not read later: the chunk's stamps move on with its writes)."""
     _by_map_chunk: dict[int, NDArray[np.int32]] | None = None
     _sorted_weight: NDArray[np.float64] | None = None
+    _coherence: NDArray[np.float32] | None = None
+
+    def coherence(self, config: MappingConfig) -> NDArray[np.float32]:
+        """Each entry's shaped coherence on its own (what a cell of one entry has), made when
+        first read and kept: only a single layer's state reads it (where layers compose it
+        comes from the composed sums), so a composed map keeps none (4 bytes an entry). The
+        config is the part's cache's, whose parts are dropped when it changes."""
+        if self._coherence is None:
+            coherence = rules.shaped_coherence(
+                rules.coherence(self.s_norm.astype(np.float64), self.cohw.astype(np.float64)),
+                config.promotion).astype(np.float32)
+            coherence.flags.writeable = False
+            self._coherence = coherence
+        return self._coherence
 
     @property
     def keys(self) -> NDArray[np.int64]:
@@ -625,30 +650,36 @@ def _chunk_part(p: PlacedLayer, chunk: Chunk, version: tuple, reference_s: float
     mask = records["viewpoints"].copy()  # a snapshot: the chunk's records change in place
     if shift:
         mask = rules.rotate_mask(mask, shift, fusion.viewpoint_bins)
-    coherence = rules.shaped_coherence(rules.coherence(s_norm, cohw),
-                                       config.promotion).astype(np.float32)
     uids = (chunk.slot_stamps[:n] << SLOT_BITS) | np.arange(n)
     part = _ChunkPart(_pid(p.layer, chunk), (p.layer.order_key, chunk.key), chunk, version,
-                      cells, kept["s_norm"], kept["cohw"], kept["weight"], mask, p.decays,
-                      coherence, uids)
-    for array in (cells, *kept.values(), mask, coherence, uids):
+                      cells, kept["s_norm"], kept["cohw"], kept["weight"], mask, p.decays, uids)
+    for array in (cells, *kept.values(), mask, uids):
         array.flags.writeable = False
     return part
 
 
-@dataclass
-class _MapChunk:
-    """The composed state of the cells of one map-frame tile (`TILE_CELLS` a side, the unit a
-    change recomposes): per cell the sums over every
-    entry landing there, and the entries in merge order (cell by cell, each cell's in the
-    canonical order of layers, chunks and slots)."""
+_CELL_FIELDS = ("cells", "s_norm", "weight", "mask", "coherence")
+_ENTRY_FIELDS = ("entry_part", "entry_slot", "entry_scale", "entry_position")
+_PAIR_FIELDS = ("pair_uids", "pair_cosine")
+
+
+@dataclass(frozen=True)
+class _TileBlock:
+    """The composed state of some map-frame tiles (`TILE_CELLS` a side, the unit a change
+    recomposes) laid end to end, by tile: per cell the sums over every entry landing there,
+    and the entries in merge order (cell by cell, each cell's in the canonical order of
+    layers, chunks and slots). Tile i's cells are [cell_bounds[i], cell_bounds[i + 1]), its
+    entries and pairs alike."""
 
     cells: NDArray[np.int64]
-    s_norm: NDArray[np.float64]
+    s_norm: NDArray[np.float32]
+    """|S| (in float32, as the cosines divide by it)."""
     weight: NDArray[np.float64]
     mask: NDArray[np.integer]
     coherence: NDArray[np.float32]
-    entry_pid: NDArray[np.int64]
+    entry_part: NDArray[np.int32]
+    """Each entry's part, by its number in the cache (`ScoringCache._numbers`: 4 bytes an
+    entry, where its pid took 8)."""
     entry_slot: NDArray[np.int32]
     """Each entry's slot in its chunk (< 2^SLOT_BITS)."""
     entry_scale: NDArray[np.float32]
@@ -658,6 +689,44 @@ class _MapChunk:
     pair_uids: NDArray[np.int64]
     """(2, pairs) the uids of the two terms of each pair of entries sharing a cell."""
     pair_cosine: NDArray[np.float64]
+    cell_bounds: NDArray[np.int64]
+    entry_bounds: NDArray[np.int64]
+    pair_bounds: NDArray[np.int64]
+
+    def field(self, name: str, lo: int, hi: int) -> NDArray:
+        """Field `name` of tiles lo..hi-1 (a view)."""
+        if name in _CELL_FIELDS:
+            return getattr(self, name)[self.cell_bounds[lo]:self.cell_bounds[hi]]
+        if name in _ENTRY_FIELDS:
+            return getattr(self, name)[self.entry_bounds[lo]:self.entry_bounds[hi]]
+        return getattr(self, name)[..., self.pair_bounds[lo]:self.pair_bounds[hi]]
+
+
+class _MapChunk:
+    """One map-frame tile's composed state: its place in a `_TileBlock` (its batch's, then
+    the assembled state's). One small object a tile, not a view a field: a 10 M-cell map has
+    160,000 tiles, and eleven views each were ~18 bytes a cell."""
+
+    __slots__ = ("at", "block")
+
+    def __init__(self, block: _TileBlock, at: int) -> None:
+        self.block, self.at = block, at
+
+    def __getattr__(self, name: str) -> NDArray:
+        if name in _CELL_FIELDS or name in _ENTRY_FIELDS or name in _PAIR_FIELDS:
+            return self.block.field(name, self.at, self.at + 1)
+        raise AttributeError(name)
+
+
+def _tile_runs(tiles: list[_MapChunk]) -> list[tuple[_TileBlock, int, int]]:
+    """The tiles as runs of consecutive tiles of one block: (block, first, end)."""
+    runs: list[tuple[_TileBlock, int, int]] = []
+    for m in tiles:
+        if runs and runs[-1][0] is m.block and runs[-1][2] == m.at:
+            runs[-1] = (m.block, runs[-1][1], m.at + 1)
+        else:
+            runs.append((m.block, m.at, m.at + 1))
+    return runs
 
 
 class PairCosines:
@@ -700,14 +769,18 @@ class ScoringCache:
         self._map_chunks: dict[int, _MapChunk] = {}
         self._members: dict[int, set[int]] = {}
         """Per map tile, the parts with entries there."""
+        self._numbers: dict[int, int] = {}
+        """A number per part pid that a tile's entries name (`_MapChunk.entry_part`), given
+        in turn and kept while the tiles are; dropped with them."""
         self._thresholds: dict[bool, float] = {}
         self._composed = False
         """Whether the tiles' states are those of `_parts` (the last pass composed)."""
         self._context: tuple | None = None
         self._signature: tuple | None = None
         self._state: _CellState | None = None
-        self.cosines = PairCosines(lambda: sum(m.pair_cosine.size
-                                               for m in self._map_chunks.values()))
+        self.cosines = PairCosines(lambda: sum(
+            int(block.pair_bounds[hi] - block.pair_bounds[lo])
+            for block, lo, hi in _tile_runs(list(self._map_chunks.values()))))
         self.reused = 0
         """Passes that found the state ready."""
         self.map_chunks_composed = 0
@@ -744,7 +817,7 @@ class ScoringCache:
         context = (config, reference_s)
         if context != self._context:
             self._parts, self._map_chunks, self._members = {}, {}, {}
-            self._thresholds, self._composed = {}, False
+            self._thresholds, self._composed, self._numbers = {}, False, {}
             self._context = context
         parts: dict[int, _ChunkPart] = {}
         order: list[_ChunkPart] = []
@@ -768,9 +841,11 @@ class ScoringCache:
         if single:
             self._state = _single_layer_state(order, thresholds, g, config)
             self._map_chunks, self._members, self._composed = {}, {}, False
+            self._numbers = {}
         else:
             if not self._composed:  # the tiles' states describe no earlier parts
                 self._parts, self._map_chunks, self._members = {}, {}, {}
+                self._numbers = {}
             self._compose(parts, thresholds, config)
             self._composed = True
             self._state = self._assemble(order, g, config)
@@ -826,7 +901,8 @@ class ScoringCache:
                 previous = {k: m for k in batch
                             if (m := self._map_chunks.get(k, donor.get(k))) is not None}
                 computed.update(_compose_map_chunks(batch, self._members, parts, thresholds,
-                                                    previous, config, self.cosines))
+                                                    previous, config, self.cosines,
+                                                    self._numbers))
                 if len(keys) > COMPOSE_BATCH_TILES:
                     # The batch's working arrays, freed among the tiles' kept ones, would
                     # stay resident (`shared.memory`): 138 MB at 1 M cells.
@@ -841,52 +917,54 @@ class ScoringCache:
         keys = sorted(self._map_chunks)
         chunks = [self._map_chunks[k] for k in keys]
         start_of = np.zeros(len(order), np.int64)
-        pids = np.array([part.pid for part in order], np.int64)
         np.cumsum([part.chunk.size for part in order[:-1]], out=start_of[1:])
-        by_pid = np.argsort(pids)
         if not chunks:
             z = np.zeros(0)
             return _finish({"cells": np.zeros((0, 2), np.int64), "s_norm": z, "weight": z,
                             "mask": np.zeros(0, np.uint8)},
                            np.zeros(0, np.float32), None, np.zeros(0, np.int64), None,
                            np.zeros(0, np.float32), g, config)
-        entry_pid = np.concatenate([m.entry_pid for m in chunks])
-        # Each entry's part's first column: a search in the sorted pids (searchsorted's
-        # `sorter` reads through the permutation, several times slower on 30k entries).
-        first_column = start_of[by_pid]
-        entry_slot = np.concatenate([m.entry_slot for m in chunks])
-        columns = first_column[np.searchsorted(pids[by_pid], entry_pid)] + entry_slot
-        position = np.concatenate([m.entry_position for m in chunks])
+        runs = _tile_runs(chunks)
+
+        def laid(name: str) -> NDArray:  # one slice a run of tiles, not one a tile
+            return np.concatenate([block.field(name, lo, hi) for block, lo, hi in runs],
+                                  axis=-1 if name == "pair_uids" else 0)
+
+        entry_part = laid("entry_part")
+        # Each part's first column, by its number (a part no tile names has none).
+        first_column = np.zeros(len(self._numbers), np.int64)
+        numbered = [(self._numbers[part.pid], at) for part, at in zip(
+            order, start_of.tolist(), strict=True) if part.pid in self._numbers]
+        if numbered:
+            number, at = np.array(numbered, np.int64).T
+            first_column[number] = at
+        entry_slot = laid("entry_slot")
+        # int32 where the products' columns fit (4 bytes an entry, twice over, kept).
+        index = index_dtype(int(start_of[-1]) + order[-1].chunk.size)
+        columns = (first_column[entry_part] + entry_slot).astype(index, copy=False)
+        position = laid("entry_position")
         # Entries come cell by cell, each cell's first at position 0.
-        entry_cell = np.cumsum(position == 0) - 1
-        flat = {"cells": np.concatenate([m.cells for m in chunks]),
-                **{k: np.concatenate([getattr(m, k) for m in chunks])
-                   for k in ("s_norm", "weight", "mask")}}
-        coherence = np.concatenate([m.coherence for m in chunks])
+        entry_cell = (np.cumsum(position == 0, dtype=index_dtype(position.size)) - 1)
+        flat = {k: laid(k) for k in ("cells", "s_norm", "weight", "mask")}
+        coherence = laid("coherence")
         merge = _position_merge(entry_cell, position, flat["cells"].shape[0])
-        layout = CellLayout(
-            np.cumsum([0] + [m.cells.shape[0] for m in chunks]),
-            np.cumsum([0] + [m.entry_position.size for m in chunks]), entry_cell, position)
-        scale = np.concatenate([m.entry_scale for m in chunks])
-        pair_uids = np.concatenate([m.pair_uids for m in chunks], axis=1)
-        pair_cosine = np.concatenate([m.pair_cosine for m in chunks])
-        pair_bounds = np.cumsum([0] + [m.pair_cosine.size for m in chunks]).tolist()
-        # The tiles keep views of the state's arrays, not arrays of their own: one copy of
-        # the composed cells, not two (~50 bytes a cell), and no batch's arrays kept by its
-        # tiles not composed again. A tile composed again has its batch's until the next
-        # state is laid out.
-        for i, (m, c0, c1, e0, e1) in enumerate(zip(chunks, layout.cell_bounds[:-1].tolist(),
-                                                    layout.cell_bounds[1:].tolist(),
-                                                    layout.entry_bounds[:-1].tolist(),
-                                                    layout.entry_bounds[1:].tolist(),
-                                                    strict=True)):
-            m.cells, m.coherence = flat["cells"][c0:c1], coherence[c0:c1]
-            m.s_norm = flat["s_norm"][c0:c1]
-            m.weight, m.mask = flat["weight"][c0:c1], flat["mask"][c0:c1]
-            m.entry_scale, m.entry_position = scale[e0:e1], position[e0:e1]
-            m.entry_pid, m.entry_slot = entry_pid[e0:e1], entry_slot[e0:e1]
-            p0, p1 = pair_bounds[i], pair_bounds[i + 1]
-            m.pair_uids, m.pair_cosine = pair_uids[:, p0:p1], pair_cosine[p0:p1]
+
+        def bounds(name: str) -> NDArray[np.int64]:
+            sizes = [np.diff(getattr(block, name)[lo:hi + 1]) for block, lo, hi in runs]
+            return np.concatenate([[0], np.cumsum(np.concatenate(sizes))]).astype(np.int64)
+
+        layout = CellLayout(bounds("cell_bounds"), bounds("entry_bounds"), entry_cell, position)
+        scale = laid("entry_scale")
+        # The tiles point into the state's arrays, not arrays of their own: one copy of the
+        # composed cells, not two (~50 bytes a cell), and no batch's arrays kept by its tiles
+        # not composed again. A tile composed again has its batch's until the next state is
+        # laid out.
+        block = _TileBlock(flat["cells"], flat["s_norm"], flat["weight"], flat["mask"],
+                           coherence, entry_part, entry_slot, scale, position,
+                           laid("pair_uids"), laid("pair_cosine"), layout.cell_bounds,
+                           layout.entry_bounds, bounds("pair_bounds"))
+        for i, m in enumerate(chunks):
+            m.block, m.at = block, i
         return _finish(flat, scale, None, columns, merge, coherence, g, config, layout)
 
 
@@ -910,9 +988,10 @@ def _single_layer_state(order: list[_ChunkPart], thresholds: dict[bool, float], 
     alive: NDArray[np.bool_] | None = np.concatenate(alive_parts)
     flat = {"cells": np.concatenate([part.cells for part in order], dtype=np.int64),
             "mask": np.concatenate([part.mask for part in order]),
-            **{k: np.concatenate([getattr(part, k) for part in order], dtype=np.float64)
-               for k in ("s_norm", "weight")}}
-    coherence = np.concatenate([part.coherence for part in order])
+            # |S| as the cosines divide by it, float32 (see `_finish`).
+            "s_norm": np.concatenate([part.s_norm for part in order], dtype=np.float32),
+            "weight": np.concatenate([part.weight for part in order], dtype=np.float64)}
+    coherence = np.concatenate([part.coherence(config) for part in order])
     scale = np.concatenate([part.dot_scale for part in order]).astype(np.float32)
     assert alive is not None
     if np.all(alive):
@@ -934,27 +1013,40 @@ def _finish(flat: dict[str, NDArray], scale: NDArray[np.float32],
     (g: the decay from the reference time to it)."""
     weight = flat["weight"] * g if g != 1.0 else flat["weight"]
     confidence = rules.cell_confidence(weight, flat["mask"], config.fusion)
-    state = _CellState(flat, scale, alive, columns, merge, flat["s_norm"].astype(np.float32),
-                       coherence, confidence.astype(np.float32),
-                       (coherence * confidence).astype(np.float32),
-                       bool(np.all(flat["s_norm"] > 0)), layout)
-    for array in (*flat.values(), scale, state.norm, state.coherence, state.confidence,
+    # The cells' |S| is kept in float32 alone (`flat["s_norm"]`, made so): the cosines'
+    # divisor, and nothing reads it wider.
+    norm = flat["s_norm"].astype(np.float32, copy=False)
+    state = _CellState(flat, scale, alive, columns, merge, norm, coherence,
+                       confidence.astype(np.float32), (coherence * confidence).astype(np.float32),
+                       bool(np.all(norm > 0)), layout)
+    for array in (*flat.values(), scale, norm, state.coherence, state.confidence,
                   state.rank_weight):
         array.flags.writeable = False
     return state
 
 
-def _position_merge(entry_cell: NDArray[np.int64], position: NDArray[np.int16],
+_INT32_MAX = int(np.iinfo(np.int32).max)
+
+
+def index_dtype(size: int) -> type[np.signedinteger]:
+    """The index dtype of arrays of `size` elements: int32 where it holds every index (half
+    the bytes of numpy's int64; numpy and torch index with either)."""
+    return np.int32 if size <= _INT32_MAX else np.int64
+
+
+def _position_merge(entry_cell: NDArray[np.integer], position: NDArray[np.int16],
                     cells: int) -> _Merge | None:
     """How entries (in merge order) fold into cells: each cell's first, then one step per
-    position (a step has no cell twice: index_add adds in position order)."""
+    position (a step has no cell twice: index_add adds in position order). Its indices are
+    copies in `index_dtype` (a slice of the argsort would keep all of it: 8 bytes an entry)."""
+    index = index_dtype(entry_cell.size)
     if entry_cell.size == cells:
         return None if np.array_equal(entry_cell, np.arange(cells)) else _Merge(
-            np.argsort(entry_cell, kind="stable"), [])
+            np.argsort(entry_cell, kind="stable").astype(index), [])
     by_position = np.argsort(position, kind="stable")
     bounds = np.searchsorted(position[by_position], np.arange(int(position.max()) + 2))
-    first = by_position[bounds[0]:bounds[1]]
-    steps = [(by_position[lo:hi], entry_cell[by_position[lo:hi]])
+    first = by_position[bounds[0]:bounds[1]].astype(index)
+    steps = [(by_position[lo:hi].astype(index), entry_cell[by_position[lo:hi]].astype(index))
              for lo, hi in itertools.pairwise(bounds[1:])]
     return _Merge(first, steps)
 
@@ -962,12 +1054,13 @@ def _position_merge(entry_cell: NDArray[np.int64], position: NDArray[np.int16],
 def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
                         parts: dict[int, _ChunkPart], thresholds: dict[bool, float],
                         previous: dict[int, _MapChunk], config: MappingConfig,
-                        stats: PairCosines) -> dict[int, _MapChunk]:
+                        stats: PairCosines, numbers: dict[int, int]) -> dict[int, _MapChunk]:
     """The composed state of the map tiles `keys` (ascending), all in one batch: the sums of
     entries that share a cell run in the canonical order (layers by `order_key`, their chunks
     by key, slots in order) one position at a time, so a tile composes to the same bits
     whatever else is in the batch, in whichever process; cosines of pairs are reused from
-    `previous` where both terms are the same vectors."""
+    `previous` where both terms are the same vectors. A part met for the first time takes
+    the next number in `numbers`."""
     pieces: list[tuple[int, _ChunkPart, NDArray[np.int64]]] = []
     alive: dict[int, NDArray[np.bool_]] = {}
     for key in keys:
@@ -1038,6 +1131,9 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
     out["s_norm"] = np.sqrt(np.maximum(square, 0.0))
     coherence = rules.shaped_coherence(rules.coherence(out["s_norm"], out["cohw"]),
                                        config.promotion).astype(np.float32)
+    # Read again only as the cosines' divisor |S|, which is float32: 4 bytes a cell kept,
+    # and the state's norm is this array, not a copy (4 more).
+    out["s_norm"] = out["s_norm"].astype(np.float32)
     # Split the batch back into its tiles (cells, entries and pairs come in their order).
     cell_chunk = map_key[first]
     chunk_bounds = np.flatnonzero(np.r_[True, cell_chunk[1:] != cell_chunk[:-1], True])
@@ -1048,23 +1144,18 @@ def _compose_map_chunks(keys: list[int], members: dict[int, set[int]],
     pair_bounds = [*pair_bounds.tolist(), pair_order.size]
     # The batch's arrays in tile order, each tile a view of them: a few blocks a batch, not
     # five more a tile among the batch's working arrays (re-viewed by `_assemble`).
-    entry_pid, entry_slot = pid[order], slot[order].astype(np.int32)
+    number = np.repeat([numbers.setdefault(part.pid, len(numbers)) for _, part, _ in pieces],
+                       sizes).astype(np.int32)
+    entry_part, entry_slot = number[order], slot[order].astype(np.int32)
     entry_scale = take["dot_scale"][order].astype(np.float32)
     pair_uids = np.stack([uids[a[pair_order]], uids[b[pair_order]]])
     pair_cosine = cosine[pair_order]
-    result: dict[int, _MapChunk] = {}
-    for i in range(chunk_bounds.size - 1):
-        c0, c1 = int(chunk_bounds[i]), int(chunk_bounds[i + 1])
-        e0, e1 = entry_bounds[i], entry_bounds[i + 1]
-        p0, p1 = pair_bounds[i], pair_bounds[i + 1]
-        chunk_state = _MapChunk(
-            cells=out["cells"][c0:c1], s_norm=out["s_norm"][c0:c1],
-            weight=out["weight"][c0:c1], mask=out["mask"][c0:c1],
-            coherence=coherence[c0:c1], entry_pid=entry_pid[e0:e1],
-            entry_slot=entry_slot[e0:e1], entry_scale=entry_scale[e0:e1],
-            entry_position=position[e0:e1],
-            pair_uids=pair_uids[:, p0:p1], pair_cosine=pair_cosine[p0:p1])
-        result[int(cell_chunk[c0])] = chunk_state
+    block = _TileBlock(out["cells"], out["s_norm"], out["weight"], out["mask"], coherence,
+                       entry_part, entry_slot, entry_scale, position, pair_uids, pair_cosine,
+                       chunk_bounds.astype(np.int64), np.asarray(entry_bounds, np.int64),
+                       np.asarray(pair_bounds, np.int64))
+    result = {int(cell_chunk[c0]): _MapChunk(block, i)
+              for i, c0 in enumerate(chunk_bounds[:-1].tolist())}
     return result
 
 
