@@ -120,20 +120,18 @@ class FusionConfig:
     """A new pass counts (passes + 1) when its first evidence at the cell has at least this
     cosine with the cell's embedding; else the count restarts at 1 (the place holds
     something else now). Above the cosines between distinct classes' texts (0.2-0.6)."""
-    pass_radius_cells: int = 0
+    pass_radius_cells: int = 1
     """Another placed layer's (submap's, rover's) agreeing pass counts at a cell when it lies
-    within this many cells of it (a disc): layers placed by different transforms disagree by
-    what their corrections leave, 0.1-0.2 m on `loop-closure`, so a lap's evidence of a
-    thinly seen object lands a cell or two beside the last lap's. 0: the same cell only.
-    Train (0 / 1 / 2 / 3): LTM top-1 0.927 / 0.935 / 0.943 / 0.942, heatmap AP 0.601 /
-    0.602 / 0.609 / 0.609, precision 0.983 / 0.980 / 0.979 / 0.978, stale after move 0 / 0 /
-    1 / 1 of 34. Train has no drifting world, so there the radius only blurs; on the three
-    drift worlds (tests/data/drift) 2 cost LTM top-1 (lounge 0.67 -> 0.50, corridor 1.00 ->
-    0.40) where 1 kept it and raised AP (lounge 0.21 -> 0.36, warehouse 0.57 -> 0.66); test
-    under 1: LTM top-1 0.947 -> 0.969, every target still met. Off (0) by default because a
-    shard holds no cells beyond its regions, so a pass across a border counts in one map and
-    not in the shards (`test_shards_stack.py`'s kill test: 1 cell of 2,184 unlike): on with
-    one mapper, not with `[shards]`, until shards keep a halo of this width."""
+    within this many cells of it (a disc) and is placed in the cell's own map chunk (a shard
+    holds whole chunks, so it counts what one map counts): layers placed by different
+    transforms disagree by what their corrections leave, 0.1-0.2 m on `loop-closure`, so a
+    lap's evidence of a thinly seen object lands a cell or two beside the last lap's. 0: the
+    same cell only. Train (0 / 1 / 2 / 3, before the chunk rule): LTM top-1 0.927 / 0.935 /
+    0.943 / 0.942, heatmap AP 0.601 / 0.602 / 0.609 / 0.609, precision 0.983 / 0.980 /
+    0.979 / 0.978, stale after move 0 / 0 / 1 / 1 of 34. Train has no drifting world, so
+    there the radius only blurs; on the three drift worlds (tests/data/drift) 2 cost LTM
+    top-1 (lounge 0.67 -> 0.50, corridor 1.00 -> 0.40) where 1 kept it and raised AP
+    (lounge 0.21 -> 0.36, warehouse 0.57 -> 0.66): 1."""
 
     def __post_init__(self) -> None:
         _check(self.resolution_m > 0.0 and math.isfinite(self.resolution_m), "resolution_m > 0")

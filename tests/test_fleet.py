@@ -137,8 +137,8 @@ def _seen_once(fleet, rover, stamp, cells, direction=(1.0, 0, 0, 0)):
 @pytest.mark.parametrize("radius,earlier,direction,min_passes,promoted", [
     (1, [(0, 0)], (1.0, 0, 0, 0), 2, True),  # a neighbour's pass counts
     (0, [(0, 0)], (1.0, 0, 0, 0), 2, False),  # the same cell only
-    (1, [(-1, 0)], (1.0, 0, 0, 0), 2, False),  # two cells away
-    (2, [(-1, 0)], (1.0, 0, 0, 0), 2, True),
+    (1, [(3, 0)], (1.0, 0, 0, 0), 2, False),  # two cells away
+    (2, [(3, 0)], (1.0, 0, 0, 0), 2, True),
     (1, [(0, 0)], (0.6, 0.8, 0, 0), 2, False),  # cos 0.6 < pass_agreement_cos
     (1, [(0, 0), (1, 1)], (1.0, 0, 0, 0), 3, False),  # one pass in two cells counts once
     (1, [(0, 0)], (1.0, 0, 0, 0), 3, False),
@@ -154,6 +154,20 @@ def test_another_layers_pass_counts_from_a_neighbouring_cell(radius, earlier, di
     fleet = FleetMap(config, 4)
     _seen_once(fleet, "a", 0.0, earlier, direction)
     result = _seen_once(fleet, "b", 20.0, [(1, 0)])
+    fleet._promote(fleet.rovers["b"].track.live, result, 20.0)
+    assert (len(fleet.rovers["b"].ltm) == 1) == promoted
+
+
+@pytest.mark.parametrize("earlier,promoted", [((31, 5), False), ((32, 6), True)])
+def test_a_neighbouring_pass_counts_only_inside_the_cells_map_chunk(earlier, promoted):
+    # As above, b sees (32, 5), the first cell of chunk (1, 0) (32 cells a chunk): a's pass
+    # one cell west lies in chunk (0, 0) and does not count (a shard holding chunk (1, 0)
+    # alone could not see it), a's pass one cell north does.
+    config = MappingConfig().replace(fusion={"pass_radius_cells": 1})
+    assert config.fusion.chunk_cells == 32
+    fleet = FleetMap(config, 4)
+    _seen_once(fleet, "a", 0.0, [earlier])
+    result = _seen_once(fleet, "b", 20.0, [(32, 5)])
     fleet._promote(fleet.rovers["b"].track.live, result, 20.0)
     assert (len(fleet.rovers["b"].ltm) == 1) == promoted
 

@@ -714,8 +714,10 @@ class FleetMap:
         earlier laps, cut off by a correction, or another rover. They are looked for within
         `pass_radius_cells` of the cell (each layer's best agreeing cell there counts, so one
         pass seen in several neighbouring cells counts once): layers placed by different
-        transforms disagree by the error that their corrections leave. Bins and S, W come from
-        the same cell only, so that what is composed still adds exactly."""
+        transforms disagree by the error that their corrections leave. A neighbour counts only
+        where it is placed in the cell's own map chunk: a shard holds whole chunks, so it sees
+        every pass that one map counts. Bins and S, W come from the same cell only, so that
+        what is composed still adds exactly."""
         fusion = self.config.fusion
         res = fusion.resolution_m
         cells = fused.cells
@@ -727,13 +729,20 @@ class FleetMap:
         assert own is not None
         centres_map = _apply(own, cell_centre(cells, res))
         offsets = rules.disc_offsets(fusion.pass_radius_cells)
+        if offsets.shape[0] > 1:
+            own_chunks = np.tile(scoring.place_cells(cells, res, own) // fusion.chunk_cells,
+                                 (offsets.shape[0], 1))
         found: list[tuple[Chunk, NDArray[np.int64], NDArray[np.int32]]] = []
         for layer, pose in others:
             other_T_map = np.linalg.inv(pose)
             theirs = cell_of(_apply(other_T_map, centres_map), res)
             shift = round((yaw_of(pose) - yaw_of(own)) / (2 * math.pi / fusion.viewpoint_bins))
             # offset k of cell i is row k * n + i; offset 0 is (0, 0), the cell itself
-            refs = layer.locate((theirs[None] + offsets[:, None]).reshape(-1, 2), create=False)
+            asked = (theirs[None] + offsets[:, None]).reshape(-1, 2)
+            refs = layer.locate(asked, create=False)
+            if offsets.shape[0] > 1:
+                in_own_chunk = np.all(scoring.place_cells(asked, res, pose) // fusion.chunk_cells
+                                      == own_chunks, axis=1)
             near = np.zeros((offsets.shape[0], n), np.int64)
             for key, members, slots in zip(refs.chunk_keys, refs.groups, refs.slots,
                                            strict=True):
@@ -750,6 +759,8 @@ class FleetMap:
                 if np.any(apart):
                     cos = np.vecdot(chunk.vectors(sl), own_state["direction"][idx])
                     counted = apart & (cos >= fusion.pass_agreement_cos)
+                    if offsets.shape[0] > 1:
+                        counted &= (offset == 0) | in_own_chunk[rows]
                     near[offset[counted], idx[counted]] = chunk.passes[sl][counted]
                 same = offset == 0
                 if np.any(same):
