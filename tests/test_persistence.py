@@ -34,6 +34,18 @@ def _wait_mapper(client: MapClient, timeout_s: float = 60.0):
     raise AssertionError("mapper did not come back")
 
 
+def _mapper_counters(client: MapClient, timeout_s: float = 60.0) -> dict:
+    """The mapper's counters, asked again until it answers (a restored mapper replaying its
+    inbox on a loaded machine can let one 2 s health query pass)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        replies = client.health("mapper")
+        if replies:
+            return replies[0].counters
+        time.sleep(0.2)
+    raise AssertionError("the mapper answered no health query")
+
+
 def test_sigkill_at_random_moments_loses_at_most_the_budget(tmp_path):
     store = tmp_path / "map.sqlite"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -67,7 +79,7 @@ def test_sigkill_at_random_moments_loses_at_most_the_budget(tmp_path):
                 stack.processes["mapper"].wait()
                 stack.spawn("mapper", mapper_argv)
                 _wait_mapper(client)
-                counters = client.health("mapper")[0].counters
+                counters = _mapper_counters(client)
                 losses.append(before - counters["restored_stamp_ms.r0"] / 1e3)
             assert bridge.wait(60) == 0
             time.sleep(1.5)  # the last frames fused and committed
